@@ -1,0 +1,36 @@
+"""The one exception hierarchy of sinroute.
+
+Every error a user can cause (a bad file, an unknown key, a value out of range) is an
+:class:`InputError`; its message names the file, the key or the value and what is allowed.
+The command line prints the message on one line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+
+class SinrouteError(Exception):
+    """Base class of every error sinroute raises on purpose."""
+
+
+class InputError(SinrouteError, ValueError):
+    """Bad input: a malformed or missing file, an unknown key, a value out of range.
+
+    Parameters
+    ----------
+    message : str
+        What is wrong and what is allowed.
+    source : str, optional
+        The file (or option) the bad input came from; prefixed to the message.
+    key : str, optional
+        The key or field inside ``source``; printed after it.
+    """
+
+    def __init__(self, message: str, *, source: str | None = None, key: str | None = None):
+        self.source = None if source is None else str(source)
+        self.key = key
+        where = ": ".join(part for part in (self.source, key) if part)
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+class NotSupportedError(SinrouteError):
+    """A valid request for something this version does not do yet."""

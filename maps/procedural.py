@@ -1,0 +1,186 @@
+"""Seeded procedural cities.
+
+``pisa-like`` imitates the 1 km x 1 km of Pisa that the paper traced: an irregular street grid
+whose blocks are split into lots, building heights from 1 m to 56 m skewed low (most between
+8 m and 25 m, a log-normal with median 14 m), one 56 m round tower (the Leaning Tower is 15.5 m
+across) on an open square, and a few open squares (piazzas) where the default scenario puts its
+base stations. Everything random comes from one ``numpy.random.Generator`` seeded by ``seed``,
+so the same seed gives the same city, byte for byte, on every machine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import Point, Polygon, box
+
+from .buildings import extrude_footprint, ground_plane
+from .city import City, city_from_parts
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class Square:
+    """An open square kept free of buildings: a disc of ``radius_m`` around (``x_m``, ``y_m``)."""
+
+    name: str
+    x_m: float
+    y_m: float
+    radius_m: float
+
+
+@dataclass(frozen=True)
+class CityPreset:
+    """Parameters of a procedural city (all lengths in metres)."""
+
+    size_m: float = 1000.0
+    block_pitch_m: tuple[float, float] = (90.0, 170.0)
+    street_width_m: tuple[float, float] = (10.0, 22.0)
+    lot_width_m: tuple[float, float] = (14.0, 38.0)
+    setback_m: tuple[float, float] = (0.0, 3.0)
+    height_median_m: float = 14.0
+    height_sigma: float = 0.45
+    height_min_m: float = 1.0
+    height_max_m: float = 50.0
+    low_building_fraction: float = 0.06
+    empty_lot_fraction: float = 0.08
+    tower_xy_m: tuple[float, float] = (230.0, 520.0)
+    tower_height_m: float = 56.0
+    tower_radius_m: float = 7.75
+    squares: tuple[Square, ...] = ()
+    building_material: str = "paper_concrete"
+    ground_material: str = "concrete"
+
+
+PISA_LIKE = CityPreset(
+    squares=(
+        Square("piazza dei miracoli", 230.0, 520.0, 70.0),
+        Square("site g1", 170.0, 210.0, 30.0),
+        Square("site g2", 810.0, 160.0, 30.0),
+        Square("site g3", 520.0, 480.0, 30.0),
+        Square("site g4", 200.0, 830.0, 30.0),
+        Square("site g5", 790.0, 790.0, 30.0),
+    )
+)
+
+PRESETS: dict[str, CityPreset] = {"pisa-like": PISA_LIKE}
+
+
+def _street_lines(rng: np.random.Generator, preset: CityPreset) -> list[tuple[float, float]]:
+    """(centre, width) of streets along one axis, from 0 to size_m, jittered by the seed."""
+    streets = []
+    position = 0.0
+    while position < preset.size_m:
+        width = rng.uniform(*preset.street_width_m)
+        streets.append((position, width))
+        position += rng.uniform(*preset.block_pitch_m)
+    streets.append((preset.size_m, rng.uniform(*preset.street_width_m)))
+    return streets
+
+
+def _blocks(rng: np.random.Generator, preset: CityPreset) -> list[Polygon]:
+    xs = _street_lines(rng, preset)
+    ys = _street_lines(rng, preset)
+    blocks = []
+    for (x0, wx0), (x1, wx1) in zip(xs[:-1], xs[1:]):
+        for (y0, wy0), (y1, wy1) in zip(ys[:-1], ys[1:]):
+            left, right = max(x0 + wx0 / 2, 0.0), min(x1 - wx1 / 2, preset.size_m)
+            bottom, top = max(y0 + wy0 / 2, 0.0), min(y1 - wy1 / 2, preset.size_m)
+            if right - left > 8 and top - bottom > 8:
+                blocks.append(box(left, bottom, right, top))
+    return blocks
+
+
+def _lots(rng: np.random.Generator, block: Polygon, preset: CityPreset) -> list[Polygon]:
+    """Split a block into lots along its long side, each lot in two rows when the block is deep."""
+    x0, y0, x1, y1 = block.bounds
+    along_x = (x1 - x0) >= (y1 - y0)
+    length, depth = (x1 - x0, y1 - y0) if along_x else (y1 - y0, x1 - x0)
+    cuts = [0.0]
+    while cuts[-1] < length:
+        cuts.append(min(cuts[-1] + rng.uniform(*preset.lot_width_m), length))
+    if length - cuts[-2] < preset.lot_width_m[0] / 2 and len(cuts) > 2:
+        cuts.pop(-2)
+    rows = [(0.0, depth)] if depth < 45 else [(0.0, depth / 2), (depth / 2, depth)]
+    lots = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        for r0, r1 in rows:
+            if along_x:
+                lots.append(box(x0 + a, y0 + r0, x0 + b, y0 + r1))
+            else:
+                lots.append(box(x0 + r0, y0 + a, x0 + r1, y0 + b))
+    return lots
+
+
+def _height(rng: np.random.Generator, preset: CityPreset) -> float:
+    if rng.random() < preset.low_building_fraction:
+        return float(rng.uniform(preset.height_min_m, 5.0))
+    height = preset.height_median_m * np.exp(preset.height_sigma * rng.standard_normal())
+    return float(np.clip(height, preset.height_min_m, preset.height_max_m))
+
+
+def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0) -> City:
+    """Generate a seeded procedural city.
+
+    Parameters
+    ----------
+    preset : str or CityPreset
+        A name from :data:`PRESETS` or a preset object.
+    seed : int
+        Seed of the random generator; the same seed gives the same city.
+
+    Returns
+    -------
+    City
+        Buildings (material ``preset.building_material``) and a ground plane over
+        [0, size_m] x [0, size_m] (material ``preset.ground_material``), in a local frame with
+        no CRS (``crs=None``).
+    """
+    name = preset if isinstance(preset, str) else "custom"
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise InputError(f"unknown city preset {preset!r}; known: {', '.join(sorted(PRESETS))}", key="preset")
+        preset = PRESETS[preset]
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}", key="seed")
+    rng = np.random.default_rng(int(seed))
+
+    open_space = shapely.union_all([Point(s.x_m, s.y_m).buffer(s.radius_m, 32) for s in preset.squares])
+    footprints, heights = [], []
+    dropped_small = 0
+    for block in _blocks(rng, preset):
+        for lot in _lots(rng, block, preset):
+            setback = rng.uniform(*preset.setback_m)
+            height = _height(rng, preset)
+            empty = rng.random() < preset.empty_lot_fraction
+            footprint = lot.buffer(-setback, join_style="mitre") if setback > 0 else lot
+            if empty or footprint.is_empty:
+                continue
+            footprint = footprint.difference(open_space)
+            for part in getattr(footprint, "geoms", [footprint]):
+                if isinstance(part, Polygon) and part.area >= 20.0:
+                    footprints.append(shapely.set_precision(part, 0.01))
+                    heights.append(round(height, 2))
+                elif not part.is_empty:
+                    dropped_small += 1
+
+    parts = []
+    for index, (footprint, height) in enumerate(zip(footprints, heights)):
+        parts.append((extrude_footprint(footprint, height), preset.building_material, index))
+    tower = Point(*preset.tower_xy_m).buffer(preset.tower_radius_m, 16)
+    parts.append((extrude_footprint(tower, preset.tower_height_m), preset.building_material, len(heights)))
+    heights.append(preset.tower_height_m)
+    parts.append((ground_plane(0.0, 0.0, preset.size_m, preset.size_m), preset.ground_material, -1))
+
+    report = {
+        "source": "procedural",
+        "preset": name,
+        "seed": int(seed),
+        "buildings": len(heights),
+        "tower": {"x_m": preset.tower_xy_m[0], "y_m": preset.tower_xy_m[1], "height_m": preset.tower_height_m},
+        "open_squares": [s.name for s in preset.squares],
+        "dropped_slivers": dropped_small,
+    }
+    return city_from_parts(parts, heights, crs=None, origin=None, name=f"{name} seed {seed}", report=report)

@@ -1,0 +1,84 @@
+"""Pictures people look at: SINR heatmaps with serving-station borders, stations and paths."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from maps.fileio import atomic_path  # noqa: E402
+from raytrace.channelmap import ChannelMap  # noqa: E402
+
+PATH_STYLES = {
+    "optimal": {"color": "black", "linestyle": "-", "linewidth": 2.4},
+    "shortest": {"color": "white", "linestyle": "--", "linewidth": 2.0},
+}
+_EXTRA_COLORS = ("tab:green", "magenta", "tab:orange", "cyan", "tab:red")
+
+
+def _serving_borders(channel_map: ChannelMap):
+    """Segments [(x0, x1), (y0, y1)] along cell edges where the serving station changes."""
+    serving, x, y = channel_map.serving, channel_map.x_m, channel_map.y_m
+    half = channel_map.cell_m / 2
+    segments = []
+    iy, ix = np.nonzero(serving[:, 1:] != serving[:, :-1])
+    for j, i in zip(iy, ix):
+        xe = (x[i] + x[i + 1]) / 2
+        segments.append(((xe, xe), (y[j] - half, y[j] + half)))
+    iy, ix = np.nonzero(serving[1:, :] != serving[:-1, :])
+    for j, i in zip(iy, ix):
+        ye = (y[j] + y[j + 1]) / 2
+        segments.append(((x[i] - half, x[i] + half), (ye, ye)))
+    return segments
+
+
+def plot_sinr_paths(
+    channel_map: ChannelMap,
+    paths: dict[str, list[tuple[int, int]]],
+    out_png: str | os.PathLike,
+    *,
+    start: tuple[int, int] | None = None,
+    goal: tuple[int, int] | None = None,
+    title: str = "SINR of the serving station",
+) -> None:
+    """Write a PNG: SINR heatmap [dB], serving-station borders, stations, start, goal, paths."""
+    x, y, cell = channel_map.x_m, channel_map.y_m, channel_map.cell_m
+    x_edges = np.r_[x - cell / 2, x[-1] + cell / 2]
+    y_edges = np.r_[y - cell / 2, y[-1] + cell / 2]
+    sinr = np.ma.masked_invalid(channel_map.sinr_db)
+
+    fig, ax = plt.subplots(figsize=(7.6, 7.8), dpi=120)
+    mesh = ax.pcolormesh(x_edges, y_edges, sinr, cmap="viridis", shading="flat")
+    fig.colorbar(mesh, ax=ax, label="SINR [dB]")
+    for i, (xs, ys) in enumerate(_serving_borders(channel_map)):
+        ax.plot(xs, ys, color="red", linewidth=1.0, alpha=0.8, label="serving-station border" if i == 0 else None)
+    tx = channel_map.tx_xyz_m
+    ax.scatter(tx[:, 0], tx[:, 1], marker="^", s=110, c="red", edgecolors="white", zorder=5, label="gNB")
+    for name, (tx_x, tx_y, tx_z) in zip(channel_map.tx_names, tx):
+        ax.annotate(f"{name} ({tx_z:.0f} m)", (tx_x, tx_y), textcoords="offset points", xytext=(6, 6), color="white",
+                    fontsize=8, weight="bold")
+    for k, (name, path) in enumerate(paths.items()):
+        style = PATH_STYLES.get(name, {"color": _EXTRA_COLORS[k % len(_EXTRA_COLORS)], "linewidth": 2.0})
+        cells = np.asarray(path)
+        ax.plot(x[cells[:, 0]], y[cells[:, 1]], label=f"{name} path", zorder=4, **style)
+    for cell_ix, marker, label in ((start, "o", "start A"), (goal, "*", "goal B")):
+        if cell_ix is not None:
+            ax.scatter([x[cell_ix[0]]], [y[cell_ix[1]]], marker=marker, s=180, c="orange", edgecolors="black",
+                       zorder=6, label=label)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    altitude = channel_map.z_m
+    altitude_text = f"{float(altitude):.0f} m" if altitude.ndim == 0 else "terrain-following"
+    ax.set_title(f"{title}\n{channel_map.frequency_hz / 1e9:g} GHz, altitude {altitude_text}")
+    ax.set_aspect("equal")
+    ax.set_xlim(x_edges[0], x_edges[-1])
+    ax.set_ylim(y_edges[0], y_edges[-1])
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=4, fontsize=8, facecolor="0.8", framealpha=1.0)
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)

@@ -1,0 +1,237 @@
+"""`ChannelMap`: received power from every base station over a flight grid.
+
+The one contract between channel sources (the tracer, InSite imports) and the planner.
+Stored: powers, geometry, radio settings and ``meta``; derived on demand and never stored:
+``sinr_db`` and ``serving``, computed in linear watts:
+
+    SINR = P_serving / (noise + sum of the other stations' powers)
+    serving = the station of highest SINR (= of highest received power), -1 where none reaches.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from maps.errors import InputError
+from maps.fileio import atomic_path
+
+from .physics import dbm_to_w, w_to_dbm
+
+SCHEMA_VERSION = 1
+_ARRAY_FIELDS = ("x_m", "y_m", "z_m", "rx_power_dbm", "tx_names", "tx_xyz_m", "tx_power_dbm")
+_SCALAR_FIELDS = ("frequency_hz", "bandwidth_hz", "noise_figure_db", "noise_dbm")
+
+
+@dataclass(frozen=True, eq=False)
+class ChannelMap:
+    """Received power of every transmitter over a regular grid of receivers.
+
+    Attributes
+    ----------
+    x_m : (nx,) float
+        Cell-centre x coordinates [m], increasing and evenly spaced.
+    y_m : (ny,) float
+        Cell-centre y coordinates [m], increasing and evenly spaced.
+    z_m : float or (ny, nx) float
+        Receiver altitude [m]; per cell where receivers follow the terrain.
+    rx_power_dbm : (num_tx, ny, nx) float
+        Received power [dBm]; ``-inf`` where no path reaches.
+    tx_names : (num_tx,) str
+    tx_xyz_m : (num_tx, 3) float
+        Transmitter positions [m].
+    tx_power_dbm : (num_tx,) float
+        Transmit powers [dBm].
+    frequency_hz, bandwidth_hz : float
+        Carrier and receiver bandwidth [Hz].
+    noise_figure_db : float
+        Receiver noise figure [dB].
+    noise_dbm : float
+        Receiver noise power [dBm] (k T B plus the noise figure).
+    meta : dict
+        Source (``raytrace`` or ``insite``), settings, CRS, origin, provenance.
+    """
+
+    x_m: np.ndarray
+    y_m: np.ndarray
+    z_m: np.ndarray
+    rx_power_dbm: np.ndarray
+    tx_names: np.ndarray
+    tx_xyz_m: np.ndarray
+    tx_power_dbm: np.ndarray
+    frequency_hz: float
+    bandwidth_hz: float
+    noise_figure_db: float
+    noise_dbm: float
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        set_ = object.__setattr__
+        set_(self, "x_m", np.asarray(self.x_m, dtype=float))
+        set_(self, "y_m", np.asarray(self.y_m, dtype=float))
+        set_(self, "z_m", np.asarray(self.z_m, dtype=float))
+        set_(self, "rx_power_dbm", np.asarray(self.rx_power_dbm, dtype=float))
+        set_(self, "tx_names", np.asarray(self.tx_names, dtype=str))
+        set_(self, "tx_xyz_m", np.asarray(self.tx_xyz_m, dtype=float).reshape(-1, 3))
+        set_(self, "tx_power_dbm", np.asarray(self.tx_power_dbm, dtype=float))
+        for name in _SCALAR_FIELDS:
+            set_(self, name, float(getattr(self, name)))
+        num_tx, ny, nx = self.num_tx, len(self.y_m), len(self.x_m)
+        if self.rx_power_dbm.shape != (num_tx, ny, nx):
+            raise InputError(
+                f"rx_power_dbm has shape {self.rx_power_dbm.shape}, expected (num_tx, ny, nx) = {(num_tx, ny, nx)}"
+            )
+        if self.tx_xyz_m.shape != (num_tx, 3) or self.tx_power_dbm.shape != (num_tx,):
+            raise InputError("tx_names, tx_xyz_m and tx_power_dbm disagree on the number of transmitters")
+        if self.z_m.shape not in ((), (ny, nx)):
+            raise InputError(f"z_m must be a scalar or (ny, nx) = {(ny, nx)}, got shape {self.z_m.shape}")
+        for name, axis in (("x_m", self.x_m), ("y_m", self.y_m)):
+            if axis.ndim != 1 or len(axis) == 0 or np.any(np.diff(axis) <= 0):
+                raise InputError(f"{name} must be a non-empty increasing 1-D array")
+        if np.any(np.isnan(self.rx_power_dbm)) or np.any(self.rx_power_dbm == np.inf):
+            raise InputError("rx_power_dbm holds NaN or +inf; use -inf for 'no path'")
+
+    # ---- shape ---------------------------------------------------------------------------
+
+    @property
+    def num_tx(self) -> int:
+        return int(len(self.tx_names))
+
+    @property
+    def nx(self) -> int:
+        return int(len(self.x_m))
+
+    @property
+    def ny(self) -> int:
+        return int(len(self.y_m))
+
+    @property
+    def cell_m(self) -> float:
+        """Cell side [m] (spacing of ``x_m``; equal to that of ``y_m`` on a square grid)."""
+        for axis in (self.x_m, self.y_m):
+            if len(axis) > 1:
+                return float(axis[1] - axis[0])
+        return 0.0
+
+    @property
+    def is_square_grid(self) -> bool:
+        """Whether both axes are evenly spaced with the same step (what the planner needs)."""
+        steps = np.concatenate([np.diff(self.x_m), np.diff(self.y_m)])
+        return bool(len(steps) == 0 or np.allclose(steps, steps[0], rtol=1e-6, atol=1e-6))
+
+    # ---- derived -------------------------------------------------------------------------
+
+    @cached_property
+    def rx_power_w(self) -> np.ndarray:
+        """(num_tx, ny, nx) received power [W]."""
+        return dbm_to_w(self.rx_power_dbm)
+
+    @cached_property
+    def noise_w(self) -> float:
+        """Noise power [W]."""
+        return float(dbm_to_w(self.noise_dbm))
+
+    @cached_property
+    def serving(self) -> np.ndarray:
+        """(ny, nx) int: index of the serving station (highest SINR), -1 where none reaches."""
+        power_w = self.rx_power_w
+        best = np.argmax(power_w, axis=0)
+        return np.where(power_w.max(axis=0) > 0, best, -1).astype(np.int64)
+
+    @cached_property
+    def sinr_db(self) -> np.ndarray:
+        """(ny, nx) SINR of the serving station [dB]; -inf where none reaches."""
+        return w_to_dbm(self.sinr_linear) - 30.0
+
+    @cached_property
+    def sinr_linear(self) -> np.ndarray:
+        """(ny, nx) SINR of the serving station (linear ratio); 0 where none reaches."""
+        power_w = self.rx_power_w
+        best_w = power_w.max(axis=0)
+        interference_w = power_w.sum(axis=0) - best_w
+        return best_w / (self.noise_w + interference_w)
+
+    def summary(self) -> dict:
+        """JSON-ready description, as ``sinroute info`` prints it."""
+        sinr = self.sinr_db
+        finite = sinr[np.isfinite(sinr)]
+        return {
+            "kind": "channel_map",
+            "source": self.meta.get("source"),
+            "grid": {
+                "nx": self.nx,
+                "ny": self.ny,
+                "cell_m": self.cell_m,
+                "x_range_m": [float(self.x_m[0]), float(self.x_m[-1])],
+                "y_range_m": [float(self.y_m[0]), float(self.y_m[-1])],
+                "z_m": float(self.z_m) if self.z_m.ndim == 0 else [float(self.z_m.min()), float(self.z_m.max())],
+            },
+            "num_tx": self.num_tx,
+            "tx_names": self.tx_names.tolist(),
+            "frequency_hz": self.frequency_hz,
+            "bandwidth_hz": self.bandwidth_hz,
+            "noise_dbm": round(self.noise_dbm, 3),
+            "sinr_db": (
+                {
+                    "min": round(float(finite.min()), 3),
+                    "median": round(float(np.median(finite)), 3),
+                    "max": round(float(finite.max()), 3),
+                }
+                if finite.size
+                else None
+            ),
+            "cells_without_coverage": int(np.sum(self.serving < 0)),
+            "serving_cells": {str(n): int(np.sum(self.serving == i)) for i, n in enumerate(self.tx_names)},
+        }
+
+    # ---- files ---------------------------------------------------------------------------
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write to ``path`` (.npz), atomically."""
+        path = Path(path)
+        if path.suffix.lower() != ".npz":
+            raise InputError("a channel map is saved as .npz", source=str(path))
+        arrays = {name: getattr(self, name) for name in _ARRAY_FIELDS}
+        arrays.update({name: np.float64(getattr(self, name)) for name in _SCALAR_FIELDS})
+        arrays["schema_version"] = np.int64(SCHEMA_VERSION)
+        arrays["meta"] = np.array(json.dumps(self.meta, sort_keys=True))
+        with atomic_path(path) as tmp:
+            np.savez_compressed(tmp, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "ChannelMap":
+        """Read a channel map written by :meth:`save`."""
+        path = Path(path)
+        if not path.is_file():
+            raise InputError("no such file", source=str(path))
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                contents = {name: data[name] for name in data.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+            raise InputError(f"not a channel map .npz ({exc})", source=str(path)) from None
+        if "schema_version" not in contents:
+            raise InputError("not a sinroute channel map (no schema_version)", source=str(path))
+        version = int(contents["schema_version"])
+        if version != SCHEMA_VERSION:
+            raise InputError(
+                f"schema_version {version} is not supported (this sinroute reads {SCHEMA_VERSION})", source=str(path)
+            )
+        missing = [n for n in (*_ARRAY_FIELDS, *_SCALAR_FIELDS, "meta") if n not in contents]
+        if missing:
+            raise InputError(f"missing field(s): {', '.join(missing)}", source=str(path))
+        kwargs = {name: contents[name] for name in _ARRAY_FIELDS}
+        kwargs.update({name: float(contents[name]) for name in _SCALAR_FIELDS})
+        try:
+            kwargs["meta"] = json.loads(str(contents["meta"]))
+            return cls(**kwargs)
+        except InputError as exc:
+            raise InputError(str(exc), source=str(path)) from None
+        except json.JSONDecodeError as exc:
+            raise InputError(f"meta is not JSON ({exc})", source=str(path)) from None

@@ -1,0 +1,296 @@
+"""`Scenario`: what to trace — radio settings, the receiver grid, the transmitters, the tracer.
+
+Read from and written to TOML::
+
+    [radio]   frequency_hz, bandwidth_hz, noise_figure_db, temperature_k
+    [grid]    x0_m, y0_m (centre of the first cell), nx, ny, cell_m, altitude_m
+    [[tx]]    name, x_m, y_m, height_m (above ground), power_dbm, antenna
+    [tracer]  max_reflections, ground_reflection, combine
+
+Every table and key is optional except ``[[tx]]``; missing ones take the paper's values
+(:func:`default_scenario`). Unknown keys and values out of range raise :class:`InputError`
+naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+from maps.errors import InputError, NotSupportedError
+
+ANTENNAS = ("isotropic",)
+COMBINE_MODES = ("incoherent", "coherent")
+MAX_REFLECTIONS_SUPPORTED = 0
+
+
+@dataclass(frozen=True)
+class Radio:
+    """Radio settings.
+
+    frequency_hz : carrier frequency [Hz]; bandwidth_hz : receiver bandwidth [Hz];
+    noise_figure_db : receiver noise figure [dB]; temperature_k : noise temperature [K].
+    """
+
+    frequency_hz: float = 28e9
+    bandwidth_hz: float = 400e6
+    noise_figure_db: float = 3.0
+    temperature_k: float = 290.0
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The flight grid: ``nx`` x ``ny`` cells of ``cell_m`` [m], first cell centred at
+    (``x0_m``, ``y0_m``) [m], receivers at ``altitude_m`` [m] above the ground."""
+
+    x0_m: float = 25.0
+    y0_m: float = 25.0
+    nx: int = 20
+    ny: int = 20
+    cell_m: float = 50.0
+    altitude_m: float = 150.0
+
+    @property
+    def x_m(self) -> np.ndarray:
+        """(nx,) cell-centre x coordinates [m]."""
+        return self.x0_m + self.cell_m * np.arange(self.nx)
+
+    @property
+    def y_m(self) -> np.ndarray:
+        """(ny,) cell-centre y coordinates [m]."""
+        return self.y0_m + self.cell_m * np.arange(self.ny)
+
+
+@dataclass(frozen=True)
+class Transmitter:
+    """A base station: position [m] (``height_m`` above the ground), power [dBm], antenna."""
+
+    name: str
+    x_m: float
+    y_m: float
+    height_m: float = 25.0
+    power_dbm: float = 23.0
+    antenna: str = "isotropic"
+
+
+@dataclass(frozen=True)
+class TracerSettings:
+    """Which propagation mechanisms to trace and how to add the paths of one link.
+
+    max_reflections : specular bounces per path (0 = line of sight only);
+    ground_reflection : include the bounce off the ground;
+    combine : ``incoherent`` (sum of path powers) or ``coherent`` (sum of complex amplitudes).
+    """
+
+    max_reflections: int = 0
+    ground_reflection: bool = False
+    combine: str = "incoherent"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a trace needs besides the city."""
+
+    radio: Radio = field(default_factory=Radio)
+    grid: Grid = field(default_factory=Grid)
+    tx: tuple[Transmitter, ...] = ()
+    tracer: TracerSettings = field(default_factory=TracerSettings)
+
+    @property
+    def num_tx(self) -> int:
+        return len(self.tx)
+
+    def to_dict(self) -> dict:
+        """Plain dict (as in the TOML), for recording in outputs."""
+        out = asdict(self)
+        out["tx"] = [asdict(t) for t in self.tx]
+        return out
+
+    def check_supported(self) -> None:
+        """Raise :class:`NotSupportedError` for settings this version's tracer cannot do yet."""
+        if self.tracer.max_reflections > MAX_REFLECTIONS_SUPPORTED:
+            raise NotSupportedError(
+                f"tracer.max_reflections = {self.tracer.max_reflections}: this version traces line of "
+                f"sight only (max_reflections = 0); specular reflections arrive with the reflection tracer"
+            )
+        if self.tracer.ground_reflection:
+            raise NotSupportedError(
+                "tracer.ground_reflection = true: this version traces line of sight only; the ground "
+                "bounce arrives with the reflection tracer"
+            )
+
+
+# The paper's scenario: 5 gNBs at 25 m on open squares of the pisa-like city, about 450 m
+# between nearest neighbours (mean 434 m), over a 20 x 20 grid of 50 m cells at 150 m.
+DEFAULT_TX = (
+    Transmitter("g1", 170.0, 210.0),
+    Transmitter("g2", 810.0, 160.0),
+    Transmitter("g3", 520.0, 480.0),
+    Transmitter("g4", 200.0, 830.0),
+    Transmitter("g5", 790.0, 790.0),
+)
+
+
+def default_scenario() -> Scenario:
+    """The paper's scenario (Pisa, 28 GHz, 400 MHz, 23 dBm, 3 dB, 20 x 20 x 50 m at 150 m)."""
+    return Scenario(tx=DEFAULT_TX)
+
+
+# ---- validation ---------------------------------------------------------------------------
+
+_RANGES = {
+    # key: (low, high, low_inclusive, what)
+    "radio.frequency_hz": (1e8, 3e11, True, "between 1e8 and 3e11 Hz"),
+    "radio.bandwidth_hz": (0.0, 1e11, False, "> 0 and <= 1e11 Hz"),
+    "radio.noise_figure_db": (0.0, 40.0, True, "between 0 and 40 dB"),
+    "radio.temperature_k": (0.0, 5000.0, False, "> 0 and <= 5000 K"),
+    "grid.x0_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
+    "grid.y0_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
+    "grid.nx": (1, 4096, True, "an integer from 1 to 4096"),
+    "grid.ny": (1, 4096, True, "an integer from 1 to 4096"),
+    "grid.cell_m": (0.0, 1e5, False, "> 0 and <= 1e5 m"),
+    "grid.altitude_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
+    "tx.x_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
+    "tx.y_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
+    "tx.height_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
+    "tx.power_dbm": (-100.0, 100.0, True, "between -100 and 100 dBm"),
+    "tracer.max_reflections": (0, 3, True, "an integer from 0 to 3"),
+}
+_INTEGER_KEYS = {"grid.nx", "grid.ny", "tracer.max_reflections"}
+
+
+def _check_number(value, range_key: str, source: str | None, key: str):
+    low, high, low_inclusive, what = _RANGES[range_key]
+    integer = range_key in _INTEGER_KEYS
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
+        raise InputError(f"must be {what}, got {value!r}", source=source, key=key)
+    if not math.isfinite(value) or value > high or value < low or (value == low and not low_inclusive):
+        raise InputError(f"must be {what}, got {value!r}", source=source, key=key)
+    return int(value) if integer else float(value)
+
+
+def _build(cls, table: dict, prefix: str, source: str | None, defaults=None, range_prefix: str | None = None):
+    if not isinstance(table, dict):
+        raise InputError("must be a table", source=source, key=prefix)
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise InputError(
+            f"unknown key; allowed: {', '.join(sorted(names))}", source=source, key=f"{prefix}.{unknown[0]}"
+        )
+    values = {}
+    for name, value in table.items():
+        range_key = f"{range_prefix or prefix}.{name}"
+        if range_key in _RANGES:
+            values[name] = _check_number(value, range_key, source, key=f"{prefix}.{name}")
+        else:
+            values[name] = value
+    try:
+        return replace(defaults, **values) if defaults is not None else cls(**values)
+    except TypeError:
+        missing = sorted(
+            f.name for f in fields(cls) if f.name not in values and f.default is MISSING and f.default_factory is MISSING
+        )
+        raise InputError(f"missing required key(s): {', '.join(missing)}", source=source, key=prefix) from None
+
+
+def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
+    """Build and validate a Scenario from a TOML-shaped dict."""
+    allowed = {"radio", "grid", "tx", "tracer"}
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InputError(f"unknown table; allowed: {', '.join(sorted(allowed))}", source=source, key=unknown[0])
+    radio = _build(Radio, data.get("radio", {}), "radio", source, Radio())
+    grid = _build(Grid, data.get("grid", {}), "grid", source, Grid())
+    tracer = _build(TracerSettings, data.get("tracer", {}), "tracer", source, TracerSettings())
+    if not isinstance(tracer.ground_reflection, bool):
+        raise InputError(f"must be true or false, got {tracer.ground_reflection!r}", source=source, key="tracer.ground_reflection")
+    if tracer.combine not in COMBINE_MODES:
+        raise InputError(
+            f"must be one of {', '.join(COMBINE_MODES)}, got {tracer.combine!r}", source=source, key="tracer.combine"
+        )
+    if radio.bandwidth_hz > radio.frequency_hz:
+        raise InputError("must not exceed radio.frequency_hz", source=source, key="radio.bandwidth_hz")
+    tx_tables = data.get("tx")
+    if not isinstance(tx_tables, list) or not tx_tables:
+        raise InputError("at least one [[tx]] table is needed", source=source, key="tx")
+    txs = []
+    for index, table in enumerate(tx_tables):
+        if isinstance(table, dict) and "name" not in table:
+            raise InputError("missing required key 'name'", source=source, key=f"tx[{index}]")
+        tx = _build(Transmitter, table, f"tx[{index}]", source, range_prefix="tx")
+        if not isinstance(tx.name, str) or not tx.name.strip() or any(c.isspace() for c in tx.name):
+            raise InputError(f"must be a non-empty name without spaces, got {tx.name!r}", source=source, key=f"tx[{index}].name")
+        if tx.antenna not in ANTENNAS:
+            raise InputError(
+                f"antenna {tx.antenna!r} is not available; this version has: {', '.join(ANTENNAS)}",
+                source=source,
+                key=f"tx[{index}].antenna",
+            )
+        txs.append(tx)
+    names = [t.name for t in txs]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise InputError(f"duplicate transmitter name {duplicates[0]!r}", source=source, key="tx.name")
+    return Scenario(radio=radio, grid=grid, tx=tuple(txs), tracer=tracer)
+
+
+def load_scenario(path: str | os.PathLike) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such file", source=str(path))
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not valid TOML: {exc}", source=str(path)) from None
+    return scenario_from_dict(data, source=str(path))
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+_COMMENTS = {
+    "frequency_hz": "carrier [Hz]",
+    "bandwidth_hz": "receiver bandwidth [Hz]",
+    "noise_figure_db": "receiver noise figure [dB]",
+    "temperature_k": "noise temperature [K]",
+    "x0_m": "x of the first cell centre [m]",
+    "y0_m": "y of the first cell centre [m]",
+    "nx": "cells along x",
+    "ny": "cells along y",
+    "cell_m": "cell side [m]",
+    "altitude_m": "flight altitude above the ground [m]",
+    "max_reflections": "specular bounces per path (0 = line of sight)",
+    "ground_reflection": "trace the ground bounce",
+    "combine": "incoherent (sum of powers) or coherent (sum of amplitudes)",
+}
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """TOML text that :func:`load_scenario` reads back to the same Scenario."""
+    lines = ["# sinroute scenario", ""]
+    for table in ("radio", "grid", "tracer"):
+        lines.append(f"[{table}]")
+        for key, value in asdict(getattr(scenario, table)).items():
+            comment = _COMMENTS.get(key)
+            text = f"{key} = {_toml_value(value)}"
+            lines.append(f"{text:<32} # {comment}" if comment else text)
+        lines.append("")
+    for tx in scenario.tx:
+        lines.append("[[tx]]  # height_m above the ground [m], power_dbm [dBm]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in asdict(tx).items()]
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,135 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from sinroute.cli import main
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml):
+    out = tmp_path / "demo"
+    code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml)
+    assert code == 0
+    for name in ("city.glb", "scenario.toml", "channels.npz", "plan_optimal.json", "plan_shortest.json",
+                 "sinr_paths.png", "table.md", "demo.json"):
+        assert (out / name).is_file(), name
+    assert (out / "sinr_paths.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| optimal |" in stdout and "| shortest |" in stdout and "Average SINR (dB)" in stdout
+    plan = json.loads((out / "plan_optimal.json").read_text())
+    for key in ("method", "start", "goal", "path", "cost", "cost_weights", "metrics"):
+        assert key in plan
+    for key in ("avg_sinr_db", "min_sinr_db", "handovers", "distance_km", "flight_time_s", "outage_fraction",
+                "outage_threshold_db", "reached"):
+        assert key in plan["metrics"]
+    assert plan["metrics"]["reached"] and plan["path"][0] == plan["start"] and plan["path"][-1] == plan["goal"]
+    shortest = json.loads((out / "plan_shortest.json").read_text())
+    assert plan["cost"] <= shortest["cost"] + 1e-9
+    assert len(shortest["path"]) <= len(plan["path"])
+    assert not list(out.glob(".*tmp*")), "temporary files left behind"
+
+
+def test_city_info_scenario_trace_plan_chain(tmp_path, capsys, small_scenario_toml):
+    city = tmp_path / "city.ply"
+    code, stdout, _ = run(capsys, "city", "--preset", "pisa-like", "--seed", "2", "--out", city)
+    assert code == 0 and city.is_file()
+    code, stdout, _ = run(capsys, "info", city)
+    info = json.loads(stdout)
+    assert code == 0 and info["kind"] == "city" and info["num_buildings"] > 300
+    assert set(info) >= {"num_buildings", "num_faces", "bounds_m", "height_m", "crs"}
+    assert info["height_m"]["max"] == 56.0
+
+    scenario = tmp_path / "s.toml"
+    assert run(capsys, "scenario", "--default", "--out", scenario)[0] == 0
+    code, stdout, _ = run(capsys, "scenario", "--check", scenario)
+    assert code == 0 and "frequency_hz = 28000000000.0" in stdout
+
+    channels = tmp_path / "ch.npz"
+    code, stdout, _ = run(capsys, "trace", "--city", city, "--scenario", small_scenario_toml, "--out", channels)
+    assert code == 0 and channels.is_file()
+    code, stdout, _ = run(capsys, "info", channels)
+    info = json.loads(stdout)
+    assert info["kind"] == "channel_map" and info["num_tx"] == 3 and info["grid"]["nx"] == 6
+    assert info["frequency_hz"] == 28e9 and info["source"] == "raytrace" and info["sinr_db"]["min"] < info["sinr_db"]["max"]
+
+    plan_json, png = tmp_path / "p.json", tmp_path / "p.png"
+    code, stdout, _ = run(capsys, "plan", channels, "--start", "0,4", "--goal", "5,0", "--method", "shortest",
+                          "--json", plan_json, "--png", png)
+    assert code == 0 and png.is_file()
+    plan = json.loads(plan_json.read_text())
+    assert plan["metrics"]["distance_km"] == pytest.approx(9 * 0.15)
+
+
+@pytest.mark.parametrize("city", ["flat", "empty"])
+def test_trace_keywords(tmp_path, capsys, small_scenario_toml, city):
+    out = tmp_path / "c.npz"
+    code, stdout, _ = run(capsys, "trace", "--city", city, "--scenario", small_scenario_toml, "--out", out)
+    assert code == 0 and json.loads(stdout)["cells_without_coverage"] == 0
+
+
+def _one_clean_error_line(err: str):
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("sinroute: error: ") and "Traceback" not in err
+    return lines[0]
+
+
+def test_start_outside_grid_exits_2_and_writes_nothing(tmp_path, capsys, small_scenario_toml):
+    channels = tmp_path / "ch.npz"
+    assert run(capsys, "trace", "--city", "empty", "--scenario", small_scenario_toml, "--out", channels)[0] == 0
+    plan_json = tmp_path / "p.json"
+    code, _, err = run(capsys, "plan", channels, "--start", "6,0", "--json", plan_json)
+    assert code == 2
+    assert "--start: 6,0 is outside the grid (ix 0..5, iy 0..4)" in _one_clean_error_line(err)
+    assert not plan_json.exists()
+
+
+def test_bad_scenario_exits_2_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[grid]\naltitude_m = -3\n[[tx]]\nname="a"\nx_m=0\ny_m=0\n')
+    out = tmp_path / "c.npz"
+    code, _, err = run(capsys, "trace", "--city", "empty", "--scenario", bad, "--out", out)
+    assert code == 2
+    line = _one_clean_error_line(err)
+    assert str(bad) in line and "grid.altitude_m" in line and "> 0" in line
+    assert not out.exists() and list(tmp_path.iterdir()) == [bad]
+
+
+def test_reflections_requested_now_exit_2(tmp_path, capsys):
+    s = tmp_path / "r.toml"
+    s.write_text('[tracer]\nmax_reflections = 1\n[[tx]]\nname="a"\nx_m=0\ny_m=0\n')
+    code, _, err = run(capsys, "trace", "--city", "empty", "--scenario", s, "--out", tmp_path / "c.npz")
+    assert code == 2 and "line of sight only" in _one_clean_error_line(err)
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["info", "/nonexistent/x.npz"], "no such file"),
+        (["trace", "--city", "atlantis", "--out", "x.npz"], "--city: not a file and not a known city"),
+        (["city", "--out", "city.stl"], "the file type must be one of .glb, .ply, .obj"),
+    ],
+)
+def test_other_bad_inputs(tmp_path, capsys, monkeypatch, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(capsys, *argv)
+    assert code == 2 and needle in _one_clean_error_line(err)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_cell_syntax_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["plan", "x.npz", "--start", "six,0"])
+    assert info.value.code == 2
+    assert "expected IX,IY" in capsys.readouterr().err
+
+
+def test_console_entry_point_runs(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "sinroute", "scenario", "--default"], capture_output=True, text=True)
+    assert result.returncode == 0 and "[[tx]]" in result.stdout
