@@ -65,6 +65,18 @@ def test_dijkstra_equals_exhaustive_search(problem):
 
 @settings(max_examples=150, deadline=None)
 @given(small_problems())
+def test_optimal_ties_go_to_the_highest_sinr(problem):
+    graph, start, goal = problem
+    paths = list(_all_simple_paths(graph, start, goal))
+    costs = np.array([graph.path_cost_s(p) for p in paths])
+    tied = [p for p, c in zip(paths, costs) if c <= costs.min() * (1 + 1e-9) + 1e-9]
+    best_sinr = max(graph.sinr_for_cost_db[p].sum() for p in tied)
+    path = [graph.index(*c) for c in optimal_path(graph, start, goal)]
+    assert graph.sinr_for_cost_db[path].sum() == pytest.approx(best_sinr, rel=1e-9, abs=1e-9)
+
+
+@settings(max_examples=150, deadline=None)
+@given(small_problems())
 def test_shortest_equals_exhaustive_search(problem):
     graph, start, goal = problem
     paths = list(_all_simple_paths(graph, start, goal))
