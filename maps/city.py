@@ -27,7 +27,7 @@ import trimesh
 
 from .errors import InputError
 from .fileio import atomic_path, write_bytes_atomic
-from .materials import DEFAULT_MATERIAL
+from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
 CITY_FORMAT_VERSION = 1
 CITY_SUFFIXES = (".glb", ".ply", ".obj")
@@ -57,6 +57,9 @@ class City:
         Where the city came from (``pisa-like seed 0``, a file name, ...).
     report : dict
         What building the city did: counts read, dropped and why, rules applied.
+    custom_materials : dict of str to Material
+        Materials of this city that are not in :data:`maps.materials.MATERIALS` (InSite
+        dielectric layers, Sionna slabs with their thickness); they take precedence.
     """
 
     mesh: trimesh.Trimesh
@@ -68,6 +71,7 @@ class City:
     origin: tuple[float, float] | None = None
     name: str = ""
     report: dict = field(default_factory=dict)
+    custom_materials: dict = field(default_factory=dict)
 
     def __post_init__(self):
         num_faces = len(self.mesh.faces)
@@ -88,6 +92,14 @@ class City:
     def bounds_m(self) -> np.ndarray:
         """(2, 3) array: min and max corner of the mesh [m]."""
         return np.asarray(self.mesh.bounds, dtype=float)
+
+    def material(self, name: str) -> Material:
+        """The Material of a name used by this city (its own first, then the global table)."""
+        if name in self.custom_materials:
+            return self.custom_materials[name]
+        if name in MATERIALS:
+            return MATERIALS[name]
+        raise KeyError(f"material {name!r} is neither in the city nor in the material table")
 
     def face_material_names(self) -> np.ndarray:
         """(num_faces,) array of material names."""
@@ -116,6 +128,8 @@ class City:
             "origin": None if self.origin is None else [float(v) for v in self.origin],
             "materials": {str(n): int(c) for n, c in zip(names, counts)},
         }
+        if self.custom_materials:
+            out["custom_materials"] = {n: material_to_dict(m) for n, m in sorted(self.custom_materials.items())}
         if self.report:
             out["report"] = self.report
         return out
@@ -130,6 +144,7 @@ class City:
             "origin": None if self.origin is None else [float(v) for v in self.origin],
             "building_height_m": [float(h) for h in self.building_height_m],
             "report": self.report,
+            "custom_materials": {n: material_to_dict(m) for n, m in sorted(self.custom_materials.items())},
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -316,6 +331,7 @@ def _common_fields(fields: dict, path: Path) -> dict:
         "origin": None if origin is None else (float(origin[0]), float(origin[1])),
         "name": fields.get("name", path.name),
         "report": fields.get("report", {}),
+        "custom_materials": {n: material_from_dict(m) for n, m in fields.get("custom_materials", {}).items()},
     }
 
 

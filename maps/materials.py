@@ -131,6 +131,19 @@ MATERIALS["paper_concrete"] = fixed_material(
 DEFAULT_MATERIAL = "concrete"
 
 
+def material_to_dict(material: Material) -> dict:
+    """JSON-ready dict of a material (an unbounded frequency range as null)."""
+    out = dict(material.__dict__)
+    out["f_max_ghz"] = None if math.isinf(material.f_max_ghz) else material.f_max_ghz
+    return out
+
+
+def material_from_dict(data: dict) -> Material:
+    values = dict(data)
+    values["f_max_ghz"] = math.inf if values.get("f_max_ghz") is None else values["f_max_ghz"]
+    return Material(**values)
+
+
 def get_material(name: str, *, source: str | None = None) -> Material:
     """Look a material up by name; an unknown name is an :class:`InputError` listing the known ones."""
     try:

@@ -17,9 +17,10 @@ import trimesh
 from tqdm.auto import tqdm
 
 from maps.buildings import ground_plane
-from maps.city import City, city_from_parts, load_city
+from maps.city import City, city_from_parts
 from maps.errors import InputError
 from maps.procedural import PRESETS, procedural_city
+from maps.sources import city_from_sources
 
 from .channelmap import ChannelMap
 from .physics import free_space_path_loss_db, thermal_noise_dbm
@@ -175,14 +176,15 @@ def flat_city(scenario: Scenario, margin_m: float = 500.0) -> City:
 
 
 def resolve_city(spec: str, scenario: Scenario, *, seed: int = 0) -> City:
-    """The City named by a ``--city`` argument: a mesh file, a preset name, ``flat`` or ``empty``."""
+    """The City named by a ``--city`` argument: a preset name, ``flat``, ``empty``, or any
+    source ``sinroute city --from`` reads (a mesh, an OSM or GeoJSON file, ``sionna:NAME``, ...)."""
     if spec == "empty":
         return empty_city()
     if spec == "flat":
         return flat_city(scenario)
     if spec in PRESETS:
         return procedural_city(spec, seed=seed)
-    if Path(spec).suffix:
-        return load_city(spec)
+    if spec.startswith("sionna:") or Path(spec).suffix:
+        return city_from_sources([spec])
     known = ", ".join([*sorted(PRESETS), *CITY_KEYWORDS])
     raise InputError(f"not a file and not a known city ({known})", source=spec, key="--city")

@@ -35,12 +35,45 @@ def _out_suffix(path: str, allowed: tuple[str, ...], option: str) -> Path:
 # ---- subcommands --------------------------------------------------------------------------
 
 
+def _floats(count: int, what: str):
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(part) for part in text.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != count:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
+        return values
+
+    return parse
+
+
 def cmd_city(args) -> int:
     from maps.city import CITY_SUFFIXES
-    from maps.procedural import procedural_city
 
     out = _out_suffix(args.out, CITY_SUFFIXES, "--out")
-    city = procedural_city(args.preset, seed=args.seed)
+    if args.sources:
+        from maps.geo import Window, check_crs
+        from maps.sources import SourceOptions, city_from_sources
+
+        if args.bbox and args.center:
+            raise InputError("give --bbox or --center with --size-m, not both", key="--bbox")
+        window = None
+        if args.bbox or args.center:
+            window = Window(bbox=args.bbox, center=args.center, size_m=args.size_m)
+        options = SourceOptions(
+            window=window,
+            default_height_m=args.default_height_m,
+            height_property=args.height_property,
+            crs=check_crs(args.crs) if args.crs else None,
+            origin=args.origin,
+            material=args.default_material,
+        )
+        city = city_from_sources(args.sources, options)
+    else:
+        from maps.procedural import procedural_city
+
+        city = procedural_city(args.preset, seed=args.seed)
     city.save(out)
     print(json.dumps({"out": str(out), **city.summary()}, indent=2))
     return 0
@@ -169,9 +202,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sinroute {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("city", help="generate a procedural city mesh")
+    p = sub.add_parser("city", help="generate a procedural city, or read a real one, into a mesh")
     p.add_argument("--preset", default="pisa-like", choices=sorted(PRESETS), help="procedural city preset")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same file)")
+    p.add_argument("--from", dest="sources", action="append", metavar="FILE",
+                   help="read a city instead: .osm/.osm.gz/.osm.pbf, .geojson, Mitsuba .xml or sionna:NAME, "
+                        "InSite .city/.ter (repeat --from for a project's .city and .ter), or any mesh")
+    p.add_argument("--bbox", type=_floats(4, "lon_min,lat_min,lon_max,lat_max"), help="window (OSM, GeoJSON)")
+    p.add_argument("--center", type=_floats(2, "lon,lat"), help="window centre (with --size-m)")
+    p.add_argument("--size-m", type=float, help="window side [m] (with --center)")
+    p.add_argument("--default-height-m", type=float, default=10.0,
+                   help="height of buildings without height or levels [m] (OSM, GeoJSON)")
+    p.add_argument("--height-property", default="height", help="GeoJSON property holding the height [m]")
+    p.add_argument("--crs", help="CRS of GeoJSON coordinates when the file does not say (default lon/lat)")
+    p.add_argument("--origin", type=_floats(2, "easting,northing"),
+                   help="local origin in the projected CRS [m] (default: the window's centre)")
+    p.add_argument("--default-material", default="concrete", help="material of faces the source gives none")
     p.add_argument("--out", required=True, help="output mesh: .glb, .ply or .obj")
     p.set_defaults(func=cmd_city)
 

@@ -1,0 +1,313 @@
+"""Wireless InSite geometry: ``.city`` (buildings) and ``.ter`` (terrain) keyword files.
+
+The keyword format nests ``begin_<tag> name`` ... ``end_<tag>`` blocks. Materials are
+``begin_<Material>`` blocks with a ``Material N`` id, a type (``LayeredDielectric``,
+``DielectricHalfspace``, ``PerfectConductor``, ...) and ``DielectricLayer`` blocks
+(``conductivity`` [S/m], ``permittivity``, ``roughness``, ``thickness`` [m]); geometry is
+``structure_group`` > ``structure`` > ``sub_structure`` > ``face``, each face with a
+``Material`` id, ``nVertices`` and that many ``x y z`` lines. Each ``structure`` of a .city
+is one building; every face of a .ter is terrain.
+
+A .city whose reference is ``terrain`` gives heights above the terrain: loaded with a .ter,
+each structure is lifted onto the lowest terrain point under its base.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mapbox_earcut
+import numpy as np
+import trimesh
+
+from .city import City, city_from_parts
+from .errors import InputError
+from .geo import frame_for_lonlat
+from .materials import MATERIALS, fixed_material
+
+INSITE_GEOMETRY_SUFFIXES = (".city", ".ter")
+
+
+@dataclass
+class Block:
+    """One ``begin_<tag> name`` ... ``end_<tag>`` block: its own lines and nested blocks."""
+
+    tag: str
+    name: str
+    line: int
+    lines: list[tuple[int, str]] = field(default_factory=list)
+    children: list["Block"] = field(default_factory=list)
+
+    def find_all(self, tag: str) -> list["Block"]:
+        return [c for c in self.children if c.tag == tag]
+
+    def value(self, key: str) -> str | None:
+        for _, text in self.lines:
+            parts = text.split(None, 1)
+            if parts and parts[0] == key:
+                return parts[1].strip() if len(parts) > 1 else ""
+        return None
+
+    def flags(self) -> set[str]:
+        return {text.strip() for _, text in self.lines if len(text.split()) == 1}
+
+
+_BEGIN = re.compile(r"^begin_<([^>]+)>\s*(.*)$")
+_END = re.compile(r"^end_<([^>]+)>\s*$")
+
+
+def parse_keyword_file(path: Path) -> Block:
+    """The nested blocks of an InSite keyword file (any line ending, any 8-bit encoding)."""
+    if not path.is_file():
+        raise InputError("no such file", source=str(path))
+    raw = path.read_bytes()
+    if not raw.strip():
+        raise InputError("the file is empty", source=str(path))
+    text = raw.decode("latin-1") if not raw.isascii() else raw.decode("ascii")
+    root = Block("file", path.name, 0)
+    stack = [root]
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        begin = _BEGIN.match(stripped)
+        if begin:
+            block = Block(begin.group(1), begin.group(2).strip(), number)
+            stack[-1].children.append(block)
+            stack.append(block)
+            continue
+        end = _END.match(stripped)
+        if end:
+            if len(stack) == 1 or stack[-1].tag != end.group(1):
+                expected = stack[-1].tag if len(stack) > 1 else "nothing"
+                raise InputError(f"line {number}: end_<{end.group(1)}> closes <{expected}>", source=str(path))
+            stack.pop()
+            continue
+        stack[-1].lines.append((number, stripped))
+    if len(stack) > 1:
+        raise InputError(f"truncated: begin_<{stack[-1].tag}> at line {stack[-1].line} is never closed",
+                         source=str(path))
+    return root
+
+
+def _slug(name: str) -> str:
+    return "insite_" + (re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_") or "material")
+
+
+def _materials(top: Block, path: Path) -> tuple[dict[int, str], dict]:
+    """InSite material id -> City material name, and the custom Materials."""
+    ids, custom = {}, {}
+    for block in top.find_all("Material"):
+        try:
+            material_id = int(block.value("Material"))
+        except (TypeError, ValueError):
+            raise InputError(f"line {block.line}: material {block.name!r} has no 'Material N' id", source=str(path)) from None
+        name = _slug(block.name)
+        kinds = block.flags()
+        layers = block.find_all("DielectricLayer")
+        if "PerfectConductor" in kinds or "PEC" in kinds:
+            custom[name] = MATERIALS["metal"].__class__(**{**MATERIALS["metal"].__dict__, "name": name,
+                                                          "source": f"InSite {path.name}: {block.name} (PEC)"})
+        elif layers:
+            layer = layers[0]
+            try:
+                eps = float(layer.value("permittivity"))
+                sigma = float(layer.value("conductivity"))
+                thickness = float(layer.value("thickness") or 0.0)
+            except (TypeError, ValueError):
+                raise InputError(f"line {layer.line}: DielectricLayer needs numeric permittivity and conductivity",
+                                 source=str(path)) from None
+            half_space = "DielectricHalfspace" in kinds or thickness <= 0
+            custom[name] = fixed_material(
+                name, eps, sigma, thickness_m=None if half_space else thickness,
+                source=f"InSite {path.name}: {block.name} ({'half-space' if half_space else f'{len(layers)} layer(s)'})",
+            )
+        else:
+            raise InputError(f"line {block.line}: material {block.name!r} has no DielectricLayer", source=str(path))
+        ids[material_id] = name
+    return ids, custom
+
+
+def _triangulate(vertices: np.ndarray) -> np.ndarray:
+    """(k, 3) planar polygon -> (k - 2, 3) triangles (indices), by ear clipping in its plane."""
+    if len(vertices) == 3:
+        return np.array([[0, 1, 2]])
+    normal = np.zeros(3)
+    for a, b in zip(vertices, np.roll(vertices, -1, axis=0)):  # Newell's method
+        normal += np.cross(a, b)
+    norm = np.linalg.norm(normal)
+    if norm == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    normal /= norm
+    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    flat = np.column_stack([vertices @ u, vertices @ v])
+    triangles = mapbox_earcut.triangulate_float64(flat, np.array([len(flat)], dtype=np.uint32))
+    triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    # keep the winding of the InSite face (its normal)
+    if len(triangles):
+        a, b, c = vertices[triangles[0]]
+        if np.dot(np.cross(b - a, c - a), normal) < 0:
+            triangles = triangles[:, ::-1]
+    return triangles
+
+
+def _faces(structure: Block, path: Path, ids: dict[int, str]):
+    """(vertices (n, 3), triangles (m, 3), material name per triangle) of all faces below ``structure``."""
+    vertices, triangles, materials = [], [], []
+    offset = 0
+    stack = [structure]
+    while stack:
+        block = stack.pop()
+        stack.extend(reversed(block.children))
+        if block.tag != "face":
+            continue
+        try:
+            material_id = int(block.value("Material"))
+            count = int(block.value("nVertices"))
+            numbers = [lines for _, lines in block.lines if not lines.split()[0].isalpha()]
+            xyz = np.array([[float(v) for v in line.split()[:3]] for line in numbers], dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"line {block.line}: face needs 'Material', 'nVertices' and numeric x y z lines",
+                             source=str(path)) from None
+        if xyz.shape != (count, 3):
+            raise InputError(f"line {block.line}: face has nVertices {count} but {len(xyz)} vertex lines",
+                             source=str(path))
+        if material_id not in ids:
+            raise InputError(f"line {block.line}: face uses Material {material_id}, not defined in the file",
+                             source=str(path))
+        if count > 3 and np.allclose(xyz[0], xyz[-1]):
+            xyz = xyz[:-1]
+        tri = _triangulate(xyz)
+        vertices.append(xyz)
+        triangles.append(tri + offset)
+        materials.extend([ids[material_id]] * len(tri))
+        offset += len(xyz)
+    if not vertices:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), []
+    return np.concatenate(vertices), np.concatenate(triangles), materials
+
+
+def city_from_insite(paths: list[str | Path]) -> City:
+    """Buildings (.city) and terrain (.ter) of an InSite project as one City."""
+    paths = [Path(p) for p in paths]
+    buildings, terrain, custom = [], [], {}
+    reference_lonlat, city_on_terrain = None, False
+    face_counts = {}
+    for path in paths:
+        if path.suffix.lower() not in INSITE_GEOMETRY_SUFFIXES:
+            raise InputError(f"not an InSite geometry file (allowed: {', '.join(INSITE_GEOMETRY_SUFFIXES)})",
+                             source=str(path))
+        root = parse_keyword_file(path)
+        tops = [b for b in root.children if b.tag in ("city", "terrain")]
+        if not tops:
+            raise InputError("no begin_<city> or begin_<terrain> block", source=str(path))
+        for top in tops:
+            ids, materials = _materials(top, path)
+            custom.update(materials)
+            reference = (top.find_all("reference") or [None])[0]
+            if reference is not None:
+                try:
+                    lon, lat = float(reference.value("longitude") or 0), float(reference.value("latitude") or 0)
+                except ValueError:
+                    lon = lat = 0.0
+                if (lon, lat) != (0.0, 0.0):
+                    reference_lonlat = (lon, lat)
+                if top.tag == "city" and "terrain" in reference.flags():
+                    city_on_terrain = True
+            num_faces = 0
+            for group in top.find_all("structure_group"):
+                for structure in group.find_all("structure"):
+                    v, t, m = _faces(structure, path, ids)
+                    num_faces += sum(1 for _ in _iter_faces(structure))
+                    if len(t):
+                        (buildings if top.tag == "city" else terrain).append((v, t, m))
+            face_counts[path.name] = num_faces
+
+    terrain_mesh = None
+    if terrain:
+        terrain_mesh = trimesh.util.concatenate([trimesh.Trimesh(v, t, process=False) for v, t, _ in terrain])
+    parts, heights, lifted = [], [], 0
+    for v, t, m in _buildings_of_structures(buildings):
+        base_z = float(v[:, 2].min())
+        if city_on_terrain and terrain_mesh is not None:
+            lift = _lowest_terrain_under(terrain_mesh, v[np.isclose(v[:, 2], base_z)][:, :2])
+            if lift is not None:
+                v = v + [0.0, 0.0, lift]
+                base_z += lift
+                lifted += 1
+        parts.extend(_split_by_material(v, t, m, len(heights)))
+        heights.append(float(v[:, 2].max()) - base_z)
+    for v, t, m in terrain:
+        parts.extend(_split_by_material(v, t, m, -1))
+    if not parts:
+        raise InputError("no faces", source=",".join(str(p) for p in paths))
+    if not terrain:
+        from .buildings import ground_plane
+
+        all_v = np.concatenate([v for v, _, _ in buildings])
+        (x0, y0), (x1, y1) = all_v[:, :2].min(axis=0), all_v[:, :2].max(axis=0)
+        parts.append((ground_plane(x0, y0, x1, y1, float(all_v[:, 2].min())), "concrete", -1))
+    crs = origin = None
+    if reference_lonlat is not None:
+        frame = frame_for_lonlat(*reference_lonlat)
+        crs, origin = frame.crs, frame.origin
+    report = {
+        "source": "insite",
+        "files": [p.name for p in paths],
+        "faces_per_file": face_counts,
+        "buildings": len(heights),
+        "terrain": bool(terrain),
+        "ground_plane_added": not terrain,
+        "buildings_lifted_onto_terrain": lifted,
+        "reference_lonlat": list(reference_lonlat) if reference_lonlat else None,
+        "note": "InSite's cartesian frame is a local tangent plane; crs/origin place it in UTM approximately",
+    }
+    return city_from_parts(parts, heights, crs=crs, origin=origin, custom_materials=custom, report=report,
+                           name="+".join(p.name for p in paths))
+
+
+def _buildings_of_structures(structures):
+    """Each structure is a building; a file with a single structure (DeepMIMO's exports put a
+    whole city into one) is split into the connected pieces of its surface."""
+    if len(structures) != 1:
+        yield from structures
+        return
+    for v, t, m in structures:
+        mesh = trimesh.Trimesh(v, t, process=False)
+        mesh.merge_vertices()
+        labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+        m = np.asarray(m)
+        for label in np.unique(labels):
+            faces = np.flatnonzero(labels == label)
+            used, inverse = np.unique(mesh.faces[faces], return_inverse=True)
+            yield mesh.vertices[used].copy(), inverse.reshape(-1, 3), m[faces].tolist()
+
+
+def _iter_faces(block: Block):
+    for child in block.children:
+        if child.tag == "face":
+            yield child
+        else:
+            yield from _iter_faces(child)
+
+
+def _split_by_material(vertices, triangles, materials, building):
+    materials = np.asarray(materials)
+    for name in sorted(set(materials.tolist())):
+        mesh = trimesh.Trimesh(vertices, triangles[materials == name], process=False)
+        mesh.remove_unreferenced_vertices()
+        yield mesh, str(name), building
+
+
+def _lowest_terrain_under(terrain: trimesh.Trimesh, xy: np.ndarray) -> float | None:
+    if len(xy) == 0:
+        return None
+    top = float(terrain.bounds[1, 2]) + 10.0
+    origins = np.column_stack([xy, np.full(len(xy), top)])
+    locations, _, _ = terrain.ray.intersects_location(origins, np.tile([0, 0, -1.0], (len(xy), 1)),
+                                                      multiple_hits=False)
+    return float(locations[:, 2].min()) if len(locations) else None

@@ -1,0 +1,78 @@
+"""One entry point for every city source: ``sinroute city --from FILE [--from FILE ...]``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .city import City, load_city
+from .errors import InputError
+from .geo import Window
+from .insite import INSITE_GEOMETRY_SUFFIXES, city_from_insite
+from .materials import DEFAULT_MATERIAL, get_material
+from .osm import DEFAULT_HEIGHT_M, city_from_osm
+from .sionna import SIONNA_PREFIX, city_from_sionna_xml
+
+MESH_SUFFIXES = (".glb", ".gltf", ".ply", ".obj", ".stl", ".off", ".dae")
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """Options of ``sinroute city --from``; each source uses the ones that apply to it."""
+
+    window: Window | None = None
+    default_height_m: float = DEFAULT_HEIGHT_M
+    height_property: str = "height"
+    crs: str | None = None
+    origin: tuple[float, float] | None = None
+    material: str = DEFAULT_MATERIAL
+
+
+def _kind(source: str) -> str:
+    name = source.lower()
+    if name.startswith(SIONNA_PREFIX):
+        return "sionna"
+    if name.endswith((".osm", ".osm.gz", ".osm.bz2", ".pbf")):
+        return "osm"
+    if name.endswith((".geojson", ".json")):
+        return "geojson"
+    if name.endswith(".xml"):
+        return "sionna"
+    if name.endswith(INSITE_GEOMETRY_SUFFIXES):
+        return "insite"
+    if name.endswith(MESH_SUFFIXES):
+        return "mesh"
+    raise InputError(
+        "unknown city source; allowed: .osm/.osm.gz/.osm.pbf, .geojson, Mitsuba .xml or sionna:NAME, "
+        f"InSite .city/.ter, meshes ({', '.join(MESH_SUFFIXES)})",
+        source=source,
+    )
+
+
+def city_from_sources(sources: list[str], options: SourceOptions | None = None) -> City:
+    """Load a City from one source, or from several InSite .city/.ter files together."""
+    from .geojson import city_from_geojson
+
+    options = options or SourceOptions()
+    get_material(options.material, source="--default-material")
+    if not sources:
+        raise InputError("give at least one --from FILE")
+    kinds = {_kind(s) for s in sources}
+    if len(sources) > 1 and kinds != {"insite"}:
+        raise InputError("several --from files can only be InSite .city/.ter files of one project",
+                         source=",".join(sources))
+    kind, source = kinds.pop(), sources[0]
+    if kind == "insite":
+        return city_from_insite(sources)
+    if kind == "sionna":
+        return city_from_sionna_xml(source)
+    if kind == "osm":
+        return city_from_osm(source, window=options.window, default_height_m=options.default_height_m,
+                             material=options.material, origin=options.origin)
+    if kind == "geojson":
+        return city_from_geojson(source, height_property=options.height_property,
+                                 default_height_m=options.default_height_m, crs=options.crs,
+                                 window=options.window, material=options.material, origin=options.origin)
+    if not Path(source).is_file():
+        raise InputError("no such file", source=source)
+    return load_city(source, default_material=options.material)
