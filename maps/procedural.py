@@ -16,9 +16,9 @@ import numpy as np
 import shapely
 from shapely.geometry import Point, Polygon, box
 
-from .buildings import extrude_footprint, ground_plane
-from .city import City, city_from_parts
+from .city import City
 from .errors import InputError
+from .footprints import Footprint, city_from_footprints
 
 
 @dataclass(frozen=True)
@@ -166,21 +166,19 @@ def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0) -> Ci
                 elif not part.is_empty:
                     dropped_small += 1
 
-    parts = []
-    for index, (footprint, height) in enumerate(zip(footprints, heights)):
-        parts.append((extrude_footprint(footprint, height), preset.building_material, index))
+    footprints = [Footprint(p, h, rule="procedural", material=preset.building_material)
+                  for p, h in zip(footprints, heights)]
     tower = Point(*preset.tower_xy_m).buffer(preset.tower_radius_m, 16)
-    parts.append((extrude_footprint(tower, preset.tower_height_m), preset.building_material, len(heights)))
-    heights.append(preset.tower_height_m)
-    parts.append((ground_plane(0.0, 0.0, preset.size_m, preset.size_m), preset.ground_material, -1))
+    footprints.append(Footprint(tower, preset.tower_height_m, rule="tower", material=preset.building_material))
 
     report = {
         "source": "procedural",
         "preset": name,
         "seed": int(seed),
-        "buildings": len(heights),
         "tower": {"x_m": preset.tower_xy_m[0], "y_m": preset.tower_xy_m[1], "height_m": preset.tower_height_m},
         "open_squares": [s.name for s in preset.squares],
         "dropped_slivers": dropped_small,
     }
-    return city_from_parts(parts, heights, crs=None, origin=None, name=f"{name} seed {seed}", report=report)
+    return city_from_footprints(footprints, window=box(0.0, 0.0, preset.size_m, preset.size_m),
+                                ground_material=preset.ground_material, report=report,
+                                crs=None, origin=None, name=f"{name} seed {seed}")
