@@ -26,7 +26,7 @@ import numpy as np
 import trimesh
 
 from .errors import InputError
-from .fileio import atomic_path, write_bytes_atomic
+from .fileio import atomic_path, require_file, write_bytes_atomic
 from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
 CITY_FORMAT_VERSION = 1
@@ -280,11 +280,7 @@ def load_city(path: str | os.PathLike, *, default_material: str = DEFAULT_MATERI
     Files written by :meth:`City.save` come back with their materials, buildings and fields;
     any other mesh gets ``default_material`` on every face.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", source=str(path))
-    if path.stat().st_size == 0:
-        raise InputError("the file is empty", source=str(path))
+    path = require_file(path)
     suffix = path.suffix.lower()
     try:
         if suffix == ".ply":

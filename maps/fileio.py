@@ -41,3 +41,15 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` through a temporary file and a rename."""
     write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def require_file(path: str | os.PathLike, *, label: str | None = None) -> Path:
+    """``path`` as a Path if it is a non-empty file; else the :class:`InputError` users see."""
+    from .errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such file", source=label or str(path))
+    if path.stat().st_size == 0:
+        raise InputError("the file is empty", source=label or str(path))
+    return path

@@ -16,6 +16,7 @@ from shapely.geometry import box, shape
 
 from .city import City
 from .errors import InputError
+from .fileio import require_file
 from .footprints import Footprint, city_from_footprints
 from .geo import WGS84, LocalFrame, Window, check_crs, frame_for_lonlat, transformer
 from .materials import DEFAULT_MATERIAL
@@ -37,9 +38,7 @@ def city_from_geojson(
     Features without a readable height take ``default_height_m``, or are dropped (and counted)
     when it is None.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", source=str(path))
+    path = require_file(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

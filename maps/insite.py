@@ -24,6 +24,7 @@ import trimesh
 
 from .city import City, city_from_parts
 from .errors import InputError
+from .fileio import require_file
 from .geo import frame_for_lonlat
 from .materials import MATERIALS, fixed_material
 
@@ -60,9 +61,7 @@ _END = re.compile(r"^end_<([^>]+)>\s*$")
 
 def parse_keyword_file(path: Path) -> Block:
     """The nested blocks of an InSite keyword file (any line ending, any 8-bit encoding)."""
-    if not path.is_file():
-        raise InputError("no such file", source=str(path))
-    raw = path.read_bytes()
+    raw = require_file(path).read_bytes()
     if not raw.strip():
         raise InputError("the file is empty", source=str(path))
     text = raw.decode("latin-1") if not raw.isascii() else raw.decode("ascii")

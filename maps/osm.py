@@ -25,6 +25,7 @@ from shapely.geometry import Polygon, box
 
 from .city import City
 from .errors import InputError
+from .fileio import require_file
 from .footprints import Footprint, city_from_footprints
 from .geo import WGS84, Window, frame_for_lonlat
 from .materials import DEFAULT_MATERIAL
@@ -112,10 +113,7 @@ def read_osm_areas(path: Path) -> list[tuple[str, dict, object]]:
     """(source id, tags, shapely lon/lat geometry) of every building and building part."""
     import osmium
 
-    if not path.is_file():
-        raise InputError("no such file", source=str(path))
-    if path.stat().st_size == 0:
-        raise InputError("the file is empty", source=str(path))
+    require_file(path)
     factory = osmium.geom.WKBFactory()
     areas = []
     try:

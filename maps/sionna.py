@@ -24,6 +24,7 @@ import trimesh
 
 from .city import City, city_from_parts
 from .errors import InputError
+from .fileio import require_file
 from .materials import MATERIALS, fixed_material
 
 SIONNA_PREFIX = "sionna:"
@@ -83,8 +84,7 @@ def city_from_sionna_xml(path: str | Path) -> City:
     """Every mesh shape of a Mitsuba XML scene, with its radio material."""
     label = str(path)
     path = sionna_scene_path(label[len(SIONNA_PREFIX):]) if label.startswith(SIONNA_PREFIX) else Path(path)
-    if not path.is_file():
-        raise InputError("no such file", source=label)
+    require_file(path, label=label)
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 from .city import City, load_city
 from .errors import InputError
@@ -73,6 +72,4 @@ def city_from_sources(sources: list[str], options: SourceOptions | None = None) 
         return city_from_geojson(source, height_property=options.height_property,
                                  default_height_m=options.default_height_m, crs=options.crs,
                                  window=options.window, material=options.material, origin=options.origin)
-    if not Path(source).is_file():
-        raise InputError("no such file", source=source)
     return load_city(source, default_material=options.material)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from maps.errors import InputError
-from maps.fileio import atomic_path
+from maps.fileio import atomic_path, require_file
 
 from .physics import dbm_to_w, w_to_dbm
 
@@ -208,9 +208,7 @@ class ChannelMap:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ChannelMap":
         """Read a channel map written by :meth:`save`."""
-        path = Path(path)
-        if not path.is_file():
-            raise InputError("no such file", source=str(path))
+        path = require_file(path)
         try:
             with np.load(path, allow_pickle=False) as data:
                 contents = {name: data[name] for name in data.files}

@@ -18,11 +18,11 @@ import math
 import os
 import tomllib
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
-from pathlib import Path
 
 import numpy as np
 
 from maps.errors import InputError, NotSupportedError
+from maps.fileio import require_file
 
 ANTENNAS = ("isotropic",)
 COMBINE_MODES = ("incoherent", "coherent")
@@ -242,9 +242,7 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
 
 def load_scenario(path: str | os.PathLike) -> Scenario:
     """Read and validate a scenario TOML file."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", source=str(path))
+    path = require_file(path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
