@@ -15,7 +15,7 @@ each structure is lifted onto the lowest terrain point under its base.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mapbox_earcut
@@ -107,8 +107,7 @@ def _materials(top: Block, path: Path) -> tuple[dict[int, str], dict]:
         kinds = block.flags()
         layers = block.find_all("DielectricLayer")
         if "PerfectConductor" in kinds or "PEC" in kinds:
-            custom[name] = MATERIALS["metal"].__class__(**{**MATERIALS["metal"].__dict__, "name": name,
-                                                          "source": f"InSite {path.name}: {block.name} (PEC)"})
+            custom[name] = replace(MATERIALS["metal"], name=name, source=f"InSite {path.name}: {block.name} (PEC)")
         elif layers:
             layer = layers[0]
             try:

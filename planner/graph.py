@@ -20,7 +20,6 @@ from dataclasses import asdict, dataclass
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse
 
 from maps.errors import InputError
 from raytrace.channelmap import ChannelMap
@@ -153,11 +152,6 @@ class GridGraph:
             us.append(iy[ok] * self.nx + ix[ok])
             vs.append(jy[ok] * self.nx + jx[ok])
         return np.concatenate(us), np.concatenate(vs)
-
-    def cost_matrix(self) -> scipy.sparse.csr_matrix:
-        """(num_cells, num_cells) sparse matrix of move costs [s]."""
-        u, v = self.edges
-        return scipy.sparse.csr_matrix((self.move_cost_s(u, v), (u, v)), shape=(self.num_cells, self.num_cells))
 
     def path_cost_s(self, path_indices) -> float:
         """Total cost of a path given as cell indices [s]."""
