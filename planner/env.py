@@ -1,0 +1,190 @@
+"""`UavGrid-v0`: the paper's flight grid as a Gymnasium environment.
+
+Description
+    A UAV flies over the cells of a ChannelMap from a start to a goal cell, one 4-neighbour
+    move per step, and is served by the station of highest SINR in each cell.
+
+Action Space
+    ``Discrete(4)``: 0 E (+x), 1 W (-x), 2 N (+y), 3 S (-y). A move off the grid leaves the
+    UAV in place and still costs a step.
+
+Observation Space
+    ``Box(0, 1, (2 + extras,), float32)``: the normalised cell (ix / (nx - 1), iy / (ny - 1)),
+    as the paper. Extras by flag: ``include_goal`` (normalised goal cell, 2 values),
+    ``sinr_patch`` (radius r: the (2r + 1)^2 SINR values around the UAV, mapped from
+    [-20, 30] dB to [0, 1], 0 outside the grid), ``include_serving`` (one-hot serving station,
+    num_tx + 1 values, the last for "none").
+
+Starting State
+    ``start`` (default: the paper's A), or ``options={"start": (ix, iy)}`` in ``reset``.
+
+Reward
+    ``reward="cost"``: minus the planner's move cost [s] (:meth:`GridGraph.move_cost_s`, the
+    same code Dijkstra uses), so the exact optimum bounds every learned return; staying in
+    place costs the stay cost of the cell. ``reward="paper"``: r = SINR / (d + rho) literally,
+    SINR of the cell entered (``sinr_unit`` ``db`` or ``linear``), d its distance to the goal
+    (``distance_unit`` ``cells`` or ``km``), rho 1 if the move handed over. d + rho = 0
+    (reaching the goal without a handover) is undefined in the paper; there r = ``goal_bonus``.
+    Cells without coverage count as ``sinr_floor_db``.
+
+Episode End
+    Termination at the goal; truncation by the ``TimeLimit`` wrapper that ``register`` adds
+    (``max_episode_steps``, default 400).
+"""
+
+from __future__ import annotations
+
+import os
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from maps.errors import InputError
+from raytrace.channelmap import ChannelMap
+
+from .graph import MOVES, CostWeights, GridGraph
+from .metrics import default_start_goal
+
+ENV_ID = "sinroute/UavGrid-v0"
+REWARDS = ("cost", "paper")
+_PATCH_RANGE_DB = (-20.0, 30.0)
+
+
+class UavGridEnv(gym.Env):
+    """See the module docstring."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        channel_map: ChannelMap | str | os.PathLike,
+        start: tuple[int, int] | None = None,
+        goal: tuple[int, int] | None = None,
+        reward: str = "cost",
+        weights: CostWeights | None = None,
+        include_goal: bool = False,
+        sinr_patch: int = 0,
+        include_serving: bool = False,
+        sinr_unit: str = "db",
+        distance_unit: str = "cells",
+        goal_bonus: float = 0.0,
+    ):
+        if not isinstance(channel_map, ChannelMap):
+            channel_map = ChannelMap.load(channel_map)
+        if reward not in REWARDS:
+            raise InputError(f"must be one of {', '.join(REWARDS)}, got {reward!r}", key="reward")
+        if sinr_unit not in ("db", "linear"):
+            raise InputError(f"must be 'db' or 'linear', got {sinr_unit!r}", key="sinr_unit")
+        if distance_unit not in ("cells", "km"):
+            raise InputError(f"must be 'cells' or 'km', got {distance_unit!r}", key="distance_unit")
+        if not (isinstance(sinr_patch, (int, np.integer)) and sinr_patch >= 0):
+            raise InputError(f"must be an integer >= 0, got {sinr_patch!r}", key="sinr_patch")
+        self.graph = GridGraph(channel_map, weights)
+        default_start, default_goal = default_start_goal(self.graph.nx, self.graph.ny)
+        self.start = self.graph.check_cell(start if start is not None else default_start, "start")
+        self.goal = self.graph.check_cell(goal if goal is not None else default_goal, "goal")
+        self.reward_kind, self.sinr_unit, self.distance_unit = reward, sinr_unit, distance_unit
+        self.goal_bonus = float(goal_bonus)
+        self.include_goal, self.sinr_patch, self.include_serving = include_goal, int(sinr_patch), include_serving
+
+        size = 2 + 2 * include_goal + (2 * self.sinr_patch + 1) ** 2 * (self.sinr_patch > 0)
+        size += (channel_map.num_tx + 1) * include_serving
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
+        self.action_space = spaces.Discrete(len(MOVES))
+        self._patch_db = self._padded_sinr()
+        self.P = self._transition_model()
+        self._cell = self.graph.index(*self.start)
+
+    # ---- model ---------------------------------------------------------------------------
+
+    def next_cell(self, index: int, action: int) -> int:
+        """Cell index after ``action`` from ``index`` (the same cell for a move off the grid)."""
+        target = self.graph.step(index, action)
+        return index if target is None else target
+
+    def reward_of(self, u: int, v: int) -> float:
+        """Reward of the move u -> v (indices)."""
+        if self.reward_kind == "cost":
+            return -float(self.graph.move_cost_s(u, v))
+        sinr_db = float(self.graph.sinr_for_cost_db[v])
+        sinr = sinr_db if self.sinr_unit == "db" else 10.0 ** (sinr_db / 10.0)
+        (vx, vy), (gx, gy) = self.graph.cell(v), self.goal
+        distance = float(np.hypot(vx - gx, vy - gy))
+        if self.distance_unit == "km":
+            distance *= self.graph.cell_m / 1000.0
+        rho = float(self.graph.serving[u] != self.graph.serving[v])
+        if distance + rho == 0.0:
+            return self.goal_bonus
+        return sinr / (distance + rho)
+
+    def _transition_model(self) -> dict:
+        """``P[s][a] = [(1.0, s', r, terminated)]``, as Gymnasium's toy-text environments."""
+        goal = self.graph.index(*self.goal)
+        model = {}
+        for s in range(self.graph.num_cells):
+            if s == goal:
+                model[s] = {a: [(1.0, s, 0.0, True)] for a in range(len(MOVES))}
+                continue
+            model[s] = {}
+            for a in range(len(MOVES)):
+                t = self.next_cell(s, a)
+                model[s][a] = [(1.0, t, self.reward_of(s, t), t == goal)]
+        return model
+
+    # ---- observations ----------------------------------------------------------------------
+
+    def _padded_sinr(self) -> np.ndarray:
+        r = self.sinr_patch
+        low, high = _PATCH_RANGE_DB
+        scaled = (np.clip(self.graph.channel_map.sinr_db, low, high) - low) / (high - low)
+        return np.pad(scaled, r, constant_values=0.0)  # [ny + 2r, nx + 2r]
+
+    def _normalised(self, ix: int, iy: int) -> list[float]:
+        return [ix / max(self.graph.nx - 1, 1), iy / max(self.graph.ny - 1, 1)]
+
+    def _get_obs(self) -> np.ndarray:
+        ix, iy = self.graph.cell(self._cell)
+        parts = self._normalised(ix, iy)
+        if self.include_goal:
+            parts += self._normalised(*self.goal)
+        if self.sinr_patch:
+            r = self.sinr_patch
+            parts += self._patch_db[iy : iy + 2 * r + 1, ix : ix + 2 * r + 1].ravel().tolist()
+        if self.include_serving:
+            one_hot = [0.0] * (self.graph.channel_map.num_tx + 1)
+            one_hot[int(self.graph.serving[self._cell])] = 1.0  # -1 (none) is the last entry
+            parts += one_hot
+        return np.asarray(parts, dtype=np.float32)
+
+    def _get_info(self) -> dict:
+        return {
+            "cell": self.graph.cell(self._cell),
+            "serving": int(self.graph.serving[self._cell]),
+            "sinr_db": float(self.graph.sinr_db[self._cell]),
+        }
+
+    # ---- Gymnasium API ---------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        start = (options or {}).get("start", self.start)
+        self._cell = self.graph.index(*self.graph.check_cell(start, "start"))
+        return self._get_obs(), self._get_info()
+
+    def step(self, action):
+        action = int(action)
+        if not self.action_space.contains(action):
+            raise InputError(f"must be 0..3 (E, W, N, S), got {action}", key="action")
+        ((_, target, reward, terminated),) = self.P[self._cell][action]
+        handover = bool(self.graph.serving[self._cell] != self.graph.serving[target])
+        self._cell = target
+        info = self._get_info()
+        info["handover"] = handover
+        return self._get_obs(), float(reward), bool(terminated), False, info
+
+
+def register_env() -> None:
+    """Register ``sinroute/UavGrid-v0`` (idempotent); done on ``import planner``."""
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="planner.env:UavGridEnv", max_episode_steps=400)
