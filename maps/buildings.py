@@ -43,3 +43,20 @@ def ground_plane(x_min_m: float, y_min_m: float, x_max_m: float, y_max_m: float,
     )
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def surface_elevation_m(mesh: trimesh.Trimesh, xy_m) -> np.ndarray:
+    """Elevation [m] of the highest face of ``mesh`` above each (x, y) [m]: (n, 2) in, (n,) out.
+
+    NaN where no face lies above or below the point.
+    """
+    xy_m = np.atleast_2d(np.asarray(xy_m, dtype=float))
+    elevation = np.full(len(xy_m), np.nan)
+    if len(mesh.faces) == 0 or len(xy_m) == 0:
+        return elevation
+    top = float(mesh.bounds[1, 2]) + 10.0
+    origins = np.column_stack([xy_m, np.full(len(xy_m), top)])
+    directions = np.tile([0.0, 0.0, -1.0], (len(xy_m), 1))
+    locations, index_ray, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+    elevation[index_ray] = locations[:, 2]
+    return elevation

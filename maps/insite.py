@@ -22,6 +22,7 @@ import mapbox_earcut
 import numpy as np
 import trimesh
 
+from .buildings import ground_plane, surface_elevation_m
 from .city import City, city_from_parts
 from .errors import InputError
 from .fileio import require_file
@@ -154,7 +155,8 @@ def _triangulate(vertices: np.ndarray) -> np.ndarray:
 
 
 def _faces(structure: Block, path: Path, ids: dict[int, str]):
-    """(vertices (n, 3), triangles (m, 3), material name per triangle) of all faces below ``structure``."""
+    """(vertices (n, 3), triangles (m, 3), material name per triangle, number of InSite faces)
+    of all faces below ``structure``."""
     vertices, triangles, materials = [], [], []
     offset = 0
     stack = [structure]
@@ -185,8 +187,8 @@ def _faces(structure: Block, path: Path, ids: dict[int, str]):
         materials.extend([ids[material_id]] * len(tri))
         offset += len(xyz)
     if not vertices:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), []
-    return np.concatenate(vertices), np.concatenate(triangles), materials
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), [], 0
+    return np.concatenate(vertices), np.concatenate(triangles), materials, len(vertices)
 
 
 def city_from_insite(paths: list[str | Path]) -> City:
@@ -219,8 +221,8 @@ def city_from_insite(paths: list[str | Path]) -> City:
             num_faces = 0
             for group in top.find_all("structure_group"):
                 for structure in group.find_all("structure"):
-                    v, t, m = _faces(structure, path, ids)
-                    num_faces += sum(1 for _ in _iter_faces(structure))
+                    v, t, m, count = _faces(structure, path, ids)
+                    num_faces += count
                     if len(t):
                         (buildings if top.tag == "city" else terrain).append((v, t, m))
             face_counts[path.name] = num_faces
@@ -232,7 +234,8 @@ def city_from_insite(paths: list[str | Path]) -> City:
     for v, t, m in _buildings_of_structures(buildings):
         base_z = float(v[:, 2].min())
         if city_on_terrain and terrain_mesh is not None:
-            lift = _lowest_terrain_under(terrain_mesh, v[np.isclose(v[:, 2], base_z)][:, :2])
+            under = surface_elevation_m(terrain_mesh, v[np.isclose(v[:, 2], base_z)][:, :2])
+            lift = float(np.nanmin(under)) if np.isfinite(under).any() else None
             if lift is not None:
                 v = v + [0.0, 0.0, lift]
                 base_z += lift
@@ -244,8 +247,6 @@ def city_from_insite(paths: list[str | Path]) -> City:
     if not parts:
         raise InputError("no faces", source=",".join(str(p) for p in paths))
     if not terrain:
-        from .buildings import ground_plane
-
         all_v = np.concatenate([v for v, _, _ in buildings])
         (x0, y0), (x1, y1) = all_v[:, :2].min(axis=0), all_v[:, :2].max(axis=0)
         parts.append((ground_plane(x0, y0, x1, y1, float(all_v[:, 2].min())), "concrete", -1))
@@ -285,27 +286,9 @@ def _buildings_of_structures(structures):
             yield mesh.vertices[used].copy(), inverse.reshape(-1, 3), m[faces].tolist()
 
 
-def _iter_faces(block: Block):
-    for child in block.children:
-        if child.tag == "face":
-            yield child
-        else:
-            yield from _iter_faces(child)
-
-
 def _split_by_material(vertices, triangles, materials, building):
     materials = np.asarray(materials)
     for name in sorted(set(materials.tolist())):
         mesh = trimesh.Trimesh(vertices, triangles[materials == name], process=False)
         mesh.remove_unreferenced_vertices()
         yield mesh, str(name), building
-
-
-def _lowest_terrain_under(terrain: trimesh.Trimesh, xy: np.ndarray) -> float | None:
-    if len(xy) == 0:
-        return None
-    top = float(terrain.bounds[1, 2]) + 10.0
-    origins = np.column_stack([xy, np.full(len(xy), top)])
-    locations, _, _ = terrain.ray.intersects_location(origins, np.tile([0, 0, -1.0], (len(xy), 1)),
-                                                      multiple_hits=False)
-    return float(locations[:, 2].min()) if len(locations) else None

@@ -87,6 +87,11 @@ def building_height(tags: dict, default_height_m: float) -> tuple[float, float, 
     return float(height), float(min(min_height, height)), rule
 
 
+def _is_part(tags: dict) -> bool:
+    """A ``building:part`` (any value but ``no``)."""
+    return tags.get("building:part", "no") != "no"
+
+
 def _osm_input(path: Path):
     """What osmium reads: the file itself, or for XML the text without Overpass's ``<count>``
     blocks (tags outside any object, which osmium's XML parser refuses)."""
@@ -122,9 +127,7 @@ def read_osm_areas(path: Path) -> list[tuple[str, dict, object]]:
             if not obj.is_area():
                 continue
             tags = {tag.k: tag.v for tag in obj.tags}
-            if tags.get("building", "no") == "no" and "building:part" not in tags:
-                continue
-            if tags.get("building:part") == "no" and tags.get("building", "no") == "no":
+            if not (_is_part(tags) or tags.get("building", "no") != "no"):
                 continue
             try:
                 geometry = shapely.wkb.loads(bytes.fromhex(factory.create_multipolygon(obj)))
@@ -178,7 +181,7 @@ def city_from_osm(
     outlines, parts = [], []
     for source_id, tags, geometry in areas:
         local = frame.geometry_from_crs(WGS84, geometry)
-        (parts if "building:part" in tags and tags.get("building:part") != "no" else outlines).append((source_id, tags, local))
+        (parts if _is_part(tags) else outlines).append((source_id, tags, local))
 
     counts = Counter()
     footprints = []

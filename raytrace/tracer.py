@@ -16,7 +16,7 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
-from maps.buildings import ground_plane
+from maps.buildings import ground_plane, surface_elevation_m
 from maps.city import City, city_from_parts
 from maps.errors import InputError
 from maps.procedural import PRESETS, procedural_city
@@ -66,13 +66,7 @@ def ground_elevation_m(city: City, xy_m: np.ndarray) -> np.ndarray:
     if len(ground_faces) == 0:
         return np.zeros(len(xy_m))
     ground = city.mesh.submesh([ground_faces], append=True, repair=False)
-    top = float(ground.bounds[1, 2]) + 10.0
-    origins = np.column_stack([xy_m, np.full(len(xy_m), top)])
-    directions = np.tile([0.0, 0.0, -1.0], (len(xy_m), 1))
-    locations, index_ray, _ = ground.ray.intersects_location(origins, directions, multiple_hits=False)
-    elevation = np.zeros(len(xy_m))
-    elevation[index_ray] = locations[:, 2]
-    return elevation
+    return np.nan_to_num(surface_elevation_m(ground, xy_m), nan=0.0)
 
 
 def line_of_sight(city: City, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray) -> LinkGeometry:
@@ -111,11 +105,11 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None) -> Ch
 
     gx, gy = np.meshgrid(grid.x_m, grid.y_m)  # [ny, nx]
     rx_xy = np.column_stack([gx.ravel(), gy.ravel()])
-    rx_ground_m = ground_elevation_m(city, rx_xy)
-    rx_z = rx_ground_m + grid.altitude_m
-    rx_xyz = np.column_stack([rx_xy, rx_z])
     tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
-    tx_xyz = np.column_stack([tx_xy, ground_elevation_m(city, tx_xy) + [t.height_m for t in scenario.tx]])
+    ground_m = ground_elevation_m(city, np.vstack([rx_xy, tx_xy]))  # one query for both
+    rx_z = ground_m[: len(rx_xy)] + grid.altitude_m
+    rx_xyz = np.column_stack([rx_xy, rx_z])
+    tx_xyz = np.column_stack([tx_xy, ground_m[len(rx_xy) :] + [t.height_m for t in scenario.tx]])
 
     rx_power_dbm = np.full((scenario.num_tx, grid.ny, grid.nx), -np.inf)  # [num_tx, ny, nx]
     num_blocked = []

@@ -6,7 +6,6 @@ import planner  # noqa: F401 - registers the environment
 from maps.errors import InputError
 from planner.env import ENV_ID, UavGridEnv
 from planner.exact import optimal_path
-from planner.graph import GridGraph
 
 from .conftest import make_channel_map
 
