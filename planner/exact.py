@@ -62,3 +62,43 @@ def shortest_path(graph: GridGraph, start: tuple[int, int], goal: tuple[int, int
 
 
 PLANNERS = {"optimal": optimal_path, "shortest": shortest_path}
+
+
+def value_iteration(env, gamma: float = 0.96, tol: float = 1e-9, max_iterations: int = 100_000):
+    """Exact discounted values and a greedy optimal policy of a UavGridEnv's model ``env.P``.
+
+    Returns ``(value, q, policy)``: (num_cells,), (num_cells, 4), (num_cells,) action indices.
+    This is the true optimum of whatever reward the env has, the paper's included.
+    """
+    num_cells, num_actions = env.graph.num_cells, env.action_space.n
+    next_cell = np.zeros((num_cells, num_actions), dtype=np.int64)
+    reward = np.zeros((num_cells, num_actions))
+    terminal = np.zeros((num_cells, num_actions), dtype=bool)
+    for s in range(num_cells):
+        for a in range(num_actions):
+            ((_, t, r, done),) = env.P[s][a]
+            next_cell[s, a], reward[s, a], terminal[s, a] = t, r, done
+    goal = env.graph.index(*env.goal)
+    value = np.zeros(num_cells)
+    for _ in range(max_iterations):
+        q = reward + gamma * np.where(terminal, 0.0, value[next_cell])
+        new = q.max(axis=1)
+        new[goal] = 0.0
+        if np.max(np.abs(new - value)) < tol:
+            value = new
+            break
+        value = new
+    return value, q, q.argmax(axis=1)
+
+
+def rollout_policy(env, policy: np.ndarray, max_steps: int) -> list[tuple[int, int]]:
+    """Cells visited from the env's start following ``policy`` (action per cell)."""
+    graph = env.graph
+    cell, goal = graph.index(*env.start), graph.index(*env.goal)
+    path = [graph.cell(cell)]
+    for _ in range(max_steps):
+        cell = env.next_cell(cell, int(policy[cell]))
+        path.append(graph.cell(cell))
+        if cell == goal:
+            break
+    return path

@@ -148,23 +148,137 @@ def cmd_plan(args) -> int:
     png_out = _out_suffix(args.png, (".png",), "--png") if args.png else None
     channel_map = ChannelMap.load(args.channels)
     graph = GridGraph(channel_map, _weights_from_args(args))
-    default_start, default_goal = default_start_goal(graph.nx, graph.ny)
-    start = graph.check_cell(args.start or default_start, "--start")
-    goal = graph.check_cell(args.goal or default_goal, "--goal")
-    path = PLANNERS[args.method](graph, start, goal)
+    extra = {}
+    if args.method == "policy":
+        if not args.policy:
+            raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train')", key="--policy")
+        from planner.learning import greedy_rollout, load_policy
+
+        algo, env_config, act = load_policy(args.policy)
+        start = graph.check_cell(args.start or env_config.start or default_start_goal(graph.nx, graph.ny)[0], "--start")
+        goal = graph.check_cell(args.goal or env_config.goal or default_start_goal(graph.nx, graph.ny)[1], "--goal")
+        env_config.start, env_config.goal, env_config.weights = start, goal, graph.weights.to_dict()
+        env = env_config.make(channel_map)
+        if env.observation_space.shape[0] != _policy_obs_dim(args.policy):
+            raise InputError("the policy's observation does not fit this map", source=args.policy)
+        path = greedy_rollout(env, act, env_config.max_episode_steps)
+        extra = {"policy": str(args.policy), "algo": algo}
+        method = f"policy:{algo}"
+    else:
+        default_start, default_goal = default_start_goal(graph.nx, graph.ny)
+        start = graph.check_cell(args.start or default_start, "--start")
+        goal = graph.check_cell(args.goal or default_goal, "--goal")
+        method = args.method
+        if args.method == "vi":
+            from planner.exact import rollout_policy, value_iteration
+            from planner.learning import EnvConfig
+
+            env = EnvConfig(channel_map=str(args.channels), start=start, goal=goal, reward=args.reward,
+                            goal_bonus=args.goal_bonus, weights=graph.weights.to_dict()).make(channel_map)
+            _, _, policy = value_iteration(env, gamma=args.gamma)
+            path = rollout_policy(env, policy, args.max_steps)
+            extra = {"reward": args.reward, "gamma": args.gamma, "goal_bonus": args.goal_bonus,
+                     "max_steps": args.max_steps}
+        else:
+            path = PLANNERS[args.method](graph, start, goal)
     plan = make_plan(
-        graph, args.method, start, goal, path,
+        graph, method, start, goal, path,
         outage_threshold_db=args.outage_threshold_db,
         provenance={"channel_map": str(args.channels), "source": channel_map.meta.get("source"),
-                    "sinroute_version": __version__},
+                    "sinroute_version": __version__, **extra},
     )
+    if args.method in ("policy", "vi"):
+        from planner.exact import optimal_path
+
+        best = graph.path_cost_s([graph.index(*c) for c in optimal_path(graph, start, goal)])
+        plan.metrics["optimal_cost"] = best
+        plan.metrics["optimality_gap"] = plan.cost / best - 1.0 if plan.metrics["reached"] and best > 0 else None
     if json_out:
         plan.save_json(json_out)
     if png_out:
         from planner.plots import plot_sinr_paths
 
-        plot_sinr_paths(channel_map, {args.method: plan.path}, png_out, start=start, goal=goal)
+        plot_sinr_paths(channel_map, {method: plan.path}, png_out, start=start, goal=goal)
     print(json.dumps(plan.to_dict(), indent=2))
+    return 0
+
+
+def _policy_obs_dim(run) -> int:
+    import torch
+
+    return int(torch.load(Path(run) / "policy.pt", weights_only=False)["obs_dim"])
+
+
+def cmd_train(args) -> int:
+    from dataclasses import replace
+
+    from planner import ac, ddqn
+    from planner.learning import EnvConfig, config_from_json
+
+    modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
+    if args.resume:
+        run = Path(args.resume)
+        config_file = run / "config.json"
+        if not (config_file.is_file() and (run / "checkpoint.pt").is_file()):
+            raise InputError("not a training run with a checkpoint (config.json, checkpoint.pt)", source=str(run))
+        data = json.loads(config_file.read_text())
+        algo = "ac" if "actor_learning_rate" in data else "ddqn"
+        module, config_cls = modules[algo]
+        config = config_from_json(config_cls, data)
+        if args.episodes:
+            if args.episodes < len(open(run / "metrics.csv").readlines()) - 1:
+                raise InputError(f"the run already has more than {args.episodes} episodes", key="--episodes")
+            config = replace(config, episodes=args.episodes)
+    else:
+        if not args.channels or not args.out:
+            raise InputError("give CHANNELS and --out RUN (or --resume RUN)", key="train")
+        from raytrace.channelmap import ChannelMap
+
+        channel_map = ChannelMap.load(args.channels)  # validates the file before any work
+        from planner import GridGraph
+
+        graph = GridGraph(channel_map, _weights_from_args(args))
+        for cell, what in ((args.start, "--start"), (args.goal, "--goal")):
+            if cell is not None:
+                graph.check_cell(cell, what)
+        module, config_cls = modules[args.algo]
+        env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
+                        reward=args.reward, goal_bonus=args.goal_bonus, weights=graph.weights.to_dict())
+        config = config_cls.paper(env=env, seed=args.seed) if args.preset == "paper" else config_cls(env=env, seed=args.seed)
+        if args.episodes:
+            config = replace(config, episodes=args.episodes)
+        run = Path(args.out)
+    if config.episodes < 1:
+        raise InputError(f"must be >= 1, got {config.episodes}", key="--episodes")
+    evaluation = module.train(config, run, resume=bool(args.resume))
+    m = evaluation["metrics"]
+    summary = {"run": str(run), "algo": evaluation["algo"], "seed": config.seed, "episodes": evaluation["episodes"],
+               "train_seconds": evaluation["train_seconds"], "first_reach_episode": evaluation["first_reach_episode"],
+               "reached": m["reached"], "cost": m["cost"], "optimal_cost": m["optimal_cost"],
+               "optimality_gap": m["optimality_gap"], "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
+               "distance_km": m["distance_km"]}
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_pareto(args) -> int:
+    from planner import GridGraph, default_start_goal
+    from planner.pareto import pareto_sweep, write_pareto
+    from raytrace.channelmap import ChannelMap
+
+    channel_map = ChannelMap.load(args.channels)
+    weights = _weights_from_args(args)
+    graph = GridGraph(channel_map, weights)
+    default_start, default_goal = default_start_goal(graph.nx, graph.ny)
+    start = graph.check_cell(args.start or default_start, "--start")
+    goal = graph.check_cell(args.goal or default_goal, "--goal")
+    rows = pareto_sweep(channel_map, start, goal, weights)
+    write_pareto(rows, Path(args.out), {"channel_map": str(args.channels), "start": list(start), "goal": list(goal),
+                                        "base_weights": weights.to_dict()})
+    front = [{k: r[k] for k in ("w_handover_s", "w_sinr_s_per_db", "distance_km", "handovers", "avg_sinr_db")}
+             for r in rows if r["pareto"]]
+    print(json.dumps({"out": str(args.out), "settings": len(rows), "distinct_paths": len({r["path_id"] for r in rows}),
+                      "pareto": front}, indent=2))
     return 0
 
 
@@ -242,14 +356,45 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plan", help="plan a path on a channel map")
     p.add_argument("channels", help="channel map (.npz)")
-    p.add_argument("--method", choices=["optimal", "shortest"], default="optimal",
-                   help="optimal: least total cost (Dijkstra); shortest: fewest moves, ties by SINR")
+    p.add_argument("--method", choices=["optimal", "shortest", "policy", "vi"], default="optimal",
+                   help="optimal: least total cost (Dijkstra); shortest: fewest moves, ties by SINR; "
+                        "policy: greedy roll-out of a trained run (--policy); vi: value iteration on --reward")
+    p.add_argument("--policy", metavar="RUN", help="training run folder, for --method policy")
+    p.add_argument("--reward", choices=["cost", "paper"], default="paper", help="reward of --method vi")
+    p.add_argument("--gamma", type=float, default=0.96, help="discount of --method vi (the paper's 0.96)")
+    p.add_argument("--goal-bonus", type=float, default=0.0, help="paper reward where d + rho = 0 (--method vi)")
+    p.add_argument("--max-steps", type=int, default=400, help="roll-out limit of --method vi")
     p.add_argument("--start", type=_cell, help="IX,IY of the start cell (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY of the goal cell (default: the paper's B)")
     p.add_argument("--json", help="write the plan to this JSON file")
     p.add_argument("--png", help="write a SINR map with the path to this PNG")
     _add_weight_options(p)
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("train", help="train the paper's actor-critic or double DQN on a channel map")
+    p.add_argument("channels", nargs="?", help="channel map (.npz); not needed with --resume")
+    p.add_argument("--algo", choices=["ac", "ddqn"], default="ac")
+    p.add_argument("--reward", choices=["cost", "paper"], default="cost",
+                   help="cost: minus the planner's move cost; paper: SINR / (d + rho)")
+    p.add_argument("--goal-bonus", type=float, default=0.0, help="paper reward where d + rho = 0")
+    p.add_argument("--preset", choices=["default", "paper"], default="default",
+                   help="paper: the paper's hyperparameters taken literally (see planner/ac.py)")
+    p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
+    p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
+    p.add_argument("--episodes", type=int, help="training episodes (default: the algorithm's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", metavar="RUN", help="run folder to write")
+    p.add_argument("--resume", metavar="RUN", help="continue a run from its checkpoint")
+    _add_weight_options(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("pareto", help="sweep the cost weights: distance against handovers and average SINR")
+    p.add_argument("channels", help="channel map (.npz)")
+    p.add_argument("--start", type=_cell)
+    p.add_argument("--goal", type=_cell)
+    p.add_argument("--out", required=True, help="output folder (pareto.json, pareto.png)")
+    _add_weight_options(p)
+    p.set_defaults(func=cmd_pareto)
 
     p = sub.add_parser("demo", help="city -> channels -> optimal and shortest paths -> picture and table")
     p.add_argument("--out", default="runs/demo", help="output folder")

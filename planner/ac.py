@@ -1,0 +1,197 @@
+"""Double actor-critic, the paper's agent, on ``UavGrid-v0``.
+
+Read top to bottom: the config (with the ``paper`` preset), the agent and ``train``.
+
+The actor pi(a|s) and the critic Q(s, a) are MLPs; a target critic Q' gives the bootstrap.
+For a transition (s, a, r, s') and a' drawn from pi(.|s'), the TD error is
+
+    eta = r + gamma * (1 - terminated) * Q'(s', a') - Q(s, a)
+
+and the losses are ``-eta * log pi(a|s)`` for the actor (eta held fixed) and ``eta ** 2`` for
+the critic, each with its own Adam (the paper's lambda = 0.001 and beta = 0.003 are the
+learning rates). Updates are online, on the transitions of the ``num_envs`` copies stepped
+together.
+
+The target critic follows the critic by a soft update. Conventionally (the default)
+``theta' <- (1 - tau) theta' + tau theta`` with a small tau. The paper writes
+``theta' <- beta theta' + (1 - beta) theta`` with beta the critic's learning rate, 0.003:
+taken literally, the target is 99.7 % the critic at every step, i.e. almost no target
+network. ``target_update="paper"`` does exactly that; ``ACConfig.paper()`` is the whole
+preset (also the paper's gamma 0.96 and no input encoding).
+
+The actor's signal. With a Q critic, the paper's eta has expectation zero given (s, a) once the
+critic fits (E[r + gamma Q(s', a')] = Q(s, a)), so its actor learns only from the critic's
+errors. The default (``actor_signal="advantage"``) keeps the critic's loss eta ** 2 as written
+but gives the actor the advantage r + gamma Q'(s', a') - V(s), with V(s) = sum_a pi(a|s) Q(s, a):
+the same target against the state's value instead of the action's. ``actor_signal="td"`` is the
+paper's eta, literally.
+
+Why the other defaults differ from the paper: at gamma 0.96 the discounted optimum of the cost
+reward is not the cheapest path (on the default map it costs 4.4 % more than Dijkstra's), so
+the default gamma is 0.99; the Fourier input encoding and exploring starts are what make a
+3 x 64 network find and fit the goal on a 20 x 20 grid within the time budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from maps.errors import InputError
+
+from .learning import EnvConfig, VectorGrid, mlp, reward_scale_of, run_training, seed_everything
+
+TARGET_UPDATES = ("tau", "paper")
+ACTOR_SIGNALS = ("advantage", "td")
+
+
+@dataclass
+class ACConfig:
+    """Hyperparameters of a double actor-critic run; every field is saved with the run.
+
+    env : the environment; seed : seeds torch and numpy; episodes : training episodes;
+    episode_steps : truncation of training episodes; num_envs : copies stepped together;
+    gamma : discount; actor_learning_rate, critic_learning_rate : Adam (the paper's lambda and
+    beta); target_update : ``tau`` (conventional) or ``paper`` (the paper's formula, literally);
+    tau : mixing factor of the conventional soft update; actor_signal : ``advantage`` (default)
+    or ``td`` (the paper's eta, literally); normalize_signal : standardise the advantage over
+    the batch of copies (keeps its scale, hence the actor's steps, independent of the
+    reward's); entropy_coef : weight of an entropy
+    bonus on the actor (0 = the paper's loss), annealed linearly to entropy_coef_end over the
+    episodes (without it the policy collapses onto hovering before it has found the goal); exploring_starts : share of training episodes
+    that begin in a random cell; hidden : hidden layer widths (the paper's 3 x 64); fourier :
+    frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
+    (None: 1 / time of a move); checkpoint_every : episodes between checkpoints.
+    """
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    seed: int = 0
+    episodes: int = 10_000
+    episode_steps: int = 100
+    num_envs: int = 16
+    gamma: float = 0.99
+    actor_learning_rate: float = 0.001
+    critic_learning_rate: float = 0.003
+    target_update: str = "tau"
+    tau: float = 0.05
+    actor_signal: str = "advantage"
+    normalize_signal: bool = False
+    entropy_coef: float = 0.1
+    entropy_coef_end: float = 0.0
+    exploring_starts: float = 0.75
+    hidden: tuple[int, ...] = (64, 64, 64)
+    fourier: int = 8
+    reward_scale: float | None = None
+    checkpoint_every: int = 1000
+
+    @classmethod
+    def paper(cls, **overrides) -> "ACConfig":
+        """The paper's settings taken literally: gamma 0.96, its soft-update formula, raw (x, y),
+        no entropy bonus; the rest as the defaults."""
+        return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", normalize_signal=False,
+                           fourier=0, entropy_coef=0.0,
+                           entropy_coef_end=0.0),
+                       **overrides)
+
+
+class ACAgent:
+    name = "ac"
+
+    def __init__(self, config: ACConfig, channel_map=None):
+        for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
+            if getattr(config, key) not in allowed:
+                raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(config, key)!r}", key=key)
+        self.config = config
+        self.rng = seed_everything(config.seed)
+        env = config.env.make(channel_map)
+        self.vec = VectorGrid(env, config.num_envs, config.episode_steps, config.exploring_starts, self.rng)
+        self.scale = reward_scale_of(env, config.reward_scale)
+        obs_dim, num_actions = self.vec.obs_table.shape[1], env.action_space.n
+        self.actor = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.critic = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.critic_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate)
+
+    @property
+    def policy_network(self):
+        return self.actor  # greedy action = argmax of the logits
+
+    def _sample(self, logits: torch.Tensor) -> np.ndarray:
+        """Actions drawn from softmax(logits) with the run's numpy generator (reproducible)."""
+        probabilities = torch.softmax(logits, dim=-1).numpy().astype(np.float64)
+        cumulative = probabilities.cumsum(axis=1)
+        draws = self.rng.random((len(probabilities), 1)) * cumulative[:, -1:]
+        return np.minimum((draws > cumulative).sum(axis=1), probabilities.shape[1] - 1)
+
+    def _soft_update(self) -> None:
+        c = self.config
+        keep = (1.0 - c.tau) if c.target_update == "tau" else c.critic_learning_rate  # paper: beta * old
+        with torch.no_grad():
+            for target, online in zip(self.critic_target.parameters(), self.critic.parameters()):
+                target.mul_(keep).add_(online, alpha=1.0 - keep)
+
+    def step(self, episodes_done: int) -> list[dict]:
+        """One step of every copy and one online update of actor and critic."""
+        c = self.config
+        obs = torch.from_numpy(self.vec.observe())
+        logits = self.actor(obs)
+        with torch.no_grad():
+            actions = self._sample(logits)
+        next_obs, reward, terminated, _, finished = self.vec.step(actions)
+        next_obs_t = torch.from_numpy(next_obs)
+        action_t = torch.from_numpy(actions)
+        with torch.no_grad():
+            next_actions = torch.from_numpy(self._sample(self.actor(next_obs_t)))
+            next_q = self.critic_target(next_obs_t).gather(1, next_actions[:, None]).squeeze(1)
+            target = (torch.from_numpy(reward * self.scale).float()
+                      + c.gamma * (1.0 - torch.from_numpy(terminated).float()) * next_q)
+        q_all = self.critic(obs)
+        q = q_all.gather(1, action_t[:, None]).squeeze(1)
+        eta = target - q  # the TD error
+
+        critic_loss = (eta ** 2).mean()
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+
+        log_pi = torch.log_softmax(logits, dim=-1)
+        entropy = -(log_pi.exp() * log_pi).sum(dim=1)
+        if c.actor_signal == "td":
+            signal = eta.detach()
+        else:
+            signal = (target - (log_pi.exp() * q_all).sum(dim=1)).detach()  # target - V(s)
+            if c.normalize_signal:
+                signal = (signal - signal.mean()) / (signal.std() + 1e-8)
+        actor_loss = -(signal * log_pi.gather(1, action_t[:, None]).squeeze(1)).mean()
+        progress = min(1.0, episodes_done / max(1, c.episodes))
+        entropy_coef = c.entropy_coef + progress * (c.entropy_coef_end - c.entropy_coef)
+        actor_loss = actor_loss - entropy_coef * entropy.mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        self._soft_update()
+        return finished
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
+                "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict(),
+                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer"):
+            getattr(self, name).load_state_dict(state[name])
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+
+
+def train(config: ACConfig, run: str | Path, *, resume: bool = False, progress: bool | None = None,
+          channel_map=None) -> dict:
+    """Train the double actor-critic into the folder ``run``; returns the greedy policy's evaluation."""
+    return run_training(ACAgent(config, channel_map), config, Path(run), resume=resume, progress=progress)

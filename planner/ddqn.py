@@ -1,0 +1,157 @@
+"""Double DQN (van Hasselt et al., 2016) on ``UavGrid-v0``, the paper's comparison agent.
+
+Read top to bottom: the config, the agent (replay buffer, epsilon-greedy schedule, the
+double-Q target), and ``train``. The online network chooses the next action, the target
+network scores it:
+
+    y = r + gamma * (1 - terminated) * Q_target(s', argmax_a Q_online(s', a))
+
+Truncated episodes bootstrap (time limits are not terminal states).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .learning import EnvConfig, VectorGrid, mlp, reward_scale_of, run_training, seed_everything
+
+
+@dataclass
+class DDQNConfig:
+    """Hyperparameters of a double-DQN run; every field is saved with the run.
+
+    env : the environment; seed : seeds torch and numpy; episodes : training episodes;
+    episode_steps : truncation of training episodes (the greedy evaluation uses the env's);
+    num_envs : environment copies stepped together; gamma : discount; learning_rate : Adam;
+    buffer_size : replay capacity [transitions]; batch_size : transitions per update;
+    learning_starts : transitions collected before the first update; updates_per_step :
+    gradient steps per vector step; target_update_interval : gradient steps between hard
+    copies of the online network into the target; epsilon_start, epsilon_end,
+    exploration_fraction : epsilon decays linearly over that fraction of the episodes;
+    exploring_starts : share of training episodes that begin in a random cell (the greedy
+    policy is always evaluated from the start); hidden : hidden layer widths; reward_scale : factor on rewards (None: 1 / time of a move);
+    checkpoint_every : episodes between checkpoints.
+    """
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    seed: int = 0
+    episodes: int = 3000
+    episode_steps: int = 100
+    num_envs: int = 8
+    gamma: float = 0.99
+    learning_rate: float = 1e-3
+    buffer_size: int = 50_000
+    batch_size: int = 128
+    learning_starts: int = 1_000
+    updates_per_step: int = 1
+    target_update_interval: int = 250
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.02
+    exploration_fraction: float = 0.5
+    exploring_starts: float = 0.75
+    hidden: tuple[int, ...] = (64, 64, 64)
+    fourier: int = 8
+    reward_scale: float | None = None
+    checkpoint_every: int = 500
+
+
+class DDQNAgent:
+    name = "ddqn"
+
+    def __init__(self, config: DDQNConfig, channel_map=None):
+        self.config = config
+        self.rng = seed_everything(config.seed)
+        env = config.env.make(channel_map)
+        self.vec = VectorGrid(env, config.num_envs, config.episode_steps, config.exploring_starts, self.rng)
+        self.scale = reward_scale_of(env, config.reward_scale)
+        obs_dim, num_actions = self.vec.obs_table.shape[1], env.action_space.n
+        self.q = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.q_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.q_target.load_state_dict(self.q.state_dict())
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate)
+        size = config.buffer_size
+        self.buffer = {
+            "obs": np.zeros((size, obs_dim), np.float32), "next_obs": np.zeros((size, obs_dim), np.float32),
+            "action": np.zeros(size, np.int64), "reward": np.zeros(size, np.float32),
+            "terminated": np.zeros(size, np.float32),
+        }
+        self.position = self.filled = self.gradient_steps = 0
+
+    @property
+    def policy_network(self):
+        return self.q
+
+    def epsilon(self, episodes_done: int) -> float:
+        c = self.config
+        fraction = min(1.0, episodes_done / max(1.0, c.exploration_fraction * c.episodes))
+        return c.epsilon_start + fraction * (c.epsilon_end - c.epsilon_start)
+
+    def _store(self, obs, actions, reward, next_obs, terminated) -> None:
+        for i in range(len(actions)):
+            p = self.position
+            self.buffer["obs"][p], self.buffer["next_obs"][p] = obs[i], next_obs[i]
+            self.buffer["action"][p], self.buffer["reward"][p] = actions[i], reward[i]
+            self.buffer["terminated"][p] = terminated[i]
+            self.position = (p + 1) % self.config.buffer_size
+            self.filled = min(self.filled + 1, self.config.buffer_size)
+
+    def _update(self) -> float:
+        c = self.config
+        index = self.rng.integers(0, self.filled, size=c.batch_size)
+        obs, next_obs = (torch.from_numpy(self.buffer[k][index]) for k in ("obs", "next_obs"))
+        action = torch.from_numpy(self.buffer["action"][index])
+        reward = torch.from_numpy(self.buffer["reward"][index])
+        terminated = torch.from_numpy(self.buffer["terminated"][index])
+        with torch.no_grad():
+            next_action = self.q(next_obs).argmax(dim=1, keepdim=True)  # the online net chooses
+            next_value = self.q_target(next_obs).gather(1, next_action).squeeze(1)  # the target scores
+            target = reward + c.gamma * (1.0 - terminated) * next_value
+        value = self.q(obs).gather(1, action[:, None]).squeeze(1)
+        loss = F.smooth_l1_loss(value, target)
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        self.gradient_steps += 1
+        if self.gradient_steps % c.target_update_interval == 0:
+            self.q_target.load_state_dict(self.q.state_dict())
+        return loss.item()
+
+    def step(self, episodes_done: int) -> list[dict]:
+        """One step of every environment copy, then the updates; returns finished episodes."""
+        obs = self.vec.observe()
+        with torch.no_grad():
+            greedy = self.q(torch.from_numpy(obs)).argmax(dim=1).numpy()
+        explore = self.rng.random(len(greedy)) < self.epsilon(episodes_done)
+        actions = np.where(explore, self.rng.integers(0, self.vec.env.action_space.n, len(greedy)), greedy)
+        next_obs, reward, terminated, _, finished = self.vec.step(actions)
+        self._store(obs, actions, reward * self.scale, next_obs, terminated)
+        if self.filled >= self.config.learning_starts:
+            for _ in range(self.config.updates_per_step):
+                self._update()
+        return finished
+
+    def state_dict(self) -> dict:
+        return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "buffer": self.buffer, "position": self.position,
+                "filled": self.filled, "gradient_steps": self.gradient_steps,
+                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.q.load_state_dict(state["q"])
+        self.q_target.load_state_dict(state["q_target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.buffer = state["buffer"]
+        self.position, self.filled, self.gradient_steps = state["position"], state["filled"], state["gradient_steps"]
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+
+
+def train(config: DDQNConfig, run: str | Path, *, resume: bool = False, progress: bool | None = None,
+          channel_map=None) -> dict:
+    """Train double DQN into the folder ``run``; returns the greedy policy's evaluation."""
+    return run_training(DDQNAgent(config, channel_map), config, Path(run), resume=resume, progress=progress)

@@ -1,0 +1,243 @@
+"""The learned planners: dynamics, determinism, resume, the paper's formulas, the CLI.
+
+Small maps and few episodes here; the targets on the default scenario are measured by
+scripts/bench_learning.py.
+"""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from planner import ac, ddqn
+from planner.env import UavGridEnv
+from planner.exact import optimal_path, rollout_policy, value_iteration
+from planner.learning import EnvConfig, VectorGrid
+from sinroute.cli import main
+
+from .conftest import make_channel_map
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory):
+    rng = np.random.default_rng(11)
+    path = tmp_path_factory.mktemp("maps") / "small.npz"
+    make_channel_map(rng.uniform(-100, -60, size=(3, 5, 6))).save(path)
+    return str(path)
+
+
+def _env_config(small_map, **kwargs):
+    return EnvConfig(channel_map=small_map, start=(0, 4), goal=(5, 0), **kwargs)
+
+
+def test_vector_copies_follow_the_environment(small_map):
+    env = UavGridEnv(small_map, start=(0, 4), goal=(5, 0))
+    vec = VectorGrid(env, 1, 1000)
+    reference = UavGridEnv(small_map, start=(0, 4), goal=(5, 0))
+    obs, _ = reference.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        np.testing.assert_array_equal(vec.observe()[0], obs)
+        action = int(rng.integers(4))
+        next_obs, reward, terminated, _, finished = vec.step(np.array([action]))
+        obs, ref_reward, ref_terminated, _, _ = reference.step(action)
+        np.testing.assert_array_equal(next_obs[0], obs)
+        assert reward[0] == ref_reward and terminated[0] == ref_terminated
+        if ref_terminated:
+            assert finished and finished[0]["reached"]
+            obs, _ = reference.reset()
+
+
+@pytest.fixture(scope="module")
+def traced_map(tmp_path_factory):
+    """8 x 6 cells of 100 m over the pisa-like city, four stations: a small but real map."""
+    from maps.procedural import procedural_city
+    from raytrace.scenario import Grid, Scenario, Transmitter
+    from raytrace.tracer import trace
+
+    scenario = Scenario(grid=Grid(x0_m=100, y0_m=100, nx=8, ny=6, cell_m=100, altitude_m=150),
+                        tx=(Transmitter("a", 170, 210), Transmitter("b", 810, 160), Transmitter("c", 520, 480),
+                            Transmitter("d", 200, 600)))
+    path = tmp_path_factory.mktemp("maps") / "traced.npz"
+    trace(procedural_city("pisa-like", seed=0), scenario, progress=False).save(path)
+    return str(path)
+
+
+@pytest.mark.parametrize("algo, episodes", [("ac", 4000), ("ddqn", 1500)])
+def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes):
+    module, config_cls = (ac, ac.ACConfig) if algo == "ac" else (ddqn, ddqn.DDQNConfig)
+    config = config_cls(env=EnvConfig(channel_map=traced_map, start=(0, 5), goal=(7, 0)), seed=0,
+                        episodes=episodes, episode_steps=40)
+    evaluation = module.train(config, tmp_path / algo, progress=False)
+    assert evaluation["metrics"]["reached"]
+    assert 0.0 <= evaluation["metrics"]["optimality_gap"] <= 0.05
+    for name in ("config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "evaluation.json", "learning_curve.png"):
+        assert (tmp_path / algo / name).is_file(), name
+    rows = list(csv.DictReader(open(tmp_path / algo / "metrics.csv")))
+    assert len(rows) == episodes
+    assert set(rows[0]) >= {"episode", "return", "length", "reached", "handovers", "avg_sinr_db"}
+
+
+@pytest.mark.parametrize("module, config_cls, agent_cls", [(ac, ac.ACConfig, ac.ACAgent),
+                                                           (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent)])
+def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls):
+    config = config_cls(env=_env_config(small_map), seed=3, episodes=80, episode_steps=40, checkpoint_every=30,
+                        **({"learning_starts": 200} if module is ddqn else {}))
+    module.train(config, tmp_path / "a", progress=False)
+    module.train(config, tmp_path / "b", progress=False)
+    reference = (tmp_path / "a" / "metrics.csv").read_text()
+    assert (tmp_path / "b" / "metrics.csv").read_text() == reference
+
+    step = agent_cls.step
+
+    def interrupted(self, episodes_done):
+        if episodes_done >= 45:
+            raise KeyboardInterrupt
+        return step(self, episodes_done)
+
+    monkeypatch.setattr(agent_cls, "step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        module.train(config, tmp_path / "c", progress=False)
+    monkeypatch.setattr(agent_cls, "step", step)
+    module.train(config, tmp_path / "c", resume=True, progress=False)
+    assert (tmp_path / "c" / "metrics.csv").read_text() == reference
+    a = json.loads((tmp_path / "a" / "evaluation.json").read_text())
+    c = json.loads((tmp_path / "c" / "evaluation.json").read_text())
+    assert a["path"] == c["path"]
+
+
+def test_paper_soft_update_is_literal(small_map):
+    agent = ac.ACAgent(ac.ACConfig.paper(env=_env_config(small_map)))
+    assert agent.config.gamma == 0.96 and agent.config.actor_signal == "td"
+    old = [p.detach().clone() for p in agent.critic_target.parameters()]
+    with torch.no_grad():
+        for p in agent.critic.parameters():
+            p.add_(1.0)
+    agent._soft_update()
+    for target, before, online in zip(agent.critic_target.parameters(), old, agent.critic.parameters()):
+        # theta' <- beta theta' + (1 - beta) theta with beta = the critic's learning rate 0.003
+        torch.testing.assert_close(target, 0.003 * before + 0.997 * online)
+
+
+def test_conventional_soft_update(small_map):
+    agent = ac.ACAgent(ac.ACConfig(env=_env_config(small_map), tau=0.05))
+    old = [p.detach().clone() for p in agent.critic_target.parameters()]
+    with torch.no_grad():
+        for p in agent.critic.parameters():
+            p.add_(1.0)
+    agent._soft_update()
+    for target, before, online in zip(agent.critic_target.parameters(), old, agent.critic.parameters()):
+        torch.testing.assert_close(target, 0.95 * before + 0.05 * online)
+
+
+def test_double_q_target_uses_online_choice_and_target_score(small_map):
+    agent = ddqn.DDQNAgent(ddqn.DDQNConfig(env=_env_config(small_map), batch_size=4, learning_starts=1))
+    obs = agent.vec.obs_table[:4]
+    agent._store(obs, np.zeros(4, dtype=np.int64), -np.ones(4), obs, np.zeros(4))
+    with torch.no_grad():
+        for p in agent.q_target.parameters():
+            p.mul_(2.0)  # make the two networks differ
+        x = torch.from_numpy(obs)
+        expected = -1 + 0.99 * agent.q_target(x).gather(1, agent.q(x).argmax(1, keepdim=True)).squeeze(1)
+    captured = {}
+    original = torch.nn.functional.smooth_l1_loss
+
+    def spy(value, target):
+        captured["target"] = target
+        return original(value, target)
+
+    ddqn.F.smooth_l1_loss = spy
+    try:
+        agent.rng = np.random.default_rng(0)
+        index = np.random.default_rng(0).integers(0, agent.filled, size=4)
+        agent._update()
+    finally:
+        ddqn.F.smooth_l1_loss = original
+    torch.testing.assert_close(captured["target"], expected[index])
+
+
+def test_value_iteration_shows_what_the_papers_reward_asks_for(small_map, tmp_path):
+    from raytrace.tracer import trace
+    from raytrace.scenario import default_scenario
+    from maps.procedural import procedural_city
+
+    channels = tmp_path / "default.npz"
+    trace(procedural_city("pisa-like", seed=0), default_scenario(), progress=False).save(channels)
+    circling = EnvConfig(channel_map=str(channels), reward="paper").make()
+    _, _, policy = value_iteration(circling, gamma=0.96)
+    path = rollout_policy(circling, policy, 200)
+    assert path[-1] != circling.goal and len(path) == 201  # no goal bonus: it never lands at B
+    assert len(set(path[-20:])) < 20  # ... and circles
+    with_bonus = EnvConfig(channel_map=str(channels), reward="paper", goal_bonus=100.0).make()
+    _, _, policy = value_iteration(with_bonus, gamma=0.96)
+    assert rollout_policy(with_bonus, policy, 200)[-1] == with_bonus.goal
+
+
+def test_value_iteration_on_the_cost_reward_is_dijkstra(small_map):
+    env = _env_config(small_map).make()
+    _, _, policy = value_iteration(env, gamma=1.0)
+    path = rollout_policy(env, policy, 100)
+    best = optimal_path(env.graph, env.start, env.goal)
+    cost = env.graph.path_cost_s
+    assert cost([env.graph.index(*c) for c in path]) == pytest.approx(cost([env.graph.index(*c) for c in best]))
+
+
+def test_train_plan_policy_and_resume_from_the_cli(tmp_path, small_map, capsys):
+    run = tmp_path / "run"
+    code = main(["train", small_map, "--algo", "ddqn", "--start", "0,4", "--goal", "5,0", "--episodes", "40",
+                 "--seed", "1", "--out", str(run)])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["episodes"] == 40 and summary["algo"] == "ddqn"
+    code = main(["train", "--resume", str(run), "--episodes", "60"])
+    assert code == 0 and json.loads(capsys.readouterr().out)["episodes"] == 60
+    assert len((run / "metrics.csv").read_text().splitlines()) == 61
+    plan_json = tmp_path / "plan.json"
+    code = main(["plan", small_map, "--method", "policy", "--policy", str(run), "--json", str(plan_json)])
+    assert code == 0
+    plan = json.loads(plan_json.read_text())
+    assert plan["method"] == "policy:ddqn" and plan["start"] == [0, 4] and plan["goal"] == [5, 0]
+    assert "optimality_gap" in plan["metrics"] and "reached" in plan["metrics"]
+    if plan["metrics"]["reached"]:
+        assert plan["metrics"]["optimality_gap"] >= -1e-9
+
+
+def test_plan_vi_from_the_cli(small_map, capsys):
+    code = main(["plan", small_map, "--method", "vi", "--reward", "cost", "--gamma", "1.0", "--start", "0,4",
+                 "--goal", "5,0"])
+    plan = json.loads(capsys.readouterr().out)
+    assert code == 0 and plan["metrics"]["reached"] and plan["metrics"]["optimality_gap"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_pareto_from_the_cli(tmp_path, small_map, capsys):
+    code = main(["pareto", small_map, "--start", "0,4", "--goal", "5,0", "--out", str(tmp_path / "p")])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["pareto"] and out["settings"] == 63
+    assert (tmp_path / "p" / "pareto.png").is_file()
+    rows = json.loads((tmp_path / "p" / "pareto.json").read_text())["rows"]
+    front = [r for r in rows if r["pareto"]]
+    for r in rows:  # nothing on the front is beaten on all three objectives
+        for f in front:
+            assert not (r["distance_km"] <= f["distance_km"] and r["handovers"] <= f["handovers"]
+                        and r["avg_sinr_db"] >= f["avg_sinr_db"]
+                        and (r["distance_km"], r["handovers"], r["avg_sinr_db"]) != (f["distance_km"], f["handovers"], f["avg_sinr_db"]))
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["train", "--algo", "ac"], "give CHANNELS and --out RUN"),
+        (["train", "--resume", "/nonexistent/run"], "not a training run"),
+        (["plan", "{map}", "--method", "policy"], "--method policy needs --policy RUN"),
+        (["plan", "{map}", "--method", "policy", "--policy", "/nonexistent/run"], "no policy.pt"),
+        (["train", "{map}", "--start", "9,9", "--out", "{tmp}/r"], "--start: 9,9 is outside the grid"),
+    ],
+)
+def test_learning_cli_errors(tmp_path, small_map, capsys, argv, needle):
+    argv = [a.replace("{map}", small_map).replace("{tmp}", str(tmp_path)) for a in argv]
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and needle in err[0]
+    assert not (tmp_path / "r").exists()
