@@ -59,9 +59,9 @@ class ACConfig:
     tau : mixing factor of the conventional soft update; actor_signal : ``advantage`` (default)
     or ``td`` (the paper's eta, literally); normalize_signal : standardise the advantage over
     the batch of copies (keeps its scale, hence the actor's steps, independent of the
-    reward's); entropy_coef : weight of an entropy
-    bonus on the actor (0 = the paper's loss), annealed linearly to entropy_coef_end over the
-    episodes (without it the policy collapses onto hovering before it has found the goal); exploring_starts : share of training episodes
+    reward's); entropy_coef : weight of an entropy bonus on the actor (0 = the paper's loss),
+    annealed linearly to entropy_coef_end over the episodes (without it the policy collapses
+    onto hovering before it has found the goal); exploring_starts : share of training episodes
     that begin in a random cell; hidden : hidden layer widths (the paper's 3 x 64); fourier :
     frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); checkpoint_every : episodes between checkpoints.
@@ -100,16 +100,18 @@ class ACConfig:
 class ACAgent:
     name = "ac"
 
-    def __init__(self, config: ACConfig, channel_map=None):
+    def __init__(self, config: ACConfig, channel_map=None, vec=None):
         for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
             if getattr(config, key) not in allowed:
                 raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(config, key)!r}", key=key)
         self.config = config
         self.rng = seed_everything(config.seed)
-        env = config.env.make(channel_map)
-        self.vec = VectorGrid(env, config.num_envs, config.episode_steps, config.exploring_starts, self.rng)
+        # ``vec``: another batch of environments with the same interface (planner.generalise)
+        self.vec = vec or VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
+                                     config.exploring_starts, self.rng)
+        env = self.vec.env
         self.scale = reward_scale_of(env, config.reward_scale)
-        obs_dim, num_actions = self.vec.obs_table.shape[1], env.action_space.n
+        obs_dim, num_actions = self.vec.obs_dim, env.action_space.n
         self.actor = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)

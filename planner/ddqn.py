@@ -63,13 +63,15 @@ class DDQNConfig:
 class DDQNAgent:
     name = "ddqn"
 
-    def __init__(self, config: DDQNConfig, channel_map=None):
+    def __init__(self, config: DDQNConfig, channel_map=None, vec=None):
         self.config = config
         self.rng = seed_everything(config.seed)
-        env = config.env.make(channel_map)
-        self.vec = VectorGrid(env, config.num_envs, config.episode_steps, config.exploring_starts, self.rng)
+        # ``vec``: another batch of environments with the same interface (planner.generalise)
+        self.vec = vec or VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
+                                     config.exploring_starts, self.rng)
+        env = self.vec.env
         self.scale = reward_scale_of(env, config.reward_scale)
-        obs_dim, num_actions = self.vec.obs_table.shape[1], env.action_space.n
+        obs_dim, num_actions = self.vec.obs_dim, env.action_space.n
         self.q = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target.load_state_dict(self.q.state_dict())

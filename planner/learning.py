@@ -113,6 +113,10 @@ class VectorGrid:
         for key, value in state.items():
             setattr(self, key, np.asarray(value).copy())
 
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs_table.shape[1])
+
     def observe(self) -> np.ndarray:
         return self.obs_table[self.cell]
 
@@ -419,7 +423,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, progress: bo
     checkpoint()
 
     env = agent.vec.env
-    save_policy(run, agent.name, config, agent.policy_network, agent.vec.obs_table.shape[1], env.action_space.n)
+    save_policy(run, agent.name, config, agent.policy_network, agent.vec.obs_dim, env.action_space.n)
     _, policy_env, act = load_policy(run)
     evaluation = evaluate(config.env.make(env.graph.channel_map), act, config.env.max_episode_steps)
     first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)

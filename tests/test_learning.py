@@ -50,21 +50,6 @@ def test_vector_copies_follow_the_environment(small_map):
             obs, _ = reference.reset()
 
 
-@pytest.fixture(scope="module")
-def traced_map(tmp_path_factory):
-    """8 x 6 cells of 100 m over the pisa-like city, four stations: a small but real map."""
-    from maps.procedural import procedural_city
-    from raytrace.scenario import Grid, Scenario, Transmitter
-    from raytrace.tracer import trace
-
-    scenario = Scenario(grid=Grid(x0_m=100, y0_m=100, nx=8, ny=6, cell_m=100, altitude_m=150),
-                        tx=(Transmitter("a", 170, 210), Transmitter("b", 810, 160), Transmitter("c", 520, 480),
-                            Transmitter("d", 200, 600)))
-    path = tmp_path_factory.mktemp("maps") / "traced.npz"
-    trace(procedural_city("pisa-like", seed=0), scenario, progress=False).save(path)
-    return str(path)
-
-
 @pytest.mark.parametrize("algo, episodes", [("ac", 4000), ("ddqn", 1500)])
 def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes):
     module, config_cls = (ac, ac.ACConfig) if algo == "ac" else (ddqn, ddqn.DDQNConfig)

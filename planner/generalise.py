@@ -1,0 +1,255 @@
+"""A goal-conditioned planner: one policy for many (start, goal) pairs and many maps.
+
+The observation carries the goal, a local SINR patch and the serving station
+(``include_goal``, ``sinr_patch``, ``include_serving`` of :class:`planner.env.UavGridEnv`),
+so that the policy can act on maps and goals it has not seen. Training draws, for every
+episode, a map, a goal and a start at random (:class:`TaskGrid`) and runs the double-DQN
+agent of :mod:`planner.ddqn` on them, on the cost reward. Evaluation flies the greedy policy
+through ``UavGridEnv`` itself on held-out pairs and maps, against Dijkstra.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from maps.errors import InputError
+from maps.fileio import write_text_atomic
+from raytrace.channelmap import ChannelMap
+
+from .ddqn import DDQNAgent, DDQNConfig
+from .env import UavGridEnv
+from .exact import optimal_path
+from .learning import EnvConfig, greedy_rollout, mlp, save_policy, seed_everything
+from .metrics import path_metrics
+
+
+#: One (start, goal) pair in HOLDOUT is never drawn for training, so evaluation can use unseen pairs.
+HOLDOUT = 5
+
+
+def is_held_out(start: int, goal: int, num_cells: int, holdout: int = HOLDOUT) -> bool:
+    """Whether the pair of cell indices is reserved for evaluation."""
+    return holdout > 0 and (start * num_cells + goal) % holdout == 0
+
+
+class TaskGrid:
+    """``num_envs`` copies of UavGridEnv over several maps, each episode with its own map, goal
+    and start drawn by ``rng``; the interface of :class:`planner.learning.VectorGrid`.
+
+    Moves and rewards come from each map's environment (``next_cell``, ``reward_of``, the cost
+    reward, which does not depend on the goal); an episode terminates when it enters its goal.
+    """
+
+    def __init__(self, envs: list[UavGridEnv], num_envs: int, max_episode_steps: int, rng: np.random.Generator,
+                 holdout: int = HOLDOUT):
+        shapes = {(e.graph.nx, e.graph.ny, e.observation_space.shape) for e in envs}
+        if len(shapes) != 1:
+            raise InputError("the maps of a goal-conditioned run need the same grid and number of stations")
+        if any(e.reward_kind != "cost" or not e.include_goal for e in envs):
+            raise InputError("goal-conditioned training uses reward='cost' and include_goal=True")
+        self.env, self.envs = envs[0], envs
+        n, num_actions = self.env.graph.num_cells, self.env.action_space.n
+        self.next_cell = np.zeros((len(envs), n, num_actions), dtype=np.int64)
+        self.reward = np.zeros((len(envs), n, num_actions))
+        self.obs_table = np.zeros((len(envs), n, self.env.observation_space.shape[0]), dtype=np.float32)
+        for m, env in enumerate(envs):
+            for s in range(n):
+                for a in range(num_actions):
+                    t = env.next_cell(s, a)
+                    self.next_cell[m, s, a], self.reward[m, s, a] = t, env.reward_of(s, t)
+                env._cell = s
+                self.obs_table[m, s] = env._get_obs()  # the goal slots [2:4] are set per copy
+        self.serving = np.stack([e.graph.serving for e in envs])
+        self.sinr_db = np.stack([e.graph.sinr_db for e in envs])
+        self.goal_xy = np.array([self.env._normalised(*self.env.graph.cell(g)) for g in range(n)], dtype=np.float32)
+        self.num_envs, self.max_episode_steps, self.rng, self.holdout = num_envs, max_episode_steps, rng, holdout
+        self.trajectories = [[] for _ in range(num_envs)]  # (cell, action, reward, next_cell) per copy
+        self.finished_trajectories = []  # (map, trajectory) of episodes that ended in the last step
+        self.map = np.zeros(num_envs, dtype=np.int64)
+        self.goal = np.zeros(num_envs, dtype=np.int64)
+        self.cell = np.zeros(num_envs, dtype=np.int64)
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.returns = np.zeros(num_envs)
+        self.handovers = np.zeros(num_envs, dtype=np.int64)
+        self.sinr_sum = np.zeros(num_envs)
+        for i in range(num_envs):
+            self._reset_copy(i)
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs_table.shape[2])
+
+    def _obs(self, maps, cells, goals) -> np.ndarray:
+        obs = self.obs_table[maps, cells].copy()
+        obs[:, 2:4] = self.goal_xy[goals]
+        return obs
+
+    def observe(self) -> np.ndarray:
+        return self._obs(self.map, self.cell, self.goal)
+
+    def _reset_copy(self, i: int) -> None:
+        n = self.obs_table.shape[1]
+        self.map[i] = self.rng.integers(len(self.envs))
+        while True:  # pairs that are_held_out() are kept for evaluation
+            goal = int(self.rng.integers(n))
+            start = int(self.rng.integers(n - 1))
+            start += start >= goal
+            if not is_held_out(start, goal, n, self.holdout):
+                break
+        self.goal[i], self.cell[i] = goal, start
+        self.steps[i] = self.handovers[i] = 0
+        self.returns[i] = 0.0
+        self.sinr_sum[i] = self.sinr_db[self.map[i], self.cell[i]]
+
+    def step(self, actions: np.ndarray):
+        m, u = self.map, self.cell
+        v = self.next_cell[m, u, actions]
+        reward = self.reward[m, u, actions]
+        terminated = v == self.goal
+        self.steps += 1
+        truncated = (self.steps >= self.max_episode_steps) & ~terminated
+        self.returns += reward
+        self.handovers += self.serving[m, u] != self.serving[m, v]
+        self.sinr_sum += self.sinr_db[m, v]
+        next_obs = self._obs(m, v, self.goal)
+        for i in range(self.num_envs):
+            self.trajectories[i].append((int(u[i]), int(actions[i]), float(reward[i]), int(v[i])))
+        self.cell = v
+        finished = []
+        self.finished_trajectories = []
+        for i in np.flatnonzero(terminated | truncated):
+            self.finished_trajectories.append((int(m[i]), self.trajectories[i]))
+            self.trajectories[i] = []
+            finished.append({"return": float(self.returns[i]), "length": int(self.steps[i]),
+                             "reached": bool(terminated[i]), "handovers": int(self.handovers[i]),
+                             "avg_sinr_db": float(self.sinr_sum[i] / (self.steps[i] + 1)), "from_start": False})
+            self._reset_copy(i)
+        return next_obs, reward, terminated, truncated, finished
+
+
+class HindsightDDQN(DDQNAgent):
+    """Double DQN with hindsight experience replay (Andrychowicz et al., 2017), "future"
+    strategy: every finished episode is stored again ``relabel`` times per transition with the
+    goal replaced by a cell the UAV reached later in that episode. The cost reward does not
+    depend on the goal, so a relabelled transition is exactly one the environment would give
+    for that goal; it terminates when it enters the new goal."""
+
+    name = "ddqn-goal"
+
+    def __init__(self, config: DDQNConfig, vec: TaskGrid, relabel: int = 4):
+        super().__init__(config, vec=vec)
+        self.relabel = relabel
+
+    def step(self, episodes_done: int) -> list[dict]:
+        finished = super().step(episodes_done)
+        vec = self.vec
+        for m, trajectory in vec.finished_trajectories:
+            cells = np.array([t[0] for t in trajectory])
+            actions = np.array([t[1] for t in trajectory])
+            rewards = np.array([t[2] for t in trajectory]) * self.scale
+            next_cells = np.array([t[3] for t in trajectory])
+            length = len(trajectory)
+            for _ in range(self.relabel):
+                future = self.rng.integers(np.arange(length), length)  # an index j >= t for every t
+                goals = next_cells[future]
+                maps = np.full(length, m)
+                self._store(vec._obs(maps, cells, goals), actions, rewards, vec._obs(maps, next_cells, goals),
+                            (next_cells == goals).astype(np.float32))
+        return finished
+
+
+@dataclass
+class GeneraliseConfig:
+    """A goal-conditioned run: the DDQN hyperparameters (``agent``), the observation extras and
+    the truncation of training episodes; ``agent.env`` only carries the observation flags."""
+
+    agent: DDQNConfig = field(default_factory=lambda: DDQNConfig(episodes=20_000, episode_steps=80, num_envs=16,
+                                                                exploration_fraction=0.3, buffer_size=100_000))
+    sinr_patch: int = 1
+    include_serving: bool = True
+    relabel: int = 4
+
+
+def _envs(maps: list[ChannelMap], config: GeneraliseConfig, start=None, goal=None) -> list[UavGridEnv]:
+    return [UavGridEnv(cm, start=start, goal=goal, include_goal=True, sinr_patch=config.sinr_patch,
+                       include_serving=config.include_serving) for cm in maps]
+
+
+def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run: str | Path,
+                           *, progress: bool | None = None) -> dict:
+    """Train one policy over ``maps`` and random (start, goal) pairs; writes ``run/policy.pt``,
+    ``run/config.json`` and ``run/training.json``; returns the training summary."""
+    from tqdm.auto import tqdm
+
+    run = Path(run)
+    run.mkdir(parents=True, exist_ok=True)
+    agent_config = replace(config.agent, env=EnvConfig(include_goal=True, sinr_patch=config.sinr_patch,
+                                                       include_serving=config.include_serving))
+    rng = seed_everything(agent_config.seed)
+    vec = TaskGrid(_envs(maps, config), agent_config.num_envs, agent_config.episode_steps, rng)
+    agent = HindsightDDQN(agent_config, vec, relabel=config.relabel)
+    agent.rng = rng
+    started = time.perf_counter()
+    done, reached = 0, 0
+    with tqdm(total=agent_config.episodes, desc="training goal-conditioned ddqn", unit="ep",
+              disable=None if progress is None else not progress) as bar:
+        while done < agent_config.episodes:
+            finished = agent.step(done)
+            done += len(finished)
+            reached += sum(e["reached"] for e in finished)
+            bar.update(len(finished))
+    seconds = time.perf_counter() - started
+    save_policy(run, "ddqn-goal", agent_config, agent.q, vec.obs_dim, vec.env.action_space.n)
+    write_text_atomic(run / "config.json", json.dumps(asdict(config), indent=2) + "\n")
+    summary = {"episodes": done, "train_seconds": round(seconds, 2), "training_success_rate": reached / max(done, 1),
+               "maps": [cm.meta.get("city", {}).get("name") for cm in maps]}
+    write_text_atomic(run / "training.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple], max_steps: int = 200) -> dict:
+    """Success rate and optimality gaps of a goal-conditioned policy on (start, goal) pairs."""
+    payload = torch.load(Path(run) / "policy.pt", weights_only=False)
+    network = mlp(payload["obs_dim"], payload["num_actions"], tuple(payload["hidden"]), payload["fourier"])
+    network.load_state_dict(payload["state_dict"])
+    network.eval()
+    env_flags = payload["env"]
+
+    def act(obs) -> int:
+        with torch.no_grad():
+            return int(network(torch.as_tensor(obs)).argmax())
+
+    gaps, reached = [], 0
+    for start, goal in pairs:
+        env = UavGridEnv(channel_map, start=start, goal=goal, include_goal=True, sinr_patch=env_flags["sinr_patch"],
+                         include_serving=env_flags["include_serving"])
+        if env.observation_space.shape[0] != payload["obs_dim"]:
+            raise InputError("the policy's observation does not fit this map (grid or stations differ)")
+        path = greedy_rollout(env, act, max_steps)
+        metrics = path_metrics(env.graph, path, goal)
+        best = env.graph.path_cost_s([env.graph.index(*c) for c in optimal_path(env.graph, start, goal)])
+        if metrics["reached"]:
+            reached += 1
+            gaps.append(metrics["cost"] / best - 1.0)
+    return {"pairs": len(pairs), "success_rate": reached / max(len(pairs), 1),
+            "median_gap": statistics.median(gaps) if gaps else None,
+            "p90_gap": float(np.quantile(gaps, 0.9)) if gaps else None}
+
+
+def held_out_pairs(nx: int, ny: int, count: int, rng: np.random.Generator, min_moves: int = 5) -> list[tuple]:
+    """``count`` (start, goal) pairs, at least ``min_moves`` apart, that training never draws."""
+    pairs = []
+    while len(pairs) < count:
+        a = (int(rng.integers(nx)), int(rng.integers(ny)))
+        b = (int(rng.integers(nx)), int(rng.integers(ny)))
+        index_a, index_b = a[1] * nx + a[0], b[1] * nx + b[0]
+        if abs(a[0] - b[0]) + abs(a[1] - b[1]) >= min_moves and is_held_out(index_a, index_b, nx * ny):
+            pairs.append((a, b))
+    return pairs
