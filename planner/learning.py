@@ -263,7 +263,9 @@ def save_torch(path: Path, payload: dict) -> None:
 
 
 def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_return: float | None = None) -> None:
-    """Episode return (and its moving average) against episode, with the exact optimum."""
+    """Return of the episodes flown from the start A (and its moving average) against the
+    episode, beside the exact optimum; episodes from exploring starts are faint grey dots,
+    since their returns belong to other starts."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -272,17 +274,22 @@ def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_
     episodes = np.array([r["episode"] for r in rows])
     returns = np.array([r["return"] for r in rows])
     reached = np.array([r["reached"] for r in rows], dtype=bool)
+    from_start = np.array([r.get("from_start", True) for r in rows], dtype=bool)
     fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
-    if len(rows):
-        ax.plot(episodes, returns, color="0.7", linewidth=0.8, label="episode return")
-        window = max(1, min(50, len(rows) // 10))
-        smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
-        ax.plot(episodes[window - 1 :], smooth, color="tab:blue", linewidth=2, label=f"moving average ({window})")
-        ax.scatter(episodes[reached], returns[reached], s=6, color="tab:green", label="reached the goal", zorder=3)
+    if (~from_start).any():
+        ax.scatter(episodes[~from_start], returns[~from_start], s=2, color="0.85", label="exploring starts")
+    if from_start.any():
+        e, r = episodes[from_start], returns[from_start]
+        ax.plot(e, r, color="0.55", linewidth=0.8, label="episode return from A")
+        window = max(1, min(50, len(r) // 10))
+        smooth = np.convolve(r, np.ones(window) / window, mode="valid")
+        ax.plot(e[window - 1 :], smooth, color="tab:blue", linewidth=2, label=f"moving average ({window})")
+        hit = reached[from_start]
+        ax.scatter(e[hit], r[hit], s=8, color="tab:green", label="reached B", zorder=3)
     if optimum_return is not None:
-        ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum")
+        ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum (Dijkstra)")
     ax.set_xlabel("training episode")
-    ax.set_ylabel("return")
+    ax.set_ylabel("return [s of cost]" if optimum_return is not None else "return")
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
