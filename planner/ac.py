@@ -42,7 +42,7 @@ import torch
 
 from maps.errors import InputError
 
-from .learning import EnvConfig, VectorGrid, mlp, reward_scale_of, run_training, seed_everything
+from .learning import EnvConfig, VectorAgent, mlp, run_training
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
@@ -97,21 +97,15 @@ class ACConfig:
                        **overrides)
 
 
-class ACAgent:
+class ACAgent(VectorAgent):
     name = "ac"
 
     def __init__(self, config: ACConfig, channel_map=None, vec=None):
         for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
             if getattr(config, key) not in allowed:
                 raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(config, key)!r}", key=key)
-        self.config = config
-        self.rng = seed_everything(config.seed)
-        # ``vec``: another batch of environments with the same interface (planner.generalise)
-        self.vec = vec or VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
-                                     config.exploring_starts, self.rng)
-        env = self.vec.env
-        self.scale = reward_scale_of(env, config.reward_scale)
-        obs_dim, num_actions = self.vec.obs_dim, env.action_space.n
+        super().__init__(config, channel_map, vec)
+        obs_dim, num_actions = self.obs_dim, self.num_actions
         self.actor = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
@@ -183,14 +177,12 @@ class ACAgent:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
                 "critic_target": self.critic_target.state_dict(),
                 "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict(),
-                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+                "critic_optimizer": self.critic_optimizer.state_dict(), **self.random_state()}
 
     def load_state_dict(self, state: dict) -> None:
         for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer"):
             getattr(self, name).load_state_dict(state[name])
-        self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
+        self.load_random_state(state)
 
 
 def train(config: ACConfig, run: str | Path, *, resume: bool = False, progress: bool | None = None,

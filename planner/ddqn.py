@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .learning import EnvConfig, VectorGrid, mlp, reward_scale_of, run_training, seed_everything
+from .learning import EnvConfig, VectorAgent, mlp, run_training
 
 
 @dataclass
@@ -60,18 +60,12 @@ class DDQNConfig:
     checkpoint_every: int = 500
 
 
-class DDQNAgent:
+class DDQNAgent(VectorAgent):
     name = "ddqn"
 
     def __init__(self, config: DDQNConfig, channel_map=None, vec=None):
-        self.config = config
-        self.rng = seed_everything(config.seed)
-        # ``vec``: another batch of environments with the same interface (planner.generalise)
-        self.vec = vec or VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
-                                     config.exploring_starts, self.rng)
-        env = self.vec.env
-        self.scale = reward_scale_of(env, config.reward_scale)
-        obs_dim, num_actions = self.vec.obs_dim, env.action_space.n
+        super().__init__(config, channel_map, vec)
+        obs_dim, num_actions = self.obs_dim, self.num_actions
         self.q = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target.load_state_dict(self.q.state_dict())
@@ -129,7 +123,7 @@ class DDQNAgent:
         with torch.no_grad():
             greedy = self.q(torch.from_numpy(obs)).argmax(dim=1).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon(episodes_done)
-        actions = np.where(explore, self.rng.integers(0, self.vec.env.action_space.n, len(greedy)), greedy)
+        actions = np.where(explore, self.rng.integers(0, self.num_actions, len(greedy)), greedy)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
         self._store(obs, actions, reward * self.scale, next_obs, terminated)
         if self.filled >= self.config.learning_starts:
@@ -140,8 +134,7 @@ class DDQNAgent:
     def state_dict(self) -> dict:
         return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "buffer": self.buffer, "position": self.position,
-                "filled": self.filled, "gradient_steps": self.gradient_steps,
-                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+                "filled": self.filled, "gradient_steps": self.gradient_steps, **self.random_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.q.load_state_dict(state["q"])
@@ -149,8 +142,7 @@ class DDQNAgent:
         self.optimizer.load_state_dict(state["optimizer"])
         self.buffer = state["buffer"]
         self.position, self.filled, self.gradient_steps = state["position"], state["filled"], state["gradient_steps"]
-        self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
+        self.load_random_state(state)
 
 
 def train(config: DDQNConfig, run: str | Path, *, resume: bool = False, progress: bool | None = None,

@@ -194,8 +194,7 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
                                                        include_serving=config.include_serving))
     rng = seed_everything(agent_config.seed)
     vec = TaskGrid(_envs(maps, config), agent_config.num_envs, agent_config.episode_steps, rng)
-    agent = HindsightDDQN(agent_config, vec, relabel=config.relabel)
-    agent.rng = rng
+    agent = HindsightDDQN(agent_config, vec, relabel=config.relabel)  # shares vec's generator
     started = time.perf_counter()
     done, reached = 0, 0
     with tqdm(total=agent_config.episodes, desc="training goal-conditioned ddqn", unit="ep",

@@ -205,6 +205,34 @@ def seed_everything(seed: int) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
+class VectorAgent:
+    """What both agents set up the same way: the seeded generator, the batch of environments
+    (``vec``: a :class:`VectorGrid` made from ``config.env``, or any object with its interface,
+    e.g. :class:`planner.generalise.TaskGrid`, whose generator is then shared), the reward scale
+    and the network sizes; and their random state, for checkpoints."""
+
+    name = "agent"
+
+    def __init__(self, config, channel_map=None, vec=None):
+        self.config = config
+        self.rng = seed_everything(config.seed)
+        if vec is None:
+            vec = VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
+                             config.exploring_starts, self.rng)
+        else:
+            self.rng = vec.rng
+        self.vec = vec
+        self.scale = reward_scale_of(vec.env, config.reward_scale)
+        self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
+
+    def random_state(self) -> dict:
+        return {"rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
+
+    def load_random_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+
+
 # ---- run folders ----------------------------------------------------------------------------
 
 

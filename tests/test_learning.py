@@ -93,28 +93,20 @@ def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, mo
     assert a["path"] == c["path"]
 
 
-def test_paper_soft_update_is_literal(small_map):
-    agent = ac.ACAgent(ac.ACConfig.paper(env=_env_config(small_map)))
-    assert agent.config.gamma == 0.96 and agent.config.actor_signal == "td"
+@pytest.mark.parametrize("config, keep", [(ac.ACConfig.paper, 0.003), (ac.ACConfig, 0.95)])
+def test_soft_update(small_map, config, keep):
+    # paper: theta' <- beta theta' + (1 - beta) theta, beta = the critic's learning rate 0.003;
+    # default: theta' <- (1 - tau) theta' + tau theta, tau = 0.05
+    agent = ac.ACAgent(config(env=_env_config(small_map)))
+    if config is ac.ACConfig.paper:
+        assert agent.config.gamma == 0.96 and agent.config.actor_signal == "td"
     old = [p.detach().clone() for p in agent.critic_target.parameters()]
     with torch.no_grad():
         for p in agent.critic.parameters():
             p.add_(1.0)
     agent._soft_update()
     for target, before, online in zip(agent.critic_target.parameters(), old, agent.critic.parameters()):
-        # theta' <- beta theta' + (1 - beta) theta with beta = the critic's learning rate 0.003
-        torch.testing.assert_close(target, 0.003 * before + 0.997 * online)
-
-
-def test_conventional_soft_update(small_map):
-    agent = ac.ACAgent(ac.ACConfig(env=_env_config(small_map), tau=0.05))
-    old = [p.detach().clone() for p in agent.critic_target.parameters()]
-    with torch.no_grad():
-        for p in agent.critic.parameters():
-            p.add_(1.0)
-    agent._soft_update()
-    for target, before, online in zip(agent.critic_target.parameters(), old, agent.critic.parameters()):
-        torch.testing.assert_close(target, 0.95 * before + 0.05 * online)
+        torch.testing.assert_close(target, keep * before + (1 - keep) * online)
 
 
 def test_double_q_target_uses_online_choice_and_target_score(small_map):
