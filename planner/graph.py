@@ -84,6 +84,9 @@ class GridGraph:
     """
 
     def __init__(self, channel_map: ChannelMap, weights: CostWeights | None = None):
+        if not channel_map.is_grid:
+            raise InputError(f"the channel map holds {channel_map.nx} receiver points (a route or scattered points), "
+                             "not a grid; the planner needs a grid of cells")
         if not channel_map.is_square_grid:
             raise InputError("the planner needs a regular grid with the same spacing along x and y")
         self.channel_map = channel_map

@@ -56,6 +56,10 @@ class ChannelMap:
         Receiver noise power [dBm] (k T B plus the noise figure).
     meta : dict
         Source (``raytrace`` or ``insite``), settings, CRS, origin, provenance.
+    points_xyz_m : (num_points, 3) float or None
+        Receivers that do not form a grid (an InSite route or scattered points) [m]. Then the
+        map has ny = 1, nx = num_points, ``x_m`` is the receiver index 0..num_points-1 and
+        ``y_m`` is [0]; :attr:`is_grid` is False and the planner refuses the map.
     """
 
     x_m: np.ndarray
@@ -70,6 +74,7 @@ class ChannelMap:
     noise_figure_db: float
     noise_dbm: float
     meta: dict = field(default_factory=dict)
+    points_xyz_m: np.ndarray | None = None
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -94,6 +99,10 @@ class ChannelMap:
         for name, axis in (("x_m", self.x_m), ("y_m", self.y_m)):
             if axis.ndim != 1 or len(axis) == 0 or np.any(np.diff(axis) <= 0):
                 raise InputError(f"{name} must be a non-empty increasing 1-D array")
+        if self.points_xyz_m is not None:
+            set_(self, "points_xyz_m", np.asarray(self.points_xyz_m, dtype=float).reshape(-1, 3))
+            if ny != 1 or len(self.points_xyz_m) != nx:
+                raise InputError("a points map has ny = 1 and one points_xyz_m row per receiver")
         if np.any(np.isnan(self.rx_power_dbm)) or np.any(self.rx_power_dbm == np.inf):
             raise InputError("rx_power_dbm holds NaN or +inf; use -inf for 'no path'")
 
@@ -120,10 +129,18 @@ class ChannelMap:
         return 0.0
 
     @property
+    def is_grid(self) -> bool:
+        """Whether the receivers form a grid (False for scattered points or a route)."""
+        return self.points_xyz_m is None
+
+    @property
     def is_square_grid(self) -> bool:
         """Whether both axes are evenly spaced with the same step (what the planner needs)."""
+        if not self.is_grid:
+            return False
         steps = np.concatenate([np.diff(self.x_m), np.diff(self.y_m)])
-        return bool(len(steps) == 0 or np.allclose(steps, steps[0], rtol=1e-6, atol=1e-6))
+        # files print coordinates with a few significant digits (InSite: about 6), hence 0.1 % of a cell
+        return bool(len(steps) == 0 or np.allclose(steps, steps[0], rtol=0.0, atol=1e-3 * abs(steps[0])))
 
     # ---- derived -------------------------------------------------------------------------
 
@@ -164,6 +181,7 @@ class ChannelMap:
         return {
             "kind": "channel_map",
             "source": self.meta.get("source"),
+            "layout": "grid" if self.is_grid else f"{self.nx} points (not a grid)",
             "grid": {
                 "nx": self.nx,
                 "ny": self.ny,
@@ -201,6 +219,8 @@ class ChannelMap:
         arrays.update({name: np.float64(getattr(self, name)) for name in _SCALAR_FIELDS})
         arrays["schema_version"] = np.int64(SCHEMA_VERSION)
         arrays["meta"] = np.array(json.dumps(self.meta, sort_keys=True))
+        if self.points_xyz_m is not None:
+            arrays["points_xyz_m"] = self.points_xyz_m
         with atomic_path(path) as tmp:
             np.savez_compressed(tmp, **arrays)
         return path
@@ -226,6 +246,7 @@ class ChannelMap:
             raise InputError(f"missing field(s): {', '.join(missing)}", source=str(path))
         kwargs = {name: contents[name] for name in _ARRAY_FIELDS}
         kwargs.update({name: float(contents[name]) for name in _SCALAR_FIELDS})
+        kwargs["points_xyz_m"] = contents.get("points_xyz_m")
         try:
             kwargs["meta"] = json.loads(str(contents["meta"]))
             return cls(**kwargs)

@@ -282,6 +282,36 @@ def cmd_pareto(args) -> int:
     return 0
 
 
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected integers separated by commas, e.g. 1,2,3") from None
+
+
+def cmd_import_insite(args) -> int:
+    from raytrace.insite import import_insite
+
+    out = _out_suffix(args.out, (".npz",), "--out")
+    channel_map = import_insite(args.folder, rx_set=args.rx_set, tx_sets=args.tx_sets, tx_power_dbm=args.tx_power_dbm,
+                                noise_figure_db=args.noise_figure_db)
+    channel_map.save(out)
+    print(json.dumps({"out": str(out), **channel_map.summary(), "power_from": channel_map.meta["power_from"],
+                      "rx_set": channel_map.meta["rx_set"], "tx_sets": channel_map.meta["tx_sets"]}, indent=2))
+    return 0
+
+
+def cmd_compare_channels(args) -> int:
+    from raytrace.channelmap import ChannelMap
+    from raytrace.compare import write_comparison
+
+    a, b = ChannelMap.load(args.a), ChannelMap.load(args.b)
+    metrics = write_comparison(a, b, Path(args.out), labels=(Path(args.a).stem, Path(args.b).stem))
+    print(json.dumps({"out": args.out, "common_cells": metrics["common_cells"], "rx_power": metrics["rx_power"],
+                      "sinr": metrics["sinr"], "serving_agreement": metrics["serving_agreement"]}, indent=2))
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -370,6 +400,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", help="write a SINR map with the path to this PNG")
     _add_weight_options(p)
     p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("import-insite", help="turn a Wireless InSite export folder into a channel map")
+    p.add_argument("folder", help="folder with the p2m outputs (and the project's .txrx and .setup)")
+    p.add_argument("--out", required=True, help="output channel map (.npz)")
+    p.add_argument("--rx-set", type=int, help="receiver set id (default: the one with most receivers)")
+    p.add_argument("--tx-sets", type=_int_list, help="transmitter set ids, e.g. 1,2,3 (default: all)")
+    p.add_argument("--tx-power-dbm", type=float, help="transmit power when only pl/pg files exist and no .txrx says")
+    p.add_argument("--noise-figure-db", type=float, help="receiver noise figure (default: the .txrx's, else 0)")
+    p.set_defaults(func=cmd_import_insite)
+
+    p = sub.add_parser("compare-channels", help="compare two channel maps on their common cells")
+    p.add_argument("a", help="channel map A (.npz)")
+    p.add_argument("b", help="channel map B (.npz)")
+    p.add_argument("--out", required=True, help="output folder (metrics.json and PNGs)")
+    p.set_defaults(func=cmd_compare_channels)
 
     p = sub.add_parser("train", help="train the paper's actor-critic or double DQN on a channel map")
     p.add_argument("channels", nargs="?", help="channel map (.npz); not needed with --resume")

@@ -1,0 +1,317 @@
+"""Wireless InSite exports: p2m output files, the .txrx and .setup of a project, into a ChannelMap.
+
+p2m files are named ``<project>.<type>.t<TxPoint>_<TxSet>.r<RxSet>.p2m`` (3- or 4-digit, or
+unpadded, set ids). Three header generations occur (3.0 fixed width with E-notation, 3.2, 3.4+);
+every one is read by skipping ``#`` lines and splitting the rest on white space. Received power
+comes from ``power`` files when present, otherwise from ``pg`` or ``pl`` plus the transmit
+power of the ``.txrx`` (or ``--tx-power-dbm``); ``-250 dBm`` / ``PL 250`` / ``PG -250`` mean
+no path. See ``shared/docs/INSITE_FORMATS.md``.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from maps.errors import InputError
+from maps.insite import Block, parse_keyword_file
+
+from .channelmap import ChannelMap
+from .physics import thermal_noise_dbm
+
+P2M_NAME = re.compile(r"^(?P<project>.+)\.(?P<kind>[A-Za-z_]+)\.t(?P<tx_point>\d+)_(?P<tx_set>\d+)\.r(?P<rx_set>\d+)\.p2m$",
+                      re.IGNORECASE)
+POWER_KINDS = ("power", "pg", "pl")
+NO_PATH_DB = 250.0
+
+
+@dataclass(frozen=True)
+class P2mTable:
+    """Rows of a power/pl/pg p2m file: rx index, x, y, z [m], distance [m], value (dBm or dB)."""
+
+    path: Path
+    kind: str
+    tx_point: int
+    tx_set: int
+    rx_set: int
+    rx: np.ndarray
+    xyz_m: np.ndarray
+    distance_m: np.ndarray
+    value: np.ndarray
+    header: list[str] = field(default_factory=list)
+
+    @property
+    def generation(self) -> str:
+        text = " ".join(self.header)
+        if "<Transmitter Set:" in text:
+            return "3.4+"
+        if "Receiver Set:" in text:
+            return "3.0"
+        return "3.2"
+
+
+def parse_p2m_name(path: Path):
+    match = P2M_NAME.match(path.name)
+    if not match:
+        return None
+    return (match["project"], match["kind"].lower(), int(match["tx_point"]), int(match["tx_set"]), int(match["rx_set"]))
+
+
+def _text(path: Path) -> str:
+    raw = path.read_bytes()
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
+
+
+def read_p2m_table(path: str | Path) -> P2mTable:
+    """A power, pl or pg p2m file (any header generation, CRLF or LF)."""
+    path = Path(path)
+    parsed = parse_p2m_name(path)
+    if parsed is None:
+        raise InputError("not an InSite p2m file name (<project>.<type>.t<point>_<txset>.r<rxset>.p2m)", source=str(path))
+    _, kind, tx_point, tx_set, rx_set = parsed
+    header, rows = [], []
+    for number, line in enumerate(_text(path).splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped:
+            continue
+        if stripped.startswith("#"):
+            header.append(stripped)
+            continue
+        parts = stripped.split()
+        if len(parts) < 6:
+            raise InputError(f"line {number}: expected rx x y z distance value, got {stripped!r}", source=str(path))
+        try:
+            rows.append([float(v) for v in parts[:6]])
+        except ValueError:
+            raise InputError(f"line {number}: not a number in {stripped!r}", source=str(path)) from None
+    if not rows:
+        raise InputError("no receiver rows (truncated or empty file)", source=str(path))
+    data = np.asarray(rows)
+    return P2mTable(path, kind, tx_point, tx_set, rx_set, data[:, 0].astype(int), data[:, 1:4], data[:, 4], data[:, 5],
+                    header)
+
+
+# ---- project files ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InsiteSet:
+    """A transmitter or receiver set of a .txrx: kind (points, grid, route...), id, name, active,
+    vertices [m], grid side1/side2/spacing [m], transmit power [dBm], noise figure [dB]."""
+
+    kind: str
+    set_id: int
+    name: str
+    active: bool
+    vertices_m: np.ndarray
+    side1_m: float | None = None
+    side2_m: float | None = None
+    spacing_m: float | None = None
+    terrain_relative: bool = False
+    tx_power_dbm: float | None = None
+    noise_figure_db: float | None = None
+
+    @property
+    def grid_shape(self) -> tuple[int, int] | None:
+        """(nx, ny) of a grid set: floor(side / spacing) + 1 along each side (with a tolerance)."""
+        if self.side1_m is None or not self.spacing_m:
+            return None
+        return (int(np.floor(self.side1_m / self.spacing_m + 1e-6)) + 1, int(np.floor(self.side2_m / self.spacing_m + 1e-6)) + 1)
+
+
+def _float(block: Block, key: str, path: Path):
+    value = block.value(key)
+    if value is None:
+        return None
+    try:
+        return float(value.split()[0])
+    except (ValueError, IndexError):
+        raise InputError(f"line {block.line}: {key} is not a number ({value!r})", source=str(path)) from None
+
+
+def read_txrx(path: str | Path) -> dict[int, InsiteSet]:
+    """The sets of a .txrx file by project_id."""
+    path = Path(path)
+    sets = {}
+    for block in parse_keyword_file(path).children:
+        project_id = block.value("project_id")
+        if project_id is None:
+            continue
+        location = (block.find_all("location") or [None])[0]
+        vertices, side1 = np.zeros((0, 3)), None
+        terrain_relative = False
+        if location is not None:
+            numbers = [text for _, text in location.lines if text.split()[0].lstrip("-").replace(".", "", 1).isdigit()]
+            vertices = np.array([[float(v) for v in t.split()[:3]] for t in numbers]) if numbers else vertices
+            side1 = _float(location, "side1", path)
+            reference = (location.find_all("reference") or [None])[0]
+            terrain_relative = reference is not None and "terrain" in reference.flags()
+        tx = (block.find_all("transmitter") or [None])[0]
+        rx = (block.find_all("receiver") or [None])[0]
+        sets[int(project_id)] = InsiteSet(
+            kind=block.tag, set_id=int(project_id), name=block.name, active="inactive" not in block.flags(),
+            vertices_m=vertices, side1_m=side1,
+            side2_m=_float(location, "side2", path) if location is not None else None,
+            spacing_m=_float(location, "spacing", path) if location is not None else None,
+            terrain_relative=terrain_relative,
+            tx_power_dbm=_float(tx, "power", path) if tx is not None else None,
+            noise_figure_db=_float(rx, "NoiseFigure", path) if rx is not None else None,
+        )
+    return sets
+
+
+def read_setup(path: str | Path) -> dict:
+    """Carrier frequency [Hz], bandwidth [Hz] and max_reflections from a .setup file."""
+    path = Path(path)
+    out = {}
+    for _, line in _keyword_lines(parse_keyword_file(path)):
+        parts = line.split()
+        if len(parts) >= 2 and parts[0] in ("CarrierFrequency", "bandwidth", "max_reflections") and parts[0] not in out:
+            try:
+                out[parts[0]] = float(parts[1])
+            except ValueError:
+                raise InputError(f"{parts[0]} is not a number ({parts[1]!r})", source=str(path)) from None
+    return {"frequency_hz": out.get("CarrierFrequency"), "bandwidth_hz": out.get("bandwidth"),
+            "max_reflections": None if "max_reflections" not in out else int(out["max_reflections"])}
+
+
+def _keyword_lines(block: Block):
+    yield from block.lines
+    for child in block.children:
+        yield from _keyword_lines(child)
+
+
+# ---- import -----------------------------------------------------------------------------------
+
+
+def _received_power_dbm(table: P2mTable, tx_power_dbm: float | None) -> tuple[np.ndarray, str]:
+    if table.kind == "power":
+        return np.where(table.value <= -NO_PATH_DB, -np.inf, table.value), "power"
+    if tx_power_dbm is None:
+        raise InputError(f"{table.kind} files need the transmit power: give a .txrx with it or --tx-power-dbm",
+                         source=str(table.path))
+    if table.kind == "pg":
+        return np.where(table.value <= -NO_PATH_DB, -np.inf, tx_power_dbm + table.value), "pg + tx power"
+    return np.where(table.value >= NO_PATH_DB, -np.inf, tx_power_dbm - table.value), "pl + tx power"
+
+
+def _as_grid(xyz: np.ndarray, shape_hint) -> tuple[np.ndarray, np.ndarray, int, int] | None:
+    """(x_m, y_m, nx, ny) when the receivers, x fastest, form a regular grid."""
+    n = len(xyz)
+    candidates = []
+    if shape_hint and shape_hint[0] * shape_hint[1] == n:
+        candidates.append(shape_hint)
+    x_changes = np.flatnonzero(np.abs(np.diff(xyz[:, 1])) > 1e-6)
+    if len(x_changes):
+        nx = int(x_changes[0]) + 1
+        if n % nx == 0:
+            candidates.append((nx, n // nx))
+    for nx, ny in candidates:
+        grid = xyz[:, :2].reshape(ny, nx, 2)
+        x, y = grid[0, :, 0], grid[:, 0, 1]
+        if nx > 1 and ny > 1 and np.allclose(grid[:, :, 0], x[None, :], atol=1e-3) \
+                and np.allclose(grid[:, :, 1], y[:, None], atol=1e-3) and np.all(np.diff(x) > 0) and np.all(np.diff(y) > 0):
+            return x, y, nx, ny
+    return None
+
+
+def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: list[int] | None = None,
+                  tx_power_dbm: float | None = None, noise_figure_db: float | None = None,
+                  temperature_k: float = 290.0) -> ChannelMap:
+    """Received power of every transmitter point of ``tx_sets`` at the receivers of ``rx_set``.
+
+    ``rx_set`` defaults to the set with the most receivers; ``tx_sets`` to every set that sent
+    to it (its own set excluded: a station is not its own receiver).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("no such folder", source=str(folder))
+    files = [p for p in sorted(folder.rglob("*.p2m")) if parse_p2m_name(p)]
+    kinds_found = sorted({parse_p2m_name(p)[1] for p in files})
+    tables_by_kind = {k: [p for p in files if parse_p2m_name(p)[1] == k] for k in POWER_KINDS}
+    kind = next((k for k in POWER_KINDS if tables_by_kind[k]), None)
+    if kind is None:
+        found = ", ".join(kinds_found) if kinds_found else "no p2m files at all"
+        raise InputError(f"no power, pl or pg p2m files; found: {found}", source=str(folder))
+    chosen = tables_by_kind[kind]
+    txrx_files = sorted(folder.rglob("*.txrx"))
+    setup_files = sorted(folder.rglob("*.setup"))
+    sets = read_txrx(txrx_files[0]) if txrx_files else {}
+    setup = read_setup(setup_files[0]) if setup_files else {}
+
+    tables = [read_p2m_table(p) for p in chosen]
+    rx_sets = sorted({t.rx_set for t in tables})
+    if rx_set is None:
+        rx_set = max(rx_sets, key=lambda r: (max(len(t.rx) for t in tables if t.rx_set == r), -r))
+    if rx_set not in rx_sets:
+        raise InputError(f"receiver set {rx_set} has no {kind} files; sets with files: {rx_sets}", key="--rx-set")
+    tables = [t for t in tables if t.rx_set == rx_set and t.tx_set != rx_set]
+    available = sorted({t.tx_set for t in tables})
+    if tx_sets is not None:
+        missing = sorted(set(tx_sets) - set(available))
+        if missing:
+            raise InputError(f"no {kind} files from transmitter set(s) {missing} to receiver set {rx_set}; "
+                             f"available: {available}", key="--tx-sets")
+        tables = [t for t in tables if t.tx_set in tx_sets]
+    if not tables:
+        raise InputError(f"no transmitter other than receiver set {rx_set} itself sends to it", source=str(folder))
+    tables.sort(key=lambda t: (t.tx_set, t.tx_point))
+    reference = tables[0]
+    for t in tables[1:]:
+        if len(t.rx) != len(reference.rx) or not np.allclose(t.xyz_m, reference.xyz_m, atol=1e-3):
+            raise InputError(f"receivers differ from those of {reference.path.name}", source=str(t.path))
+
+    powers, names, xyz_tx, p_tx, how = [], [], [], [], set()
+    for t in tables:
+        info = sets.get(t.tx_set)
+        power_tx = tx_power_dbm if tx_power_dbm is not None else (info.tx_power_dbm if info else None)
+        power, rule = _received_power_dbm(t, power_tx)
+        powers.append(power)
+        how.add(rule)
+        base = info.name.replace(" ", "_") if info else f"tx{t.tx_set}"
+        names.append(base if sum(1 for u in tables if u.tx_set == t.tx_set) == 1 else f"{base}_{t.tx_point}")
+        if info is not None and len(info.vertices_m) >= t.tx_point:
+            xyz_tx.append(info.vertices_m[t.tx_point - 1])
+        else:
+            xyz_tx.append([np.nan, np.nan, np.nan])
+        p_tx.append(np.nan if power_tx is None else power_tx)
+
+    rx_info = sets.get(rx_set)
+    grid = _as_grid(reference.xyz_m, rx_info.grid_shape if rx_info else None)
+    frequency = setup.get("frequency_hz")
+    bandwidth = setup.get("bandwidth_hz")
+    if not frequency or not bandwidth:
+        raise InputError("carrier frequency and bandwidth are needed: put the project's .setup in the folder",
+                         source=str(folder))
+    nf = noise_figure_db if noise_figure_db is not None else (rx_info.noise_figure_db if rx_info and rx_info.noise_figure_db is not None else 0.0)
+    power = np.stack(powers)  # [num_tx, num_rx]
+    meta = {
+        "source": "insite",
+        "folder": str(folder),
+        "rx_set": rx_set,
+        "rx_set_name": rx_info.name if rx_info else None,
+        "tx_sets": sorted({t.tx_set for t in tables}),
+        "power_from": sorted(how),
+        "files": [t.path.name for t in tables],
+        "header_generation": reference.generation,
+        "max_reflections": setup.get("max_reflections"),
+        "noise": f"kTB at {temperature_k} K plus noise figure {nf} dB",
+        "layout": "grid" if grid else "points",
+    }
+    common = dict(tx_names=names, tx_xyz_m=np.asarray(xyz_tx, dtype=float), tx_power_dbm=np.asarray(p_tx),
+                  frequency_hz=frequency, bandwidth_hz=bandwidth, noise_figure_db=nf,
+                  noise_dbm=thermal_noise_dbm(bandwidth, nf, temperature_k), meta=meta)
+    if grid:
+        x, y, nx, ny = grid
+        z = reference.xyz_m[:, 2].reshape(ny, nx)
+        return ChannelMap(x_m=x, y_m=y, z_m=z if np.ptp(z) > 1e-9 else float(z.flat[0]),
+                          rx_power_dbm=power.reshape(len(tables), ny, nx), **common)
+    n = len(reference.rx)
+    return ChannelMap(x_m=np.arange(n, dtype=float), y_m=[0.0], z_m=0.0, rx_power_dbm=power.reshape(len(tables), 1, n),
+                      points_xyz_m=reference.xyz_m, **common)

@@ -1,0 +1,174 @@
+"""InSite exports into ChannelMaps (real files in ../shared/data/insite), and compare-channels."""
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from maps.errors import InputError
+from raytrace.channelmap import ChannelMap
+from raytrace.compare import compare_channels
+from raytrace.insite import import_insite, parse_p2m_name, read_p2m_table, read_setup, read_txrx
+from sinroute.cli import main
+
+from .conftest import SHARED, make_channel_map
+
+INSITE = SHARED / "data" / "insite"
+LA = INSITE / "jmoraispk__DeepMIMO" / "la_3p5ghz"
+ROSSLYN = INSITE / "lasseufpa__5gm-rwi-simulation" / "example" / "2018_02_04_insiteproject_ita"
+TABLE_KINDS = ("power", "pl", "pg", "txloss", "spread")
+
+
+def _data_lines(path):
+    return [l for l in path.read_bytes().decode("latin-1").splitlines() if l.strip() and not l.lstrip().startswith("#")]
+
+
+@pytest.mark.parametrize("path", sorted(p for p in INSITE.rglob("*.p2m") if (parse_p2m_name(p) or ("", ""))[1] in TABLE_KINDS),
+                         ids=lambda p: p.name)
+def test_every_real_table_parses(path):
+    table = read_p2m_table(path)
+    assert len(table.rx) == len(_data_lines(path))
+    np.testing.assert_array_equal(table.rx, np.arange(1, len(table.rx) + 1))
+
+
+def test_real_tables_exist():
+    assert len([p for p in INSITE.rglob("*.p2m") if (parse_p2m_name(p) or ("", ""))[1] in TABLE_KINDS]) >= 29
+
+
+@pytest.mark.parametrize("name, parsed", [
+    ("model.power.t001_01.r002.p2m", ("model", "power", 1, 1, 2)),
+    ("x.noise.t1_1.r2.p2m", ("x", "noise", 1, 1, 2)),
+    ("a.b.pl.t003_12.r1002.p2m", ("a.b", "pl", 3, 12, 1002)),
+    ("model.inputpower.t01.p2m", None),
+])
+def test_p2m_names(name, parsed):
+    from pathlib import Path
+
+    assert parse_p2m_name(Path(name)) == parsed
+
+
+def test_deepmimo_la_grid():
+    cm = import_insite(LA)
+    assert (cm.nx, cm.ny) == (81, 57) and cm.num_tx == 3  # 4617 receivers, x fastest
+    assert cm.tx_names.tolist() == ["BS1", "BS2", "BS3"]
+    assert cm.frequency_hz == 3.5e9 and cm.bandwidth_hz == 10e6
+    assert cm.meta["power_from"] == ["pg + tx power"] and cm.meta["header_generation"] == "3.4+"
+    assert cm.meta["max_reflections"] == 3 and cm.cell_m == pytest.approx(2.5)
+    assert cm.noise_dbm == pytest.approx(-174.0 + 70.0 + 3.0, abs=0.05)  # kTB for 10 MHz plus NF 3 dB
+    table = read_p2m_table(LA / "insite" / "study_area" / "insite.pg.t001_01.r004.p2m")
+    reached = table.value > -250
+    np.testing.assert_allclose(cm.rx_power_dbm[0].ravel()[reached], 0.0 + table.value[reached])
+    assert np.all(np.isneginf(cm.rx_power_dbm[0].ravel()[~reached]))
+    np.testing.assert_allclose(cm.tx_xyz_m[0], [42.682474834960885, 5.727145023178309, 6.0])
+
+
+def test_pl_and_pg_agree():
+    from pathlib import Path
+
+    pl = read_p2m_table(LA / "insite" / "study_area" / "insite.pl.t001_02.r004.p2m")
+    pg = read_p2m_table(LA / "insite" / "study_area" / "insite.pg.t001_02.r004.p2m")
+    np.testing.assert_allclose(pl.value, -pg.value, atol=1e-3)
+    assert Path(pl.path).name.startswith("insite.pl")
+
+
+def test_rosslyn_points_and_power_files(tmp_path):
+    cm = import_insite(ROSSLYN)
+    assert not cm.is_grid and cm.nx == 10 and cm.meta["power_from"] == ["power"]
+    assert cm.meta["header_generation"] == "3.2" and cm.frequency_hz == 60e9
+    assert cm.rx_power_dbm[0, 0, 0] == pytest.approx(-143.281)
+    path = cm.save(tmp_path / "r.npz")
+    back = ChannelMap.load(path)
+    np.testing.assert_array_equal(back.points_xyz_m, cm.points_xyz_m)
+    code = main(["plan", str(path)])
+    assert code == 2  # the planner is told they are not a grid
+
+
+def test_self_pairs_are_left_out():
+    cm = import_insite(LA, rx_set=1)  # BS1 as receiver: BS2 and BS3 only
+    assert cm.tx_names.tolist() == ["BS2", "BS3"] and not cm.is_grid
+
+
+def test_txrx_and_setup():
+    sets = read_txrx(LA / "insite" / "insite.txrx")
+    grid = sets[4]
+    assert grid.kind == "grid" and grid.grid_shape == (81, 57) and grid.spacing_m == 2.5
+    assert sets[1].tx_power_dbm == 0.0 and sets[4].noise_figure_db == 3.0 and grid.terrain_relative
+    setup = read_setup(ROSSLYN.parent / "Rosslyn_60GHz" / "model.setup")  # CRLF
+    assert setup["frequency_hz"] == 60e9 and setup["bandwidth_hz"] == 1e6
+
+
+_number = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=60, deadline=None)
+@given(generation=st.sampled_from(["3.0", "3.2", "3.4"]), values=st.lists(_number, min_size=1, max_size=12),
+       notation=st.sampled_from(["{:.7E}", "{:g}", "{:.3f}", "{!r}"]), crlf=st.booleans(), blanks=st.booleans())
+def test_generated_p2m_text_parses(tmp_path_factory, generation, values, notation, crlf, blanks):
+    header = {"3.0": ["# Receiver Set: grid", "#   Rx#      X(m)  Y(m)  Z(m)  Distance (m) Power (dBm)  Phase (Deg.)"],
+              "3.2": ["#Rx", "# X(m), Y(m), Z(m), Distance(m), Power (dBm) Phase (deg)"],
+              "3.4": ["# <Transmitter Set: Tx: 1 BS1 - Point 1> ", "# <Receiver Set: Rx: 2 R> ",
+                      "# <X(m)> <Y(m)> <Z(m)> <Distance(m)> <Power(dBm)>"]}[generation]
+    rows = [f"{i + 1} " + " ".join(notation.format(v) for v in (v, -v, abs(v), abs(v) + 1, v)) + " 0.0"
+            for i, v in enumerate(values)]
+    lines = header + sum(([r, ""] if blanks else [r] for r in rows), [])
+    path = tmp_path_factory.mktemp("p2m") / "gen.power.t001_01.r002.p2m"
+    path.write_bytes(("\r\n" if crlf else "\n").join(lines).encode())
+    table = read_p2m_table(path)
+    np.testing.assert_allclose(table.value, [float(notation.format(v)) for v in values])
+    np.testing.assert_allclose(table.xyz_m[:, 0], [float(notation.format(v)) for v in values])
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("#Rx\n1 2 3\n", "line 2: expected rx x y z distance value"),
+    ("#Rx\n1 2 3 4 5 six\n", "line 2: not a number"),
+    ("#Rx\n# header only\n", "no receiver rows"),
+])
+def test_corrupt_tables(tmp_path, text, needle):
+    path = tmp_path / "bad.power.t001_01.r002.p2m"
+    path.write_text(text)
+    with pytest.raises(InputError, match=needle) as info:
+        read_p2m_table(path)
+    assert str(path) in str(info.value)
+
+
+def test_folder_without_power_files(tmp_path, capsys):
+    (tmp_path / "x.doa.t001_01.r002.p2m").write_text("# doa\n1 0\n")
+    code = main(["import-insite", str(tmp_path), "--out", str(tmp_path / "o.npz")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "no power, pl or pg p2m files; found: doa" in err[0]
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_import_plan_and_compare_from_the_cli(tmp_path, capsys):
+    real = tmp_path / "real.npz"
+    assert main(["import-insite", str(LA), "--out", str(real), "--tx-sets", "1,2"]) == 0
+    assert json.loads(capsys.readouterr().out)["num_tx"] == 2
+    assert main(["plan", str(real), "--start", "5,50", "--goal", "70,3", "--json", str(tmp_path / "p.json")]) == 0
+    plan = json.loads((tmp_path / "p.json").read_text())
+    assert plan["metrics"]["reached"] and plan["provenance"]["source"] == "insite"
+    capsys.readouterr()
+    assert main(["compare-channels", str(real), str(real), "--out", str(tmp_path / "cmp")]) == 0
+    metrics = json.loads((tmp_path / "cmp" / "metrics.json").read_text())
+    assert metrics["rx_power"]["rms_db"] == 0.0 and metrics["serving_agreement"] == 1.0
+    for name in ("sinr_side_by_side.png", "sinr_difference.png", "error_cdf.png"):
+        assert (tmp_path / "cmp" / name).is_file()
+
+
+def test_compare_known_offset_and_partial_overlap():
+    rng = np.random.default_rng(0)
+    power = rng.uniform(-100, -60, size=(2, 6, 8))
+    a = make_channel_map(power)
+    shifted = make_channel_map(power[:, 2:, 3:] + 1.5, x_m=a.x_m[3:], y_m=a.y_m[2:])
+    m = compare_channels(a, shifted)
+    assert m["common_cells"] == 4 * 5
+    assert m["rx_power"]["bias_db"] == pytest.approx(-1.5) and m["rx_power"]["median_abs_db"] == pytest.approx(1.5)
+    assert m["serving_agreement"] == 1.0 and m["rx_power"]["pearson"] == pytest.approx(1.0)
+
+
+def test_compare_needs_common_cells():
+    a = make_channel_map(np.zeros((1, 2, 2)) - 70)
+    b = make_channel_map(np.zeros((1, 2, 2)) - 70, x_m=[1000.0, 1050.0])
+    with pytest.raises(InputError, match="share no cell"):
+        compare_channels(a, b)
