@@ -172,3 +172,41 @@ def test_compare_needs_common_cells():
     b = make_channel_map(np.zeros((1, 2, 2)) - 70, x_m=[1000.0, 1050.0])
     with pytest.raises(InputError, match="share no cell"):
         compare_channels(a, b)
+
+
+PATHS_FILES = sorted(p for p in INSITE.rglob("*.p2m") if (parse_p2m_name(p) or ("", ""))[1] == "paths")
+
+
+@pytest.mark.parametrize("path", PATHS_FILES, ids=lambda p: p.parent.name + "/" + p.name)
+def test_every_real_paths_file_parses(path):
+    from raytrace.paths import read_paths_p2m
+
+    paths = read_paths_p2m(path)
+    lines = _data_lines(path)
+    assert paths.num_paths == sum(1 for l in lines if l.strip().startswith("Tx"))
+    per_rx = [l.split() for l in lines[1:] if len(l.split()) == 2]
+    assert int(lines[0]) == len({int(r) for r, _ in per_rx})  # number of receivers
+    assert np.all(paths.num_interactions == [0 if s == "" else len(s.split("-")) for s in paths.interactions])
+    assert np.all(paths.length_m > 0)
+
+
+def test_paths_generations():
+    from raytrace.paths import read_paths_p2m
+
+    new = read_paths_p2m(ROSSLYN / "outputFilesExample" / "model.paths.t001_01.r002.p2m")  # 3.2: 8 fields
+    assert new.num_paths == 250 and np.all(np.isnan(new.phase_deg))
+    assert new.interactions[0] == "DS" and new.power_dbm[0] == pytest.approx(-142.549)
+    np.testing.assert_allclose(new.vertices(0)[[0, -1]], [[746, 560, 42.5236], [839.232, 365.689, 32.2129]])
+    la = read_paths_p2m(LA / "insite" / "study_area" / "insite.paths.t001_02.r003.p2m")  # 3.4: 9 fields
+    assert np.isfinite(la.phase_deg).all()
+    assert len(PATHS_FILES) >= 14
+
+
+def test_truncated_paths_file(tmp_path):
+    from raytrace.paths import read_paths_p2m
+
+    lines = (ROSSLYN / "outputFilesExample" / "model.paths.t001_01.r002.p2m").read_text().splitlines()
+    bad = tmp_path / "cut.paths.t001_01.r002.p2m"
+    bad.write_text("\n".join(lines[:40]))
+    with pytest.raises(InputError, match="truncated"):
+        read_paths_p2m(bad)

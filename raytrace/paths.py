@@ -1,0 +1,139 @@
+"""Propagation paths: one record per ray from a transmitter to a receiver.
+
+:class:`PathSet` is the per-path structure of sinroute, a struct of arrays (as Sionna's
+``Paths``): the tracer returns it, and InSite ``paths`` p2m files load into it
+(:func:`read_paths_p2m`, both the 8-field generation of 3.2 and older and the 9-field one of
+3.3+, which adds the phase).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from maps.errors import InputError
+
+from .insite import _text, parse_p2m_name
+
+
+@dataclass(frozen=True, eq=False)
+class PathSet:
+    """Paths of one or more links, path i being ``vertices_m[vertex_offsets[i]:vertex_offsets[i+1]]``.
+
+    Attributes
+    ----------
+    tx, rx : (num_paths,) int
+        Transmitter and receiver index of each path.
+    interactions : (num_paths,) str
+        Interaction sequence between Tx and Rx, e.g. ``"R-D"`` ("" for line of sight); R
+        reflection, D diffraction, DS diffuse scattering, T transmission.
+    vertices_m : (num_vertices, 3) float
+        Tx, interaction points, Rx of every path, one after another [m].
+    vertex_offsets : (num_paths + 1,) int
+    power_dbm : (num_paths,) float
+        Received power of the path [dBm].
+    phase_deg : (num_paths,) float
+        Phase [deg]; NaN where the source does not give it.
+    delay_s : (num_paths,) float
+        Time of arrival [s].
+    arrival_theta_deg, arrival_phi_deg, departure_theta_deg, departure_phi_deg : (num_paths,) float
+        Angles of arrival and departure, theta from zenith [deg].
+    """
+
+    tx: np.ndarray
+    rx: np.ndarray
+    interactions: np.ndarray
+    vertices_m: np.ndarray
+    vertex_offsets: np.ndarray
+    power_dbm: np.ndarray
+    phase_deg: np.ndarray
+    delay_s: np.ndarray
+    arrival_theta_deg: np.ndarray
+    arrival_phi_deg: np.ndarray
+    departure_theta_deg: np.ndarray
+    departure_phi_deg: np.ndarray
+
+    @property
+    def num_paths(self) -> int:
+        return int(len(self.tx))
+
+    def vertices(self, i: int) -> np.ndarray:
+        """(num_interactions + 2, 3) points of path ``i`` [m], Tx first, Rx last."""
+        return self.vertices_m[self.vertex_offsets[i] : self.vertex_offsets[i + 1]]
+
+    @property
+    def num_interactions(self) -> np.ndarray:
+        return np.diff(self.vertex_offsets) - 2
+
+    @property
+    def length_m(self) -> np.ndarray:
+        """(num_paths,) geometric length of every path [m]."""
+        segments = np.linalg.norm(np.diff(self.vertices_m, axis=0), axis=1)
+        ends = self.vertex_offsets
+        cumulative = np.r_[0.0, np.cumsum(segments)]
+        return cumulative[ends[1:] - 1] - cumulative[ends[:-1]]
+
+
+def read_paths_p2m(path: str | Path, tx: int = 0) -> PathSet:
+    """An InSite ``paths`` p2m file (8- or 9-field path lines, any comment block length)."""
+    path = Path(path)
+    if parse_p2m_name(path) is None or parse_p2m_name(path)[1] != "paths":
+        raise InputError("not an InSite paths p2m file name (<project>.paths.t<point>_<txset>.r<rxset>.p2m)",
+                         source=str(path))
+    lines = [(n, l.strip()) for n, l in enumerate(_text(path).splitlines(), start=1)
+             if l.strip() and not l.lstrip().startswith("#")]
+    cursor = 0
+
+    def take():
+        nonlocal cursor
+        if cursor >= len(lines):
+            raise InputError("truncated: the file ends inside a receiver's paths", source=str(path))
+        cursor += 1
+        return lines[cursor - 1]
+
+    def numbers(expected: tuple[int, ...]):
+        number, text = take()
+        try:
+            values = [float(v) for v in text.split()]
+        except ValueError:
+            raise InputError(f"line {number}: expected numbers, got {text!r}", source=str(path)) from None
+        if len(values) not in expected:
+            raise InputError(f"line {number}: expected {' or '.join(map(str, expected))} numbers, got {len(values)}",
+                             source=str(path))
+        return number, values
+
+    _, (num_rx,) = numbers((1,))
+    records, interactions, vertices, offsets, rx_of = [], [], [], [0], []
+    for _ in range(int(num_rx)):
+        _, (rx_number, num_paths) = numbers((2,))
+        if num_paths > 0:
+            numbers((3,))  # receiver summary: total power, mean time of arrival, delay spread
+        for _ in range(int(num_paths)):
+            number, fields = numbers((8, 9))
+            num_inter = int(fields[1])
+            if len(fields) == 8:  # 3.2 and older: no phase
+                fields = fields[:3] + [np.nan] + fields[3:]
+            _, description = take()
+            tokens = description.split("-")
+            if tokens[0] != "Tx" or tokens[-1] != "Rx" or len(tokens) - 2 != num_inter:
+                raise InputError(f"line {number + 1}: interaction string {description!r} does not match "
+                                 f"{num_inter} interaction(s)", source=str(path))
+            for _ in range(num_inter + 2):
+                _, xyz = numbers((3,))
+                vertices.append(xyz)
+            records.append(fields[2:])
+            interactions.append("-".join(tokens[1:-1]))
+            offsets.append(len(vertices))
+            rx_of.append(int(rx_number) - 1)
+    if cursor != len(lines):
+        raise InputError(f"line {lines[cursor][0]}: unexpected data after the last receiver", source=str(path))
+    data = np.asarray(records, dtype=float).reshape(-1, 7)
+    return PathSet(
+        tx=np.full(len(records), tx, dtype=np.int64), rx=np.asarray(rx_of, dtype=np.int64),
+        interactions=np.asarray(interactions, dtype=object), vertices_m=np.asarray(vertices, dtype=float).reshape(-1, 3),
+        vertex_offsets=np.asarray(offsets, dtype=np.int64), power_dbm=data[:, 0], phase_deg=data[:, 1],
+        delay_s=data[:, 2], arrival_theta_deg=data[:, 3], arrival_phi_deg=data[:, 4],
+        departure_theta_deg=data[:, 5], departure_phi_deg=data[:, 6],
+    )
