@@ -346,7 +346,7 @@ def greedy_rollout(env: UavGridEnv, act, max_steps: int) -> list[tuple[int, int]
 
 
 def load_policy(run: str | os.PathLike):
-    """(algo, EnvConfig, greedy act function) of a trained run folder's ``policy.pt``."""
+    """(algo, EnvConfig, greedy act function, observation size) of a run folder's ``policy.pt``."""
     path = Path(run) / "policy.pt"
     if not path.is_file():
         raise InputError("no policy.pt: not a finished training run", source=str(run))
@@ -360,7 +360,7 @@ def load_policy(run: str | os.PathLike):
         with torch.no_grad():
             return int(torch.argmax(network(torch.as_tensor(obs, dtype=torch.float32))).item())
 
-    return payload["algo"], env_config, act
+    return payload["algo"], env_config, act, int(payload["obs_dim"])
 
 
 def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: int, num_actions: int) -> None:
@@ -459,7 +459,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, progress: bo
 
     env = agent.vec.env
     save_policy(run, agent.name, config, agent.policy_network, agent.vec.obs_dim, env.action_space.n)
-    _, policy_env, act = load_policy(run)
+    _, _, act, _ = load_policy(run)
     evaluation = evaluate(config.env.make(env.graph.channel_map), act, config.env.max_episode_steps)
     first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
     evaluation.update({"algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],

@@ -154,12 +154,12 @@ def cmd_plan(args) -> int:
             raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train')", key="--policy")
         from planner.learning import greedy_rollout, load_policy
 
-        algo, env_config, act = load_policy(args.policy)
+        algo, env_config, act, obs_dim = load_policy(args.policy)
         start = graph.check_cell(args.start or env_config.start or default_start_goal(graph.nx, graph.ny)[0], "--start")
         goal = graph.check_cell(args.goal or env_config.goal or default_start_goal(graph.nx, graph.ny)[1], "--goal")
         env_config.start, env_config.goal, env_config.weights = start, goal, graph.weights.to_dict()
         env = env_config.make(channel_map)
-        if env.observation_space.shape[0] != _policy_obs_dim(args.policy):
+        if env.observation_space.shape[0] != obs_dim:
             raise InputError("the policy's observation does not fit this map", source=args.policy)
         path = greedy_rollout(env, act, env_config.max_episode_steps)
         extra = {"policy": str(args.policy), "algo": algo}
@@ -201,12 +201,6 @@ def cmd_plan(args) -> int:
         plot_sinr_paths(channel_map, {method: plan.path}, png_out, start=start, goal=goal)
     print(json.dumps(plan.to_dict(), indent=2))
     return 0
-
-
-def _policy_obs_dim(run) -> int:
-    import torch
-
-    return int(torch.load(Path(run) / "policy.pt", weights_only=False)["obs_dim"])
 
 
 def cmd_train(args) -> int:
