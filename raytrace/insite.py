@@ -315,3 +315,94 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
     n = len(reference.rx)
     return ChannelMap(x_m=np.arange(n, dtype=float), y_m=[0.0], z_m=0.0, rx_power_dbm=power.reshape(len(tables), 1, n),
                       points_xyz_m=reference.xyz_m, **common)
+
+
+# ---- the other output types -------------------------------------------------------------------
+
+TABLE_KINDS = ("power", "pl", "pg", "txloss", "spread", "dspower")
+#: Per-path tables: the meaning of the three values after the path number.
+PER_PATH_COLUMNS = {"doa": ("phi_deg", "theta_deg", "power_dbm"), "dod": ("phi_deg", "theta_deg", "power_dbm"),
+                    "cir": ("phase_deg", "toa_s", "power_dbm")}
+
+
+@dataclass(frozen=True)
+class PerPathTable:
+    """A doa, dod or cir p2m file: per receiver, one row per path.
+
+    rx, path : (num_rows,) int (1-based, as in the file); values : (num_rows, 3) in ``columns``;
+    num_rx : receivers listed (receivers with no path have no rows).
+    """
+
+    path: Path
+    kind: str
+    num_rx: int
+    rx: np.ndarray
+    path_number: np.ndarray
+    values: np.ndarray
+    columns: tuple[str, ...]
+
+
+def read_per_path_p2m(path: str | Path) -> PerPathTable:
+    """A doa, dod or cir p2m file (3.0 fixed width or newer)."""
+    path = Path(path)
+    parsed = parse_p2m_name(path)
+    if parsed is None or parsed[1] not in PER_PATH_COLUMNS:
+        raise InputError(f"not a {'/'.join(PER_PATH_COLUMNS)} p2m file name", source=str(path))
+    lines = [(n, l.split()) for n, l in enumerate(_text(path).splitlines(), start=1)
+             if l.strip() and not l.lstrip().startswith("#")]
+    cursor, rows, number, current = 0, [], 0, []
+    try:
+        number, current = lines[0]
+        num_rx = int(current[0])
+        cursor = 1
+        for _ in range(num_rx):
+            number, current = lines[cursor]
+            rx, count = int(current[0]), int(current[1])
+            cursor += 1
+            for _ in range(count):
+                number, current = lines[cursor]
+                rows.append([rx, int(current[0]), *(float(v) for v in current[1:4])])
+                cursor += 1
+    except IndexError:
+        raise InputError("truncated: fewer rows than the receiver counts announce", source=str(path)) from None
+    except ValueError:
+        raise InputError(f"line {number}: not a number in {' '.join(current)!r}", source=str(path)) from None
+    if cursor != len(lines):
+        raise InputError(f"line {lines[cursor][0]}: unexpected data after the last receiver", source=str(path))
+    data = np.asarray(rows, dtype=float).reshape(-1, 5)
+    return PerPathTable(path, parsed[1], num_rx, data[:, 0].astype(int), data[:, 1].astype(int), data[:, 2:],
+                        PER_PATH_COLUMNS[parsed[1]])
+
+
+def read_inputpower(path: str | Path) -> dict[int, float]:
+    """``<project>.inputpower.t<set>.p2m``: transmitter point -> input power [W]."""
+    path = Path(path)
+    out = {}
+    for number, line in enumerate(_text(path).splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            point, watts = line.split()[:2]
+            out[int(point)] = float(watts)
+        except ValueError:
+            raise InputError(f"line {number}: expected '<point> <power W>', got {line.strip()!r}", source=str(path)) from None
+    return out
+
+
+def read_p2m(path: str | Path):
+    """Any InSite p2m output this module knows, by its type in the file name."""
+    from .paths import read_paths_p2m
+
+    path = Path(path)
+    if ".inputpower." in path.name:
+        return read_inputpower(path)
+    parsed = parse_p2m_name(path)
+    kind = parsed[1] if parsed else None
+    if kind in TABLE_KINDS:
+        return read_p2m_table(path)
+    if kind in PER_PATH_COLUMNS:
+        return read_per_path_p2m(path)
+    if kind == "paths":
+        return read_paths_p2m(path)
+    raise InputError(f"unknown p2m type {kind!r}; known: {', '.join((*TABLE_KINDS, *PER_PATH_COLUMNS, 'paths', 'inputpower'))}",
+                     source=str(path))

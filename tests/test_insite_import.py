@@ -18,7 +18,7 @@ from .conftest import SHARED, make_channel_map
 INSITE = SHARED / "data" / "insite"
 LA = INSITE / "jmoraispk__DeepMIMO" / "la_3p5ghz"
 ROSSLYN = INSITE / "lasseufpa__5gm-rwi-simulation" / "example" / "2018_02_04_insiteproject_ita"
-TABLE_KINDS = ("power", "pl", "pg", "txloss", "spread")
+TABLE_KINDS = ("power", "pl", "pg", "txloss", "spread", "dspower")
 
 
 def _data_lines(path):
@@ -210,3 +210,24 @@ def test_truncated_paths_file(tmp_path):
     bad.write_text("\n".join(lines[:40]))
     with pytest.raises(InputError, match="truncated"):
         read_paths_p2m(bad)
+
+
+@pytest.mark.parametrize("path", sorted(INSITE.rglob("*.p2m")), ids=lambda p: p.parent.name + "/" + p.name)
+def test_every_real_p2m_file_parses(path):
+    from raytrace.insite import PerPathTable, read_p2m
+
+    result = read_p2m(path)
+    if isinstance(result, PerPathTable):
+        lines = _data_lines(path)
+        heads = [l.split() for l in lines[1:] if len(l.split()) == 2]
+        assert result.num_rx == int(lines[0]) == len(heads)
+        assert len(result.rx) == sum(int(n) for _, n in heads)
+
+
+def test_per_path_tables():
+    from raytrace.insite import read_per_path_p2m
+
+    old = read_per_path_p2m(INSITE / "lasseufpa__5gm-rwi-parsing" / "example" / "iter0.doa.t001_05.r006.p2m")
+    assert old.num_rx == 15 and len(old.rx) == 15 * 25 and old.columns == ("phi_deg", "theta_deg", "power_dbm")
+    np.testing.assert_allclose(old.values[0], [356.856, 85.985, -94.587])
+    assert len(list(INSITE.rglob("*.p2m"))) >= 80
