@@ -406,3 +406,83 @@ def read_p2m(path: str | Path):
         return read_paths_p2m(path)
     raise InputError(f"unknown p2m type {kind!r}; known: {', '.join((*TABLE_KINDS, *PER_PATH_COLUMNS, 'paths', 'inputpower'))}",
                      source=str(path))
+
+
+# ---- writing InSite-style outputs -------------------------------------------------------------
+
+
+def _p2m_header(tx_set: int, tx_name: str, rx_set: int, rx_name: str, column: str) -> str:
+    return (f"# <Transmitter Set: Tx: {tx_set} {tx_name} - Point 1> \n# <Receiver Set: Rx: {rx_set} {rx_name}> \n"
+            f"# <X(m)> <Y(m)> <Z(m)> <Distance(m)> <{column}>\n")
+
+
+def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: str = "sinroute") -> list[Path]:
+    """Write ``channel_map`` as an InSite project's outputs (3.4 header style) into ``folder``.
+
+    Per transmitter ``i`` (set ``i + 1``): ``<project>.power.t001_<i+1>.r<R>.p2m`` and ``.pl.``,
+    with the receivers as set ``R = num_tx + 1``; plus ``<project>.txrx`` (positions, powers,
+    the grid's side1/side2/spacing or the points, the noise figure) and ``<project>.setup``
+    (carrier, bandwidth, max_reflections). Every file is written atomically. Returns the paths.
+    """
+    from maps.fileio import write_text_atomic
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    m = channel_map
+    rx_set = m.num_tx + 1
+    if m.is_grid:
+        gx, gy = np.meshgrid(m.x_m, m.y_m)  # x fastest, as InSite
+        z = np.broadcast_to(m.z_m, gx.shape)
+        rx_xyz = np.column_stack([gx.ravel(), gy.ravel(), z.ravel()])
+    else:
+        rx_xyz = m.points_xyz_m
+    written = []
+    for i, name in enumerate(m.tx_names):
+        distance = np.linalg.norm(rx_xyz - m.tx_xyz_m[i], axis=1)
+        power = m.rx_power_dbm[i].ravel()
+        reached = np.isfinite(power)
+        loss = np.where(reached, m.tx_power_dbm[i] - np.where(reached, power, 0.0), NO_PATH_DB)
+        columns = {"power": ("Power(dBm)", np.where(reached, power, -NO_PATH_DB)), "pl": ("PathLoss(dB)", loss)}
+        for kind, (column, values) in columns.items():
+            rows = [f"{k + 1} {x:.6f} {y:.6f} {zz:.6f} {d:.6f} {v:.6f}"
+                    for k, ((x, y, zz), d, v) in enumerate(zip(rx_xyz, distance, values))]
+            path = folder / f"{project}.{kind}.t001_{i + 1:02d}.r{rx_set:03d}.p2m"
+            write_text_atomic(path, _p2m_header(i + 1, name, rx_set, "receivers", column) + "\n".join(rows) + "\n")
+            written.append(path)
+
+    def location(vertices, extra=""):
+        lines = ["begin_<location> ", "begin_<reference> ", "cartesian", "longitude 0.000000000000000",
+                 "latitude 0.000000000000000", "visible no", "sealevel", "end_<reference>"]
+        lines += [extra] if extra else []
+        lines += [f"nVertices {len(vertices)}"] + [f"{x:.9f} {y:.9f} {z:.9f}" for x, y, z in vertices]
+        return lines + ["end_<location> "]
+
+    txrx = []
+    for i, name in enumerate(m.tx_names):
+        txrx += [f"begin_<points> {name}", f"project_id {i + 1}", "active"] + location([m.tx_xyz_m[i]])
+        txrx += ["is_transmitter yes", "is_receiver no", "begin_<transmitter> ", f"power {m.tx_power_dbm[i]:.5f}",
+                 "end_<transmitter> ", "end_<points>"]
+    if m.is_grid:
+        origin = rx_xyz[0]
+        sides = f"side1 {(m.nx - 1) * m.cell_m:.5f}\nside2 {(m.ny - 1) * m.cell_m:.5f}\nspacing {m.cell_m:.5f}"
+        txrx += ["begin_<grid> receivers", f"project_id {rx_set}", "active"] + location([origin], sides)
+        closing = "end_<grid>"
+    else:
+        txrx += ["begin_<points> receivers", f"project_id {rx_set}", "active"] + location(rx_xyz)
+        closing = "end_<points>"
+    txrx += ["is_transmitter no", "is_receiver yes", "begin_<receiver> ", f"NoiseFigure {m.noise_figure_db:.5f}",
+             "end_<receiver> ", closing]
+    path = folder / f"{project}.txrx"
+    write_text_atomic(path, "Format type:keyword version: 1.1.0\n" + "\n".join(txrx) + "\n")
+    written.append(path)
+
+    max_reflections = ((m.meta.get("scenario") or {}).get("tracer") or {}).get("max_reflections", 0)
+    setup = ["Format type:keyword version: 1.1.0", f"begin_<project> {project}", "begin_<studyarea> sinroute",
+             f"max_reflections {max_reflections}", "end_<studyarea>", "begin_<Waveform> carrier",
+             f"CarrierFrequency {m.frequency_hz:.3f}", f"bandwidth {m.bandwidth_hz:.3f}", "end_<Waveform>",
+             "begin_<OutputRequests> ", "ReceivedPower yes", "Pathloss yes", "end_<OutputRequests>",
+             "end_<project>"]
+    path = folder / f"{project}.setup"
+    write_text_atomic(path, "\n".join(setup) + "\n")
+    written.append(path)
+    return written

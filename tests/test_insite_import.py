@@ -231,3 +231,47 @@ def test_per_path_tables():
     assert old.num_rx == 15 and len(old.rx) == 15 * 25 and old.columns == ("phi_deg", "theta_deg", "power_dbm")
     np.testing.assert_allclose(old.values[0], [356.856, 85.985, -94.587])
     assert len(list(INSITE.rglob("*.p2m"))) >= 80
+
+
+def _roundtrip(cm, folder):
+    from raytrace.insite import write_insite_outputs
+
+    write_insite_outputs(cm, folder)
+    return import_insite(folder)
+
+
+def test_round_trip_of_a_traced_map(tmp_path):
+    from maps.procedural import procedural_city
+    from raytrace.scenario import Grid, Scenario, Transmitter
+    from raytrace.tracer import trace
+
+    scenario = Scenario(grid=Grid(x0_m=100, y0_m=100, nx=9, ny=7, cell_m=100, altitude_m=20),
+                        tx=(Transmitter("a", 170, 210, 5.0, 30.0), Transmitter("b", 810, 160, 5.0, 10.0)))
+    cm = trace(procedural_city("pisa-like", seed=0), scenario, progress=False)
+    assert np.isneginf(cm.rx_power_dbm).any()  # some links blocked: the round trip keeps them blocked
+    back = _roundtrip(cm, tmp_path / "p2m")
+    assert back.tx_names.tolist() == ["a", "b"] and (back.nx, back.ny) == (9, 7)
+    np.testing.assert_array_equal(np.isfinite(back.rx_power_dbm), np.isfinite(cm.rx_power_dbm))
+    reached = np.isfinite(cm.rx_power_dbm)
+    np.testing.assert_allclose(back.rx_power_dbm[reached], cm.rx_power_dbm[reached], atol=1e-6)
+    np.testing.assert_allclose(back.x_m, cm.x_m, atol=1e-6)
+    np.testing.assert_allclose(back.tx_xyz_m, cm.tx_xyz_m, atol=1e-6)
+    np.testing.assert_allclose(back.tx_power_dbm, cm.tx_power_dbm)
+    assert back.frequency_hz == cm.frequency_hz and back.bandwidth_hz == cm.bandwidth_hz
+    assert back.noise_dbm == pytest.approx(cm.noise_dbm) and float(back.z_m) == float(cm.z_m)
+    np.testing.assert_allclose(back.sinr_db[np.isfinite(cm.sinr_db)], cm.sinr_db[np.isfinite(cm.sinr_db)], atol=1e-5)
+
+
+def test_round_trip_of_points(tmp_path):
+    cm = import_insite(ROSSLYN)
+    back = _roundtrip(cm, tmp_path / "p2m")
+    assert not back.is_grid
+    np.testing.assert_allclose(back.points_xyz_m, cm.points_xyz_m, atol=1e-6)
+    np.testing.assert_allclose(back.rx_power_dbm, cm.rx_power_dbm, atol=1e-6)
+
+
+def test_trace_writes_p2m_from_the_cli(tmp_path, capsys, small_scenario_toml):
+    code = main(["trace", "--city", "empty", "--scenario", str(small_scenario_toml), "--out", str(tmp_path / "c.npz"),
+                 "--p2m-dir", str(tmp_path / "p2m")])
+    assert code == 0 and json.loads(capsys.readouterr().out)["p2m_files"] == 3 * 2 + 2
+    assert (tmp_path / "p2m" / "c.power.t001_01.r004.p2m").read_text().startswith("# <Transmitter Set: Tx: 1 a - Point 1>")
