@@ -311,6 +311,33 @@ def cmd_compare_channels(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from planner import GridGraph, default_start_goal
+    from planner.compare_plans import align, compare_plans, parse_pairs_file, random_pairs, write_report
+    from raytrace.channelmap import ChannelMap
+
+    a, b = align(ChannelMap.load(args.a), ChannelMap.load(args.b))
+    given = sum(bool(x) for x in (args.pairs, args.random_pairs, args.start or args.goal))
+    if given > 1:
+        raise InputError("give --start/--goal, --pairs FILE or --random-pairs N, not several", key="--pairs")
+    if args.pairs:
+        pairs = parse_pairs_file(args.pairs)
+    elif args.random_pairs:
+        pairs = random_pairs(a.nx, a.ny, args.random_pairs, args.seed)
+    else:
+        start, goal = default_start_goal(a.nx, a.ny)
+        pairs = [(args.start or start, args.goal or goal)]
+    graph = GridGraph(a)
+    for start, goal in pairs:
+        graph.check_cell(start, "--start")
+        graph.check_cell(goal, "--goal")
+    result = compare_plans(a, b, pairs, weights=_weights_from_args(args), policies=args.policy or [])
+    write_report(result, Path(args.out), labels=(Path(args.a).stem, Path(args.b).stem))
+    print(json.dumps({"out": args.out, "pairs": len(pairs), "grid": result["grid"], "summary": result["summary"]},
+                     indent=2))
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -415,6 +442,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("b", help="channel map B (.npz)")
     p.add_argument("--out", required=True, help="output folder (metrics.json and PNGs)")
     p.set_defaults(func=cmd_compare_channels)
+
+    p = sub.add_parser("compare", help="plan on two maps of one scene and fly each plan on the other map")
+    p.add_argument("a", help="channel map A (.npz), e.g. sinroute's traced channels")
+    p.add_argument("b", help="channel map B (.npz), e.g. an imported InSite run")
+    p.add_argument("--start", type=_cell)
+    p.add_argument("--goal", type=_cell)
+    p.add_argument("--pairs", help="file of (start, goal) pairs: JSON [[[sx,sy],[gx,gy]],...] or lines sx,sy,gx,gy")
+    p.add_argument("--random-pairs", type=int, help="this many random (start, goal) pairs")
+    p.add_argument("--seed", type=int, default=0, help="seed of --random-pairs")
+    p.add_argument("--policy", action="append", metavar="RUN", help="also a trained policy (repeatable)")
+    p.add_argument("--out", required=True, help="output folder (report.md, metrics.json, PNGs)")
+    _add_weight_options(p)
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("train", help="train the paper's actor-critic or double DQN on a channel map")
     p.add_argument("channels", nargs="?", help="channel map (.npz); not needed with --resume")

@@ -1,0 +1,249 @@
+"""Plans on two channel maps of one scene, each flown through the other's channels.
+
+The question it answers: if I plan on map A (say sinroute's traced channels) instead of map B
+(a real InSite run), how much worse does the UAV fly on B? For every planner and (start, goal)
+pair: both paths, their overlap (shared cells over the union) and discrete Frechet distance
+[m], each path's metrics on its own map, and each path flown on the other map with its regret
+against that map's own optimum (cost there over the optimum there, minus 1).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from maps.errors import InputError
+from maps.fileio import atomic_path, write_text_atomic
+from raytrace.channelmap import ChannelMap
+from raytrace.compare import common_cells, write_comparison
+
+from .exact import PLANNERS, optimal_path
+from .graph import CostWeights, GridGraph
+from .metrics import path_metrics
+
+
+def crop(channel_map: ChannelMap, ix: np.ndarray, iy: np.ndarray) -> ChannelMap:
+    """The map on the cells ``ix`` x ``iy`` only."""
+    z = channel_map.z_m if channel_map.z_m.ndim == 0 else channel_map.z_m[np.ix_(iy, ix)]
+    return replace(channel_map, x_m=channel_map.x_m[ix], y_m=channel_map.y_m[iy], z_m=z,
+                   rx_power_dbm=channel_map.rx_power_dbm[:, iy][:, :, ix])
+
+
+def align(a: ChannelMap, b: ChannelMap) -> tuple[ChannelMap, ChannelMap]:
+    """Both maps cropped to their common cells (a rectangle of the same cells)."""
+    for name, m in (("A", a), ("B", b)):
+        if not m.is_grid:
+            raise InputError(f"map {name} holds {m.nx} receiver points, not a grid: plans need a grid of cells")
+    if not np.isclose(a.cell_m, b.cell_m, rtol=1e-3):
+        raise InputError(f"the maps disagree on the cell size: A {a.cell_m:g} m, B {b.cell_m:g} m")
+    ax, bx, ay, by = common_cells(a, b)
+    for idx in (ax, bx, ay, by):
+        if np.any(np.diff(idx) != 1):
+            raise InputError("the common cells of the two maps do not form one rectangle")
+    return crop(a, ax, ay), crop(b, bx, by)
+
+
+def discrete_frechet_m(p: np.ndarray, q: np.ndarray) -> float:
+    """Discrete Frechet distance between two polylines (n, 2) and (m, 2) [m] (Eiter and Mannila)."""
+    d = np.linalg.norm(p[:, None, :] - q[None, :, :], axis=2)
+    ca = np.full(d.shape, np.inf)
+    ca[0, 0] = d[0, 0]
+    for i in range(1, len(p)):
+        ca[i, 0] = max(ca[i - 1, 0], d[i, 0])
+    for j in range(1, len(q)):
+        ca[0, j] = max(ca[0, j - 1], d[0, j])
+    for i in range(1, len(p)):
+        for j in range(1, len(q)):
+            ca[i, j] = max(min(ca[i - 1, j], ca[i - 1, j - 1], ca[i, j - 1]), d[i, j])
+    return float(ca[-1, -1])
+
+
+def _xy(channel_map: ChannelMap, path) -> np.ndarray:
+    cells = np.asarray(path)
+    return np.column_stack([channel_map.x_m[cells[:, 0]], channel_map.y_m[cells[:, 1]]])
+
+
+def _policy_planner(run: str):
+    from .learning import greedy_rollout, load_policy
+
+    algo, env_config, act, obs_dim = load_policy(run)
+
+    def plan(graph: GridGraph, start, goal):
+        config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
+        env = config.make(graph.channel_map)
+        if env.observation_space.shape[0] != obs_dim:
+            raise InputError("the policy's observation does not fit this map", source=run)
+        return greedy_rollout(env, act, config.max_episode_steps)
+
+    return f"policy:{algo}:{Path(run).name}", plan
+
+
+def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: CostWeights | None = None,
+                  policies: list[str] = ()) -> dict:
+    """Per planner and pair: both paths, their overlap and Frechet distance, and the cross regrets."""
+    a, b = align(a, b)
+    graphs = {"A": GridGraph(a, weights), "B": GridGraph(b, weights)}
+    for start, goal in pairs:
+        for cell, what in ((start, "start"), (goal, "goal")):
+            graphs["A"].check_cell(cell, what)
+    planners = dict(PLANNERS)
+    for run in policies:
+        name, planner = _policy_planner(run)
+        planners[name] = planner
+    optimum = {k: {} for k in graphs}
+    results = {name: [] for name in planners}
+    for start, goal in pairs:
+        for k, g in graphs.items():
+            optimum[k][(start, goal)] = g.path_cost_s([g.index(*c) for c in optimal_path(g, start, goal)])
+        for name, planner in planners.items():
+            paths = {k: planner(g, start, goal) for k, g in graphs.items()}
+            row = {"start": list(start), "goal": list(goal)}
+            for own, other in (("A", "B"), ("B", "A")):
+                path = paths[own]
+                on_own = path_metrics(graphs[own], path, goal)
+                on_other = path_metrics(graphs[other], path, goal)
+                best = optimum[other][(start, goal)]
+                row[f"path_{own}"] = [list(c) for c in path]
+                row[f"on_{own}_planned_on_{own}"] = on_own
+                row[f"on_{other}_planned_on_{own}"] = on_other
+                row[f"regret_on_{other}"] = (on_other["cost"] / best - 1.0) if on_other["reached"] and best > 0 else None
+                own_best = optimum[own][(start, goal)]
+                row[f"own_gap_on_{own}"] = (on_own["cost"] / own_best - 1.0) if on_own["reached"] and own_best > 0 else None
+            cells_a, cells_b = set(map(tuple, paths["A"])), set(map(tuple, paths["B"]))
+            row["overlap"] = len(cells_a & cells_b) / len(cells_a | cells_b)
+            row["frechet_m"] = discrete_frechet_m(_xy(a, paths["A"]), _xy(b, paths["B"]))
+            row["path_changes"] = paths["A"] != paths["B"]
+            results[name].append(row)
+
+    def quantile(values, q):
+        values = [v for v in values if v is not None]
+        return float(np.quantile(values, q)) if values else None
+
+    summary = {}
+    for name, rows in results.items():
+        regrets = [r["regret_on_B"] for r in rows]
+        summary[name] = {
+            "pairs": len(rows),
+            "median_regret_on_B": quantile(regrets, 0.5),
+            "p90_regret_on_B": quantile(regrets, 0.9),
+            "median_regret_on_A": quantile([r["regret_on_A"] for r in rows], 0.5),
+            "median_own_gap_on_B": quantile([r["own_gap_on_B"] for r in rows], 0.5),
+            "share_path_changes": float(np.mean([r["path_changes"] for r in rows])),
+            "median_overlap": quantile([r["overlap"] for r in rows], 0.5),
+            "median_frechet_m": quantile([r["frechet_m"] for r in rows], 0.5),
+            "reached_on_B": float(np.mean([r["on_B_planned_on_A"]["reached"] for r in rows])),
+        }
+    return {"grid": {"nx": a.nx, "ny": a.ny, "cell_m": a.cell_m,
+                     "x_range_m": [float(a.x_m[0]), float(a.x_m[-1])], "y_range_m": [float(a.y_m[0]), float(a.y_m[-1])]},
+            "cost_weights": graphs["A"].weights.to_dict(), "summary": summary, "results": results,
+            "aligned": (a, b)}
+
+
+def parse_pairs_file(path: str | Path) -> list[tuple]:
+    """(start, goal) pairs from JSON ``[[[sx, sy], [gx, gy]], ...]`` or lines ``sx,sy,gx,gy``."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such file", source=str(path))
+    text = path.read_text()
+    try:
+        data = json.loads(text)
+        return [((int(s[0]), int(s[1])), (int(g[0]), int(g[1]))) for s, g in data]
+    except (json.JSONDecodeError, TypeError, ValueError, IndexError):
+        pass
+    pairs = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            sx, sy, gx, gy = (int(v) for v in line.replace(";", ",").split(","))
+        except ValueError:
+            raise InputError(f"line {number}: expected sx,sy,gx,gy, got {line.strip()!r}", source=str(path)) from None
+        pairs.append(((sx, sy), (gx, gy)))
+    if not pairs:
+        raise InputError("no pairs", source=str(path))
+    return pairs
+
+
+def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4) -> list[tuple]:
+    """``count`` reproducible (start, goal) pairs at least ``min_moves`` apart."""
+    rng = np.random.default_rng(seed)
+    pairs = []
+    if nx + ny - 2 < min_moves:
+        min_moves = 1
+    while len(pairs) < count:
+        s = (int(rng.integers(nx)), int(rng.integers(ny)))
+        g = (int(rng.integers(nx)), int(rng.integers(ny)))
+        if abs(s[0] - g[0]) + abs(s[1] - g[1]) >= min_moves:
+            pairs.append((s, g))
+    return pairs
+
+
+def write_report(result: dict, out: Path, labels=("A", "B")) -> None:
+    """``metrics.json``, ``report.md`` and PNGs (both SINR maps with both paths of the first
+    pair, the channel comparison, the regret distribution)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plots import plot_sinr_paths
+
+    out.mkdir(parents=True, exist_ok=True)
+    a, b = result["aligned"]
+    channel_metrics = write_comparison(a, b, out / "channels", labels=labels)
+    first = {name: rows[0] for name, rows in result["results"].items()}
+    for key, m, label in (("A", a, labels[0]), ("B", b, labels[1])):
+        paths = {}
+        for name, row in first.items():
+            paths[f"{name} on {labels[0]}"] = row["path_A"]
+            paths[f"{name} on {labels[1]}"] = row["path_B"]
+        row0 = next(iter(first.values()))
+        plot_sinr_paths(m, paths, out / f"paths_on_{key}.png", start=tuple(row0["start"]), goal=tuple(row0["goal"]),
+                        title=f"SINR of {label} with the paths planned on both maps")
+    fig, axis = plt.subplots(figsize=(6.4, 4.2), dpi=110, constrained_layout=True)
+    for name, rows in result["results"].items():
+        regrets = sorted(100 * r["regret_on_B"] for r in rows if r["regret_on_B"] is not None)
+        if regrets:
+            axis.plot(regrets, np.arange(1, len(regrets) + 1) / len(regrets), label=name)
+    axis.set_xlabel(f"regret on {labels[1]} of the plan made on {labels[0]} [%]")
+    axis.set_ylabel("CDF over (start, goal) pairs")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+    with atomic_path(out / "regret_cdf.png") as tmp:
+        fig.savefig(tmp)
+    plt.close(fig)
+
+    serialisable = {k: v for k, v in result.items() if k != "aligned"}
+    serialisable["labels"] = list(labels)
+    serialisable["channels"] = {k: channel_metrics[k] for k in ("common_cells", "rx_power", "sinr", "serving_agreement")}
+    write_text_atomic(out / "metrics.json", json.dumps(serialisable, indent=2, allow_nan=False) + "\n")
+
+    def pct(v):
+        return "n/a" if v is None else f"{100 * v:.2f} %"
+
+    lines = [f"# Plans on {labels[0]} flown on {labels[1]}", "",
+             f"Common grid: {a.nx} x {a.ny} cells of {a.cell_m:g} m; cost weights {result['cost_weights']}.", "",
+             "## Channels", "",
+             f"Received power {labels[0]} - {labels[1]} over links both reach: median |error| "
+             f"{channel_metrics['rx_power']['median_abs_db']:.2f} dB, 90th percentile "
+             f"{channel_metrics['rx_power']['p90_abs_db']:.2f} dB, bias {channel_metrics['rx_power']['bias_db']:.2f} dB; "
+             f"links only one reaches {100 * channel_metrics['rx_power']['only_one_reaches']:.1f} %; serving station "
+             f"agrees on {100 * channel_metrics['serving_agreement']:.1f} % of cells.", "",
+             "![SINR side by side](channels/sinr_side_by_side.png)", "![SINR difference](channels/sinr_difference.png)", "",
+             "## Plans", "",
+             f"| planner | pairs | median regret on {labels[1]} | 90th pct | its own gap planning on {labels[1]} "
+             f"| median regret on {labels[0]} | paths that change | median overlap | median Frechet (m) "
+             f"| reached on {labels[1]} |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, s in result["summary"].items():
+        lines.append(f"| {name} | {s['pairs']} | {pct(s['median_regret_on_B'])} | {pct(s['p90_regret_on_B'])} | "
+                     f"{pct(s['median_own_gap_on_B'])} | {pct(s['median_regret_on_A'])} | {100 * s['share_path_changes']:.0f} % | "
+                     f"{s['median_overlap']:.2f} | {s['median_frechet_m']:.0f} | {100 * s['reached_on_B']:.0f} % |")
+    lines += ["", f"Regret on {labels[1]}: cost on {labels[1]} of the path planned on {labels[0]}, over the optimum "
+              f"of {labels[1]}, minus 1. Its own gap: the same for the path the planner makes on {labels[1]} itself, "
+              f"so the difference is what planning on {labels[0]} costs.", "", f"![paths on {labels[0]}](paths_on_A.png) ![paths on {labels[1]}](paths_on_B.png)",
+              "", "![regret distribution](regret_cdf.png)", ""]
+    write_text_atomic(out / "report.md", "\n".join(lines))
