@@ -64,7 +64,9 @@ def plot_sinr_paths(
     for k, (name, path) in enumerate(paths.items()):
         style = PATH_STYLES.get(name, {"color": _EXTRA_COLORS[k % len(_EXTRA_COLORS)], "linewidth": 2.0})
         cells = np.asarray(path)
-        ax.plot(x[cells[:, 0]], y[cells[:, 1]], label=f"{name} path", zorder=4, **style)
+        # paths that share cells are drawn side by side, a fraction of a cell apart
+        offset = (k - (len(paths) - 1) / 2) * 0.12 * cell
+        ax.plot(x[cells[:, 0]] + offset, y[cells[:, 1]] + offset, label=f"{name} path", zorder=4, **style)
     for cell_ix, marker, label in ((start, "o", "start A"), (goal, "*", "goal B")):
         if cell_ix is not None:
             ax.scatter([x[cell_ix[0]]], [y[cell_ix[1]]], marker=marker, s=180, c="orange", edgecolors="black",
@@ -77,7 +79,7 @@ def plot_sinr_paths(
     ax.set_aspect("equal")
     ax.set_xlim(x_edges[0], x_edges[-1])
     ax.set_ylim(y_edges[0], y_edges[-1])
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=4, fontsize=8, facecolor="0.8", framealpha=1.0)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=8, facecolor="0.8", framealpha=1.0)
     fig.tight_layout()
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp)
