@@ -116,12 +116,8 @@ class Scenario:
         if self.tracer.max_reflections > MAX_REFLECTIONS_SUPPORTED:
             raise NotSupportedError(
                 f"tracer.max_reflections = {self.tracer.max_reflections}: this version traces line of "
-                f"sight only (max_reflections = 0); specular reflections arrive with the reflection tracer"
-            )
-        if self.tracer.ground_reflection:
-            raise NotSupportedError(
-                "tracer.ground_reflection = true: this version traces line of sight only; the ground "
-                "bounce arrives with the reflection tracer"
+                f"sight only (max_reflections = 0, plus the ground bounce with ground_reflection = true); "
+                f"reflections off buildings arrive with the reflection tracer"
             )
 
 

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import trimesh
 
 from maps.city import city_from_parts
@@ -113,3 +114,69 @@ def test_tx_below_a_roof_is_blocked_everywhere():
     cm = trace(city, scenario, progress=False)
     assert np.all(np.isneginf(cm.rx_power_dbm))
     assert np.all(cm.serving == -1)
+
+
+def _two_ray_dbm(tx_power_dbm, ht, hr, r, frequency_hz, eta, coherent):
+    """Closed form: direct ray plus the ground ray with the TM Fresnel coefficient."""
+    lam = 299_792_458.0 / frequency_hz
+    k = 2 * np.pi / lam
+    d1, d2 = np.hypot(r, ht - hr), np.hypot(r, ht + hr)
+    cos_t, sin2 = (ht + hr) / d2, (r / d2) ** 2
+    root = np.sqrt(eta - sin2 + 0j)
+    gamma = (eta * cos_t - root) / (eta * cos_t + root)
+    direct, ground = np.exp(-1j * k * d1) / d1, gamma * np.exp(-1j * k * d2) / d2
+    field = np.abs(direct + ground) ** 2 if coherent else np.abs(direct) ** 2 + np.abs(ground) ** 2
+    return tx_power_dbm + 10 * np.log10(field * (lam / (4 * np.pi)) ** 2)
+
+
+@pytest.mark.parametrize("combine", ["coherent", "incoherent"])
+@pytest.mark.parametrize("ht, hr", [(25.0, 150.0), (10.0, 1.5), (30.0, 30.0)])
+def test_flat_ground_is_the_two_ray_model(combine, ht, hr):
+    from maps.materials import MATERIALS
+    from raytrace.scenario import TracerSettings
+
+    grid = Grid(x0_m=20.0, y0_m=0.0, nx=40, ny=1, cell_m=37.0, altitude_m=hr)
+    scenario = Scenario(grid=grid, tx=(Transmitter("a", 0.0, 0.0, ht, 23.0),),
+                        tracer=TracerSettings(ground_reflection=True, combine=combine))
+    cm = trace(flat_city(scenario), scenario, progress=False)
+    eta = MATERIALS["concrete"].complex_relative_permittivity(28e9)  # the flat city's ground
+    expected = _two_ray_dbm(23.0, ht, hr, grid.x_m, 28e9, eta, combine == "coherent")
+    np.testing.assert_allclose(cm.rx_power_dbm[0, 0], expected, atol=0.05)
+    assert cm.meta["tracer"]["mechanisms"] == ["los", "ground"] and cm.meta["ground_bounces"]["a"] == 40
+    if combine == "coherent":  # the ground ray makes the deep fades of the two-ray model
+        free = trace(empty_city(), scenario, progress=False).rx_power_dbm[0, 0]
+        assert np.max(free - cm.rx_power_dbm[0, 0]) > 2.0
+
+
+def test_a_wall_over_the_bounce_point_removes_only_the_ground_ray():
+    from raytrace.scenario import TracerSettings
+
+    scenario = Scenario(grid=Grid(x0_m=200.0, y0_m=0.0, nx=1, ny=1, cell_m=10.0, altitude_m=10.0),
+                        tx=(Transmitter("a", 0.0, 0.0, 10.0, 23.0),),
+                        tracer=TracerSettings(ground_reflection=True, combine="incoherent"))
+    low_wall = trimesh.creation.box([4.0, 40.0, 4.0])
+    low_wall.apply_translation([100.0, 0.0, 2.0])  # at the bounce point, below the direct ray
+    city = city_from_parts([(low_wall, "concrete", 0), (ground_plane(-500, -500, 500, 500), "concrete", -1)], [4.0])
+    with_wall = trace(city, scenario, progress=False)
+    direct_only = trace(empty_city(), scenario, progress=False)
+    assert with_wall.meta["ground_bounces"]["a"] == 0
+    np.testing.assert_allclose(with_wall.rx_power_dbm, direct_only.rx_power_dbm)
+
+
+def test_slab_ground_uses_the_slab_coefficient():
+    from maps.materials import fixed_material
+    from raytrace.reflection import slab_coefficients
+    from raytrace.scenario import TracerSettings
+
+    plane = ground_plane(-1000, -1000, 1000, 1000)
+    slab = fixed_material("thin", 5.0, 0.05, thickness_m=0.1)
+    city = city_from_parts([(plane, "thin", -1)], [], custom_materials={"thin": slab})
+    scenario = Scenario(grid=Grid(x0_m=300.0, y0_m=0.0, nx=1, ny=1, cell_m=10.0, altitude_m=150.0),
+                        tx=(Transmitter("a", 0.0, 0.0, 25.0, 23.0),),
+                        tracer=TracerSettings(ground_reflection=True, combine="incoherent"))
+    cm = trace(city, scenario, progress=False)
+    d1, d2 = np.hypot(300, 125), np.hypot(300, 175)
+    (_, r_tm), _ = slab_coefficients(slab.complex_relative_permittivity(28e9), np.arccos(175 / d2), 0.1, 28e9)
+    lam = 299_792_458.0 / 28e9
+    expected = 23 + 10 * np.log10((1 / d1**2 + abs(r_tm) ** 2 / d2**2) * (lam / (4 * np.pi)) ** 2)
+    assert cm.rx_power_dbm[0, 0, 0] == pytest.approx(expected, abs=1e-6)
