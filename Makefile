@@ -15,6 +15,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet "$(TORCH)"
 	$(PY) -m pip install --quiet -e ".[dev,sionna]"
+	# compile the tracer's numba kernels once (cached), so the first trace does not wait for it
+	$(PY) -c "import raytrace.specular as s; s.warm_up()"
 	touch $(STAMP)
 
 demo: $(STAMP)

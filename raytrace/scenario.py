@@ -3,9 +3,11 @@
 Read from and written to TOML::
 
     [radio]   frequency_hz, bandwidth_hz, noise_figure_db, temperature_k
-    [grid]    x0_m, y0_m (centre of the first cell), nx, ny, cell_m, altitude_m
-    [[tx]]    name, x_m, y_m, height_m (above ground), power_dbm, antenna
-    [tracer]  max_reflections, ground_reflection, combine
+    [grid]    x0_m, y0_m (centre of the first cell), nx, ny, cell_m, altitude_m,
+              antenna, polarization (of the receivers)
+    [[tx]]    name, x_m, y_m, height_m (above ground), power_dbm, antenna, polarization,
+              azimuth_deg, downtilt_deg
+    [tracer]  max_reflections, ground_reflection, combine, rays_per_tx
 
 Every table and key is optional except ``[[tx]]``; missing ones take the paper's values
 (:func:`default_scenario`). Unknown keys and values out of range raise :class:`InputError`
@@ -24,9 +26,11 @@ import numpy as np
 from maps.errors import InputError, NotSupportedError
 from maps.fileio import require_file
 
-ANTENNAS = ("isotropic",)
+from .antennas import PATTERNS as ANTENNAS
+from .antennas import POLARIZATIONS, Antenna
+
 COMBINE_MODES = ("incoherent", "coherent")
-MAX_REFLECTIONS_SUPPORTED = 0
+MAX_REFLECTIONS_SUPPORTED = 3
 
 
 @dataclass(frozen=True)
@@ -46,7 +50,8 @@ class Radio:
 @dataclass(frozen=True)
 class Grid:
     """The flight grid: ``nx`` x ``ny`` cells of ``cell_m`` [m], first cell centred at
-    (``x0_m``, ``y0_m``) [m], receivers at ``altitude_m`` [m] above the ground."""
+    (``x0_m``, ``y0_m``) [m], receivers at ``altitude_m`` [m] above the ground, each with an
+    ``antenna`` pattern (unrotated: a dipole stands vertical) and ``polarization``."""
 
     x0_m: float = 25.0
     y0_m: float = 25.0
@@ -54,6 +59,12 @@ class Grid:
     ny: int = 20
     cell_m: float = 50.0
     altitude_m: float = 150.0
+    antenna: str = "isotropic"
+    polarization: str = "V"
+
+    @property
+    def rx_antenna(self) -> Antenna:
+        return Antenna(self.antenna, self.polarization)
 
     @property
     def x_m(self) -> np.ndarray:
@@ -68,7 +79,9 @@ class Grid:
 
 @dataclass(frozen=True)
 class Transmitter:
-    """A base station: position [m] (``height_m`` above the ground), power [dBm], antenna."""
+    """A base station: position [m] (``height_m`` above the ground), power [dBm], and its antenna:
+    pattern (``isotropic``, ``dipole``, ``tr38901``), polarisation (``V``/``H``), boresight
+    ``azimuth_deg`` (counter-clockwise from +x) and mechanical ``downtilt_deg`` (positive down)."""
 
     name: str
     x_m: float
@@ -76,20 +89,30 @@ class Transmitter:
     height_m: float = 25.0
     power_dbm: float = 23.0
     antenna: str = "isotropic"
+    polarization: str = "V"
+    azimuth_deg: float = 0.0
+    downtilt_deg: float = 0.0
+
+    @property
+    def tx_antenna(self) -> Antenna:
+        return Antenna(self.antenna, self.polarization, self.azimuth_deg, self.downtilt_deg)
 
 
 @dataclass(frozen=True)
 class TracerSettings:
     """Which propagation mechanisms to trace and how to add the paths of one link.
 
-    max_reflections : specular bounces per path (0 = line of sight only);
-    ground_reflection : include the bounce off the ground;
-    combine : ``incoherent`` (sum of path powers) or ``coherent`` (sum of complex amplitudes).
+    max_reflections : specular bounces per path, off buildings and ground (0 = line of sight only);
+    ground_reflection : whether ground and terrain faces reflect (they always block);
+    combine : ``incoherent`` (sum of path powers) or ``coherent`` (sum of complex amplitudes);
+    rays_per_tx : rays shot from each transmitter to find candidate face sequences of depth 2
+    and more (depth 1 tries every face).
     """
 
-    max_reflections: int = 0
-    ground_reflection: bool = False
+    max_reflections: int = 2
+    ground_reflection: bool = True
     combine: str = "incoherent"
+    rays_per_tx: int = 100_000
 
 
 @dataclass(frozen=True)
@@ -112,13 +135,11 @@ class Scenario:
         return out
 
     def check_supported(self) -> None:
-        """Raise :class:`NotSupportedError` for settings this version's tracer cannot do yet."""
+        """Raise :class:`NotSupportedError` for settings this version's tracer cannot do."""
         if self.tracer.max_reflections > MAX_REFLECTIONS_SUPPORTED:
             raise NotSupportedError(
-                f"tracer.max_reflections = {self.tracer.max_reflections}: this version traces line of "
-                f"sight only (max_reflections = 0, plus the ground bounce with ground_reflection = true); "
-                f"reflections off buildings arrive with the reflection tracer"
-            )
+                f"tracer.max_reflections = {self.tracer.max_reflections}: the tracer goes up to "
+                f"{MAX_REFLECTIONS_SUPPORTED} specular reflections")
 
 
 # The paper's scenario: 5 gNBs at 25 m on open squares of the pisa-like city, about 450 m
@@ -155,9 +176,12 @@ _RANGES = {
     "tx.y_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
     "tx.height_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
     "tx.power_dbm": (-100.0, 100.0, True, "between -100 and 100 dBm"),
+    "tx.azimuth_deg": (-360.0, 360.0, True, "between -360 and 360 degrees"),
+    "tx.downtilt_deg": (-90.0, 90.0, True, "between -90 and 90 degrees"),
     "tracer.max_reflections": (0, 3, True, "an integer from 0 to 3"),
+    "tracer.rays_per_tx": (1000, 100_000_000, True, "an integer from 1000 to 100000000"),
 }
-_INTEGER_KEYS = {"grid.nx", "grid.ny", "tracer.max_reflections"}
+_INTEGER_KEYS = {"grid.nx", "grid.ny", "tracer.max_reflections", "tracer.rays_per_tx"}
 
 
 def _check_number(value, range_key: str, source: str | None, key: str):
@@ -195,6 +219,15 @@ def _build(cls, table: dict, prefix: str, source: str | None, defaults=None, ran
         raise InputError(f"missing required key(s): {', '.join(missing)}", source=source, key=prefix) from None
 
 
+def _check_antenna(antenna, polarization, source, prefix):
+    if antenna not in ANTENNAS:
+        raise InputError(f"antenna {antenna!r} is not available; choose one of: {', '.join(ANTENNAS)}",
+                         source=source, key=f"{prefix}.antenna")
+    if polarization not in POLARIZATIONS:
+        raise InputError(f"must be one of {', '.join(POLARIZATIONS)}, got {polarization!r}",
+                         source=source, key=f"{prefix}.polarization")
+
+
 def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
     """Build and validate a Scenario from a TOML-shaped dict."""
     allowed = {"radio", "grid", "tx", "tracer"}
@@ -210,6 +243,7 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
         raise InputError(
             f"must be one of {', '.join(COMBINE_MODES)}, got {tracer.combine!r}", source=source, key="tracer.combine"
         )
+    _check_antenna(grid.antenna, grid.polarization, source, "grid")
     if radio.bandwidth_hz > radio.frequency_hz:
         raise InputError("must not exceed radio.frequency_hz", source=source, key="radio.bandwidth_hz")
     tx_tables = data.get("tx")
@@ -222,12 +256,7 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
         tx = _build(Transmitter, table, f"tx[{index}]", source, range_prefix="tx")
         if not isinstance(tx.name, str) or not tx.name.strip() or any(c.isspace() for c in tx.name):
             raise InputError(f"must be a non-empty name without spaces, got {tx.name!r}", source=source, key=f"tx[{index}].name")
-        if tx.antenna not in ANTENNAS:
-            raise InputError(
-                f"antenna {tx.antenna!r} is not available; this version has: {', '.join(ANTENNAS)}",
-                source=source,
-                key=f"tx[{index}].antenna",
-            )
+        _check_antenna(tx.antenna, tx.polarization, source, f"tx[{index}]")
         txs.append(tx)
     names = [t.name for t in txs]
     duplicates = sorted({n for n in names if names.count(n) > 1})
@@ -267,8 +296,11 @@ _COMMENTS = {
     "ny": "cells along y",
     "cell_m": "cell side [m]",
     "altitude_m": "flight altitude above the ground [m]",
-    "max_reflections": "specular bounces per path (0 = line of sight)",
-    "ground_reflection": "trace the ground bounce",
+    "antenna": "receiver antenna: isotropic, dipole or tr38901",
+    "polarization": "receiver polarisation: V or H",
+    "max_reflections": "specular bounces per path, 0 to 3 (0 = line of sight)",
+    "ground_reflection": "ground and terrain reflect",
+    "rays_per_tx": "rays shot per transmitter for candidates of depth >= 2",
     "combine": "incoherent (sum of powers) or coherent (sum of amplitudes)",
 }
 

@@ -1,12 +1,12 @@
-"""The tracer: a City and a Scenario in, a ChannelMap out.
+"""The tracer: a City and a Scenario in, a ChannelMap (and every path) out.
 
-This version traces the line of sight (a link has it when the segment from the transmitter
-to the receiver crosses no face of the city) and, with ``tracer.ground_reflection``, the
-specular bounce off the ground (exact image, TM coefficient of the ground face's material
-for vertically polarised isotropic antennas), each with Friis free-space spreading, summed
-in power (``incoherent``) or in complex amplitude (``coherent``). Reflections off buildings
-(``tracer.max_reflections`` > 0) are accepted in the scenario and refused with a clear message
-until the reflection tracer lands. Ray queries go through trimesh, on Embree when ``embreex`` is installed.
+A link's paths are its line of sight (the segment from the transmitter to the receiver crosses
+no face of the city) and the specular paths of up to ``tracer.max_reflections`` bounces off
+building faces and, with ``tracer.ground_reflection``, the ground (:mod:`raytrace.specular`:
+exact image method over planar faces, candidates from ray shooting). Each path carries the
+antennas' patterns and polarisation and the faces' reflection coefficients; a link's power is
+the sum of its path powers (``incoherent``) or of their complex amplitudes (``coherent``).
+Ray queries go through trimesh, on Embree when ``embreex`` is installed.
 """
 
 from __future__ import annotations
@@ -24,11 +24,17 @@ from maps.errors import InputError
 from maps.procedural import PRESETS, procedural_city
 from maps.sources import city_from_sources
 
+from .antennas import Antenna
 from .channelmap import ChannelMap
-from .physics import thermal_noise_dbm, wavelength_m
+from .faces import PlanarFaces, planar_faces
+from .paths import PathSet
+from .physics import thermal_noise_dbm
 from .scenario import Scenario
+from .specular import DELAY_PER_M, PathBatch, angles_deg, candidate_sequences, image_paths, path_field
 
-TRACER_VERSION = "los-ground-1"
+TRACER_VERSION = "image-1"
+# Paths weaker than this are dropped (a cross-polarised line of sight leaves ~1e-75 of rounding).
+MIN_PATH_GAIN_DB = -300.0
 
 
 @dataclass(frozen=True)
@@ -100,83 +106,87 @@ def line_of_sight(city: City, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray) -> Lin
     return LinkGeometry(tx_xyz_m, rx_xyz_m, distance_m, blocked)
 
 
-@dataclass(frozen=True)
-class GroundBounce:
-    """The specular bounce off the ground of the links from one transmitter.
+def _significant(batch: PathBatch) -> PathBatch:
+    """The paths of ``batch`` whose gain is above :data:`MIN_PATH_GAIN_DB`."""
+    with np.errstate(divide="ignore"):
+        keep = 20.0 * np.log10(np.abs(batch.amplitude)) > MIN_PATH_GAIN_DB
+    if keep.all():
+        return batch
+    return PathBatch(batch.rx[keep], batch.faces[keep], batch.vertices_m[keep], batch.amplitude[keep], batch.length_m[keep])
 
-    reached : (n,) bool, a bounce point on a ground face with both segments clear;
-    point_m : (n, 3) bounce points [m]; length_m : (n,) path length [m];
-    theta_rad : (n,) angle of incidence from the ground's normal; coefficient : (n,) complex
-    TM reflection coefficient (vertical polarisation) of the ground face's material.
+
+def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
+                   sequences: np.ndarray, tolerance_m: float):
+    """The unobstructed specular paths of the face ``sequences`` (m, k) from one transmitter.
+
+    Returns (sequence index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
+    geometrically valid paths before the obstruction test).
     """
-
-    reached: np.ndarray
-    point_m: np.ndarray
-    length_m: np.ndarray
-    theta_rad: np.ndarray
-    coefficient: np.ndarray
-
-
-def ground_bounce(city: City, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, frequency_hz: float) -> GroundBounce:
-    """Exact image of the transmitter in the ground plane under it.
-
-    The ground is taken level at the elevation under the transmitter; a bounce counts where
-    the ground face under the bounce point is at that level (flat ground and flat patches of
-    terrain), with the material of that face: a half-space, or an ITU-R P.2040 slab when the
-    material has a thickness.
-    """
-    from .reflection import fresnel_half_space, slab_coefficients
-
-    tx_xyz_m, rx_xyz_m = np.asarray(tx_xyz_m, dtype=float), np.asarray(rx_xyz_m, dtype=float)
-    n = len(rx_xyz_m)
-    ground_faces = np.flatnonzero(city.face_building < 0)
-    empty = GroundBounce(np.zeros(n, bool), np.full((n, 3), np.nan), np.full(n, np.nan), np.full(n, np.nan),
-                         np.zeros(n, complex))
-    if len(ground_faces) == 0:
-        return empty
-    ground = city.mesh.submesh([ground_faces], append=True, repair=False)
-    zg = surface_elevation_m(ground, tx_xyz_m[None, :2])[0]
-    if not np.isfinite(zg) or tx_xyz_m[2] <= zg:
-        return empty
-    image = np.array([tx_xyz_m[0], tx_xyz_m[1], 2 * zg - tx_xyz_m[2]])
-    above = rx_xyz_m[:, 2] > zg
-    t = (zg - image[2]) / np.where(above, rx_xyz_m[:, 2] - image[2], 1.0)
-    point = image + t[:, None] * (rx_xyz_m - image)
-    point[:, 2] = zg
-    # the ground face under each bounce point, and whether it is level with zg
-    top = float(ground.bounds[1, 2]) + 10.0
-    origins = np.column_stack([point[:, :2], np.full(n, top)])
-    locations, index_ray, index_tri = ground.ray.intersects_location(origins, np.tile([0.0, 0.0, -1.0], (n, 1)),
-                                                                     multiple_hits=False)
-    on_ground = np.zeros(n, dtype=bool)
-    face = np.full(n, -1)
-    level = np.abs(locations[:, 2] - zg) < 1e-3
-    on_ground[index_ray[level]] = True
-    face[index_ray[level]] = ground_faces[index_tri[level]]
-    length = np.linalg.norm(rx_xyz_m - image, axis=1)
-    cos_theta = np.clip((tx_xyz_m[2] - zg + rx_xyz_m[:, 2] - zg) / length, -1.0, 1.0)
-    theta = np.arccos(cos_theta)
-    coefficient = np.zeros(n, dtype=complex)
-    for material_index in np.unique(city.face_material[face[on_ground]]) if on_ground.any() else []:
-        material = city.material(city.materials[material_index])
-        pick = on_ground & (city.face_material[np.maximum(face, 0)] == material_index)
-        eta = material.complex_relative_permittivity(frequency_hz)
-        if material.thickness_m:
-            (_, r_tm), _ = slab_coefficients(eta, theta[pick], material.thickness_m, frequency_hz)
-        else:
-            _, r_tm = fresnel_half_space(eta, theta[pick])
-        coefficient[pick] = r_tm
-    candidates = np.flatnonzero(on_ground & above)
-    clear = np.zeros(n, dtype=bool)
-    if len(candidates):
-        first = segments_blocked(city, np.broadcast_to(tx_xyz_m, (len(candidates), 3)), point[candidates])
-        second = segments_blocked(city, point[candidates], rx_xyz_m[candidates])
-        clear[candidates] = ~first & ~second
-    return GroundBounce(clear, point, length, theta, np.where(clear, coefficient, 0.0))
+    k = sequences.shape[1]
+    index, rx, points = image_paths(faces, tx_xyz_m, rx_xyz_m, sequences, tolerance_m)
+    vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
+    starts, ends = vertices[:, :-1].reshape(-1, 3), vertices[:, 1:].reshape(-1, 3)
+    clear = ~segments_blocked(city, starts, ends).reshape(len(rx), k + 1).any(axis=1)
+    return index[clear], rx[clear], vertices[clear], len(rx)
 
 
-def trace(city: City, scenario: Scenario, *, progress: bool | None = None) -> ChannelMap:
-    """Trace ``scenario`` through ``city`` and return the channel map.
+def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
+                      scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray) -> tuple[list[PathBatch], dict]:
+    """Every path from one transmitter to every receiver: line of sight and up to
+    ``scenario.tracer.max_reflections`` specular bounces. Returns the batches (one per depth)
+    and counts of candidates and paths per depth."""
+    tracer, radio = scenario.tracer, scenario.radio
+    rx_antenna = scenario.grid.rx_antenna
+    tolerance = _tolerance_m(city)
+    links = line_of_sight(city, tx_xyz_m, rx_xyz_m)
+    visible = np.flatnonzero(~links.blocked)
+    vertices = np.stack([np.broadcast_to(tx_xyz_m, (len(visible), 3)), rx_xyz_m[visible]], axis=1)
+    no_faces = np.zeros((len(visible), 0), dtype=np.int64)
+    amplitude, length = path_field(city, faces, vertices, no_faces, radio.frequency_hz, tx_antenna, rx_antenna)
+    batches = [_significant(PathBatch(visible, no_faces, vertices, amplitude, length))]
+    stats = {"candidates": [0], "geometric": [len(visible)], "paths": [batches[0].num_paths]}
+    candidates = candidate_sequences(city, faces, tx_xyz_m, tracer.max_reflections, tracer.rays_per_tx,
+                                     reflective, tolerance)
+    for sequences in candidates:
+        index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance)
+        groups = sequences[index]
+        amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna)
+        batches.append(_significant(PathBatch(rx, groups, vertices, amplitude, length)))
+        stats["candidates"].append(len(sequences))
+        stats["geometric"].append(geometric)
+        stats["paths"].append(batches[-1].num_paths)
+    return batches, stats
+
+
+def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathSet:
+    """All batches of all transmitters as one PathSet (receivers numbered x fastest)."""
+    parts = [(t, b) for t, batches in enumerate(per_tx) for b in batches if b.num_paths]
+    if not parts:
+        empty = np.zeros(0)
+        return PathSet(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, object), np.zeros((0, 3)),
+                       np.zeros(1, np.int64), *([empty] * 7))
+    vertices = [b.vertices_m.reshape(-1, 3) for _, b in parts]
+    sizes = np.concatenate([np.full(b.num_paths, b.depth + 2) for _, b in parts])
+    amplitude = np.concatenate([b.amplitude for _, b in parts])
+    with np.errstate(divide="ignore"):
+        power = np.concatenate([np.full(b.num_paths, tx_power_dbm[t]) for t, b in parts]) + 20 * np.log10(np.abs(amplitude))
+    departure_theta, departure_phi = angles_deg(np.concatenate([b.departure() for _, b in parts]))
+    arrival_theta, arrival_phi = angles_deg(np.concatenate([b.arrival() for _, b in parts]))
+    return PathSet(
+        tx=np.concatenate([np.full(b.num_paths, t, dtype=np.int64) for t, b in parts]),
+        rx=np.concatenate([b.rx for _, b in parts]).astype(np.int64),
+        interactions=np.concatenate([np.full(b.num_paths, "-".join(["R"] * b.depth), dtype=object) for _, b in parts]),
+        vertices_m=np.concatenate(vertices), vertex_offsets=np.r_[0, np.cumsum(sizes)].astype(np.int64),
+        power_dbm=power, phase_deg=np.degrees(np.angle(amplitude)),
+        delay_s=np.concatenate([b.length_m for _, b in parts]) * DELAY_PER_M,
+        arrival_theta_deg=arrival_theta, arrival_phi_deg=arrival_phi,
+        departure_theta_deg=departure_theta, departure_phi_deg=departure_phi,
+    )
+
+
+def trace(city: City, scenario: Scenario, *, progress: bool | None = None, return_paths: bool = False):
+    """Trace ``scenario`` through ``city`` and return the channel map (and, with
+    ``return_paths``, every path as a :class:`~raytrace.paths.PathSet`).
 
     Parameters
     ----------
@@ -186,9 +196,11 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None) -> Ch
         Transmitters, receiver grid, radio and tracer settings.
     progress : bool or None
         Show a progress bar (None: only on a terminal).
+    return_paths : bool
+        Also return the paths; receivers are numbered x fastest (``iy * nx + ix``).
     """
     scenario.check_supported()
-    grid, radio = scenario.grid, scenario.radio
+    grid, radio, tracer = scenario.grid, scenario.radio, scenario.tracer
 
     gx, gy = np.meshgrid(grid.x_m, grid.y_m)  # [ny, nx]
     rx_xy = np.column_stack([gx.ravel(), gy.ravel()])
@@ -197,30 +209,28 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None) -> Ch
     rx_z = ground_m[: len(rx_xy)] + grid.altitude_m
     rx_xyz = np.column_stack([rx_xy, rx_z])
     tx_xyz = np.column_stack([tx_xy, ground_m[len(rx_xy) :] + [t.height_m for t in scenario.tx]])
+    if np.any(np.linalg.norm(rx_xyz[None] - tx_xyz[:, None], axis=2) <= 0):
+        raise InputError("a receiver coincides with a transmitter; the free-space loss is undefined there")
 
+    faces = planar_faces(city)
+    reflective = ~faces.is_ground | bool(tracer.ground_reflection)
     rx_power_dbm = np.full((scenario.num_tx, grid.ny, grid.nx), -np.inf)  # [num_tx, ny, nx]
-    num_blocked, num_bounces = [], []
-    for index in tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress):
+    stats, per_tx = {}, []
+    bar = tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress)
+    for index in bar:
         tx = scenario.tx[index]
-        links = line_of_sight(city, tx_xyz[index], rx_xyz)
-        k = 2.0 * np.pi / wavelength_m(radio.frequency_hz)
-        # complex amplitudes relative to isotropic antennas at 1 m: e^{-jkd} / d [1/m]
-        los = np.where(links.blocked, 0.0, np.exp(-1j * k * links.distance_m) / links.distance_m)
-        amplitudes = [los]
-        if scenario.tracer.ground_reflection:
-            bounce = ground_bounce(city, tx_xyz[index], rx_xyz, radio.frequency_hz)
-            length = np.where(bounce.reached, bounce.length_m, 1.0)
-            amplitudes.append(np.where(bounce.reached, bounce.coefficient * np.exp(-1j * k * length) / length, 0.0))
-            num_bounces.append(int(bounce.reached.sum()))
-        if scenario.tracer.combine == "coherent":
-            gain = np.abs(sum(amplitudes)) ** 2
+        batches, stats[tx.name] = trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective)
+        num_rx = len(rx_xyz)
+        if tracer.combine == "coherent":
+            total = sum(np.bincount(b.rx, weights=b.amplitude.real, minlength=num_rx)
+                        + 1j * np.bincount(b.rx, weights=b.amplitude.imag, minlength=num_rx) for b in batches)
+            gain = np.abs(total) ** 2
         else:
-            gain = sum(np.abs(a) ** 2 for a in amplitudes)
-        gain = gain * (wavelength_m(radio.frequency_hz) / (4.0 * np.pi)) ** 2  # Friis
+            gain = sum(np.bincount(b.rx, weights=np.abs(b.amplitude) ** 2, minlength=num_rx) for b in batches)
         with np.errstate(divide="ignore"):
-            power_dbm = tx.power_dbm + 10.0 * np.log10(gain)
-        rx_power_dbm[index] = power_dbm.reshape(grid.ny, grid.nx)
-        num_blocked.append(int(links.blocked.sum()))
+            rx_power_dbm[index] = (tx.power_dbm + 10.0 * np.log10(gain)).reshape(grid.ny, grid.nx)
+        if return_paths:
+            per_tx.append(batches)
 
     z_m = rx_z.reshape(grid.ny, grid.nx)
     if np.ptp(z_m) < 1e-9:
@@ -228,14 +238,16 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None) -> Ch
     meta = {
         "source": "raytrace",
         "tracer": {"version": TRACER_VERSION, "ray_engine": ray_engine_name(),
-                   "mechanisms": ["los", "ground"] if scenario.tracer.ground_reflection else ["los"],
-                   "combine": scenario.tracer.combine, "polarization": "V (TM at the ground)"},
+                   "mechanisms": ["los"] + ([f"specular x{tracer.max_reflections}"] if tracer.max_reflections else []),
+                   "ground_reflects": bool(tracer.ground_reflection), "combine": tracer.combine,
+                   "planar_faces": faces.num_faces},
         "scenario": scenario.to_dict(),
         "city": {"name": city.name, "num_faces": city.num_faces, "num_buildings": city.num_buildings},
         "crs": city.crs,
         "origin": None if city.origin is None else list(city.origin),
-        "links_blocked": dict(zip([t.name for t in scenario.tx], num_blocked)),
-        **({"ground_bounces": dict(zip([t.name for t in scenario.tx], num_bounces))} if num_bounces else {}),
+        "links_blocked": {name: len(rx_xyz) - s["geometric"][0] for name, s in stats.items()},
+        "paths_per_depth": {name: s["paths"] for name, s in stats.items()},
+        "candidates_per_depth": {name: s["candidates"] for name, s in stats.items()},
     }
     channel_map = ChannelMap(
         x_m=grid.x_m,
@@ -251,6 +263,8 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None) -> Ch
         noise_dbm=thermal_noise_dbm(radio.bandwidth_hz, radio.noise_figure_db, radio.temperature_k),
         meta=meta,
     )
+    if return_paths:
+        return channel_map, _path_set(per_tx, [t.power_dbm for t in scenario.tx])
     return channel_map
 
 

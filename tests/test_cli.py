@@ -101,11 +101,12 @@ def test_bad_scenario_exits_2_and_writes_nothing(tmp_path, capsys):
     assert not out.exists() and list(tmp_path.iterdir()) == [bad]
 
 
-def test_reflections_requested_now_exit_2(tmp_path, capsys):
+def test_unknown_antenna_exits_2(tmp_path, capsys):
     s = tmp_path / "r.toml"
-    s.write_text('[tracer]\nmax_reflections = 1\n[[tx]]\nname="a"\nx_m=0\ny_m=0\n')
+    s.write_text('[[tx]]\nname="a"\nx_m=0\ny_m=0\nantenna="yagi"\n')
     code, _, err = run(capsys, "trace", "--city", "empty", "--scenario", s, "--out", tmp_path / "c.npz")
-    assert code == 2 and "line of sight only" in _one_clean_error_line(err)
+    line = _one_clean_error_line(err)
+    assert code == 2 and "tx[0].antenna" in line and "tr38901" in line and str(s) in line
 
 
 @pytest.mark.parametrize(

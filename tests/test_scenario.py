@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -73,12 +75,16 @@ def test_bad_files_name_the_file_and_key(tmp_path, text, message):
     assert str(info.value).startswith(str(path))
 
 
-def test_reflections_are_refused_clearly_for_now(tmp_path):
+def test_up_to_three_reflections_are_supported(tmp_path):
     path = tmp_path / "r.toml"
-    path.write_text('[tracer]\nmax_reflections = 2\n[[tx]]\nname="a"\nx_m=0\ny_m=0\n')
-    scenario = load_scenario(path)  # valid ...
-    with pytest.raises(NotSupportedError, match="line of sight only"):
-        scenario.check_supported()  # ... but not traced by this version
+    path.write_text('[tracer]\nmax_reflections = 3\n[[tx]]\nname="a"\nx_m=0\ny_m=0\n')
+    scenario = load_scenario(path)
+    scenario.check_supported()
+    assert scenario.tracer.max_reflections == 3
+    assert default_scenario().tracer.max_reflections == 2 and default_scenario().tracer.ground_reflection
+    too_deep = replace(scenario, tracer=replace(scenario.tracer, max_reflections=4))  # only through the API
+    with pytest.raises(NotSupportedError, match="up to 3"):
+        too_deep.check_supported()
 
 
 def test_missing_file():

@@ -18,10 +18,13 @@ def _box_city(center, size, with_ground=True):
     return city_from_parts(parts, [size[2]], name="box")
 
 
-def _small_scenario(**grid):
+def _small_scenario(max_reflections=0, **grid):
+    from raytrace.scenario import TracerSettings
+
     values = dict(x0_m=-200.0, y0_m=-150.0, nx=9, ny=7, cell_m=50.0, altitude_m=150.0)
     values.update(grid)
-    return Scenario(grid=Grid(**values), tx=(Transmitter("a", 0.0, 0.0, 25.0, 23.0), Transmitter("b", 300.0, 100.0, 30.0, 10.0)))
+    return Scenario(grid=Grid(**values), tx=(Transmitter("a", 0.0, 0.0, 25.0, 23.0), Transmitter("b", 300.0, 100.0, 30.0, 10.0)),
+                    tracer=TracerSettings(max_reflections=max_reflections))
 
 
 def test_free_space_equals_friis():
@@ -110,7 +113,7 @@ def test_pisa_like_default_trace_is_sane():
 def test_tx_below_a_roof_is_blocked_everywhere():
     city = _box_city(center=[0.0, 0.0, 30.0], size=[40.0, 40.0, 60.0])
     scenario = Scenario(grid=Grid(x0_m=-100, y0_m=-100, nx=5, ny=5, cell_m=50, altitude_m=150),
-                        tx=(Transmitter("in", 0.0, 0.0, 25.0),))
+                        tx=(Transmitter("in", 0.0, 0.0, 25.0),))  # default tracer: 2 reflections
     cm = trace(city, scenario, progress=False)
     assert np.all(np.isneginf(cm.rx_power_dbm))
     assert np.all(cm.serving == -1)
@@ -137,12 +140,12 @@ def test_flat_ground_is_the_two_ray_model(combine, ht, hr):
 
     grid = Grid(x0_m=20.0, y0_m=0.0, nx=40, ny=1, cell_m=37.0, altitude_m=hr)
     scenario = Scenario(grid=grid, tx=(Transmitter("a", 0.0, 0.0, ht, 23.0),),
-                        tracer=TracerSettings(ground_reflection=True, combine=combine))
+                        tracer=TracerSettings(max_reflections=1, combine=combine))
     cm = trace(flat_city(scenario), scenario, progress=False)
     eta = MATERIALS["concrete"].complex_relative_permittivity(28e9)  # the flat city's ground
     expected = _two_ray_dbm(23.0, ht, hr, grid.x_m, 28e9, eta, combine == "coherent")
     np.testing.assert_allclose(cm.rx_power_dbm[0, 0], expected, atol=0.05)
-    assert cm.meta["tracer"]["mechanisms"] == ["los", "ground"] and cm.meta["ground_bounces"]["a"] == 40
+    assert cm.meta["paths_per_depth"]["a"] == [40, 40]
     if combine == "coherent":  # the ground ray makes the deep fades of the two-ray model
         free = trace(empty_city(), scenario, progress=False).rx_power_dbm[0, 0]
         assert np.max(free - cm.rx_power_dbm[0, 0]) > 2.0
@@ -153,14 +156,18 @@ def test_a_wall_over_the_bounce_point_removes_only_the_ground_ray():
 
     scenario = Scenario(grid=Grid(x0_m=200.0, y0_m=0.0, nx=1, ny=1, cell_m=10.0, altitude_m=10.0),
                         tx=(Transmitter("a", 0.0, 0.0, 10.0, 23.0),),
-                        tracer=TracerSettings(ground_reflection=True, combine="incoherent"))
+                        tracer=TracerSettings(max_reflections=1, combine="incoherent"))
     low_wall = trimesh.creation.box([4.0, 40.0, 4.0])
     low_wall.apply_translation([100.0, 0.0, 2.0])  # at the bounce point, below the direct ray
     city = city_from_parts([(low_wall, "concrete", 0), (ground_plane(-500, -500, 500, 500), "concrete", -1)], [4.0])
-    with_wall = trace(city, scenario, progress=False)
-    direct_only = trace(empty_city(), scenario, progress=False)
-    assert with_wall.meta["ground_bounces"]["a"] == 0
-    np.testing.assert_allclose(with_wall.rx_power_dbm, direct_only.rx_power_dbm)
+    with_wall, paths = trace(city, scenario, progress=False, return_paths=True)
+    # the ground ray is gone; what reflects now is the wall's roof (z = 4 m) at the same x
+    assert with_wall.meta["paths_per_depth"]["a"] == [1, 1]
+    bounce = paths.vertices(int(np.flatnonzero(paths.interactions == "R")[0]))[1]
+    np.testing.assert_allclose(bounce, [100.0, 0.0, 4.0], atol=1e-9)
+    ground_only = city_from_parts([(ground_plane(-500, -500, 500, 500), "concrete", -1)], [])
+    _, on_ground = trace(ground_only, scenario, progress=False, return_paths=True)
+    assert on_ground.vertices(int(np.flatnonzero(on_ground.interactions == "R")[0]))[1, 2] == pytest.approx(0.0)
 
 
 def test_slab_ground_uses_the_slab_coefficient():
@@ -173,7 +180,7 @@ def test_slab_ground_uses_the_slab_coefficient():
     city = city_from_parts([(plane, "thin", -1)], [], custom_materials={"thin": slab})
     scenario = Scenario(grid=Grid(x0_m=300.0, y0_m=0.0, nx=1, ny=1, cell_m=10.0, altitude_m=150.0),
                         tx=(Transmitter("a", 0.0, 0.0, 25.0, 23.0),),
-                        tracer=TracerSettings(ground_reflection=True, combine="incoherent"))
+                        tracer=TracerSettings(max_reflections=1, combine="incoherent"))
     cm = trace(city, scenario, progress=False)
     d1, d2 = np.hypot(300, 125), np.hypot(300, 175)
     (_, r_tm), _ = slab_coefficients(slab.complex_relative_permittivity(28e9), np.arccos(175 / d2), 0.1, 28e9)

@@ -1,0 +1,310 @@
+"""Specular paths by the exact image method, with candidate face sequences from ray shooting.
+
+For one transmitter:
+
+1. **Candidates.** Every reflecting planar face is a depth-1 candidate (exhaustive). Deeper
+   sequences come from shooting ``rays_per_tx`` rays on a Fibonacci sphere and bouncing them
+   specularly (trimesh ray queries, Embree when installed); every distinct sequence of planar faces
+   a ray hits, up to ``max_reflections``, is a candidate (as Sionna RT's PathSolver and InSite's
+   X3D do). A sequence is tested against every receiver, so a candidate found by one ray serves
+   all receivers its faces can connect.
+2. **Exact refinement** (compiled with numba, both cores): mirror the transmitter in the planes
+   of the sequence, walk back from the receiver to each image, and keep the path only if every
+   bounce point lies inside its face (the union of the face's triangles) and strictly between the
+   points it joins.
+3. **Visibility**: every segment of every surviving path is checked for obstruction (ray queries).
+4. **Field**: the transmitter antenna's field vector (pattern and polarisation) is carried through
+   each bounce, split into its TE and TM parts in the plane of incidence and multiplied by the
+   face material's coefficients (half-space Fresnel, or the ITU-R P.2040 slab when the material
+   has a thickness), and projected on the receiver antenna's field vector. Amplitude
+   a = (E . F_rx) lambda / (4 pi L) e^{-j k L} for a path of length L.
+
+Convention: s = d_in x n / |d_in x n| (TE), p = s x d (TM) before and after the bounce, so the
+TM coefficient r_TM = (eta cos t - sqrt(eta - sin^2 t)) / (eta cos t + ...) applies as it stands;
+at grazing incidence both tend to -1 (the two-ray model's deep fades).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from maps.city import City
+
+from .antennas import Antenna, spherical_unit_vectors
+from .faces import PlanarFaces
+from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
+from .reflection import fresnel_half_space, slab_coefficients
+
+
+def fibonacci_directions(num: int) -> np.ndarray:
+    """(num, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    i = np.arange(num) + 0.5
+    z = 1.0 - 2.0 * i / num
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
+    """(ray index, triangle index, location) of the first face each ray hits."""
+    if len(origins) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    index_tri, index_ray, locations = city.mesh.ray.intersects_id(
+        origins, directions, multiple_hits=False, return_locations=True)
+    return np.asarray(index_ray, dtype=np.int64), np.asarray(index_tri, dtype=np.int64), np.asarray(locations, dtype=float)
+
+
+def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, max_depth: int, num_rays: int,
+                        reflective: np.ndarray, tolerance_m: float) -> list[np.ndarray]:
+    """Candidate sequences of planar faces for one transmitter, one (m_k, k) int array per depth k.
+
+    Depth 1 is every reflecting face; deeper ones are the distinct face sequences of rays shot
+    from the transmitter and bounced specularly (a sequence never repeats a face twice in a row).
+    """
+    if max_depth < 1 or faces.num_faces == 0:
+        return []
+    out = [np.flatnonzero(reflective).reshape(-1, 1)]
+    if max_depth == 1:
+        return out
+    directions = fibonacci_directions(num_rays)
+    origins = np.broadcast_to(np.asarray(tx_xyz_m, dtype=float), directions.shape)
+    sequences = np.zeros((num_rays, 0), dtype=np.int64)
+    for depth in range(1, max_depth + 1):
+        ray, tri, location = _first_hits(city, origins, directions)
+        group = faces.group_of_triangle[tri]
+        keep = group >= 0
+        keep[keep] = reflective[group[keep]]
+        ray, group, location = ray[keep], group[keep], location[keep]
+        sequences = np.column_stack([sequences[ray], group])
+        if depth > 1:
+            fresh = sequences[:, -1] != sequences[:, -2]
+            sequences, ray, group, location = sequences[fresh], ray[fresh], group[fresh], location[fresh]
+            out.append(np.unique(sequences, axis=0))
+        if depth == max_depth or len(ray) == 0:
+            break
+        d = directions[ray]
+        n = faces.normal[group]
+        directions = d - 2.0 * np.einsum("ij,ij->i", d, n)[:, None] * n
+        origins = location + tolerance_m * directions
+    while len(out) < max_depth:
+        out.append(np.zeros((0, len(out) + 1), dtype=np.int64))
+    return out
+
+
+def mirror_images(faces: PlanarFaces, tx_xyz_m: np.ndarray, sequences: np.ndarray) -> np.ndarray:
+    """(m, k, 3): the transmitter mirrored successively in the planes of each sequence (m, k)."""
+    m, k = sequences.shape
+    images = np.empty((m, k, 3))
+    point = np.broadcast_to(np.asarray(tx_xyz_m, dtype=float), (m, 3))
+    for j in range(k):
+        n = faces.normal[sequences[:, j]]
+        distance = np.einsum("ij,ij->i", n, point) - faces.offset_m[sequences[:, j]]
+        point = point - 2.0 * distance[:, None] * n
+        images[:, j] = point
+    return images
+
+
+@numba.njit(cache=True, inline="always")
+def _inside(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
+    if (px < lo[g, 0] - tol or px > hi[g, 0] + tol or py < lo[g, 1] - tol or py > hi[g, 1] + tol
+            or pz < lo[g, 2] - tol or pz > hi[g, 2] + tol):
+        return False
+    for t in range(tri_offsets[g], tri_offsets[g + 1]):
+        row = tri_data[t]
+        x, y, z = px - row[0], py - row[1], pz - row[2]
+        d20 = x * row[3] + y * row[4] + z * row[5]
+        d21 = x * row[6] + y * row[7] + z * row[8]
+        v = (row[11] * d20 - row[10] * d21) * row[12]
+        w = (row[9] * d21 - row[10] * d20) * row[12]
+        if v >= -1e-9 and w >= -1e-9 and v + w <= 1.0 + 1e-9:
+            return True
+    return False
+
+
+@numba.njit(cache=True, inline="always")
+def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
+    """Bounce points of sequence ``s`` to receiver ``r`` into ``points`` (k, 3); False if invalid."""
+    k = sequences.shape[1]
+    qx, qy, qz = rx[r, 0], rx[r, 1], rx[r, 2]
+    for jj in range(k):
+        j = k - 1 - jj
+        g = sequences[s, j]
+        nx, ny, nz = normal[g, 0], normal[g, 1], normal[g, 2]
+        ix, iy, iz = images[s, j, 0], images[s, j, 1], images[s, j, 2]
+        dx, dy, dz = qx - ix, qy - iy, qz - iz
+        denominator = nx * dx + ny * dy + nz * dz
+        if abs(denominator) < 1e-12:
+            return False
+        t = (offset[g] - (nx * ix + ny * iy + nz * iz)) / denominator
+        if t <= 1e-9 or t >= 1.0 - 1e-9:
+            return False
+        px, py, pz = ix + t * dx, iy + t * dy, iz + t * dz
+        if not _inside(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
+            return False
+        points[j, 0], points[j, 1], points[j, 2] = px, py, pz
+        qx, qy, qz = px, py, pz
+    return True
+
+
+@numba.njit(cache=True, parallel=True)
+def _count_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol):
+    m, k = sequences.shape
+    counts = np.zeros(m, dtype=np.int64)
+    for s in numba.prange(m):
+        points = np.empty((k, 3))
+        c = 0
+        for r in range(rx.shape[0]):
+            if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
+                c += 1
+        counts[s] = c
+    return counts
+
+
+@numba.njit(cache=True, parallel=True)
+def _fill_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, starts, counts,
+                out_rx, out_points):
+    m, k = sequences.shape
+    for s in numba.prange(m):
+        if counts[s] == 0:
+            continue
+        points = np.empty((k, 3))
+        position = starts[s]
+        for r in range(rx.shape[0]):
+            if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
+                out_rx[position] = r
+                out_points[position] = points
+                position += 1
+
+
+def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, sequences: np.ndarray,
+                tolerance_m: float):
+    """Exact specular paths of the candidate ``sequences`` (m, k) from one transmitter to every receiver.
+
+    Returns (sequence index (p,), receiver index (p,), bounce points (p, k, 3) [m]) of the paths
+    whose bounce points all lie on their faces (obstruction is not checked here).
+    """
+    m, k = sequences.shape
+    if m == 0 or len(rx_xyz_m) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, k, 3))
+    sequences = np.ascontiguousarray(sequences, dtype=np.int64)
+    images = mirror_images(faces, tx_xyz_m, sequences)
+    rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
+    args = (images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
+            faces.tri_data, float(tolerance_m))
+    counts = _count_paths(*args)
+    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
+    total = int(counts.sum())
+    out_rx = np.empty(total, dtype=np.int64)
+    out_points = np.empty((total, k, 3))
+    _fill_paths(*args, starts, counts, out_rx, out_points)
+    return np.repeat(np.arange(m), counts), out_rx, out_points
+
+
+def _reflect_field(field, d_in, d_out, normal, r_te, r_tm):
+    """Field vectors (p, 3) complex after a bounce with coefficients r_te, r_tm (p,)."""
+    s = np.cross(d_in, normal)
+    size = np.linalg.norm(s, axis=1)
+    normal_incidence = size < 1e-9
+    if normal_incidence.any():  # any direction across the ray will do
+        helper = np.where(np.abs(d_in[normal_incidence, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        s[normal_incidence] = np.cross(d_in[normal_incidence], helper)
+        size[normal_incidence] = np.linalg.norm(s[normal_incidence], axis=1)
+    s /= size[:, None]
+    p_in, p_out = np.cross(s, d_in), np.cross(s, d_out)
+    e_s = np.einsum("ij,ij->i", field, s)
+    e_p = np.einsum("ij,ij->i", field, p_in)
+    return (r_te * e_s)[:, None] * s + (r_tm * e_p)[:, None] * p_out
+
+
+def reflection_coefficients(city: City, faces: PlanarFaces, group: np.ndarray, theta_rad: np.ndarray,
+                            frequency_hz: float):
+    """(r_te, r_tm) complex (p,) of the faces ``group`` (p,) at incidence ``theta_rad`` (p,)."""
+    r_te = np.zeros(len(group), dtype=complex)
+    r_tm = np.zeros(len(group), dtype=complex)
+    material = faces.material[group]
+    for index in np.unique(material):
+        pick = material == index
+        spec = city.material(city.materials[index])
+        eta = spec.complex_relative_permittivity(frequency_hz)
+        if spec.thickness_m:
+            (te, tm), _ = slab_coefficients(eta, theta_rad[pick], spec.thickness_m, frequency_hz)
+        else:
+            te, tm = fresnel_half_space(eta, theta_rad[pick])
+        r_te[pick], r_tm[pick] = te, tm
+    return r_te, r_tm
+
+
+@dataclass(frozen=True, eq=False)
+class PathBatch:
+    """Paths of one transmitter with the same number of bounces k.
+
+    rx : (p,) receiver index; faces : (p, k) planar face of each bounce; vertices_m : (p, k + 2, 3);
+    amplitude : (p,) complex, relative to the transmitted power (|a|^2 is the path gain);
+    length_m : (p,) [m].
+    """
+
+    rx: np.ndarray
+    faces: np.ndarray
+    vertices_m: np.ndarray
+    amplitude: np.ndarray
+    length_m: np.ndarray
+
+    @property
+    def depth(self) -> int:
+        return int(self.faces.shape[1])
+
+    @property
+    def num_paths(self) -> int:
+        return int(len(self.rx))
+
+    def departure(self) -> np.ndarray:
+        """(p, 3) unit vectors leaving the transmitter."""
+        d = self.vertices_m[:, 1] - self.vertices_m[:, 0]
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def arrival(self) -> np.ndarray:
+        """(p, 3) unit vectors from the receiver towards the last vertex (direction of arrival)."""
+        d = self.vertices_m[:, -2] - self.vertices_m[:, -1]
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: np.ndarray, frequency_hz: float,
+               tx_antenna: Antenna, rx_antenna: Antenna):
+    """Complex amplitudes (p,) and lengths (p,) of paths with ``vertices_m`` (p, k + 2, 3) bouncing on ``groups`` (p, k)."""
+    segments = np.diff(vertices_m, axis=1)
+    lengths = np.linalg.norm(segments, axis=2)
+    directions = segments / lengths[..., None]
+    total = lengths.sum(axis=1)
+    field = tx_antenna.field(directions[:, 0]).astype(complex)
+    for j in range(groups.shape[1]):
+        normal = faces.normal[groups[:, j]]
+        cos_t = np.abs(np.einsum("ij,ij->i", directions[:, j], normal))
+        r_te, r_tm = reflection_coefficients(city, faces, groups[:, j], np.arccos(np.clip(cos_t, 0.0, 1.0)), frequency_hz)
+        field = _reflect_field(field, directions[:, j], directions[:, j + 1], normal, r_te, r_tm)
+    received = np.einsum("ij,ij->i", field, rx_antenna.field(-directions[:, -1]))
+    lam = wavelength_m(frequency_hz)
+    amplitude = received * lam / (4.0 * np.pi * total) * np.exp(-2j * np.pi * total / lam)
+    return amplitude, total
+
+
+def angles_deg(unit: np.ndarray):
+    """(theta, phi) [deg] of unit vectors (p, 3); theta from zenith, phi from +x counter-clockwise."""
+    theta, phi, _, _ = spherical_unit_vectors(unit)
+    return np.degrees(theta), np.degrees(phi)
+
+
+DELAY_PER_M = 1.0 / SPEED_OF_LIGHT_MPS
+
+
+def warm_up() -> None:
+    """Compile the kernels now (numba caches them beside this file), so that a first trace does not pay for it."""
+    from maps.buildings import ground_plane
+    from maps.city import city_from_parts
+
+    from .faces import planar_faces
+
+    faces = planar_faces(city_from_parts([(ground_plane(-10, -10, 10, 10), "concrete", -1)], []))
+    image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
