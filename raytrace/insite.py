@@ -416,11 +416,13 @@ def _p2m_header(tx_set: int, tx_name: str, rx_set: int, rx_name: str, column: st
             f"# <X(m)> <Y(m)> <Z(m)> <Distance(m)> <{column}>\n")
 
 
-def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: str = "sinroute") -> list[Path]:
+def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: str = "sinroute",
+                         paths=None) -> list[Path]:
     """Write ``channel_map`` as an InSite project's outputs (3.4 header style) into ``folder``.
 
     Per transmitter ``i`` (set ``i + 1``): ``<project>.power.t001_<i+1>.r<R>.p2m`` and ``.pl.``,
-    with the receivers as set ``R = num_tx + 1``; plus ``<project>.txrx`` (positions, powers,
+    with the receivers as set ``R = num_tx + 1``, and ``.paths.`` (interaction strings and
+    points) when ``paths`` (the tracer's :class:`~raytrace.paths.PathSet`) is given; plus ``<project>.txrx`` (positions, powers,
     the grid's side1/side2/spacing or the points, the noise figure) and ``<project>.setup``
     (carrier, bandwidth, max_reflections). Every file is written atomically. Returns the paths.
     """
@@ -448,6 +450,13 @@ def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: s
                     for k, ((x, y, zz), d, v) in enumerate(zip(rx_xyz, distance, values))]
             path = folder / f"{project}.{kind}.t001_{i + 1:02d}.r{rx_set:03d}.p2m"
             write_text_atomic(path, _p2m_header(i + 1, name, rx_set, "receivers", column) + "\n".join(rows) + "\n")
+            written.append(path)
+        if paths is not None:
+            from .paths import paths_p2m_text
+
+            path = folder / f"{project}.paths.t001_{i + 1:02d}.r{rx_set:03d}.p2m"
+            write_text_atomic(path, paths_p2m_text(paths, i, len(rx_xyz), tx_set=i + 1, tx_name=name, rx_set=rx_set,
+                                                   rx_name="receivers"))
             written.append(path)
 
     def location(vertices, extra=""):

@@ -137,3 +137,58 @@ def read_paths_p2m(path: str | Path, tx: int = 0) -> PathSet:
         delay_s=data[:, 2], arrival_theta_deg=data[:, 3], arrival_phi_deg=data[:, 4],
         departure_theta_deg=data[:, 5], departure_phi_deg=data[:, 6],
     )
+
+
+PATHS_HEADER = """# <Transmitter Set: Tx: {tx_set} {tx_name} - Point 1> 
+# <Receiver Set: Rx: {rx_set} {rx_name} > 
+# <number of receiver points>
+# <receiver point number> <number of paths for this point>
+#	rx pt summary:
+#	<received power (dBm)>
+#	<mean time of arrival (sec)>
+#	<delay spread (sec)>
+#		path summary:
+#		<path number>
+#		<total interactions for path> (not including Tx and Rx)
+#		<received power(dBm)>
+#		<phase(deg)>
+#		<time of arrival(sec)>
+#		<arrival theta(deg)>
+#		<arrival phi(deg)>
+#		<departure theta(deg)>
+#		<departure phi(deg)>
+#			interactions summary:
+#			<interaction description> (Tx:transmitter, Rx:receiver, T:transmission, R:reflection, D:diffraction)
+#			<cartesian locations of interactions> (including Tx and Rx)
+"""
+
+
+def paths_p2m_text(paths: PathSet, tx: int, num_rx: int, *, tx_set: int, tx_name: str, rx_set: int,
+                   rx_name: str) -> str:
+    """The InSite ``paths`` p2m text (3.4 style, 9 fields) of transmitter ``tx``'s paths to receivers 0..num_rx-1.
+
+    Per receiver, paths are numbered from the strongest; the summary line gives the total power
+    (sum of the path powers), the power-weighted mean time of arrival and the RMS delay spread.
+    """
+    pick = np.flatnonzero(paths.tx == tx)
+    order = pick[np.lexsort((-paths.power_dbm[pick], paths.rx[pick]))]
+    starts = np.searchsorted(paths.rx[order], np.arange(num_rx + 1))
+    lines = [PATHS_HEADER.format(tx_set=tx_set, tx_name=tx_name, rx_set=rx_set, rx_name=rx_name).rstrip("\n"),
+             str(num_rx)]
+    for r in range(num_rx):
+        mine = order[starts[r]:starts[r + 1]]
+        lines.append(f"{r + 1} {len(mine)}")
+        if not len(mine):
+            continue
+        weight = 10.0 ** (paths.power_dbm[mine] / 10.0)
+        total = weight.sum()
+        mean = float((weight * paths.delay_s[mine]).sum() / total)
+        spread = float(np.sqrt(max(0.0, (weight * (paths.delay_s[mine] - mean) ** 2).sum() / total)))
+        lines.append(f"{10 * np.log10(total):.4f} {mean:.6e} {spread:.6e}")
+        for number, i in enumerate(mine, start=1):
+            lines.append(f"{number} {paths.num_interactions[i]} {paths.power_dbm[i]:.4f} {paths.phase_deg[i]:.4f} "
+                         f"{paths.delay_s[i]:.6e} {paths.arrival_theta_deg[i]:.4f} {paths.arrival_phi_deg[i]:.4f} "
+                         f"{paths.departure_theta_deg[i]:.4f} {paths.departure_phi_deg[i]:.4f}")
+            lines.append("-".join(["Tx", *([paths.interactions[i]] if paths.interactions[i] else []), "Rx"]) + " ")
+            lines += [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in paths.vertices(i)]
+    return "\n".join(lines) + "\n"

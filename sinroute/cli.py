@@ -121,14 +121,18 @@ def cmd_trace(args) -> int:
     scenario.check_supported()
     city = resolve_city(args.city, scenario, seed=args.seed)
     started = time.perf_counter()
-    channel_map = trace(city, scenario)
+    if args.p2m_dir:
+        channel_map, paths = trace(city, scenario, return_paths=True)
+    else:
+        channel_map, paths = trace(city, scenario), None
     seconds = time.perf_counter() - started
     channel_map.save(out)
     extra = {}
     if args.p2m_dir:
         from raytrace.insite import write_insite_outputs
 
-        extra["p2m_files"] = len(write_insite_outputs(channel_map, args.p2m_dir, project=out.stem))
+        extra["p2m_files"] = len(write_insite_outputs(channel_map, args.p2m_dir, project=out.stem, paths=paths))
+        extra["paths"] = paths.num_paths
     print(json.dumps({"out": str(out), "trace_seconds": round(seconds, 3), **extra, **channel_map.summary()}, indent=2))
     return 0
 
@@ -408,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of a preset city")
     p.add_argument("--scenario", help="scenario TOML (default: the paper's)")
     p.add_argument("--out", required=True, help="output channel map (.npz)")
-    p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl p2m, .txrx, .setup) here")
+    p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) here")
     p.set_defaults(func=cmd_trace)
 
     p = sub.add_parser("plan", help="plan a path on a channel map")

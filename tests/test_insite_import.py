@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -179,6 +180,7 @@ PATHS_FILES = sorted(p for p in INSITE.rglob("*.p2m") if (parse_p2m_name(p) or (
 
 @pytest.mark.parametrize("path", PATHS_FILES, ids=lambda p: p.parent.name + "/" + p.name)
 def test_every_real_paths_file_parses(path):
+    from raytrace.insite import write_insite_outputs
     from raytrace.paths import read_paths_p2m
 
     paths = read_paths_p2m(path)
@@ -191,6 +193,7 @@ def test_every_real_paths_file_parses(path):
 
 
 def test_paths_generations():
+    from raytrace.insite import write_insite_outputs
     from raytrace.paths import read_paths_p2m
 
     new = read_paths_p2m(ROSSLYN / "outputFilesExample" / "model.paths.t001_01.r002.p2m")  # 3.2: 8 fields
@@ -203,6 +206,7 @@ def test_paths_generations():
 
 
 def test_truncated_paths_file(tmp_path):
+    from raytrace.insite import write_insite_outputs
     from raytrace.paths import read_paths_p2m
 
     lines = (ROSSLYN / "outputFilesExample" / "model.paths.t001_01.r002.p2m").read_text().splitlines()
@@ -273,5 +277,39 @@ def test_round_trip_of_points(tmp_path):
 def test_trace_writes_p2m_from_the_cli(tmp_path, capsys, small_scenario_toml):
     code = main(["trace", "--city", "empty", "--scenario", str(small_scenario_toml), "--out", str(tmp_path / "c.npz"),
                  "--p2m-dir", str(tmp_path / "p2m")])
-    assert code == 0 and json.loads(capsys.readouterr().out)["p2m_files"] == 3 * 2 + 2
+    assert code == 0 and json.loads(capsys.readouterr().out)["p2m_files"] == 3 * 3 + 2
     assert (tmp_path / "p2m" / "c.power.t001_01.r004.p2m").read_text().startswith("# <Transmitter Set: Tx: 1 a - Point 1>")
+
+
+def test_paths_files_of_a_trace_read_back_into_the_same_paths(tmp_path):
+    from maps.buildings import ground_plane
+    from maps.city import city_from_parts
+    from raytrace.insite import write_insite_outputs
+    from raytrace.paths import read_paths_p2m
+    from raytrace.scenario import Grid, Scenario, TracerSettings, Transmitter
+    from raytrace.tracer import trace
+
+    box = trimesh.creation.box([20.0, 60.0, 40.0])
+    box.apply_translation([60.0, 0.0, 20.0])
+    city = city_from_parts([(ground_plane(-300, -300, 300, 300), "concrete", -1), (box, "concrete", 0)], [40.0])
+    scenario = Scenario(grid=Grid(x0_m=-100, y0_m=-100, nx=5, ny=4, cell_m=50, altitude_m=30),
+                        tx=(Transmitter("a", 0.0, 0.0, 10.0, 20.0), Transmitter("b", 20.0, 90.0, 15.0, 10.0)),
+                        tracer=TracerSettings(max_reflections=2))
+    cm, paths = trace(city, scenario, progress=False, return_paths=True)
+    written = write_insite_outputs(cm, tmp_path / "p2m", project="town", paths=paths)
+    assert sum(".paths." in p.name for p in written) == 2
+    for t in range(2):
+        back = read_paths_p2m(tmp_path / "p2m" / f"town.paths.t001_{t + 1:02d}.r003.p2m", tx=t)
+        mine = np.flatnonzero(paths.tx == t)
+        assert back.num_paths == len(mine) and set(back.interactions) == {"", "R", "R-R"}
+        key = lambda p, idx: np.array(sorted((int(p.rx[i]), float(p.delay_s[i])) for i in idx))  # noqa: E731
+        a, b = key(back, range(back.num_paths)), key(paths, mine)
+        np.testing.assert_array_equal(a[:, 0], b[:, 0])
+        np.testing.assert_allclose(a[:, 1], b[:, 1], rtol=1e-6)
+        # total power per receiver equals the map's (incoherent)
+        total = np.full(20, -np.inf)
+        for r in range(20):
+            here = back.power_dbm[back.rx == r]
+            total[r] = 10 * np.log10(np.sum(10 ** (here / 10))) if len(here) else -np.inf
+        np.testing.assert_allclose(total, cm.rx_power_dbm[t].ravel(), atol=1e-3)
+        np.testing.assert_allclose(np.sort(back.length_m), np.sort(paths.length_m[mine]), atol=1e-5)
