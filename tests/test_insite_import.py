@@ -180,7 +180,6 @@ PATHS_FILES = sorted(p for p in INSITE.rglob("*.p2m") if (parse_p2m_name(p) or (
 
 @pytest.mark.parametrize("path", PATHS_FILES, ids=lambda p: p.parent.name + "/" + p.name)
 def test_every_real_paths_file_parses(path):
-    from raytrace.insite import write_insite_outputs
     from raytrace.paths import read_paths_p2m
 
     paths = read_paths_p2m(path)
@@ -193,7 +192,6 @@ def test_every_real_paths_file_parses(path):
 
 
 def test_paths_generations():
-    from raytrace.insite import write_insite_outputs
     from raytrace.paths import read_paths_p2m
 
     new = read_paths_p2m(ROSSLYN / "outputFilesExample" / "model.paths.t001_01.r002.p2m")  # 3.2: 8 fields
@@ -206,7 +204,6 @@ def test_paths_generations():
 
 
 def test_truncated_paths_file(tmp_path):
-    from raytrace.insite import write_insite_outputs
     from raytrace.paths import read_paths_p2m
 
     lines = (ROSSLYN / "outputFilesExample" / "model.paths.t001_01.r002.p2m").read_text().splitlines()
