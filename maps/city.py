@@ -271,6 +271,66 @@ def city_from_parts(
     )
 
 
+def drop_duplicate_faces(city: City, tolerance_m: float = 1e-3) -> tuple[City, int]:
+    """``city`` without triangles that repeat another one (same three corners within ``tolerance_m``).
+
+    Of each set of copies the one of the lowest building index is kept, ground (-1) last: when two
+    InSite features define the same wall, the first file's (and its material) stays. Returns the
+    city and the number of triangles dropped.
+    """
+    if city.num_faces == 0:
+        return city, 0
+    corners = np.round(city.mesh.triangles / tolerance_m).astype(np.int64)
+    corners = np.sort(corners.view([("x", np.int64), ("y", np.int64), ("z", np.int64)]).reshape(len(corners), 3), axis=1)
+    key = corners.view(np.int64).reshape(len(corners), 9)
+    rank = np.where(city.face_building < 0, np.iinfo(np.int32).max, city.face_building)
+    order = np.lexsort((np.arange(city.num_faces), rank))
+    _, first = np.unique(key[order], axis=0, return_index=True)
+    keep = np.zeros(city.num_faces, dtype=bool)
+    keep[order[first]] = True
+    dropped = int((~keep).sum())
+    if dropped == 0:
+        return city, 0
+    mesh = trimesh.Trimesh(city.mesh.vertices, city.mesh.faces[keep], process=False)
+    return City(mesh=mesh, face_material=city.face_material[keep], materials=city.materials,
+                face_building=city.face_building[keep], building_height_m=city.building_height_m, crs=city.crs,
+                origin=city.origin, name=city.name, report={**city.report, "duplicate_faces_dropped": dropped},
+                custom_materials=city.custom_materials), dropped
+
+
+def clip_city(city: City, polygon_xy) -> City:
+    """The part of ``city`` inside the vertical prism over the convex ``polygon_xy`` ((n, 2) [m]).
+
+    Triangles crossing its sides are cut (trimesh plane slices); materials and buildings are
+    kept. InSite traces only the geometry inside a study area's boundary, so a comparison with
+    it must too. Raises InputError for a polygon that is not convex.
+    """
+    polygon = np.asarray(polygon_xy, dtype=float)
+    if len(polygon) >= 2 and np.allclose(polygon[0], polygon[-1]):
+        polygon = polygon[:-1]
+    edges = np.roll(polygon, -1, axis=0) - polygon
+    cross = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+    if len(polygon) < 3 or not (np.all(cross >= -1e-9) or np.all(cross <= 1e-9)):
+        raise InputError("the clipping boundary must be a convex polygon of at least 3 vertices")
+    orientation = 1.0 if cross.sum() > 0 else -1.0
+    inward = orientation * np.column_stack([-edges[:, 1], edges[:, 0], np.zeros(len(edges))])
+    origins = np.column_stack([polygon, np.zeros(len(polygon))])
+    parts = []
+    keys = np.column_stack([city.face_material, city.face_building])
+    for material, building in np.unique(keys, axis=0):
+        pick = np.flatnonzero((city.face_material == material) & (city.face_building == building))
+        vertices, faces = city.mesh.vertices, city.mesh.faces[pick]
+        for normal, origin in zip(inward, origins):
+            if len(faces) == 0:
+                break
+            vertices, faces = trimesh.intersections.slice_faces_plane(vertices, faces, normal, origin)[:2]
+        if len(faces):
+            parts.append((trimesh.Trimesh(vertices, faces, process=False), city.materials[material], int(building)))
+    report = {**city.report, "clipped_to": polygon.tolist(), "faces_before_clip": city.num_faces}
+    return city_from_parts(parts, city.building_height_m, crs=city.crs, origin=city.origin, name=city.name,
+                           report=report, custom_materials=city.custom_materials)
+
+
 # ---- loading ------------------------------------------------------------------------------
 
 

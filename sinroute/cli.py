@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from maps.errors import InputError, SinrouteError
@@ -117,17 +118,34 @@ def cmd_trace(args) -> int:
     from raytrace.tracer import resolve_city, trace
 
     out = _out_suffix(args.out, (".npz",), "--out")
-    scenario = _load_scenario_arg(args.scenario)
+    if args.max_reflections is not None and not 0 <= args.max_reflections <= 3:
+        raise InputError(f"must be an integer from 0 to 3, got {args.max_reflections}", key="--max-reflections")
+    project = None
+    if args.insite_project:
+        from raytrace.insite_project import load_insite_project
+
+        if args.city or args.scenario:
+            raise InputError("give either --insite-project or --city/--scenario, not both", key="--insite-project")
+        city, scenario, project = load_insite_project(args.insite_project, rx_set=args.rx_set,
+                                                      max_reflections=args.max_reflections)
+    else:
+        if args.rx_set is not None:
+            raise InputError("only with --insite-project", key="--rx-set")
+        scenario = _load_scenario_arg(args.scenario)
+        if args.max_reflections is not None:
+            scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=args.max_reflections))
+        city = resolve_city(args.city or "pisa-like", scenario, seed=args.seed)
     scenario.check_supported()
-    city = resolve_city(args.city, scenario, seed=args.seed)
     started = time.perf_counter()
     if args.p2m_dir:
         channel_map, paths = trace(city, scenario, return_paths=True)
     else:
         channel_map, paths = trace(city, scenario), None
     seconds = time.perf_counter() - started
+    if project is not None:
+        channel_map.meta["insite_project"] = project
     channel_map.save(out)
-    extra = {}
+    extra = {"insite_project_notes": project["notes"]} if project is not None else {}
     if args.p2m_dir:
         from raytrace.insite import write_insite_outputs
 
@@ -407,10 +425,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_scenario)
 
     p = sub.add_parser("trace", help="trace a scenario through a city into a channel map")
-    p.add_argument("--city", default="pisa-like",
-                   help="mesh file, preset name (pisa-like), 'flat' (ground only) or 'empty' (free space)")
+    p.add_argument("--city", help="mesh file, preset name (pisa-like, the default), 'flat' (ground only), "
+                                  "'empty' (free space), or any source 'city --from' reads")
     p.add_argument("--seed", type=int, default=0, help="seed of a preset city")
     p.add_argument("--scenario", help="scenario TOML (default: the paper's)")
+    p.add_argument("--insite-project", metavar="DIR",
+                   help="trace what a Wireless InSite project traced: its .city/.ter geometry and materials, "
+                        "transmitters, receiver grid, frequency and max_reflections (instead of --city/--scenario)")
+    p.add_argument("--rx-set", type=int, help="with --insite-project: the receiver grid set (default: the largest)")
+    p.add_argument("--max-reflections", type=int, help="override tracer.max_reflections (0 to 3)")
     p.add_argument("--out", required=True, help="output channel map (.npz)")
     p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) here")
     p.set_defaults(func=cmd_trace)

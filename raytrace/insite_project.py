@@ -1,0 +1,222 @@
+"""Trace what InSite traced: a City and a Scenario built from a Wireless InSite project folder.
+
+From the project's ``.setup``: the active geometry features (``.ter`` terrain and ``.city``
+files, with their dielectric layers as materials), the carrier frequency and bandwidth, the
+maximum number of reflections, and the antenna definitions. From its ``.txrx``: every active
+transmitter point with its power and antenna, and the receiver grid (origin, side1, side2,
+spacing, noise figure, antenna). Heights given against ``terrain`` stay heights above the ground;
+other references are turned into heights above the City's ground under the point.
+
+What sinroute cannot reproduce is refused or reported: non-grid receiver sets are refused (the
+tracer traces grids), antenna types other than isotropic and half-wave dipole are refused, and
+diffraction, transmission and diffuse scattering requested in the ``.setup`` are listed in the
+returned notes (sinroute traces line of sight and specular reflections only).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from maps.city import City, drop_duplicate_faces
+from maps.errors import InputError, NotSupportedError
+from maps.insite import Block, parse_keyword_file
+from maps.sources import city_from_sources
+
+from .insite import read_setup, read_txrx
+from .scenario import MAX_REFLECTIONS_SUPPORTED, Grid, Radio, Scenario, TracerSettings, Transmitter
+
+# InSite antenna ``type`` -> sinroute pattern
+ANTENNA_TYPES = {"isotropic": "isotropic", "halfwavedipole": "dipole", "half_wave_dipole": "dipole",
+                 "dipole": "dipole", "shortdipole": "dipole"}
+POLARIZATIONS = {"vertical": "V", "horizontal": "H", "v": "V", "h": "H"}
+
+
+def _one(folder: Path, pattern: str) -> Path:
+    found = sorted(folder.rglob(pattern))
+    if not found:
+        raise InputError(f"no {pattern} file in the project", source=str(folder))
+    if len(found) > 1:
+        names = ", ".join(str(p.relative_to(folder)) for p in found)
+        raise InputError(f"more than one {pattern} file ({names}); give the folder of one project", source=str(folder))
+    return found[0]
+
+
+def _features(setup: Path, top: Block) -> tuple[list[str], list[str]]:
+    """(files, notes): the active terrain/city/object features of a .setup."""
+    files, notes = [], []
+    for block in _walk(top):
+        if block.tag != "feature":
+            continue
+        flags = block.flags()
+        filename = block.value("filename")
+        if filename is None:
+            continue
+        path = (setup.parent / filename.replace("\\", "/")).resolve()
+        if "inactive" in flags:
+            notes.append(f"feature {filename} is inactive in the .setup and left out")
+            continue
+        if not path.is_file():
+            raise InputError(f"the .setup names the feature {filename!r}, which does not exist", source=str(setup))
+        if path.suffix.lower() not in (".city", ".ter"):
+            raise NotSupportedError(f"feature {filename!r}: only .city and .ter geometry is read "
+                                    f"(objects and foliage are not)")
+        files.append(str(path))
+    if not files:
+        raise InputError("the .setup has no active .city or .ter feature", source=str(setup))
+    return files, notes
+
+
+def _walk(block: Block):
+    for child in block.children:
+        yield child
+        yield from _walk(child)
+
+
+def _boundary(top: Block) -> np.ndarray | None:
+    """(n, 2) x-y polygon of the study area's ``boundary`` block, if the .setup has one."""
+    for block in _walk(top):
+        if block.tag == "boundary":
+            rows = [t.split() for _, t in block.lines]
+            points = [[float(r[0]), float(r[1])] for r in rows if len(r) == 3 and _is_number(r[0])]
+            if len(points) >= 3:
+                return np.asarray(points)
+    return None
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _antennas(setup: Path, top: Block) -> dict[int, tuple[str, str]]:
+    """antenna id -> (sinroute pattern, polarisation) of the .setup's antenna definitions."""
+    out = {}
+    for block in _walk(top):
+        if block.tag != "antenna" or block.value("antenna") is None:
+            continue
+        kind = (block.value("type") or "").strip()
+        pattern = ANTENNA_TYPES.get(kind.lower().replace(" ", "").replace("-", ""))
+        polarization = POLARIZATIONS.get((block.value("polarization") or "vertical").strip().lower())
+        out[int(block.value("antenna"))] = (pattern, polarization, kind, block.line)
+    return out
+
+
+def _antenna_of(role: Block | None, antennas: dict, txrx: Path, setup: Path, what: str) -> tuple[str, str]:
+    pattern_block = (role.find_all("pattern") or [None])[0] if role is not None else None
+    if pattern_block is None or pattern_block.value("antenna") is None:
+        return "isotropic", "V"
+    number = int(pattern_block.value("antenna"))
+    if number not in antennas:
+        raise InputError(f"{what} uses antenna {number}, which the .setup does not define", source=str(txrx))
+    pattern, polarization, kind, line = antennas[number]
+    if pattern is None:
+        raise NotSupportedError(f"{setup}: line {line}: antenna {number} of type {kind!r} is not modelled; "
+                                f"sinroute traces {', '.join(sorted(set(ANTENNA_TYPES)))} antennas")
+    if polarization is None:
+        raise NotSupportedError(f"{setup}: line {line}: antenna {number}: only vertical or horizontal polarisation")
+    rotation = [float(pattern_block.value(k) or 0.0) for k in ("rotation_x", "rotation_y", "rotation_z")]
+    if pattern != "isotropic" and any(abs(r) > 1e-9 for r in rotation):
+        raise NotSupportedError(f"{txrx}: {what}: rotated {pattern} antennas are not read yet (rotation {rotation})")
+    return pattern, polarization
+
+
+def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_reflections: int | None = None,
+                        rays_per_tx: int | None = None) -> tuple[City, Scenario, dict]:
+    """City, Scenario and notes of the InSite project in ``folder`` (see the module docstring)."""
+    from .tracer import ground_elevation_m
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("no such folder", source=str(folder))
+    setup_path = _one(folder, "*.setup")
+    txrx_path = _one(folder, "*.txrx")
+    setup_top = parse_keyword_file(setup_path)
+    setup = read_setup(setup_path)
+    files, notes = _features(setup_path, setup_top)
+    city = city_from_sources(files)
+    city, dropped = drop_duplicate_faces(city)
+    if dropped:
+        notes.append(f"{dropped} triangles repeat another feature's (the same wall in two files); the first "
+                     f"file's copy and material are kept")
+    boundary = _boundary(setup_top)
+    if boundary is not None:
+        from maps.city import clip_city
+
+        before = city.num_faces
+        city = clip_city(city, boundary)
+        notes.append(f"geometry clipped to the study area's boundary, as InSite traces it "
+                     f"({before} triangles -> {city.num_faces})")
+    antennas = _antennas(setup_path, setup_top)
+
+    for key, what in (("max_transmissions", "transmissions"), ("max_wedge_diffractions", "diffractions")):
+        for _, text in (line for b in _walk(setup_top) for line in b.lines):
+            parts = text.split()
+            if parts and parts[0] == key and len(parts) > 1 and parts[1] not in ("0", "0.0"):
+                notes.append(f"the .setup asks for {parts[1]} {what}; sinroute traces specular reflections only")
+    for block in _walk(setup_top):
+        if block.tag == "diffuse_scattering" and (block.value("enabled") or "").strip() == "yes":
+            notes.append("the .setup enables diffuse scattering; sinroute does not trace it")
+
+    blocks = {int(b.value("project_id")): b for b in parse_keyword_file(txrx_path).children
+              if b.value("project_id") is not None}
+    sets = read_txrx(txrx_path)
+    tx_list = []
+    for set_id, info in sorted(sets.items()):
+        block = blocks[set_id]
+        if not info.active or (block.value("is_transmitter") or "no").strip() != "yes":
+            continue
+        pattern, polarization = _antenna_of((block.find_all("transmitter") or [None])[0], antennas, txrx_path,
+                                            setup_path, f"set {set_id} ({info.name})")
+        ground = ground_elevation_m(city, info.vertices_m[:, :2])
+        for k, (x, y, z) in enumerate(info.vertices_m):
+            height = z if info.terrain_relative else z - ground[k]
+            if height <= 0:
+                raise InputError(f"set {set_id} ({info.name}) point {k + 1} is {height:.2f} m above the ground; "
+                                 f"transmitters must be above it", source=str(txrx_path))
+            name = info.name if len(info.vertices_m) == 1 else f"{info.name}_{k + 1}"
+            tx_list.append(Transmitter(name.replace(" ", "_"), float(x), float(y), float(height),
+                                       float(info.tx_power_dbm or 0.0), antenna=pattern, polarization=polarization))
+    if not tx_list:
+        raise InputError("no active transmitter set", source=str(txrx_path))
+
+    receivers = {s: i for s, i in sets.items() if i.active and (blocks[s].value("is_receiver") or "no").strip() == "yes"}
+    if rx_set is None:
+        grids = [s for s, i in receivers.items() if i.grid_shape is not None]
+        if not grids:
+            kinds = ", ".join(f"{s} ({i.kind})" for s, i in receivers.items()) or "none"
+            raise NotSupportedError(f"{txrx_path}: no receiver grid to trace; receiver sets: {kinds}")
+        rx_set = max(grids, key=lambda s: np.prod(receivers[s].grid_shape))
+    if rx_set not in receivers:
+        raise InputError(f"no active receiver set {rx_set}; receiver sets: {sorted(receivers)}", key="--rx-set")
+    rx = receivers[rx_set]
+    if rx.grid_shape is None:
+        raise NotSupportedError(f"{txrx_path}: receiver set {rx_set} is a {rx.kind}, not a grid; sinroute traces grids")
+    nx, ny = rx.grid_shape
+    x0, y0, z0 = rx.vertices_m[0]
+    altitude = z0 if rx.terrain_relative else z0 - float(ground_elevation_m(city, [[x0, y0]])[0])
+    rx_pattern, rx_polarization = _antenna_of((blocks[rx_set].find_all("receiver") or [None])[0], antennas,
+                                              txrx_path, setup_path, f"set {rx_set} ({rx.name})")
+    grid = Grid(x0_m=float(x0), y0_m=float(y0), nx=nx, ny=ny, cell_m=float(rx.spacing_m), altitude_m=float(altitude),
+                antenna=rx_pattern, polarization=rx_polarization)
+
+    if setup.get("frequency_hz") is None:
+        raise InputError("no CarrierFrequency in the .setup", source=str(setup_path))
+    radio = Radio(frequency_hz=setup["frequency_hz"], bandwidth_hz=setup.get("bandwidth_hz") or Radio().bandwidth_hz,
+                  noise_figure_db=rx.noise_figure_db if rx.noise_figure_db is not None else 0.0)
+    depth = max_reflections if max_reflections is not None else setup.get("max_reflections")
+    if depth is None:
+        depth = TracerSettings().max_reflections
+        notes.append(f"the .setup gives no max_reflections; using {depth}")
+    if depth > MAX_REFLECTIONS_SUPPORTED:
+        raise NotSupportedError(f"{setup_path}: max_reflections {depth}: sinroute traces up to "
+                                f"{MAX_REFLECTIONS_SUPPORTED}; pass --max-reflections to trace fewer")
+    tracer = TracerSettings(max_reflections=int(depth), **({"rays_per_tx": rays_per_tx} if rays_per_tx else {}))
+    scenario = Scenario(radio=radio, grid=grid, tx=tuple(tx_list), tracer=tracer)
+    info = {"project": str(folder), "setup": str(setup_path), "txrx": str(txrx_path), "features": files,
+            "rx_set": rx_set, "notes": notes}
+    return city, scenario, info

@@ -1,0 +1,96 @@
+#!/usr/bin/env python
+"""Benchmark the tracer: how its time, paths and memory grow with depth, scene and receivers.
+
+Cases (each in its own process, so peak memory (ru_maxrss) is the case's own):
+
+- the default scenario (pisa-like city, 5 gNBs, 20 x 20 receivers at 150 m) at depth 0, 1, 2, 3;
+- Sionna's ``florence`` scene, five transmitters 25 m above open ground, the same grid, depth 2;
+- the default city and gNBs with a 100 x 100 receiver grid (10 m cells), depth 2.
+
+Printed per case: scene, triangles, planar faces, transmitters, receivers, depth, seconds (the
+trace alone; kernels are compiled at install and cached), paths, peak MB; and a JSON summary.
+Target (issue "ray tracer"): the default demo at depth 2 stays under 5 s.
+
+    python scripts/bench_trace.py [--rays 100000] [--out runs/bench_trace]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+CASES = [
+    {"scene": "pisa-like", "depth": 0}, {"scene": "pisa-like", "depth": 1}, {"scene": "pisa-like", "depth": 2},
+    {"scene": "pisa-like", "depth": 3}, {"scene": "sionna:florence", "depth": 2},
+    {"scene": "pisa-like", "depth": 2, "grid": 100},
+]
+
+
+def run_case(case: dict, rays: int) -> dict:
+    from maps.procedural import procedural_city
+    from maps.sources import city_from_sources
+    from raytrace.faces import planar_faces
+    from raytrace.scenario import Grid, Transmitter, default_scenario
+    from raytrace.specular import warm_up
+    from raytrace.tracer import trace
+
+    warm_up()
+    scenario = default_scenario()
+    if case["scene"] == "pisa-like":
+        city = procedural_city("pisa-like", seed=0)
+    else:
+        sys.path.insert(0, str(Path(__file__).parent))
+        from crosscheck_sionna import TARGETS, open_ground_sites
+
+        city = city_from_sources([case["scene"]])
+        sites = open_ground_sites(city, TARGETS)
+        scenario = replace(scenario, grid=Grid(x0_m=-475.0, y0_m=-475.0),
+                           tx=tuple(Transmitter(f"t{i}", float(x), float(y)) for i, (x, y) in enumerate(sites)))
+    if "grid" in case:
+        n = case["grid"]
+        scenario = replace(scenario, grid=replace(scenario.grid, nx=n, ny=n, cell_m=1000.0 / n,
+                                                  x0_m=500.0 / n, y0_m=500.0 / n))
+    scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=case["depth"], rays_per_tx=rays))
+    started = time.perf_counter()
+    _, paths = trace(city, scenario, progress=False, return_paths=True)
+    seconds = time.perf_counter() - started
+    return {"scene": case["scene"], "triangles": city.num_faces, "planar_faces": planar_faces(city).num_faces,
+            "transmitters": scenario.num_tx, "receivers": scenario.grid.nx * scenario.grid.ny,
+            "depth": case["depth"], "seconds": seconds, "paths": paths.num_paths,
+            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rays", type=int, default=100_000, help="rays_per_tx (default 100000, the tracer's default)")
+    parser.add_argument("--out", type=Path, default=Path("runs/bench_trace"))
+    parser.add_argument("--case", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.case is not None:
+        print(json.dumps(run_case(json.loads(args.case), args.rays)))
+        return 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    header = f"{'scene':<17} {'triangles':>9} {'faces':>6} {'tx':>3} {'rx':>6} {'depth':>5} {'seconds':>8} {'paths':>8} {'peak MB':>8}"
+    print(header)
+    rows = []
+    for case in CASES:
+        done = subprocess.run([sys.executable, __file__, "--case", json.dumps(case), "--rays", str(args.rays)],
+                              check=True, capture_output=True, text=True)
+        row = json.loads(done.stdout.strip().splitlines()[-1])
+        rows.append(row)
+        print(f"{row['scene']:<17} {row['triangles']:>9} {row['planar_faces']:>6} {row['transmitters']:>3} "
+              f"{row['receivers']:>6} {row['depth']:>5} {row['seconds']:>8.2f} {row['paths']:>8} {row['peak_mb']:>8.0f}",
+              flush=True)
+    (args.out / "bench_trace.json").write_text(json.dumps({"rays_per_tx": args.rays, "cases": rows}, indent=2))
+    print(f"wrote {args.out / 'bench_trace.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
