@@ -1,0 +1,113 @@
+"""Trace what InSite traced: the DeepMIMO Los Angeles project, against its own exports."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from maps.buildings import ground_plane
+from maps.city import city_from_parts, clip_city, drop_duplicate_faces
+from maps.errors import InputError
+from raytrace.compare import compare_channels
+from raytrace.insite import import_insite
+from raytrace.insite_project import load_insite_project
+from raytrace.paths import read_paths_p2m
+from raytrace.tracer import trace
+from sinroute.cli import main
+
+from .conftest import SHARED
+
+LA = SHARED / "data" / "insite" / "jmoraispk__DeepMIMO" / "la_3p5ghz"
+
+
+@pytest.fixture(scope="module")
+def la_project():
+    return load_insite_project(LA)
+
+
+def test_the_project_becomes_a_scenario(la_project):
+    city, scenario, info = la_project
+    assert [t.name for t in scenario.tx] == ["BS1", "BS2", "BS3"]
+    assert all(t.height_m == 6.0 and t.power_dbm == 0.0 and t.antenna == "isotropic" for t in scenario.tx)
+    g = scenario.grid
+    assert (g.nx, g.ny, g.cell_m, g.altitude_m) == (81, 57, 2.5, 2.0)
+    assert scenario.radio.frequency_hz == 3.5e9 and scenario.radio.bandwidth_hz == 10e6
+    assert scenario.radio.noise_figure_db == 3.0 and scenario.tracer.max_reflections == 3
+    assert info["rx_set"] == 4 and len(info["features"]) == 3
+    # roads.city repeats the walls of buildings.city: the copies go, the buildings' concrete stays
+    assert any("repeat" in n for n in info["notes"]) and any("clipped" in n for n in info["notes"])
+    assert "insite_itu_concrete_3_5_ghz" in city.materials and city.custom_materials["insite_itu_concrete_3_5_ghz"].thickness_m == 0.3
+    # the study area is x -130..130, y -101..101: nothing of the city is left outside
+    assert city.bounds_m[0, 0] >= -130.4 and city.bounds_m[1, 0] <= 129.9
+
+
+def test_synthetic_against_real_on_a_subsampled_grid(la_project):
+    """Every 4th receiver of the 81 x 57 grid (21 x 15), all three stations, up to 3 reflections."""
+    city, scenario, _ = la_project
+    grid = replace(scenario.grid, nx=21, ny=15, cell_m=10.0)
+    synthetic, paths = trace(city, replace(scenario, grid=grid), progress=False, return_paths=True)
+    real = import_insite(LA)
+    metrics = compare_channels(synthetic, real)
+    power = metrics["rx_power"]
+    assert metrics["common_cells"] == 21 * 15
+    assert power["median_abs_db"] < 3.0  # the issue's goal, met on the full grid too (1.3 dB)
+    assert power["pearson"] > 0.85
+    # The line of sight is the same link by link: InSite's paths files against ours.
+    index = (np.arange(15)[:, None] * 4 * 81 + np.arange(21)[None, :] * 4).ravel()  # subsampled -> full grid
+    for t in range(3):
+        insite = read_paths_p2m(next((LA / "insite" / "study_area").glob(f"insite.paths.t001_0{t + 1}.r004.p2m")))
+        theirs = set(np.flatnonzero(np.isin(index, insite.rx[insite.interactions == ""])))
+        ours = set(paths.rx[(paths.tx == t) & (paths.interactions == "")].tolist())
+        assert len(theirs ^ ours) <= 0.03 * len(index), (t, len(theirs), len(ours))
+    # Links only one tracer reaches: the receivers InSite reports no path for but sinroute reaches
+    # by wall reflections (see the README); measured 14 % of the full grid's links.
+    assert power["only_one_reaches"] < 0.2
+
+
+def test_trace_insite_project_from_the_cli(tmp_path, capsys):
+    out = tmp_path / "synth.npz"
+    assert main(["trace", "--insite-project", str(LA), "--max-reflections", "1", "--out", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["num_tx"] == 3 and summary["grid"]["nx"] == 81 and out.is_file()
+    assert any("repeat" in n for n in summary["insite_project_notes"])
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--insite-project", "LA", "--city", "flat"], "either --insite-project or --city"),
+    (["--insite-project", "/nonexistent"], "no such folder"),
+    (["--rx-set", "2"], "--rx-set: only with --insite-project"),
+    (["--max-reflections", "5"], "--max-reflections: must be an integer from 0 to 3"),
+])
+def test_trace_insite_project_errors(tmp_path, capsys, argv, needle):
+    argv = [str(LA) if a == "LA" else a for a in argv]
+    out = tmp_path / "x.npz"
+    assert main(["trace", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0] and not out.exists()
+
+
+def test_a_folder_without_a_setup_is_refused(tmp_path):
+    (tmp_path / "x.txrx").write_text("Format type:keyword version: 1.1.0\n")
+    with pytest.raises(InputError, match=r"no \*\.setup file"):
+        load_insite_project(tmp_path)
+
+
+def test_drop_duplicate_faces_keeps_the_first_building():
+    box = trimesh.creation.box([10.0, 10.0, 10.0])
+    city = city_from_parts([(box, "concrete", 0), (box.copy(), "brick", 1),
+                            (ground_plane(-50, -50, 50, 50), "concrete", -1)], [10.0, 10.0])
+    clean, dropped = drop_duplicate_faces(city)
+    assert dropped == 12 and clean.num_faces == 14
+    assert set(clean.face_building.tolist()) == {0, -1}
+    assert drop_duplicate_faces(clean)[1] == 0
+
+
+def test_clip_city_cuts_faces_at_the_boundary():
+    city = city_from_parts([(ground_plane(-100, -100, 100, 100), "concrete", -1)], [])
+    clipped = clip_city(city, [[-50, -20], [50, -20], [50, 20], [-50, 20]])
+    np.testing.assert_allclose(clipped.bounds_m[:, :2], [[-50, -20], [50, 20]])
+    assert clipped.mesh.area == pytest.approx(100 * 40)
+    with pytest.raises(InputError, match="convex"):
+        clip_city(city, [[0, 0], [10, 0], [1, 1], [0, 10]])
