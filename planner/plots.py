@@ -62,7 +62,7 @@ def plot_sinr_paths(
         ax.annotate(f"{name} ({tx_z:.0f} m)", (tx_x, tx_y), textcoords="offset points", xytext=(6, 6), color="white",
                     fontsize=8, weight="bold")
     for k, (name, path) in enumerate(paths.items()):
-        style = PATH_STYLES.get(name, {"color": _EXTRA_COLORS[k % len(_EXTRA_COLORS)], "linewidth": 2.0})
+        style = _base_style(name, k)
         cells = np.asarray(path)
         # paths that share cells are drawn side by side, a fraction of a cell apart
         offset = (k - (len(paths) - 1) / 2) * 0.12 * cell
@@ -84,3 +84,47 @@ def plot_sinr_paths(
     with atomic_path(out_png) as tmp:
         fig.savefig(tmp)
     plt.close(fig)
+
+
+def _base_style(name: str, index: int) -> dict:
+    return PATH_STYLES.get(name, {"color": _EXTRA_COLORS[index % len(_EXTRA_COLORS)], "linewidth": 2.0})
+
+
+def _style(name: str, index: int) -> dict:
+    """As on the heatmap, but grey instead of white on a white background."""
+    base = _base_style(name, index)
+    return {**base, "color": "0.45" if base.get("color") == "white" else base["color"]}
+
+
+def plot_along_paths(
+    channel_map: ChannelMap,
+    paths: dict[str, list[tuple[int, int]]],
+    goal: tuple[int, int],
+    out_residual_png: str | os.PathLike,
+    out_sinr_png: str | os.PathLike,
+) -> None:
+    """The paper's Figures 7 and 8: for each path, the residual distance to the goal [m] and the
+    SINR of the serving station [dB] at every step (cell) along it."""
+    cell = channel_map.cell_m
+    gx, gy = channel_map.x_m[goal[0]], channel_map.y_m[goal[1]]
+    sinr = channel_map.sinr_db
+    for out, what in ((out_residual_png, "residual"), (out_sinr_png, "sinr")):
+        fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
+        for i, (name, path) in enumerate(paths.items()):
+            cells = np.asarray(path, dtype=int)
+            steps = np.arange(len(cells))
+            if what == "residual":
+                values = np.hypot(channel_map.x_m[cells[:, 0]] - gx, channel_map.y_m[cells[:, 1]] - gy)
+            else:
+                values = sinr[cells[:, 1], cells[:, 0]]
+            ax.plot(steps, values, label=name, drawstyle="steps-post" if what == "sinr" else "default", **_style(name, i))
+        ax.set_xlabel(f"step (one cell, {cell:g} m)")
+        ax.set_ylabel("residual distance to the destination [m]" if what == "residual" else "SINR [dB]")
+        ax.set_title("Residual distance along each path (cf. the paper's Fig. 7)" if what == "residual"
+                     else "SINR along each path (cf. the paper's Fig. 8)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, format="png")
+        plt.close(fig)

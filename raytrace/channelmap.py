@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -141,6 +141,18 @@ class ChannelMap:
         steps = np.concatenate([np.diff(self.x_m), np.diff(self.y_m)])
         # files print coordinates with a few significant digits (InSite: about 6), hence 0.1 % of a cell
         return bool(len(steps) == 0 or np.allclose(steps, steps[0], rtol=0.0, atol=1e-3 * abs(steps[0])))
+
+    def subsample(self, step: int) -> "ChannelMap":
+        """Every ``step``-th cell along x and y of a grid map (the first cell kept): a coarser
+        flight grid over the same channels, e.g. for planning on a 2.5 m InSite grid."""
+        if not self.is_grid:
+            raise InputError("only a grid map can be subsampled (this one holds scattered points)")
+        if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+            raise InputError(f"the step must be a positive integer, got {step!r}")
+        z = self.z_m if self.z_m.ndim == 0 else self.z_m[::step, ::step]
+        return replace(self, x_m=self.x_m[::step], y_m=self.y_m[::step], z_m=z,
+                       rx_power_dbm=self.rx_power_dbm[:, ::step, ::step],
+                       meta={**self.meta, "subsampled": {"step": int(step), "from": [self.nx, self.ny]}})
 
     # ---- derived -------------------------------------------------------------------------
 

@@ -363,7 +363,10 @@ def cmd_compare(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
-    run_demo(Path(args.out), scenario_path=args.scenario, seed=args.seed, city=args.city)
+    if args.episodes is not None and args.episodes < 1:
+        raise InputError(f"must be a positive integer, got {args.episodes}", key="--episodes")
+    run_demo(Path(args.out), scenario_path=args.scenario, seed=args.seed, city=args.city, train=not args.no_train,
+             episodes=args.episodes)
     return 0
 
 
@@ -508,8 +511,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_weight_options(p)
     p.set_defaults(func=cmd_pareto)
 
-    p = sub.add_parser("demo", help="city -> channels -> optimal and shortest paths -> picture and table")
+    p = sub.add_parser("demo", help="city -> channels -> optimal, shortest, actor-critic and double DQN paths -> "
+                                     "pictures, Table II and report.md")
     p.add_argument("--out", default="runs/demo", help="output folder")
+    p.add_argument("--no-train", action="store_true", help="skip the two agents (exact planners only, a few seconds)")
+    p.add_argument("--episodes", type=int, help="training episodes of each agent (default: each agent's default)")
     p.add_argument("--scenario", help="scenario TOML (default: the paper's)")
     p.add_argument("--city", default="pisa-like", help="as for 'trace'")
     p.add_argument("--seed", type=int, default=0, help="seed of the procedural city")

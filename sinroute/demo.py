@@ -1,7 +1,10 @@
-"""`sinroute demo`: the whole chain on the built-in default, into one folder.
+"""`sinroute demo`: the whole chain on the built-in default, into one folder, and the paper reproduced.
 
-city.glb -> scenario.toml -> channels.npz -> plan_optimal.json, plan_shortest.json ->
-sinr_paths.png, and a table of both plans like the paper's Table II (also table.md).
+city.glb -> scenario.toml -> channels.npz -> plan_optimal.json, plan_shortest.json; then the
+actor-critic and the double DQN trained on the same map (one per core, at the same time), their
+plans, sinr_paths.png with all four paths, the paper's Figures 7 and 8 (residual distance and
+SINR along each path), table.md (Table II) and report.md, which holds it all together.
+``train=False`` skips the agents (a few seconds instead of about forty).
 """
 
 from __future__ import annotations
@@ -13,7 +16,8 @@ from pathlib import Path
 
 from maps.fileio import write_text_atomic
 from planner import PLANNERS, GridGraph, default_start_goal, make_plan
-from planner.plots import plot_sinr_paths
+from planner.plots import plot_along_paths, plot_sinr_paths
+from planner.runs import AGENT_NAMES, train_agents
 from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
 from raytrace.tracer import resolve_city, trace
 
@@ -21,6 +25,13 @@ from . import __version__
 
 #: The paper's Table II, for reference beside ours (its map is a Wireless InSite trace of real Pisa).
 PAPER_TABLE_II = {"AC (paper)": (2.626, 7, 5.7), "DDQN (paper)": (2.220, 7, 5.6)}
+
+
+PAPER_NOTE = (
+    "The paper's rows come from its own channels (Wireless InSite over real Pisa, with reflections and "
+    "diffraction) and its reward (SINR over residual distance); ours from sinroute's trace of the procedural "
+    "pisa-like city (line of sight and up to two specular reflections) and the cost reward (flight time, "
+    "handovers, SINR shortfall), whose exact optimum bounds every learned path.")
 
 
 def format_table(plans: dict) -> str:
@@ -40,7 +51,8 @@ def format_table(plans: dict) -> str:
     return "\n".join(lines)
 
 
-def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city: str = "pisa-like") -> dict:
+def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city: str = "pisa-like",
+             train: bool = True, episodes: int | None = None) -> dict:
     """Run the chain into ``out``; returns the plans by method. Prints progress and the table."""
     started = time.perf_counter()
     scenario = load_scenario(scenario_path) if scenario_path else default_scenario()
@@ -69,26 +81,27 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
         )
         plans[method].save_json(out / f"plan_{method}.json")
 
-    plot_sinr_paths(
-        channel_map,
-        {name: plan.path for name, plan in plans.items()},
-        out / "sinr_paths.png",
-        start=start,
-        goal=goal,
-        title=f"sinroute demo: {city_obj.name}, optimal and shortest paths",
-    )
+    evaluations = train_agents(channels_file, out, seed=seed, episodes=episodes) if train else {}
+    for algo, evaluation in evaluations.items():
+        plans[AGENT_NAMES[algo]] = make_plan(
+            graph, AGENT_NAMES[algo], start, goal, [tuple(c) for c in evaluation["path"]],
+            provenance={"run": str(out / algo), "seed": seed, "episodes": evaluation["episodes"],
+                        "sinroute_version": __version__})
+        plans[AGENT_NAMES[algo]].save_json(out / f"plan_{algo}.json")
+
+    paths = {name: plan.path for name, plan in plans.items()}
+    names = " and ".join([", ".join(list(paths)[:-1]), list(paths)[-1]]) if len(paths) > 1 else list(paths)[0]
+    plot_sinr_paths(channel_map, paths, out / "sinr_paths.png", start=start, goal=goal,
+                    title=f"sinroute demo: {city_obj.name}, {names} paths")
+    plot_along_paths(channel_map, paths, goal, out / "fig7_residual_distance.png", out / "fig8_sinr_along_path.png")
     table = format_table(plans)
     paper = "\n".join(
         f"| {name} | {sinr:.3f} | {handovers} | {km:.1f} | | | | |" for name, (sinr, handovers, km) in PAPER_TABLE_II.items()
     )
-    write_text_atomic(
-        out / "table.md",
-        "# Plans from A to B (cf. the paper's Table II)\n\n"
-        + table + "\n" + paper + "\n\n"
-        "The paper's rows come from its own channel data (Wireless InSite over real Pisa, with reflections and "
-        "diffraction) and its learned agents; ours from sinroute's line-of-sight trace of the pisa-like city "
-        "and the exact planners.\n",
-    )
+    write_text_atomic(out / "table.md", "# Plans from A to B (cf. the paper's Table II)\n\n" + table + "\n" + paper
+                      + "\n\n" + PAPER_NOTE + "\n")
+    write_text_atomic(out / "report.md", _report(scenario, city_obj, channel_map, start, goal, table + "\n" + paper,
+                                                 evaluations, plans))
     summary = {
         "sinroute_version": __version__,
         "city": city_obj.name,
@@ -100,5 +113,50 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     }
     write_text_atomic(out / "demo.json", json.dumps(summary, indent=2) + "\n")
     print(table)
-    print(f"\nwrote {', '.join(summary['files'])} to {out}/ in {summary['seconds']} s", file=sys.stderr)
+    print(f"\nreport: {out / 'report.md'}", file=sys.stderr)
+    print(f"wrote {', '.join(summary['files'])} to {out}/ in {summary['seconds']} s", file=sys.stderr)
     return plans
+
+
+def _report(scenario, city, channel_map, start, goal, table: str, evaluations: dict, plans: dict) -> str:
+    """runs/demo/report.md: the paper's scenario, the map with the four paths, learning curves,
+    Figures 7 and 8 and Table II, readable on its own."""
+    radio, grid, tracer = scenario.radio, scenario.grid, scenario.tracer
+    sites = ", ".join(f"{t.name} ({t.x_m:g}, {t.y_m:g})" for t in scenario.tx)
+    lines = [
+        "# sinroute demo: the paper's scenario reproduced", "",
+        "## Scenario", "",
+        f"- City: {city.name} ({city.num_buildings} buildings, {city.num_faces} triangles), a procedural stand-in "
+        "for the paper's Pisa.",
+        f"- {scenario.num_tx} gNBs {scenario.tx[0].height_m:g} m above the ground at {sites} m, "
+        f"{scenario.tx[0].power_dbm:g} dBm, {scenario.tx[0].antenna} antennas.",
+        f"- {radio.frequency_hz / 1e9:g} GHz, {radio.bandwidth_hz / 1e6:g} MHz, noise figure {radio.noise_figure_db:g} dB "
+        f"(noise {channel_map.noise_dbm:.2f} dBm).",
+        f"- Flight grid {grid.nx} x {grid.ny} cells of {grid.cell_m:g} m at {grid.altitude_m:g} m; "
+        f"from A {tuple(start)} to B {tuple(goal)}.",
+        f"- Tracer: line of sight and up to {tracer.max_reflections} specular reflections "
+        f"(ground {'included' if tracer.ground_reflection else 'excluded'}), {tracer.combine} sum of paths.",
+        "",
+        "## SINR map and paths", "", "![SINR and paths](sinr_paths.png)", "",
+    ]
+    if evaluations:
+        lines += ["## Learning curves", ""]
+        for algo, evaluation in evaluations.items():
+            m = evaluation["metrics"]
+            gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
+            lines += [f"{AGENT_NAMES[algo]}: {evaluation['episodes']} episodes in {evaluation['train_seconds']:.0f} s "
+                      f"(seed {evaluation['seed']}); the greedy policy reaches B: {m['reached']}, cost gap to the "
+                      f"exact optimum {gap}. Run folder: `{algo}/`.", "", f"![{algo} learning curve]({algo}/learning_curve.png)", ""]
+    else:
+        lines += ["The agents were not trained in this run (`--no-train`).", ""]
+    lines += [
+        "## Residual distance to the destination (cf. Fig. 7)", "", "![Fig. 7](fig7_residual_distance.png)", "",
+        "## SINR along each path (cf. Fig. 8)", "", "![Fig. 8](fig8_sinr_along_path.png)", "",
+        "## Table II", "", table, "", PAPER_NOTE, "",
+        "What differs from the paper: the city is procedural, not Pisa; the channels are traced by sinroute "
+        "(no diffraction), so the map is smoother and interference-limited at 150 m; the agents optimise the cost "
+        "reward, which makes the shortest route with few handovers optimal here, where the paper's reward "
+        "favours long detours through high SINR (7 handovers, 5.6-5.7 km against our "
+        + ", ".join(f"{p.metrics['distance_km']:.2f} km" for p in plans.values()) + ").", "",
+    ]
+    return "\n".join(lines)

@@ -15,11 +15,19 @@ def run(capsys, *argv):
 
 def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml):
     out = tmp_path / "demo"
-    code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml)
+    code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml, "--episodes", "150")
     assert code == 0
     for name in ("city.glb", "scenario.toml", "channels.npz", "plan_optimal.json", "plan_shortest.json",
-                 "sinr_paths.png", "table.md", "demo.json"):
+                 "plan_ac.json", "plan_ddqn.json", "sinr_paths.png", "fig7_residual_distance.png",
+                 "fig8_sinr_along_path.png", "table.md", "report.md", "demo.json", "ac/learning_curve.png",
+                 "ddqn/metrics.csv"):
         assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    for needle in ("## Table II", "| actor-critic |", "| double DQN |", "| AC (paper) | 2.626 | 7 | 5.7",
+                   "| DDQN (paper) | 2.220 | 7 | 5.6", "![Fig. 7](fig7_residual_distance.png)",
+                   "(ac/learning_curve.png)", "What differs from the paper"):
+        assert needle in report, needle
+    assert len((out / "ddqn" / "metrics.csv").read_text().splitlines()) == 151
     assert (out / "sinr_paths.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| optimal |" in stdout and "| shortest |" in stdout and "Average SINR (dB)" in stdout
     plan = json.loads((out / "plan_optimal.json").read_text())
@@ -33,6 +41,13 @@ def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml):
     assert plan["cost"] <= shortest["cost"] + 1e-9
     assert len(shortest["path"]) <= len(plan["path"])
     assert not list(out.glob(".*tmp*")), "temporary files left behind"
+
+
+def test_demo_without_training(tmp_path, capsys, small_scenario_toml):
+    out = tmp_path / "demo"
+    code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml, "--no-train")
+    assert code == 0 and "| optimal |" in stdout and "actor-critic" not in stdout
+    assert "not trained" in (out / "report.md").read_text() and not (out / "ac").exists()
 
 
 def test_city_info_scenario_trace_plan_chain(tmp_path, capsys, small_scenario_toml):
