@@ -29,7 +29,7 @@ from .fileio import require_file
 from .geo import frame_for_lonlat
 from .materials import MATERIALS, fixed_material
 
-INSITE_GEOMETRY_SUFFIXES = (".city", ".ter")
+INSITE_GEOMETRY_SUFFIXES = (".city", ".ter", ".object")
 
 
 @dataclass
@@ -202,9 +202,9 @@ def city_from_insite(paths: list[str | Path]) -> City:
             raise InputError(f"not an InSite geometry file (allowed: {', '.join(INSITE_GEOMETRY_SUFFIXES)})",
                              source=str(path))
         root = parse_keyword_file(path)
-        tops = [b for b in root.children if b.tag in ("city", "terrain")]
+        tops = [b for b in root.children if b.tag in ("city", "terrain", "object")]
         if not tops:
-            raise InputError("no begin_<city> or begin_<terrain> block", source=str(path))
+            raise InputError("no begin_<city>, begin_<terrain> or begin_<object> block", source=str(path))
         for top in tops:
             ids, materials = _materials(top, path)
             custom.update(materials)
@@ -216,7 +216,7 @@ def city_from_insite(paths: list[str | Path]) -> City:
                     lon = lat = 0.0
                 if (lon, lat) != (0.0, 0.0):
                     reference_lonlat = (lon, lat)
-                if top.tag == "city" and "terrain" in reference.flags():
+                if top.tag in ("city", "object") and "terrain" in reference.flags():
                     city_on_terrain = True
             num_faces = 0
             for group in top.find_all("structure_group"):
@@ -224,7 +224,7 @@ def city_from_insite(paths: list[str | Path]) -> City:
                     v, t, m, count = _faces(structure, path, ids)
                     num_faces += count
                     if len(t):
-                        (buildings if top.tag == "city" else terrain).append((v, t, m))
+                        (terrain if top.tag == "terrain" else buildings).append((v, t, m))
             face_counts[path.name] = num_faces
 
     terrain_mesh = None

@@ -59,12 +59,12 @@ def _features(setup: Path, top: Block) -> tuple[list[str], list[str]]:
             continue
         if not path.is_file():
             raise InputError(f"the .setup names the feature {filename!r}, which does not exist", source=str(setup))
-        if path.suffix.lower() not in (".city", ".ter"):
-            raise NotSupportedError(f"feature {filename!r}: only .city and .ter geometry is read "
-                                    f"(objects and foliage are not)")
+        if path.suffix.lower() not in (".city", ".ter", ".object"):
+            raise NotSupportedError(f"feature {filename!r}: only .city, .ter and .object geometry is read "
+                                    f"(foliage is not)")
         files.append(str(path))
     if not files:
-        raise InputError("the .setup has no active .city or .ter feature", source=str(setup))
+        raise InputError("the .setup has no active .city, .ter or .object feature", source=str(setup))
     return files, notes
 
 
@@ -72,6 +72,18 @@ def _walk(block: Block):
     for child in block.children:
         yield child
         yield from _walk(child)
+
+
+def _txrx_of(setup: Path, top: Block) -> Path | None:
+    """The .txrx file the .setup names in its ``txrx_sets`` block, if it names one."""
+    for block in _walk(top):
+        if block.tag == "txrx_sets" and block.value("filename"):
+            path = (setup.parent / block.value("filename").replace("\\", "/")).resolve()
+            if not path.is_file():
+                raise InputError(f"the .setup names the txrx file {block.value('filename')!r}, which does not exist",
+                                 source=str(setup))
+            return path
+    return None
 
 
 def _boundary(top: Block) -> np.ndarray | None:
@@ -134,8 +146,8 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
     if not folder.is_dir():
         raise InputError("no such folder", source=str(folder))
     setup_path = _one(folder, "*.setup")
-    txrx_path = _one(folder, "*.txrx")
     setup_top = parse_keyword_file(setup_path)
+    txrx_path = _txrx_of(setup_path, setup_top) or _one(folder, "*.txrx")
     setup = read_setup(setup_path)
     files, notes = _features(setup_path, setup_top)
     city = city_from_sources(files)
