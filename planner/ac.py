@@ -61,7 +61,9 @@ class ACConfig:
     the batch of copies (keeps its scale, hence the actor's steps, independent of the
     reward's); entropy_coef : weight of an entropy bonus on the actor (0 = the paper's loss),
     annealed linearly to entropy_coef_end over the episodes (without it the policy collapses
-    onto hovering before it has found the goal); exploring_starts : share of training episodes
+    onto hovering before it has found the goal; annealed to 0 instead of 0.01, or with 75 %
+    exploring starts instead of 90 %, 1 seed in 10 on the default map with reflections ended
+    pressed against the grid's edge); exploring_starts : share of training episodes
     that begin in a random cell; hidden : hidden layer widths (the paper's 3 x 64); fourier :
     frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); checkpoint_every : episodes between checkpoints.
@@ -80,8 +82,8 @@ class ACConfig:
     actor_signal: str = "advantage"
     normalize_signal: bool = False
     entropy_coef: float = 0.1
-    entropy_coef_end: float = 0.0
-    exploring_starts: float = 0.75
+    entropy_coef_end: float = 0.01
+    exploring_starts: float = 0.9
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8
     reward_scale: float | None = None
