@@ -90,9 +90,8 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
         plans[AGENT_NAMES[algo]].save_json(out / f"plan_{algo}.json")
 
     paths = {name: plan.path for name, plan in plans.items()}
-    names = " and ".join([", ".join(list(paths)[:-1]), list(paths)[-1]]) if len(paths) > 1 else list(paths)[0]
     plot_sinr_paths(channel_map, paths, out / "sinr_paths.png", start=start, goal=goal,
-                    title=f"sinroute demo: {city_obj.name}, {names} paths")
+                    title=f"sinroute demo: {city_obj.name}, {len(paths)} plans from A to B")
     plot_along_paths(channel_map, paths, goal, out / "fig7_residual_distance.png", out / "fig8_sinr_along_path.png")
     table = format_table(plans)
     paper = "\n".join(
@@ -116,6 +115,11 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     print(f"\nreport: {out / 'report.md'}", file=sys.stderr)
     print(f"wrote {', '.join(summary['files'])} to {out}/ in {summary['seconds']} s", file=sys.stderr)
     return plans
+
+
+def _range(values, unit: str) -> str:
+    low, high = min(values), max(values)
+    return f"{low:g} {unit}" if low == high else f"{low:g}-{high:g} {unit}"
 
 
 def _report(scenario, city, channel_map, start, goal, table: str, evaluations: dict, plans: dict) -> str:
@@ -157,6 +161,7 @@ def _report(scenario, city, channel_map, start, goal, table: str, evaluations: d
         "(no diffraction), so the map is smoother and interference-limited at 150 m; the agents optimise the cost "
         "reward, which makes the shortest route with few handovers optimal here, where the paper's reward "
         "favours long detours through high SINR (7 handovers, 5.6-5.7 km against our "
-        + ", ".join(f"{p.metrics['distance_km']:.2f} km" for p in plans.values()) + ").", "",
+        + _range([p.metrics["distance_km"] for p in plans.values()], "km") + " and "
+        + _range([p.metrics["handovers"] for p in plans.values()], "handovers") + ").", "",
     ]
     return "\n".join(lines)
