@@ -56,7 +56,7 @@ def main(argv=None) -> int:
             gap = "-" if r["median_gap"] is None else f"{100 * r['median_gap']:.2f} %"
             p90 = "-" if r["p90_gap"] is None else f"{100 * r['p90_gap']:.1f} %"
             print(f"{label + ' seed ' + str(seed):28} {r['pairs']:5d} {100 * r['success_rate']:7.1f}% {gap:>10} {p90:>8}")
-    print("No imported InSite map is evaluated: the InSite importer has not landed yet.")
+    print("No imported InSite map is evaluated: the policy's observation is tied to one grid size.")
     (out / "bench_generalisation.json").write_text(json.dumps({"training": summary, "evaluation": results}, indent=2) + "\n")
     return 0
 
