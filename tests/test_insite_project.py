@@ -111,3 +111,19 @@ def test_clip_city_cuts_faces_at_the_boundary():
     assert clipped.mesh.area == pytest.approx(100 * 40)
     with pytest.raises(InputError, match="convex"):
         clip_city(city, [[0, 0], [10, 0], [1, 1], [0, 10]])
+
+
+def test_terrain_relative_heights_match_insite_on_rosslyn():
+    """Rosslyn's .txrx gives heights against the terrain (Tx 5 m, Rx 1.59 m); InSite's own paths
+    file puts the points at those heights above the .ter, which is what sinroute's ground is."""
+    from maps.sources import city_from_sources
+    from raytrace.tracer import ground_elevation_m
+
+    project = SHARED / "data" / "insite" / "lasseufpa__5gm-rwi-simulation" / "example" / "2018_02_04_insiteproject_ita"
+    city = city_from_sources([str(project / "Rosslyn.city"), str(project / "Rosslyn_DTED.ter")])
+    paths = read_paths_p2m(project / "outputFilesExample" / "model.paths.t001_01.r002.p2m")
+    tx = paths.vertices(0)[0]
+    assert tx[2] - ground_elevation_m(city, tx[None, :2])[0] == pytest.approx(5.0, abs=0.01)
+    receivers = np.unique(np.array([paths.vertices(i)[-1] for i in range(paths.num_paths)]).round(3), axis=0)
+    above = receivers[:, 2] - ground_elevation_m(city, receivers[:, :2])
+    assert np.sum(np.abs(above - 1.59) < 0.01) >= 9 and len(receivers) == 10
