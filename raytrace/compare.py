@@ -17,11 +17,27 @@ from maps.fileio import atomic_path, write_text_atomic
 from .channelmap import ChannelMap
 
 
+def common_points(a: ChannelMap, b: ChannelMap, tolerance_m: float = 0.01):
+    """Index arrays (ia, ib) of the receiver points two points maps share (within ``tolerance_m``)."""
+    from scipy.spatial import cKDTree
+
+    distance, nearest = cKDTree(b.points_xyz_m).query(a.points_xyz_m, distance_upper_bound=tolerance_m)
+    ia = np.flatnonzero(np.isfinite(distance))
+    if len(ia) == 0:
+        raise InputError(f"the two maps share no receiver point (none within {tolerance_m} m of another)")
+    return ia, nearest[ia]
+
+
 def common_cells(a: ChannelMap, b: ChannelMap):
-    """Index arrays (ax, bx, ay, by) of the x and y cell centres the two grids share."""
+    """Index arrays (ax, bx, ay, by) of the x and y cell centres the two grids share; for two
+    maps of receiver points, the points they share (ay = by = [0])."""
+    if not a.is_grid and not b.is_grid:
+        ia, ib = common_points(a, b)
+        return ia, ib, np.zeros(1, dtype=int), np.zeros(1, dtype=int)
     for name, m in (("A", a), ("B", b)):
         if not m.is_grid:
-            raise InputError(f"map {name} holds receiver points, not a grid; compare-channels compares grids")
+            raise InputError(f"map {name} holds receiver points and the other a grid; compare two grids or two "
+                             f"maps of the same points")
     tol = 0.01 * min(a.cell_m or np.inf, b.cell_m or np.inf)
     tol = 1e-3 if not np.isfinite(tol) else tol
 
@@ -116,16 +132,27 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
     metrics["labels"] = list(labels)
     out.mkdir(parents=True, exist_ok=True)
     ax, bx, ay, by = common_cells(a, b)
-    x, y = a.x_m[ax], a.y_m[ay]
     sa, sb = a.sinr_db[np.ix_(ay, ax)], b.sinr_db[np.ix_(by, bx)]
     finite = np.concatenate([sa[np.isfinite(sa)], sb[np.isfinite(sb)]])
     vmin, vmax = (np.quantile(finite, [0.02, 0.98]) if finite.size else (0, 1))
-    extent = [x[0], x[-1], y[0], y[-1]]
+
+    def draw(axis, values, **style):
+        """A grid as an image; receiver points as dots at their positions (grey: no coverage)."""
+        if a.is_grid:
+            x, y = a.x_m[ax], a.y_m[ay]
+            return axis.imshow(np.ma.masked_invalid(values), origin="lower", extent=[x[0], x[-1], y[0], y[-1]],
+                               aspect="equal", **style)
+        xy = a.points_xyz_m[ax, :2]
+        flat = values.ravel()
+        axis.scatter(xy[~np.isfinite(flat), 0], xy[~np.isfinite(flat), 1], s=14, c="0.7")
+        image = axis.scatter(xy[np.isfinite(flat), 0], xy[np.isfinite(flat), 1], s=18, c=flat[np.isfinite(flat)],
+                             **style)
+        axis.set_aspect("equal")
+        return image
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), dpi=110, constrained_layout=True)
     for axis, s, label in zip(axes, (sa, sb), labels):
-        image = axis.imshow(np.ma.masked_invalid(s), origin="lower", extent=extent, vmin=vmin, vmax=vmax,
-                            cmap="viridis", aspect="equal")
+        image = draw(axis, s, vmin=vmin, vmax=vmax, cmap="viridis")
         axis.set_title(f"SINR, {label}")
         axis.set_xlabel("x [m]")
         axis.set_ylabel("y [m]")
@@ -137,8 +164,7 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
     fig, axis = plt.subplots(figsize=(6.4, 5), dpi=110, constrained_layout=True)
     d = _difference(sa, sb)
     limit = np.nanquantile(np.abs(d), 0.98) if np.isfinite(d).any() else 1.0
-    image = axis.imshow(np.ma.masked_invalid(d), origin="lower", extent=extent, cmap="RdBu_r", vmin=-limit,
-                        vmax=limit, aspect="equal")
+    image = draw(axis, d, cmap="RdBu_r", vmin=-limit, vmax=limit)
     fig.colorbar(image, ax=axis, label=f"SINR {labels[0]} - {labels[1]} [dB]")
     axis.set_title("SINR difference (grey: no coverage in one map)")
     axis.set_xlabel("x [m]")

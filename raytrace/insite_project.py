@@ -7,8 +7,9 @@ transmitter point with its power and antenna, and the receiver grid (origin, sid
 spacing, noise figure, antenna). Heights given against ``terrain`` stay heights above the ground;
 other references are turned into heights above the City's ground under the point.
 
-What sinroute cannot reproduce is refused or reported: non-grid receiver sets are refused (the
-tracer traces grids), antenna types other than isotropic and half-wave dipole are refused, and
+A receiver set of points or a route is traced as points (a points ChannelMap, which the
+planner refuses but compare-channels compares). What sinroute cannot reproduce is refused or
+reported: antenna types other than isotropic and half-wave dipole are refused, and
 diffraction, transmission and diffuse scattering requested in the ``.setup`` are listed in the
 returned notes (sinroute traces line of sight and specular reflections only).
 """
@@ -25,7 +26,7 @@ from maps.insite import Block, parse_keyword_file
 from maps.sources import city_from_sources
 
 from .insite import read_setup, read_txrx
-from .scenario import MAX_REFLECTIONS_SUPPORTED, Grid, Radio, Scenario, TracerSettings, Transmitter
+from .scenario import MAX_REFLECTIONS_SUPPORTED, Grid, Radio, RxPoint, Scenario, TracerSettings, Transmitter
 
 # InSite antenna ``type`` -> sinroute pattern
 ANTENNA_TYPES = {"isotropic": "isotropic", "halfwavedipole": "dipole", "half_wave_dipole": "dipole",
@@ -198,23 +199,34 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
 
     receivers = {s: i for s, i in sets.items() if i.active and (blocks[s].value("is_receiver") or "no").strip() == "yes"}
     if rx_set is None:
+        if not receivers:
+            raise InputError("no active receiver set", source=str(txrx_path))
         grids = [s for s, i in receivers.items() if i.grid_shape is not None]
-        if not grids:
-            kinds = ", ".join(f"{s} ({i.kind})" for s, i in receivers.items()) or "none"
-            raise NotSupportedError(f"{txrx_path}: no receiver grid to trace; receiver sets: {kinds}")
-        rx_set = max(grids, key=lambda s: np.prod(receivers[s].grid_shape))
+        # the largest grid, else the receiver set with the most points
+        rx_set = (max(grids, key=lambda s: np.prod(receivers[s].grid_shape)) if grids
+                  else max(receivers, key=lambda s: len(receivers[s].vertices_m)))
     if rx_set not in receivers:
         raise InputError(f"no active receiver set {rx_set}; receiver sets: {sorted(receivers)}", key="--rx-set")
     rx = receivers[rx_set]
-    if rx.grid_shape is None:
-        raise NotSupportedError(f"{txrx_path}: receiver set {rx_set} is a {rx.kind}, not a grid; sinroute traces grids")
-    nx, ny = rx.grid_shape
-    x0, y0, z0 = rx.vertices_m[0]
-    altitude = z0 if rx.terrain_relative else z0 - float(ground_elevation_m(city, [[x0, y0]])[0])
     rx_pattern, rx_polarization = _antenna_of((blocks[rx_set].find_all("receiver") or [None])[0], antennas,
                                               txrx_path, setup_path, f"set {rx_set} ({rx.name})")
-    grid = Grid(x0_m=float(x0), y0_m=float(y0), nx=nx, ny=ny, cell_m=float(rx.spacing_m), altitude_m=float(altitude),
-                antenna=rx_pattern, polarization=rx_polarization)
+    points = ()
+    if rx.grid_shape is not None:
+        nx, ny = rx.grid_shape
+        x0, y0, z0 = rx.vertices_m[0]
+        altitude = z0 if rx.terrain_relative else z0 - float(ground_elevation_m(city, [[x0, y0]])[0])
+        grid = Grid(x0_m=float(x0), y0_m=float(y0), nx=nx, ny=ny, cell_m=float(rx.spacing_m),
+                    altitude_m=float(altitude), antenna=rx_pattern, polarization=rx_polarization)
+    else:  # points or a route: every vertex is a receiver
+        if len(rx.vertices_m) == 0:
+            raise InputError(f"receiver set {rx_set} ({rx.name}) has no points", source=str(txrx_path))
+        ground = ground_elevation_m(city, rx.vertices_m[:, :2])
+        heights = rx.vertices_m[:, 2] if rx.terrain_relative else rx.vertices_m[:, 2] - ground
+        if np.any(heights <= 0):
+            raise InputError(f"receiver set {rx_set} ({rx.name}) has points at or below the ground", source=str(txrx_path))
+        points = tuple(RxPoint(float(x), float(y), float(h)) for (x, y, _), h in zip(rx.vertices_m, heights))
+        grid = Grid(antenna=rx_pattern, polarization=rx_polarization)
+        notes.append(f"receiver set {rx_set} ({rx.name}) is a {rx.kind} set: its {len(points)} points are traced as points")
 
     if setup.get("frequency_hz") is None:
         raise InputError("no CarrierFrequency in the .setup", source=str(setup_path))
@@ -228,7 +240,7 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
         raise NotSupportedError(f"{setup_path}: max_reflections {depth}: sinroute traces up to "
                                 f"{MAX_REFLECTIONS_SUPPORTED}; pass --max-reflections to trace fewer")
     tracer = TracerSettings(max_reflections=int(depth), **({"rays_per_tx": rays_per_tx} if rays_per_tx else {}))
-    scenario = Scenario(radio=radio, grid=grid, tx=tuple(tx_list), tracer=tracer)
+    scenario = Scenario(radio=radio, grid=grid, tx=tuple(tx_list), tracer=tracer, rx=points)
     info = {"project": str(folder), "setup": str(setup_path), "txrx": str(txrx_path), "features": files,
             "rx_set": rx_set, "notes": notes}
     return city, scenario, info

@@ -8,6 +8,8 @@ Read from and written to TOML::
     [[tx]]    name, x_m, y_m, height_m (above ground), power_dbm, antenna, polarization,
               azimuth_deg, downtilt_deg
     [tracer]  max_reflections, ground_reflection, combine, rays_per_tx
+    [[rx]]    x_m, y_m, height_m (above ground): receiver points (a route, scattered points)
+              traced instead of the grid; the receivers' antenna is still [grid]'s
 
 Every table and key is optional except ``[[tx]]``; missing ones take the paper's values
 (:func:`default_scenario`). Unknown keys and values out of range raise :class:`InputError`
@@ -99,6 +101,15 @@ class Transmitter:
 
 
 @dataclass(frozen=True)
+class RxPoint:
+    """A receiver point (on a route or scattered): position [m], ``height_m`` above the ground."""
+
+    x_m: float
+    y_m: float
+    height_m: float = 1.5
+
+
+@dataclass(frozen=True)
 class TracerSettings:
     """Which propagation mechanisms to trace and how to add the paths of one link.
 
@@ -123,15 +134,25 @@ class Scenario:
     grid: Grid = field(default_factory=Grid)
     tx: tuple[Transmitter, ...] = ()
     tracer: TracerSettings = field(default_factory=TracerSettings)
+    rx: tuple[RxPoint, ...] = ()
 
     @property
     def num_tx(self) -> int:
         return len(self.tx)
 
+    @property
+    def num_rx(self) -> int:
+        """Receivers traced: the points when there are any, else the grid's cells."""
+        return len(self.rx) if self.rx else self.grid.nx * self.grid.ny
+
     def to_dict(self) -> dict:
         """Plain dict (as in the TOML), for recording in outputs."""
         out = asdict(self)
         out["tx"] = [asdict(t) for t in self.tx]
+        if self.rx:
+            out["rx"] = [asdict(r) for r in self.rx]
+        else:
+            out.pop("rx")
         return out
 
     def check_supported(self) -> None:
@@ -177,6 +198,9 @@ _RANGES = {
     "tx.height_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
     "tx.power_dbm": (-100.0, 100.0, True, "between -100 and 100 dBm"),
     "tx.azimuth_deg": (-360.0, 360.0, True, "between -360 and 360 degrees"),
+    "rx.x_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
+    "rx.y_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
+    "rx.height_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
     "tx.downtilt_deg": (-90.0, 90.0, True, "between -90 and 90 degrees"),
     "tracer.max_reflections": (0, 3, True, "an integer from 0 to 3"),
     "tracer.rays_per_tx": (1000, 100_000_000, True, "an integer from 1000 to 100000000"),
@@ -230,7 +254,7 @@ def _check_antenna(antenna, polarization, source, prefix):
 
 def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
     """Build and validate a Scenario from a TOML-shaped dict."""
-    allowed = {"radio", "grid", "tx", "tracer"}
+    allowed = {"radio", "grid", "tx", "tracer", "rx"}
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise InputError(f"unknown table; allowed: {', '.join(sorted(allowed))}", source=source, key=unknown[0])
@@ -262,7 +286,11 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise InputError(f"duplicate transmitter name {duplicates[0]!r}", source=source, key="tx.name")
-    return Scenario(radio=radio, grid=grid, tx=tuple(txs), tracer=tracer)
+    rx_tables = data.get("rx", [])
+    if not isinstance(rx_tables, list):
+        raise InputError("must be an array of tables ([[rx]])", source=source, key="rx")
+    rx = tuple(_build(RxPoint, table, f"rx[{index}]", source, range_prefix="rx") for index, table in enumerate(rx_tables))
+    return Scenario(radio=radio, grid=grid, tx=tuple(txs), tracer=tracer, rx=rx)
 
 
 def load_scenario(path: str | os.PathLike) -> Scenario:
@@ -318,5 +346,9 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for tx in scenario.tx:
         lines.append("[[tx]]  # height_m above the ground [m], power_dbm [dBm]")
         lines += [f"{key} = {_toml_value(value)}" for key, value in asdict(tx).items()]
+        lines.append("")
+    for point in scenario.rx:
+        lines.append("[[rx]]  # a receiver point, height_m above the ground [m]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in asdict(point).items()]
         lines.append("")
     return "\n".join(lines)

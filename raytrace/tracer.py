@@ -197,16 +197,25 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     progress : bool or None
         Show a progress bar (None: only on a terminal).
     return_paths : bool
-        Also return the paths; receivers are numbered x fastest (``iy * nx + ix``).
+        Also return the paths; receivers are numbered x fastest (``iy * nx + ix``), or in the
+        order of ``scenario.rx`` when the scenario has receiver points (then the map is a
+        points map: ny = 1, ``points_xyz_m`` set).
     """
     scenario.check_supported()
     grid, radio, tracer = scenario.grid, scenario.radio, scenario.tracer
 
-    gx, gy = np.meshgrid(grid.x_m, grid.y_m)  # [ny, nx]
-    rx_xy = np.column_stack([gx.ravel(), gy.ravel()])
+    if scenario.rx:  # receiver points: a map of points (ny = 1)
+        rx_xy = np.array([[p.x_m, p.y_m] for p in scenario.rx])
+        rx_height = np.array([p.height_m for p in scenario.rx])
+        ny, nx, x_axis, y_axis = 1, len(rx_xy), np.arange(len(rx_xy), dtype=float), np.zeros(1)
+    else:
+        gx, gy = np.meshgrid(grid.x_m, grid.y_m)  # [ny, nx]
+        rx_xy = np.column_stack([gx.ravel(), gy.ravel()])
+        rx_height = np.full(len(rx_xy), grid.altitude_m)
+        ny, nx, x_axis, y_axis = grid.ny, grid.nx, grid.x_m, grid.y_m
     tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
     ground_m = ground_elevation_m(city, np.vstack([rx_xy, tx_xy]))  # one query for both
-    rx_z = ground_m[: len(rx_xy)] + grid.altitude_m
+    rx_z = ground_m[: len(rx_xy)] + rx_height
     rx_xyz = np.column_stack([rx_xy, rx_z])
     tx_xyz = np.column_stack([tx_xy, ground_m[len(rx_xy) :] + [t.height_m for t in scenario.tx]])
     if np.any(np.linalg.norm(rx_xyz[None] - tx_xyz[:, None], axis=2) <= 0):
@@ -214,7 +223,7 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
 
     faces = planar_faces(city)
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
-    rx_power_dbm = np.full((scenario.num_tx, grid.ny, grid.nx), -np.inf)  # [num_tx, ny, nx]
+    rx_power_dbm = np.full((scenario.num_tx, ny, nx), -np.inf)  # [num_tx, ny, nx]
     stats, per_tx = {}, []
     bar = tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress)
     for index in bar:
@@ -228,11 +237,11 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         else:
             gain = sum(np.bincount(b.rx, weights=np.abs(b.amplitude) ** 2, minlength=num_rx) for b in batches)
         with np.errstate(divide="ignore"):
-            rx_power_dbm[index] = (tx.power_dbm + 10.0 * np.log10(gain)).reshape(grid.ny, grid.nx)
+            rx_power_dbm[index] = (tx.power_dbm + 10.0 * np.log10(gain)).reshape(ny, nx)
         if return_paths:
             per_tx.append(batches)
 
-    z_m = rx_z.reshape(grid.ny, grid.nx)
+    z_m = rx_z.reshape(ny, nx)
     if np.ptp(z_m) < 1e-9:
         z_m = np.float64(z_m.flat[0])
     meta = {
@@ -250,8 +259,8 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         "candidates_per_depth": {name: s["candidates"] for name, s in stats.items()},
     }
     channel_map = ChannelMap(
-        x_m=grid.x_m,
-        y_m=grid.y_m,
+        x_m=x_axis,
+        y_m=y_axis,
         z_m=z_m,
         rx_power_dbm=rx_power_dbm,
         tx_names=[t.name for t in scenario.tx],
@@ -262,6 +271,7 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         noise_figure_db=radio.noise_figure_db,
         noise_dbm=thermal_noise_dbm(radio.bandwidth_hz, radio.noise_figure_db, radio.temperature_k),
         meta=meta,
+        points_xyz_m=rx_xyz if scenario.rx else None,
     )
     if return_paths:
         return channel_map, _path_set(per_tx, [t.power_dbm for t in scenario.tx])
@@ -279,10 +289,10 @@ def empty_city() -> City:
 
 
 def flat_city(scenario: Scenario, margin_m: float = 500.0) -> City:
-    """A ground plane (z = 0) under the grid and the transmitters, ``margin_m`` beyond them."""
+    """A ground plane (z = 0) under the grid, the receiver points and the transmitters, ``margin_m`` beyond them."""
     grid = scenario.grid
-    xs = np.concatenate([grid.x_m, [t.x_m for t in scenario.tx]])
-    ys = np.concatenate([grid.y_m, [t.y_m for t in scenario.tx]])
+    xs = np.concatenate([grid.x_m, [t.x_m for t in scenario.tx], [p.x_m for p in scenario.rx]])
+    ys = np.concatenate([grid.y_m, [t.y_m for t in scenario.tx], [p.y_m for p in scenario.rx]])
     plane = ground_plane(xs.min() - margin_m, ys.min() - margin_m, xs.max() + margin_m, ys.max() + margin_m)
     return city_from_parts([(plane, "concrete", -1)], [], name="flat", report={"source": "flat"})
 

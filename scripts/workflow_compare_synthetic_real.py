@@ -43,18 +43,22 @@ def run(args) -> dict:
     seconds = time.perf_counter() - started
     synthetic.meta["insite_project"] = project
     real = import_insite(args.project, rx_set=project["rx_set"])
-    if args.every > 1:
+    if args.every > 1 and synthetic.is_grid:
         synthetic, real = synthetic.subsample(args.every), real.subsample(args.every)
     synthetic.save(out / "synth.npz")
     real.save(out / "real.npz")
-    print(f"traced {scenario.num_tx} stations x {scenario.grid.nx * scenario.grid.ny} receivers at up to "
+    print(f"traced {scenario.num_tx} stations x {scenario.num_rx} receivers at up to "
           f"{scenario.tracer.max_reflections} reflections in {seconds:.1f} s; imported InSite's results", flush=True)
 
     channels = write_comparison(synthetic, real, out / "channels", labels=("sinroute", "InSite"))
-    a, b = align(synthetic, real)
-    pairs = random_pairs(a.nx, a.ny, args.pairs, args.seed)
-    plans = compare_plans(a, b, pairs, policies=args.policy or [])
-    write_report(plans, out / "plans", labels=("sinroute", "InSite"))
+    if synthetic.is_grid:
+        a, b = align(synthetic, real)
+        pairs = random_pairs(a.nx, a.ny, args.pairs, args.seed)
+        plans = compare_plans(a, b, pairs, policies=args.policy or [])
+        write_report(plans, out / "plans", labels=("sinroute", "InSite"))
+    else:  # receiver points (a route): channels only, there is no grid to plan on
+        pairs, plans = [], {"summary": "not planned: the receivers are points, not a grid"}
+        print("the project's receivers are points: channels compared, no plans (the planner needs a grid)")
     power = channels["rx_power"]
     summary = {"project": str(args.project), "every": args.every, "pairs": len(pairs), "seed": args.seed,
                "trace_seconds": seconds, "notes": project["notes"], "channels": channels,
@@ -63,7 +67,8 @@ def run(args) -> dict:
     print(f"channels: median |difference| {power['median_abs_db']:.2f} dB, 90th percentile {power['p90_abs_db']:.2f} dB, "
           f"bias {power['bias_db']:+.2f} dB over {power['n']} links; only one reaches {100 * power['only_one_reaches']:.1f} %")
     print(f"plans: {json.dumps(plans['summary'], default=str)[:400]}")
-    print(f"synth.npz, real.npz, channels/, plans/ (report.md) and summary.json in {out}/")
+    written = "synth.npz, real.npz, channels/, " + ("plans/ (report.md) " if synthetic.is_grid else "")
+    print(f"{written}and summary.json in {out}/")
     return summary
 
 

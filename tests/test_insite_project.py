@@ -127,3 +127,42 @@ def test_terrain_relative_heights_match_insite_on_rosslyn():
     receivers = np.unique(np.array([paths.vertices(i)[-1] for i in range(paths.num_paths)]).round(3), axis=0)
     above = receivers[:, 2] - ground_elevation_m(city, receivers[:, :2])
     assert np.sum(np.abs(above - 1.59) < 0.01) >= 9 and len(receivers) == 10
+
+
+ROSSLYN_PROJECT = SHARED / "data" / "insite" / "lasseufpa__5gm-rwi-simulation" / "example" / "2018_02_04_insiteproject_ita"
+
+
+def test_a_points_receiver_set_is_traced_as_points(tmp_path):
+    from raytrace.insite import write_insite_outputs
+
+    city, scenario, info = load_insite_project(ROSSLYN_PROJECT)
+    assert len(scenario.rx) == 10 and scenario.rx[0].height_m == pytest.approx(1.59)
+    assert scenario.tx[0].height_m == 5.0 and scenario.radio.frequency_hz == 60e9
+    assert scenario.grid.antenna == "dipole" and scenario.tx[0].antenna == "dipole"
+    assert any("points" in n for n in info["notes"]) and any("diffuse" in n for n in info["notes"])
+    cm = trace(city, scenario, progress=False)
+    assert not cm.is_grid and cm.rx_power_dbm.shape == (1, 1, 10)
+    np.testing.assert_allclose(cm.points_xyz_m[:, 2] - np.array([p.height_m for p in scenario.rx]),
+                               [37.57, 37.14, 36.74, 35.31, 38.32, 38.38, 38.31, 40.58, 38.17, 37.73], atol=0.01)
+    # written as InSite outputs and read back: the same points and powers; compared point by point
+    write_insite_outputs(cm, tmp_path / "p2m")
+    back = import_insite(tmp_path / "p2m")
+    np.testing.assert_allclose(back.points_xyz_m, cm.points_xyz_m, atol=1e-6)
+    metrics = compare_channels(cm, back)
+    assert metrics["common_cells"] == 10 and metrics["rx_power"]["median_abs_db"] < 1e-5
+    grid_map = trace(city, replace(scenario, rx=()), progress=False)
+    with pytest.raises(InputError, match="points and the other a grid"):
+        compare_channels(cm, grid_map)
+
+
+def test_points_trace_equals_one_cell_grids_at_the_same_places(la_project):
+    from raytrace.scenario import Grid, RxPoint
+
+    city, scenario, _ = la_project
+    points = (RxPoint(-20.0, 5.0, 2.0), RxPoint(30.0, -40.0, 3.5), RxPoint(60.0, 20.0, 1.5))
+    base = replace(scenario, tracer=replace(scenario.tracer, max_reflections=2))
+    cm = trace(city, replace(base, rx=points), progress=False)
+    for k, p in enumerate(points):
+        one = trace(city, replace(base, grid=Grid(x0_m=p.x_m, y0_m=p.y_m, nx=1, ny=1, cell_m=1.0,
+                                                  altitude_m=p.height_m)), progress=False)
+        np.testing.assert_allclose(cm.rx_power_dbm[:, 0, k], one.rx_power_dbm[:, 0, 0], atol=1e-9)

@@ -90,3 +90,22 @@ def test_up_to_three_reflections_are_supported(tmp_path):
 def test_missing_file():
     with pytest.raises(InputError, match="no such file"):
         load_scenario("/nonexistent/s.toml")
+
+
+def test_receiver_points_round_trip_and_validation(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text('[[tx]]\nname="a"\nx_m=0\ny_m=0\n[[rx]]\nx_m=10\ny_m=20\nheight_m=1.5\n[[rx]]\nx_m=-5\ny_m=3\n')
+    scenario = load_scenario(path)
+    assert [(p.x_m, p.y_m, p.height_m) for p in scenario.rx] == [(10.0, 20.0, 1.5), (-5.0, 3.0, 1.5)]
+    assert scenario.num_rx == 2 and scenario.to_dict()["rx"][0] == {"x_m": 10.0, "y_m": 20.0, "height_m": 1.5}
+    again = tmp_path / "again.toml"
+    again.write_text(scenario_to_toml(scenario))
+    assert load_scenario(again) == scenario
+    assert "rx" not in default_scenario().to_dict()
+    for text, message in (('[[rx]]\nx_m=1\ny_m=1\nheight_m=0\n', r"rx\[0\]\.height_m: must be > 0"),
+                          ('[[rx]]\nx_m=1\ny_m=1\nz=3\n', r"rx\[0\]\.z: unknown key"),
+                          ('rx = 3\n', r"rx: must be an array of tables")):
+        tx = '[[tx]]\nname="a"\nx_m=0\ny_m=0\n'
+        path.write_text(text + tx if text.startswith("rx =") else tx + text)
+        with pytest.raises(InputError, match=message):
+            load_scenario(path)
