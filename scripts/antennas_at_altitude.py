@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """How much the base-station antenna matters to a UAV: isotropic against 3GPP sectors, by altitude.
 
-The default scenario (pisa-like city, five sites) traced with two reflections, once with the
-isotropic antennas of the paper's setup and once with each site split into three TR 38.901
+The default scenario (pisa-like city, five sites) traced with two reflections, once with
+isotropic antennas (sinroute's default; the paper does not say which it used) and once with each site split into three TR 38.901
 sectors (8 dBi, 65 degree beams, azimuths 30, 150 and 270 degrees, mechanical downtilt
 ``--downtilt``, the power split evenly so that a site radiates the same total), at several
 altitudes. Printed per case: the median and 10th percentile of SINR, the median received power of
