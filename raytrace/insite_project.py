@@ -107,7 +107,8 @@ def _is_number(text: str) -> bool:
 
 
 def _antennas(setup: Path, top: Block) -> dict[int, tuple[str, str]]:
-    """antenna id -> (sinroute pattern, polarisation) of the .setup's antenna definitions."""
+    """antenna id -> (sinroute pattern or None, polarisation or None, InSite type, line) of the
+    .setup's antenna definitions; None where sinroute has no counterpart."""
     out = {}
     for block in _walk(top):
         if block.tag != "antenna" or block.value("antenna") is None:

@@ -151,7 +151,7 @@ class Scenario:
         out["tx"] = [asdict(t) for t in self.tx]
         if self.rx:
             out["rx"] = [asdict(r) for r in self.rx]
-        else:
+        else:  # a grid scenario records no rx key, as before receiver points existed
             out.pop("rx")
         return out
 
