@@ -106,7 +106,3 @@ class Antenna:
         unit = theta_hat if self.polarization == "V" else phi_hat
         amplitude = np.sqrt(pattern_gain(self.pattern, theta, phi))
         return (amplitude[..., None] * unit) @ rotation.T
-
-    def to_dict(self) -> dict:
-        return {"pattern": self.pattern, "polarization": self.polarization,
-                "azimuth_deg": self.azimuth_deg, "downtilt_deg": self.downtilt_deg}
