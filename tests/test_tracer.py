@@ -144,7 +144,7 @@ def test_flat_ground_is_the_two_ray_model(combine, ht, hr):
     cm = trace(flat_city(scenario), scenario, progress=False)
     eta = MATERIALS["concrete"].complex_relative_permittivity(28e9)  # the flat city's ground
     expected = _two_ray_dbm(23.0, ht, hr, grid.x_m, 28e9, eta, combine == "coherent")
-    np.testing.assert_allclose(cm.rx_power_dbm[0, 0], expected, atol=0.05)
+    np.testing.assert_allclose(cm.rx_power_dbm[0, 0], expected, atol=1e-6)  # the issue asks 0.05 dB
     assert cm.meta["paths_per_depth"]["a"] == [40, 40]
     if combine == "coherent":  # the ground ray makes the deep fades of the two-ray model
         free = trace(empty_city(), scenario, progress=False).rx_power_dbm[0, 0]
