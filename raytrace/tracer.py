@@ -19,7 +19,7 @@ import trimesh
 from tqdm.auto import tqdm
 
 from maps.buildings import ground_plane, surface_elevation_m
-from maps.city import City, city_from_parts
+from maps.city import City, city_from_parts, drop_duplicate_faces
 from maps.errors import InputError
 from maps.procedural import PRESETS, procedural_city
 from maps.sources import city_from_sources
@@ -221,6 +221,8 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     if np.any(np.linalg.norm(rx_xyz[None] - tx_xyz[:, None], axis=2) <= 0):
         raise InputError("a receiver coincides with a transmitter; the free-space loss is undefined there")
 
+    # The same triangle twice (two source files defining one wall) would reflect twice.
+    city, duplicates = drop_duplicate_faces(city)
     faces = planar_faces(city)
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
     rx_power_dbm = np.full((scenario.num_tx, ny, nx), -np.inf)  # [num_tx, ny, nx]
@@ -249,7 +251,7 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         "tracer": {"version": TRACER_VERSION, "ray_engine": ray_engine_name(),
                    "mechanisms": ["los"] + ([f"specular x{tracer.max_reflections}"] if tracer.max_reflections else []),
                    "ground_reflects": bool(tracer.ground_reflection), "combine": tracer.combine,
-                   "planar_faces": faces.num_faces},
+                   "planar_faces": faces.num_faces, "duplicate_faces_dropped": duplicates},
         "scenario": scenario.to_dict(),
         "city": {"name": city.name, "num_faces": city.num_faces, "num_buildings": city.num_buildings},
         "crs": city.crs,

@@ -229,3 +229,14 @@ def test_cross_polarised_antennas_see_no_line_of_sight():
     s = _one_link(np.array([0.0, 0.0, 25.0]), np.array([300.0, 0.0, 25.0]), max_reflections=0,
                   tx={"polarization": "H"})
     assert np.isneginf(trace(empty_city(), s, progress=False).rx_power_dbm[0, 0, 0])
+
+
+def test_a_wall_given_twice_reflects_once():
+    once = city_from_parts([(_wall(), "concrete", 0)], [200.0])
+    twice = city_from_parts([(_wall(), "concrete", 0), (_wall(), "brick", 1)], [200.0, 200.0])
+    scenario = _one_link(np.array([0.0, 0.0, 10.0]), np.array([20.0, 30.0, 10.0]), max_reflections=1)
+    cm_once, paths_once = trace(once, scenario, progress=False, return_paths=True)
+    cm_twice, paths_twice = trace(twice, scenario, progress=False, return_paths=True)
+    assert paths_twice.num_paths == paths_once.num_paths == 2
+    assert cm_twice.rx_power_dbm[0, 0, 0] == pytest.approx(cm_once.rx_power_dbm[0, 0, 0], abs=1e-9)  # concrete kept
+    assert cm_twice.meta["tracer"]["duplicate_faces_dropped"] == 12
