@@ -6,11 +6,14 @@ every one is read by skipping ``#`` lines and splitting the rest on white space.
 comes from ``power`` files when present, otherwise from ``pg`` or ``pl`` plus the transmit
 power of the ``.txrx`` (or ``--tx-power-dbm``); ``-250 dBm`` / ``PL 250`` / ``PG -250`` mean
 no path. See ``shared/docs/INSITE_FORMATS.md``.
+
+Every number read is checked where it is read, and refused with the file, the line (and the
+key) and what is allowed: the ranges are the constants below.
 """
 
 from __future__ import annotations
 
-import re
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,17 +23,37 @@ from maps.errors import InputError
 from maps.insite import Block, parse_keyword_file
 
 from .channelmap import ChannelMap
+from .paths import parse_p2m_name, paths_p2m_text, read_p2m_text, read_paths_p2m
 from .physics import thermal_noise_dbm
 
-P2M_NAME = re.compile(r"^(?P<project>.+)\.(?P<kind>[A-Za-z_]+)\.t(?P<tx_point>\d+)_(?P<tx_set>\d+)\.r(?P<rx_set>\d+)\.p2m$",
-                      re.IGNORECASE)
 POWER_KINDS = ("power", "pg", "pl")
 NO_PATH_DB = 250.0
+
+#: Carrier frequencies accepted [Hz]: 1 MHz to 1 THz, beyond what InSite models at either end;
+#: a value outside is a unit slip (MHz or GHz written where the .setup wants Hz).
+FREQUENCY_RANGE_HZ = (1e6, 1e12)
+#: Transmit powers [dBm] and receiver noise figures [dB] accepted, as for a scenario's stations.
+TX_POWER_RANGE_DBM = (-100.0, 100.0)
+NOISE_FIGURE_RANGE_DB = (0.0, 40.0)
+#: Largest |x|, |y|, |z| of a point [m]: InSite's frame is local around its reference point.
+COORDINATE_LIMIT_M = 1e7
+#: Received power at most [dBm]: no receiver gets more than the strongest accepted transmitter sends.
+RX_POWER_MAX_DBM = TX_POWER_RANGE_DBM[1]
+#: Path gain at most [dB]: a passive channel loses power; the margin covers antenna gains counted
+#: into the gain (two 25 dBi antennas) and near-field values at short range and low frequency.
+PATH_GAIN_MAX_DB = 50.0
+#: The value column of power, pg and pl files: (name, lowest, highest, unit); the no-path
+#: sentinel is one end of the range.
+P2M_VALUES = {"power": ("received power", -NO_PATH_DB, RX_POWER_MAX_DBM, "dBm"),
+              "pg": ("path gain", -NO_PATH_DB, PATH_GAIN_MAX_DB, "dB"),
+              "pl": ("path loss", -PATH_GAIN_MAX_DB, NO_PATH_DB, "dB")}
+_P2M_COLUMNS = ("receiver number", "x", "y", "z", "distance")
 
 
 @dataclass(frozen=True)
 class P2mTable:
-    """Rows of a power/pl/pg p2m file: rx index, x, y, z [m], distance [m], value (dBm or dB)."""
+    """Rows of a power/pl/pg p2m file: rx index, x, y, z [m], distance [m], value (dBm or dB),
+    and the line of the file each row is on."""
 
     path: Path
     kind: str
@@ -41,6 +64,7 @@ class P2mTable:
     xyz_m: np.ndarray
     distance_m: np.ndarray
     value: np.ndarray
+    line: np.ndarray
     header: list[str] = field(default_factory=list)
 
     @property
@@ -53,30 +77,50 @@ class P2mTable:
         return "3.2"
 
 
-def parse_p2m_name(path: Path):
-    match = P2M_NAME.match(path.name)
-    if not match:
-        return None
-    return (match["project"], match["kind"].lower(), int(match["tx_point"]), int(match["tx_set"]), int(match["rx_set"]))
+def _refuse_first(bad: np.ndarray, lines: np.ndarray, path: Path, message) -> None:
+    """Raise, for the first row where ``bad``, the InputError ``message(row)`` with its line."""
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InputError(f"line {lines[row]}: {message(row)}", source=str(path))
 
 
-def _text(path: Path) -> str:
-    raw = path.read_bytes()
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        return raw.decode("latin-1")
+def _check_table(path: Path, kind: str, data: np.ndarray, lines: np.ndarray) -> None:
+    """Every number of a table finite, receiver numbers whole and >= 1, points within
+    :data:`COORDINATE_LIMIT_M`, distances >= 0 and power/pg/pl values in :data:`P2M_VALUES`."""
+    names = (*_P2M_COLUMNS, P2M_VALUES[kind][0] if kind in P2M_VALUES else f"{kind} value")
+
+    def first_not_finite(row):
+        column = int(np.argmin(np.isfinite(data[row])))
+        return f"{names[column]} is {data[row, column]}; every number must be finite"
+
+    _refuse_first(~np.isfinite(data).all(axis=1), lines, path, first_not_finite)
+    rx = data[:, 0]
+    _refuse_first((rx < 1) | (rx != np.round(rx)), lines, path,
+                  lambda row: f"receiver number must be a whole number >= 1, got {rx[row]:g}")
+    _refuse_first((np.abs(data[:, 1:4]) > COORDINATE_LIMIT_M).any(axis=1), lines, path,
+                  lambda row: f"x y z must lie within +-{COORDINATE_LIMIT_M:g} m, got {' '.join(f'{v:g}' for v in data[row, 1:4])}")
+    _refuse_first(data[:, 4] < 0, lines, path, lambda row: f"distance must be >= 0 m, got {data[row, 4]:g}")
+    if kind in P2M_VALUES:
+        name, low, high, unit = P2M_VALUES[kind]
+        value = data[:, 5]
+        sentinel = f"{-NO_PATH_DB:g}" if low == -NO_PATH_DB else f"{NO_PATH_DB:g}"
+        _refuse_first((value < low) | (value > high), lines, path,
+                      lambda row: f"{name} {value[row]:g} {unit} is out of range: allowed {low:g} to {high:g} {unit} "
+                                  f"({sentinel}: no path)")
 
 
 def read_p2m_table(path: str | Path) -> P2mTable:
-    """A power, pl or pg p2m file (any header generation, CRLF or LF)."""
+    """A power, pl or pg (or txloss, spread, dspower) p2m file (any header generation, CRLF or LF).
+
+    Every number is checked (see :func:`_check_table`); a bad one is refused with its line.
+    """
     path = Path(path)
     parsed = parse_p2m_name(path)
     if parsed is None:
         raise InputError("not an InSite p2m file name (<project>.<type>.t<point>_<txset>.r<rxset>.p2m)", source=str(path))
     _, kind, tx_point, tx_set, rx_set = parsed
-    header, rows = [], []
-    for number, line in enumerate(_text(path).splitlines(), start=1):
+    header, rows, lines = [], [], []
+    for number, line in enumerate(read_p2m_text(path).splitlines(), start=1):
         stripped = line.strip()
         if not stripped:
             continue
@@ -90,11 +134,13 @@ def read_p2m_table(path: str | Path) -> P2mTable:
             rows.append([float(v) for v in parts[:6]])
         except ValueError:
             raise InputError(f"line {number}: not a number in {stripped!r}", source=str(path)) from None
+        lines.append(number)
     if not rows:
         raise InputError("no receiver rows (truncated or empty file)", source=str(path))
-    data = np.asarray(rows)
+    data, lines = np.asarray(rows), np.asarray(lines)
+    _check_table(path, kind, data, lines)
     return P2mTable(path, kind, tx_point, tx_set, rx_set, data[:, 0].astype(int), data[:, 1:4], data[:, 4], data[:, 5],
-                    header)
+                    lines, header)
 
 
 # ---- project files ----------------------------------------------------------------------------
@@ -103,7 +149,8 @@ def read_p2m_table(path: str | Path) -> P2mTable:
 @dataclass(frozen=True)
 class InsiteSet:
     """A transmitter or receiver set of a .txrx: kind (points, grid, route...), id, name, active,
-    vertices [m], grid side1/side2/spacing [m], transmit power [dBm], noise figure [dB]."""
+    vertices [m], grid side1/side2/spacing [m], transmit power [dBm], noise figure [dB], and
+    whether it transmits and receives (``is_transmitter``/``is_receiver yes``)."""
 
     kind: str
     set_id: int
@@ -116,6 +163,8 @@ class InsiteSet:
     terrain_relative: bool = False
     tx_power_dbm: float | None = None
     noise_figure_db: float | None = None
+    transmitter: bool = False
+    receiver: bool = False
 
     @property
     def grid_shape(self) -> tuple[int, int] | None:
@@ -124,61 +173,174 @@ class InsiteSet:
             return None
         return (int(np.floor(self.side1_m / self.spacing_m + 1e-6)) + 1, int(np.floor(self.side2_m / self.spacing_m + 1e-6)) + 1)
 
+    @property
+    def num_points(self) -> int:
+        """Points of the set: the grid's nx * ny, else one per vertex."""
+        shape = self.grid_shape
+        return shape[0] * shape[1] if shape else len(self.vertices_m)
 
-def _float(block: Block, key: str, path: Path):
-    value = block.value(key)
-    if value is None:
-        return None
+
+def keyword_entry(block: Block, key: str) -> tuple[int, str] | None:
+    """(line, value text) of the first ``key`` line of ``block`` itself, None if it has none."""
+    for number, text in block.lines:
+        parts = text.split(None, 1)
+        if parts and parts[0] == key:
+            return number, parts[1].strip() if len(parts) > 1 else ""
+    return None
+
+
+def _within(value: float, low: float, high: float, low_open: bool = False) -> bool:
+    return math.isfinite(value) and (low < value if low_open else low <= value) and value <= high
+
+
+def keyword_number(text: str, line: int, path: Path, key: str, low: float, high: float, allowed: str, *,
+                   low_open: bool = False, whole: bool = False) -> float:
+    """The number at the start of ``text``, ``key``'s value on ``line`` of ``path``.
+
+    Refused, naming the file, the line, the key and ``allowed``, unless it is finite and from
+    ``low`` (excluded if ``low_open``) to ``high``, and (if ``whole``) a whole number.
+    """
     try:
-        return float(value.split()[0])
+        value = float(text.split()[0])
     except (ValueError, IndexError):
-        raise InputError(f"line {block.line}: {key} is not a number ({value!r})", source=str(path)) from None
+        value = math.nan
+    if not _within(value, low, high, low_open) or (whole and not value.is_integer()):
+        raise InputError(f"line {line}: must be {allowed}, got {text!r}", source=str(path), key=key)
+    return value
+
+
+def _float(block: Block | None, key: str, path: Path, low: float, high: float, allowed: str, *,
+           low_open: bool = False) -> float | None:
+    """``key``'s checked value in ``block``, None if the block or the key is absent."""
+    found = None if block is None else keyword_entry(block, key)
+    if found is None:
+        return None
+    return keyword_number(found[1], found[0], path, key, low, high, allowed, low_open=low_open)
+
+
+def _yes_no(block: Block, key: str, path: Path) -> bool:
+    found = keyword_entry(block, key)
+    if found is None:
+        return False
+    if found[1] not in ("yes", "no"):
+        raise InputError(f"line {found[0]}: must be yes or no, got {found[1]!r}", source=str(path), key=key)
+    return found[1] == "yes"
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _vertices(location: Block, path: Path) -> np.ndarray:
+    """(n, 3) vertices [m] of a ``location`` block: its lines that start with a number, as many
+    as its ``nVertices`` says, each ``x y z`` finite and within :data:`COORDINATE_LIMIT_M`."""
+    rows = [(number, text) for number, text in location.lines if _is_float(text.split()[0])]
+    count = keyword_entry(location, "nVertices")
+    if count is not None:
+        expected = keyword_number(count[1], count[0], path, "nVertices", 0, math.inf, "a whole number >= 0", whole=True)
+        if len(rows) != expected:
+            raise InputError(f"line {count[0]}: nVertices is {count[1]} but {len(rows)} vertex line(s) follow",
+                             source=str(path), key="nVertices")
+    vertices = []
+    for number, text in rows:
+        parts = text.split()
+        xyz = [float(v) if _is_float(v) else math.nan for v in parts[:3]]
+        if len(xyz) < 3 or not all(_within(abs(v), 0.0, COORDINATE_LIMIT_M) for v in xyz):
+            raise InputError(f"line {number}: a vertex must be 'x y z' [m], finite and within "
+                             f"+-{COORDINATE_LIMIT_M:g} m, got {text!r}", source=str(path))
+        vertices.append(xyz)
+    return np.asarray(vertices, dtype=float).reshape(-1, 3)
 
 
 def read_txrx(path: str | Path) -> dict[int, InsiteSet]:
-    """The sets of a .txrx file by project_id."""
+    """The sets of a .txrx file by project_id.
+
+    Checked: ``project_id`` a whole number >= 1 used once; vertices finite and within
+    :data:`COORDINATE_LIMIT_M`; a grid's ``side1``, ``side2`` and ``spacing`` present, finite,
+    > 0 and at most :data:`COORDINATE_LIMIT_M` [m]; ``power`` in :data:`TX_POWER_RANGE_DBM`;
+    ``NoiseFigure`` in :data:`NOISE_FIGURE_RANGE_DB`; ``is_transmitter``/``is_receiver`` yes or
+    no. A file without any set is refused.
+    """
     path = Path(path)
-    sets = {}
+    sets, lines = {}, {}
+    length = f"a number > 0 and at most {COORDINATE_LIMIT_M:g} m"
     for block in parse_keyword_file(path).children:
-        project_id = block.value("project_id")
-        if project_id is None:
+        found = keyword_entry(block, "project_id")
+        if found is None:
             continue
+        set_id = int(keyword_number(found[1], found[0], path, "project_id", 1, math.inf, "a whole number >= 1", whole=True))
+        if set_id in sets:
+            raise InputError(f"line {found[0]}: project_id {set_id} is already the set on line {lines[set_id]}",
+                             source=str(path), key="project_id")
         location = (block.find_all("location") or [None])[0]
-        vertices, side1 = np.zeros((0, 3)), None
-        terrain_relative = False
-        if location is not None:
-            numbers = [text for _, text in location.lines if text.split()[0].lstrip("-").replace(".", "", 1).isdigit()]
-            vertices = np.array([[float(v) for v in t.split()[:3]] for t in numbers]) if numbers else vertices
-            side1 = _float(location, "side1", path)
-            reference = (location.find_all("reference") or [None])[0]
-            terrain_relative = reference is not None and "terrain" in reference.flags()
+        sides = {key: _float(location, key, path, 0.0, COORDINATE_LIMIT_M, length, low_open=True)
+                 for key in ("side1", "side2", "spacing")}
+        if block.tag == "grid" and None in sides.values():
+            absent = ", ".join(key for key, value in sides.items() if value is None)
+            raise InputError(f"line {block.line}: grid {block.name!r} has no {absent}; a grid needs side1, side2 and "
+                             f"spacing [m]", source=str(path))
+        reference = (location.find_all("reference") or [None])[0] if location is not None else None
         tx = (block.find_all("transmitter") or [None])[0]
         rx = (block.find_all("receiver") or [None])[0]
-        sets[int(project_id)] = InsiteSet(
-            kind=block.tag, set_id=int(project_id), name=block.name, active="inactive" not in block.flags(),
-            vertices_m=vertices, side1_m=side1,
-            side2_m=_float(location, "side2", path) if location is not None else None,
-            spacing_m=_float(location, "spacing", path) if location is not None else None,
-            terrain_relative=terrain_relative,
-            tx_power_dbm=_float(tx, "power", path) if tx is not None else None,
-            noise_figure_db=_float(rx, "NoiseFigure", path) if rx is not None else None,
+        sets[set_id] = InsiteSet(
+            kind=block.tag, set_id=set_id, name=block.name, active="inactive" not in block.flags(),
+            vertices_m=_vertices(location, path) if location is not None else np.zeros((0, 3)),
+            side1_m=sides["side1"], side2_m=sides["side2"], spacing_m=sides["spacing"],
+            terrain_relative=reference is not None and "terrain" in reference.flags(),
+            tx_power_dbm=_float(tx, "power", path, *TX_POWER_RANGE_DBM,
+                                f"a transmit power from {TX_POWER_RANGE_DBM[0]:g} to {TX_POWER_RANGE_DBM[1]:g} dBm"),
+            noise_figure_db=_float(rx, "NoiseFigure", path, *NOISE_FIGURE_RANGE_DB,
+                                   f"a noise figure from {NOISE_FIGURE_RANGE_DB[0]:g} to {NOISE_FIGURE_RANGE_DB[1]:g} dB"),
+            transmitter=_yes_no(block, "is_transmitter", path), receiver=_yes_no(block, "is_receiver", path),
         )
+        lines[set_id] = block.line
+    if not sets:
+        raise InputError("no transmitter or receiver set (a begin_<points>, <grid> or <route> block with a project_id)",
+                         source=str(path))
     return sets
 
 
+FREQUENCY_ALLOWED = f"a carrier frequency from {FREQUENCY_RANGE_HZ[0]:g} to {FREQUENCY_RANGE_HZ[1]:g} Hz"
+BANDWIDTH_ALLOWED = "a bandwidth > 0 Hz, at most the carrier frequency"
+#: .setup key -> (result key, lowest, highest, lowest excluded, whole number, what is allowed)
+_SETUP_KEYS = {
+    "CarrierFrequency": ("frequency_hz", *FREQUENCY_RANGE_HZ, False, False, FREQUENCY_ALLOWED),
+    "bandwidth": ("bandwidth_hz", 0.0, FREQUENCY_RANGE_HZ[1], True, False, BANDWIDTH_ALLOWED),
+    "max_reflections": ("max_reflections", 0, math.inf, False, True, "a whole number >= 0"),
+}
+
+
 def read_setup(path: str | Path) -> dict:
-    """Carrier frequency [Hz], bandwidth [Hz] and max_reflections from a .setup file."""
+    """Carrier frequency [Hz], bandwidth [Hz] and max_reflections of a .setup file (None if absent).
+
+    Checked: the carrier in :data:`FREQUENCY_RANGE_HZ`, the bandwidth > 0 and at most the
+    carrier, max_reflections a whole number >= 0. A key given twice with different values (two
+    waveforms, two study areas) is refused: a channel map has one carrier.
+    """
     path = Path(path)
-    out = {}
-    for _, line in _keyword_lines(parse_keyword_file(path)):
-        parts = line.split()
-        if len(parts) >= 2 and parts[0] in ("CarrierFrequency", "bandwidth", "max_reflections") and parts[0] not in out:
-            try:
-                out[parts[0]] = float(parts[1])
-            except ValueError:
-                raise InputError(f"{parts[0]} is not a number ({parts[1]!r})", source=str(path)) from None
-    return {"frequency_hz": out.get("CarrierFrequency"), "bandwidth_hz": out.get("bandwidth"),
-            "max_reflections": None if "max_reflections" not in out else int(out["max_reflections"])}
+    found = {}
+    for line, text in _keyword_lines(parse_keyword_file(path)):
+        key, rest = (text.split(None, 1) + [""])[:2]
+        if key not in _SETUP_KEYS:
+            continue
+        _, low, high, low_open, whole, allowed = _SETUP_KEYS[key]
+        value = keyword_number(rest, line, path, key, low, high, allowed, low_open=low_open, whole=whole)
+        if key in found and found[key][1] != value:
+            raise InputError(f"line {line}: {value:g} differs from the {found[key][1]:g} on line {found[key][0]}; "
+                             f"sinroute reads one {key}: keep one", source=str(path), key=key)
+        found.setdefault(key, (line, value))
+    if "CarrierFrequency" in found and "bandwidth" in found and found["bandwidth"][1] > found["CarrierFrequency"][1]:
+        line, value = found["bandwidth"]
+        raise InputError(f"line {line}: must be {BANDWIDTH_ALLOWED} ({found['CarrierFrequency'][1]:g} Hz on line "
+                         f"{found['CarrierFrequency'][0]}), got {value:g}", source=str(path), key="bandwidth")
+    out = {name: found[key][1] if key in found else None for key, (name, *_) in _SETUP_KEYS.items()}
+    if out["max_reflections"] is not None:
+        out["max_reflections"] = int(out["max_reflections"])
+    return out
 
 
 def _keyword_lines(block: Block):
@@ -190,15 +352,35 @@ def _keyword_lines(block: Block):
 # ---- import -----------------------------------------------------------------------------------
 
 
-def _received_power_dbm(table: P2mTable, tx_power_dbm: float | None) -> tuple[np.ndarray, str]:
+def _option(value, flag: str, low: float, high: float, allowed: str, *, low_open: bool = False) -> float | None:
+    """A number given as an argument (the command line's ``flag``), checked as the files' numbers are."""
+    if value is None:
+        return None
+    number = value if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) else None
+    if number is None or not _within(float(number), low, high, low_open):
+        raise InputError(f"must be {allowed}, got {value!r}", key=flag)
+    return float(number)
+
+
+def _received_power_dbm(table: P2mTable, tx_power_dbm: float | None, tx_power_from: str) -> tuple[np.ndarray, str]:
+    """Received power [dBm] (-inf: no path) of ``table`` and the rule it came by; ``tx_power_dbm``
+    (from ``tx_power_from``) turns pg and pl into received power, which may not exceed
+    :data:`RX_POWER_MAX_DBM`."""
     if table.kind == "power":
         return np.where(table.value <= -NO_PATH_DB, -np.inf, table.value), "power"
     if tx_power_dbm is None:
         raise InputError(f"{table.kind} files need the transmit power: give a .txrx with it or --tx-power-dbm",
                          source=str(table.path))
     if table.kind == "pg":
-        return np.where(table.value <= -NO_PATH_DB, -np.inf, tx_power_dbm + table.value), "pg + tx power"
-    return np.where(table.value >= NO_PATH_DB, -np.inf, tx_power_dbm - table.value), "pl + tx power"
+        power, rule = np.where(table.value <= -NO_PATH_DB, -np.inf, tx_power_dbm + table.value), "pg + tx power"
+    else:
+        power, rule = np.where(table.value >= NO_PATH_DB, -np.inf, tx_power_dbm - table.value), "pl + tx power"
+    name = P2M_VALUES[table.kind][0]
+    _refuse_first(power > RX_POWER_MAX_DBM, table.line, table.path,
+                  lambda row: f"{name} {table.value[row]:g} dB with the transmit power {tx_power_dbm:g} dBm "
+                              f"({tx_power_from}) gives {power[row]:g} dBm; received powers are at most "
+                              f"{RX_POWER_MAX_DBM:g} dBm")
+    return power, rule
 
 
 def _as_grid(xyz: np.ndarray, shape_hint) -> tuple[np.ndarray, np.ndarray, int, int] | None:
@@ -221,18 +403,153 @@ def _as_grid(xyz: np.ndarray, shape_hint) -> tuple[np.ndarray, np.ndarray, int, 
     return None
 
 
+def _listing(numbers: list[int], limit: int = 5) -> str:
+    """'1, 2, 3' or, for long lists, '1, 2, 3, 4, 5, ... (40 in all)'."""
+    shown = ", ".join(map(str, numbers[:limit]))
+    return shown if len(numbers) <= limit else f"{shown}, ... ({len(numbers)} in all)"
+
+
+def _check_every_point_has_a_file(tables: list[P2mTable], sets: dict[int, InsiteSet], rx_set: int,
+                                  tx_sets: list[int] | None, kind: str, txrx: Path | None, folder: Path) -> None:
+    """Refuse to leave out, without a word, transmitter points that have no ``kind`` file to ``rx_set``.
+
+    The points expected are every point of ``tx_sets``, or (when the caller chose none) of every
+    active transmitter set of the .txrx other than ``rx_set``.
+    """
+    chosen = tx_sets if tx_sets is not None else [s for s, info in sets.items()
+                                                  if info.active and info.transmitter and s != rx_set]
+    have = {(t.tx_set, t.tx_point) for t in tables}
+    missing = {}
+    for set_id in sorted(chosen):
+        if set_id in sets:
+            points = [k for k in range(1, sets[set_id].num_points + 1) if (set_id, k) not in have]
+            if points:
+                missing[set_id] = points
+    if not missing:
+        return
+    set_id, points = next(iter(missing.items()))
+    info = sets[set_id]
+    project = parse_p2m_name(tables[0].path)[0] if tables else "<project>"
+    example = f"{project}.{kind}.t{points[0]:03d}_{set_id:02d}.r{rx_set:03d}.p2m"
+    what = f"transmitter set {set_id} ({info.name})"
+    if info.num_points > 1:
+        what += f" point{'s' if len(points) > 1 else ''} {_listing(points)} of {info.num_points}"
+    if len(missing) > 1:
+        what += f" (and set{'s' if len(missing) > 2 else ''} {_listing(sorted(missing)[1:])})"
+    if tx_sets is not None:
+        raise InputError(f"{what} has no {kind} file to receiver set {rx_set} (such as {example}); whole sets are "
+                         f"imported: leave set {set_id} out", key="--tx-sets")
+    complete = sorted({t.tx_set for t in tables} - set(missing))
+    how = (f"to import only the transmitters that have files, give --tx-sets {','.join(map(str, complete))}"
+           if complete else "no transmitter set has a file for every point")
+    raise InputError(f"{what} sends to receiver set {rx_set} (an active transmitter in {txrx.name}) but has no {kind} "
+                     f"file such as {example}; {how}", source=str(folder))
+
+
+def _tx_names(tables: list[P2mTable], sets: dict[int, InsiteSet]) -> list[str]:
+    """Station names: the set's name (spaces as _), with the set id where two sets share a name
+    and the point where a set has several files."""
+    base = {}
+    for set_id in sorted({t.tx_set for t in tables}):
+        info = sets.get(set_id)
+        base[set_id] = info.name.strip().replace(" ", "_") if info and info.name.strip() else f"tx{set_id}"
+    shared = {name for name in base.values() if list(base.values()).count(name) > 1}
+    base = {s: f"{name}_set{s}" if name in shared else name for s, name in base.items()}
+    per_set = {s: sum(1 for t in tables if t.tx_set == s) for s in base}
+    return [base[t.tx_set] if per_set[t.tx_set] == 1 else f"{base[t.tx_set]}_{t.tx_point}" for t in tables]
+
+
+def _radio(setup: dict, setup_path: Path | None, frequency_hz: float | None, bandwidth_hz: float | None,
+           folder: Path) -> tuple[dict, dict]:
+    """({frequency_hz, bandwidth_hz} [Hz], where each came from): the arguments, else the .setup's."""
+    given = {"frequency_hz": frequency_hz, "bandwidth_hz": bandwidth_hz}
+    radio, origin, absent = {}, {}, []
+    for name, flag, key in (("frequency_hz", "--frequency-hz", "CarrierFrequency"),
+                            ("bandwidth_hz", "--bandwidth-hz", "bandwidth")):
+        from_setup = setup.get(name)
+        if given[name] is not None:
+            radio[name] = given[name]
+            origin[name] = flag if from_setup is None else f"{flag} (instead of {from_setup:g} Hz in {setup_path.name})"
+        elif from_setup is not None:
+            radio[name], origin[name] = from_setup, f"{key} in {setup_path.name}"
+        else:
+            absent.append((flag, key))
+    if absent:
+        flags = " and ".join(flag for flag, _ in absent)
+        if setup_path is None:
+            raise InputError(f"the carrier frequency and bandwidth are needed: put the project's .setup in the folder, "
+                             f"or give {flags}", source=str(folder))
+        raise InputError(f"{setup_path.name} has no {' and no '.join(key for _, key in absent)}: give {flags}",
+                         source=str(folder))
+    if radio["bandwidth_hz"] > radio["frequency_hz"]:
+        raise InputError(f"must be {BANDWIDTH_ALLOWED}: {radio['bandwidth_hz']:g} Hz ({origin['bandwidth_hz']}) exceeds "
+                         f"{radio['frequency_hz']:g} Hz ({origin['frequency_hz']})",
+                         key="--bandwidth-hz" if bandwidth_hz is not None else "--frequency-hz")
+    return radio, origin
+
+
+def _one_file(folder: Path, pattern: str) -> Path | None:
+    found = sorted(p for p in folder.rglob(pattern) if p.is_file())
+    return found[0] if found else None
+
+
+def _txrx_file(folder: Path, setup_path: Path | None) -> Path | None:
+    """The .txrx the .setup names in its ``txrx_sets`` block when it is in the folder (a project
+    folder may hold several, e.g. a base and a per-run one), else the first one found."""
+    if setup_path is not None:
+        for block in _blocks(parse_keyword_file(setup_path)):
+            name = block.value("filename") if block.tag == "txrx_sets" else None
+            if name:
+                candidate = (setup_path.parent / name.replace("\\", "/")).resolve()
+                if candidate.is_file():
+                    return candidate
+    return _one_file(folder, "*.txrx")
+
+
+def _blocks(block):
+    for child in block.children:
+        yield child
+        yield from _blocks(child)
+
+
 def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: list[int] | None = None,
                   tx_power_dbm: float | None = None, noise_figure_db: float | None = None,
+                  frequency_hz: float | None = None, bandwidth_hz: float | None = None,
                   temperature_k: float = 290.0) -> ChannelMap:
     """Received power of every transmitter point of ``tx_sets`` at the receivers of ``rx_set``.
 
-    ``rx_set`` defaults to the set with the most receivers; ``tx_sets`` to every set that sent
-    to it (its own set excluded: a station is not its own receiver).
+    Parameters
+    ----------
+    folder : str or Path
+        The export: p2m files and, anywhere below, the project's .txrx and .setup.
+    rx_set : int, optional
+        Receiver set; default the set with the most receivers.
+    tx_sets : list of int, optional
+        Transmitter sets; default every set that sent to ``rx_set`` (its own set excluded: a
+        station is not its own receiver). Without it, an active transmitter of the .txrx with
+        no file to ``rx_set`` is refused rather than left out.
+    tx_power_dbm : float, optional
+        Transmit power [dBm] of every station (``--tx-power-dbm``), instead of the .txrx's.
+    noise_figure_db : float, optional
+        Receiver noise figure [dB] (``--noise-figure-db``); default the .txrx's, else 0 dB.
+    frequency_hz, bandwidth_hz : float, optional
+        Carrier frequency and bandwidth [Hz] (``--frequency-hz``, ``--bandwidth-hz``), instead
+        of the .setup's or for an export that comes without it.
+    temperature_k : float
+        Noise temperature [K].
+
+    The map's ``meta`` says where the frequency, bandwidth and noise figure came from.
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError("no such folder", source=str(folder))
-    files = [p for p in sorted(folder.rglob("*.p2m")) if parse_p2m_name(p)]
+    frequency_hz = _option(frequency_hz, "--frequency-hz", *FREQUENCY_RANGE_HZ, FREQUENCY_ALLOWED)
+    bandwidth_hz = _option(bandwidth_hz, "--bandwidth-hz", 0.0, FREQUENCY_RANGE_HZ[1], BANDWIDTH_ALLOWED, low_open=True)
+    tx_power_dbm = _option(tx_power_dbm, "--tx-power-dbm", *TX_POWER_RANGE_DBM,
+                           f"a transmit power from {TX_POWER_RANGE_DBM[0]:g} to {TX_POWER_RANGE_DBM[1]:g} dBm")
+    noise_figure_db = _option(noise_figure_db, "--noise-figure-db", *NOISE_FIGURE_RANGE_DB,
+                              f"a noise figure from {NOISE_FIGURE_RANGE_DB[0]:g} to {NOISE_FIGURE_RANGE_DB[1]:g} dB")
+    files = [p for p in sorted(folder.rglob("*.p2m")) if parse_p2m_name(p) and p.is_file()]
     kinds_found = sorted({parse_p2m_name(p)[1] for p in files})
     tables_by_kind = {k: [p for p in files if parse_p2m_name(p)[1] == k] for k in POWER_KINDS}
     kind = next((k for k in POWER_KINDS if tables_by_kind[k]), None)
@@ -240,10 +557,11 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
         found = ", ".join(kinds_found) if kinds_found else "no p2m files at all"
         raise InputError(f"no power, pl or pg p2m files; found: {found}", source=str(folder))
     chosen = tables_by_kind[kind]
-    txrx_files = sorted(folder.rglob("*.txrx"))
-    setup_files = sorted(folder.rglob("*.setup"))
-    sets = read_txrx(txrx_files[0]) if txrx_files else {}
-    setup = read_setup(setup_files[0]) if setup_files else {}
+    setup_path = _one_file(folder, "*.setup")
+    txrx_path = _txrx_file(folder, setup_path)
+    sets = read_txrx(txrx_path) if txrx_path else {}
+    setup = read_setup(setup_path) if setup_path else {}
+    radio, radio_from = _radio(setup, setup_path, frequency_hz, bandwidth_hz, folder)
 
     tables = [read_p2m_table(p) for p in chosen]
     rx_sets = sorted({t.rx_set for t in tables})
@@ -261,21 +579,22 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
         tables = [t for t in tables if t.tx_set in tx_sets]
     if not tables:
         raise InputError(f"no transmitter other than receiver set {rx_set} itself sends to it", source=str(folder))
+    _check_every_point_has_a_file(tables, sets, rx_set, tx_sets, kind, txrx_path, folder)
     tables.sort(key=lambda t: (t.tx_set, t.tx_point))
     reference = tables[0]
     for t in tables[1:]:
         if len(t.rx) != len(reference.rx) or not np.allclose(t.xyz_m, reference.xyz_m, atol=1e-3):
             raise InputError(f"receivers differ from those of {reference.path.name}", source=str(t.path))
 
-    powers, names, xyz_tx, p_tx, how = [], [], [], [], set()
+    powers, xyz_tx, p_tx, how = [], [], [], set()
     for t in tables:
         info = sets.get(t.tx_set)
-        power_tx = tx_power_dbm if tx_power_dbm is not None else (info.tx_power_dbm if info else None)
-        power, rule = _received_power_dbm(t, power_tx)
+        power_tx, power_from = tx_power_dbm, "--tx-power-dbm"
+        if power_tx is None and info is not None:
+            power_tx, power_from = info.tx_power_dbm, f"set {t.tx_set} in {txrx_path.name}"
+        power, rule = _received_power_dbm(t, power_tx, power_from)
         powers.append(power)
         how.add(rule)
-        base = info.name.replace(" ", "_") if info else f"tx{t.tx_set}"
-        names.append(base if sum(1 for u in tables if u.tx_set == t.tx_set) == 1 else f"{base}_{t.tx_point}")
         if info is not None and len(info.vertices_m) >= t.tx_point:
             xyz_tx.append(info.vertices_m[t.tx_point - 1])
         else:
@@ -284,16 +603,18 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
 
     rx_info = sets.get(rx_set)
     grid = _as_grid(reference.xyz_m, rx_info.grid_shape if rx_info else None)
-    frequency = setup.get("frequency_hz")
-    bandwidth = setup.get("bandwidth_hz")
-    if not frequency or not bandwidth:
-        raise InputError("carrier frequency and bandwidth are needed: put the project's .setup in the folder",
-                         source=str(folder))
-    nf = noise_figure_db if noise_figure_db is not None else (rx_info.noise_figure_db if rx_info and rx_info.noise_figure_db is not None else 0.0)
+    if noise_figure_db is not None:
+        nf, nf_from = noise_figure_db, "--noise-figure-db"
+    elif rx_info is not None and rx_info.noise_figure_db is not None:
+        nf, nf_from = rx_info.noise_figure_db, f"set {rx_set} in {txrx_path.name}"
+    else:
+        nf, nf_from = 0.0, "default 0 dB (no --noise-figure-db, no NoiseFigure in a .txrx)"
     power = np.stack(powers)  # [num_tx, num_rx]
     meta = {
         "source": "insite",
         "folder": str(folder),
+        "txrx": str(txrx_path.relative_to(folder)) if txrx_path else None,
+        "setup": str(setup_path.relative_to(folder)) if setup_path else None,
         "rx_set": rx_set,
         "rx_set_name": rx_info.name if rx_info else None,
         "tx_sets": sorted({t.tx_set for t in tables}),
@@ -301,12 +622,15 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
         "files": [t.path.name for t in tables],
         "header_generation": reference.generation,
         "max_reflections": setup.get("max_reflections"),
+        "frequency_from": radio_from["frequency_hz"],
+        "bandwidth_from": radio_from["bandwidth_hz"],
+        "noise_figure_from": nf_from,
         "noise": f"kTB at {temperature_k} K plus noise figure {nf} dB",
         "layout": "grid" if grid else "points",
     }
-    common = dict(tx_names=names, tx_xyz_m=np.asarray(xyz_tx, dtype=float), tx_power_dbm=np.asarray(p_tx),
-                  frequency_hz=frequency, bandwidth_hz=bandwidth, noise_figure_db=nf,
-                  noise_dbm=thermal_noise_dbm(bandwidth, nf, temperature_k), meta=meta)
+    common = dict(tx_names=_tx_names(tables, sets), tx_xyz_m=np.asarray(xyz_tx, dtype=float),
+                  tx_power_dbm=np.asarray(p_tx), frequency_hz=radio["frequency_hz"], bandwidth_hz=radio["bandwidth_hz"],
+                  noise_figure_db=nf, noise_dbm=thermal_noise_dbm(radio["bandwidth_hz"], nf, temperature_k), meta=meta)
     if grid:
         x, y, nx, ny = grid
         z = reference.xyz_m[:, 2].reshape(ny, nx)
@@ -343,56 +667,81 @@ class PerPathTable:
 
 
 def read_per_path_p2m(path: str | Path) -> PerPathTable:
-    """A doa, dod or cir p2m file (3.0 fixed width or newer)."""
+    """A doa, dod or cir p2m file (3.0 fixed width or newer); counts are whole numbers, values finite."""
     path = Path(path)
     parsed = parse_p2m_name(path)
     if parsed is None or parsed[1] not in PER_PATH_COLUMNS:
         raise InputError(f"not a {'/'.join(PER_PATH_COLUMNS)} p2m file name", source=str(path))
-    lines = [(n, l.split()) for n, l in enumerate(_text(path).splitlines(), start=1)
+    columns = PER_PATH_COLUMNS[parsed[1]]
+    lines = [(n, l.split()) for n, l in enumerate(read_p2m_text(path).splitlines(), start=1)
              if l.strip() and not l.lstrip().startswith("#")]
-    cursor, rows, number, current = 0, [], 0, []
-    try:
-        number, current = lines[0]
-        num_rx = int(current[0])
-        cursor = 1
-        for _ in range(num_rx):
-            number, current = lines[cursor]
-            rx, count = int(current[0]), int(current[1])
-            cursor += 1
-            for _ in range(count):
-                number, current = lines[cursor]
-                rows.append([rx, int(current[0]), *(float(v) for v in current[1:4])])
-                cursor += 1
-    except IndexError:
-        raise InputError("truncated: fewer rows than the receiver counts announce", source=str(path)) from None
-    except ValueError:
-        raise InputError(f"line {number}: not a number in {' '.join(current)!r}", source=str(path)) from None
+    cursor = 0
+
+    def take(fields: int, layout: str) -> tuple[int, list[str]]:
+        nonlocal cursor
+        if cursor >= len(lines):
+            raise InputError("truncated: fewer rows than the receiver counts announce", source=str(path))
+        number, current = lines[cursor]
+        cursor += 1
+        if len(current) < fields:
+            raise InputError(f"line {number}: expected '{layout}', got {' '.join(current)!r}", source=str(path))
+        return number, current
+
+    def whole(text: str, number: int, what: str, low: int = 0) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = low - 1
+        if value < low:
+            raise InputError(f"line {number}: {what} must be a whole number >= {low}, got {text!r}", source=str(path))
+        return value
+
+    number, current = take(1, "<number of receivers>")
+    num_rx = whole(current[0], number, "the number of receivers")
+    rows = []
+    for _ in range(num_rx):
+        number, current = take(2, "<receiver> <number of paths>")
+        rx, count = whole(current[0], number, "the receiver number", 1), whole(current[1], number, "the number of paths")
+        for _ in range(count):
+            number, current = take(4, f"<path> {' '.join(columns)}")
+            try:
+                values = [float(v) for v in current[1:4]]
+            except ValueError:
+                raise InputError(f"line {number}: not a number in {' '.join(current)!r}", source=str(path)) from None
+            if not all(math.isfinite(v) for v in values):
+                raise InputError(f"line {number}: every number must be finite, got {' '.join(current)!r}",
+                                 source=str(path))
+            rows.append([rx, whole(current[0], number, "the path number", 1), *values])
     if cursor != len(lines):
         raise InputError(f"line {lines[cursor][0]}: unexpected data after the last receiver", source=str(path))
     data = np.asarray(rows, dtype=float).reshape(-1, 5)
-    return PerPathTable(path, parsed[1], num_rx, data[:, 0].astype(int), data[:, 1].astype(int), data[:, 2:],
-                        PER_PATH_COLUMNS[parsed[1]])
+    return PerPathTable(path, parsed[1], num_rx, data[:, 0].astype(int), data[:, 1].astype(int), data[:, 2:], columns)
 
 
 def read_inputpower(path: str | Path) -> dict[int, float]:
-    """``<project>.inputpower.t<set>.p2m``: transmitter point -> input power [W]."""
+    """``<project>.inputpower.t<set>.p2m``: transmitter point -> input power [W] (finite, >= 0).
+
+    Points are numbered from 0 in the one real file (not from 1 as in the file names).
+    """
     path = Path(path)
     out = {}
-    for number, line in enumerate(_text(path).splitlines(), start=1):
+    for number, line in enumerate(read_p2m_text(path).splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         try:
             point, watts = line.split()[:2]
-            out[int(point)] = float(watts)
+            point, watts = int(point), float(watts)
         except ValueError:
-            raise InputError(f"line {number}: expected '<point> <power W>', got {line.strip()!r}", source=str(path)) from None
+            point, watts = -1, math.nan
+        if point < 0 or not _within(watts, 0.0, math.inf):
+            raise InputError(f"line {number}: expected '<point> <power W>', a whole number >= 0 and a finite power "
+                             f">= 0 W, got {line.strip()!r}", source=str(path))
+        out[point] = watts
     return out
 
 
 def read_p2m(path: str | Path):
     """Any InSite p2m output this module knows, by its type in the file name."""
-    from .paths import read_paths_p2m
-
     path = Path(path)
     if ".inputpower." in path.name:
         return read_inputpower(path)
@@ -452,8 +801,6 @@ def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: s
             write_text_atomic(path, _p2m_header(i + 1, name, rx_set, "receivers", column) + "\n".join(rows) + "\n")
             written.append(path)
         if paths is not None:
-            from .paths import paths_p2m_text
-
             path = folder / f"{project}.paths.t001_{i + 1:02d}.r{rx_set:03d}.p2m"
             write_text_atomic(path, paths_p2m_text(paths, i, len(rx_xyz), tx_set=i + 1, tx_name=name, rx_set=rx_set,
                                                    rx_name="receivers"))

@@ -11,7 +11,10 @@ A receiver set of points or a route is traced as points (a points ChannelMap, wh
 planner refuses but compare-channels compares). What sinroute cannot reproduce is refused or
 reported: antenna types other than isotropic and half-wave dipole are refused, and
 diffraction, transmission and diffuse scattering requested in the ``.setup`` are listed in the
-returned notes (sinroute traces line of sight and specular reflections only).
+returned notes (sinroute traces line of sight and specular reflections only). The numbers of
+the .setup and .txrx are checked as :mod:`raytrace.insite` checks them; a value the project does
+not give (bandwidth, noise figure, transmit power, max_reflections) takes a default that the
+notes state.
 """
 
 from __future__ import annotations
@@ -25,8 +28,11 @@ from maps.errors import InputError, NotSupportedError
 from maps.insite import Block, parse_keyword_file
 from maps.sources import city_from_sources
 
-from .insite import read_setup, read_txrx
+from .insite import COORDINATE_LIMIT_M, keyword_entry, keyword_number, read_setup, read_txrx
 from .scenario import MAX_REFLECTIONS_SUPPORTED, Grid, Radio, RxPoint, Scenario, TracerSettings, Transmitter
+
+#: Largest grid side traced [points], as a scenario's grid.nx and grid.ny allow.
+GRID_POINTS_MAX = 4096
 
 # InSite antenna ``type`` -> sinroute pattern
 ANTENNA_TYPES = {"isotropic": "isotropic", "halfwavedipole": "dipole", "half_wave_dipole": "dipole",
@@ -87,18 +93,25 @@ def _txrx_of(setup: Path, top: Block) -> Path | None:
     return None
 
 
-def _boundary(top: Block) -> np.ndarray | None:
-    """(n, 2) x-y polygon of the study area's ``boundary`` block, if the .setup has one."""
+def _boundary(setup: Path, top: Block) -> np.ndarray | None:
+    """(n, 2) x-y polygon [m] of the study area's ``boundary`` block, if the .setup has one."""
     for block in _walk(top):
         if block.tag == "boundary":
-            rows = [t.split() for _, t in block.lines]
-            points = [[float(r[0]), float(r[1])] for r in rows if len(r) == 3 and _is_number(r[0])]
+            points = []
+            for number, text in block.lines:
+                row = text.split()
+                if len(row) != 3 or not _is_number(row[0]):
+                    continue  # a keyword line (zmin, zmax, nVertices)
+                points.append([keyword_number(v, number, setup, "boundary", -COORDINATE_LIMIT_M, COORDINATE_LIMIT_M,
+                                              f"a vertex 'x y z' within +-{COORDINATE_LIMIT_M:g} m")
+                               for v in row[:2]])
             if len(points) >= 3:
                 return np.asarray(points)
     return None
 
 
 def _is_number(text: str) -> bool:
+    """Whether ``text`` reads as a float (nan and inf too: those are refused as values, not skipped)."""
     try:
         float(text)
     except ValueError:
@@ -106,25 +119,34 @@ def _is_number(text: str) -> bool:
     return True
 
 
+def _antenna_number(block: Block, path: Path) -> int | None:
+    """The ``antenna`` id of an antenna or pattern block (a whole number >= 0), None if absent."""
+    found = keyword_entry(block, "antenna")
+    if found is None:
+        return None
+    return int(keyword_number(found[1], found[0], path, "antenna", 0, np.inf, "a whole number >= 0", whole=True))
+
+
 def _antennas(setup: Path, top: Block) -> dict[int, tuple[str, str]]:
     """antenna id -> (sinroute pattern or None, polarisation or None, InSite type, line) of the
     .setup's antenna definitions; None where sinroute has no counterpart."""
     out = {}
     for block in _walk(top):
-        if block.tag != "antenna" or block.value("antenna") is None:
+        number = _antenna_number(block, setup) if block.tag == "antenna" else None
+        if number is None:
             continue
         kind = (block.value("type") or "").strip()
         pattern = ANTENNA_TYPES.get(kind.lower().replace(" ", "").replace("-", ""))
         polarization = POLARIZATIONS.get((block.value("polarization") or "vertical").strip().lower())
-        out[int(block.value("antenna"))] = (pattern, polarization, kind, block.line)
+        out[number] = (pattern, polarization, kind, block.line)
     return out
 
 
 def _antenna_of(role: Block | None, antennas: dict, txrx: Path, setup: Path, what: str) -> tuple[str, str]:
     pattern_block = (role.find_all("pattern") or [None])[0] if role is not None else None
-    if pattern_block is None or pattern_block.value("antenna") is None:
+    number = _antenna_number(pattern_block, txrx) if pattern_block is not None else None
+    if number is None:
         return "isotropic", "V"
-    number = int(pattern_block.value("antenna"))
     if number not in antennas:
         raise InputError(f"{what} uses antenna {number}, which the .setup does not define", source=str(txrx))
     pattern, polarization, kind, line = antennas[number]
@@ -133,7 +155,11 @@ def _antenna_of(role: Block | None, antennas: dict, txrx: Path, setup: Path, wha
                                 f"sinroute traces {', '.join(sorted(set(ANTENNA_TYPES)))} antennas")
     if polarization is None:
         raise NotSupportedError(f"{setup}: line {line}: antenna {number}: only vertical or horizontal polarisation")
-    rotation = [float(pattern_block.value(k) or 0.0) for k in ("rotation_x", "rotation_y", "rotation_z")]
+    rotation = []
+    for key in ("rotation_x", "rotation_y", "rotation_z"):
+        found = keyword_entry(pattern_block, key)
+        rotation.append(0.0 if found is None else keyword_number(found[1], found[0], txrx, key, -360.0, 360.0,
+                                                                 "an angle from -360 to 360 degrees"))
     if pattern != "isotropic" and any(abs(r) > 1e-9 for r in rotation):
         raise NotSupportedError(f"{txrx}: {what}: rotated {pattern} antennas are not read yet (rotation {rotation})")
     return pattern, polarization
@@ -157,7 +183,7 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
     if dropped:
         notes.append(f"{dropped} triangles repeat another feature's (the same wall in two files); the first "
                      f"file's copy and material are kept")
-    boundary = _boundary(setup_top)
+    boundary = _boundary(setup_path, setup_top)
     if boundary is not None:
         from maps.city import clip_city
 
@@ -176,16 +202,20 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
         if block.tag == "diffuse_scattering" and (block.value("enabled") or "").strip() == "yes":
             notes.append("the .setup enables diffuse scattering; sinroute does not trace it")
 
+    sets = read_txrx(txrx_path)  # checks every number, so the project_ids below are whole numbers
     blocks = {int(b.value("project_id")): b for b in parse_keyword_file(txrx_path).children
               if b.value("project_id") is not None}
-    sets = read_txrx(txrx_path)
     tx_list = []
     for set_id, info in sorted(sets.items()):
         block = blocks[set_id]
-        if not info.active or (block.value("is_transmitter") or "no").strip() != "yes":
+        if not info.active or not info.transmitter:
             continue
         pattern, polarization = _antenna_of((block.find_all("transmitter") or [None])[0], antennas, txrx_path,
                                             setup_path, f"set {set_id} ({info.name})")
+        power_dbm = info.tx_power_dbm
+        if power_dbm is None:
+            power_dbm = 0.0
+            notes.append(f"set {set_id} ({info.name}) gives no transmit power; using {power_dbm:g} dBm")
         ground = ground_elevation_m(city, info.vertices_m[:, :2])
         for k, (x, y, z) in enumerate(info.vertices_m):
             height = z if info.terrain_relative else z - ground[k]
@@ -194,11 +224,11 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
                                  f"transmitters must be above it", source=str(txrx_path))
             name = info.name if len(info.vertices_m) == 1 else f"{info.name}_{k + 1}"
             tx_list.append(Transmitter(name.replace(" ", "_"), float(x), float(y), float(height),
-                                       float(info.tx_power_dbm or 0.0), antenna=pattern, polarization=polarization))
+                                       power_dbm, antenna=pattern, polarization=polarization))
     if not tx_list:
         raise InputError("no active transmitter set", source=str(txrx_path))
 
-    receivers = {s: i for s, i in sets.items() if i.active and (blocks[s].value("is_receiver") or "no").strip() == "yes"}
+    receivers = {s: i for s, i in sets.items() if i.active and i.receiver}
     if rx_set is None:
         if not receivers:
             raise InputError("no active receiver set", source=str(txrx_path))
@@ -214,6 +244,10 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
     points = ()
     if rx.grid_shape is not None:
         nx, ny = rx.grid_shape
+        if max(nx, ny) > GRID_POINTS_MAX:
+            raise InputError(f"line {blocks[rx_set].line}: grid {rx.name!r} has {nx} x {ny} points (side1 {rx.side1_m:g}, "
+                             f"side2 {rx.side2_m:g}, spacing {rx.spacing_m:g} m); sinroute traces grids of up to "
+                             f"{GRID_POINTS_MAX} points a side", source=str(txrx_path))
         x0, y0, z0 = rx.vertices_m[0]
         altitude = z0 if rx.terrain_relative else z0 - float(ground_elevation_m(city, [[x0, y0]])[0])
         grid = Grid(x0_m=float(x0), y0_m=float(y0), nx=nx, ny=ny, cell_m=float(rx.spacing_m),
@@ -229,10 +263,20 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
         grid = Grid(antenna=rx_pattern, polarization=rx_polarization)
         notes.append(f"receiver set {rx_set} ({rx.name}) is a {rx.kind} set: its {len(points)} points are traced as points")
 
-    if setup.get("frequency_hz") is None:
+    if setup["frequency_hz"] is None:
         raise InputError("no CarrierFrequency in the .setup", source=str(setup_path))
-    radio = Radio(frequency_hz=setup["frequency_hz"], bandwidth_hz=setup.get("bandwidth_hz") or Radio().bandwidth_hz,
-                  noise_figure_db=rx.noise_figure_db if rx.noise_figure_db is not None else 0.0)
+    bandwidth = setup["bandwidth_hz"]
+    if bandwidth is None:
+        bandwidth = Radio().bandwidth_hz
+        if bandwidth > setup["frequency_hz"]:
+            raise InputError(f"no bandwidth in the .setup, and the default {bandwidth:g} Hz exceeds the carrier "
+                             f"{setup['frequency_hz']:g} Hz: give the Waveform a bandwidth", source=str(setup_path))
+        notes.append(f"the .setup gives no bandwidth; using {bandwidth:g} Hz")
+    noise_figure = rx.noise_figure_db
+    if noise_figure is None:
+        noise_figure = 0.0
+        notes.append(f"receiver set {rx_set} ({rx.name}) gives no NoiseFigure; using {noise_figure:g} dB")
+    radio = Radio(frequency_hz=setup["frequency_hz"], bandwidth_hz=bandwidth, noise_figure_db=noise_figure)
     depth = max_reflections if max_reflections is not None else setup.get("max_reflections")
     if depth is None:
         depth = TracerSettings().max_reflections

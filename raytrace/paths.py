@@ -3,11 +3,15 @@
 :class:`PathSet` is the per-path structure of sinroute, a struct of arrays (as Sionna's
 ``Paths``): the tracer returns it, and InSite ``paths`` p2m files load into it
 (:func:`read_paths_p2m`, both the 8-field generation of 3.2 and older and the 9-field one of
-3.3+, which adds the phase).
+3.3+, which adds the phase). The p2m basics every InSite reader shares (file names, text) live
+here too, so that :mod:`raytrace.insite` builds on this module and not the other way round.
 """
 
 from __future__ import annotations
 
+import codecs
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,7 +19,33 @@ import numpy as np
 
 from maps.errors import InputError
 
-from .insite import _text, parse_p2m_name
+P2M_NAME = re.compile(r"^(?P<project>.+)\.(?P<kind>[A-Za-z_]+)\.t(?P<tx_point>\d+)_(?P<tx_set>\d+)\.r(?P<rx_set>\d+)\.p2m$",
+                      re.IGNORECASE)
+
+
+def parse_p2m_name(path: Path) -> tuple[str, str, int, int, int] | None:
+    """(project, type in lower case, Tx point, Tx set, Rx set) of a p2m file name, None if not one."""
+    match = P2M_NAME.match(path.name)
+    if not match:
+        return None
+    return (match["project"], match["kind"].lower(), int(match["tx_point"]), int(match["tx_set"]), int(match["rx_set"]))
+
+
+def read_p2m_text(path: Path) -> str:
+    """The text of an InSite output file: UTF-8 (a byte-order mark dropped), else Latin-1.
+
+    Headers of some exports are in 8-bit encodings; only their numbers matter, so Latin-1
+    (which decodes any byte) is the fallback.
+    """
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read the file ({exc.strerror or exc})", source=str(path)) from None
+    raw = raw.removeprefix(codecs.BOM_UTF8)
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,7 +112,7 @@ def read_paths_p2m(path: str | Path, tx: int = 0) -> PathSet:
     if parse_p2m_name(path) is None or parse_p2m_name(path)[1] != "paths":
         raise InputError("not an InSite paths p2m file name (<project>.paths.t<point>_<txset>.r<rxset>.p2m)",
                          source=str(path))
-    lines = [(n, l.strip()) for n, l in enumerate(_text(path).splitlines(), start=1)
+    lines = [(n, l.strip()) for n, l in enumerate(read_p2m_text(path).splitlines(), start=1)
              if l.strip() and not l.lstrip().startswith("#")]
     cursor = 0
 
@@ -102,23 +132,34 @@ def read_paths_p2m(path: str | Path, tx: int = 0) -> PathSet:
         if len(values) not in expected:
             raise InputError(f"line {number}: expected {' or '.join(map(str, expected))} numbers, got {len(values)}",
                              source=str(path))
+        if not all(math.isfinite(v) for v in values):
+            raise InputError(f"line {number}: every number must be finite, got {text!r}", source=str(path))
         return number, values
 
-    _, (num_rx,) = numbers((1,))
+    def count(value: float, number: int, what: str, low: int = 0, high: float = math.inf) -> int:
+        if not value.is_integer() or not low <= value <= high:
+            allowed = f"from {low} to {int(high)}" if math.isfinite(high) else f">= {low}"
+            raise InputError(f"line {number}: {what} must be a whole number {allowed}, got {value:g}", source=str(path))
+        return int(value)
+
+    number, (num_rx,) = numbers((1,))
+    num_rx = count(num_rx, number, "the number of receivers")
     records, interactions, vertices, offsets, rx_of = [], [], [], [0], []
-    for _ in range(int(num_rx)):
-        _, (rx_number, num_paths) = numbers((2,))
+    for _ in range(num_rx):
+        number, (rx_number, num_paths) = numbers((2,))
+        rx_number = count(rx_number, number, "the receiver number", 1, num_rx)
+        num_paths = count(num_paths, number, "the number of paths")
         if num_paths > 0:
             numbers((3,))  # receiver summary: total power, mean time of arrival, delay spread
-        for _ in range(int(num_paths)):
+        for _ in range(num_paths):
             number, fields = numbers((8, 9))
-            num_inter = int(fields[1])
+            num_inter = count(fields[1], number, "the number of interactions")
             if len(fields) == 8:  # 3.2 and older: no phase
                 fields = fields[:3] + [np.nan] + fields[3:]
-            _, description = take()
+            line, description = take()
             tokens = description.split("-")
             if tokens[0] != "Tx" or tokens[-1] != "Rx" or len(tokens) - 2 != num_inter:
-                raise InputError(f"line {number + 1}: interaction string {description!r} does not match "
+                raise InputError(f"line {line}: interaction string {description!r} does not match "
                                  f"{num_inter} interaction(s)", source=str(path))
             for _ in range(num_inter + 2):
                 _, xyz = numbers((3,))
@@ -126,7 +167,7 @@ def read_paths_p2m(path: str | Path, tx: int = 0) -> PathSet:
             records.append(fields[2:])
             interactions.append("-".join(tokens[1:-1]))
             offsets.append(len(vertices))
-            rx_of.append(int(rx_number) - 1)
+            rx_of.append(rx_number - 1)
     if cursor != len(lines):
         raise InputError(f"line {lines[cursor][0]}: unexpected data after the last receiver", source=str(path))
     data = np.asarray(records, dtype=float).reshape(-1, 7)

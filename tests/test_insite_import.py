@@ -100,7 +100,8 @@ def test_txrx_and_setup():
     assert setup["frequency_hz"] == 60e9 and setup["bandwidth_hz"] == 1e6
 
 
-_number = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+# the value column is a received power: -250 (no path) to 100 dBm are accepted
+_number = st.floats(-250, 100, allow_nan=False, allow_infinity=False)
 
 
 @settings(max_examples=60, deadline=None)

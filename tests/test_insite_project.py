@@ -78,7 +78,7 @@ def test_trace_insite_project_from_the_cli(tmp_path, capsys):
     (["--insite-project", "LA", "--city", "flat"], "either --insite-project or --city"),
     (["--insite-project", "/nonexistent"], "no such folder"),
     (["--rx-set", "2"], "--rx-set: only with --insite-project"),
-    (["--max-reflections", "5"], "--max-reflections: must be an integer from 0 to 3"),
+    (["--max-reflections", "5"], "argument --max-reflections: '5': expected an integer from 0 to 3"),
 ])
 def test_trace_insite_project_errors(tmp_path, capsys, argv, needle):
     argv = [str(LA) if a == "LA" else a for a in argv]
