@@ -1,20 +1,22 @@
-"""Geometry: cities as triangle meshes with a material per face. Knows nothing of radio."""
+"""Geometry: cities as triangle meshes with a material per face. Knows nothing of radio.
 
-from .city import City, city_from_parts, load_city
-from .errors import InputError, NotSupportedError, SinrouteError
-from .materials import MATERIALS, Material, get_material
-from .procedural import PRESETS, procedural_city
+The names below are imported on first use, so that ``import maps.errors`` (which every layer
+does) does not load trimesh.
+"""
 
-__all__ = [
-    "City",
-    "city_from_parts",
-    "load_city",
-    "procedural_city",
-    "PRESETS",
-    "MATERIALS",
-    "Material",
-    "get_material",
-    "InputError",
-    "NotSupportedError",
-    "SinrouteError",
-]
+from importlib import import_module
+
+_EXPORTS = {
+    "City": "city", "city_from_parts": "city", "load_city": "city",
+    "procedural_city": "procedural", "PRESETS": "procedural",
+    "MATERIALS": "materials", "Material": "materials", "get_material": "materials",
+    "InputError": "errors", "NotSupportedError": "errors", "SinrouteError": "errors",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

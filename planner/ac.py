@@ -42,10 +42,19 @@ import torch
 
 from maps.errors import InputError
 
-from .learning import EnvConfig, VectorAgent, mlp, run_training
+from .exact import MAX_ROLLOUT_STEPS
+from .learning import MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, mlp, run_training
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
+#: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
+AC_RANGES = {
+    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES), "episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
+    "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
+    "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
+    "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
+    "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
+}
 
 
 @dataclass
@@ -89,6 +98,17 @@ class ACConfig:
     reward_scale: float | None = None
     checkpoint_every: int = 1000
 
+    def __post_init__(self):
+        if not isinstance(self.env, EnvConfig):
+            raise InputError("must be an environment config", key="env")
+        check_fields(self, AC_RANGES)
+        self.hidden = check_hidden(self.hidden)
+        for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
+            if getattr(self, key) not in allowed:
+                raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(self, key)!r}", key=key)
+        if not isinstance(self.normalize_signal, bool):
+            raise InputError(f"must be true or false, got {self.normalize_signal!r}", key="normalize_signal")
+
     @classmethod
     def paper(cls, **overrides) -> "ACConfig":
         """The paper's settings taken literally: gamma 0.96, its soft-update formula, raw (x, y),
@@ -103,9 +123,6 @@ class ACAgent(VectorAgent):
     name = "ac"
 
     def __init__(self, config: ACConfig, channel_map=None, vec=None):
-        for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
-            if getattr(config, key) not in allowed:
-                raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(config, key)!r}", key=key)
         super().__init__(config, channel_map, vec)
         obs_dim, num_actions = self.obs_dim, self.num_actions
         self.actor = mlp(obs_dim, num_actions, config.hidden, config.fourier)
@@ -187,7 +204,8 @@ class ACAgent(VectorAgent):
         self.load_random_state(state)
 
 
-def train(config: ACConfig, run: str | Path, *, resume: bool = False, progress: bool | None = None,
-          channel_map=None) -> dict:
+def train(config: ACConfig, run: str | Path, *, resume: bool = False, replace: bool = False,
+          progress: bool | None = None, channel_map=None) -> dict:
     """Train the double actor-critic into the folder ``run``; returns the greedy policy's evaluation."""
-    return run_training(ACAgent(config, channel_map), config, Path(run), resume=resume, progress=progress)
+    return run_training(ACAgent(config, channel_map), config, Path(run), resume=resume, replace=replace,
+                        progress=progress)

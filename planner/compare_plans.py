@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from maps.errors import InputError
-from maps.fileio import atomic_path, write_text_atomic
+from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic, write_text_atomic
 from raytrace.channelmap import ChannelMap
 from raytrace.compare import common_cells, write_comparison
 
@@ -142,42 +142,89 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
             "aligned": (a, b)}
 
 
-def parse_pairs_file(path: str | Path) -> list[tuple]:
-    """(start, goal) pairs from JSON ``[[[sx, sy], [gx, gy]], ...]`` or lines ``sx,sy,gx,gy``."""
+def parse_pairs_file(path: str | Path, nx: int | None = None, ny: int | None = None) -> list[tuple]:
+    """(start, goal) pairs from JSON ``[[[sx, sy], [gx, gy]], ...]`` or lines ``sx,sy,gx,gy``;
+    with ``nx``, ``ny`` every cell is checked against the grid (the error names the pair's line)."""
+    from maps.fileio import read_bytes
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", source=str(path))
-    text = path.read_text()
+    raw = read_bytes(path)
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError("is not a text file (UTF-8)", source=str(path)) from None
+    pairs, where = [], []
     try:
         data = json.loads(text)
-        return [((int(s[0]), int(s[1])), (int(g[0]), int(g[1]))) for s, g in data]
-    except (json.JSONDecodeError, TypeError, ValueError, IndexError):
-        pass
-    pairs = []
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        try:
-            sx, sy, gx, gy = (int(v) for v in line.replace(";", ",").split(","))
-        except ValueError:
-            raise InputError(f"line {number}: expected sx,sy,gx,gy, got {line.strip()!r}", source=str(path)) from None
-        pairs.append(((sx, sy), (gx, gy)))
+    except json.JSONDecodeError:
+        data = None
+    if data is not None:
+        if not isinstance(data, list):
+            raise InputError("JSON pairs must be a list [[[sx, sy], [gx, gy]], ...]", source=str(path))
+        for number, item in enumerate(data, start=1):
+            try:
+                (sx, sy), (gx, gy) = item
+                cells = [int(v) if isinstance(v, int) and not isinstance(v, bool) else None for v in (sx, sy, gx, gy)]
+            except (TypeError, ValueError):
+                cells = [None]
+            if None in cells:
+                raise InputError(f"pair {number}: expected [[sx, sy], [gx, gy]] with integer cells, got {item!r}",
+                                 source=str(path))
+            pairs.append(((cells[0], cells[1]), (cells[2], cells[3])))
+            where.append(f"pair {number}")
+    else:
+        for number, line in enumerate(text.splitlines(), start=1):
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            try:
+                sx, sy, gx, gy = (int(v) for v in line.replace(";", ",").split(","))
+            except ValueError:
+                raise InputError(f"line {number}: expected sx,sy,gx,gy (four integers), got {line.strip()!r}",
+                                 source=str(path)) from None
+            pairs.append(((sx, sy), (gx, gy)))
+            where.append(f"line {number}")
     if not pairs:
         raise InputError("no pairs", source=str(path))
+    if len(pairs) > MAX_PAIRS:
+        raise InputError(f"{len(pairs)} pairs; at most {MAX_PAIRS}", source=str(path))
+    if nx is not None and ny is not None:
+        for (start, goal), place in zip(pairs, where):
+            for (ix, iy), what in ((start, "start"), (goal, "goal")):
+                if not (0 <= ix < nx and 0 <= iy < ny):
+                    raise InputError(f"{place}: {what} {ix},{iy} is outside the common grid of the two maps "
+                                     f"(ix 0..{nx - 1}, iy 0..{ny - 1})", source=str(path))
     return pairs
 
 
+#: Most (start, goal) pairs one comparison may hold (each pair runs Dijkstra four times).
+MAX_PAIRS = 100_000
+
+
 def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4) -> list[tuple]:
-    """``count`` reproducible (start, goal) pairs at least ``min_moves`` apart."""
+    """``count`` reproducible (start, goal) pairs at least ``min_moves`` apart (fewer on grids too
+    small for that: then as far apart as the grid allows, and at least one move).
+
+    Each pair is drawn by choosing the start uniformly and then the goal uniformly among the cells
+    far enough from it, so the loop makes exactly ``count`` draws.
+    """
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or not 1 <= count <= MAX_PAIRS:
+        raise InputError(f"must be an integer from 1 to {MAX_PAIRS}, got {count!r}", key="--random-pairs")
+    if nx * ny < 2:
+        raise InputError(f"the map has a single cell ({nx} x {ny}); a start and a different goal need two",
+                         key="--random-pairs")
+    min_moves = max(1, min(min_moves, (nx - 1) + (ny - 1)))
     rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.arange(nx), np.arange(ny))
+    gx, gy = gx.ravel(), gy.ravel()
+    # starts with at least one cell min_moves away: the corners are, so this is never empty
+    reach = np.maximum(gx, nx - 1 - gx) + np.maximum(gy, ny - 1 - gy)
+    starts = np.flatnonzero(reach >= min_moves)
     pairs = []
-    if nx + ny - 2 < min_moves:
-        min_moves = 1
-    while len(pairs) < count:
-        s = (int(rng.integers(nx)), int(rng.integers(ny)))
-        g = (int(rng.integers(nx)), int(rng.integers(ny)))
-        if abs(s[0] - g[0]) + abs(s[1] - g[1]) >= min_moves:
-            pairs.append((s, g))
+    for _ in range(int(count)):
+        s = int(starts[rng.integers(len(starts))])
+        far = np.flatnonzero(np.abs(gx - gx[s]) + np.abs(gy - gy[s]) >= min_moves)
+        g = int(far[rng.integers(len(far))])
+        pairs.append(((int(gx[s]), int(gy[s])), (int(gx[g]), int(gy[g]))))
     return pairs
 
 
@@ -191,7 +238,7 @@ def write_report(result: dict, out: Path, labels=("A", "B")) -> None:
 
     from .plots import plot_sinr_paths
 
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_dir(out)
     a, b = result["aligned"]
     channel_metrics = write_comparison(a, b, out / "channels", labels=labels)
     first = {name: rows[0] for name, rows in result["results"].items()}
@@ -213,13 +260,13 @@ def write_report(result: dict, out: Path, labels=("A", "B")) -> None:
     axis.grid(alpha=0.3)
     axis.legend(fontsize=8)
     with atomic_path(out / "regret_cdf.png") as tmp:
-        fig.savefig(tmp)
+        fig.savefig(tmp, format="png")
     plt.close(fig)
 
     serialisable = {k: v for k, v in result.items() if k != "aligned"}
     serialisable["labels"] = list(labels)
     serialisable["channels"] = {k: channel_metrics[k] for k in ("common_cells", "rx_power", "sinr", "serving_agreement")}
-    write_text_atomic(out / "metrics.json", json.dumps(serialisable, indent=2, allow_nan=False) + "\n")
+    write_json_atomic(out / "metrics.json", serialisable)
 
     def pct(v):
         return "n/a" if v is None else f"{100 * v:.2f} %"

@@ -18,7 +18,21 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .learning import EnvConfig, VectorAgent, mlp, run_training
+from maps.errors import InputError
+
+from .exact import MAX_ROLLOUT_STEPS
+from .learning import MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, mlp, run_training
+
+#: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
+DDQN_RANGES = {
+    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES), "episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
+    "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "learning_rate": ("open", 0.0, 1.0),
+    "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
+    "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
+    "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open", 0.0, 1.0),
+    "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
+    "checkpoint_every": ("int", 1, MAX_EPISODES),
+}
 
 
 @dataclass
@@ -58,6 +72,12 @@ class DDQNConfig:
     fourier: int = 8
     reward_scale: float | None = None
     checkpoint_every: int = 500
+
+    def __post_init__(self):
+        if not isinstance(self.env, EnvConfig):
+            raise InputError("must be an environment config", key="env")
+        check_fields(self, DDQN_RANGES)
+        self.hidden = check_hidden(self.hidden)
 
 
 class DDQNAgent(VectorAgent):
@@ -133,19 +153,21 @@ class DDQNAgent(VectorAgent):
 
     def state_dict(self) -> dict:
         return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "buffer": self.buffer, "position": self.position,
+                "optimizer": self.optimizer.state_dict(),
+                "buffer": {k: torch.from_numpy(v.copy()) for k, v in self.buffer.items()}, "position": self.position,
                 "filled": self.filled, "gradient_steps": self.gradient_steps, **self.random_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.q.load_state_dict(state["q"])
         self.q_target.load_state_dict(state["q_target"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.buffer = state["buffer"]
+        self.buffer = {k: np.asarray(v.numpy()) for k, v in state["buffer"].items()}
         self.position, self.filled, self.gradient_steps = state["position"], state["filled"], state["gradient_steps"]
         self.load_random_state(state)
 
 
-def train(config: DDQNConfig, run: str | Path, *, resume: bool = False, progress: bool | None = None,
-          channel_map=None) -> dict:
+def train(config: DDQNConfig, run: str | Path, *, resume: bool = False, replace: bool = False,
+          progress: bool | None = None, channel_map=None) -> dict:
     """Train double DQN into the folder ``run``; returns the greedy policy's evaluation."""
-    return run_training(DDQNAgent(config, channel_map), config, Path(run), resume=resume, progress=progress)
+    return run_training(DDQNAgent(config, channel_map), config, Path(run), resume=resume, replace=replace,
+                        progress=progress)

@@ -10,23 +10,21 @@ through ``UavGridEnv`` itself on held-out pairs and maps, against Dijkstra.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from maps.errors import InputError
-from maps.fileio import write_text_atomic
+from maps.fileio import json_text, prepare_output_dir, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 from .ddqn import DDQNAgent, DDQNConfig
 from .env import UavGridEnv
 from .exact import optimal_path
-from .learning import EnvConfig, greedy_rollout, mlp, save_policy, seed_everything
+from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything
 from .metrics import path_metrics
 
 
@@ -188,8 +186,7 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
     ``run/config.json`` and ``run/training.json``; returns the training summary."""
     from tqdm.auto import tqdm
 
-    run = Path(run)
-    run.mkdir(parents=True, exist_ok=True)
+    run = prepare_output_dir(run, what="run folder")
     agent_config = replace(config.agent, env=EnvConfig(include_goal=True, sinr_patch=config.sinr_patch,
                                                        include_serving=config.include_serving))
     rng = seed_everything(agent_config.seed)
@@ -199,37 +196,31 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
     done, reached = 0, 0
     with tqdm(total=agent_config.episodes, desc="training goal-conditioned ddqn", unit="ep",
               disable=None if progress is None else not progress) as bar:
+        # Several copies can finish in one step; only the first episodes up to the budget count,
+        # so exactly agent_config.episodes are trained on whatever the floating point does.
         while done < agent_config.episodes:
-            finished = agent.step(done)
+            finished = agent.step(done)[: agent_config.episodes - done]
             done += len(finished)
             reached += sum(e["reached"] for e in finished)
             bar.update(len(finished))
     seconds = time.perf_counter() - started
     save_policy(run, "ddqn-goal", agent_config, agent.q, vec.obs_dim, vec.env.action_space.n)
-    write_text_atomic(run / "config.json", json.dumps(asdict(config), indent=2) + "\n")
+    write_text_atomic(run / "config.json", json_text(asdict(config)) + "\n")
     summary = {"episodes": done, "train_seconds": round(seconds, 2), "training_success_rate": reached / max(done, 1),
                "maps": [cm.meta.get("city", {}).get("name") for cm in maps]}
-    write_text_atomic(run / "training.json", json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(run / "training.json", json_text(summary) + "\n")
     return summary
 
 
 def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple], max_steps: int = 200) -> dict:
     """Success rate and optimality gaps of a goal-conditioned policy on (start, goal) pairs."""
-    payload = torch.load(Path(run) / "policy.pt", weights_only=False)
-    network = mlp(payload["obs_dim"], payload["num_actions"], tuple(payload["hidden"]), payload["fourier"])
-    network.load_state_dict(payload["state_dict"])
-    network.eval()
-    env_flags = payload["env"]
-
-    def act(obs) -> int:
-        with torch.no_grad():
-            return int(network(torch.as_tensor(obs)).argmax())
+    _, env_flags, act, obs_dim = load_policy(run)
 
     gaps, reached = [], 0
     for start, goal in pairs:
-        env = UavGridEnv(channel_map, start=start, goal=goal, include_goal=True, sinr_patch=env_flags["sinr_patch"],
-                         include_serving=env_flags["include_serving"])
-        if env.observation_space.shape[0] != payload["obs_dim"]:
+        env = UavGridEnv(channel_map, start=start, goal=goal, include_goal=True, sinr_patch=env_flags.sinr_patch,
+                         include_serving=env_flags.include_serving)
+        if env.observation_space.shape[0] != obs_dim:
             raise InputError("the policy's observation does not fit this map (grid or stations differ)")
         path = greedy_rollout(env, act, max_steps)
         metrics = path_metrics(env.graph, path, goal)

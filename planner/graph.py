@@ -29,6 +29,17 @@ MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1))
 MOVE_NAMES = ("E", "W", "N", "S")
 
 
+#: Allowed range of every weight: (low, high, whether low itself is excluded). The bounds keep
+#: every move cost finite and positive on any grid sinroute can hold, so Dijkstra stays exact.
+WEIGHT_RANGES = {
+    "speed_mps": (0.01, 1000.0, False),
+    "w_handover_s": (0.0, 1e6, False),
+    "w_sinr_s_per_db": (0.0, 1e6, False),
+    "sinr_target_db": (-100.0, 100.0, False),
+    "sinr_floor_db": (-100.0, 100.0, False),
+}
+
+
 @dataclass(frozen=True)
 class CostWeights:
     """Weights of the move cost; every plan records them.
@@ -59,15 +70,27 @@ class CostWeights:
     sinr_floor_db: float = -20.0
 
     def __post_init__(self):
-        if not (np.isfinite(self.speed_mps) and self.speed_mps > 0):
-            raise InputError(f"must be > 0 m/s, got {self.speed_mps}", key="speed_mps")
-        for name in ("w_handover_s", "w_sinr_s_per_db"):
+        for name, (low, high, low_open) in WEIGHT_RANGES.items():
             value = getattr(self, name)
-            if not (np.isfinite(value) and value >= 0):
-                raise InputError(f"must be a finite number >= 0, got {value}", key=name)
-        for name in ("sinr_target_db", "sinr_floor_db"):
-            if not np.isfinite(getattr(self, name)):
-                raise InputError(f"must be finite, got {getattr(self, name)}", key=name)
+            ok = (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+                  and np.isfinite(value) and (value > low if low_open else value >= low) and value <= high)
+            if not ok:
+                relation = ">" if low_open else ">="
+                raise InputError(f"must be a number {relation} {low:g} and <= {high:g}, got {value!r}", key=name)
+
+    @classmethod
+    def from_dict(cls, data, *, source: str | None = None) -> "CostWeights":
+        """CostWeights from a plan's or a run's ``cost_weights``; unknown keys are errors."""
+        if not isinstance(data, dict):
+            raise InputError("cost_weights must be an object", source=source)
+        unknown = sorted(set(data) - set(WEIGHT_RANGES))
+        if unknown:
+            raise InputError(f"unknown key {unknown[0]!r}; allowed: {', '.join(WEIGHT_RANGES)}", source=source,
+                             key="cost_weights")
+        try:
+            return cls(**data)
+        except InputError as exc:
+            raise InputError(str(exc), source=source) from None
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -20,10 +20,11 @@ import torch
 from torch import nn
 
 from maps.errors import InputError
-from maps.fileio import atomic_path, write_text_atomic
+from maps.fileio import atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
-from .env import UavGridEnv
+from .env import REWARDS, UavGridEnv
+from .exact import MAX_ROLLOUT_STEPS
 from .graph import CostWeights
 
 METRICS_COLUMNS = ("episode", "return", "length", "reached", "handovers", "avg_sinr_db", "from_start", "env_steps")
@@ -49,6 +50,24 @@ class EnvConfig:
     sinr_patch: int = 0
     include_serving: bool = False
     weights: dict | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.channel_map, str):
+            raise InputError(f"must be a file name, got {self.channel_map!r}", key="channel_map")
+        for key in ("start", "goal"):
+            cell = getattr(self, key)
+            if cell is not None and not (isinstance(cell, (tuple, list)) and len(cell) == 2 and all(
+                    isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0 for v in cell)):
+                raise InputError(f"must be two non-negative integers (ix, iy), got {cell!r}", key=key)
+        if self.reward not in REWARDS:
+            raise InputError(f"must be one of {', '.join(REWARDS)}, got {self.reward!r}", key="reward")
+        for key in ("include_goal", "include_serving"):
+            if not isinstance(getattr(self, key), bool):
+                raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
+        check_fields(self, {"goal_bonus": ("float", -1e9, 1e9), "max_episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
+                            "sinr_patch": ("int", 0, 10)})
+        if self.weights is not None:
+            CostWeights.from_dict(self.weights)
 
     def make(self, channel_map: ChannelMap | None = None) -> UavGridEnv:
         return UavGridEnv(
@@ -106,12 +125,14 @@ class VectorGrid:
         return env._get_obs()
 
     def state(self) -> dict:
-        """Episode state of every copy, for checkpoints."""
-        return {k: getattr(self, k).copy() for k in ("cell", "steps", "returns", "handovers", "sinr_sum", "from_start")}
+        """Episode state of every copy, for checkpoints (tensors, which ``torch.load`` reads
+        with ``weights_only=True``)."""
+        return {k: torch.from_numpy(getattr(self, k).copy())
+                for k in ("cell", "steps", "returns", "handovers", "sinr_sum", "from_start")}
 
     def load_state(self, state: dict) -> None:
         for key, value in state.items():
-            setattr(self, key, np.asarray(value).copy())
+            setattr(self, key, np.asarray(value.numpy() if isinstance(value, torch.Tensor) else value).copy())
 
     @property
     def obs_dim(self) -> int:
@@ -233,27 +254,172 @@ class VectorAgent:
         torch.set_rng_state(state["torch_rng"])
 
 
+# ---- checking configs -----------------------------------------------------------------------
+
+#: Seeds are unsigned 32-bit integers (numpy's and torch's generators accept them all).
+MAX_SEED = 2 ** 32 - 1
+#: Most training episodes of one run.
+MAX_EPISODES = 10_000_000
+
+
+def check_fields(config, ranges: dict) -> None:
+    """Raise the InputError naming the field when a field of the dataclass ``config`` is out of
+    ``ranges[field] = (kind, low, high)``: kind ``int`` (an integer in [low, high]), ``float`` (a
+    finite number in [low, high]), ``open`` (a finite number in (low, high]), or ``float_or_none``
+    (None, or as ``float``). A config read back from ``config.json`` is thereby as safe as one
+    built from checked command-line flags."""
+    for name, (kind, low, high) in ranges.items():
+        value = getattr(config, name)
+        if kind == "float_or_none" and value is None:
+            continue
+        is_int = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+        is_number = is_int or (isinstance(value, (float, np.floating)) and bool(np.isfinite(value)))
+        if kind == "int":
+            ok = is_int and low <= value <= high
+        elif kind == "open":
+            ok = is_number and low < value <= high
+        else:
+            ok = is_number and low <= value <= high
+        if not ok:
+            what = "an integer" if kind == "int" else "a number"
+            low_text = f"> {low:g}" if kind == "open" else f">= {low:g}"
+            raise InputError(f"must be {what} {low_text} and <= {high:g}, got {value!r}", key=name)
+
+
+def check_hidden(hidden) -> tuple[int, ...]:
+    """Hidden layer widths: 1 to 16 integers from 1 to 4096."""
+    if isinstance(hidden, (list, tuple)) and 1 <= len(hidden) <= 16 and all(
+            isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in hidden):
+        return tuple(hidden)
+    raise InputError(f"must be 1 to 16 layer widths from 1 to 4096, got {hidden!r}", key="hidden")
+
+
 # ---- run folders ----------------------------------------------------------------------------
+
+#: Version of the files of a training run (config.json, checkpoint.pt, policy.pt); runs of
+#: other versions are refused with the reason instead of being misread.
+RUN_FORMAT = 2
+#: Files a training run consists of; ``--force`` removes exactly these before starting again.
+RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
 
 def config_to_json(config) -> dict:
     return asdict(config)
 
 
-def config_from_json(cls, data: dict):
-    """Rebuild a (nested) config dataclass from its ``asdict`` form; unknown keys are errors."""
+def config_from_json(cls, data: dict, *, source: str | None = None):
+    """Rebuild a (nested) config dataclass from its ``asdict`` form; unknown keys and values of
+    the wrong type or range are InputErrors naming ``source`` and the key."""
+    if not isinstance(data, dict):
+        raise InputError("must be a JSON object", source=source)
     names = {f.name: f for f in fields(cls)}
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise InputError(f"unknown key {unknown[0]!r} in the run's config", key="config.json")
+        raise InputError(f"unknown key {unknown[0]!r}", source=source)
     values = dict(data)
-    if "env" in values and isinstance(values["env"], dict):
-        env = dict(values["env"])
-        for key in ("start", "goal"):
-            if env.get(key) is not None:
-                env[key] = tuple(env[key])
-        values["env"] = EnvConfig(**env)
-    return cls(**values)
+    try:
+        if "env" in values:
+            env = values["env"]
+            if not isinstance(env, dict):
+                raise InputError("must be an object", key="env")
+            env = dict(env)
+            env_unknown = sorted(set(env) - {f.name for f in fields(EnvConfig)})
+            if env_unknown:
+                raise InputError(f"unknown key {env_unknown[0]!r}", key="env")
+            for key in ("start", "goal"):
+                if env.get(key) is not None:
+                    cell = env[key]
+                    if not (isinstance(cell, (list, tuple)) and len(cell) == 2
+                            and all(isinstance(v, int) and not isinstance(v, bool) for v in cell)):
+                        raise InputError(f"must be two integers [ix, iy], got {cell!r}", key=f"env.{key}")
+                    env[key] = tuple(cell)
+            values["env"] = EnvConfig(**env)
+        if "hidden" in values:
+            values["hidden"] = check_hidden(values["hidden"])
+        return cls(**values)
+    except InputError as exc:
+        raise InputError(str(exc), source=source) from None
+    except TypeError as exc:  # a field of the wrong kind that a constructor could not take
+        raise InputError(f"malformed ({exc})", source=source) from None
+
+
+def run_config_json(algo: str, config) -> dict:
+    """What ``config.json`` holds: the algorithm, the run format and every hyperparameter."""
+    return {"algo": algo, "run_format": RUN_FORMAT, **config_to_json(config)}
+
+
+def read_run_config(run: Path, config_classes: dict):
+    """(algo, config) of the run folder ``run`` from its ``config.json``."""
+    path = Path(run) / "config.json"
+    if not path.is_file():
+        raise InputError("is not a training run (no config.json)", source=str(run))
+    data = _read_json(path)
+    if not isinstance(data, dict) or "algo" not in data:
+        raise InputError("not a sinroute run config (no 'algo')", source=str(path))
+    if data.get("run_format") != RUN_FORMAT:
+        raise InputError(f"run format {data.get('run_format')!r}; this sinroute reads runs of format {RUN_FORMAT} "
+                         f"(train again into a new folder)", source=str(path))
+    algo = data.pop("algo")
+    data.pop("run_format")
+    if algo not in config_classes:
+        raise InputError(f"unknown algo {algo!r}; known: {', '.join(config_classes)}", source=str(path))
+    return algo, config_from_json(config_classes[algo], data, source=str(path))
+
+
+def _read_json(path: Path):
+    from maps.fileio import read_bytes
+
+    try:
+        return json.loads(read_bytes(path).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"not valid JSON ({exc})", source=str(path)) from None
+
+
+def begin_run(run: Path, *, replace: bool = False) -> Path:
+    """Make ``run`` ready for a new training: a new or empty folder, or one holding an earlier
+    run that ``replace`` allows to remove (its :data:`RUN_FILES` only)."""
+    from maps.fileio import prepare_output_dir
+
+    run = prepare_output_dir(run, what="run folder")
+    existing = [name for name in RUN_FILES if (run / name).exists()]
+    if existing and not replace:
+        raise InputError(f"holds a training run ({', '.join(existing)}); continue it with --resume {run}, "
+                         f"or pass --force to replace it", source=str(run))
+    for name in existing:
+        (run / name).unlink()
+    return run
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A run's ``checkpoint.pt``, read with ``weights_only=True``."""
+    return safe_torch_load(path, "checkpoint")
+
+
+def safe_torch_load(path: Path, what: str) -> dict:
+    """``torch.load(path, weights_only=True)``: tensors and plain data only, never code; every
+    failure is an InputError naming the file."""
+    import pickle
+    import zipfile
+
+    from maps.fileio import require_file
+
+    require_file(path)
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except pickle.UnpicklingError as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if "WeightsUnpickler error" in line]
+        reason = lines[0].replace("WeightsUnpickler error: ", "") if lines else "unsafe content"
+        raise InputError(f"refused: the {what} holds more than tensors and plain data, and sinroute never runs "
+                         f"code from a file ({reason[:200]})", source=str(path)) from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError, AttributeError) as exc:
+        raise InputError(f"not a readable {what} (truncated or not written by sinroute: "
+                         f"{type(exc).__name__})", source=str(path)) from None
+    if not isinstance(payload, dict):
+        raise InputError(f"not a sinroute {what} (not a dictionary)", source=str(path))
+    if payload.get("run_format") != RUN_FORMAT:
+        raise InputError(f"{what} of run format {payload.get('run_format')!r}; this sinroute reads format "
+                         f"{RUN_FORMAT} (train again)", source=str(path))
+    return payload
 
 
 class MetricsLog:
@@ -263,21 +429,11 @@ class MetricsLog:
         self.path = path
         self.rows = list(rows or [])
 
-    @classmethod
-    def read(cls, path: Path) -> "MetricsLog":
-        with open(path, newline="") as handle:
-            rows = [
-                {k: (int(v) if k in ("episode", "length", "handovers", "env_steps") else
-                     v == "True" if k in ("reached", "from_start") else float(v)) for k, v in row.items()}
-                for row in csv.DictReader(handle)
-            ]
-        return cls(path, rows)
-
     def add(self, episode: dict) -> None:
         self.rows.append(episode)
 
     def write(self) -> None:
-        with atomic_path(self.path) as tmp:
+        with atomic_path(self.path, immediate=True) as tmp:
             with open(tmp, "w", newline="") as handle:
                 writer = csv.DictWriter(handle, fieldnames=METRICS_COLUMNS)
                 writer.writeheader()
@@ -285,9 +441,24 @@ class MetricsLog:
                     writer.writerow({k: row[k] for k in METRICS_COLUMNS})
 
 
+def _plain(value):
+    """``value`` with numpy scalars as Python numbers and numpy arrays as tensors, which is all
+    ``torch.load(weights_only=True)`` reads back besides tensors and plain containers."""
+    if isinstance(value, dict):
+        return type(value)((k, _plain(v)) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return type(value)(_plain(v) for v in value)
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(value.copy())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 def save_torch(path: Path, payload: dict) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    """``payload`` with the run format, written at once (checkpoints must survive a kill)."""
+    with atomic_path(path, immediate=True) as tmp:
+        torch.save(_plain({"run_format": RUN_FORMAT, **payload}), tmp)
 
 
 def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_return: float | None = None) -> None:
@@ -321,13 +492,13 @@ def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    with atomic_path(out_png) as tmp:
-        fig.savefig(tmp)
+    with atomic_path(out_png, immediate=True) as tmp:
+        fig.savefig(tmp, format="png")
     plt.close(fig)
 
 
-def write_config(run: Path, config) -> None:
-    write_text_atomic(run / "config.json", json.dumps(config_to_json(config), indent=2) + "\n")
+def write_config(run: Path, algo: str, config) -> None:
+    write_text_atomic(run / "config.json", json_text(run_config_json(algo, config)) + "\n", immediate=True)
 
 
 # ---- policies -------------------------------------------------------------------------------
@@ -346,21 +517,34 @@ def greedy_rollout(env: UavGridEnv, act, max_steps: int) -> list[tuple[int, int]
 
 
 def load_policy(run: str | os.PathLike):
-    """(algo, EnvConfig, greedy act function, observation size) of a run folder's ``policy.pt``."""
+    """(algo, EnvConfig, greedy act function, observation size) of a run folder's ``policy.pt``,
+    read with ``weights_only=True``; a malformed or foreign file is an InputError."""
     path = Path(run) / "policy.pt"
+    if not Path(run).is_dir():
+        raise InputError("no such run folder", source=str(run))
     if not path.is_file():
         raise InputError("no policy.pt: not a finished training run", source=str(run))
-    payload = torch.load(path, weights_only=False)
-    env_config = config_from_json(EnvConfig, payload["env"])
-    network = mlp(payload["obs_dim"], payload["num_actions"], tuple(payload["hidden"]), payload["fourier"])
-    network.load_state_dict(payload["state_dict"])
+    payload = safe_torch_load(path, "policy")
+    try:
+        algo, obs_dim, num_actions = payload["algo"], payload["obs_dim"], payload["num_actions"]
+        hidden, fourier, state_dict = payload["hidden"], payload["fourier"], payload["state_dict"]
+        if not (isinstance(algo, str) and all(isinstance(v, int) and 0 < v <= 100_000 for v in (obs_dim, num_actions))
+                and isinstance(fourier, int) and 0 <= fourier <= 64 and isinstance(state_dict, dict)):
+            raise TypeError("fields of the wrong type")
+        env_config = config_from_json(EnvConfig, payload["env"], source=str(path))
+        network = mlp(obs_dim, num_actions, check_hidden(hidden), fourier)
+        network.load_state_dict(state_dict)
+    except InputError as exc:
+        raise InputError(str(exc), source=str(path)) from None
+    except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+        raise InputError(f"not a sinroute policy ({type(exc).__name__}: {str(exc)[:160]})", source=str(path)) from None
     network.eval()
 
     def act(obs) -> int:
         with torch.no_grad():
             return int(torch.argmax(network(torch.as_tensor(obs, dtype=torch.float32))).item())
 
-    return payload["algo"], env_config, act, int(payload["obs_dim"])
+    return algo, env_config, act, int(obs_dim)
 
 
 def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: int, num_actions: int) -> None:
@@ -405,68 +589,96 @@ def evaluate(env: UavGridEnv, act, max_steps: int) -> dict:
     return {"path": [list(c) for c in path], "metrics": metrics}
 
 
-def run_training(agent, config, run: Path, *, resume: bool = False, progress: bool | None = None) -> dict:
+def run_training(agent, config, run: Path, *, resume: bool = False, replace: bool = False,
+                 progress: bool | None = None) -> dict:
     """Train ``agent`` (an object of :mod:`planner.ac` or :mod:`planner.ddqn`) into ``run``.
 
     Writes ``config.json``, ``metrics.csv``, ``checkpoint.pt`` every
     ``config.checkpoint_every`` episodes and at the end, ``policy.pt``, ``evaluation.json`` and
-    ``learning_curve.png``. With ``resume``, continues from ``checkpoint.pt`` up to
-    ``config.episodes``; the result is the same as an uninterrupted run.
+    ``learning_curve.png``. A new run needs a new or empty folder, or ``replace`` to remove an
+    earlier run in it. With ``resume``, continues from ``checkpoint.pt`` up to
+    ``config.episodes`` (the checkpoint must come from the same algorithm and settings); the
+    result is the same as an uninterrupted run. The folder is locked while the run writes it.
+    Exactly ``config.episodes`` episodes are counted, whatever the copies finish in one step.
     """
     import time
 
     from tqdm.auto import tqdm
 
+    from maps.fileio import locked_dir
+
     run = Path(run)
-    run.mkdir(parents=True, exist_ok=True)
-    checkpoint_path = run / "checkpoint.pt"
-    log = MetricsLog(run / "metrics.csv")
-    if resume:
-        state = torch.load(checkpoint_path, weights_only=False)
-        agent.load_state_dict(state["agent"])
-        agent.vec.load_state(state["vec"])
-        log.rows = state["metrics"]
-        counters = state["counters"]
-    else:
-        counters = {"episodes": 0, "env_steps": 0, "seconds": 0.0}
-    write_config(run, config)
+    if not resume:
+        begin_run(run, replace=replace)
+    with locked_dir(run, what="run folder"):
+        checkpoint_path = run / "checkpoint.pt"
+        log = MetricsLog(run / "metrics.csv")
+        if resume:
+            if not checkpoint_path.is_file():
+                raise InputError(f"has no checkpoint.pt: the run stopped before its first checkpoint (every "
+                                 f"{config.checkpoint_every} episodes); start it again with --force", source=str(run))
+            state = load_checkpoint(checkpoint_path)
+            saved = state.get("config")
+            if state.get("algo") != agent.name or not isinstance(saved, dict):
+                raise InputError(f"checkpoint.pt belongs to a {state.get('algo')!r} run, config.json to "
+                                 f"{agent.name!r}; the folder mixes two runs", source=str(run))
+            current = {k: v for k, v in json.loads(json_text(config_to_json(config))).items() if k != "episodes"}
+            if {k: v for k, v in saved.items() if k != "episodes"} != current:
+                raise InputError("checkpoint.pt was written with other settings than config.json says; "
+                                 "the folder mixes two runs (start again with --force)", source=str(run))
+            try:
+                agent.load_state_dict(state["agent"])
+                agent.vec.load_state(state["vec"])
+                log.rows = list(state["metrics"])
+                counters = dict(state["counters"])
+            except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+                raise InputError(f"checkpoint.pt does not fit this run ({type(exc).__name__})",
+                                 source=str(run)) from None
+            if counters.get("episodes", 0) > config.episodes:
+                raise InputError(f"the run already has {counters['episodes']} episodes, more than the "
+                                 f"{config.episodes} asked for", key="--episodes")
+        else:
+            counters = {"episodes": 0, "env_steps": 0, "seconds": 0.0}
+        write_config(run, agent.name, config)
+        saved_config = json.loads(json_text(config_to_json(config)))
 
-    def checkpoint():
-        save_torch(checkpoint_path, {"agent": agent.state_dict(), "vec": agent.vec.state(),
-                                     "metrics": log.rows, "counters": counters})
-        log.write()
+        def checkpoint():
+            save_torch(checkpoint_path, {"algo": agent.name, "config": saved_config, "agent": agent.state_dict(),
+                                         "vec": agent.vec.state(), "metrics": log.rows, "counters": counters})
+            log.write()
 
-    started = time.perf_counter() - counters["seconds"]
-    bar = tqdm(total=config.episodes, initial=counters["episodes"], desc=f"training {agent.name}", unit="ep",
-               disable=None if progress is None else not progress)
-    next_checkpoint = (counters["episodes"] // config.checkpoint_every + 1) * config.checkpoint_every
-    while counters["episodes"] < config.episodes:
-        finished = agent.step(counters["episodes"])
-        counters["env_steps"] += agent.vec.num_envs
-        for episode in finished:
-            if counters["episodes"] >= config.episodes:
-                break
-            counters["episodes"] += 1
-            log.add({"episode": counters["episodes"], **episode, "env_steps": counters["env_steps"]})
-            bar.update(1)
-        if counters["episodes"] >= next_checkpoint and counters["episodes"] < config.episodes:
-            counters["seconds"] = time.perf_counter() - started
-            checkpoint()
-            next_checkpoint += config.checkpoint_every
-    bar.close()
-    counters["seconds"] = time.perf_counter() - started
-    checkpoint()
+        started = time.perf_counter() - counters["seconds"]
+        bar = tqdm(total=config.episodes, initial=counters["episodes"], desc=f"training {agent.name}", unit="ep",
+                   disable=None if progress is None else not progress)
+        next_checkpoint = (counters["episodes"] // config.checkpoint_every + 1) * config.checkpoint_every
+        # every step of the copies finishes an episode at least every episode_steps steps, so this
+        # loop ends after at most episodes * episode_steps steps
+        while counters["episodes"] < config.episodes:
+            finished = agent.step(counters["episodes"])
+            counters["env_steps"] += agent.vec.num_envs
+            for episode in finished[: config.episodes - counters["episodes"]]:
+                counters["episodes"] += 1
+                log.add({"episode": counters["episodes"], **episode, "env_steps": counters["env_steps"]})
+                bar.update(1)
+            if counters["episodes"] >= next_checkpoint and counters["episodes"] < config.episodes:
+                counters["seconds"] = time.perf_counter() - started
+                checkpoint()
+                next_checkpoint += config.checkpoint_every
+        bar.close()
+        counters["seconds"] = time.perf_counter() - started
+        checkpoint()
 
-    env = agent.vec.env
-    save_policy(run, agent.name, config, agent.policy_network, agent.vec.obs_dim, env.action_space.n)
-    _, _, act, _ = load_policy(run)
-    evaluation = evaluate(config.env.make(env.graph.channel_map), act, config.env.max_episode_steps)
-    first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
-    evaluation.update({"algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],
-                       "env_steps": counters["env_steps"], "train_seconds": round(counters["seconds"], 3),
-                       "first_reach_episode": first_reach})
-    write_text_atomic(run / "evaluation.json", json.dumps(evaluation, indent=2, allow_nan=False) + "\n")
-    optimum = -evaluation["metrics"]["optimal_cost"] if env.reward_kind == "cost" else None
-    plot_learning_curve(log.rows, run / "learning_curve.png", optimum_return=optimum,
-                        title=f"{agent.name} on {Path(config.env.channel_map).name}, reward {env.reward_kind}, seed {config.seed}")
+        env = agent.vec.env
+        save_policy(run, agent.name, config, agent.policy_network, agent.vec.obs_dim, env.action_space.n)
+        _, _, act, _ = load_policy(run)
+        evaluation = evaluate(config.env.make(env.graph.channel_map), act, config.env.max_episode_steps)
+        first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
+        evaluation.update({"algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],
+                           "env_steps": counters["env_steps"], "train_seconds": round(counters["seconds"], 3),
+                           "first_reach_episode": first_reach})
+        write_text_atomic(run / "evaluation.json", json_text(evaluation) + "\n", immediate=True)
+        optimum = -evaluation["metrics"]["optimal_cost"] if env.reward_kind == "cost" else None
+        plot_learning_curve(log.rows, run / "learning_curve.png", optimum_return=optimum,
+                            title=f"{agent.name} on {Path(config.env.channel_map).name}, reward {env.reward_kind}, "
+                                  f"seed {config.seed}")
     return evaluation

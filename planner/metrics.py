@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import json
-import math
 import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from maps.fileio import write_text_atomic
+from maps.fileio import write_json_atomic
 
 from .graph import GridGraph
 
 #: SINR below which a cell counts as an outage [dB]: around -5 dB NR's control channels
 #: (PDCCH at its highest aggregation level) stop decoding reliably.
 DEFAULT_OUTAGE_THRESHOLD_DB = -5.0
-
-
-def _finite_or_none(value: float):
-    return float(value) if math.isfinite(value) else None
 
 
 def path_metrics(
@@ -30,20 +24,24 @@ def path_metrics(
 ) -> dict:
     """Metrics of ``path`` (cells, start and end included) on ``graph``'s channel map.
 
-    Returns a dict: ``avg_sinr_db`` (mean of the SINR in dB over visited cells, both ends
-    included; null if a cell has no coverage), ``min_sinr_db``, ``handovers``,
-    ``distance_km``, ``flight_time_s``, ``outage_fraction`` (share of visited cells with SINR
-    below ``outage_threshold_db``), ``outage_threshold_db``, ``num_moves``, ``reached``
-    (path ends at ``goal``) and ``cost`` [s].
+    Returns a dict: ``avg_sinr_db`` (mean of the SINR in dB over the visited cells some station
+    covers, both ends included; null if none is covered), ``min_sinr_db`` (over the same
+    cells), ``uncovered_cells`` (visited cells no station reaches, counted in neither average
+    nor minimum but in the outage and the cost), ``handovers``, ``distance_km``,
+    ``flight_time_s``, ``outage_fraction`` (share of visited cells with SINR below
+    ``outage_threshold_db``, uncovered cells included), ``outage_threshold_db``, ``num_moves``,
+    ``reached`` (path ends at ``goal``) and ``cost`` [s].
     """
     indices = np.array([graph.index(*c) for c in path], dtype=np.int64)
     sinr = graph.sinr_db[indices]
     serving = graph.serving[indices]
+    covered = np.isfinite(sinr)
     num_moves = len(path) - 1
     distance_m = num_moves * graph.cell_m
     return {
-        "avg_sinr_db": _finite_or_none(float(np.mean(sinr))),
-        "min_sinr_db": _finite_or_none(float(np.min(sinr))),
+        "avg_sinr_db": float(np.mean(sinr[covered])) if covered.any() else None,
+        "min_sinr_db": float(np.min(sinr[covered])) if covered.any() else None,
+        "uncovered_cells": int(np.sum(~covered)),
         "handovers": int(np.sum(serving[1:] != serving[:-1])),
         "distance_km": distance_m / 1000.0,
         "flight_time_s": distance_m / graph.weights.speed_mps,
@@ -86,7 +84,7 @@ class Plan:
         }
 
     def save_json(self, path: str | os.PathLike) -> None:
-        write_text_atomic(path, json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n")
+        write_json_atomic(path, self.to_dict())
 
 
 def make_plan(graph: GridGraph, method: str, start, goal, path, *, outage_threshold_db=DEFAULT_OUTAGE_THRESHOLD_DB, provenance=None) -> Plan:

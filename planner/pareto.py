@@ -3,13 +3,12 @@ SINR costs, from the exact optimum of every weight setting."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from maps.fileio import atomic_path, write_text_atomic
+from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic
 from raytrace.channelmap import ChannelMap
 
 from .exact import optimal_path
@@ -51,8 +50,8 @@ def write_pareto(rows: list[dict], out: Path, settings: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "pareto.json", json.dumps({"settings": settings, "rows": rows}, indent=2) + "\n")
+    out = prepare_output_dir(out)
+    write_json_atomic(out / "pareto.json", {"settings": settings, "rows": rows})
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), dpi=120)
     distance = np.array([r["distance_km"] for r in rows])
     pareto = np.array([r["pareto"] for r in rows])
@@ -70,5 +69,5 @@ def write_pareto(rows: list[dict], out: Path, settings: dict) -> None:
     fig.colorbar(points, ax=axes, label="log10(1 + w_handover_s)")
     fig.suptitle("Optimal paths over the cost weights (w_handover_s x w_sinr_s_per_db)")
     with atomic_path(out / "pareto.png") as tmp:
-        fig.savefig(tmp)
+        fig.savefig(tmp, format="png")
     plt.close(fig)

@@ -82,7 +82,7 @@ def plot_sinr_paths(
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=3, fontsize=8, facecolor="0.8", framealpha=1.0)
     fig.tight_layout()
     with atomic_path(out_png) as tmp:
-        fig.savefig(tmp)
+        fig.savefig(tmp, format="png")
     plt.close(fig)
 
 

@@ -25,7 +25,7 @@ def _train_agent(task):
     config = config_cls(env=EnvConfig(channel_map=channels, start=start, goal=goal), seed=seed)
     if episodes:
         config = replace(config, episodes=episodes)
-    return algo, module.train(config, run, progress=False)
+    return algo, module.train(config, run, replace=True, progress=False)  # the caller owns ``out``
 
 
 def train_agents(channels: str | Path, out: str | Path, *, seed: int = 0, episodes: int | None = None,

@@ -11,8 +11,10 @@ Stored: powers, geometry, radio settings and ``meta``; derived on demand and nev
 from __future__ import annotations
 
 import json
+import math
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -20,13 +22,41 @@ from pathlib import Path
 import numpy as np
 
 from maps.errors import InputError
-from maps.fileio import atomic_path, require_file
+from maps.fileio import atomic_path, json_safe, require_file
 
 from .physics import dbm_to_w, w_to_dbm
 
 SCHEMA_VERSION = 1
 _ARRAY_FIELDS = ("x_m", "y_m", "z_m", "rx_power_dbm", "tx_names", "tx_xyz_m", "tx_power_dbm")
 _SCALAR_FIELDS = ("frequency_hz", "bandwidth_hz", "noise_figure_db", "noise_dbm")
+
+#: What a channel map may hold (a NaN or an absurd power makes costs, hence planning, meaningless).
+LIMITS = {
+    "coordinate_m": 1e7,
+    "rx_power_dbm": 100.0,
+    "tx_power_dbm": (-100.0, 100.0),
+    "frequency_hz": (1e6, 1e12),
+    "bandwidth_hz": (0.0, 1e12),
+    "noise_figure_db": (0.0, 50.0),
+    "noise_dbm": (-300.0, 100.0),
+}
+
+
+def _float_array(value, name: str) -> np.ndarray:
+    """``value`` as a float array; an InputError naming ``name`` if it is not numeric."""
+    try:
+        array = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("must be an array of numbers", key=name) from None
+    return array
+
+
+def _float_scalar(value, name: str) -> float:
+    """``value`` (a number or a 0-d array) as a float; an InputError naming ``name`` otherwise."""
+    array = np.asarray(value)
+    if array.ndim != 0 or array.dtype.kind not in "biuf":
+        raise InputError(f"must be a single number, got {array.dtype} of shape {array.shape}", key=name)
+    return float(array)
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,33 +108,73 @@ class ChannelMap:
 
     def __post_init__(self):
         set_ = object.__setattr__
-        set_(self, "x_m", np.asarray(self.x_m, dtype=float))
-        set_(self, "y_m", np.asarray(self.y_m, dtype=float))
-        set_(self, "z_m", np.asarray(self.z_m, dtype=float))
-        set_(self, "rx_power_dbm", np.asarray(self.rx_power_dbm, dtype=float))
-        set_(self, "tx_names", np.asarray(self.tx_names, dtype=str))
-        set_(self, "tx_xyz_m", np.asarray(self.tx_xyz_m, dtype=float).reshape(-1, 3))
-        set_(self, "tx_power_dbm", np.asarray(self.tx_power_dbm, dtype=float))
+        for name in ("x_m", "y_m", "z_m", "rx_power_dbm", "tx_xyz_m", "tx_power_dbm"):
+            set_(self, name, _float_array(getattr(self, name), name))
+        set_(self, "tx_xyz_m", self.tx_xyz_m.reshape(-1, 3) if self.tx_xyz_m.size % 3 == 0 else self.tx_xyz_m)
+        set_(self, "tx_names", np.asarray(self.tx_names, dtype=str).reshape(-1))
         for name in _SCALAR_FIELDS:
-            set_(self, name, float(getattr(self, name)))
+            set_(self, name, _float_scalar(getattr(self, name), name))
+        if not isinstance(self.meta, dict):
+            raise InputError(f"must be a JSON object, got {type(self.meta).__name__}", key="meta")
+        self._check()
+
+    def _check(self) -> None:
+        """Shapes agree and every number is finite and in range (see :data:`LIMITS`)."""
         num_tx, ny, nx = self.num_tx, len(self.y_m), len(self.x_m)
+        if num_tx < 1:
+            raise InputError("a channel map needs at least one transmitter", key="tx_names")
+        names = self.tx_names.tolist()
+        if len(set(names)) != len(names) or any(not n.strip() for n in names):
+            raise InputError("transmitter names must be non-empty and distinct", key="tx_names")
         if self.rx_power_dbm.shape != (num_tx, ny, nx):
             raise InputError(
-                f"rx_power_dbm has shape {self.rx_power_dbm.shape}, expected (num_tx, ny, nx) = {(num_tx, ny, nx)}"
-            )
+                f"has shape {self.rx_power_dbm.shape}, expected (num_tx, ny, nx) = {(num_tx, ny, nx)}",
+                key="rx_power_dbm")
         if self.tx_xyz_m.shape != (num_tx, 3) or self.tx_power_dbm.shape != (num_tx,):
-            raise InputError("tx_names, tx_xyz_m and tx_power_dbm disagree on the number of transmitters")
+            raise InputError("tx_names, tx_xyz_m and tx_power_dbm disagree on the number of transmitters",
+                             key="tx_xyz_m")
         if self.z_m.shape not in ((), (ny, nx)):
-            raise InputError(f"z_m must be a scalar or (ny, nx) = {(ny, nx)}, got shape {self.z_m.shape}")
+            raise InputError(f"must be a scalar or (ny, nx) = {(ny, nx)}, got shape {self.z_m.shape}", key="z_m")
         for name, axis in (("x_m", self.x_m), ("y_m", self.y_m)):
-            if axis.ndim != 1 or len(axis) == 0 or np.any(np.diff(axis) <= 0):
-                raise InputError(f"{name} must be a non-empty increasing 1-D array")
+            if axis.ndim != 1 or len(axis) == 0 or not np.all(np.isfinite(axis)) or np.any(np.diff(axis) <= 0):
+                raise InputError("must be a non-empty increasing 1-D array of finite coordinates [m]", key=name)
+            if np.any(np.abs(axis) > LIMITS["coordinate_m"]):
+                raise InputError(f"coordinates must lie within +-{LIMITS['coordinate_m']:g} m", key=name)
+        if not np.all(np.isfinite(self.z_m)) or np.any(np.abs(self.z_m) > LIMITS["coordinate_m"]):
+            raise InputError(f"must be finite and within +-{LIMITS['coordinate_m']:g} m", key="z_m")
         if self.points_xyz_m is not None:
-            set_(self, "points_xyz_m", np.asarray(self.points_xyz_m, dtype=float).reshape(-1, 3))
+            set_ = object.__setattr__
+            points = _float_array(self.points_xyz_m, "points_xyz_m")
+            if points.size % 3:
+                raise InputError("must have three coordinates per receiver point", key="points_xyz_m")
+            set_(self, "points_xyz_m", points.reshape(-1, 3))
             if ny != 1 or len(self.points_xyz_m) != nx:
-                raise InputError("a points map has ny = 1 and one points_xyz_m row per receiver")
-        if np.any(np.isnan(self.rx_power_dbm)) or np.any(self.rx_power_dbm == np.inf):
-            raise InputError("rx_power_dbm holds NaN or +inf; use -inf for 'no path'")
+                raise InputError("a points map has ny = 1 and one points_xyz_m row per receiver", key="points_xyz_m")
+            if not np.all(np.isfinite(self.points_xyz_m)):
+                raise InputError("receiver points must have finite coordinates [m]", key="points_xyz_m")
+        power = self.rx_power_dbm
+        if np.any(np.isnan(power)) or np.any(power == np.inf):
+            raise InputError("holds NaN or +inf; use -inf for 'no path'", key="rx_power_dbm")
+        top = float(np.max(power, initial=-np.inf))
+        if top > LIMITS["rx_power_dbm"]:
+            raise InputError(f"holds {top:g} dBm; received powers must be at most {LIMITS['rx_power_dbm']:g} dBm "
+                             f"(-inf for 'no path')", key="rx_power_dbm")
+        # unknown transmitter positions and powers (an InSite export without its .txrx) are NaN
+        if np.any(np.isinf(self.tx_xyz_m)) or np.any(np.abs(np.nan_to_num(self.tx_xyz_m)) > LIMITS["coordinate_m"]):
+            raise InputError(f"must be finite (NaN where unknown) and within +-{LIMITS['coordinate_m']:g} m",
+                             key="tx_xyz_m")
+        low, high = LIMITS["tx_power_dbm"]
+        known = self.tx_power_dbm[~np.isnan(self.tx_power_dbm)]
+        if np.any((known < low) | (known > high)) or np.any(np.isinf(known)):
+            raise InputError(f"must be between {low:g} and {high:g} dBm (NaN where unknown)", key="tx_power_dbm")
+        for name in _SCALAR_FIELDS:
+            low, high = LIMITS[name]
+            value = getattr(self, name)
+            if not (math.isfinite(value) and low <= value <= high):
+                raise InputError(f"must be a finite number from {low:g} to {high:g}, got {value!r}", key=name)
+        if self.bandwidth_hz <= 0 or self.bandwidth_hz > self.frequency_hz:
+            raise InputError(f"must be > 0 and at most the carrier frequency, got {self.bandwidth_hz!r}",
+                             key="bandwidth_hz")
 
     # ---- shape ---------------------------------------------------------------------------
 
@@ -222,45 +292,51 @@ class ChannelMap:
 
     # ---- files ---------------------------------------------------------------------------
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write to ``path`` (.npz), atomically."""
-        path = Path(path)
-        if path.suffix.lower() != ".npz":
+    def save(self, path: str | os.PathLike, *, immediate: bool = False) -> Path:
+        """Write to ``path`` (.npz, or ``-`` for standard output), atomically; ``immediate``: in
+        place at once even inside an output transaction (another process is about to read it)."""
+        if str(path) != "-" and Path(path).suffix.lower() != ".npz":
             raise InputError("a channel map is saved as .npz", source=str(path))
+        path = Path(path)
         arrays = {name: getattr(self, name) for name in _ARRAY_FIELDS}
         arrays.update({name: np.float64(getattr(self, name)) for name in _SCALAR_FIELDS})
         arrays["schema_version"] = np.int64(SCHEMA_VERSION)
-        arrays["meta"] = np.array(json.dumps(self.meta, sort_keys=True))
+        arrays["meta"] = np.array(json.dumps(json_safe(self.meta), sort_keys=True, allow_nan=False))
         if self.points_xyz_m is not None:
             arrays["points_xyz_m"] = self.points_xyz_m
-        with atomic_path(path) as tmp:
+        with atomic_path(path, immediate=immediate, suffix=".npz") as tmp:
             np.savez_compressed(tmp, **arrays)
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ChannelMap":
-        """Read a channel map written by :meth:`save`."""
+        """Read a channel map written by :meth:`save`; every field is checked as on construction."""
         path = require_file(path)
         try:
             with np.load(path, allow_pickle=False) as data:
                 contents = {name: data[name] for name in data.files}
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
             raise InputError(f"not a channel map .npz ({exc})", source=str(path)) from None
         if "schema_version" not in contents:
             raise InputError("not a sinroute channel map (no schema_version)", source=str(path))
-        version = int(contents["schema_version"])
-        if version != SCHEMA_VERSION:
+        version = contents["schema_version"]
+        if version.ndim != 0 or version.dtype.kind not in "iu":
+            raise InputError(f"schema_version must be one integer, got {version.dtype} of shape {version.shape}",
+                             source=str(path))
+        if int(version) != SCHEMA_VERSION:
             raise InputError(
-                f"schema_version {version} is not supported (this sinroute reads {SCHEMA_VERSION})", source=str(path)
-            )
+                f"schema_version {int(version)} is not supported (this sinroute reads {SCHEMA_VERSION})",
+                source=str(path))
         missing = [n for n in (*_ARRAY_FIELDS, *_SCALAR_FIELDS, "meta") if n not in contents]
         if missing:
             raise InputError(f"missing field(s): {', '.join(missing)}", source=str(path))
-        kwargs = {name: contents[name] for name in _ARRAY_FIELDS}
-        kwargs.update({name: float(contents[name]) for name in _SCALAR_FIELDS})
+        kwargs = {name: contents[name] for name in (*_ARRAY_FIELDS, *_SCALAR_FIELDS)}
         kwargs["points_xyz_m"] = contents.get("points_xyz_m")
+        meta = contents["meta"]
+        if meta.ndim != 0 or meta.dtype.kind != "U":
+            raise InputError("meta must be one JSON string", source=str(path))
         try:
-            kwargs["meta"] = json.loads(str(contents["meta"]))
+            kwargs["meta"] = json.loads(str(meta))
             return cls(**kwargs)
         except InputError as exc:
             raise InputError(str(exc), source=str(path)) from None

@@ -6,13 +6,12 @@ matched by name, or by order when the names differ but the counts agree. Differe
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from maps.errors import InputError
-from maps.fileio import atomic_path, write_text_atomic
+from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic
 
 from .channelmap import ChannelMap
 
@@ -130,7 +129,7 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
 
     metrics = compare_channels(a, b)
     metrics["labels"] = list(labels)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_dir(out)
     ax, bx, ay, by = common_cells(a, b)
     sa, sb = a.sinr_db[np.ix_(ay, ax)], b.sinr_db[np.ix_(by, bx)]
     finite = np.concatenate([sa[np.isfinite(sa)], sb[np.isfinite(sb)]])
@@ -158,7 +157,7 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
         axis.set_ylabel("y [m]")
     fig.colorbar(image, ax=axes, label="SINR [dB]")
     with atomic_path(out / "sinr_side_by_side.png") as tmp:
-        fig.savefig(tmp)
+        fig.savefig(tmp, format="png")
     plt.close(fig)
 
     fig, axis = plt.subplots(figsize=(6.4, 5), dpi=110, constrained_layout=True)
@@ -170,7 +169,7 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
     axis.set_xlabel("x [m]")
     axis.set_ylabel("y [m]")
     with atomic_path(out / "sinr_difference.png") as tmp:
-        fig.savefig(tmp)
+        fig.savefig(tmp, format="png")
     plt.close(fig)
 
     fig, axis = plt.subplots(figsize=(6.4, 4.2), dpi=110, constrained_layout=True)
@@ -185,7 +184,7 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
     axis.grid(alpha=0.3)
     axis.legend(fontsize=8)
     with atomic_path(out / "error_cdf.png") as tmp:
-        fig.savefig(tmp)
+        fig.savefig(tmp, format="png")
     plt.close(fig)
-    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    write_json_atomic(out / "metrics.json", metrics)
     return metrics

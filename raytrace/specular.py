@@ -26,6 +26,7 @@ at grazing incidence both tend to -1 (the two-ray model's deep fades).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numba
@@ -37,6 +38,30 @@ from .antennas import Antenna, spherical_unit_vectors
 from .faces import PlanarFaces
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
 from .reflection import fresnel_half_space, slab_coefficients
+
+
+def _compile(**options):
+    """``numba.njit`` with the compiled code cached on disk: beside this file (the usual
+    ``__pycache__``), else in numba's user-wide cache, else in a folder of the temporary
+    directory; without a cache when none of them is writable (a read-only install with no home),
+    which costs the compilation at every start but never stops sinroute from starting."""
+
+    def decorate(function):
+        try:
+            return numba.njit(cache=True, **options)(function)
+        except RuntimeError:  # "cannot cache function ...: no locator available"
+            pass
+        if not numba.config.CACHE_DIR:
+            import tempfile
+
+            numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"sinroute-numba-cache-{os.getuid()}")
+            try:
+                return numba.njit(cache=True, **options)(function)
+            except RuntimeError:
+                pass
+        return numba.njit(cache=False, **options)(function)
+
+    return decorate
 
 
 def fibonacci_directions(num: int) -> np.ndarray:
@@ -107,7 +132,7 @@ def mirror_images(faces: PlanarFaces, tx_xyz_m: np.ndarray, sequences: np.ndarra
     return images
 
 
-@numba.njit(cache=True, inline="always")
+@_compile(inline="always")
 def _inside(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
     if (px < lo[g, 0] - tol or px > hi[g, 0] + tol or py < lo[g, 1] - tol or py > hi[g, 1] + tol
             or pz < lo[g, 2] - tol or pz > hi[g, 2] + tol):
@@ -124,7 +149,7 @@ def _inside(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
     return False
 
 
-@numba.njit(cache=True, inline="always")
+@_compile(inline="always")
 def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
     """Bounce points of sequence ``s`` to receiver ``r`` into ``points`` (k, 3); False if invalid."""
     k = sequences.shape[1]
@@ -149,7 +174,7 @@ def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets,
     return True
 
 
-@numba.njit(cache=True, parallel=True)
+@_compile(parallel=True)
 def _count_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol):
     m, k = sequences.shape
     counts = np.zeros(m, dtype=np.int64)
@@ -163,7 +188,7 @@ def _count_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri
     return counts
 
 
-@numba.njit(cache=True, parallel=True)
+@_compile(parallel=True)
 def _fill_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, starts, counts,
                 out_rx, out_points):
     m, k = sequences.shape

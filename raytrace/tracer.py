@@ -11,6 +11,7 @@ Ray queries go through trimesh, on Embree when ``embreex`` is installed.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,6 +185,47 @@ def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathS
     )
 
 
+#: Peak memory of a trace, measured with ``ru_maxrss`` on the pisa-like city (1 km^2, 7,413
+#: triangles, 5 transmitters): about 190 MB of libraries and city, 235 B per candidate ray, and
+#: 0.7 kB (line of sight) to 2.1 kB (reflections) per receiver. The estimate rounds each up.
+TRACE_BASE_BYTES = 250e6
+TRACE_BYTES_PER_RAY = 300.0
+TRACE_BYTES_PER_RX = (1000.0, 2500.0, 4000.0, 4000.0)  # by max_reflections 0..3
+
+
+def trace_memory_bytes(scenario: Scenario) -> float:
+    """Estimated peak memory of tracing ``scenario`` [bytes] (see :data:`TRACE_BYTES_PER_RX`)."""
+    depth = scenario.tracer.max_reflections
+    rays = scenario.tracer.rays_per_tx if depth >= 2 else 0
+    per_rx = TRACE_BYTES_PER_RX[min(depth, 3)] + 16.0 * scenario.num_tx
+    return TRACE_BASE_BYTES + TRACE_BYTES_PER_RAY * rays + per_rx * scenario.num_rx
+
+
+def available_memory_bytes() -> float:
+    """Memory this machine can give a trace now [bytes]: MemAvailable of /proc/meminfo, else the
+    physical memory."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def check_trace_fits(scenario: Scenario) -> None:
+    """Refuse, before any work, a trace that would need more memory than the machine has."""
+    need, have = trace_memory_bytes(scenario), available_memory_bytes()
+    if need > have:
+        grid, tracer = scenario.grid, scenario.tracer
+        raise InputError(
+            f"this trace would need about {need / 1e9:.1f} GB of memory ({scenario.num_rx} receivers "
+            f"({grid.nx} x {grid.ny} grid or [[rx]] points), {tracer.rays_per_tx} rays per transmitter, "
+            f"{tracer.max_reflections} reflections) and {have / 1e9:.1f} GB are available; use a coarser grid, "
+            f"fewer tracer.rays_per_tx or fewer reflections", key="scenario")
+
+
 def trace(city: City, scenario: Scenario, *, progress: bool | None = None, return_paths: bool = False):
     """Trace ``scenario`` through ``city`` and return the channel map (and, with
     ``return_paths``, every path as a :class:`~raytrace.paths.PathSet`).
@@ -202,6 +244,7 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         points map: ny = 1, ``points_xyz_m`` set).
     """
     scenario.check_supported()
+    check_trace_fits(scenario)
     grid, radio, tracer = scenario.grid, scenario.radio, scenario.tracer
 
     if scenario.rx:  # receiver points: a map of points (ny = 1)

@@ -34,7 +34,9 @@ def run(args) -> dict:
     if args.every < 1 or args.pairs < 1:
         raise InputError("--every and --pairs must be positive integers", key="--every" if args.every < 1 else "--pairs")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from maps.fileio import prepare_output_dir, write_json_atomic
+
+    out = prepare_output_dir(out)
     city, scenario, project = load_insite_project(args.project, rx_set=args.rx_set, max_reflections=args.max_reflections)
     for note in project["notes"]:
         print(f"note: {note}", flush=True)
@@ -63,7 +65,7 @@ def run(args) -> dict:
     summary = {"project": str(args.project), "every": args.every, "pairs": len(pairs), "seed": args.seed,
                "trace_seconds": seconds, "notes": project["notes"], "channels": channels,
                "plans": plans["summary"]}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    write_json_atomic(out / "summary.json", summary)
     print(f"channels: median |difference| {power['median_abs_db']:.2f} dB, 90th percentile {power['p90_abs_db']:.2f} dB, "
           f"bias {power['bias_db']:+.2f} dB over {power['n']} links; only one reaches {100 * power['only_one_reaches']:.1f} %")
     print(f"plans: {json.dumps(plans['summary'], default=str)[:400]}")

@@ -14,7 +14,6 @@ them with their SINR range, coverage and trace time; it prints where everything 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import replace
@@ -56,7 +55,9 @@ def run(args) -> dict:
         raise InputError("altitudes must be > 0 m", key="--altitudes")
     seeds = _numbers(args.seeds, int, "--seeds") if args.city in PRESETS else [0]
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from maps.fileio import prepare_output_dir, write_json_atomic
+
+    out = prepare_output_dir(out)
     entries = []
     for seed in seeds:
         city = resolve_city(args.city, scenario, seed=seed)
@@ -78,7 +79,7 @@ def run(args) -> dict:
             print(f"{stem}: traced in {seconds:.2f} s, SINR {entries[-1]['sinr_db_range'][0]:.1f} .. "
                   f"{entries[-1]['sinr_db_range'][1]:.1f} dB, coverage {100 * entries[-1]['coverage']:.0f} %", flush=True)
     index = {"city": args.city, "scenario": scenario.to_dict(), "maps": entries}
-    (out / "index.json").write_text(json.dumps(index, indent=2) + "\n")
+    write_json_atomic(out / "index.json", index)
     print(f"channel maps, pictures and index.json in {out}/")
     return index
 

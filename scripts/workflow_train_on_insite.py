@@ -15,7 +15,6 @@ with the optimal, shortest and both learned paths), ``summary.json``, and prints
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -40,7 +39,9 @@ def run(args) -> dict:
     from raytrace.insite import import_insite
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from maps.fileio import prepare_output_dir, write_json_atomic
+
+    out = prepare_output_dir(out)
     channel_map = import_insite(args.export, rx_set=args.rx_set)
     if args.every > 1:
         channel_map = channel_map.subsample(args.every)
@@ -67,7 +68,7 @@ def run(args) -> dict:
                         "reached": e["metrics"]["reached"], "optimality_gap": e["metrics"]["optimality_gap"]}
                  for algo, e in evaluations.items()},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    write_json_atomic(out / "summary.json", summary)
     print(f"{'plan':<14} {'reached':>7} {'cost s':>8} {'gap':>8} {'handovers':>9} {'avg SINR dB':>11}")
     optimum = plans["optimal"].metrics["cost"]
     for name, p in plans.items():

@@ -1,21 +1,38 @@
 """The ``sinroute`` command line.
 
-Every subcommand prints its result (JSON or a table) on stdout and writes files atomically.
-Bad input ends with one line ``sinroute: error: ...`` on stderr and exit status 2.
+Every subcommand prints its result (JSON or a table) on stdout and writes its files all
+together at its end (or none, when it fails). Bad input ends with one line
+``sinroute: error: ...`` on stderr naming the file, key, flag or value and what is allowed, and
+exit status 2. Outputs may be ``-`` (standard output) where one file is written; symlinks and
+special files are written through; no output ever replaces an input of the command, and folders
+that hold files sinroute did not write are only written into with ``--force``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import signal
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 from maps.errors import InputError, SinrouteError
+from maps.fileio import STDOUT, json_text, output_policy, output_transaction, protect_inputs
 
 from . import __version__
+
+# ---- argument types -------------------------------------------------------------------------
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the one-line error of every other sinroute error."""
+
+    def error(self, message):
+        self.exit(2, f"sinroute: error: {message} (see '{self.prog} --help')\n")
 
 
 def _cell(text: str) -> tuple[int, int]:
@@ -26,14 +43,33 @@ def _cell(text: str) -> tuple[int, int]:
     return ix, iy
 
 
-def _out_suffix(path: str, allowed: tuple[str, ...], option: str) -> Path:
-    out = Path(path)
-    if out.suffix.lower() not in allowed:
-        raise InputError(f"the file type must be one of {', '.join(allowed)}", source=path, key=option)
-    return out
+def _int_range(low: int, high: int):
+    def integer(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected an integer from {low} to {high}")
+        return value
+
+    return integer
 
 
-# ---- subcommands --------------------------------------------------------------------------
+def _float_range(low: float, high: float, *, low_open: bool = False, high_open: bool = False):
+    def number(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        ok = math.isfinite(value) and (value > low if low_open else value >= low) and \
+            (value < high if high_open else value <= high)
+        if not ok:
+            left, right = "(" if low_open else "[", ")" if high_open else "]"
+            raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number in {left}{low:g}, {high:g}{right}")
+        return value
+
+    return number
 
 
 def _floats(count: int, what: str):
@@ -42,11 +78,70 @@ def _floats(count: int, what: str):
             values = tuple(float(part) for part in text.split(","))
         except ValueError:
             values = ()
-        if len(values) != count:
-            raise argparse.ArgumentTypeError(f"{text!r}: expected {what}")
+        if len(values) != count or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {what} (finite numbers)")
         return values
 
     return parse
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected non-negative integers separated by commas, e.g. 1,2,3")
+    return values
+
+
+def _out_suffix(path: str, allowed: tuple[str, ...], option: str, *, stdout: bool = False) -> str:
+    """``path`` if its suffix is allowed; ``-`` (where ``stdout``) and special files such as a
+    FIFO or ``/dev/null`` take the format the option names whatever their name."""
+    from maps.fileio import is_special
+
+    if path == STDOUT:
+        if stdout:
+            return path
+        raise InputError("cannot be standard output ('-') here", key=option)
+    if stdout and is_special(path):
+        return path
+    if Path(path).suffix.lower() not in allowed:
+        raise InputError(f"the file type must be one of {', '.join(allowed)}", source=path, key=option)
+    return path
+
+
+SEED = _int_range(0, 2 ** 32 - 1)
+
+# ---- what a command prints --------------------------------------------------------------------
+
+_RESULTS: list[str] = []
+
+
+def _emit(value) -> None:
+    """Queue the command's result (JSON of a dict, or text) for printing once its files are in place."""
+    _RESULTS.append(value if isinstance(value, str) else json_text(value))
+
+
+def _given(args, *names) -> list[str]:
+    """The flags among ``names`` (attribute names) that the user gave (their default is None,
+    or False for switches)."""
+    return [f"--{n.replace('_', '-')}" if n != "channels" else "CHANNELS" for n in names
+            if getattr(args, n, None) is not None and getattr(args, n, None) is not False]
+
+
+def _refuse(args, names, why: str) -> None:
+    given = _given(args, *names)
+    if given:
+        raise InputError(f"{why}; remove {', '.join(given)}", key=given[0])
+
+
+def _stdout_outputs(*paths) -> None:
+    if sum(1 for p in paths if p == STDOUT) > 1:
+        raise InputError("only one output can go to standard output ('-')", key="-")
+
+
+# ---- subcommands --------------------------------------------------------------------------
 
 
 def cmd_city(args) -> int:
@@ -55,28 +150,43 @@ def cmd_city(args) -> int:
     out = _out_suffix(args.out, CITY_SUFFIXES, "--out")
     if args.sources:
         from maps.geo import Window, check_crs
-        from maps.sources import SourceOptions, city_from_sources
+        from maps.sources import SourceOptions, _kind, city_from_sources
 
+        _refuse(args, ("preset", "seed"), "--preset and --seed make a procedural city; with --from they do nothing")
+        if args.size_m is not None and args.center is None:
+            raise InputError("only with --center (the window's centre)", key="--size-m")
         if args.bbox and args.center:
             raise InputError("give --bbox or --center with --size-m, not both", key="--bbox")
+        kinds = {_kind(s) for s in args.sources}
+        footprint_sources = kinds <= {"osm", "geojson"}
+        if not footprint_sources:
+            _refuse(args, ("bbox", "center", "size_m", "default_height_m", "origin"),
+                    "windows, default heights and origins apply to OSM and GeoJSON sources only")
+        if kinds != {"geojson"}:
+            _refuse(args, ("height_property", "crs"), "--height-property and --crs apply to GeoJSON sources only")
+        if not kinds <= {"osm", "geojson", "mesh"}:
+            _refuse(args, ("default_material",), "--default-material applies to OSM, GeoJSON and mesh sources only")
+        protect_inputs(files=[s for s in args.sources if not s.startswith("sionna:")])
         window = None
         if args.bbox or args.center:
             window = Window(bbox=args.bbox, center=args.center, size_m=args.size_m)
         options = SourceOptions(
             window=window,
-            default_height_m=args.default_height_m,
-            height_property=args.height_property,
+            default_height_m=10.0 if args.default_height_m is None else args.default_height_m,
+            height_property=args.height_property or "height",
             crs=check_crs(args.crs) if args.crs else None,
             origin=args.origin,
-            material=args.default_material,
+            material=args.default_material or "concrete",
         )
         city = city_from_sources(args.sources, options)
     else:
         from maps.procedural import procedural_city
 
-        city = procedural_city(args.preset, seed=args.seed)
+        _refuse(args, ("bbox", "center", "size_m", "default_height_m", "height_property", "crs", "origin",
+                       "default_material"), "these options read a city with --from; a procedural city takes none")
+        city = procedural_city(args.preset or "pisa-like", seed=args.seed or 0)
     city.save(out)
-    print(json.dumps({"out": str(out), **city.summary()}, indent=2))
+    _emit({"out": str(out), **city.summary()})
     return 0
 
 
@@ -90,7 +200,7 @@ def cmd_info(args) -> int:
         from maps.city import load_city
 
         summary = load_city(path).summary()
-    print(json.dumps({"file": str(path), **summary}, indent=2))
+    _emit({"file": str(path), **summary})
     return 0
 
 
@@ -98,13 +208,14 @@ def cmd_scenario(args) -> int:
     from maps.fileio import write_text_atomic
     from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
 
+    protect_inputs(files=[args.check])
     scenario = load_scenario(args.check) if args.check else default_scenario()
     text = scenario_to_toml(scenario)
-    if args.out:
+    if args.out and args.out != STDOUT:
         write_text_atomic(args.out, text)
         print(f"wrote {args.out}", file=sys.stderr)
     else:
-        sys.stdout.write(text)
+        _emit(text.rstrip("\n"))
     return 0
 
 
@@ -115,29 +226,39 @@ def _load_scenario_arg(path: str | None):
 
 
 def cmd_trace(args) -> int:
-    from raytrace.tracer import resolve_city, trace
+    from maps.procedural import PRESETS
+    from raytrace.tracer import check_trace_fits, resolve_city, trace
 
-    out = _out_suffix(args.out, (".npz",), "--out")
-    if args.max_reflections is not None and not 0 <= args.max_reflections <= 3:
-        raise InputError(f"must be an integer from 0 to 3, got {args.max_reflections}", key="--max-reflections")
+    out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
     project = None
     if args.insite_project:
         from raytrace.insite_project import load_insite_project
 
         if args.city or args.scenario:
             raise InputError("give either --insite-project or --city/--scenario, not both", key="--insite-project")
+        _refuse(args, ("seed",), "--seed picks a procedural city; an InSite project brings its own")
+        protect_inputs(dirs=[args.insite_project])
         city, scenario, project = load_insite_project(args.insite_project, rx_set=args.rx_set,
                                                       max_reflections=args.max_reflections)
     else:
         if args.rx_set is not None:
             raise InputError("only with --insite-project", key="--rx-set")
+        if args.seed is not None and (args.city or "pisa-like") not in PRESETS:
+            raise InputError(f"only with a procedural --city ({', '.join(sorted(PRESETS))})", key="--seed")
+        protect_inputs(files=[args.scenario, args.city])
         scenario = _load_scenario_arg(args.scenario)
         if args.max_reflections is not None:
             scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=args.max_reflections))
-        city = resolve_city(args.city or "pisa-like", scenario, seed=args.seed)
+        city = resolve_city(args.city or "pisa-like", scenario, seed=args.seed or 0)
     scenario.check_supported()
-    started = time.perf_counter()
+    check_trace_fits(scenario)
+    p2m_dir = None
     if args.p2m_dir:
+        from maps.fileio import prepare_output_dir
+
+        p2m_dir = prepare_output_dir(args.p2m_dir, what="--p2m-dir folder")
+    started = time.perf_counter()
+    if p2m_dir:
         channel_map, paths = trace(city, scenario, return_paths=True)
     else:
         channel_map, paths = trace(city, scenario), None
@@ -146,35 +267,52 @@ def cmd_trace(args) -> int:
         channel_map.meta["insite_project"] = project
     channel_map.save(out)
     extra = {"insite_project_notes": project["notes"]} if project is not None else {}
-    if args.p2m_dir:
+    if p2m_dir:
         from raytrace.insite import write_insite_outputs
 
-        extra["p2m_files"] = len(write_insite_outputs(channel_map, args.p2m_dir, project=out.stem, paths=paths))
+        extra["p2m_files"] = len(write_insite_outputs(channel_map, p2m_dir, project=Path(out).stem if out != STDOUT
+                                                      else "sinroute", paths=paths))
         extra["paths"] = paths.num_paths
-    print(json.dumps({"out": str(out), "trace_seconds": round(seconds, 3), **extra, **channel_map.summary()}, indent=2))
+    _emit({"out": str(out), "trace_seconds": round(seconds, 3), **extra, **channel_map.summary()})
     return 0
 
 
 def _weights_from_args(args):
     from planner.graph import CostWeights
 
-    return CostWeights(
-        speed_mps=args.speed_mps,
-        w_handover_s=args.w_handover_s,
-        w_sinr_s_per_db=args.w_sinr_s_per_db,
-        sinr_target_db=args.sinr_target_db,
-        sinr_floor_db=args.sinr_floor_db,
-    )
+    given = {name: getattr(args, name) for name in ("speed_mps", "w_handover_s", "w_sinr_s_per_db",
+                                                    "sinr_target_db", "sinr_floor_db")
+             if getattr(args, name) is not None}
+    return CostWeights(**given)
+
+
+def _outage_threshold(args) -> float:
+    from planner.metrics import DEFAULT_OUTAGE_THRESHOLD_DB
+
+    return DEFAULT_OUTAGE_THRESHOLD_DB if args.outage_threshold_db is None else args.outage_threshold_db
+
+
+def _grid_of(channel_map, weights=None):
+    from planner.graph import GridGraph
+
+    return GridGraph(channel_map, weights)
 
 
 def cmd_plan(args) -> int:
-    from planner import PLANNERS, GridGraph, default_start_goal, make_plan
+    from planner.exact import PLANNERS
+    from planner.metrics import default_start_goal, make_plan
     from raytrace.channelmap import ChannelMap
 
-    json_out = _out_suffix(args.json, (".json",), "--json") if args.json else None
-    png_out = _out_suffix(args.png, (".png",), "--png") if args.png else None
+    json_out = _out_suffix(args.json, (".json",), "--json", stdout=True) if args.json else None
+    png_out = _out_suffix(args.png, (".png",), "--png", stdout=True) if args.png else None
+    _stdout_outputs(json_out, png_out)
+    if args.method != "policy" and args.policy:
+        raise InputError("only with --method policy", key="--policy")
+    if args.method != "vi":
+        _refuse(args, ("reward", "gamma", "goal_bonus", "max_steps"), "these options set up --method vi")
+    protect_inputs(files=[args.channels, Path(args.policy) / "policy.pt" if args.policy else None])
     channel_map = ChannelMap.load(args.channels)
-    graph = GridGraph(channel_map, _weights_from_args(args))
+    graph = _grid_of(channel_map, _weights_from_args(args))
     extra = {}
     if args.method == "policy":
         if not args.policy:
@@ -184,10 +322,11 @@ def cmd_plan(args) -> int:
         algo, env_config, act, obs_dim = load_policy(args.policy)
         start = graph.check_cell(args.start or env_config.start or default_start_goal(graph.nx, graph.ny)[0], "--start")
         goal = graph.check_cell(args.goal or env_config.goal or default_start_goal(graph.nx, graph.ny)[1], "--goal")
-        env_config.start, env_config.goal, env_config.weights = start, goal, graph.weights.to_dict()
+        env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
         env = env_config.make(channel_map)
         if env.observation_space.shape[0] != obs_dim:
-            raise InputError("the policy's observation does not fit this map", source=args.policy)
+            raise InputError("the policy's observation does not fit this map (another grid or number of "
+                             "stations)", source=args.policy)
         path = greedy_rollout(env, act, env_config.max_episode_steps)
         extra = {"policy": str(args.policy), "algo": algo}
         method = f"policy:{algo}"
@@ -200,17 +339,20 @@ def cmd_plan(args) -> int:
             from planner.exact import rollout_policy, value_iteration
             from planner.learning import EnvConfig
 
-            env = EnvConfig(channel_map=str(args.channels), start=start, goal=goal, reward=args.reward,
-                            goal_bonus=args.goal_bonus, weights=graph.weights.to_dict()).make(channel_map)
-            _, _, policy = value_iteration(env, gamma=args.gamma)
-            path = rollout_policy(env, policy, args.max_steps)
-            extra = {"reward": args.reward, "gamma": args.gamma, "goal_bonus": args.goal_bonus,
-                     "max_steps": args.max_steps}
+            reward = args.reward or "paper"
+            gamma = 0.96 if args.gamma is None else args.gamma
+            goal_bonus = 0.0 if args.goal_bonus is None else args.goal_bonus
+            max_steps = 400 if args.max_steps is None else args.max_steps
+            env = EnvConfig(channel_map=str(args.channels), start=start, goal=goal, reward=reward,
+                            goal_bonus=goal_bonus, weights=graph.weights.to_dict()).make(channel_map)
+            _, _, policy = value_iteration(env, gamma=gamma)
+            path = rollout_policy(env, policy, max_steps)
+            extra = {"reward": reward, "gamma": gamma, "goal_bonus": goal_bonus, "max_steps": max_steps}
         else:
             path = PLANNERS[args.method](graph, start, goal)
     plan = make_plan(
         graph, method, start, goal, path,
-        outage_threshold_db=args.outage_threshold_db,
+        outage_threshold_db=_outage_threshold(args),
         provenance={"channel_map": str(args.channels), "source": channel_map.meta.get("source"),
                     "sinroute_version": __version__, **extra},
     )
@@ -226,147 +368,161 @@ def cmd_plan(args) -> int:
         from planner.plots import plot_sinr_paths
 
         plot_sinr_paths(channel_map, {method: plan.path}, png_out, start=start, goal=goal)
-    print(json.dumps(plan.to_dict(), indent=2))
+    if json_out != STDOUT:
+        _emit(plan.to_dict())
     return 0
 
 
-def cmd_train(args) -> int:
-    from dataclasses import replace
+def _check_training_cells(graph, start, goal) -> None:
+    if graph.num_cells < 2:
+        raise InputError(f"the map has a single cell ({graph.nx} x {graph.ny}); training needs a start and a "
+                         f"different goal")
+    for cell, what in ((start, "--start"), (goal, "--goal")):
+        if cell is not None:
+            graph.check_cell(cell, what)
+    from planner.metrics import default_start_goal
 
+    default_start, default_goal = default_start_goal(graph.nx, graph.ny)
+    if tuple(start or default_start) == tuple(goal or default_goal):
+        raise InputError(f"the start and the goal are the same cell {tuple(start or default_start)}; give "
+                         f"different --start and --goal", key="--goal")
+
+
+def cmd_train(args) -> int:
     from planner import ac, ddqn
-    from planner.learning import EnvConfig, config_from_json
+    from planner.learning import EnvConfig, read_run_config
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
+        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "start", "goal", "seed", "out", "force",
+                       "speed_mps", "w_handover_s", "w_sinr_s_per_db", "sinr_target_db", "sinr_floor_db"),
+                "--resume continues a run with the settings it was started with (only --episodes may grow)")
         run = Path(args.resume)
-        config_file = run / "config.json"
-        if not (config_file.is_file() and (run / "checkpoint.pt").is_file()):
-            raise InputError("not a training run with a checkpoint (config.json, checkpoint.pt)", source=str(run))
-        data = json.loads(config_file.read_text())
-        algo = "ac" if "actor_learning_rate" in data else "ddqn"
-        module, config_cls = modules[algo]
-        config = config_from_json(config_cls, data)
-        if args.episodes:
-            if args.episodes < len(open(run / "metrics.csv").readlines()) - 1:
-                raise InputError(f"the run already has more than {args.episodes} episodes", key="--episodes")
+        if not run.is_dir():
+            raise InputError("not a training run (no such folder)", source=str(run))
+        algo, config = read_run_config(run, {k: cls for k, (_, cls) in modules.items()})
+        module = modules[algo][0]
+        if args.episodes is not None:
             config = replace(config, episodes=args.episodes)
+        from raytrace.channelmap import ChannelMap
+
+        ChannelMap.load(config.env.channel_map)  # the map the run trains on must still be readable
     else:
         if not args.channels or not args.out:
             raise InputError("give CHANNELS and --out RUN (or --resume RUN)", key="train")
         from raytrace.channelmap import ChannelMap
 
+        protect_inputs(files=[args.channels])
         channel_map = ChannelMap.load(args.channels)  # validates the file before any work
-        from planner import GridGraph
-
-        graph = GridGraph(channel_map, _weights_from_args(args))
-        for cell, what in ((args.start, "--start"), (args.goal, "--goal")):
-            if cell is not None:
-                graph.check_cell(cell, what)
-        module, config_cls = modules[args.algo]
+        graph = _grid_of(channel_map, _weights_from_args(args))
+        _check_training_cells(graph, args.start, args.goal)
+        algo = args.algo or "ac"
+        module, config_cls = modules[algo]
         env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
-                        reward=args.reward, goal_bonus=args.goal_bonus, weights=graph.weights.to_dict())
-        config = config_cls.paper(env=env, seed=args.seed) if args.preset == "paper" else config_cls(env=env, seed=args.seed)
-        if args.episodes:
+                        reward=args.reward or "cost", goal_bonus=args.goal_bonus or 0.0,
+                        weights=graph.weights.to_dict())
+        seed = args.seed or 0
+        config = config_cls.paper(env=env, seed=seed) if args.preset == "paper" else config_cls(env=env, seed=seed)
+        if args.episodes is not None:
             config = replace(config, episodes=args.episodes)
         run = Path(args.out)
-    if config.episodes < 1:
-        raise InputError(f"must be >= 1, got {config.episodes}", key="--episodes")
-    evaluation = module.train(config, run, resume=bool(args.resume))
+    evaluation = module.train(config, run, resume=bool(args.resume), replace=bool(args.force))
     m = evaluation["metrics"]
-    summary = {"run": str(run), "algo": evaluation["algo"], "seed": config.seed, "episodes": evaluation["episodes"],
-               "train_seconds": evaluation["train_seconds"], "first_reach_episode": evaluation["first_reach_episode"],
-               "reached": m["reached"], "cost": m["cost"], "optimal_cost": m["optimal_cost"],
-               "optimality_gap": m["optimality_gap"], "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
-               "distance_km": m["distance_km"]}
-    print(json.dumps(summary, indent=2))
+    _emit({"run": str(run), "algo": evaluation["algo"], "seed": config.seed, "episodes": evaluation["episodes"],
+           "train_seconds": evaluation["train_seconds"], "first_reach_episode": evaluation["first_reach_episode"],
+           "reached": m["reached"], "cost": m["cost"], "optimal_cost": m["optimal_cost"],
+           "optimality_gap": m["optimality_gap"], "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
+           "distance_km": m["distance_km"]})
     return 0
 
 
 def cmd_pareto(args) -> int:
-    from planner import GridGraph, default_start_goal
+    from maps.fileio import prepare_output_dir
+    from planner.metrics import default_start_goal
     from planner.pareto import pareto_sweep, write_pareto
     from raytrace.channelmap import ChannelMap
 
+    protect_inputs(files=[args.channels])
     channel_map = ChannelMap.load(args.channels)
     weights = _weights_from_args(args)
-    graph = GridGraph(channel_map, weights)
+    graph = _grid_of(channel_map, weights)
     default_start, default_goal = default_start_goal(graph.nx, graph.ny)
     start = graph.check_cell(args.start or default_start, "--start")
     goal = graph.check_cell(args.goal or default_goal, "--goal")
+    out = prepare_output_dir(args.out)
     rows = pareto_sweep(channel_map, start, goal, weights)
-    write_pareto(rows, Path(args.out), {"channel_map": str(args.channels), "start": list(start), "goal": list(goal),
-                                        "base_weights": weights.to_dict()})
+    write_pareto(rows, out, {"channel_map": str(args.channels), "start": list(start), "goal": list(goal),
+                             "base_weights": weights.to_dict()})
     front = [{k: r[k] for k in ("w_handover_s", "w_sinr_s_per_db", "distance_km", "handovers", "avg_sinr_db")}
              for r in rows if r["pareto"]]
-    print(json.dumps({"out": str(args.out), "settings": len(rows), "distinct_paths": len({r["path_id"] for r in rows}),
-                      "pareto": front}, indent=2))
+    _emit({"out": str(args.out), "settings": len(rows), "distinct_paths": len({r["path_id"] for r in rows}),
+           "pareto": front})
     return 0
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected integers separated by commas, e.g. 1,2,3") from None
 
 
 def cmd_import_insite(args) -> int:
     from raytrace.insite import import_insite
 
-    out = _out_suffix(args.out, (".npz",), "--out")
+    out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
+    protect_inputs(dirs=[args.folder])
     channel_map = import_insite(args.folder, rx_set=args.rx_set, tx_sets=args.tx_sets, tx_power_dbm=args.tx_power_dbm,
-                                noise_figure_db=args.noise_figure_db)
+                                noise_figure_db=args.noise_figure_db, frequency_hz=args.frequency_hz,
+                                bandwidth_hz=args.bandwidth_hz)
     channel_map.save(out)
-    print(json.dumps({"out": str(out), **channel_map.summary(), "power_from": channel_map.meta["power_from"],
-                      "rx_set": channel_map.meta["rx_set"], "tx_sets": channel_map.meta["tx_sets"]}, indent=2))
+    _emit({"out": str(out), **channel_map.summary(), "power_from": channel_map.meta["power_from"],
+           "rx_set": channel_map.meta["rx_set"], "tx_sets": channel_map.meta["tx_sets"]})
     return 0
 
 
 def cmd_compare_channels(args) -> int:
+    from maps.fileio import prepare_output_dir
     from raytrace.channelmap import ChannelMap
     from raytrace.compare import write_comparison
 
+    protect_inputs(files=[args.a, args.b])
     a, b = ChannelMap.load(args.a), ChannelMap.load(args.b)
-    metrics = write_comparison(a, b, Path(args.out), labels=(Path(args.a).stem, Path(args.b).stem))
-    print(json.dumps({"out": args.out, "common_cells": metrics["common_cells"], "rx_power": metrics["rx_power"],
-                      "sinr": metrics["sinr"], "serving_agreement": metrics["serving_agreement"]}, indent=2))
+    out = prepare_output_dir(args.out)
+    metrics = write_comparison(a, b, out, labels=(Path(args.a).stem, Path(args.b).stem))
+    _emit({"out": args.out, "common_cells": metrics["common_cells"], "rx_power": metrics["rx_power"],
+           "sinr": metrics["sinr"], "serving_agreement": metrics["serving_agreement"]})
     return 0
 
 
 def cmd_compare(args) -> int:
-    from planner import GridGraph, default_start_goal
+    from maps.fileio import prepare_output_dir
     from planner.compare_plans import align, compare_plans, parse_pairs_file, random_pairs, write_report
+    from planner.metrics import default_start_goal
     from raytrace.channelmap import ChannelMap
 
-    a, b = align(ChannelMap.load(args.a), ChannelMap.load(args.b))
     given = sum(bool(x) for x in (args.pairs, args.random_pairs, args.start or args.goal))
     if given > 1:
         raise InputError("give --start/--goal, --pairs FILE or --random-pairs N, not several", key="--pairs")
+    if args.seed is not None and not args.random_pairs:
+        raise InputError("only with --random-pairs", key="--seed")
+    protect_inputs(files=[args.a, args.b, args.pairs, *[Path(r) / "policy.pt" for r in args.policy or []]])
+    a, b = align(ChannelMap.load(args.a), ChannelMap.load(args.b))
+    graph = _grid_of(a)
     if args.pairs:
-        pairs = parse_pairs_file(args.pairs)
+        pairs = parse_pairs_file(args.pairs, a.nx, a.ny)
     elif args.random_pairs:
-        pairs = random_pairs(a.nx, a.ny, args.random_pairs, args.seed)
+        pairs = random_pairs(a.nx, a.ny, args.random_pairs, args.seed or 0)
     else:
         start, goal = default_start_goal(a.nx, a.ny)
-        pairs = [(args.start or start, args.goal or goal)]
-    graph = GridGraph(a)
-    for start, goal in pairs:
-        graph.check_cell(start, "--start")
-        graph.check_cell(goal, "--goal")
+        pairs = [(graph.check_cell(args.start or start, "--start"), graph.check_cell(args.goal or goal, "--goal"))]
+    out = prepare_output_dir(args.out)
     result = compare_plans(a, b, pairs, weights=_weights_from_args(args), policies=args.policy or [])
-    write_report(result, Path(args.out), labels=(Path(args.a).stem, Path(args.b).stem))
-    print(json.dumps({"out": args.out, "pairs": len(pairs), "grid": result["grid"], "summary": result["summary"]},
-                     indent=2))
+    write_report(result, out, labels=(Path(args.a).stem, Path(args.b).stem))
+    _emit({"out": args.out, "pairs": len(pairs), "grid": result["grid"], "summary": result["summary"]})
     return 0
 
 
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
-    if args.episodes is not None and args.episodes < 1:
-        raise InputError(f"must be a positive integer, got {args.episodes}", key="--episodes")
-    run_demo(Path(args.out), scenario_path=args.scenario, seed=args.seed, city=args.city, train=not args.no_train,
-             episodes=args.episodes)
+    protect_inputs(files=[args.scenario, args.city])
+    table = run_demo(Path(args.out), scenario_path=args.scenario, seed=args.seed or 0, city=args.city or "pisa-like",
+                     train=not args.no_train, episodes=args.episodes)
+    _emit(table)
     return 0
 
 
@@ -374,45 +530,64 @@ def cmd_demo(args) -> int:
 
 
 def _add_weight_options(parser: argparse.ArgumentParser) -> None:
-    from planner.graph import CostWeights
+    from planner.graph import WEIGHT_RANGES, CostWeights
     from planner.metrics import DEFAULT_OUTAGE_THRESHOLD_DB
 
     defaults = CostWeights()
+
+    def kind(name):
+        low, high, low_open = WEIGHT_RANGES[name]
+        return _float_range(low, high, low_open=low_open)
+
     group = parser.add_argument_group("cost of a move [s] (recorded in every plan)")
-    group.add_argument("--speed-mps", type=float, default=defaults.speed_mps, help="UAV speed [m/s]")
-    group.add_argument("--w-handover-s", type=float, default=defaults.w_handover_s, help="cost of a handover [s]")
-    group.add_argument("--w-sinr-s-per-db", type=float, default=defaults.w_sinr_s_per_db,
-                       help="cost per dB of SINR below the target in the cell entered [s/dB]")
-    group.add_argument("--sinr-target-db", type=float, default=defaults.sinr_target_db, help="SINR target [dB]")
-    group.add_argument("--sinr-floor-db", type=float, default=defaults.sinr_floor_db,
-                       help="SINR counted for cells without coverage [dB]")
-    group.add_argument("--outage-threshold-db", type=float, default=DEFAULT_OUTAGE_THRESHOLD_DB,
-                       help="SINR below which a cell counts as outage in the metrics [dB]")
+    group.add_argument("--speed-mps", type=kind("speed_mps"), help=f"UAV speed [m/s] (default {defaults.speed_mps:g})")
+    group.add_argument("--w-handover-s", type=kind("w_handover_s"),
+                       help=f"cost of a handover [s] (default {defaults.w_handover_s:g})")
+    group.add_argument("--w-sinr-s-per-db", type=kind("w_sinr_s_per_db"),
+                       help=f"cost per dB of SINR below the target in the cell entered [s/dB] "
+                            f"(default {defaults.w_sinr_s_per_db:g})")
+    group.add_argument("--sinr-target-db", type=kind("sinr_target_db"),
+                       help=f"SINR target [dB] (default {defaults.sinr_target_db:g})")
+    group.add_argument("--sinr-floor-db", type=kind("sinr_floor_db"),
+                       help=f"SINR counted for cells without coverage [dB] (default {defaults.sinr_floor_db:g})")
+    group.add_argument("--outage-threshold-db", type=_float_range(-100.0, 100.0),
+                       help=f"SINR below which a cell counts as outage in the metrics [dB] "
+                            f"(default {DEFAULT_OUTAGE_THRESHOLD_DB:g})")
+
+
+def _add_force(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--force", action="store_true",
+                        help=f"write into {what} even if it holds files sinroute did not write (inputs are never "
+                             f"overwritten)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from maps.procedural import PRESETS
+    from planner.compare_plans import MAX_PAIRS
+    from planner.exact import MAX_ROLLOUT_STEPS
+    from planner.learning import MAX_EPISODES
 
-    parser = argparse.ArgumentParser(prog="sinroute", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="sinroute", description="sinroute: plan UAV flights through cellular coverage "
+                     "(city -> channel map -> SINR- and handover-aware paths).")
     parser.add_argument("--version", action="version", version=f"sinroute {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("city", help="generate a procedural city, or read a real one, into a mesh")
-    p.add_argument("--preset", default="pisa-like", choices=sorted(PRESETS), help="procedural city preset")
-    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same file)")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="procedural city preset (default pisa-like)")
+    p.add_argument("--seed", type=SEED, help="random seed (same seed, same file; default 0)")
     p.add_argument("--from", dest="sources", action="append", metavar="FILE",
                    help="read a city instead: .osm/.osm.gz/.osm.pbf, .geojson, Mitsuba .xml or sionna:NAME, "
                         "InSite .city/.ter (repeat --from for a project's .city and .ter), or any mesh")
     p.add_argument("--bbox", type=_floats(4, "lon_min,lat_min,lon_max,lat_max"), help="window (OSM, GeoJSON)")
     p.add_argument("--center", type=_floats(2, "lon,lat"), help="window centre (with --size-m)")
-    p.add_argument("--size-m", type=float, help="window side [m] (with --center)")
-    p.add_argument("--default-height-m", type=float, default=10.0,
-                   help="height of buildings without height or levels [m] (OSM, GeoJSON)")
-    p.add_argument("--height-property", default="height", help="GeoJSON property holding the height [m]")
+    p.add_argument("--size-m", type=_float_range(0.0, 1e6, low_open=True), help="window side [m] (with --center)")
+    p.add_argument("--default-height-m", type=_float_range(0.0, 1000.0, low_open=True),
+                   help="height of buildings without height or levels [m] (OSM, GeoJSON; default 10)")
+    p.add_argument("--height-property", help="GeoJSON property holding the height [m] (default height)")
     p.add_argument("--crs", help="CRS of GeoJSON coordinates when the file does not say (default lon/lat)")
     p.add_argument("--origin", type=_floats(2, "easting,northing"),
                    help="local origin in the projected CRS [m] (default: the window's centre)")
-    p.add_argument("--default-material", default="concrete", help="material of faces the source gives none")
+    p.add_argument("--default-material", help="material of faces the source gives none (default concrete)")
     p.add_argument("--out", required=True, help="output mesh: .glb, .ply or .obj")
     p.set_defaults(func=cmd_city)
 
@@ -424,21 +599,24 @@ def build_parser() -> argparse.ArgumentParser:
     group = p.add_mutually_exclusive_group(required=True)
     group.add_argument("--default", action="store_true", help="the paper's scenario")
     group.add_argument("--check", metavar="TOML", help="validate a scenario file and print it normalised")
-    p.add_argument("--out", help="write to this file instead of stdout")
+    p.add_argument("--out", help="write to this file instead of stdout ('-': stdout)")
     p.set_defaults(func=cmd_scenario)
 
     p = sub.add_parser("trace", help="trace a scenario through a city into a channel map")
     p.add_argument("--city", help="mesh file, preset name (pisa-like, the default), 'flat' (ground only), "
                                   "'empty' (free space), or any source 'city --from' reads")
-    p.add_argument("--seed", type=int, default=0, help="seed of a preset city")
+    p.add_argument("--seed", type=SEED, help="seed of a preset city (default 0)")
     p.add_argument("--scenario", help="scenario TOML (default: the paper's)")
     p.add_argument("--insite-project", metavar="DIR",
                    help="trace what a Wireless InSite project traced: its .city/.ter geometry and materials, "
                         "transmitters, receiver grid, frequency and max_reflections (instead of --city/--scenario)")
-    p.add_argument("--rx-set", type=int, help="with --insite-project: the receiver grid set (default: the largest)")
-    p.add_argument("--max-reflections", type=int, help="override tracer.max_reflections (0 to 3)")
-    p.add_argument("--out", required=True, help="output channel map (.npz)")
-    p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) here")
+    p.add_argument("--rx-set", type=_int_range(0, 10**6),
+                   help="with --insite-project: the receiver grid set (default: the largest)")
+    p.add_argument("--max-reflections", type=_int_range(0, 3), help="override tracer.max_reflections (0 to 3)")
+    p.add_argument("--out", required=True, help="output channel map (.npz, or '-' for stdout)")
+    p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) into this "
+                                     "new or sinroute-written folder")
+    _add_force(p, "--p2m-dir")
     p.set_defaults(func=cmd_trace)
 
     p = sub.add_parser("plan", help="plan a path on a channel map")
@@ -447,30 +625,39 @@ def build_parser() -> argparse.ArgumentParser:
                    help="optimal: least total cost (Dijkstra); shortest: fewest moves, ties by SINR; "
                         "policy: greedy roll-out of a trained run (--policy); vi: value iteration on --reward")
     p.add_argument("--policy", metavar="RUN", help="training run folder, for --method policy")
-    p.add_argument("--reward", choices=["cost", "paper"], default="paper", help="reward of --method vi")
-    p.add_argument("--gamma", type=float, default=0.96, help="discount of --method vi (the paper's 0.96)")
-    p.add_argument("--goal-bonus", type=float, default=0.0, help="paper reward where d + rho = 0 (--method vi)")
-    p.add_argument("--max-steps", type=int, default=400, help="roll-out limit of --method vi")
+    p.add_argument("--reward", choices=["cost", "paper"], help="reward of --method vi (default paper)")
+    p.add_argument("--gamma", type=_float_range(0.0, 1.0, low_open=True),
+                   help="discount of --method vi, in (0, 1] (default the paper's 0.96)")
+    p.add_argument("--goal-bonus", type=_float_range(-1e9, 1e9),
+                   help="paper reward where d + rho = 0 (--method vi; default 0)")
+    p.add_argument("--max-steps", type=_int_range(1, MAX_ROLLOUT_STEPS), help="roll-out limit of --method vi (default 400)")
     p.add_argument("--start", type=_cell, help="IX,IY of the start cell (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY of the goal cell (default: the paper's B)")
-    p.add_argument("--json", help="write the plan to this JSON file")
-    p.add_argument("--png", help="write a SINR map with the path to this PNG")
+    p.add_argument("--json", help="write the plan to this JSON file ('-': stdout)")
+    p.add_argument("--png", help="write a SINR map with the path to this PNG ('-': stdout)")
     _add_weight_options(p)
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("import-insite", help="turn a Wireless InSite export folder into a channel map")
     p.add_argument("folder", help="folder with the p2m outputs (and the project's .txrx and .setup)")
-    p.add_argument("--out", required=True, help="output channel map (.npz)")
-    p.add_argument("--rx-set", type=int, help="receiver set id (default: the one with most receivers)")
+    p.add_argument("--out", required=True, help="output channel map (.npz, or '-' for stdout)")
+    p.add_argument("--rx-set", type=_int_range(0, 10**6), help="receiver set id (default: the one with most receivers)")
     p.add_argument("--tx-sets", type=_int_list, help="transmitter set ids, e.g. 1,2,3 (default: all)")
-    p.add_argument("--tx-power-dbm", type=float, help="transmit power when only pl/pg files exist and no .txrx says")
-    p.add_argument("--noise-figure-db", type=float, help="receiver noise figure (default: the .txrx's, else 0)")
+    p.add_argument("--tx-power-dbm", type=_float_range(-100.0, 100.0),
+                   help="transmit power [dBm] when only pl/pg files exist and no .txrx says")
+    p.add_argument("--noise-figure-db", type=_float_range(0.0, 50.0),
+                   help="receiver noise figure [dB] (default: the .txrx's, else 0)")
+    p.add_argument("--frequency-hz", type=_float_range(1e6, 1e12),
+                   help="carrier frequency [Hz], for exports without the project's .setup (overrides it)")
+    p.add_argument("--bandwidth-hz", type=_float_range(0.0, 1e12, low_open=True),
+                   help="receiver bandwidth [Hz], for exports without the project's .setup (overrides it)")
     p.set_defaults(func=cmd_import_insite)
 
     p = sub.add_parser("compare-channels", help="compare two channel maps on their common cells")
     p.add_argument("a", help="channel map A (.npz)")
     p.add_argument("b", help="channel map B (.npz)")
     p.add_argument("--out", required=True, help="output folder (metrics.json and PNGs)")
+    _add_force(p, "--out")
     p.set_defaults(func=cmd_compare_channels)
 
     p = sub.add_parser("compare", help="plan on two maps of one scene and fly each plan on the other map")
@@ -479,27 +666,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=_cell)
     p.add_argument("--goal", type=_cell)
     p.add_argument("--pairs", help="file of (start, goal) pairs: JSON [[[sx,sy],[gx,gy]],...] or lines sx,sy,gx,gy")
-    p.add_argument("--random-pairs", type=int, help="this many random (start, goal) pairs")
-    p.add_argument("--seed", type=int, default=0, help="seed of --random-pairs")
+    p.add_argument("--random-pairs", type=_int_range(1, MAX_PAIRS), help="this many random (start, goal) pairs")
+    p.add_argument("--seed", type=SEED, help="seed of --random-pairs (default 0)")
     p.add_argument("--policy", action="append", metavar="RUN", help="also a trained policy (repeatable)")
     p.add_argument("--out", required=True, help="output folder (report.md, metrics.json, PNGs)")
+    _add_force(p, "--out")
     _add_weight_options(p)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("train", help="train the paper's actor-critic or double DQN on a channel map")
     p.add_argument("channels", nargs="?", help="channel map (.npz); not needed with --resume")
-    p.add_argument("--algo", choices=["ac", "ddqn"], default="ac")
-    p.add_argument("--reward", choices=["cost", "paper"], default="cost",
-                   help="cost: minus the planner's move cost; paper: SINR / (d + rho)")
-    p.add_argument("--goal-bonus", type=float, default=0.0, help="paper reward where d + rho = 0")
-    p.add_argument("--preset", choices=["default", "paper"], default="default",
+    p.add_argument("--algo", choices=["ac", "ddqn"], help="algorithm (default ac)")
+    p.add_argument("--reward", choices=["cost", "paper"],
+                   help="cost: minus the planner's move cost (default); paper: SINR / (d + rho)")
+    p.add_argument("--goal-bonus", type=_float_range(-1e9, 1e9), help="paper reward where d + rho = 0 (default 0)")
+    p.add_argument("--preset", choices=["default", "paper"],
                    help="paper: the paper's hyperparameters taken literally (see planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
-    p.add_argument("--episodes", type=int, help="training episodes (default: the algorithm's)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", metavar="RUN", help="run folder to write")
+    p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES), help="training episodes (default: the algorithm's)")
+    p.add_argument("--seed", type=SEED, help="seed (default 0)")
+    p.add_argument("--out", metavar="RUN", help="new run folder to write")
     p.add_argument("--resume", metavar="RUN", help="continue a run from its checkpoint")
+    p.add_argument("--force", action="store_true", help="replace a run already in --out (or write into a folder "
+                                                        "that holds other files)")
     _add_weight_options(p)
     p.set_defaults(func=cmd_train)
 
@@ -508,32 +698,93 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", type=_cell)
     p.add_argument("--goal", type=_cell)
     p.add_argument("--out", required=True, help="output folder (pareto.json, pareto.png)")
+    _add_force(p, "--out")
     _add_weight_options(p)
     p.set_defaults(func=cmd_pareto)
 
     p = sub.add_parser("demo", help="city -> channels -> optimal, shortest, actor-critic and double DQN paths -> "
                                      "pictures, Table II and report.md")
-    p.add_argument("--out", default="runs/demo", help="output folder")
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--no-train", action="store_true", help="skip the two agents (exact planners only, a few seconds)")
-    p.add_argument("--episodes", type=int, help="training episodes of each agent (default: each agent's default)")
+    p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),
+                   help="training episodes of each agent (default: each agent's default)")
     p.add_argument("--scenario", help="scenario TOML (default: the paper's)")
-    p.add_argument("--city", default="pisa-like", help="as for 'trace'")
-    p.add_argument("--seed", type=int, default=0, help="seed of the procedural city")
+    p.add_argument("--city", help="as for 'trace' (default pisa-like)")
+    p.add_argument("--seed", type=SEED, help="seed of the procedural city (default 0)")
+    _add_force(p, "--out")
     p.set_defaults(func=cmd_demo)
     return parser
 
 
+# ---- running a command ----------------------------------------------------------------------
+
+
+class _Terminated(BaseException):
+    """SIGTERM, turned into an exception so that temporary files are removed on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
+def _os_error_line(exc: OSError) -> str:
+    """``<file>: <what the system said>`` (e.g. Permission denied, No space left on device)."""
+    reason = exc.strerror or str(exc)
+    return f"{exc.filename}: {reason}" if exc.filename is not None else reason
+
+
+def _print_results(stdout_taken: bool) -> None:
+    stream = sys.stderr if stdout_taken else sys.stdout
+    for text in _RESULTS:
+        print(text, file=stream)
+    stream.flush()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a bad flag (its one line is printed)
+        return int(exc.code or 0)
+    _RESULTS.clear()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if _in_main_thread() else None
+    try:
+        with output_policy(force=bool(getattr(args, "force", False))):
+            with output_transaction() as transaction:
+                code = args.func(args)
+                stdout_taken = any(target == STDOUT for _, target, _ in transaction.pending)
+        _print_results(stdout_taken)
+        return code
     except SinrouteError as exc:
         print(f"sinroute: error: {exc}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        # the reader went away (``| head``): nothing left to say, and nobody to say it to
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+    except OSError as exc:
+        print(f"sinroute: error: {_os_error_line(exc)}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("sinroute: error: out of memory; try a smaller grid, fewer rays (tracer.rays_per_tx) or fewer "
+              "reflections", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("sinroute: interrupted", file=sys.stderr)
         return 130
+    except _Terminated:
+        print("sinroute: terminated", file=sys.stderr)
+        return 143
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 if __name__ == "__main__":

@@ -9,17 +9,16 @@ SINR along each path), table.md (Table II) and report.md, which holds it all tog
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
-from maps.fileio import write_text_atomic
+from maps.fileio import json_text, prepare_output_dir, write_text_atomic
 from planner import PLANNERS, GridGraph, default_start_goal, make_plan
 from planner.plots import plot_along_paths, plot_sinr_paths
 from planner.runs import AGENT_NAMES, train_agents
 from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
-from raytrace.tracer import resolve_city, trace
+from raytrace.tracer import check_trace_fits, resolve_city, trace
 
 from . import __version__
 
@@ -53,22 +52,28 @@ def format_table(plans: dict) -> str:
 
 def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city: str = "pisa-like",
              train: bool = True, episodes: int | None = None) -> dict:
-    """Run the chain into ``out``; returns the plans by method. Prints progress and the table."""
+    """Run the chain into ``out``; returns Table II as markdown. Prints progress on stderr.
+
+    The scenario and the city are read and checked before ``out`` is made, so that bad input
+    leaves nothing behind; ``out`` must be new, empty or an earlier demo's folder.
+    """
     started = time.perf_counter()
     scenario = load_scenario(scenario_path) if scenario_path else default_scenario()
     scenario.check_supported()
-    out.mkdir(parents=True, exist_ok=True)
-
+    check_trace_fits(scenario)
     city_obj = resolve_city(city, scenario, seed=seed)
-    city_file = out / "city.glb"
+    out = prepare_output_dir(out)
+    written = []
     if city_obj.num_faces:
-        city_obj.save(city_file)
+        city_obj.save(out / "city.glb")
+        written.append("city.glb")
     write_text_atomic(out / "scenario.toml", scenario_to_toml(scenario))
     print(f"city: {city_obj.name}, {city_obj.num_buildings} buildings, {city_obj.num_faces} faces", file=sys.stderr)
 
     channel_map = trace(city_obj, scenario)
     channels_file = out / "channels.npz"
-    channel_map.save(channels_file)
+    channel_map.save(channels_file, immediate=True)  # the trainings read it from their own processes
+    written += ["scenario.toml", "channels.npz"]
 
     graph = GridGraph(channel_map)
     start, goal = default_start_goal(graph.nx, graph.ny)
@@ -80,6 +85,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
             provenance={"channel_map": str(channels_file), "source": "raytrace", "sinroute_version": __version__},
         )
         plans[method].save_json(out / f"plan_{method}.json")
+        written.append(f"plan_{method}.json")
 
     evaluations = train_agents(channels_file, out, seed=seed, episodes=episodes) if train else {}
     for algo, evaluation in evaluations.items():
@@ -88,6 +94,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
             provenance={"run": str(out / algo), "seed": seed, "episodes": evaluation["episodes"],
                         "sinroute_version": __version__})
         plans[AGENT_NAMES[algo]].save_json(out / f"plan_{algo}.json")
+        written += [f"plan_{algo}.json", f"{algo}/"]
 
     paths = {name: plan.path for name, plan in plans.items()}
     plot_sinr_paths(channel_map, paths, out / "sinr_paths.png", start=start, goal=goal,
@@ -107,14 +114,14 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
         "seed": seed,
         "start": list(start),
         "goal": list(goal),
-        "files": sorted(p.name for p in out.iterdir() if not p.name.startswith(".")),
+        "files": sorted([*written, "sinr_paths.png", "fig7_residual_distance.png", "fig8_sinr_along_path.png",
+                         "table.md", "report.md", "demo.json"]),
         "seconds": round(time.perf_counter() - started, 2),
     }
-    write_text_atomic(out / "demo.json", json.dumps(summary, indent=2) + "\n")
-    print(table)
-    print(f"\nreport: {out / 'report.md'}", file=sys.stderr)
+    write_text_atomic(out / "demo.json", json_text(summary) + "\n")
+    print(f"report: {out / 'report.md'}", file=sys.stderr)
     print(f"wrote {', '.join(summary['files'])} to {out}/ in {summary['seconds']} s", file=sys.stderr)
-    return plans
+    return table
 
 
 def _range(values, unit: str) -> str:

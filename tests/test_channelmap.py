@@ -58,7 +58,7 @@ def test_save_load_round_trip(tmp_path):
 
 
 def test_bad_shapes_are_input_errors():
-    with pytest.raises(InputError, match="rx_power_dbm has shape"):
+    with pytest.raises(InputError, match="rx_power_dbm: has shape"):
         make_channel_map(np.zeros((2, 3, 4)), tx_names=["a"], tx_xyz_m=np.zeros((1, 3)), tx_power_dbm=[0.0])
     with pytest.raises(InputError, match="NaN"):
         make_channel_map(np.full((1, 2, 2), np.nan))

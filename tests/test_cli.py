@@ -140,10 +140,8 @@ def test_other_bad_inputs(tmp_path, capsys, monkeypatch, argv, needle):
 
 
 def test_bad_cell_syntax_is_an_argparse_error(capsys):
-    with pytest.raises(SystemExit) as info:
-        main(["plan", "x.npz", "--start", "six,0"])
-    assert info.value.code == 2
-    assert "expected IX,IY" in capsys.readouterr().err
+    assert main(["plan", "x.npz", "--start", "six,0"]) == 2
+    assert "expected IX,IY" in _one_clean_error_line(capsys.readouterr().err)
 
 
 def test_console_entry_point_runs(tmp_path):

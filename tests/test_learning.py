@@ -212,7 +212,7 @@ def test_pareto_from_the_cli(tmp_path, small_map, capsys):
         (["train", "--algo", "ac"], "give CHANNELS and --out RUN"),
         (["train", "--resume", "/nonexistent/run"], "not a training run"),
         (["plan", "{map}", "--method", "policy"], "--method policy needs --policy RUN"),
-        (["plan", "{map}", "--method", "policy", "--policy", "/nonexistent/run"], "no policy.pt"),
+        (["plan", "{map}", "--method", "policy", "--policy", "/nonexistent/run"], "no such run folder"),
         (["train", "{map}", "--start", "9,9", "--out", "{tmp}/r"], "--start: 9,9 is outside the grid"),
     ],
 )
