@@ -11,22 +11,28 @@ A City is saved as GLB (the default), PLY or OBJ, and each keeps what the tracer
   material names and the City fields in ``comment sinroute ...`` header lines.
 - OBJ: ``usemtl <material>`` groups, the City fields in a ``# sinroute-city`` comment line.
 
-A mesh file written by another tool loads too (:func:`load_city`), with every face given
-``default_material`` and buildings found as connected components above the ground.
+PLY and OBJ fields also count the vertices and faces, so that a cut file is told from a whole
+one (files written before the counts still load). A mesh file written by another tool loads
+too (:func:`load_city`), with every face given ``default_material`` and buildings found as
+connected components above the ground. Whatever the format, a City has finite vertices, faces
+that index them and materials that are known (:data:`maps.materials.MATERIALS` or the city's
+``custom_materials``); a file that breaks one of these is an InputError naming it.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from .errors import InputError
-from .fileio import atomic_path, require_file, write_bytes_atomic
+from .errors import InputError, short_repr
+from .fileio import atomic_path, read_bytes, require_file, write_bytes_atomic
 from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
 CITY_FORMAT_VERSION = 1
@@ -74,11 +80,21 @@ class City:
     custom_materials: dict = field(default_factory=dict)
 
     def __post_init__(self):
+        # ValueErrors: the loaders of files turn them into InputErrors naming the file.
         num_faces = len(self.mesh.faces)
         if self.face_material.shape != (num_faces,) or self.face_building.shape != (num_faces,):
             raise ValueError("face_material and face_building need one entry per face")
         if num_faces and (self.face_material.min() < 0 or self.face_material.max() >= len(self.materials)):
             raise ValueError("face_material indexes outside materials")
+        check_mesh(self.mesh.vertices, self.mesh.faces)
+        unknown = [name for name in self.materials if name not in self.custom_materials and name not in MATERIALS]
+        if unknown:
+            raise ValueError(f"unknown material {unknown[0]!r}: neither one of the city's custom_materials "
+                             f"({', '.join(sorted(self.custom_materials)) or 'none'}) nor a known material "
+                             f"({', '.join(sorted(MATERIALS))})")
+        heights = np.asarray(self.building_height_m)
+        if heights.ndim != 1 or not np.isfinite(heights).all():
+            raise ValueError("building_height_m must be a list of finite numbers [m]")
 
     @property
     def num_faces(self) -> int:
@@ -136,8 +152,13 @@ class City:
 
     # ---- saving -------------------------------------------------------------------------
 
-    def _fields_json(self) -> dict:
+    def _fields_json(self, *, with_counts: bool = False) -> dict:
+        """The City's own fields as saved; ``with_counts`` adds ``num_vertices`` and ``num_faces``,
+        by which the PLY and OBJ readers tell a truncated file (GLB's ``face_building`` runs count
+        the faces of every node)."""
+        counts = {"num_vertices": len(self.mesh.vertices), "num_faces": self.num_faces} if with_counts else {}
         return {
+            **counts,
             "version": CITY_FORMAT_VERSION,
             "name": self.name,
             "crs": self.crs,
@@ -180,11 +201,11 @@ class City:
         return scene.export(file_type="glb")
 
     def _ply_bytes(self) -> bytes:
-        vertices = np.asarray(self.mesh.vertices, dtype="<f8")
+        vertices = np.asarray(self.mesh.vertices, dtype=_PLY_VERTEX)
         faces = np.asarray(self.mesh.faces)
         header = ["ply", "format binary_little_endian 1.0"]
         header += [f"comment sinroute material {i} {name}" for i, name in enumerate(self.materials)]
-        header.append("comment sinroute city " + json.dumps(self._fields_json(), sort_keys=True))
+        header.append("comment sinroute city " + json.dumps(self._fields_json(with_counts=True), sort_keys=True))
         header += [
             f"element vertex {len(vertices)}",
             "property double x",
@@ -196,7 +217,7 @@ class City:
             "property int building",
             "end_header",
         ]
-        record = np.zeros(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,)), ("m", "<i4"), ("b", "<i4")])
+        record = np.zeros(len(faces), dtype=_PLY_FACE)
         record["n"] = 3
         record["v"] = faces
         record["m"] = self.face_material
@@ -204,7 +225,7 @@ class City:
         return ("\n".join(header) + "\n").encode("ascii") + vertices.tobytes() + record.tobytes()
 
     def _obj_bytes(self) -> bytes:
-        lines = ["# sinroute-city " + json.dumps(self._fields_json(), sort_keys=True)]
+        lines = ["# sinroute-city " + json.dumps(self._fields_json(with_counts=True), sort_keys=True)]
         lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in np.asarray(self.mesh.vertices)]
         order = np.lexsort((np.arange(self.num_faces), self.face_material))
         current = None
@@ -216,6 +237,19 @@ class City:
             a, b, c = self.mesh.faces[face_index] + 1
             lines.append(f"f {a} {b} {c} # b{int(self.face_building[face_index])}")
         return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def check_mesh(vertices, faces) -> None:
+    """ValueError unless every vertex is finite and every face indexes the vertices."""
+    vertices, faces = np.asarray(vertices), np.asarray(faces)
+    finite = np.isfinite(vertices).all(axis=1)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{int((~finite).sum())} vertices are not finite (vertex {bad} is "
+                         f"{vertices[bad].tolist()}); coordinates must be finite numbers [m]")
+    if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ValueError(f"faces use vertex indices {int(faces.min())} to {int(faces.max())}, "
+                         f"but the mesh has {len(vertices)} vertices")
 
 
 def _run_length(values: np.ndarray) -> list[list[int]]:
@@ -338,133 +372,330 @@ def load_city(path: str | os.PathLike, *, default_material: str = DEFAULT_MATERI
     """Read a City from a mesh file (.glb/.gltf, .ply, .obj, .stl, ...).
 
     Files written by :meth:`City.save` come back with their materials, buildings and fields;
-    any other mesh gets ``default_material`` on every face.
+    any other mesh gets ``default_material`` on every face. A file that is truncated, has
+    vertices that are not finite, faces that point past the vertices, materials that are
+    neither known nor defined in the file, broken sinroute fields or no triangle at all is
+    an InputError naming it.
     """
     path = require_file(path)
     suffix = path.suffix.lower()
-    try:
-        if suffix == ".ply":
-            city = _load_sinroute_ply(path)
-        elif suffix == ".obj":
-            city = _load_sinroute_obj(path)
+    city = None
+    if suffix in (".ply", ".obj"):
+        data = read_bytes(path)
+        city = _load_sinroute_ply(path, data) if suffix == ".ply" else _load_sinroute_obj(path, data)
+        if city is None and suffix == ".obj":
+            _check_foreign_obj(path, data)
+    if city is None:
+        try:
+            scene = trimesh.load(str(path), force="scene", process=False)
+        except Exception as exc:  # trimesh raises many types for broken files
+            raise InputError(f"cannot read as a mesh ({type(exc).__name__}: {exc})", source=str(path)) from None
+        fields = scene.metadata.get("sinroute_city") if isinstance(scene.metadata, dict) else None
+        if fields is not None:
+            city = _city_from_glb_scene(scene, fields, path)
         else:
-            city = None
-        if city is not None:
-            return city
-        loaded = trimesh.load(str(path), force="scene", process=False)
-    except InputError:
-        raise
-    except Exception as exc:  # trimesh raises many types for broken files
-        raise InputError(f"cannot read as a mesh ({type(exc).__name__}: {exc})", source=str(path)) from None
-    fields_text = loaded.metadata.get("sinroute_city") if isinstance(loaded.metadata, dict) else None
-    if fields_text:
-        return _city_from_glb_scene(loaded, json.loads(fields_text), path)
-    return _city_from_foreign_scene(loaded, path, default_material)
+            city = _city_from_foreign_scene(scene, path, default_material)
+    if city.num_faces == 0:
+        raise InputError("the file holds no triangle faces", source=str(path))
+    return city
 
 
-def _city_from_glb_scene(scene: trimesh.Scene, fields: dict, path: Path) -> City:
-    runs = fields.get("face_building", {})
-    parts = [
-        (scene.geometry[material], material, _run_length_decode(runs.get(material, [])))
-        for material in sorted(scene.geometry)
-    ]
+def _checked_city(path: Path, build, *args, **kwargs) -> City:
+    """``build(*args, **kwargs)`` (:class:`City` or :func:`city_from_parts`) for the file ``path``:
+    what City refuses becomes an InputError naming the file, and every face's building must be
+    one of ``building_height_m`` (or -1, the ground)."""
     try:
-        return city_from_parts(parts, fields["building_height_m"], **_common_fields(fields, path))
-    except ValueError:
-        raise InputError("sinroute_city extras do not match the mesh (face count)", source=str(path)) from None
-
-
-def _common_fields(fields: dict, path: Path) -> dict:
-    if fields.get("version") != CITY_FORMAT_VERSION:
+        city = build(*args, **kwargs)
+    except ValueError as exc:
+        raise InputError(str(exc), source=str(path)) from None
+    if city.num_faces and (city.face_building.min() < -1 or city.face_building.max() >= city.num_buildings):
         raise InputError(
-            f"city format version {fields.get('version')!r} is not supported (this sinroute reads "
-            f"{CITY_FORMAT_VERSION})",
+            f"faces name buildings {int(city.face_building.min())} to {int(city.face_building.max())}; allowed: "
+            f"-1 (ground) to {city.num_buildings - 1} (one per entry of building_height_m)",
             source=str(path),
         )
+    return city
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_run(pair) -> bool:
+    """A run of GLB ``face_building``: [building >= -1, count >= 0]."""
+    return (isinstance(pair, list) and len(pair) == 2 and isinstance(pair[0], int) and not isinstance(pair[0], bool)
+            and pair[0] >= -1 and _is_count(pair[1]))
+
+
+def _city_fields(raw, path: Path, where: str) -> tuple[dict, dict]:
+    """The City keyword arguments in a file's sinroute fields (``raw``: JSON text or an object),
+    every field checked, and the fields themselves. ``where`` names the place in the file."""
+    source = str(path)
+    fields = raw
+    if isinstance(raw, (str, bytes)):
+        try:
+            fields = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"the {where} is not valid JSON ({exc})", source=source) from None
+    if not isinstance(fields, dict):
+        raise InputError(f"the {where} must be a JSON object, got {type(fields).__name__} {short_repr(fields)}",
+                         source=source)
+    version = fields.get("version")
+    if isinstance(version, bool) or version != CITY_FORMAT_VERSION:
+        raise InputError(
+            f"city format version {version!r} is not supported (this sinroute reads {CITY_FORMAT_VERSION})",
+            source=source,
+        )
+
+    def refuse(key: str, allowed: str):
+        raise InputError(f"must be {allowed}, got {short_repr(fields.get(key))}", source=source, key=key)
+
+    heights = fields.get("building_height_m")
+    if not isinstance(heights, list):
+        refuse("building_height_m", "a list of finite numbers >= 0 [m]")
+    for index, height in enumerate(heights):
+        if not (_is_number(height) and height >= 0):
+            raise InputError(f"entry {index} must be a finite number >= 0 [m], got {short_repr(height)}",
+                             source=source, key="building_height_m")
     origin = fields.get("origin")
-    return {
+    if origin is not None and not (isinstance(origin, list) and len(origin) == 2 and all(map(_is_number, origin))):
+        refuse("origin", "null or two finite numbers [m]")
+    for key in ("name", "crs"):
+        if fields.get(key) is not None and not isinstance(fields[key], str):
+            refuse(key, "null or a string")
+    if not isinstance(fields.get("report", {}), dict):
+        refuse("report", "an object")
+    custom = fields.get("custom_materials", {})
+    if not isinstance(custom, dict):
+        refuse("custom_materials", "an object of material name -> material")
+    for key in ("num_vertices", "num_faces"):
+        if key in fields and not _is_count(fields[key]):
+            refuse(key, "an integer >= 0")
+    kwargs = {
+        "building_height_m": np.asarray(heights, dtype=float),
         "crs": fields.get("crs"),
         "origin": None if origin is None else (float(origin[0]), float(origin[1])),
-        "name": fields.get("name", path.name),
+        "name": path.name if fields.get("name") is None else fields["name"],
         "report": fields.get("report", {}),
-        "custom_materials": {n: material_from_dict(m) for n, m in fields.get("custom_materials", {}).items()},
+        "custom_materials": {
+            name: material_from_dict(data, source=source, key=f"custom_materials.{name}") for name, data in custom.items()
+        },
     }
+    return kwargs, fields
 
 
-def _read_ply_header(path: Path) -> list[str]:
-    with open(path, "rb") as handle:
-        head = handle.read(1 << 16)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
+def _check_counts(fields: dict, num_vertices: int, num_faces: int, path: Path, where: str) -> None:
+    """A file whose sinroute fields count other vertices or faces than it holds was cut (or edited)."""
+    said = (fields.get("num_vertices", num_vertices), fields.get("num_faces", num_faces))
+    if said != (num_vertices, num_faces):
+        raise InputError(
+            f"truncated or edited: the {where} says {said[0]} vertices and {said[1]} faces, the file holds "
+            f"{num_vertices} vertices and {num_faces} faces",
+            source=str(path),
+        )
+
+
+def _city_from_glb_scene(scene: trimesh.Scene, raw_fields, path: Path) -> City:
+    kwargs, fields = _city_fields(raw_fields, path, "sinroute_city entry of the extras")
+    runs = fields.get("face_building", {})
+    if not isinstance(runs, dict):
+        raise InputError(f"must be an object of material -> [[building, count], ...], got {short_repr(runs)}",
+                         source=str(path), key="face_building")
+    meshes = {name: g for name, g in scene.geometry.items() if isinstance(g, trimesh.Trimesh) and len(g.faces)}
+    parts = []
+    for material in sorted(set(meshes) | set(runs)):
+        pairs = runs.get(material, [])
+        if not (isinstance(pairs, list) and all(map(_is_run, pairs))):
+            raise InputError(f"runs of {material!r} must be [[building >= -1, count >= 0], ...], got {short_repr(pairs)}",
+                             source=str(path), key="face_building")
+        num_faces = len(meshes[material].faces) if material in meshes else 0
+        if sum(count for _, count in pairs) != num_faces:
+            raise InputError(
+                f"sinroute_city extras do not match the mesh: the runs of {material!r} count "
+                f"{sum(count for _, count in pairs)} faces, its mesh has {num_faces}",
+                source=str(path), key="face_building",
+            )
+        if material in meshes:
+            parts.append((meshes[material], material, _run_length_decode(pairs)))
+    heights = kwargs.pop("building_height_m")
+    return _checked_city(path, city_from_parts, parts, heights, **kwargs)
+
+
+#: The layout of sinroute's PLY files, after the ``comment`` lines (vertex and face counts).
+_PLY_LAYOUT = re.compile(
+    r"format binary_little_endian 1\.0\nelement vertex (\d+)\nproperty double x\nproperty double y\n"
+    r"property double z\nelement face (\d+)\nproperty list uchar int vertex_indices\nproperty int material\n"
+    r"property int building"
+)
+_PLY_VERTEX = np.dtype("<f8")
+_PLY_FACE = np.dtype([("n", "u1"), ("v", "<i4", (3,)), ("m", "<i4"), ("b", "<i4")])
+
+
+def _load_sinroute_ply(path: Path, data: bytes) -> City | None:
+    """The City of a PLY file written by :meth:`City.save`; None for any other PLY."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
         raise InputError("not a PLY file (no 'ply' magic or 'end_header')", source=str(path))
-    return head[:end].decode("ascii", errors="replace").splitlines()
-
-
-def _load_sinroute_ply(path: Path) -> City | None:
-    header = _read_ply_header(path)
-    materials, fields = {}, None
+    header = data[:end].decode("ascii", errors="replace").splitlines()
+    materials, raw_fields = {}, None
     for line in header:
         if line.startswith("comment sinroute material "):
-            _, _, _, index, name = line.split(" ", 4)
-            materials[int(index)] = name
+            index, _, name = line[len("comment sinroute material "):].partition(" ")
+            if not index.isdigit() or not name.strip():
+                raise InputError(f"header line {line!r} must be 'comment sinroute material <index> <name>'",
+                                 source=str(path))
+            materials[int(index)] = name.strip()
         elif line.startswith("comment sinroute city "):
-            fields = json.loads(line[len("comment sinroute city ") :])
-    if fields is None:
+            raw_fields = line[len("comment sinroute city "):]
+    if raw_fields is None:
         return None
-    mesh = trimesh.load(str(path), process=False)
-    face_data = mesh.metadata["_ply_raw"]["face"]["data"]
-    return City(
-        mesh=trimesh.Trimesh(mesh.vertices, mesh.faces, process=False),
-        face_material=np.asarray(face_data["material"], dtype=np.int32),
+    kwargs, fields = _city_fields(raw_fields, path, "'comment sinroute city' header line")
+    if sorted(materials) != list(range(len(materials))):
+        raise InputError(f"the 'comment sinroute material' lines number {sorted(materials)}; allowed: 0 to n - 1, "
+                         f"each once", source=str(path))
+    layout = _PLY_LAYOUT.fullmatch("\n".join(line for line in header[1:] if not line.startswith("comment")))
+    if layout is None or data[end + len(b"end_header"):end + len(b"end_header\n")] != b"\n":
+        raise InputError("the PLY header is not the layout sinroute writes (binary little-endian, x y z doubles, "
+                         "triangles with int material and building); was the file saved again by another tool?",
+                         source=str(path))
+    num_vertices, num_faces = int(layout.group(1)), int(layout.group(2))
+    _check_counts(fields, num_vertices, num_faces, path, "'comment sinroute city' header line")
+    body = memoryview(data)[end + len(b"end_header\n"):]
+    needed = num_vertices * 3 * _PLY_VERTEX.itemsize + num_faces * _PLY_FACE.itemsize
+    if len(body) != needed:
+        raise InputError(
+            f"{'truncated' if len(body) < needed else 'trailing data'}: the header's {num_vertices} vertices and "
+            f"{num_faces} faces take {needed} bytes, the file has {len(body)} after the header",
+            source=str(path),
+        )
+    vertices = np.frombuffer(body, dtype=_PLY_VERTEX, count=num_vertices * 3).reshape(num_vertices, 3)
+    record = np.frombuffer(body, dtype=_PLY_FACE, offset=num_vertices * 3 * _PLY_VERTEX.itemsize)
+    if np.any(record["n"] != 3):
+        raise InputError("every face must be a triangle (3 vertex indices)", source=str(path))
+    return _checked_city(
+        path, City,
+        mesh=trimesh.Trimesh(vertices.copy(), record["v"].astype(np.int64), process=False),
+        face_material=record["m"].astype(np.int32),
         materials=tuple(materials[i] for i in range(len(materials))),
-        face_building=np.asarray(face_data["building"], dtype=np.int32),
-        building_height_m=np.asarray(fields["building_height_m"], dtype=float),
-        **_common_fields(fields, path),
+        face_building=record["b"].astype(np.int32),
+        **kwargs,
     )
 
 
-def _load_sinroute_obj(path: Path) -> City | None:
-    with open(path, encoding="utf-8", errors="replace") as handle:
-        first = handle.readline()
-        if not first.startswith("# sinroute-city "):
-            return None
-        fields = json.loads(first[len("# sinroute-city ") :])
-        vertices, faces, face_material, face_building, materials = [], [], [], [], []
-        current = None
-        for number, line in enumerate(handle, start=2):
-            parts = line.split()
-            if not parts:
-                continue
-            try:
-                if parts[0] == "v":
-                    vertices.append([float(p) for p in parts[1:4]])
-                elif parts[0] == "usemtl":
-                    if parts[1] not in materials:
-                        materials.append(parts[1])
-                    current = materials.index(parts[1])
-                elif parts[0] == "f":
-                    faces.append([int(p.split("/")[0]) - 1 for p in parts[1:4]])
-                    face_material.append(current)
-                    face_building.append(int(parts[5][1:]) if len(parts) > 5 else -1)
-            except (ValueError, IndexError):
-                raise InputError(f"line {number}: cannot parse {line.strip()!r}", source=str(path)) from None
+def _load_sinroute_obj(path: Path, data: bytes) -> City | None:
+    """The City of an OBJ file written by :meth:`City.save`; None for any other OBJ."""
+    if not data.startswith(b"# sinroute-city "):
+        return None
+    lines = data.decode("utf-8", errors="replace").splitlines()
+    kwargs, fields = _city_fields(lines[0][len("# sinroute-city "):], path, "'# sinroute-city' header line")
+    # sinroute ends every line with a newline: a file without one was cut in its last line (older
+    # files, without the counts of the header, are told only so).
+    if not data.endswith(b"\n"):
+        raise InputError(f"truncated: line {len(lines)} ends without a newline", source=str(path))
+    vertices, faces, face_lines, face_material, face_building, materials = [], [], [], [], [], []
+    current = None
+    for number, line in enumerate(lines[1:], start=2):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if parts[0] == "v":
+            xyz = _numbers(parts[1:], float)
+            if xyz is None or len(xyz) != 3:
+                raise InputError(f"line {number}: a vertex is 'v x y z', got {line.strip()!r}", source=str(path))
+            if not all(map(math.isfinite, xyz)):
+                raise InputError(f"line {number}: vertex coordinates must be finite numbers [m], got "
+                                 f"{line.strip()!r}", source=str(path))
+            vertices.append(xyz)
+        elif parts[0] == "usemtl":
+            if len(parts) != 2:
+                raise InputError(f"line {number}: must be 'usemtl <material>', got {line.strip()!r}", source=str(path))
+            if parts[1] not in materials:
+                materials.append(parts[1])
+            current = materials.index(parts[1])
+        elif parts[0] == "f":
+            indices = _numbers([p.split("/")[0] for p in parts[1:4]], int)
+            tag = parts[4:]
+            building = _numbers([tag[1][1:]], int) if len(tag) == 2 and tag[0] == "#" and tag[1][:1] == "b" else None
+            if indices is None or len(indices) != 3 or not (tag == [] or building is not None):
+                raise InputError(f"line {number}: a face is 'f a b c # b<building>', got {line.strip()!r}",
+                                 source=str(path))
+            if current is None:
+                raise InputError(f"line {number}: a face before any 'usemtl' line (every face needs a material)",
+                                 source=str(path))
+            faces.append([i - 1 for i in indices])
+            face_lines.append(number)
+            face_material.append(current)
+            face_building.append(building[0] if building else -1)
+    _check_counts(fields, len(vertices), len(faces), path, "'# sinroute-city' header line")
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    outside = np.flatnonzero((faces < 0).any(axis=1) | (faces >= len(vertices)).any(axis=1))
+    if len(outside):
+        raise InputError(f"line {face_lines[outside[0]]}: face vertex indices must be 1 to {len(vertices)} (the "
+                         f"vertices of the file), got {(faces[outside[0]] + 1).tolist()}", source=str(path))
     order = sorted(range(len(materials)), key=lambda i: materials[i])
     remap = np.empty(len(materials), dtype=np.int32)
     remap[order] = np.arange(len(materials))
-    return City(
-        mesh=trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False),
+    return _checked_city(
+        path, City,
+        mesh=trimesh.Trimesh(np.asarray(vertices, dtype=float).reshape(-1, 3), faces, process=False),
         face_material=remap[np.asarray(face_material, dtype=np.int32)],
         materials=tuple(materials[i] for i in order),
         face_building=np.asarray(face_building, dtype=np.int32),
-        building_height_m=np.asarray(fields["building_height_m"], dtype=float),
-        **_common_fields(fields, path),
+        **kwargs,
     )
+
+
+def _numbers(texts: list[str], kind) -> list | None:
+    """``[kind(t) for t in texts]``, or None if one of them is not a number of that kind."""
+    try:
+        return [kind(t) for t in texts]
+    except ValueError:
+        return None
+
+
+def _check_foreign_obj(path: Path, data: bytes) -> None:
+    """Refuse an OBJ file that trimesh would load wrongly or fail on without saying where: a vertex
+    that is not three finite numbers, a face of fewer than three vertices, or a face index outside
+    the file's vertices (a truncated file)."""
+    num_vertices, highest = 0, (0, 0)  # (the highest positive face index, its line)
+    for number, line in enumerate(data.decode("utf-8", errors="replace").splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            xyz = _numbers(parts[1:4], float)
+            if xyz is None or len(xyz) < 3 or not all(map(math.isfinite, xyz)):
+                raise InputError(f"line {number}: a vertex must be 'v x y z' with finite numbers, got "
+                                 f"{line.strip()!r}", source=str(path))
+            num_vertices += 1
+        elif parts[0] == "f":
+            indices = _numbers([p.split("/")[0] for p in parts[1:]], int)
+            if indices is None or len(indices) < 3:
+                raise InputError(f"line {number}: a face must be 'f' and at least 3 vertex indices, got "
+                                 f"{line.strip()!r}", source=str(path))
+            # negative indices count back from the last vertex read so far
+            if any(i == 0 or i < -num_vertices for i in indices):
+                raise InputError(f"line {number}: face vertex indices must be 1 to N or -1 to -{num_vertices} "
+                                 f"(the vertices so far), got {line.strip()!r}", source=str(path))
+            highest = max(highest, (max(indices), number))
+    if highest[0] > num_vertices:
+        raise InputError(f"line {highest[1]}: face vertex index {highest[0]} is past the {num_vertices} vertices "
+                         f"of the file (truncated?)", source=str(path))
 
 
 def _city_from_foreign_scene(scene: trimesh.Scene, path: Path, default_material: str) -> City:
     meshes = [g for g in scene.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     if not meshes:
         raise InputError("the file holds no triangle faces", source=str(path))
+    for mesh in meshes:
+        try:
+            check_mesh(mesh.vertices, mesh.faces)
+        except ValueError as exc:
+            raise InputError(str(exc), source=str(path)) from None
     mesh = trimesh.util.concatenate(meshes)
     mesh.merge_vertices()
     ground_z = float(mesh.bounds[0, 2])
@@ -478,7 +709,8 @@ def _city_from_foreign_scene(scene: trimesh.Scene, path: Path, default_material:
         if z.max() - z.min() > 0.5:
             face_building[faces] = len(heights)
             heights.append(float(z.max() - ground_z))
-    return City(
+    return _checked_city(
+        path, City,
         mesh=mesh,
         face_material=np.zeros(len(mesh.faces), dtype=np.int32),
         materials=(default_material,),
@@ -489,4 +721,4 @@ def _city_from_foreign_scene(scene: trimesh.Scene, path: Path, default_material:
     )
 
 
-__all__ = ["City", "city_from_parts", "load_city", "CITY_SUFFIXES", "atomic_path"]
+__all__ = ["City", "city_from_parts", "check_mesh", "load_city", "CITY_SUFFIXES", "atomic_path"]

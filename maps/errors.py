@@ -34,3 +34,9 @@ class InputError(SinrouteError, ValueError):
 
 class NotSupportedError(SinrouteError):
     """A valid request for something this version does not do yet."""
+
+
+def short_repr(value, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for messages that quote a bad value from a file."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -157,8 +157,9 @@ def output_transaction() -> Iterator[_Transaction]:
         raise
 
 
-def _make_dirs(folder: Path, shown: str) -> None:
-    """``folder`` and its missing parents; the topmost one made is recorded for a rollback."""
+def _make_dirs(folder: Path, shown: str, *, keep: bool = False) -> None:
+    """``folder`` and its missing parents; the topmost one made is recorded for a rollback
+    unless ``keep``."""
     missing = []
     probe = folder
     while not probe.exists():
@@ -171,7 +172,7 @@ def _make_dirs(folder: Path, shown: str) -> None:
     if not missing:
         return
     folder.mkdir(parents=True, exist_ok=True)
-    if _TRANSACTIONS:
+    if _TRANSACTIONS and not keep:
         _TRANSACTIONS[-1].created_dirs.append(missing[-1])
 
 
@@ -305,6 +306,20 @@ def atomic_path(path: str | os.PathLike, *, immediate: bool = False, suffix: str
         _put_in_place(tmp_path, target, shown)
 
 
+def check_output(path: str | os.PathLike) -> None:
+    """Refuse an output path before any work is done: a folder, a path under a file, a broken
+    link, or an input of the command (see :func:`protect_inputs`)."""
+    target, shown = _resolve_target(path)
+    if target == STDOUT:
+        return
+    _check_not_input(Path(target), shown)
+    probe = Path(target).parent
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(f"{probe} is a file, not a folder", source=shown)
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, immediate: bool = False) -> None:
     """Write ``data`` to ``path`` through a temporary file (see :func:`atomic_path`)."""
     with atomic_path(path, immediate=immediate) as tmp:
@@ -353,12 +368,14 @@ def write_json_atomic(path: str | os.PathLike, value, *, immediate: bool = False
 # ---- output folders --------------------------------------------------------------------------
 
 
-def prepare_output_dir(path: str | os.PathLike, *, what: str = "output folder") -> Path:
+def prepare_output_dir(path: str | os.PathLike, *, what: str = "output folder", keep: bool = False) -> Path:
     """Make the output folder ``path`` (or accept an existing one) and mark it as sinroute's.
 
     An existing folder is accepted when it is empty, already marked (sinroute wrote it), or the
     policy says ``force``; one that holds files sinroute did not write is refused, so that no
-    real data (an InSite project's outputs, say) is ever mixed with or replaced by ours.
+    real data (an InSite project's outputs, say) is ever mixed with or replaced by ours. A new
+    folder is removed again if the command fails, unless ``keep`` (a training run, whose
+    checkpoints exist to be resumed).
     """
     folder = Path(path)
     shown = str(path)
@@ -377,7 +394,7 @@ def prepare_output_dir(path: str | os.PathLike, *, what: str = "output folder") 
         if marker.is_file():
             return folder
     else:
-        _make_dirs(folder, shown)
+        _make_dirs(folder, shown, keep=keep)
     write_text_atomic(folder / FOLDER_MARKER, json.dumps({"written_by": "sinroute"}) + "\n", immediate=True)
     return folder
 
@@ -423,9 +440,7 @@ def require_file(path: str | os.PathLike, *, label: str | None = None) -> Path:
         raise InputError(f"cannot read the file ({getattr(exc, 'strerror', None) or exc})", source=source) from None
     if stat.S_ISDIR(info.st_mode):
         raise InputError("is a folder, not a file", source=source)
-    if not stat.S_ISREG(info.st_mode):
-        raise InputError("not a regular file", source=source)
-    if info.st_size == 0:
+    if stat.S_ISREG(info.st_mode) and info.st_size == 0:
         raise InputError("the file is empty", source=source)
     if not os.access(path, os.R_OK):
         raise InputError("cannot read the file (permission denied)", source=source)

@@ -15,6 +15,7 @@ from shapely.geometry import MultiPolygon, Polygon, box
 
 from .buildings import extrude_footprint, ground_plane
 from .city import City, city_from_parts
+from .errors import InputError
 
 #: Footprints smaller than this are slivers and are dropped [m^2].
 MIN_FOOTPRINT_AREA_M2 = 1.0
@@ -123,3 +124,20 @@ def city_from_footprints(
     city = city_from_parts(parts, np.asarray(heights, dtype=float), report=full_report, **city_fields)
     full_report["footprints"]["faces"] = city.num_faces
     return city
+
+
+def require_buildings(city: City, *, source: str) -> City:
+    """``city`` if a footprint of ``source`` survived :func:`city_from_footprints`; else the
+    InputError saying what dropped them all."""
+    if city.num_buildings:
+        return city
+    counts = city.report.get("footprints", {})
+    why = "; ".join(f"{counts[key]} {reason}" for key, reason in _DROPPED.items() if counts.get(key))
+    raise InputError(f"no buildings left: all {counts.get('read', 0)} footprints were dropped ({why})", source=source)
+
+
+#: Why :func:`city_from_footprints` drops a footprint (its count's key -> the reason, for messages).
+_DROPPED = {
+    "dropped_invalid_or_sliver": f"invalid beyond repair or under {MIN_FOOTPRINT_AREA_M2:g} m^2",
+    "dropped_zero_height": "with no height above their base",
+}

@@ -14,6 +14,8 @@ each structure is lifted onto the lowest terrain point under its base.
 
 from __future__ import annotations
 
+import codecs
+import math
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -25,7 +27,7 @@ import trimesh
 from .buildings import ground_plane, surface_elevation_m
 from .city import City, city_from_parts
 from .errors import InputError
-from .fileio import require_file
+from .fileio import read_bytes
 from .geo import frame_for_lonlat
 from .materials import MATERIALS, fixed_material
 
@@ -46,10 +48,15 @@ class Block:
         return [c for c in self.children if c.tag == tag]
 
     def value(self, key: str) -> str | None:
-        for _, text in self.lines:
+        entry = self.entry(key)
+        return None if entry is None else entry[1]
+
+    def entry(self, key: str) -> tuple[int, str] | None:
+        """(line number, value) of the first ``key value`` line of the block, None without one."""
+        for number, text in self.lines:
             parts = text.split(None, 1)
             if parts and parts[0] == key:
-                return parts[1].strip() if len(parts) > 1 else ""
+                return number, parts[1].strip() if len(parts) > 1 else ""
         return None
 
     def flags(self) -> set[str]:
@@ -60,12 +67,30 @@ _BEGIN = re.compile(r"^begin_<([^>]+)>\s*(.*)$")
 _END = re.compile(r"^end_<([^>]+)>\s*$")
 
 
+def _keyword_text(raw: bytes, path: Path) -> str:
+    """The text of a keyword file: UTF-16 or UTF-8 after a byte-order mark (Windows editors write
+    one), else ASCII or any 8-bit encoding (read as Latin-1, which never fails)."""
+    if raw.startswith((codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE)):
+        try:
+            return raw.decode("utf-16")
+        except UnicodeDecodeError as exc:
+            raise InputError(f"starts with a UTF-16 byte-order mark but is not UTF-16 text ({exc.reason})",
+                             source=str(path)) from None
+    if raw.startswith(codecs.BOM_UTF8):
+        raw = raw[len(codecs.BOM_UTF8):]
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            pass
+    return raw.decode("ascii") if raw.isascii() else raw.decode("latin-1")
+
+
 def parse_keyword_file(path: Path) -> Block:
-    """The nested blocks of an InSite keyword file (any line ending, any 8-bit encoding)."""
-    raw = require_file(path).read_bytes()
-    if not raw.strip():
+    """The nested blocks of an InSite keyword file (any line ending; UTF-8 or UTF-16 with a
+    byte-order mark, or any 8-bit encoding)."""
+    text = _keyword_text(read_bytes(path), path)
+    if not text.strip():
         raise InputError("the file is empty", source=str(path))
-    text = raw.decode("latin-1") if not raw.isascii() else raw.decode("ascii")
     root = Block("file", path.name, 0)
     stack = [root]
     for number, line in enumerate(text.splitlines(), start=1):
@@ -111,13 +136,9 @@ def _materials(top: Block, path: Path) -> tuple[dict[int, str], dict]:
             custom[name] = replace(MATERIALS["metal"], name=name, source=f"InSite {path.name}: {block.name} (PEC)")
         elif layers:
             layer = layers[0]
-            try:
-                eps = float(layer.value("permittivity"))
-                sigma = float(layer.value("conductivity"))
-                thickness = float(layer.value("thickness") or 0.0)
-            except (TypeError, ValueError):
-                raise InputError(f"line {layer.line}: DielectricLayer needs numeric permittivity and conductivity",
-                                 source=str(path)) from None
+            eps = _number(layer, "permittivity", path, "a finite number >= 1", lambda v: v >= 1)
+            sigma = _number(layer, "conductivity", path, "a finite number >= 0 [S/m]", lambda v: v >= 0)
+            thickness = _number(layer, "thickness", path, "a finite number >= 0 [m]", lambda v: v >= 0, default=0.0)
             half_space = "DielectricHalfspace" in kinds or thickness <= 0
             custom[name] = fixed_material(
                 name, eps, sigma, thickness_m=None if half_space else thickness,
@@ -127,6 +148,25 @@ def _materials(top: Block, path: Path) -> tuple[dict[int, str], dict]:
             raise InputError(f"line {block.line}: material {block.name!r} has no DielectricLayer", source=str(path))
         ids[material_id] = name
     return ids, custom
+
+
+def _number(block: Block, key: str, path: Path, allowed: str, ok, default: float | None = None) -> float:
+    """The number on the ``key`` line of ``block``: finite and ``ok``, else an InputError naming the
+    line and what is ``allowed``; ``default`` when there is no such line (an error if None)."""
+    entry = block.entry(key)
+    if entry is None:
+        if default is None:
+            raise InputError(f"line {block.line}: begin_<{block.tag}> needs a {key!r} line ({allowed})",
+                             source=str(path))
+        return default
+    number, text = entry
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not math.isfinite(value) or not ok(value):
+        raise InputError(f"line {number}: {key} must be {allowed}, got {text!r}", source=str(path))
+    return value
 
 
 def _triangulate(vertices: np.ndarray) -> np.ndarray:
@@ -154,6 +194,14 @@ def _triangulate(vertices: np.ndarray) -> np.ndarray:
     return triangles
 
 
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _faces(structure: Block, path: Path, ids: dict[int, str]):
     """(vertices (n, 3), triangles (m, 3), material name per triangle, number of InSite faces)
     of all faces below ``structure``."""
@@ -168,12 +216,22 @@ def _faces(structure: Block, path: Path, ids: dict[int, str]):
         try:
             material_id = int(block.value("Material"))
             count = int(block.value("nVertices"))
-            numbers = [lines for _, lines in block.lines if not lines.split()[0].isalpha()]
-            xyz = np.array([[float(v) for v in line.split()[:3]] for line in numbers], dtype=float)
         except (TypeError, ValueError):
-            raise InputError(f"line {block.line}: face needs 'Material', 'nVertices' and numeric x y z lines",
+            raise InputError(f"line {block.line}: face needs 'Material' and 'nVertices' lines with integers",
                              source=str(path)) from None
-        if xyz.shape != (count, 3):
+        if count < 3:
+            raise InputError(f"line {block.line}: face has nVertices {count}; a face needs at least 3",
+                             source=str(path))
+        xyz = []
+        for number, text in block.lines:
+            values = text.split()
+            if _is_float(values[0]):  # vertex lines start with a number, keyword lines with a name
+                if len(values) < 3 or not all(_is_float(v) and math.isfinite(float(v)) for v in values[:3]):
+                    raise InputError(f"line {number}: a vertex must be x y z, finite numbers [m], got {text!r}",
+                                     source=str(path))
+                xyz.append([float(v) for v in values[:3]])
+        xyz = np.array(xyz, dtype=float).reshape(-1, 3)
+        if len(xyz) != count:
             raise InputError(f"line {block.line}: face has nVertices {count} but {len(xyz)} vertex lines",
                              source=str(path))
         if material_id not in ids:
@@ -210,10 +268,10 @@ def city_from_insite(paths: list[str | Path]) -> City:
             custom.update(materials)
             reference = (top.find_all("reference") or [None])[0]
             if reference is not None:
-                try:
-                    lon, lat = float(reference.value("longitude") or 0), float(reference.value("latitude") or 0)
-                except ValueError:
-                    lon = lat = 0.0
+                lon = _number(reference, "longitude", path, "a finite number from -180 to 180 [deg]",
+                              lambda v: -180 <= v <= 180, default=0.0)
+                lat = _number(reference, "latitude", path, "a finite number from -90 to 90 [deg]",
+                              lambda v: -90 <= v <= 90, default=0.0)
                 if (lon, lat) != (0.0, 0.0):
                     reference_lonlat = (lon, lat)
                 if top.tag in ("city", "object") and "terrain" in reference.flags():
@@ -252,7 +310,10 @@ def city_from_insite(paths: list[str | Path]) -> City:
         parts.append((ground_plane(x0, y0, x1, y1, float(all_v[:, 2].min())), "concrete", -1))
     crs = origin = None
     if reference_lonlat is not None:
-        frame = frame_for_lonlat(*reference_lonlat)
+        try:
+            frame = frame_for_lonlat(*reference_lonlat)
+        except InputError as exc:  # a reference near a pole, outside every UTM zone
+            raise InputError(f"the reference {exc}", source=",".join(str(p) for p in paths)) from None
         crs, origin = frame.crs, frame.origin
     report = {
         "source": "insite",

@@ -138,10 +138,41 @@ def material_to_dict(material: Material) -> dict:
     return out
 
 
-def material_from_dict(data: dict) -> Material:
-    values = dict(data)
-    values["f_max_ghz"] = math.inf if values.get("f_max_ghz") is None else values["f_max_ghz"]
-    return Material(**values)
+def material_from_dict(data: dict, *, source: str | None = None, key: str | None = None) -> Material:
+    """The Material of a :func:`material_to_dict` dict, every field checked (it comes from a file).
+
+    Raises InputError (naming ``source`` and ``key``) for a missing or unknown field, a
+    coefficient that is not a finite number, a bad frequency range or thickness.
+    """
+    fields = tuple(Material.__dataclass_fields__)
+    if not isinstance(data, dict):
+        raise InputError(f"a material must be an object with {', '.join(fields)}, got {data!r}",
+                         source=source, key=key)
+    unknown = sorted(set(data) - set(fields))
+    missing = [f for f in fields if f not in data and f not in ("thickness_m", "source")]
+    if unknown or missing:
+        raise InputError(f"a material has the fields {', '.join(fields)}; "
+                         + (f"unknown: {', '.join(unknown)}" if unknown else f"missing: {', '.join(missing)}"),
+                         source=source, key=key)
+
+    def number(name: str, allowed: str, ok) -> float:
+        value = data[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+            raise InputError(f"{name} must be {allowed}, got {value!r}", source=source, key=key)
+        return float(value)
+
+    f_min = number("f_min_ghz", "a finite number >= 0 [GHz]", lambda v: v >= 0)
+    f_max = math.inf if data["f_max_ghz"] is None else number("f_max_ghz", f"null or a finite number >= {f_min:g} [GHz]",
+                                                             lambda v: v >= f_min)
+    thickness = None if data.get("thickness_m") is None else number("thickness_m", "null or a finite number > 0 [m]",
+                                                                    lambda v: v > 0)
+    if not isinstance(data["name"], str) or not isinstance(data.get("source", ""), str):
+        raise InputError("a material's name and source must be strings", source=source, key=key)
+    return Material(name=data["name"], a=number("a", "a finite number > 0", lambda v: v > 0),
+                    b=number("b", "a finite number", lambda v: True),
+                    c=number("c", "a finite number >= 0", lambda v: v >= 0),
+                    d=number("d", "a finite number", lambda v: True), f_min_ghz=f_min, f_max_ghz=f_max,
+                    thickness_m=thickness, **({"source": data["source"]} if "source" in data else {}))
 
 
 def get_material(name: str, *, source: str | None = None) -> Material:

@@ -9,12 +9,20 @@ by its parts (OSM's Simple 3D Buildings rule). Height, recorded per building:
 3. (``building:levels`` + ``roof:levels``) x 3 m, else
 4. the default height (option, 10 m).
 
-Parts start at ``min_height`` (or ``building:min_level`` x 3 m). Footprints are projected with
-pyproj to the UTM zone of the window's centre, then shifted so that the centre is (0, 0).
+Parts start at ``min_height`` (or ``building:min_level`` x 3 m). A height tag that cannot be
+read, is not above 0 or is implausible (above :data:`MAX_HEIGHT_M`, not finite) is passed over
+for the next rule and counted in the report (``height_tags_ignored``).
+
+A closed building way that osmium's area assembler refuses (a self-intersecting ring, a bow
+tie) is built from its nodes and repaired like every footprint. A building with a node outside
+lon -180..180 / lat -90..90 (or not a number) is dropped, one whose nodes are missing from the
+extract too; the report counts both. Footprints are projected with pyproj to the UTM zone of
+the window's centre, then shifted so that the centre is (0, 0).
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections import Counter
 from pathlib import Path
@@ -26,12 +34,14 @@ from shapely.geometry import Polygon, box
 from .city import City
 from .errors import InputError
 from .fileio import require_file
-from .footprints import Footprint, city_from_footprints
+from .footprints import Footprint, city_from_footprints, require_buildings
 from .geo import WGS84, Window, frame_for_lonlat
 from .materials import DEFAULT_MATERIAL
 
 METRES_PER_LEVEL = 3.0
 DEFAULT_HEIGHT_M = 10.0
+#: Heights above this (the tallest building stands 828 m) are taken for typing errors [m].
+MAX_HEIGHT_M = 1000.0
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.bz2", ".osm.pbf", ".pbf")
 #: OSM ``building:material`` values with a radio material of their own.
 OSM_MATERIALS = {"brick": "brick", "concrete": "concrete", "glass": "glass", "wood": "wood", "timber_framing": "wood",
@@ -52,6 +62,8 @@ def parse_length_m(text: str | None) -> float | None:
     if not match:
         return None
     value = float(match.group(1).replace(",", "."))
+    if not math.isfinite(value):  # hundreds of digits
+        return None
     return value * 0.3048 if (match.group(2) or "").lower() in ("ft", "feet") else value
 
 
@@ -68,21 +80,45 @@ def _parse_levels(text: str | None) -> float | None:
     return None
 
 
-def building_height(tags: dict, default_height_m: float) -> tuple[float, float, str]:
-    """(height_m, min_height_m, rule) of a building from its OSM tags."""
-    height, rule = parse_length_m(tags.get("height")), "height"
-    if height is None or height <= 0:
-        height, rule = parse_length_m(tags.get("building:height")), "building:height"
-    if height is None or height <= 0:
-        levels = _parse_levels(tags.get("building:levels"))
-        if levels is not None and levels > 0:
-            roof = _parse_levels(tags.get("roof:levels")) or 0.0
-            height, rule = (levels + roof) * METRES_PER_LEVEL, "levels"
+def _tag_value(tags: dict, key: str, parse, plausible, ignored: Counter) -> float | None:
+    """``parse(tags[key])`` if the tag is there and its value is ``plausible``; a tag that is there
+    but unreadable or implausible is counted in ``ignored`` under its key."""
+    if key not in tags:
+        return None
+    value = parse(tags[key])
+    if value is None or not plausible(value):
+        ignored[key] += 1
+        return None
+    return value
+
+
+def building_height(tags: dict, default_height_m: float, ignored: Counter | None = None) -> tuple[float, float, str]:
+    """(height_m, min_height_m, rule) of a building from its OSM tags.
+
+    Heights must be above 0 and at most :data:`MAX_HEIGHT_M` (levels times 3 m too), bases from
+    0 to :data:`MAX_HEIGHT_M`; a tag outside that (or unreadable) falls to the next rule and is
+    counted in ``ignored``.
+    """
+    ignored = Counter() if ignored is None else ignored
+
+    def height_ok(value_m):
+        return 0 < value_m <= MAX_HEIGHT_M
+
+    height, rule = _tag_value(tags, "height", parse_length_m, height_ok, ignored), "height"
+    if height is None:
+        height, rule = _tag_value(tags, "building:height", parse_length_m, height_ok, ignored), "building:height"
+    if height is None:
+        levels = _tag_value(tags, "building:levels", _parse_levels, lambda n: height_ok(n * METRES_PER_LEVEL), ignored)
+        if levels is not None:
+            roof = _tag_value(tags, "roof:levels", _parse_levels,
+                              lambda n: height_ok((levels + n) * METRES_PER_LEVEL), ignored)
+            height, rule = (levels + (roof or 0.0)) * METRES_PER_LEVEL, "levels"
         else:
             height, rule = default_height_m, "default"
-    min_height = parse_length_m(tags.get("min_height"))
+    min_height = _tag_value(tags, "min_height", parse_length_m, lambda v: v <= MAX_HEIGHT_M, ignored)
     if min_height is None:
-        min_level = _parse_levels(tags.get("building:min_level"))
+        min_level = _tag_value(tags, "building:min_level", _parse_levels,
+                               lambda n: n * METRES_PER_LEVEL <= MAX_HEIGHT_M, ignored)
         min_height = min_level * METRES_PER_LEVEL if min_level is not None else 0.0
     return float(height), float(min(min_height, height)), rule
 
@@ -92,9 +128,39 @@ def _is_part(tags: dict) -> bool:
     return tags.get("building:part", "no") != "no"
 
 
+def _is_building(tags: dict) -> bool:
+    """A ``building`` (any value but ``no``) or a ``building:part``."""
+    return _is_part(tags) or tags.get("building", "no") != "no"
+
+
+#: A lat or lon attribute whose value is not a plain decimal below 200 in magnitude; such values
+#: are looked at in Python (osmium's parser refuses some of them and then the whole file).
+_UNUSUAL_COORDINATE = re.compile(rb"""\b(?:lat|lon)\s*=\s*(["'])(?!-?1?\d{1,2}(?:\.\d+)?\1)""")
+_COORDINATE = re.compile(rb"""\b(lat|lon)(\s*=\s*)(["'])(.*?)\3""")
+#: Written for a coordinate osmium cannot read: it stores 200 but marks the node's location invalid.
+_OUT_OF_RANGE = b"200"
+
+
+def _readable_coordinates(data: bytes) -> bytes:
+    """OSM XML with every ``<node>`` lat/lon osmium's parser would refuse (NaN, 943, 1e400: it
+    fails the whole file on them) replaced by an out-of-range value it does read, so that the
+    buildings on such nodes are dropped and counted like those on nodes at, say, latitude 95."""
+
+    def fix(match):
+        try:
+            value = float(match.group(4))
+        except ValueError:
+            value = math.nan
+        text = f"{value:.7f}".encode() if math.isfinite(value) and abs(value) <= 180 else _OUT_OF_RANGE
+        return match.group(1) + match.group(2) + match.group(3) + text + match.group(3)
+
+    return re.sub(rb"<node\b[^>]*>", lambda node: _COORDINATE.sub(fix, node.group(0)), data)
+
+
 def _osm_input(path: Path):
     """What osmium reads: the file itself, or for XML the text without Overpass's ``<count>``
-    blocks (tags outside any object, which osmium's XML parser refuses)."""
+    blocks (tags outside any object, which osmium's XML parser refuses) and with coordinates it
+    could not parse made readable (:func:`_readable_coordinates`)."""
     import bz2
     import gzip
 
@@ -111,34 +177,77 @@ def _osm_input(path: Path):
         raise InputError(f"cannot read ({exc})", source=str(path)) from None
     if b"<count" in data:
         data = re.sub(rb"<count\b.*?</count>", b"", data, flags=re.S)
+    if _UNUSUAL_COORDINATE.search(data):
+        data = _readable_coordinates(data)
     return osmium.io.FileBuffer(data, "osm")
 
 
-def read_osm_areas(path: Path) -> list[tuple[str, dict, object]]:
-    """(source id, tags, shapely lon/lat geometry) of every building and building part."""
+#: Why :func:`read_osm_areas` drops a building (its count's key -> the reason, for messages).
+_DROPPED = {
+    "dropped_nodes_outside_lonlat_range": "nodes outside lon -180..180 / lat -90..90 (or not numbers)",
+    "dropped_missing_nodes": "nodes missing from the file",
+    "dropped_degenerate_rings": "fewer than 3 distinct nodes",
+    "multipolygons_not_assembled": "multipolygons osmium could not assemble",
+}
+#: osmium's coordinate of a node the file does not hold (a way cut at the extract's edge).
+_UNDEFINED_COORDINATE = 2147483647
+
+
+def read_osm_areas(path: Path) -> tuple[list[tuple[str, dict, object]], Counter]:
+    """(source id, tags, shapely lon/lat geometry) of every building and building part, and the
+    counts of what was built from way nodes or dropped (see the module's docstring)."""
     import osmium
 
     require_file(path)
     factory = osmium.geom.WKBFactory()
-    areas = []
+    areas, counts = [], Counter()
+    closed_ways = {}  # way id -> (tags, node locations: (lon, lat), or None where missing)
+    way_areas, relations, relation_areas = set(), set(), set()
     try:
         processor = osmium.FileProcessor(_osm_input(path)).with_locations().with_areas()
         for obj in processor:
+            if obj.is_way() or obj.is_relation():
+                tags = {tag.k: tag.v for tag in obj.tags}
+                if not _is_building(tags):
+                    continue
+                if obj.is_way() and obj.is_closed():
+                    closed_ways[obj.id] = (tags, [
+                        None if n.location.x == _UNDEFINED_COORDINATE
+                        else (n.location.lon_without_check(), n.location.lat_without_check())
+                        for n in obj.nodes
+                    ])
+                elif obj.is_relation() and tags.get("type") == "multipolygon":
+                    relations.add(obj.id)
+                continue
             if not obj.is_area():
                 continue
             tags = {tag.k: tag.v for tag in obj.tags}
-            if not (_is_part(tags) or tags.get("building", "no") != "no"):
+            if not _is_building(tags):
                 continue
             try:
                 geometry = shapely.wkb.loads(bytes.fromhex(factory.create_multipolygon(obj)))
-            except RuntimeError:  # an incomplete ring (e.g. cut at the extract's edge)
+            except RuntimeError:  # an invalid ring: a way's is built from its nodes below
                 continue
-            kind = "way" if obj.from_way() else "relation"
-            areas.append((f"{kind}/{obj.orig_id()}", tags, geometry))
-    except RuntimeError as exc:
+            (way_areas if obj.from_way() else relation_areas).add(obj.orig_id())
+            areas.append((f"{'way' if obj.from_way() else 'relation'}/{obj.orig_id()}", tags, geometry))
+    except (RuntimeError, osmium.InvalidLocationError) as exc:
         text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"not a readable OSM file ({text})", source=str(path)) from None
-    return areas
+    for way_id, (tags, nodes) in closed_ways.items():
+        if way_id in way_areas:
+            continue
+        if None in nodes:
+            counts["dropped_missing_nodes"] += 1
+        elif not all(-180 <= lon <= 180 and -90 <= lat <= 90 for lon, lat in nodes):
+            counts["dropped_nodes_outside_lonlat_range"] += 1
+        elif len(set(nodes)) < 3:
+            counts["dropped_degenerate_rings"] += 1
+        else:
+            areas.append((f"way/{way_id}", tags, Polygon(nodes)))
+            counts["rings_built_from_way_nodes"] += 1
+    if relations - relation_areas:
+        counts["multipolygons_not_assembled"] += len(relations - relation_areas)
+    return areas, counts
 
 
 def city_from_osm(
@@ -163,9 +272,15 @@ def city_from_osm(
         Local origin in the UTM CRS [m]; default: the window's centre.
     """
     path = Path(path)
-    if not default_height_m > 0:
-        raise InputError(f"must be > 0 m, got {default_height_m}", key="--default-height-m")
-    areas = read_osm_areas(path)
+    if not (isinstance(default_height_m, (int, float)) and 0 < default_height_m <= MAX_HEIGHT_M):
+        raise InputError(f"must be a number of metres above 0 and at most {MAX_HEIGHT_M:g}, got {default_height_m!r}",
+                         key="--default-height-m")
+    areas, counts = read_osm_areas(path)
+    dropped = {key: n for key, n in counts.items() if key in _DROPPED}
+    if not areas and dropped:
+        raise InputError(f"no buildings left: {sum(dropped.values())} dropped, "
+                         + "; ".join(f"{n} with {_DROPPED[key]}" for key, n in sorted(dropped.items())),
+                         source=str(path))
     if window is None and areas:
         lon0, lat0, lon1, lat1 = shapely.union_all([box(*g.bounds) for _, _, g in areas]).bounds
         window_lonlat = None
@@ -175,7 +290,10 @@ def city_from_osm(
         centre = window.centre_lonlat()
     else:
         raise InputError("no buildings in window (the file has no building=* areas)", source=str(path))
-    frame = frame_for_lonlat(*centre, origin=origin)
+    try:
+        frame = frame_for_lonlat(*centre, origin=origin)
+    except InputError as exc:  # buildings near a pole, outside every UTM zone
+        raise InputError(f"the buildings' centre {exc}", source=str(path)) from None
     window_polygon = window_lonlat.polygon_in(frame) if window_lonlat else None
 
     outlines, parts = [], []
@@ -183,7 +301,7 @@ def city_from_osm(
         local = frame.geometry_from_crs(WGS84, geometry)
         (parts if _is_part(tags) else outlines).append((source_id, tags, local))
 
-    counts = Counter()
+    ignored = Counter()
     footprints = []
     part_index = shapely.STRtree([g for _, _, g in parts]) if parts else None
     for source_id, tags, local in outlines:
@@ -195,9 +313,9 @@ def city_from_osm(
             if covered > 0.5 * local.area:
                 counts["outlines_replaced_by_parts"] += 1
                 continue
-        footprints.append(_footprint(source_id, tags, local, default_height_m, material, counts))
+        footprints.append(_footprint(source_id, tags, local, default_height_m, material, counts, ignored))
     for source_id, tags, local in parts:
-        footprints.append(_footprint(source_id, tags, local, default_height_m, material, counts))
+        footprints.append(_footprint(source_id, tags, local, default_height_m, material, counts, ignored))
 
     if window_polygon is not None:
         footprints = [f for f in footprints if f.polygon.intersects(window_polygon)]
@@ -216,7 +334,9 @@ def city_from_osm(
         "center_lonlat": [float(centre[0]), float(centre[1])],
         **dict(sorted(counts.items())),
     }
-    return city_from_footprints(
+    if ignored:
+        report["height_tags_ignored"] = dict(sorted(ignored.items()))
+    city = city_from_footprints(
         footprints,
         window=window_polygon,
         ground_margin_m=20.0,
@@ -225,10 +345,11 @@ def city_from_osm(
         origin=frame.origin,
         name=path.name,
     )
+    return require_buildings(city, source=str(path))
 
 
-def _footprint(source_id, tags, polygon: Polygon, default_height_m, material, counts) -> Footprint:
-    height, min_height, rule = building_height(tags, default_height_m)
+def _footprint(source_id, tags, polygon: Polygon, default_height_m, material, counts, ignored) -> Footprint:
+    height, min_height, rule = building_height(tags, default_height_m, ignored)
     osm_material = OSM_MATERIALS.get(tags.get("building:material", "").lower())
     if osm_material:
         counts["material_from_tags"] += 1

@@ -14,6 +14,7 @@ materials. A shape whose id contains ``ground`` (or ``terrain``) is ground; shap
 from __future__ import annotations
 
 import importlib.util
+import math
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import replace
@@ -22,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .city import City, city_from_parts
+from .city import City, check_mesh, city_from_parts
 from .errors import InputError
-from .fileio import require_file
+from .fileio import read_bytes, require_file
 from .materials import MATERIALS, fixed_material
 
 SIONNA_PREFIX = "sionna:"
@@ -49,6 +50,22 @@ def _values(element) -> dict:
     return {child.get("name"): child.get("value") for child in element if child.get("name") is not None}
 
 
+def _number(values: dict, names: tuple[str, ...], bsdf, path: Path, allowed: str, ok) -> float | None:
+    """The value of the first of ``names`` a <bsdf> has, as a finite number that is ``ok`` (else
+    an InputError saying what is ``allowed``); None if it has none of them."""
+    for name in names:
+        if name in values:
+            try:
+                value = float(values[name])
+            except (TypeError, ValueError):
+                value = None
+            if value is None or not math.isfinite(value) or not ok(value):
+                raise InputError(f"bsdf {bsdf.get('id')!r}: {name} must be {allowed}, got {values[name]!r}",
+                                 source=str(path))
+            return value
+    return None
+
+
 def _material_of(bsdf, path: Path, materials: dict) -> str:
     """Register the material of a <bsdf> in ``materials``; return its name."""
     kind = bsdf.get("type")
@@ -58,7 +75,7 @@ def _material_of(bsdf, path: Path, materials: dict) -> str:
             raise InputError(f"twosided bsdf {bsdf.get('id')!r} has no inner bsdf", source=str(path))
         return _material_of(inner, path, materials)
     values = _values(bsdf)
-    thickness = float(values["thickness"]) if "thickness" in values else None
+    thickness = _number(values, ("thickness",), bsdf, path, "a finite number > 0 [m]", lambda v: v > 0)
     if kind == "itu-radio-material":
         itu_type = values.get("type")
         if itu_type not in MATERIALS:
@@ -68,13 +85,13 @@ def _material_of(bsdf, path: Path, materials: dict) -> str:
                                            source=f"ITU-R P.2040-3 via Sionna scene {path.name}"))
         return name
     if kind == "radio-material":
-        eps = values.get("relative_permittivity", values.get("eta_r"))
-        sigma = values.get("conductivity", values.get("sigma"))
+        eps = _number(values, ("relative_permittivity", "eta_r"), bsdf, path, "a finite number >= 1", lambda v: v >= 1)
+        sigma = _number(values, ("conductivity", "sigma"), bsdf, path, "a finite number >= 0 [S/m]", lambda v: v >= 0)
         if eps is None or sigma is None:
             raise InputError(f"radio-material {bsdf.get('id')!r} needs a permittivity and a conductivity",
                              source=str(path))
         name = bsdf.get("id") or f"material_{len(materials)}"
-        materials.setdefault(name, fixed_material(name, float(eps), float(sigma), thickness_m=thickness,
+        materials.setdefault(name, fixed_material(name, eps, sigma, thickness_m=thickness,
                                                   source=f"Sionna scene {path.name}"))
         return name
     raise InputError(f"bsdf {bsdf.get('id')!r} of type {kind!r} is not a radio material", source=str(path))
@@ -84,9 +101,9 @@ def city_from_sionna_xml(path: str | Path) -> City:
     """Every mesh shape of a Mitsuba XML scene, with its radio material."""
     label = str(path)
     path = sionna_scene_path(label[len(SIONNA_PREFIX):]) if label.startswith(SIONNA_PREFIX) else Path(path)
-    require_file(path, label=label)
+    data = read_bytes(path, label=label)
     try:
-        root = ET.parse(path).getroot()
+        root = ET.fromstring(data)
     except ET.ParseError as exc:
         raise InputError(f"broken XML ({exc})", source=str(path)) from None
     if root.tag != "scene":
@@ -119,14 +136,22 @@ def city_from_sionna_xml(path: str | Path) -> City:
         if shape.find("transform") is not None:
             counts["transforms_ignored"] += 1
         mesh_path = path.parent / filename
+        shape_id = shape.get("id") or Path(filename).stem
+        try:
+            require_file(mesh_path)
+        except InputError as exc:
+            raise InputError(f"shape {shape_id!r}: {exc}", source=str(path)) from None
         try:
             mesh = trimesh.load(str(mesh_path), force="mesh", process=False)
         except Exception as exc:  # trimesh raises many types for broken files
             raise InputError(f"cannot read mesh ({type(exc).__name__}: {exc})", source=str(mesh_path)) from None
-        if len(mesh.faces) == 0:
+        if len(getattr(mesh, "faces", ())) == 0:
             counts["shapes_without_faces"] += 1
             continue
-        shape_id = shape.get("id") or Path(filename).stem
+        try:
+            check_mesh(mesh.vertices, mesh.faces)
+        except ValueError as exc:
+            raise InputError(f"shape {shape_id!r}: {exc}", source=str(mesh_path)) from None
         meshes.append((shape_id, trimesh.Trimesh(mesh.vertices, mesh.faces, process=False), material))
 
     ground_z = min((float(m.bounds[0, 2]) for sid, m, _ in meshes if _is_ground(sid)), default=None)
@@ -144,7 +169,9 @@ def city_from_sionna_xml(path: str | Path) -> City:
         heights[index] = max(heights[index], float(mesh.bounds[1, 2]) - ground_z)
         parts.append((mesh, material, index))
     if not parts:
-        raise InputError("the scene has no mesh shapes", source=str(path))
+        what = (f"none of its {counts['shapes']} mesh shapes has a triangle face" if counts["shapes"]
+                else 'no <shape type="ply"> or <shape type="obj"> element')
+        raise InputError(f"the scene has no mesh to read: {what}", source=str(path))
     report = {"source": "sionna", "file": path.name, **counts, "buildings": len(heights)}
     return city_from_parts(parts, np.asarray(heights), custom_materials=materials, report=report,
                            name=label if label.startswith(SIONNA_PREFIX) else path.name)
