@@ -380,7 +380,7 @@ def begin_run(run: Path, *, replace: bool = False) -> Path:
     run that ``replace`` allows to remove (its :data:`RUN_FILES` only)."""
     from maps.fileio import prepare_output_dir
 
-    run = prepare_output_dir(run, what="run folder")
+    run = prepare_output_dir(run, what="run folder", keep=True)
     existing = [name for name in RUN_FILES if (run / name).exists()]
     if existing and not replace:
         raise InputError(f"holds a training run ({', '.join(existing)}); continue it with --resume {run}, "
@@ -399,7 +399,6 @@ def safe_torch_load(path: Path, what: str) -> dict:
     """``torch.load(path, weights_only=True)``: tensors and plain data only, never code; every
     failure is an InputError naming the file."""
     import pickle
-    import zipfile
 
     from maps.fileio import require_file
 
@@ -411,7 +410,7 @@ def safe_torch_load(path: Path, what: str) -> dict:
         reason = lines[0].replace("WeightsUnpickler error: ", "") if lines else "unsafe content"
         raise InputError(f"refused: the {what} holds more than tensors and plain data, and sinroute never runs "
                          f"code from a file ({reason[:200]})", source=str(path)) from None
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError, AttributeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - torch.load fails on damaged files with any type it meets
         raise InputError(f"not a readable {what} (truncated or not written by sinroute: "
                          f"{type(exc).__name__})", source=str(path)) from None
     if not isinstance(payload, dict):

@@ -97,17 +97,19 @@ def _int_list(text: str) -> list[int]:
 
 def _out_suffix(path: str, allowed: tuple[str, ...], option: str, *, stdout: bool = False) -> str:
     """``path`` if its suffix is allowed; ``-`` (where ``stdout``) and special files such as a
-    FIFO or ``/dev/null`` take the format the option names whatever their name."""
-    from maps.fileio import is_special
+    FIFO or ``/dev/null`` take the format the option names whatever their name. Call it after
+    :func:`protect_inputs`: an output over an input is refused here, before any work."""
+    from maps.fileio import check_output, is_special
 
     if path == STDOUT:
         if stdout:
             return path
         raise InputError("cannot be standard output ('-') here", key=option)
-    if stdout and is_special(path):
-        return path
-    if Path(path).suffix.lower() not in allowed:
+    if Path(path).is_dir():
+        raise InputError("is a folder; give a file name", source=path, key=option)
+    if not (stdout and is_special(path)) and Path(path).suffix.lower() not in allowed:
         raise InputError(f"the file type must be one of {', '.join(allowed)}", source=path, key=option)
+    check_output(path)
     return path
 
 
@@ -147,6 +149,8 @@ def _stdout_outputs(*paths) -> None:
 def cmd_city(args) -> int:
     from maps.city import CITY_SUFFIXES
 
+    if args.sources:
+        protect_inputs(files=[s for s in args.sources if not s.startswith("sionna:")])
     out = _out_suffix(args.out, CITY_SUFFIXES, "--out")
     if args.sources:
         from maps.geo import Window, check_crs
@@ -166,7 +170,6 @@ def cmd_city(args) -> int:
             _refuse(args, ("height_property", "crs"), "--height-property and --crs apply to GeoJSON sources only")
         if not kinds <= {"osm", "geojson", "mesh"}:
             _refuse(args, ("default_material",), "--default-material applies to OSM, GeoJSON and mesh sources only")
-        protect_inputs(files=[s for s in args.sources if not s.startswith("sionna:")])
         window = None
         if args.bbox or args.center:
             window = Window(bbox=args.bbox, center=args.center, size_m=args.size_m)
@@ -229,6 +232,7 @@ def cmd_trace(args) -> int:
     from maps.procedural import PRESETS
     from raytrace.tracer import check_trace_fits, resolve_city, trace
 
+    protect_inputs(files=[args.scenario, args.city], dirs=[args.insite_project])
     out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
     project = None
     if args.insite_project:
@@ -237,7 +241,6 @@ def cmd_trace(args) -> int:
         if args.city or args.scenario:
             raise InputError("give either --insite-project or --city/--scenario, not both", key="--insite-project")
         _refuse(args, ("seed",), "--seed picks a procedural city; an InSite project brings its own")
-        protect_inputs(dirs=[args.insite_project])
         city, scenario, project = load_insite_project(args.insite_project, rx_set=args.rx_set,
                                                       max_reflections=args.max_reflections)
     else:
@@ -245,7 +248,6 @@ def cmd_trace(args) -> int:
             raise InputError("only with --insite-project", key="--rx-set")
         if args.seed is not None and (args.city or "pisa-like") not in PRESETS:
             raise InputError(f"only with a procedural --city ({', '.join(sorted(PRESETS))})", key="--seed")
-        protect_inputs(files=[args.scenario, args.city])
         scenario = _load_scenario_arg(args.scenario)
         if args.max_reflections is not None:
             scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=args.max_reflections))
@@ -303,14 +305,14 @@ def cmd_plan(args) -> int:
     from planner.metrics import default_start_goal, make_plan
     from raytrace.channelmap import ChannelMap
 
-    json_out = _out_suffix(args.json, (".json",), "--json", stdout=True) if args.json else None
-    png_out = _out_suffix(args.png, (".png",), "--png", stdout=True) if args.png else None
-    _stdout_outputs(json_out, png_out)
     if args.method != "policy" and args.policy:
         raise InputError("only with --method policy", key="--policy")
     if args.method != "vi":
         _refuse(args, ("reward", "gamma", "goal_bonus", "max_steps"), "these options set up --method vi")
     protect_inputs(files=[args.channels, Path(args.policy) / "policy.pt" if args.policy else None])
+    json_out = _out_suffix(args.json, (".json",), "--json", stdout=True) if args.json else None
+    png_out = _out_suffix(args.png, (".png",), "--png", stdout=True) if args.png else None
+    _stdout_outputs(json_out, png_out)
     channel_map = ChannelMap.load(args.channels)
     graph = _grid_of(channel_map, _weights_from_args(args))
     extra = {}
@@ -463,8 +465,8 @@ def cmd_pareto(args) -> int:
 def cmd_import_insite(args) -> int:
     from raytrace.insite import import_insite
 
-    out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
     protect_inputs(dirs=[args.folder])
+    out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
     channel_map = import_insite(args.folder, rx_set=args.rx_set, tx_sets=args.tx_sets, tx_power_dbm=args.tx_power_dbm,
                                 noise_figure_db=args.noise_figure_db, frequency_hz=args.frequency_hz,
                                 bandwidth_hz=args.bandwidth_hz)

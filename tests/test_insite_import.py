@@ -136,8 +136,10 @@ def test_corrupt_tables(tmp_path, text, needle):
 
 
 def test_folder_without_power_files(tmp_path, capsys):
-    (tmp_path / "x.doa.t001_01.r002.p2m").write_text("# doa\n1 0\n")
-    code = main(["import-insite", str(tmp_path), "--out", str(tmp_path / "o.npz")])
+    export = tmp_path / "export"
+    export.mkdir()
+    (export / "x.doa.t001_01.r002.p2m").write_text("# doa\n1 0\n")
+    code = main(["import-insite", str(export), "--out", str(tmp_path / "o.npz")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "no power, pl or pg p2m files; found: doa" in err[0]
     assert not (tmp_path / "o.npz").exists()
