@@ -169,9 +169,12 @@ class City:
         }
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the city to ``path`` (.glb, .ply or .obj), atomically. Returns the path."""
+        """Write the city to ``path`` (.glb, .ply or .obj; ``-`` (standard output) and special files
+        such as a FIFO get GLB), atomically. Returns the path."""
+        from .fileio import is_special
+
+        suffix = ".glb" if str(path) == "-" or is_special(path) else Path(path).suffix.lower()
         path = Path(path)
-        suffix = path.suffix.lower()
         if suffix == ".glb":
             data = self._glb_bytes()
         elif suffix == ".ply":

@@ -773,13 +773,18 @@ def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: s
     with the receivers as set ``R = num_tx + 1``, and ``.paths.`` (interaction strings and
     points) when ``paths`` (the tracer's :class:`~raytrace.paths.PathSet`) is given; plus ``<project>.txrx`` (positions, powers,
     the grid's side1/side2/spacing or the points, the noise figure) and ``<project>.setup``
-    (carrier, bandwidth, max_reflections). Every file is written atomically. Returns the paths.
+    (carrier, bandwidth, max_reflections). Every file is written atomically into a folder that is
+    new, empty or sinroute's (:func:`maps.fileio.prepare_output_dir`), never among InSite's own
+    files. Returns the paths.
     """
-    from maps.fileio import write_text_atomic
+    from maps.fileio import prepare_output_dir, write_text_atomic
 
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     m = channel_map
+    unknown = np.isnan(m.tx_xyz_m).any(axis=1) | np.isnan(m.tx_power_dbm)
+    if unknown.any():
+        raise InputError(f"transmitter {m.tx_names[np.flatnonzero(unknown)[0]]!r} has no known position or power "
+                         f"(an export imported without its .txrx), which an InSite .txrx needs")
+    folder = prepare_output_dir(folder)
     rx_set = m.num_tx + 1
     if m.is_grid:
         gx, gy = np.meshgrid(m.x_m, m.y_m)  # x fastest, as InSite

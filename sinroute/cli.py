@@ -151,7 +151,7 @@ def cmd_city(args) -> int:
 
     if args.sources:
         protect_inputs(files=[s for s in args.sources if not s.startswith("sionna:")])
-    out = _out_suffix(args.out, CITY_SUFFIXES, "--out")
+    out = _out_suffix(args.out, CITY_SUFFIXES, "--out", stdout=True)
     if args.sources:
         from maps.geo import Window, check_crs
         from maps.sources import SourceOptions, _kind, city_from_sources
@@ -590,7 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", type=_floats(2, "easting,northing"),
                    help="local origin in the projected CRS [m] (default: the window's centre)")
     p.add_argument("--default-material", help="material of faces the source gives none (default concrete)")
-    p.add_argument("--out", required=True, help="output mesh: .glb, .ply or .obj")
+    p.add_argument("--out", required=True, help="output mesh: .glb, .ply or .obj ('-': GLB on stdout)")
     p.set_defaults(func=cmd_city)
 
     p = sub.add_parser("info", help="summarise a city mesh or a channel map (.npz) as JSON")

@@ -130,3 +130,57 @@ def test_bad_weights():
         CostWeights(speed_mps=0.0)
     with pytest.raises(InputError, match="w_handover_s"):
         CostWeights(w_handover_s=-1.0)
+
+
+class _TimeLimit:
+    """Fail the test, instead of hanging it, when the block runs longer than ``seconds``."""
+
+    def __init__(self, seconds: int):
+        self.seconds = seconds
+
+    def _expired(self, signum, frame):
+        raise TimeoutError(f"a planner ran longer than {self.seconds} s")
+
+    def __enter__(self):
+        import signal
+
+        self.previous = signal.signal(signal.SIGALRM, self._expired)
+        signal.alarm(self.seconds)
+
+    def __exit__(self, *exc):
+        import signal
+
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, self.previous)
+
+
+ANY_FLOAT = st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                    st.sampled_from([1e308, -1e308, 1e-308, 0.0, 0.01, 1000.0, 1e6, -100.0, 100.0]))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    weights=st.fixed_dictionaries({name: ANY_FLOAT for name in ("speed_mps", "w_handover_s", "w_sinr_s_per_db",
+                                                                 "sinr_target_db", "sinr_floor_db")}),
+    power=st.lists(st.one_of(ANY_FLOAT, st.floats(-120, -40)), min_size=12, max_size=12),
+    noise_dbm=ANY_FLOAT,
+)
+def test_no_weights_or_map_make_the_exact_planners_hang(weights, power, noise_dbm):
+    """Any numbers at all: the map and the weights are refused (InputError) or both planners and
+    value iteration end, with a path from the start to the goal, within a time limit."""
+    from planner.env import UavGridEnv
+    from planner.exact import rollout_policy, value_iteration
+
+    with _TimeLimit(20):
+        try:
+            channel_map = make_channel_map(np.reshape(power, (1, 3, 4)), noise_dbm=noise_dbm)
+            graph = GridGraph(channel_map, CostWeights(**weights))
+        except InputError:
+            return
+        for planner in (optimal_path, shortest_path):
+            path = planner(graph, (0, 2), (3, 0))
+            assert path[0] == (0, 2) and path[-1] == (3, 0)
+            assert np.isfinite(graph.path_cost_s([graph.index(*c) for c in path]))
+        env = UavGridEnv(channel_map, start=(0, 2), goal=(3, 0), weights=graph.weights)
+        _, _, policy = value_iteration(env, gamma=0.99)
+        assert rollout_policy(env, policy, 50)[-1] == (3, 0)
