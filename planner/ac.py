@@ -54,6 +54,7 @@ AC_RANGES = {
     "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
     "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
+    "curriculum": ("float", 0.0, 1.0),
 }
 
 
@@ -75,7 +76,9 @@ class ACConfig:
     pressed against the grid's edge); exploring_starts : share of training episodes
     that begin in a random cell; hidden : hidden layer widths (the paper's 3 x 64); fourier :
     frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
-    (None: 1 / time of a move); checkpoint_every : episodes between checkpoints.
+    (None: 1 / time of a move); curriculum : share of training over which exploring starts move
+    out from the goal to the whole grid (0: uniform from the start; see
+    :class:`planner.learning.VectorGrid`); checkpoint_every : episodes between checkpoints.
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -96,6 +99,7 @@ class ACConfig:
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8
     reward_scale: float | None = None
+    curriculum: float = 0.0
     checkpoint_every: int = 1000
 
     def __post_init__(self):

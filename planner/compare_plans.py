@@ -18,22 +18,30 @@ import numpy as np
 from maps.errors import InputError
 from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic, write_text_atomic
 from raytrace.channelmap import ChannelMap
-from raytrace.compare import common_cells, write_comparison
+from raytrace.compare import common_cells, common_layers, write_comparison
 
-from .exact import PLANNERS, optimal_path
+from .exact import optimal_path, planners_for
 from .graph import CostWeights, GridGraph
 from .metrics import path_metrics
 
 
-def crop(channel_map: ChannelMap, ix: np.ndarray, iy: np.ndarray) -> ChannelMap:
-    """The map on the cells ``ix`` x ``iy`` only."""
-    z = channel_map.z_m if channel_map.z_m.ndim == 0 else channel_map.z_m[np.ix_(iy, ix)]
-    return replace(channel_map, x_m=channel_map.x_m[ix], y_m=channel_map.y_m[iy], z_m=z,
-                   rx_power_dbm=channel_map.rx_power_dbm[:, iy][:, :, ix])
+def crop(channel_map: ChannelMap, ix: np.ndarray, iy: np.ndarray, iz: np.ndarray | None = None) -> ChannelMap:
+    """The map on the cells ``ix`` x ``iy`` (and, on a layered map, the layers ``iz``) only."""
+    m = channel_map
+    if m.is_layered:
+        iz = np.arange(m.nz) if iz is None else np.asarray(iz)
+        z = m.z_m if m.z_m.ndim == 0 else m.z_m[iz] if m.z_m.ndim == 1 else m.z_m[iz][:, iy][:, :, ix]
+        return replace(m, x_m=m.x_m[ix], y_m=m.y_m[iy], z_m=z, altitude_m=m.altitude_m[iz],
+                       rx_power_dbm=m.rx_power_dbm[:, iz][:, :, iy][:, :, :, ix],
+                       blocked=None if m.blocked is None else m.blocked[iz][:, iy][:, :, ix])
+    z = m.z_m if m.z_m.ndim == 0 else m.z_m[np.ix_(iy, ix)]
+    return replace(m, x_m=m.x_m[ix], y_m=m.y_m[iy], z_m=z, rx_power_dbm=m.rx_power_dbm[:, iy][:, :, ix],
+                   blocked=None if m.blocked is None else m.blocked[np.ix_(iy, ix)])
 
 
 def align(a: ChannelMap, b: ChannelMap) -> tuple[ChannelMap, ChannelMap]:
-    """Both maps cropped to their common cells (a rectangle of the same cells)."""
+    """Both maps cropped to their common cells (a rectangle of the same cells) and, when
+    layered, their common altitude layers."""
     for name, m in (("A", a), ("B", b)):
         if not m.is_grid:
             raise InputError(f"map {name} holds {m.nx} receiver points, not a grid: plans need a grid of cells")
@@ -43,7 +51,11 @@ def align(a: ChannelMap, b: ChannelMap) -> tuple[ChannelMap, ChannelMap]:
     for idx in (ax, bx, ay, by):
         if np.any(np.diff(idx) != 1):
             raise InputError("the common cells of the two maps do not form one rectangle")
-    return crop(a, ax, ay), crop(b, bx, by)
+    la, lb = common_layers(a, b)
+    if a.is_layered != b.is_layered:
+        raise InputError("one map is layered and the other is not; plan on maps with the same altitude layers "
+                         "(plan --altitude-m picks one layer)")
+    return crop(a, ax, ay, la), crop(b, bx, by, lb)
 
 
 def discrete_frechet_m(p: np.ndarray, q: np.ndarray) -> float:
@@ -62,8 +74,12 @@ def discrete_frechet_m(p: np.ndarray, q: np.ndarray) -> float:
 
 
 def _xy(channel_map: ChannelMap, path) -> np.ndarray:
+    """(n, 2) x, y [m] of a path's cells; (n, 3) with the altitude on a layered map."""
     cells = np.asarray(path)
-    return np.column_stack([channel_map.x_m[cells[:, 0]], channel_map.y_m[cells[:, 1]]])
+    columns = [channel_map.x_m[cells[:, 0]], channel_map.y_m[cells[:, 1]]]
+    if channel_map.is_layered:
+        columns.append(channel_map.altitude_m[cells[:, 2]])
+    return np.column_stack(columns)
 
 
 def _policy_planner(run: str):
@@ -86,10 +102,11 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
     """Per planner and pair: both paths, their overlap and Frechet distance, and the cross regrets."""
     a, b = align(a, b)
     graphs = {"A": GridGraph(a, weights), "B": GridGraph(b, weights)}
+    pairs = [(graphs["A"].check_cell(start, "start"), graphs["A"].check_cell(goal, "goal")) for start, goal in pairs]
     for start, goal in pairs:
-        for cell, what in ((start, "start"), (goal, "goal")):
-            graphs["A"].check_cell(cell, what)
-    planners = dict(PLANNERS)
+        graphs["B"].check_cell(start, "start")  # open on both maps
+        graphs["B"].check_cell(goal, "goal")
+    planners = planners_for(graphs["A"])
     for run in policies:
         name, planner = _policy_planner(run)
         planners[name] = planner
@@ -200,9 +217,11 @@ def parse_pairs_file(path: str | Path, nx: int | None = None, ny: int | None = N
 MAX_PAIRS = 100_000
 
 
-def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4) -> list[tuple]:
+def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4,
+                 open_cells: np.ndarray | None = None) -> list[tuple]:
     """``count`` reproducible (start, goal) pairs at least ``min_moves`` apart (fewer on grids too
-    small for that: then as far apart as the grid allows, and at least one move).
+    small for that: then as far apart as the grid allows, and at least one move), among the cells
+    where ``open_cells`` ((ny, nx) bool; default all) is true: not inside a building.
 
     Each pair is drawn by choosing the start uniformly and then the goal uniformly among the cells
     far enough from it, so the loop makes exactly ``count`` draws.
@@ -212,13 +231,17 @@ def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4) ->
     if nx * ny < 2:
         raise InputError(f"the map has a single cell ({nx} x {ny}); a start and a different goal need two",
                          key="--random-pairs")
-    min_moves = max(1, min(min_moves, (nx - 1) + (ny - 1)))
-    rng = np.random.default_rng(seed)
     gx, gy = np.meshgrid(np.arange(nx), np.arange(ny))
-    gx, gy = gx.ravel(), gy.ravel()
-    # starts with at least one cell min_moves away: the corners are, so this is never empty
-    reach = np.maximum(gx, nx - 1 - gx) + np.maximum(gy, ny - 1 - gy)
-    starts = np.flatnonzero(reach >= min_moves)
+    allowed = np.ones(nx * ny, bool) if open_cells is None else np.asarray(open_cells, bool).ravel()
+    gx, gy = gx.ravel()[allowed], gy.ravel()[allowed]
+    if len(gx) < 2:
+        raise InputError(f"fewer than two cells of the {nx} x {ny} grid are outside buildings", key="--random-pairs")
+    # the farthest any open cell lies from each (Manhattan distance, from the extremes of x + y and x - y)
+    plus, minus = gx + gy, gx - gy
+    reach = np.maximum.reduce([plus.max() - plus, plus - plus.min(), minus.max() - minus, minus - minus.min()])
+    min_moves = max(1, min(min_moves, int(reach.max())))
+    rng = np.random.default_rng(seed)
+    starts = np.flatnonzero(reach >= min_moves)  # never empty: the two farthest cells are in it
     pairs = []
     for _ in range(int(count)):
         s = int(starts[rng.integers(len(starts))])

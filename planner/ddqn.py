@@ -31,7 +31,7 @@ DDQN_RANGES = {
     "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
     "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open", 0.0, 1.0),
     "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
-    "checkpoint_every": ("int", 1, MAX_EPISODES),
+    "checkpoint_every": ("int", 1, MAX_EPISODES), "curriculum": ("float", 0.0, 1.0),
 }
 
 
@@ -49,6 +49,8 @@ class DDQNConfig:
     exploration_fraction : epsilon decays linearly over that fraction of the episodes;
     exploring_starts : share of training episodes that begin in a random cell (the greedy
     policy is always evaluated from the start); hidden : hidden layer widths; reward_scale : factor on rewards (None: 1 / time of a move);
+    curriculum : share of training over which exploring starts move out from the goal to the
+    whole grid (0: uniform from the start; see :class:`planner.learning.VectorGrid`);
     checkpoint_every : episodes between checkpoints.
     """
 
@@ -71,6 +73,7 @@ class DDQNConfig:
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8
     reward_scale: float | None = None
+    curriculum: float = 0.0
     checkpoint_every: int = 500
 
     def __post_init__(self):

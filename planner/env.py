@@ -1,29 +1,33 @@
 """`UavGrid-v0`: the paper's flight grid as a Gymnasium environment.
 
 Description
-    A UAV flies over the cells of a ChannelMap from a start to a goal cell, one 4-neighbour
-    move per step, and is served by the station of highest SINR in each cell.
+    A UAV flies over the cells of a ChannelMap from a start to a goal cell, one move per step,
+    and is served by the station of highest SINR in each cell. On a layered map (several
+    flight altitudes) it also climbs and descends one layer at a time.
 
 Action Space
-    ``Discrete(4)``: 0 E (+x), 1 W (-x), 2 N (+y), 3 S (-y). A move off the grid leaves the
-    UAV in place and still costs a step.
+    ``Discrete(4)`` on a single-altitude map: 0 E (+x), 1 W (-x), 2 N (+y), 3 S (-y);
+    ``Discrete(6)`` on a layered map: also 4 up (+z) and 5 down (-z). A move off the grid or
+    into a cell inside a building leaves the UAV in place and still costs a step.
 
 Observation Space
-    ``Box(0, 1, (2 + extras,), float32)``: the normalised cell (ix / (nx - 1), iy / (ny - 1)),
-    as the paper. Extras by flag: ``include_goal`` (normalised goal cell, 2 values),
-    ``sinr_patch`` (radius r: the (2r + 1)^2 SINR values around the UAV, mapped from
-    [-20, 30] dB to [0, 1], 0 outside the grid), ``include_serving`` (one-hot serving station,
-    num_tx + 1 values, the last for "none").
+    ``Box(0, 1, (d + extras,), float32)``: the normalised cell (ix / (nx - 1), iy / (ny - 1)),
+    as the paper, and iz / (nz - 1) on a layered map (d = 2 or 3). Extras by flag:
+    ``include_goal`` (normalised goal cell, d values), ``sinr_patch`` (radius r: the (2r + 1)^2
+    SINR values around the UAV in its layer, mapped from [-20, 30] dB to [0, 1], 0 outside the
+    grid), ``include_serving`` (one-hot serving station, num_tx + 1 values, the last for "none").
 
 Starting State
-    ``start`` (default: the paper's A), or ``options={"start": (ix, iy)}`` in ``reset``.
+    ``start`` (default: the paper's A, in the lowest layer of a layered map), or
+    ``options={"start": cell}`` in ``reset``.
 
 Reward
     ``reward="cost"``: minus the planner's move cost [s] (:meth:`GridGraph.move_cost_s`, the
     same code Dijkstra uses), so the exact optimum bounds every learned return; staying in
     place costs the stay cost of the cell. ``reward="paper"``: r = SINR / (d + rho) literally,
     SINR of the cell entered (``sinr_unit`` ``db`` or ``linear``), d its distance to the goal
-    (``distance_unit`` ``cells`` or ``km``), rho 1 if the move handed over. d + rho = 0
+    (``distance_unit`` ``cells`` (of ``cell_m``) or ``km``; vertically by the layers' altitudes),
+    rho 1 if the move handed over. d + rho = 0
     (reaching the goal without a handover) is undefined in the paper; there r = ``goal_bonus``.
     Cells without coverage count as ``sinr_floor_db``.
 
@@ -43,8 +47,7 @@ from gymnasium import spaces
 from maps.errors import InputError
 from raytrace.channelmap import ChannelMap
 
-from .graph import MOVES, CostWeights, GridGraph
-from .metrics import default_start_goal
+from .graph import MOVE_NAMES, CostWeights, GridGraph
 
 ENV_ID = "sinroute/UavGrid-v0"
 REWARDS = ("cost", "paper")
@@ -59,8 +62,8 @@ class UavGridEnv(gym.Env):
     def __init__(
         self,
         channel_map: ChannelMap | str | os.PathLike,
-        start: tuple[int, int] | None = None,
-        goal: tuple[int, int] | None = None,
+        start: tuple[int, ...] | None = None,
+        goal: tuple[int, ...] | None = None,
         reward: str = "cost",
         weights: CostWeights | None = None,
         include_goal: bool = False,
@@ -78,20 +81,26 @@ class UavGridEnv(gym.Env):
             raise InputError(f"must be 'db' or 'linear', got {sinr_unit!r}", key="sinr_unit")
         if distance_unit not in ("cells", "km"):
             raise InputError(f"must be 'cells' or 'km', got {distance_unit!r}", key="distance_unit")
-        if not (isinstance(sinr_patch, (int, np.integer)) and sinr_patch >= 0):
-            raise InputError(f"must be an integer >= 0, got {sinr_patch!r}", key="sinr_patch")
+        if not (isinstance(sinr_patch, (int, np.integer)) and 0 <= sinr_patch <= 10):
+            raise InputError(f"must be an integer from 0 to 10, got {sinr_patch!r}", key="sinr_patch")
+        if not (isinstance(goal_bonus, (int, float, np.integer, np.floating)) and np.isfinite(goal_bonus)
+                and abs(goal_bonus) <= 1e9):
+            raise InputError(f"must be a finite number within +-1e9, got {goal_bonus!r}", key="goal_bonus")
         self.graph = GridGraph(channel_map, weights)
-        default_start, default_goal = default_start_goal(self.graph.nx, self.graph.ny)
+        default_start, default_goal = self.graph.default_cells()
         self.start = self.graph.check_cell(start if start is not None else default_start, "start")
         self.goal = self.graph.check_cell(goal if goal is not None else default_goal, "goal")
         self.reward_kind, self.sinr_unit, self.distance_unit = reward, sinr_unit, distance_unit
         self.goal_bonus = float(goal_bonus)
         self.include_goal, self.sinr_patch, self.include_serving = include_goal, int(sinr_patch), include_serving
 
-        size = 2 + 2 * include_goal + (2 * self.sinr_patch + 1) ** 2 * (self.sinr_patch > 0)
+        if self.start == self.goal and self.graph.num_cells > 1:
+            raise InputError(f"the start and the goal are the same cell {self.start}", key="goal")
+        self.position_dim = 3 if self.graph.layered else 2
+        size = self.position_dim * (1 + include_goal) + (2 * self.sinr_patch + 1) ** 2 * (self.sinr_patch > 0)
         size += (channel_map.num_tx + 1) * include_serving
         self.observation_space = spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
-        self.action_space = spaces.Discrete(len(MOVES))
+        self.action_space = spaces.Discrete(self.graph.num_actions)
         self._patch_db = self._padded_sinr()
         self.P = self._transition_model()
         self._cell = self.graph.index(*self.start)
@@ -109,10 +118,11 @@ class UavGridEnv(gym.Env):
             return -float(self.graph.move_cost_s(u, v))
         sinr_db = float(self.graph.sinr_for_cost_db[v])
         sinr = sinr_db if self.sinr_unit == "db" else 10.0 ** (sinr_db / 10.0)
-        (vx, vy), (gx, gy) = self.graph.cell(v), self.goal
-        distance = float(np.hypot(vx - gx, vy - gy))
-        if self.distance_unit == "km":
-            distance *= self.graph.cell_m / 1000.0
+        graph = self.graph
+        (vx, vy, vz), (gx, gy, gz) = (tuple(int(a[()]) for a in graph.xyz(i)) for i in (v, graph.index(*self.goal)))
+        rise_m = float(graph.altitude_m[vz] - graph.altitude_m[gz]) if graph.layered else 0.0
+        distance_m = float(np.sqrt(((vx - gx) ** 2 + (vy - gy) ** 2) * graph.cell_m ** 2 + rise_m ** 2))
+        distance = distance_m / (1000.0 if self.distance_unit == "km" else graph.cell_m)
         rho = float(self.graph.serving[u] != self.graph.serving[v])
         if distance + rho == 0.0:
             return self.goal_bonus
@@ -124,10 +134,10 @@ class UavGridEnv(gym.Env):
         model = {}
         for s in range(self.graph.num_cells):
             if s == goal:
-                model[s] = {a: [(1.0, s, 0.0, True)] for a in range(len(MOVES))}
+                model[s] = {a: [(1.0, s, 0.0, True)] for a in range(self.graph.num_actions)}
                 continue
             model[s] = {}
-            for a in range(len(MOVES)):
+            for a in range(self.graph.num_actions):
                 t = self.next_cell(s, a)
                 model[s][a] = [(1.0, t, self.reward_of(s, t), t == goal)]
         return model
@@ -137,20 +147,30 @@ class UavGridEnv(gym.Env):
     def _padded_sinr(self) -> np.ndarray:
         r = self.sinr_patch
         low, high = _PATCH_RANGE_DB
-        scaled = (np.clip(self.graph.channel_map.sinr_db, low, high) - low) / (high - low)
-        return np.pad(scaled, r, constant_values=0.0)  # [ny + 2r, nx + 2r]
+        scaled = (np.clip(self.graph.channel_map.sinr_db_layers, low, high) - low) / (high - low)
+        return np.pad(scaled, ((0, 0), (r, r), (r, r)), constant_values=0.0)  # [nz, ny + 2r, nx + 2r]
 
-    def _normalised(self, ix: int, iy: int) -> list[float]:
-        return [ix / max(self.graph.nx - 1, 1), iy / max(self.graph.ny - 1, 1)]
+    def _normalised(self, *cell: int) -> list[float]:
+        """The cell's coordinates in [0, 1] (ix, iy, and iz on a layered map)."""
+        ix, iy = cell[0], cell[1]
+        out = [ix / max(self.graph.nx - 1, 1), iy / max(self.graph.ny - 1, 1)]
+        if self.graph.layered:
+            out.append((cell[2] if len(cell) > 2 else 0) / max(self.graph.nz - 1, 1))
+        return out
+
+    @property
+    def goal_slice(self) -> slice:
+        """Where the goal sits in the observation (with ``include_goal``)."""
+        return slice(self.position_dim, 2 * self.position_dim)
 
     def _get_obs(self) -> np.ndarray:
-        ix, iy = self.graph.cell(self._cell)
-        parts = self._normalised(ix, iy)
+        ix, iy, iz = (int(a[()]) for a in self.graph.xyz(self._cell))
+        parts = self._normalised(ix, iy, iz)
         if self.include_goal:
             parts += self._normalised(*self.goal)
         if self.sinr_patch:
             r = self.sinr_patch
-            parts += self._patch_db[iy : iy + 2 * r + 1, ix : ix + 2 * r + 1].ravel().tolist()
+            parts += self._patch_db[iz, iy : iy + 2 * r + 1, ix : ix + 2 * r + 1].ravel().tolist()
         if self.include_serving:
             one_hot = [0.0] * (self.graph.channel_map.num_tx + 1)
             one_hot[int(self.graph.serving[self._cell])] = 1.0  # -1 (none) is the last entry
@@ -175,7 +195,8 @@ class UavGridEnv(gym.Env):
     def step(self, action):
         action = int(action)
         if not self.action_space.contains(action):
-            raise InputError(f"must be 0..3 (E, W, N, S), got {action}", key="action")
+            names = ", ".join(MOVE_NAMES[: self.graph.num_actions])
+            raise InputError(f"must be 0..{self.graph.num_actions - 1} ({names}), got {action}", key="action")
         ((_, target, reward, terminated),) = self.P[self._cell][action]
         handover = bool(self.graph.serving[self._cell] != self.graph.serving[target])
         self._cell = target

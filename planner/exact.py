@@ -1,5 +1,6 @@
-"""Exact planners on the grid graph: the optimal path (Dijkstra on the move cost) and the
-shortest path (fewest moves).
+"""Exact planners on the grid graph: the optimal path (Dijkstra on the move cost, in 3D on a
+layered map) and the shortest path (fewest moves at the start's altitude: the fixed-altitude
+baseline).
 
 Both break ties the same way: among the paths of least cost (or fewest moves), the one whose
 cells have the highest summed SINR (cells without coverage count as ``sinr_floor_db``). The
@@ -7,7 +8,8 @@ path of least cost is found with Dijkstra from the start and from the goal; the 
 resolved by dynamic programming over the edges that lie on some least-cost path, which form a
 directed acyclic graph because every move cost is positive.
 
-A path is a list of cells ``[(ix, iy), ...]`` from start to goal, both included.
+A path is a list of cells ``[(ix, iy), ...]`` (``(ix, iy, iz)`` on a layered map) from start to
+goal, both included.
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ MAX_VALUE_ITERATIONS = 100_000
 MAX_ROLLOUT_STEPS = 1_000_000
 
 
-def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndarray) -> list[tuple[int, int]]:
-    """Among the paths of least summed ``edge_cost`` (one per edge of ``graph.edges``), the one
-    of highest summed SINR over its cells."""
+def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndarray,
+                               edges: tuple[np.ndarray, np.ndarray] | None = None) -> list[tuple[int, ...]]:
+    """Among the paths of least summed ``edge_cost`` (one per edge of ``edges``, by default
+    ``graph.edges``), the one of highest summed SINR over its cells."""
     s, g = graph.index(*start), graph.index(*goal)
-    u, v = graph.edges
+    u, v = graph.edges if edges is None else edges
     n = graph.num_cells
     if s == g:
         return [graph.cell(s)]
@@ -42,7 +45,8 @@ def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndar
     to_goal = scipy.sparse.csgraph.dijkstra(matrix.T.tocsr(), directed=True, indices=g)
     least = from_start[g]
     if not np.isfinite(least):
-        raise InputError(f"the goal {tuple(goal)} cannot be reached from the start {tuple(start)}")
+        raise InputError(f"the goal {tuple(goal)} cannot be reached from the start {tuple(start)} (buildings "
+                         f"close every way)")
     tolerance = 1e-9 * max(1.0, least)
     on_a_least_path = np.abs(from_start[u] + edge_cost + to_goal[v] - least) <= tolerance
     du, dv = u[on_a_least_path], v[on_a_least_path]
@@ -69,18 +73,99 @@ def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndar
     raise ValueError("no parent chain from the goal back to the start (inconsistent least-cost edges)")
 
 
-def optimal_path(graph: GridGraph, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]]:
-    """The path of least total move cost (exact), ties broken by the highest summed SINR."""
+def optimal_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int, ...]]:
+    """The path of least total move cost (exact, in 3D on a layered map), ties broken by the
+    highest summed SINR."""
+    start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
     u, v = graph.edges
     return _least_cost_then_best_sinr(graph, start, goal, graph.move_cost_s(u, v))
 
 
-def shortest_path(graph: GridGraph, start: tuple[int, int], goal: tuple[int, int]) -> list[tuple[int, int]]:
-    """The path of fewest moves, ties broken by the highest summed (hence average) SINR."""
-    return _least_cost_then_best_sinr(graph, start, goal, np.ones(len(graph.edges[0])))
+def shortest_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int, ...]]:
+    """The path of fewest horizontal moves at the start's altitude, ties broken by the highest
+    summed (hence average) SINR; on a layered map it then climbs or descends to the goal's layer
+    above the goal: the fixed-altitude flight every planner is compared with."""
+    start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
+    u, v = graph.edges
+    if not graph.layered:
+        return _least_cost_then_best_sinr(graph, start, goal, np.ones(len(u)))
+    iz = start[2]
+    layer = graph.nx * graph.ny
+    same = (u // layer == iz) & (v // layer == iz)
+    above_goal = (goal[0], goal[1], iz)
+    if graph.blocked[graph.index(*above_goal)]:
+        raise InputError(f"the goal's column is inside a building at the start's altitude "
+                         f"({graph.altitude_m[iz]:g} m); the fixed-altitude path cannot reach it", key="goal")
+    path = _least_cost_then_best_sinr(graph, start, above_goal, np.ones(int(same.sum())), (u[same], v[same]))
+    step = 1 if goal[2] > iz else -1
+    for jz in range(iz + step, goal[2] + step, step):
+        if graph.blocked[graph.index(goal[0], goal[1], jz)]:
+            raise InputError(f"the column above the goal is inside a building at {graph.altitude_m[jz]:g} m",
+                             key="goal")
+        path.append((goal[0], goal[1], jz))
+    return path
 
 
-PLANNERS = {"optimal": optimal_path, "shortest": shortest_path}
+def _vertical(graph: GridGraph, ix: int, iy: int, from_iz: int, to_iz: int, what: str) -> list[tuple[int, ...]]:
+    """The cells above (ix, iy) from layer ``from_iz`` (excluded) to ``to_iz`` (included)."""
+    step = 1 if to_iz > from_iz else -1
+    cells = []
+    for jz in range(from_iz + step, to_iz + step, step):
+        if graph.blocked[graph.index(ix, iy, jz)]:
+            raise InputError(f"the column above {ix},{iy} is inside a building at {graph.altitude_m[jz]:g} m", key=what)
+        cells.append((ix, iy, jz))
+    return cells
+
+
+def fixed_altitude_path(graph: GridGraph, start: tuple, goal: tuple, iz: int | None = None) -> list[tuple[int, ...]]:
+    """The least-cost path that flies every horizontal move in one layer (``iz``, default the
+    start's): up or down to it above the start, across it (Dijkstra within the layer), and up
+    or down to the goal's layer above the goal. On a single-altitude map: :func:`optimal_path`."""
+    start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
+    if not graph.layered:
+        return optimal_path(graph, start, goal)
+    iz = start[2] if iz is None else int(iz)
+    u, v = graph.edges
+    layer = graph.nx * graph.ny
+    same = (u // layer == iz) & (v // layer == iz)
+    first = [start] + _vertical(graph, start[0], start[1], start[2], iz, "start")
+    across_start, across_goal = first[-1], (goal[0], goal[1], iz)
+    if graph.blocked[graph.index(*across_goal)]:
+        raise InputError(f"the goal's column is inside a building at {graph.altitude_m[iz]:g} m", key="goal")
+    across = _least_cost_then_best_sinr(graph, across_start, across_goal, graph.move_cost_s(u[same], v[same]),
+                                        (u[same], v[same]))
+    return first[:-1] + across + _vertical(graph, goal[0], goal[1], iz, goal[2], "goal")
+
+
+def best_altitude_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int, ...]]:
+    """The cheapest of the :func:`fixed_altitude_path` of every layer: the best single altitude
+    (the optimum of a flight that changes altitude only above the start and the goal)."""
+    start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
+    if not graph.layered:
+        return optimal_path(graph, start, goal)
+    best, best_cost = None, np.inf
+    for iz in range(graph.nz):
+        try:
+            path = fixed_altitude_path(graph, start, goal, iz)
+        except InputError:  # that altitude is closed by buildings on the way
+            continue
+        cost = graph.path_cost_s([graph.index(*c) for c in path])
+        if cost < best_cost - 1e-9:
+            best, best_cost = path, cost
+    if best is None:
+        raise InputError(f"no single altitude leads from {start} to {goal}", key="goal")
+    return best
+
+
+PLANNERS = {"optimal": optimal_path, "shortest": shortest_path, "fixed-altitude": fixed_altitude_path,
+            "best-altitude": best_altitude_path}
+
+
+def planners_for(graph: GridGraph) -> dict:
+    """The exact planners that differ on ``graph``: optimal and shortest, and on a layered map also
+    the fixed- and best-altitude ones (on a single altitude they are the optimal path)."""
+    names = ("optimal", "shortest", "fixed-altitude", "best-altitude") if graph.layered else ("optimal", "shortest")
+    return {name: PLANNERS[name] for name in names}
 
 
 def check_gamma(gamma, key: str = "gamma") -> float:
@@ -103,7 +188,8 @@ def check_max_steps(max_steps, key: str = "max_steps") -> int:
 def value_iteration(env, gamma: float = 0.96, tol: float = 1e-9, max_iterations: int = MAX_VALUE_ITERATIONS):
     """Exact discounted values and a greedy optimal policy of a UavGridEnv's model ``env.P``.
 
-    Returns ``(value, q, policy)``: (num_cells,), (num_cells, 4), (num_cells,) action indices.
+    Returns ``(value, q, policy)``: (num_cells,), (num_cells, num_actions), (num_cells,) action
+    indices.
     This is the true optimum of whatever reward the env has, the paper's included. The sweeps
     contract by ``gamma`` < 1, so they converge; ``max_iterations`` bounds them regardless.
     """

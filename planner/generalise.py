@@ -63,10 +63,15 @@ class TaskGrid:
                     t = env.next_cell(s, a)
                     self.next_cell[m, s, a], self.reward[m, s, a] = t, env.reward_of(s, t)
                 env._cell = s
-                self.obs_table[m, s] = env._get_obs()  # the goal slots [2:4] are set per copy
+                self.obs_table[m, s] = env._get_obs()  # the goal slots (env.goal_slice) are set per copy
         self.serving = np.stack([e.graph.serving for e in envs])
         self.sinr_db = np.stack([e.graph.sinr_db for e in envs])
         self.goal_xy = np.array([self.env._normalised(*self.env.graph.cell(g)) for g in range(n)], dtype=np.float32)
+        self.goal_slice = self.env.goal_slice
+        # cells a flight may start or end in: inside no building on any of the maps
+        self.open_cells = np.flatnonzero(~np.any([e.graph.blocked for e in envs], axis=0))
+        if len(self.open_cells) < 2:
+            raise InputError("the maps share fewer than two open cells")
         self.num_envs, self.max_episode_steps, self.rng, self.holdout = num_envs, max_episode_steps, rng, holdout
         self.trajectories = [[] for _ in range(num_envs)]  # (cell, action, reward, next_cell) per copy
         self.finished_trajectories = []  # (map, trajectory) of episodes that ended in the last step
@@ -86,7 +91,7 @@ class TaskGrid:
 
     def _obs(self, maps, cells, goals) -> np.ndarray:
         obs = self.obs_table[maps, cells].copy()
-        obs[:, 2:4] = self.goal_xy[goals]
+        obs[:, self.goal_slice] = self.goal_xy[goals]
         return obs
 
     def observe(self) -> np.ndarray:
@@ -94,13 +99,18 @@ class TaskGrid:
 
     def _reset_copy(self, i: int) -> None:
         n = self.obs_table.shape[1]
+        cells = self.open_cells
         self.map[i] = self.rng.integers(len(self.envs))
-        while True:  # pairs that are_held_out() are kept for evaluation
-            goal = int(self.rng.integers(n))
-            start = int(self.rng.integers(n - 1))
-            start += start >= goal
+        # Pairs that are_held_out() are kept for evaluation; about one pair in ``holdout`` is, so
+        # a draw is kept with probability >= 1 - 1/holdout; the bound only stops a degenerate grid.
+        for _ in range(10_000):
+            g = int(self.rng.integers(len(cells)))
+            k = int(self.rng.integers(len(cells) - 1))
+            goal, start = int(cells[g]), int(cells[k + (k >= g)])  # any open cell but the goal
             if not is_held_out(start, goal, n, self.holdout):
                 break
+        else:
+            raise InputError("no training pair is left outside the held-out pairs on this grid")
         self.goal[i], self.cell[i] = goal, start
         self.steps[i] = self.handovers[i] = 0
         self.returns[i] = 0.0
@@ -236,10 +246,14 @@ def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple],
 def held_out_pairs(nx: int, ny: int, count: int, rng: np.random.Generator, min_moves: int = 5) -> list[tuple]:
     """``count`` (start, goal) pairs, at least ``min_moves`` apart, that training never draws."""
     pairs = []
-    while len(pairs) < count:
+    for _ in range(1000 * count):  # about one draw in 5 * 2 is kept on a 20 x 20 grid
+        if len(pairs) == count:
+            break
         a = (int(rng.integers(nx)), int(rng.integers(ny)))
         b = (int(rng.integers(nx)), int(rng.integers(ny)))
         index_a, index_b = a[1] * nx + a[0], b[1] * nx + b[0]
         if abs(a[0] - b[0]) + abs(a[1] - b[1]) >= min_moves and is_held_out(index_a, index_b, nx * ny):
             pairs.append((a, b))
+    if len(pairs) < count:
+        raise InputError(f"found only {len(pairs)} of {count} held-out pairs {min_moves} moves apart on a {nx} x {ny} grid")
     return pairs

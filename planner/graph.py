@@ -1,22 +1,26 @@
 """The grid graph of a ChannelMap: cells, moves, handovers and the cost of every move.
 
-A cell (ix, iy) is a state; its index is ``iy * nx + ix``. Moves are E, W, N, S (+x, -x, +y,
--y); a move off the grid is not an edge. A handover is a change of serving station between
-two consecutive cells (to or from "no station", -1, counts too).
+A cell is (ix, iy) on a single-altitude map and (ix, iy, iz) on a layered one; its index is
+``(iz * ny + iy) * nx + ix`` (``iy * nx + ix`` with one layer, iz = 0). Moves are E, W, N, S
+(+x, -x, +y, -y) and, on a layered map, up and down one layer (+z, -z); a move off the grid or
+into a cell inside a building (``ChannelMap.blocked``) is not an edge. A handover is a change
+of serving station between two consecutive cells (to or from "no station", -1, counts too).
 
 The cost of the move u -> v, in seconds::
 
-    cell_m / speed_mps
+    cell_m / speed_mps                   (horizontal), or
+    dz / climb_mps  |  dz / descent_mps  (up | down; dz the spacing of the two layers)
     + w_handover_s * [serving(u) != serving(v)]
     + w_sinr_s_per_db * max(0, sinr_target_db - max(sinr_db(v), sinr_floor_db))
 
 All terms are non-negative, so Dijkstra finds the exact optimum and the learned agents, whose
-reward is the negative of this cost, are bounded by it.
+reward is the negative of this cost, are bounded by it. A single-altitude map is the nz = 1
+case of the same graph, with the four horizontal moves only.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from functools import cached_property
 
 import numpy as np
@@ -24,10 +28,10 @@ import numpy as np
 from maps.errors import InputError
 from raytrace.channelmap import ChannelMap
 
-#: Action order of the grid and of the environment: (dx, dy) of E, W, N, S.
-MOVES = ((1, 0), (-1, 0), (0, 1), (0, -1))
-MOVE_NAMES = ("E", "W", "N", "S")
-
+#: Action order of the grid and of the environment: (dx, dy, dz) of E, W, N, S, up, down. A
+#: single-altitude map uses the first four.
+MOVES = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
+MOVE_NAMES = ("E", "W", "N", "S", "U", "D")
 
 #: Allowed range of every weight: (low, high, whether low itself is excluded). The bounds keep
 #: every move cost finite and positive on any grid sinroute can hold, so Dijkstra stays exact.
@@ -37,12 +41,14 @@ WEIGHT_RANGES = {
     "w_sinr_s_per_db": (0.0, 1e6, False),
     "sinr_target_db": (-100.0, 100.0, False),
     "sinr_floor_db": (-100.0, 100.0, False),
+    "climb_mps": (0.01, 1000.0, False),
+    "descent_mps": (0.01, 1000.0, False),
 }
 
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the move cost; every plan records them.
+    """Weights of the move cost; every plan records them, so that anyone can recompute its cost.
 
     Attributes
     ----------
@@ -61,6 +67,9 @@ class CostWeights:
     sinr_floor_db : float
         SINR counted for cells no station reaches (SINR -inf) [dB], so that the cost stays
         finite and such cells can still be crossed at a price.
+    climb_mps, descent_mps : float
+        Vertical speeds up and down [m/s]: 5 and 3 m/s, typical limits of multirotors (descent
+        slower, to stay out of the vortex ring state); a 15 m layer step takes 3 s up, 5 s down.
     """
 
     speed_mps: float = 10.0
@@ -68,6 +77,8 @@ class CostWeights:
     w_sinr_s_per_db: float = 1.0
     sinr_target_db: float = 0.0
     sinr_floor_db: float = -20.0
+    climb_mps: float = 5.0
+    descent_mps: float = 3.0
 
     def __post_init__(self):
         for name, (low, high, low_open) in WEIGHT_RANGES.items():
@@ -79,11 +90,13 @@ class CostWeights:
                 raise InputError(f"must be a number {relation} {low:g} and <= {high:g}, got {value!r}", key=name)
 
     @classmethod
-    def from_dict(cls, data, *, source: str | None = None) -> "CostWeights":
-        """CostWeights from a plan's or a run's ``cost_weights``; unknown keys are errors."""
+    def from_dict(cls, data, *, source: str | None = None) -> CostWeights:
+        """CostWeights from a plan's or a run's ``cost_weights`` (weights it lacks, such as the
+        vertical speeds of plans made before altitude layers, take their defaults); unknown
+        keys are errors."""
         if not isinstance(data, dict):
             raise InputError("cost_weights must be an object", source=source)
-        unknown = sorted(set(data) - set(WEIGHT_RANGES))
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
         if unknown:
             raise InputError(f"unknown key {unknown[0]!r}; allowed: {', '.join(WEIGHT_RANGES)}", source=source,
                              key="cost_weights")
@@ -96,8 +109,18 @@ class CostWeights:
         return asdict(self)
 
 
+def default_start_goal(nx: int, ny: int) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The paper's A and B: (6, 19) and (12, 0) on its 20 x 20 grid, B - A = +300 m east,
+    -950 m north. On another grid, the same relative places: A in the top row at 6/19 of the
+    width, B in the bottom row at 12/19."""
+    if nx < 1 or ny < 1:
+        raise ValueError("empty grid")
+    scale = (nx - 1) / 19.0
+    return (int(round(6 * scale)), ny - 1), (int(round(12 * scale)), 0)
+
+
 class GridGraph:
-    """Cells and moves of a ChannelMap with the cost of every move.
+    """Cells and moves of a ChannelMap (one altitude or several layers) with the cost of every move.
 
     Parameters
     ----------
@@ -114,36 +137,84 @@ class GridGraph:
             raise InputError("the planner needs a regular grid with the same spacing along x and y")
         self.channel_map = channel_map
         self.weights = weights or CostWeights()
-        self.nx, self.ny = channel_map.nx, channel_map.ny
-        self.num_cells = self.nx * self.ny
+        self.nx, self.ny, self.nz = channel_map.nx, channel_map.ny, channel_map.nz
+        self.layered = self.nz > 1
+        self.num_cells = self.nx * self.ny * self.nz
+        self.num_actions = 6 if self.layered else 4
         self.cell_m = channel_map.cell_m
-        self.serving = channel_map.serving.ravel()  # [num_cells]
-        self.sinr_db = channel_map.sinr_db.ravel()  # [num_cells], -inf where no coverage
+        self.serving = channel_map.serving_layers.ravel()  # [num_cells]
+        self.sinr_db = channel_map.sinr_db_layers.ravel()  # [num_cells], -inf where no coverage
+        self.blocked = channel_map.blocked_layers.ravel()  # [num_cells]
+        altitude = channel_map.altitude_m
+        self.altitude_m = np.asarray(altitude if altitude is not None else [np.nan], dtype=float)  # [nz]
 
     # ---- cells ---------------------------------------------------------------------------
 
-    def index(self, ix: int, iy: int) -> int:
-        return int(iy) * self.nx + int(ix)
+    def index(self, ix: int, iy: int, iz: int = 0) -> int:
+        return (int(iz) * self.ny + int(iy)) * self.nx + int(ix)
 
-    def cell(self, index: int) -> tuple[int, int]:
-        return int(index % self.nx), int(index // self.nx)
+    def cell(self, index: int) -> tuple[int, ...]:
+        """(ix, iy), or (ix, iy, iz) on a layered map."""
+        index = int(index)
+        ix, rest = index % self.nx, index // self.nx
+        iy, iz = rest % self.ny, rest // self.ny
+        return (ix, iy, iz) if self.layered else (ix, iy)
 
-    def check_cell(self, cell, what: str = "cell") -> tuple[int, int]:
-        """Validate an (ix, iy) pair against the grid; returns it as ints."""
-        ix, iy = (int(v) for v in cell)
-        if not (0 <= ix < self.nx and 0 <= iy < self.ny):
-            raise InputError(
-                f"{ix},{iy} is outside the grid (ix 0..{self.nx - 1}, iy 0..{self.ny - 1})", key=what
-            )
-        return ix, iy
+    def xyz(self, index) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ix, iy, iz) index arrays of cell indices (iz = 0 on a single-altitude map)."""
+        index = np.asarray(index, dtype=np.int64)
+        return index % self.nx, (index // self.nx) % self.ny, index // (self.nx * self.ny)
+
+    def check_cell(self, cell, what: str = "cell") -> tuple[int, ...]:
+        """Validate an (ix, iy) or (ix, iy, iz) cell; returns the graph's form of it. On a layered
+        map a cell without iz is in the lowest layer (where a flight takes off and lands)."""
+        values = tuple(int(v) for v in cell)
+        if len(values) not in (2, 3):
+            raise InputError(f"{','.join(map(str, values))}: expected IX,IY or IX,IY,IZ", key=what)
+        ix, iy = values[:2]
+        iz = values[2] if len(values) == 3 else 0
+        if len(values) == 3 and not self.layered and iz != 0:
+            raise InputError(f"{ix},{iy},{iz}: the map has a single altitude (iz 0 only); give IX,IY", key=what)
+        if not (0 <= ix < self.nx and 0 <= iy < self.ny and 0 <= iz < self.nz):
+            z_range = f", iz 0..{self.nz - 1}" if self.layered else ""
+            raise InputError(f"{','.join(map(str, values))} is outside the grid (ix 0..{self.nx - 1}, "
+                             f"iy 0..{self.ny - 1}{z_range})", key=what)
+        if self.blocked[self.index(ix, iy, iz)]:
+            where = f" at {self.altitude_m[iz]:g} m" if np.isfinite(self.altitude_m[iz]) else ""
+            raise InputError(f"{','.join(map(str, values))} lies inside a building{where}; choose an open cell",
+                             key=what)
+        return (ix, iy, iz) if self.layered else (ix, iy)
+
+    def nearest_open(self, cell) -> tuple[int, ...]:
+        """``cell`` if it is open, else the open cell of its layer nearest to it (ties: lowest
+        index), so that default cells never lie inside a building."""
+        values = tuple(int(v) for v in cell)
+        ix, iy = values[:2]
+        iz = values[2] if len(values) > 2 else 0
+        layer_blocked = self.blocked.reshape(self.nz, self.ny, self.nx)[iz]
+        if not layer_blocked[iy, ix]:
+            return (ix, iy, iz) if self.layered else (ix, iy)
+        oy, ox = np.nonzero(~layer_blocked)
+        if len(ox) == 0:
+            raise InputError(f"every cell of layer {iz} lies inside a building")
+        k = int(np.argmin((ox - ix) ** 2 + (oy - iy) ** 2))
+        return (int(ox[k]), int(oy[k]), iz) if self.layered else (int(ox[k]), int(oy[k]))
+
+    def default_cells(self) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The paper's A and B on this grid (:func:`default_start_goal`), in the lowest layer,
+        moved to the nearest open cell where a building stands."""
+        start, goal = default_start_goal(self.nx, self.ny)
+        return self.nearest_open(start), self.nearest_open(goal)
 
     def step(self, index: int, action: int) -> int | None:
-        """The cell reached from ``index`` by ``action`` (0..3 = E, W, N, S), None off the grid."""
-        ix, iy = self.cell(index)
-        dx, dy = MOVES[action]
-        jx, jy = ix + dx, iy + dy
-        if 0 <= jx < self.nx and 0 <= jy < self.ny:
-            return self.index(jx, jy)
+        """The cell reached from ``index`` by ``action`` (see :data:`MOVES`), None off the grid
+        or inside a building."""
+        ix, iy, iz = (int(v[()]) for v in self.xyz(index))
+        dx, dy, dz = MOVES[action]
+        jx, jy, jz = ix + dx, iy + dy, iz + dz
+        if 0 <= jx < self.nx and 0 <= jy < self.ny and 0 <= jz < self.nz:
+            target = self.index(jx, jy, jz)
+            return None if self.blocked[target] else target
         return None
 
     # ---- costs ---------------------------------------------------------------------------
@@ -154,29 +225,51 @@ class GridGraph:
         return np.maximum(self.sinr_db, self.weights.sinr_floor_db)
 
     @cached_property
-    def entry_cost_s(self) -> np.ndarray:
-        """(num_cells,) the part of a move's cost that depends only on the cell entered [s]."""
+    def shortfall_cost_s(self) -> np.ndarray:
+        """(num_cells,) the SINR part of the cost of entering each cell [s]."""
         w = self.weights
-        shortfall_db = np.maximum(0.0, w.sinr_target_db - self.sinr_for_cost_db)
-        return self.cell_m / w.speed_mps + w.w_sinr_s_per_db * shortfall_db
+        return w.w_sinr_s_per_db * np.maximum(0.0, w.sinr_target_db - self.sinr_for_cost_db)
+
+    @property
+    def horizontal_move_s(self) -> float:
+        """Flight time of one horizontal move [s]."""
+        return self.cell_m / self.weights.speed_mps
+
+    @cached_property
+    def layer_spacing_m(self) -> np.ndarray:
+        """(nz - 1,) height from each layer to the next [m]."""
+        return np.diff(self.altitude_m)
+
+    def flight_time_s(self, u, v):
+        """Flight time of the moves u -> v [s] (indices; scalars or arrays)."""
+        u, v = np.asarray(u), np.asarray(v)
+        if not self.layered:
+            return np.full(np.shape(v), self.horizontal_move_s) if np.ndim(v) else self.horizontal_move_s
+        zu, zv = u // (self.nx * self.ny), v // (self.nx * self.ny)
+        dz_m = np.abs(self.altitude_m[zv] - self.altitude_m[zu])
+        speed = np.where(zv > zu, self.weights.climb_mps, self.weights.descent_mps)
+        return np.where(zu == zv, self.horizontal_move_s, dz_m / speed)
 
     def move_cost_s(self, u, v):
         """Cost of the moves u -> v [s] (indices; scalars or arrays)."""
         u, v = np.asarray(u), np.asarray(v)
         handover = self.serving[u] != self.serving[v]
-        return self.entry_cost_s[v] + self.weights.w_handover_s * handover
+        return self.flight_time_s(u, v) + self.shortfall_cost_s[v] + self.weights.w_handover_s * handover
 
     @cached_property
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
-        """(u, v) index arrays of every move inside the grid."""
-        ix, iy = np.meshgrid(np.arange(self.nx), np.arange(self.ny))
-        ix, iy = ix.ravel(), iy.ravel()
+        """(u, v) index arrays of every move inside the grid and outside buildings."""
+        iz, iy, ix = np.meshgrid(np.arange(self.nz), np.arange(self.ny), np.arange(self.nx), indexing="ij")
+        ix, iy, iz = ix.ravel(), iy.ravel(), iz.ravel()
         us, vs = [], []
-        for dx, dy in MOVES:
-            jx, jy = ix + dx, iy + dy
-            ok = (jx >= 0) & (jx < self.nx) & (jy >= 0) & (jy < self.ny)
-            us.append(iy[ok] * self.nx + ix[ok])
-            vs.append(jy[ok] * self.nx + jx[ok])
+        for dx, dy, dz in MOVES[: self.num_actions]:
+            jx, jy, jz = ix + dx, iy + dy, iz + dz
+            ok = (jx >= 0) & (jx < self.nx) & (jy >= 0) & (jy < self.ny) & (jz >= 0) & (jz < self.nz)
+            u = (iz[ok] * self.ny + iy[ok]) * self.nx + ix[ok]
+            v = (jz[ok] * self.ny + jy[ok]) * self.nx + jx[ok]
+            open_ = ~self.blocked[u] & ~self.blocked[v]
+            us.append(u[open_])
+            vs.append(v[open_])
         return np.concatenate(us), np.concatenate(vs)
 
     def path_cost_s(self, path_indices) -> float:

@@ -34,8 +34,8 @@ METRICS_COLUMNS = ("episode", "return", "length", "reached", "handovers", "avg_s
 class EnvConfig:
     """How the environment of a run is made (recorded in ``config.json``).
 
-    channel_map : path of the ChannelMap (.npz); start, goal : (ix, iy), None for the paper's
-    A and B; reward : ``cost`` or ``paper``; goal_bonus : paper reward at d + rho = 0;
+    channel_map : path of the ChannelMap (.npz); start, goal : (ix, iy) or (ix, iy, iz), None
+    for the paper's A and B (in the lowest layer of a layered map); reward : ``cost`` or ``paper``; goal_bonus : paper reward at d + rho = 0;
     max_episode_steps : truncation; include_goal, sinr_patch, include_serving : observation
     extras (see :class:`planner.env.UavGridEnv`); weights : the CostWeights as a dict.
     """
@@ -56,9 +56,9 @@ class EnvConfig:
             raise InputError(f"must be a file name, got {self.channel_map!r}", key="channel_map")
         for key in ("start", "goal"):
             cell = getattr(self, key)
-            if cell is not None and not (isinstance(cell, (tuple, list)) and len(cell) == 2 and all(
+            if cell is not None and not (isinstance(cell, (tuple, list)) and len(cell) in (2, 3) and all(
                     isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0 for v in cell)):
-                raise InputError(f"must be two non-negative integers (ix, iy), got {cell!r}", key=key)
+                raise InputError(f"must be two or three non-negative integers (ix, iy[, iz]), got {cell!r}", key=key)
         if self.reward not in REWARDS:
             raise InputError(f"must be one of {', '.join(REWARDS)}, got {self.reward!r}", key="reward")
         for key in ("include_goal", "include_serving"):
@@ -90,12 +90,17 @@ class VectorGrid:
     from ``env.P``, and ``obs_table[s]`` from its observation of cell ``s``.
 
     Exploring starts: a share ``exploring_starts`` of the episodes begins in a uniformly random
-    cell other than the goal (drawn with ``rng``) instead of the env's start, so that the goal is
-    found early; every episode says whether it began at the start (``from_start``).
+    open cell other than the goal (drawn with ``rng``) instead of the env's start, so that the
+    goal is found early; every episode says whether it began at the start (``from_start``).
+    With ``curriculum`` > 0 (a reverse curriculum, Florensa et al. 2017) those cells are drawn
+    among the ones at most r moves from the goal, r growing linearly from 1 to the farthest
+    cell over the first ``curriculum`` share of training (``progress``, set by the training
+    loop): on large or layered grids a random walk from a random cell seldom finds the one goal
+    cell, starts near it do, and the values spread back from there.
     """
 
     def __init__(self, env: UavGridEnv, num_envs: int, max_episode_steps: int,
-                 exploring_starts: float = 0.0, rng: np.random.Generator | None = None):
+                 exploring_starts: float = 0.0, rng: np.random.Generator | None = None, curriculum: float = 0.0):
         n, num_actions = env.graph.num_cells, env.action_space.n
         self.env = env
         self.next_cell = np.zeros((n, num_actions), dtype=np.int64)
@@ -110,6 +115,14 @@ class VectorGrid:
         self.sinr_db = env.graph.sinr_db
         self.start = env.graph.index(*env.start)
         self.goal = env.graph.index(*env.goal)
+        self.open_cells = np.flatnonzero(~env.graph.blocked & (np.arange(n) != self.goal))
+        self.curriculum, self.progress = float(curriculum), 0.0
+        if self.curriculum > 0:
+            moves = moves_to_goal(env)
+            reachable = self.open_cells[np.isfinite(moves[self.open_cells])]
+            order = np.argsort(moves[reachable], kind="stable")
+            self.by_distance = reachable[order]  # open cells, nearest to the goal first
+            self.sorted_moves = moves[reachable][order]
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
         self.exploring_starts, self.rng = exploring_starts, rng or np.random.default_rng(0)
         self.cell = np.full(num_envs, self.start)
@@ -181,10 +194,24 @@ class VectorGrid:
     def _reset_copy(self, i: int) -> None:
         random_start = self.exploring_starts > 0 and self.rng.random() < self.exploring_starts
         cell = self.start
-        if random_start:
-            cell = int(self.rng.integers(0, len(self.obs_table) - 1))
-            cell += cell >= self.goal  # any cell but the goal
+        if random_start and self.curriculum > 0:
+            radius = 1.0 + min(1.0, self.progress / self.curriculum) * (self.sorted_moves[-1] - 1.0)
+            count = max(1, int(np.searchsorted(self.sorted_moves, radius, side="right")))
+            cell = int(self.by_distance[self.rng.integers(0, count)])
+        elif random_start:
+            cell = int(self.open_cells[self.rng.integers(0, len(self.open_cells))])  # any open cell but the goal
         self.cell[i], self.from_start[i] = cell, not random_start
+
+
+def moves_to_goal(env: UavGridEnv) -> np.ndarray:
+    """(num_cells,) fewest moves from each cell to the env's goal (inf where buildings cut it off)."""
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    graph = env.graph
+    u, v = graph.edges
+    matrix = scipy.sparse.csr_matrix((np.ones(len(u)), (v, u)), shape=(graph.num_cells, graph.num_cells))
+    return scipy.sparse.csgraph.shortest_path(matrix, unweighted=True, indices=graph.index(*env.goal))
 
 
 class FourierFeatures(nn.Module):
@@ -239,7 +266,7 @@ class VectorAgent:
         self.rng = seed_everything(config.seed)
         if vec is None:
             vec = VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
-                             config.exploring_starts, self.rng)
+                             config.exploring_starts, self.rng, curriculum=getattr(config, "curriculum", 0.0))
         else:
             self.rng = vec.rng
         self.vec = vec
@@ -329,9 +356,10 @@ def config_from_json(cls, data: dict, *, source: str | None = None):
             for key in ("start", "goal"):
                 if env.get(key) is not None:
                     cell = env[key]
-                    if not (isinstance(cell, (list, tuple)) and len(cell) == 2
+                    if not (isinstance(cell, (list, tuple)) and len(cell) in (2, 3)
                             and all(isinstance(v, int) and not isinstance(v, bool) for v in cell)):
-                        raise InputError(f"must be two integers [ix, iy], got {cell!r}", key=f"env.{key}")
+                        raise InputError(f"must be two or three integers [ix, iy(, iz)], got {cell!r}",
+                                         key=f"env.{key}")
                     env[key] = tuple(cell)
             values["env"] = EnvConfig(**env)
         if "hidden" in values:
@@ -653,6 +681,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
         # every step of the copies finishes an episode at least every episode_steps steps, so this
         # loop ends after at most episodes * episode_steps steps
         while counters["episodes"] < config.episodes:
+            agent.vec.progress = counters["episodes"] / config.episodes
             finished = agent.step(counters["episodes"])
             counters["env_steps"] += agent.vec.num_envs
             for episode in finished[: config.episodes - counters["episodes"]]:

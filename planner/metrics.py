@@ -9,7 +9,7 @@ import numpy as np
 
 from maps.fileio import write_json_atomic
 
-from .graph import GridGraph
+from .graph import GridGraph, default_start_goal  # noqa: F401 (default_start_goal: re-exported)
 
 #: SINR below which a cell counts as an outage [dB]: around -5 dB NR's control channels
 #: (PDCCH at its highest aggregation level) stop decoding reliably.
@@ -18,8 +18,8 @@ DEFAULT_OUTAGE_THRESHOLD_DB = -5.0
 
 def path_metrics(
     graph: GridGraph,
-    path: list[tuple[int, int]],
-    goal: tuple[int, int],
+    path: list[tuple[int, ...]],
+    goal: tuple[int, ...],
     outage_threshold_db: float = DEFAULT_OUTAGE_THRESHOLD_DB,
 ) -> dict:
     """Metrics of ``path`` (cells, start and end included) on ``graph``'s channel map.
@@ -27,29 +27,52 @@ def path_metrics(
     Returns a dict: ``avg_sinr_db`` (mean of the SINR in dB over the visited cells some station
     covers, both ends included; null if none is covered), ``min_sinr_db`` (over the same
     cells), ``uncovered_cells`` (visited cells no station reaches, counted in neither average
-    nor minimum but in the outage and the cost), ``handovers``, ``distance_km``,
-    ``flight_time_s``, ``outage_fraction`` (share of visited cells with SINR below
-    ``outage_threshold_db``, uncovered cells included), ``outage_threshold_db``, ``num_moves``,
-    ``reached`` (path ends at ``goal``) and ``cost`` [s].
+    nor minimum but in the outage and the cost), ``handovers``, ``distance_km`` (along the path,
+    vertical moves included), ``horizontal_km``, ``climb_m``, ``descent_m``, ``flight_time_s``
+    (horizontal moves at ``speed_mps``, vertical ones at ``climb_mps`` / ``descent_mps``),
+    ``time_per_altitude_s`` (flight time of the horizontal moves at each altitude above the
+    ground [m]; vertical moves under ``"climb"`` and ``"descent"``), ``outage_fraction`` (share
+    of visited cells with SINR below ``outage_threshold_db``, uncovered cells included),
+    ``outage_threshold_db``, ``num_moves``, ``reached`` (path ends at ``goal``) and ``cost`` [s].
     """
     indices = np.array([graph.index(*c) for c in path], dtype=np.int64)
     sinr = graph.sinr_db[indices]
     serving = graph.serving[indices]
     covered = np.isfinite(sinr)
-    num_moves = len(path) - 1
-    distance_m = num_moves * graph.cell_m
+    u, v = indices[:-1], indices[1:]
+    layer = graph.nx * graph.ny
+    zu, zv = u // layer, v // layer
+    horizontal = zu == zv
+    seconds = np.asarray(graph.flight_time_s(u, v), dtype=float) if len(u) else np.zeros(0)
+    seconds = np.broadcast_to(seconds, u.shape)
+    rise_m = graph.altitude_m[zv] - graph.altitude_m[zu] if graph.layered else np.zeros(len(u))
+    horizontal_m = float(np.sum(horizontal)) * graph.cell_m
+    climb_m, descent_m = float(np.sum(rise_m[rise_m > 0])), float(np.sum(-rise_m[rise_m < 0]))
+    per_altitude = {}
+    for iz in np.unique(zu[horizontal]):
+        altitude = graph.altitude_m[iz]
+        key = f"{altitude:g}" if np.isfinite(altitude) else f"layer {iz}"
+        per_altitude[key] = float(np.sum(seconds[horizontal & (zu == iz)]))
+    if graph.layered:
+        per_altitude["climb"] = float(np.sum(seconds[rise_m > 0]))
+        per_altitude["descent"] = float(np.sum(seconds[rise_m < 0]))
     return {
         "avg_sinr_db": float(np.mean(sinr[covered])) if covered.any() else None,
         "min_sinr_db": float(np.min(sinr[covered])) if covered.any() else None,
         "uncovered_cells": int(np.sum(~covered)),
         "handovers": int(np.sum(serving[1:] != serving[:-1])),
-        "distance_km": distance_m / 1000.0,
-        "flight_time_s": distance_m / graph.weights.speed_mps,
+        "distance_km": (horizontal_m + climb_m + descent_m) / 1000.0,
+        "horizontal_km": horizontal_m / 1000.0,
+        "climb_m": climb_m,
+        "descent_m": descent_m,
+        "flight_time_s": float(np.sum(seconds)),
+        "time_per_altitude_s": per_altitude,
         "outage_fraction": float(np.mean(sinr < outage_threshold_db)),
         "outage_threshold_db": float(outage_threshold_db),
-        "num_moves": int(num_moves),
+        "num_moves": int(len(path) - 1),
         "reached": bool(tuple(path[-1]) == tuple(goal)),
         "cost": graph.path_cost_s(indices),
+        "path_altitude_m": [float(a) if np.isfinite(a) else None for a in graph.altitude_m[indices // layer]],
     }
 
 
@@ -57,15 +80,15 @@ def path_metrics(
 class Plan:
     """A planned path with what made it and how it flies.
 
-    method : planner name; start, goal : (ix, iy); path : list of (ix, iy); cost : total move
+    method : planner name; start, goal : (ix, iy) or (ix, iy, iz); path : list of cells; cost : total move
     cost [s]; cost_weights : the CostWeights as a dict; metrics : :func:`path_metrics`;
     provenance : channel map file, its source and the sinroute version.
     """
 
     method: str
-    start: tuple[int, int]
-    goal: tuple[int, int]
-    path: list[tuple[int, int]]
+    start: tuple[int, ...]
+    goal: tuple[int, ...]
+    path: list[tuple[int, ...]]
     cost: float
     cost_weights: dict
     metrics: dict
@@ -89,24 +112,15 @@ class Plan:
 
 def make_plan(graph: GridGraph, method: str, start, goal, path, *, outage_threshold_db=DEFAULT_OUTAGE_THRESHOLD_DB, provenance=None) -> Plan:
     """Wrap a path into a :class:`Plan` with its metrics."""
+    start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
     metrics = path_metrics(graph, path, goal, outage_threshold_db)
     return Plan(
         method=method,
-        start=tuple(start),
-        goal=tuple(goal),
+        start=start,
+        goal=goal,
         path=[tuple(int(v) for v in c) for c in path],
         cost=metrics["cost"],
         cost_weights=graph.weights.to_dict(),
         metrics=metrics,
         provenance=provenance or {},
     )
-
-
-def default_start_goal(nx: int, ny: int) -> tuple[tuple[int, int], tuple[int, int]]:
-    """The paper's A and B: (6, 19) and (12, 0) on its 20 x 20 grid, B - A = +300 m east,
-    -950 m north. On another grid, the same relative places: A in the top row at 6/19 of the
-    width, B in the bottom row at 12/19."""
-    if nx < 1 or ny < 1:
-        raise ValueError("empty grid")
-    scale = (nx - 1) / 19.0
-    return (int(round(6 * scale)), ny - 1), (int(round(12 * scale)), 0)

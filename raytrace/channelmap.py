@@ -6,6 +6,15 @@ Stored: powers, geometry, radio settings and ``meta``; derived on demand and nev
 
     SINR = P_serving / (noise + sum of the other stations' powers)
     serving = the station of highest SINR (= of highest received power), -1 where none reaches.
+
+A map holds one flight altitude (``rx_power_dbm`` of shape (num_tx, ny, nx)) or several
+altitude layers ((num_tx, nz, ny, nx), with ``altitude_m`` (nz,) the layers' heights above the
+ground, increasing). The derived arrays have the power's shape without the transmitter axis;
+``sinr_db_layers`` and ``serving_layers`` are always (nz, ny, nx), so that code for layered
+maps serves single-altitude maps as the nz = 1 case.
+
+Files: schema version 2 adds ``altitude_m``; files of version 1 (single altitude, no
+``altitude_m``) still load.
 """
 
 from __future__ import annotations
@@ -26,7 +35,11 @@ from maps.fileio import atomic_path, json_safe, require_file
 
 from .physics import dbm_to_w, w_to_dbm
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Schema versions this sinroute reads (1: before altitude layers).
+READABLE_SCHEMA_VERSIONS = (1, 2)
+#: Most altitude layers of one map.
+MAX_LAYERS = 64
 _ARRAY_FIELDS = ("x_m", "y_m", "z_m", "rx_power_dbm", "tx_names", "tx_xyz_m", "tx_power_dbm")
 _SCALAR_FIELDS = ("frequency_hz", "bandwidth_hz", "noise_figure_db", "noise_dbm")
 
@@ -69,9 +82,10 @@ class ChannelMap:
         Cell-centre x coordinates [m], increasing and evenly spaced.
     y_m : (ny,) float
         Cell-centre y coordinates [m], increasing and evenly spaced.
-    z_m : float or (ny, nx) float
-        Receiver altitude [m]; per cell where receivers follow the terrain.
-    rx_power_dbm : (num_tx, ny, nx) float
+    z_m : float, (ny, nx), (nz,) or (nz, ny, nx) float
+        Receiver height [m] in the map's frame: one value, or per cell where receivers follow
+        the terrain; on a layered map one value per layer, or per layer and cell.
+    rx_power_dbm : (num_tx, ny, nx) or (num_tx, nz, ny, nx) float
         Received power [dBm]; ``-inf`` where no path reaches.
     tx_names : (num_tx,) str
     tx_xyz_m : (num_tx, 3) float
@@ -90,6 +104,13 @@ class ChannelMap:
         Receivers that do not form a grid (an InSite route or scattered points) [m]. Then the
         map has ny = 1, nx = num_points, ``x_m`` is the receiver index 0..num_points-1 and
         ``y_m`` is [0]; :attr:`is_grid` is False and the planner refuses the map.
+    altitude_m : (nz,) float or None
+        Heights of the altitude layers above the ground [m], increasing; required on a layered
+        map, optional (one value) on a single-altitude one, None where unknown (an InSite grid
+        given in absolute heights).
+    blocked : bool array shaped as :attr:`sinr_db`, or None
+        Cells a UAV cannot fly through: the receiver lies inside or under a building (the
+        tracer's roofs above it). None: every cell is open (sources that do not know).
     """
 
     x_m: np.ndarray
@@ -105,6 +126,8 @@ class ChannelMap:
     noise_dbm: float
     meta: dict = field(default_factory=dict)
     points_xyz_m: np.ndarray | None = None
+    altitude_m: np.ndarray | None = None
+    blocked: np.ndarray | None = None
 
     def __post_init__(self):
         set_ = object.__setattr__
@@ -114,6 +137,13 @@ class ChannelMap:
         set_(self, "tx_names", np.asarray(self.tx_names, dtype=str).reshape(-1))
         for name in _SCALAR_FIELDS:
             set_(self, name, _float_scalar(getattr(self, name), name))
+        if self.altitude_m is not None:
+            set_(self, "altitude_m", _float_array(self.altitude_m, "altitude_m").reshape(-1))
+        if self.blocked is not None:
+            blocked = np.asarray(self.blocked)
+            if blocked.dtype.kind not in "bui":
+                raise InputError("must be true/false per cell", key="blocked")
+            set_(self, "blocked", blocked.astype(bool))
         if not isinstance(self.meta, dict):
             raise InputError(f"must be a JSON object, got {type(self.meta).__name__}", key="meta")
         self._check()
@@ -126,15 +156,28 @@ class ChannelMap:
         names = self.tx_names.tolist()
         if len(set(names)) != len(names) or any(not n.strip() for n in names):
             raise InputError("transmitter names must be non-empty and distinct", key="tx_names")
-        if self.rx_power_dbm.shape != (num_tx, ny, nx):
+        layered = self.rx_power_dbm.ndim == 4
+        nz = self.rx_power_dbm.shape[1] if layered else 1
+        if self.rx_power_dbm.shape not in ((num_tx, ny, nx), (num_tx, nz, ny, nx)):
             raise InputError(
-                f"has shape {self.rx_power_dbm.shape}, expected (num_tx, ny, nx) = {(num_tx, ny, nx)}",
-                key="rx_power_dbm")
+                f"has shape {self.rx_power_dbm.shape}, expected (num_tx, ny, nx) = {(num_tx, ny, nx)} or, with "
+                f"altitude layers, (num_tx, nz, ny, nx)", key="rx_power_dbm")
+        if layered and not 1 <= nz <= MAX_LAYERS:
+            raise InputError(f"a map holds 1 to {MAX_LAYERS} altitude layers, got {nz}", key="rx_power_dbm")
+        if layered and self.altitude_m is None:
+            raise InputError("a layered map needs the layers' heights above the ground", key="altitude_m")
+        if self.altitude_m is not None:
+            alt = self.altitude_m
+            if alt.shape != (nz,) or not np.all(np.isfinite(alt)) or np.any(alt <= 0) or np.any(np.diff(alt) <= 0) \
+                    or np.any(alt > LIMITS["coordinate_m"]):
+                raise InputError(f"must be {nz} increasing heights above the ground, > 0 m, one per layer; got "
+                                 f"{np.round(alt, 3).tolist()}", key="altitude_m")
         if self.tx_xyz_m.shape != (num_tx, 3) or self.tx_power_dbm.shape != (num_tx,):
             raise InputError("tx_names, tx_xyz_m and tx_power_dbm disagree on the number of transmitters",
                              key="tx_xyz_m")
-        if self.z_m.shape not in ((), (ny, nx)):
-            raise InputError(f"must be a scalar or (ny, nx) = {(ny, nx)}, got shape {self.z_m.shape}", key="z_m")
+        allowed_z = ((), (nz,), (nz, ny, nx)) if layered else ((), (ny, nx))
+        if self.z_m.shape not in allowed_z:
+            raise InputError(f"must have one of the shapes {allowed_z}, got {self.z_m.shape}", key="z_m")
         for name, axis in (("x_m", self.x_m), ("y_m", self.y_m)):
             if axis.ndim != 1 or len(axis) == 0 or not np.all(np.isfinite(axis)) or np.any(np.diff(axis) <= 0):
                 raise InputError("must be a non-empty increasing 1-D array of finite coordinates [m]", key=name)
@@ -148,10 +191,14 @@ class ChannelMap:
             if points.size % 3:
                 raise InputError("must have three coordinates per receiver point", key="points_xyz_m")
             set_(self, "points_xyz_m", points.reshape(-1, 3))
-            if ny != 1 or len(self.points_xyz_m) != nx:
-                raise InputError("a points map has ny = 1 and one points_xyz_m row per receiver", key="points_xyz_m")
+            if ny != 1 or len(self.points_xyz_m) != nx or layered:
+                raise InputError("a points map has one layer, ny = 1 and one points_xyz_m row per receiver",
+                                 key="points_xyz_m")
             if not np.all(np.isfinite(self.points_xyz_m)):
                 raise InputError("receiver points must have finite coordinates [m]", key="points_xyz_m")
+        if self.blocked is not None and self.blocked.shape != self.rx_power_dbm.shape[1:]:
+            raise InputError(f"must have the shape {self.rx_power_dbm.shape[1:]} of one layer set of cells, got "
+                             f"{self.blocked.shape}", key="blocked")
         power = self.rx_power_dbm
         if np.any(np.isnan(power)) or np.any(power == np.inf):
             raise InputError("holds NaN or +inf; use -inf for 'no path'", key="rx_power_dbm")
@@ -191,6 +238,78 @@ class ChannelMap:
         return int(len(self.y_m))
 
     @property
+    def nz(self) -> int:
+        """Number of altitude layers (1 for a single-altitude map)."""
+        return int(self.rx_power_dbm.shape[1]) if self.rx_power_dbm.ndim == 4 else 1
+
+    @property
+    def is_layered(self) -> bool:
+        """Whether the powers have a layer axis (even one of length 1)."""
+        return self.rx_power_dbm.ndim == 4
+
+    @property
+    def power_layers_dbm(self) -> np.ndarray:
+        """(num_tx, nz, ny, nx) received power [dBm] (a view; nz = 1 for a single altitude)."""
+        return self.rx_power_dbm if self.is_layered else self.rx_power_dbm[:, None]
+
+    @property
+    def z_layers_m(self) -> np.ndarray:
+        """(nz, ny, nx) receiver heights in the map's frame [m]."""
+        z = self.z_m
+        if self.is_layered:
+            z = z if z.ndim != 1 else z[:, None, None]
+            return np.broadcast_to(z, (self.nz, self.ny, self.nx))
+        return np.broadcast_to(z, (self.ny, self.nx))[None]
+
+    def layer(self, iz: int) -> ChannelMap:
+        """The single-altitude map of layer ``iz``."""
+        if not 0 <= iz < self.nz:
+            raise InputError(f"layer {iz} does not exist (iz 0..{self.nz - 1})", key="iz")
+        if not self.is_layered:
+            return self
+        z = self.z_m if self.z_m.ndim == 0 else self.z_m[iz]
+        return replace(self, rx_power_dbm=self.rx_power_dbm[:, iz], z_m=z, altitude_m=self.altitude_m[iz:iz + 1],
+                       blocked=None if self.blocked is None else self.blocked[iz],
+                       meta={**self.meta, "layer": {"iz": int(iz), "altitude_m": float(self.altitude_m[iz])}})
+
+    def layer_at(self, altitude_m: float) -> int:
+        """Index of the layer ``altitude_m`` above the ground (within 1 cm), or an InputError
+        listing the layers."""
+        if self.altitude_m is None:
+            raise InputError("this map does not know its altitude above the ground", key="--altitude-m")
+        close = np.flatnonzero(np.abs(self.altitude_m - altitude_m) <= 0.01)
+        if len(close) == 0:
+            raise InputError(f"no layer at {altitude_m:g} m; the map's layers are at "
+                             f"{', '.join(f'{a:g}' for a in self.altitude_m)} m", key="--altitude-m")
+        return int(close[0])
+
+    @classmethod
+    def stack_layers(cls, maps: list[ChannelMap], meta: dict | None = None) -> ChannelMap:
+        """One layered map from single-altitude maps of the same grid and stations, ordered by
+        their ``altitude_m``."""
+        if not maps:
+            raise InputError("no layers to stack")
+        first = maps[0]
+        for m in maps:
+            if m.is_layered or m.altitude_m is None or not m.is_grid:
+                raise InputError("only single-altitude grid maps with a known altitude can be stacked")
+            if m.nx != first.nx or m.ny != first.ny or not (np.allclose(m.x_m, first.x_m, atol=1e-3)
+                                                          and np.allclose(m.y_m, first.y_m, atol=1e-3)):
+                raise InputError("the layers do not share one x-y grid")
+            if m.tx_names.tolist() != first.tx_names.tolist():
+                raise InputError("the layers do not have the same transmitters")
+        order = np.argsort([float(m.altitude_m[0]) for m in maps], kind="stable")
+        maps = [maps[i] for i in order]
+        z = np.stack([np.broadcast_to(m.z_m, (first.ny, first.nx)) for m in maps])
+        z = z[:, 0, 0].copy() if np.ptp(z, axis=(1, 2)).max() < 1e-9 else z
+        blocked = None
+        if any(m.blocked is not None for m in maps):
+            blocked = np.stack([np.zeros((first.ny, first.nx), bool) if m.blocked is None else m.blocked for m in maps])
+        return replace(first, rx_power_dbm=np.stack([m.rx_power_dbm for m in maps], axis=1), z_m=z, blocked=blocked,
+                       altitude_m=np.array([float(m.altitude_m[0]) for m in maps]),
+                       meta=meta if meta is not None else first.meta)
+
+    @property
     def cell_m(self) -> float:
         """Cell side [m] (spacing of ``x_m``; equal to that of ``y_m`` on a square grid)."""
         for axis in (self.x_m, self.y_m):
@@ -219,16 +338,17 @@ class ChannelMap:
             raise InputError("only a grid map can be subsampled (this one holds scattered points)")
         if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
             raise InputError(f"the step must be a positive integer, got {step!r}")
-        z = self.z_m if self.z_m.ndim == 0 else self.z_m[::step, ::step]
+        z = self.z_m if self.z_m.ndim < 2 else self.z_m[..., ::step, ::step]
         return replace(self, x_m=self.x_m[::step], y_m=self.y_m[::step], z_m=z,
-                       rx_power_dbm=self.rx_power_dbm[:, ::step, ::step],
+                       rx_power_dbm=self.rx_power_dbm[..., ::step, ::step],
+                       blocked=None if self.blocked is None else self.blocked[..., ::step, ::step],
                        meta={**self.meta, "subsampled": {"step": int(step), "from": [self.nx, self.ny]}})
 
     # ---- derived -------------------------------------------------------------------------
 
     @cached_property
     def rx_power_w(self) -> np.ndarray:
-        """(num_tx, ny, nx) received power [W]."""
+        """Received power [W], shaped as ``rx_power_dbm``."""
         return dbm_to_w(self.rx_power_dbm)
 
     @cached_property
@@ -238,29 +358,48 @@ class ChannelMap:
 
     @cached_property
     def serving(self) -> np.ndarray:
-        """(ny, nx) int: index of the serving station (highest SINR), -1 where none reaches."""
+        """(ny, nx) or (nz, ny, nx) int: index of the serving station (highest SINR), -1 where
+        none reaches."""
         power_w = self.rx_power_w
         best = np.argmax(power_w, axis=0)
         return np.where(power_w.max(axis=0) > 0, best, -1).astype(np.int64)
 
     @cached_property
     def sinr_db(self) -> np.ndarray:
-        """(ny, nx) SINR of the serving station [dB]; -inf where none reaches."""
+        """(ny, nx) or (nz, ny, nx) SINR of the serving station [dB]; -inf where none reaches."""
         return w_to_dbm(self.sinr_linear) - 30.0
 
     @cached_property
     def sinr_linear(self) -> np.ndarray:
-        """(ny, nx) SINR of the serving station (linear ratio); 0 where none reaches."""
+        """SINR of the serving station (linear ratio), shaped as :attr:`sinr_db`; 0 where none reaches."""
         power_w = self.rx_power_w
         best_w = power_w.max(axis=0)
         interference_w = power_w.sum(axis=0) - best_w
         return best_w / (self.noise_w + interference_w)
 
+    @property
+    def sinr_db_layers(self) -> np.ndarray:
+        """(nz, ny, nx) SINR [dB] (nz = 1 for a single altitude)."""
+        return self.sinr_db.reshape(self.nz, self.ny, self.nx)
+
+    @property
+    def serving_layers(self) -> np.ndarray:
+        """(nz, ny, nx) serving station (nz = 1 for a single altitude)."""
+        return self.serving.reshape(self.nz, self.ny, self.nx)
+
+    @property
+    def blocked_layers(self) -> np.ndarray:
+        """(nz, ny, nx) bool: cells a UAV cannot fly through (all False when unknown)."""
+        if self.blocked is None:
+            return np.zeros((self.nz, self.ny, self.nx), dtype=bool)
+        return self.blocked.reshape(self.nz, self.ny, self.nx)
+
     def summary(self) -> dict:
-        """JSON-ready description, as ``sinroute info`` prints it."""
+        """JSON-ready description, as ``sinroute info`` prints it; a layered map also lists its
+        layers with their SINR and coverage."""
         sinr = self.sinr_db
         finite = sinr[np.isfinite(sinr)]
-        return {
+        out = {
             "kind": "channel_map",
             "source": self.meta.get("source"),
             "layout": "grid" if self.is_grid else f"{self.nx} points (not a grid)",
@@ -271,6 +410,8 @@ class ChannelMap:
                 "x_range_m": [float(self.x_m[0]), float(self.x_m[-1])],
                 "y_range_m": [float(self.y_m[0]), float(self.y_m[-1])],
                 "z_m": float(self.z_m) if self.z_m.ndim == 0 else [float(self.z_m.min()), float(self.z_m.max())],
+                "nz": self.nz,
+                "altitude_m": None if self.altitude_m is None else [float(a) for a in self.altitude_m],
             },
             "num_tx": self.num_tx,
             "tx_names": self.tx_names.tolist(),
@@ -287,8 +428,21 @@ class ChannelMap:
                 else None
             ),
             "cells_without_coverage": int(np.sum(self.serving < 0)),
+            "cells_inside_buildings": int(self.blocked_layers.sum()),
             "serving_cells": {str(n): int(np.sum(self.serving == i)) for i, n in enumerate(self.tx_names)},
         }
+        if self.is_layered:
+            layers = []
+            for iz in range(self.nz):
+                s = self.sinr_db_layers[iz]
+                f = s[np.isfinite(s)]
+                layers.append({"iz": iz, "altitude_m": float(self.altitude_m[iz]),
+                               "sinr_db_median": round(float(np.median(f)), 3) if f.size else None,
+                               "sinr_db_p10": round(float(np.quantile(f, 0.1)), 3) if f.size else None,
+                               "cells_without_coverage": int(np.sum(self.serving_layers[iz] < 0)),
+                               "cells_inside_buildings": int(self.blocked_layers[iz].sum())})
+            out["layers"] = layers
+        return out
 
     # ---- files ---------------------------------------------------------------------------
 
@@ -304,6 +458,10 @@ class ChannelMap:
         arrays["meta"] = np.array(json.dumps(json_safe(self.meta), sort_keys=True, allow_nan=False))
         if self.points_xyz_m is not None:
             arrays["points_xyz_m"] = self.points_xyz_m
+        if self.altitude_m is not None:
+            arrays["altitude_m"] = self.altitude_m
+        if self.blocked is not None:
+            arrays["blocked"] = self.blocked
         with atomic_path(path, immediate=immediate, suffix=".npz") as tmp:
             np.savez_compressed(tmp, **arrays)
         return path
@@ -323,15 +481,20 @@ class ChannelMap:
         if version.ndim != 0 or version.dtype.kind not in "iu":
             raise InputError(f"schema_version must be one integer, got {version.dtype} of shape {version.shape}",
                              source=str(path))
-        if int(version) != SCHEMA_VERSION:
+        if int(version) not in READABLE_SCHEMA_VERSIONS:
             raise InputError(
-                f"schema_version {int(version)} is not supported (this sinroute reads {SCHEMA_VERSION})",
-                source=str(path))
+                f"schema_version {int(version)} is not supported (this sinroute reads "
+                f"{', '.join(map(str, READABLE_SCHEMA_VERSIONS))})", source=str(path))
         missing = [n for n in (*_ARRAY_FIELDS, *_SCALAR_FIELDS, "meta") if n not in contents]
         if missing:
             raise InputError(f"missing field(s): {', '.join(missing)}", source=str(path))
         kwargs = {name: contents[name] for name in (*_ARRAY_FIELDS, *_SCALAR_FIELDS)}
         kwargs["points_xyz_m"] = contents.get("points_xyz_m")
+        if int(version) >= 2:
+            kwargs["altitude_m"] = contents.get("altitude_m")
+            kwargs["blocked"] = contents.get("blocked")
+        elif kwargs["rx_power_dbm"].ndim != 3:
+            raise InputError("a schema_version 1 map has rx_power_dbm of shape (num_tx, ny, nx)", source=str(path))
         meta = contents["meta"]
         if meta.ndim != 0 or meta.dtype.kind != "U":
             raise InputError("meta must be one JSON string", source=str(path))

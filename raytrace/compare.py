@@ -1,7 +1,9 @@
 """Channel map against channel map: received power and SINR on the cells both grids share.
 
-Grids are aligned by coordinates (cell centres equal within 1 % of a cell); transmitters are
-matched by name, or by order when the names differ but the counts agree. Differences are A - B.
+Grids are aligned by coordinates (cell centres equal within 1 % of a cell) and, on layered
+maps, by altitude (layers within 1 cm; a map whose altitude is unknown is one layer that
+matches any); transmitters are matched by name, or by order when the names differ but the
+counts agree. Differences are A - B; layered maps are also compared layer by layer.
 """
 
 from __future__ import annotations
@@ -58,6 +60,31 @@ def common_cells(a: ChannelMap, b: ChannelMap):
     return ax, bx, ay, by
 
 
+def common_layers(a: ChannelMap, b: ChannelMap) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (la, lb) of the altitude layers two maps share (within 1 cm)."""
+    if a.altitude_m is None or b.altitude_m is None:
+        if a.nz != 1 or b.nz != 1:
+            raise InputError("a layered map can only be compared with a map whose altitudes are known")
+        return np.zeros(1, dtype=int), np.zeros(1, dtype=int)
+    la, lb = [], []
+    for i, altitude in enumerate(a.altitude_m):
+        close = np.flatnonzero(np.abs(b.altitude_m - altitude) <= 0.01)
+        if len(close):
+            la.append(i)
+            lb.append(int(close[0]))
+    if not la:
+        raise InputError(f"the maps share no altitude (A: {', '.join(f'{v:g}' for v in a.altitude_m)} m; "
+                         f"B: {', '.join(f'{v:g}' for v in b.altitude_m)} m)")
+    return np.array(la), np.array(lb)
+
+
+def _cube(m: ChannelMap, power: bool, layers, iy, ix) -> np.ndarray:
+    """The common cells of a map: powers (num_tx, nz, ny, nx) or SINR (nz, ny, nx)."""
+    if power:
+        return m.power_layers_dbm[:, layers][:, :, iy][:, :, :, ix]
+    return m.sinr_db_layers[layers][:, iy][:, :, ix]
+
+
 def match_transmitters(a: ChannelMap, b: ChannelMap) -> list[tuple[int, int]]:
     names_b = {n: j for j, n in enumerate(b.tx_names)}
     pairs = [(i, names_b[n]) for i, n in enumerate(a.tx_names) if n in names_b]
@@ -81,19 +108,16 @@ def _difference(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.where(both, np.where(both, u, 0.0) - np.where(both, v, 0.0), np.nan)
 
 
-def compare_channels(a: ChannelMap, b: ChannelMap) -> dict:
-    """Metrics of received power (per transmitter and over all) and of SINR and serving station."""
-    ax, bx, ay, by = common_cells(a, b)
-    pairs = match_transmitters(a, b)
-    pa = a.rx_power_dbm[:, ay][:, :, ax]  # [num_tx_a, ny_common, nx_common]
-    pb = b.rx_power_dbm[:, by][:, :, bx]
+def _channel_metrics(pa: np.ndarray, pb: np.ndarray, sa: np.ndarray, sb: np.ndarray, serving_a: np.ndarray,
+                     serving_b: np.ndarray, pairs, names_a, names_b) -> dict:
+    """Power (per transmitter and over all), SINR and serving-station metrics of aligned arrays."""
     per_tx, all_diff, all_a, all_b, only_one, links = {}, [], [], [], 0, 0
     for i, j in pairs:
         u, v = pa[i], pb[j]
         both = np.isfinite(u) & np.isfinite(v)
         one = np.isfinite(u) ^ np.isfinite(v)
         diff = _difference(u, v)[both]
-        per_tx[f"{a.tx_names[i]}~{b.tx_names[j]}"] = {
+        per_tx[f"{names_a[i]}~{names_b[j]}"] = {
             **_stats(diff), "only_one_reaches": float(one.mean()),
             "pearson": float(np.corrcoef(u[both], v[both])[0, 1]) if both.sum() > 2 else None}
         all_diff.append(diff)
@@ -103,25 +127,72 @@ def compare_channels(a: ChannelMap, b: ChannelMap) -> dict:
         links += one.size
     diff = np.concatenate(all_diff)
     ua, ub = np.concatenate(all_a), np.concatenate(all_b)
-    sa, sb = a.sinr_db[np.ix_(ay, ax)], b.sinr_db[np.ix_(by, bx)]
     both = np.isfinite(sa) & np.isfinite(sb)
     to_b = {i: j for i, j in pairs}
-    serving_a = np.vectorize(lambda s: to_b.get(int(s), -2) if s >= 0 else -1)(a.serving[np.ix_(ay, ax)])
-    serving_b = b.serving[np.ix_(by, bx)]
+    mapped_a = np.vectorize(lambda s: to_b.get(int(s), -2) if s >= 0 else -1, otypes=[int])(serving_a)
     return {
-        "common_cells": int(len(ax) * len(ay)),
-        "cells_a": a.nx * a.ny, "cells_b": b.nx * b.ny,
-        "transmitters": [[str(a.tx_names[i]), str(b.tx_names[j])] for i, j in pairs],
         "rx_power": {**_stats(diff), "only_one_reaches": only_one / max(links, 1),
                      "pearson": float(np.corrcoef(ua, ub)[0, 1]) if ua.size > 2 else None},
         "rx_power_per_tx": per_tx,
         "sinr": _stats(_difference(sa, sb)[both]),
-        "serving_agreement": float(np.mean(serving_a == serving_b)),
+        "serving_agreement": float(np.mean(mapped_a == serving_b)),
     }
 
 
+def compare_channels(a: ChannelMap, b: ChannelMap) -> dict:
+    """Metrics of received power (per transmitter and over all) and of SINR and serving station,
+    over all common cells and, on layered maps, per common layer (``per_layer``)."""
+    ax, bx, ay, by = common_cells(a, b)
+    la, lb = common_layers(a, b)
+    pairs = match_transmitters(a, b)
+    pa, pb = _cube(a, True, la, ay, ax), _cube(b, True, lb, by, bx)  # [num_tx, nz, ny, nx] common
+    sa, sb = _cube(a, False, la, ay, ax), _cube(b, False, lb, by, bx)
+    serving_a = a.serving_layers[la][:, ay][:, :, ax]
+    serving_b = b.serving_layers[lb][:, by][:, :, bx]
+    out = {
+        "common_cells": int(len(ax) * len(ay) * len(la)),
+        "cells_a": a.nx * a.ny * a.nz, "cells_b": b.nx * b.ny * b.nz,
+        "transmitters": [[str(a.tx_names[i]), str(b.tx_names[j])] for i, j in pairs],
+        **_channel_metrics(pa, pb, sa, sb, serving_a, serving_b, pairs, a.tx_names, b.tx_names),
+    }
+    if len(la) > 1 or a.is_layered or b.is_layered:
+        out["per_layer"] = []
+        for k in range(len(la)):
+            layer = _channel_metrics(pa[:, k], pb[:, k], sa[k], sb[k], serving_a[k], serving_b[k], pairs,
+                                     a.tx_names, b.tx_names)
+            altitude = None if a.altitude_m is None else float(a.altitude_m[la[k]])
+            out["per_layer"].append({"altitude_m": altitude, **{key: layer[key] for key in
+                                                                  ("rx_power", "sinr", "serving_agreement")}})
+    return out
+
+
+def _plot_per_layer(rows: list[dict], out_png: Path, labels) -> None:
+    import matplotlib.pyplot as plt
+
+    altitude = [r["altitude_m"] for r in rows]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110, constrained_layout=True)
+    for key, label in (("median_abs_db", "median"), ("p90_abs_db", "90th percentile")):
+        left.plot(altitude, [np.nan if r["rx_power"][key] is None else r["rx_power"][key] for r in rows], "o-",
+                  label=f"{label} |power error|")
+        left.plot(altitude, [np.nan if r["sinr"][key] is None else r["sinr"][key] for r in rows], "s--",
+                  label=f"{label} |SINR error|")
+    left.set_xlabel("altitude above the ground [m]")
+    left.set_ylabel(f"|{labels[0]} - {labels[1]}| [dB]")
+    left.grid(alpha=0.3)
+    left.legend(fontsize=8)
+    right.plot(altitude, [100 * r["serving_agreement"] for r in rows], "o-", color="tab:green")
+    right.set_xlabel("altitude above the ground [m]")
+    right.set_ylabel("serving station agrees [% of cells]")
+    right.grid(alpha=0.3)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+
 def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B")) -> dict:
-    """``metrics.json`` and PNGs (both SINR maps, the SINR difference map, the CDF of errors)."""
+    """``metrics.json`` and PNGs (both SINR maps, the SINR difference map, the CDF of errors; on
+    layered maps these show the lowest common layer, and ``per_layer.png`` the errors and the
+    serving-station agreement at every common altitude)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -130,6 +201,10 @@ def write_comparison(a: ChannelMap, b: ChannelMap, out: Path, labels=("A", "B"))
     metrics = compare_channels(a, b)
     metrics["labels"] = list(labels)
     out = prepare_output_dir(out)
+    if "per_layer" in metrics:
+        _plot_per_layer(metrics["per_layer"], out / "per_layer.png", labels)
+        la, lb = common_layers(a, b)
+        a, b = a.layer(int(la[0])), b.layer(int(lb[0]))
     ax, bx, ay, by = common_cells(a, b)
     sa, sb = a.sinr_db[np.ix_(ay, ax)], b.sinr_db[np.ix_(by, bx)]
     finite = np.concatenate([sa[np.isfinite(sa)], sb[np.isfinite(sb)]])

@@ -512,11 +512,12 @@ def _blocks(block):
         yield from _blocks(child)
 
 
-def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: list[int] | None = None,
-                  tx_power_dbm: float | None = None, noise_figure_db: float | None = None,
-                  frequency_hz: float | None = None, bandwidth_hz: float | None = None,
-                  temperature_k: float = 290.0) -> ChannelMap:
-    """Received power of every transmitter point of ``tx_sets`` at the receivers of ``rx_set``.
+def import_insite(folder: str | Path, *, rx_set: int | None = None, rx_sets: list[int] | None = None,
+                  tx_sets: list[int] | None = None, tx_power_dbm: float | None = None,
+                  noise_figure_db: float | None = None, frequency_hz: float | None = None,
+                  bandwidth_hz: float | None = None, temperature_k: float = 290.0) -> ChannelMap:
+    """Received power of every transmitter point of ``tx_sets`` at the receivers of ``rx_set``,
+    or, with ``rx_sets``, at several receiver sets stacked into altitude layers.
 
     Parameters
     ----------
@@ -524,6 +525,10 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
         The export: p2m files and, anywhere below, the project's .txrx and .setup.
     rx_set : int, optional
         Receiver set; default the set with the most receivers.
+    rx_sets : list of int, optional
+        Receiver grid sets that share one x-y grid at different heights (a UAV study exports one
+        set per altitude): one layered map, layers ordered by their height above the ground
+        (``--rx-sets``). Sets whose x-y grids differ are refused, naming them.
     tx_sets : list of int, optional
         Transmitter sets; default every set that sent to ``rx_set`` (its own set excluded: a
         station is not its own receiver). Without it, an active transmitter of the .txrx with
@@ -538,8 +543,61 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
     temperature_k : float
         Noise temperature [K].
 
-    The map's ``meta`` says where the frequency, bandwidth and noise figure came from.
+    The map's ``meta`` says where the frequency, bandwidth and noise figure came from, and, for
+    each layer, where its height came from: the .txrx's height above the terrain for a
+    terrain-referenced set, else the receivers' z in the files (then the ground is taken at
+    z = 0, which the meta says).
     """
+    options = dict(tx_sets=tx_sets, tx_power_dbm=tx_power_dbm, noise_figure_db=noise_figure_db,
+                   frequency_hz=frequency_hz, bandwidth_hz=bandwidth_hz, temperature_k=temperature_k)
+    if rx_sets is None:
+        return _import_set(folder, rx_set, **options)
+    if rx_set is not None:
+        raise InputError("give --rx-set (one set) or --rx-sets (layers), not both", key="--rx-sets")
+    if not rx_sets or len(set(rx_sets)) != len(rx_sets):
+        raise InputError(f"give distinct receiver set ids, got {rx_sets}", key="--rx-sets")
+    layers = [_import_set(folder, s, **options) for s in rx_sets]
+    reference = layers[0]
+    for set_id, layer in zip(rx_sets, layers):
+        if not layer.is_grid:
+            raise InputError(f"receiver set {set_id} is not a grid ({layer.nx} receiver points); only grids stack "
+                             f"into layers", key="--rx-sets")
+        if layer.altitude_m is None:
+            z = np.asarray(layer.z_m)
+            if z.ndim != 0:
+                raise InputError(f"receiver set {set_id} follows the terrain in absolute heights, so its height above "
+                                 f"the ground is unknown; it cannot be ordered into a layer", key="--rx-sets")
+            object.__setattr__(layer, "altitude_m", np.array([float(z)]))
+            layer.meta["altitude_from"] = "the receivers' z in the p2m files (ground taken at z = 0)"
+        same = (layer.nx, layer.ny) == (reference.nx, reference.ny) and np.allclose(layer.x_m, reference.x_m, atol=1e-3) \
+            and np.allclose(layer.y_m, reference.y_m, atol=1e-3)
+        if not same:
+            raise InputError(
+                f"receiver sets {rx_sets[0]} and {set_id} do not share one x-y grid (set {rx_sets[0]}: "
+                f"{reference.nx} x {reference.ny} cells from ({reference.x_m[0]:g}, {reference.y_m[0]:g}) m; set "
+                f"{set_id}: {layer.nx} x {layer.ny} from ({layer.x_m[0]:g}, {layer.y_m[0]:g}) m); layers need the "
+                f"same cells", key="--rx-sets")
+        if layer.tx_names.tolist() != reference.tx_names.tolist():
+            raise InputError(f"receiver sets {rx_sets[0]} and {set_id} are reached by different transmitters",
+                             key="--rx-sets")
+    altitudes = [float(m.altitude_m[0]) for m in layers]
+    if len(set(np.round(altitudes, 2))) != len(altitudes):
+        raise InputError(f"receiver sets {rx_sets} are not at distinct heights ({altitudes} m)", key="--rx-sets")
+    order = np.argsort(altitudes)
+    meta = {**reference.meta, "rx_sets": [int(rx_sets[i]) for i in order],
+            "layers": [{"rx_set": int(rx_sets[i]), "altitude_m": altitudes[i],
+                        "altitude_from": layers[i].meta.get("altitude_from"), "files": layers[i].meta["files"]}
+                       for i in order]}
+    meta.pop("files", None)
+    meta["rx_set"] = None
+    meta.pop("altitude_from", None)
+    return ChannelMap.stack_layers(layers, meta=meta)
+
+
+def _import_set(folder: str | Path, rx_set: int | None, *, tx_sets: list[int] | None, tx_power_dbm: float | None,
+                noise_figure_db: float | None, frequency_hz: float | None, bandwidth_hz: float | None,
+                temperature_k: float) -> ChannelMap:
+    """One receiver set of :func:`import_insite`."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError("no such folder", source=str(folder))
@@ -634,8 +692,12 @@ def import_insite(folder: str | Path, *, rx_set: int | None = None, tx_sets: lis
     if grid:
         x, y, nx, ny = grid
         z = reference.xyz_m[:, 2].reshape(ny, nx)
+        altitude = None
+        if rx_info is not None and rx_info.terrain_relative and len(rx_info.vertices_m):
+            altitude = np.array([float(rx_info.vertices_m[0][2])])
+            meta["altitude_from"] = f"the height above the terrain of set {rx_set} in {txrx_path.name}"
         return ChannelMap(x_m=x, y_m=y, z_m=z if np.ptp(z) > 1e-9 else float(z.flat[0]),
-                          rx_power_dbm=power.reshape(len(tables), ny, nx), **common)
+                          rx_power_dbm=power.reshape(len(tables), ny, nx), altitude_m=altitude, **common)
     n = len(reference.rx)
     return ChannelMap(x_m=np.arange(n, dtype=float), y_m=[0.0], z_m=0.0, rx_power_dbm=power.reshape(len(tables), 1, n),
                       points_xyz_m=reference.xyz_m, **common)

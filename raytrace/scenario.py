@@ -3,8 +3,8 @@
 Read from and written to TOML::
 
     [radio]   frequency_hz, bandwidth_hz, noise_figure_db, temperature_k
-    [grid]    x0_m, y0_m (centre of the first cell), nx, ny, cell_m, altitude_m,
-              antenna, polarization (of the receivers)
+    [grid]    x0_m, y0_m (centre of the first cell), nx, ny, cell_m, altitude_m or
+              altitudes_m (a list: altitude layers), antenna, polarization (of the receivers)
     [[tx]]    name, x_m, y_m, height_m (above ground), power_dbm, antenna, polarization,
               azimuth_deg, downtilt_deg
     [tracer]  max_reflections, ground_reflection, combine, rays_per_tx
@@ -52,7 +52,8 @@ class Radio:
 @dataclass(frozen=True)
 class Grid:
     """The flight grid: ``nx`` x ``ny`` cells of ``cell_m`` [m], first cell centred at
-    (``x0_m``, ``y0_m``) [m], receivers at ``altitude_m`` [m] above the ground, each with an
+    (``x0_m``, ``y0_m``) [m], receivers at ``altitude_m`` [m] above the ground, or, with
+    ``altitudes_m``, in one layer per altitude (increasing) [m], each receiver with an
     ``antenna`` pattern (unrotated: a dipole stands vertical) and ``polarization``."""
 
     x0_m: float = 25.0
@@ -63,6 +64,16 @@ class Grid:
     altitude_m: float = 150.0
     antenna: str = "isotropic"
     polarization: str = "V"
+    altitudes_m: tuple[float, ...] | None = None
+
+    @property
+    def layer_altitudes_m(self) -> tuple[float, ...]:
+        """Heights of the receiver layers above the ground [m]: ``altitudes_m``, or ``altitude_m`` alone."""
+        return tuple(self.altitudes_m) if self.altitudes_m is not None else (self.altitude_m,)
+
+    @property
+    def nz(self) -> int:
+        return len(self.layer_altitudes_m)
 
     @property
     def rx_antenna(self) -> Antenna:
@@ -142,12 +153,15 @@ class Scenario:
 
     @property
     def num_rx(self) -> int:
-        """Receivers traced: the points when there are any, else the grid's cells."""
-        return len(self.rx) if self.rx else self.grid.nx * self.grid.ny
+        """Receivers traced: the points when there are any, else the grid's cells in every layer."""
+        return len(self.rx) if self.rx else self.grid.nx * self.grid.ny * self.grid.nz
 
     def to_dict(self) -> dict:
         """Plain dict (as in the TOML), for recording in outputs."""
         out = asdict(self)
+        out["grid"].pop("altitudes_m" if self.grid.altitudes_m is None else "altitude_m")
+        if self.grid.altitudes_m is not None:
+            out["grid"]["altitudes_m"] = list(self.grid.altitudes_m)
         out["tx"] = [asdict(t) for t in self.tx]
         if self.rx:
             out["rx"] = [asdict(r) for r in self.rx]
@@ -177,6 +191,34 @@ DEFAULT_TX = (
 def default_scenario() -> Scenario:
     """The paper's scenario (Pisa, 28 GHz, 400 MHz, 23 dBm, 3 dB, 20 x 20 x 50 m at 150 m)."""
     return Scenario(tx=DEFAULT_TX)
+
+
+#: Sector boresights of a three-sector site [deg, counter-clockwise from +x].
+SECTOR_AZIMUTHS_DEG = (30.0, 150.0, 270.0)
+#: The band a UAV may fly in, as layers: 30 m (clear of most roofs) to 120 m (the usual
+#: regulatory ceiling for open-category drones), every 15 m.
+UAV_BAND_ALTITUDES_M = (30.0, 45.0, 60.0, 75.0, 90.0, 105.0, 120.0)
+
+
+def sectorised(scenario: Scenario, downtilt_deg: float = 10.0,
+               azimuths_deg: tuple[float, ...] = SECTOR_AZIMUTHS_DEG) -> Scenario:
+    """Every transmitter split into TR 38.901 sectors (``<name>_<azimuth>``) pointing at
+    ``azimuths_deg`` with a mechanical ``downtilt_deg``; the power is split evenly, so that a
+    site radiates the same total as before."""
+    split_db = 10.0 * math.log10(len(azimuths_deg))
+    sectors = tuple(
+        Transmitter(f"{tx.name}_{int(azimuth)}", tx.x_m, tx.y_m, tx.height_m, tx.power_dbm - split_db,
+                    antenna="tr38901", polarization=tx.polarization, azimuth_deg=azimuth, downtilt_deg=downtilt_deg)
+        for tx in scenario.tx for azimuth in azimuths_deg)
+    return replace(scenario, tx=sectors)
+
+
+def uav_band_scenario() -> Scenario:
+    """The paper's sites, grid and radio as a cellular operator deploys them: three TR 38.901
+    sectors per site with 10 degree downtilt, and the flight grid in the layers of
+    :data:`UAV_BAND_ALTITUDES_M`."""
+    scenario = sectorised(default_scenario(), downtilt_deg=10.0)
+    return replace(scenario, grid=replace(scenario.grid, altitudes_m=UAV_BAND_ALTITUDES_M))
 
 
 # ---- validation ---------------------------------------------------------------------------
@@ -243,6 +285,21 @@ def _build(cls, table: dict, prefix: str, source: str | None, defaults=None, ran
         raise InputError(f"missing required key(s): {', '.join(missing)}", source=source, key=prefix) from None
 
 
+MAX_LAYERS = 64
+
+
+def _check_altitudes(values, source) -> tuple[float, ...]:
+    """``[grid] altitudes_m``: 1 to :data:`MAX_LAYERS` increasing heights above the ground."""
+    what = f"a list of 1 to {MAX_LAYERS} increasing altitudes, each > 0 and <= 2e4 m"
+    if not isinstance(values, list) or not 1 <= len(values) <= MAX_LAYERS:
+        raise InputError(f"must be {what}, got {values!r}", source=source, key="grid.altitudes_m")
+    out = tuple(_check_number(v, "grid.altitude_m", source, key=f"grid.altitudes_m[{i}]") for i, v in enumerate(values))
+    if any(b <= a for a, b in zip(out, out[1:])):
+        raise InputError(f"must be {what} (strictly increasing), got {list(out)}", source=source,
+                         key="grid.altitudes_m")
+    return out
+
+
 def _check_antenna(antenna, polarization, source, prefix):
     if antenna not in ANTENNAS:
         raise InputError(f"antenna {antenna!r} is not available; choose one of: {', '.join(ANTENNAS)}",
@@ -268,6 +325,12 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
             f"must be one of {', '.join(COMBINE_MODES)}, got {tracer.combine!r}", source=source, key="tracer.combine"
         )
     _check_antenna(grid.antenna, grid.polarization, source, "grid")
+    grid_table = data.get("grid", {})
+    if "altitudes_m" in grid_table:
+        if "altitude_m" in grid_table:
+            raise InputError("give altitude_m (one altitude) or altitudes_m (layers), not both", source=source,
+                             key="grid.altitudes_m")
+        grid = replace(grid, altitudes_m=_check_altitudes(grid_table["altitudes_m"], source))
     if radio.bandwidth_hz > radio.frequency_hz:
         raise InputError("must not exceed radio.frequency_hz", source=source, key="radio.bandwidth_hz")
     tx_tables = data.get("tx")
@@ -290,6 +353,9 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
     if not isinstance(rx_tables, list):
         raise InputError("must be an array of tables ([[rx]])", source=source, key="rx")
     rx = tuple(_build(RxPoint, table, f"rx[{index}]", source, range_prefix="rx") for index, table in enumerate(rx_tables))
+    if rx and grid.altitudes_m is not None:
+        raise InputError("[[rx]] points carry their own heights; altitude layers apply to the grid only",
+                         source=source, key="grid.altitudes_m")
     return Scenario(radio=radio, grid=grid, tx=tuple(txs), tracer=tracer, rx=rx)
 
 
@@ -324,6 +390,7 @@ _COMMENTS = {
     "ny": "cells along y",
     "cell_m": "cell side [m]",
     "altitude_m": "flight altitude above the ground [m]",
+    "altitudes_m": "altitude layers above the ground [m], increasing",
     "antenna": "receiver antenna: isotropic, dipole or tr38901",
     "polarization": "receiver polarisation: V or H",
     "max_reflections": "specular bounces per path, 0 to 3 (0 = line of sight)",
@@ -339,6 +406,12 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for table in ("radio", "grid", "tracer"):
         lines.append(f"[{table}]")
         for key, value in asdict(getattr(scenario, table)).items():
+            if table == "grid" and key == ("altitude_m" if scenario.grid.altitudes_m is not None else "altitudes_m"):
+                continue  # a grid has one of the two
+            if isinstance(value, tuple):
+                value = "[" + ", ".join(_toml_value(v) for v in value) + "]"
+                lines.append(f"{key + ' = ' + value:<32} # {_COMMENTS.get(key, '')}")
+                continue
             comment = _COMMENTS.get(key)
             text = f"{key} = {_toml_value(value)}"
             lines.append(f"{text:<32} # {comment}" if comment else text)

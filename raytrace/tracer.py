@@ -247,15 +247,21 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     check_trace_fits(scenario)
     grid, radio, tracer = scenario.grid, scenario.radio, scenario.tracer
 
+    layers = grid.layer_altitudes_m
     if scenario.rx:  # receiver points: a map of points (ny = 1)
         rx_xy = np.array([[p.x_m, p.y_m] for p in scenario.rx])
         rx_height = np.array([p.height_m for p in scenario.rx])
         ny, nx, x_axis, y_axis = 1, len(rx_xy), np.arange(len(rx_xy), dtype=float), np.zeros(1)
+        layers = ()
     else:
         gx, gy = np.meshgrid(grid.x_m, grid.y_m)  # [ny, nx]
-        rx_xy = np.column_stack([gx.ravel(), gy.ravel()])
-        rx_height = np.full(len(rx_xy), grid.altitude_m)
+        cells_xy = np.column_stack([gx.ravel(), gy.ravel()])
+        # every layer's receivers in one list, layer by layer: the per-transmitter work
+        # (candidate face sequences, images) is done once for all of them
+        rx_xy = np.tile(cells_xy, (len(layers), 1))
+        rx_height = np.repeat(np.asarray(layers, dtype=float), len(cells_xy))
         ny, nx, x_axis, y_axis = grid.ny, grid.nx, grid.x_m, grid.y_m
+    nz = max(1, len(layers))
     tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
     ground_m = ground_elevation_m(city, np.vstack([rx_xy, tx_xy]))  # one query for both
     rx_z = ground_m[: len(rx_xy)] + rx_height
@@ -268,7 +274,7 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     city, duplicates = drop_duplicate_faces(city)
     faces = planar_faces(city)
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
-    rx_power_dbm = np.full((scenario.num_tx, ny, nx), -np.inf)  # [num_tx, ny, nx]
+    rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     stats, per_tx = {}, []
     bar = tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress)
     for index in bar:
@@ -282,13 +288,22 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         else:
             gain = sum(np.bincount(b.rx, weights=np.abs(b.amplitude) ** 2, minlength=num_rx) for b in batches)
         with np.errstate(divide="ignore"):
-            rx_power_dbm[index] = (tx.power_dbm + 10.0 * np.log10(gain)).reshape(ny, nx)
+            rx_power_dbm[index] = (tx.power_dbm + 10.0 * np.log10(gain)).reshape(nz, ny, nx)
         if return_paths:
             per_tx.append(batches)
 
-    z_m = rx_z.reshape(ny, nx)
-    if np.ptp(z_m) < 1e-9:
-        z_m = np.float64(z_m.flat[0])
+    z_m = rx_z.reshape(nz, ny, nx)
+    if np.ptp(z_m, axis=(1, 2)).max() < 1e-9:  # flat ground: one height per layer
+        z_m = z_m[:, 0, 0].copy()
+    # a receiver under a roof (the highest face above it is not the ground) is inside a building
+    blocked = None
+    if not scenario.rx and city.num_faces:
+        top_m = np.nan_to_num(surface_elevation_m(city.mesh, rx_xy), nan=-np.inf)
+        blocked = (top_m > rx_z + 1e-6).reshape(nz, ny, nx)
+    layered = grid.altitudes_m is not None and not scenario.rx
+    if not layered:  # one altitude: (num_tx, ny, nx), as every map before layers
+        rx_power_dbm, z_m = rx_power_dbm[:, 0], (np.float64(z_m[0]) if z_m.ndim == 1 else z_m[0])
+        blocked = None if blocked is None else blocked[0]
     meta = {
         "source": "raytrace",
         "tracer": {"version": TRACER_VERSION, "ray_engine": ray_engine_name(),
@@ -317,6 +332,8 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         noise_dbm=thermal_noise_dbm(radio.bandwidth_hz, radio.noise_figure_db, radio.temperature_k),
         meta=meta,
         points_xyz_m=rx_xyz if scenario.rx else None,
+        altitude_m=None if scenario.rx else np.asarray(layers, dtype=float),
+        blocked=blocked,
     )
     if return_paths:
         return channel_map, _path_set(per_tx, [t.power_dbm for t in scenario.tx])

@@ -17,25 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-
-def sectorised(scenario, downtilt_deg: float):
-    """Each transmitter split into three TR 38.901 sectors at 30, 150, 270 degrees."""
-    from raytrace.scenario import Transmitter
-
-    split_db = 10 * math.log10(3)
-    sectors = []
-    for tx in scenario.tx:
-        for azimuth in (30.0, 150.0, 270.0):
-            sectors.append(Transmitter(f"{tx.name}_{int(azimuth)}", tx.x_m, tx.y_m, tx.height_m, tx.power_dbm - split_db,
-                                       antenna="tr38901", azimuth_deg=azimuth, downtilt_deg=downtilt_deg))
-    return replace(scenario, tx=tuple(sectors))
 
 
 def off_beam_share(channel_map, scenario) -> float:
@@ -63,7 +49,7 @@ def main(argv=None) -> int:
 
     from maps.procedural import procedural_city
     from planner.plots import plot_sinr_paths
-    from raytrace.scenario import default_scenario
+    from raytrace.scenario import default_scenario, sectorised
     from raytrace.tracer import trace
 
     args.out.mkdir(parents=True, exist_ok=True)

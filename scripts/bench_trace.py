@@ -5,7 +5,10 @@ Cases (each in its own process, so peak memory (ru_maxrss) is the case's own):
 
 - the default scenario (pisa-like city, 5 gNBs, 20 x 20 receivers at 150 m) at depth 0, 1, 2, 3;
 - Sionna's ``florence`` scene, five transmitters 25 m above open ground, the same grid, depth 2;
-- the default city and gNBs with a 100 x 100 receiver grid (10 m cells), depth 2.
+- the default city and gNBs with a 100 x 100 receiver grid (10 m cells), depth 2;
+- the default scenario with seven altitude layers (30, 45, ..., 120 m) traced in one run, depth 2,
+  against the same grid at one altitude: the per-transmitter work (candidate face sequences
+  from the rays) is shared by all layers, so 7 layers cost well under 7 single traces.
 
 Printed per case: scene, triangles, planar faces, transmitters, receivers, depth, seconds (the
 trace alone; kernels are compiled at install and cached), paths, peak MB; and a JSON summary.
@@ -29,6 +32,8 @@ CASES = [
     {"scene": "pisa-like", "depth": 0}, {"scene": "pisa-like", "depth": 1}, {"scene": "pisa-like", "depth": 2},
     {"scene": "pisa-like", "depth": 3}, {"scene": "sionna:florence", "depth": 2},
     {"scene": "pisa-like", "depth": 2, "grid": 100},
+    {"scene": "pisa-like", "depth": 2, "layers": [120.0]},
+    {"scene": "pisa-like", "depth": 2, "layers": [30.0, 45.0, 60.0, 75.0, 90.0, 105.0, 120.0]},
 ]
 
 
@@ -56,12 +61,14 @@ def run_case(case: dict, rays: int) -> dict:
         n = case["grid"]
         scenario = replace(scenario, grid=replace(scenario.grid, nx=n, ny=n, cell_m=1000.0 / n,
                                                   x0_m=500.0 / n, y0_m=500.0 / n))
+    if "layers" in case:
+        scenario = replace(scenario, grid=replace(scenario.grid, altitudes_m=tuple(case["layers"])))
     scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=case["depth"], rays_per_tx=rays))
     started = time.perf_counter()
     _, paths = trace(city, scenario, progress=False, return_paths=True)
     seconds = time.perf_counter() - started
     return {"scene": case["scene"], "triangles": city.num_faces, "planar_faces": planar_faces(city).num_faces,
-            "transmitters": scenario.num_tx, "receivers": scenario.grid.nx * scenario.grid.ny,
+            "transmitters": scenario.num_tx, "receivers": scenario.num_rx, "layers": scenario.grid.nz,
             "depth": case["depth"], "seconds": seconds, "paths": paths.num_paths,
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
@@ -75,8 +82,8 @@ def main(argv=None) -> int:
     if args.case is not None:
         print(json.dumps(run_case(json.loads(args.case), args.rays)))
         return 0
-    args.out.mkdir(parents=True, exist_ok=True)
-    header = f"{'scene':<17} {'triangles':>9} {'faces':>6} {'tx':>3} {'rx':>6} {'depth':>5} {'seconds':>8} {'paths':>8} {'peak MB':>8}"
+    header = (f"{'scene':<17} {'triangles':>9} {'faces':>6} {'tx':>3} {'rx':>6} {'layers':>6} {'depth':>5} "
+              f"{'seconds':>8} {'paths':>8} {'peak MB':>8}")
     print(header)
     rows = []
     for case in CASES:
@@ -85,9 +92,16 @@ def main(argv=None) -> int:
         row = json.loads(done.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(f"{row['scene']:<17} {row['triangles']:>9} {row['planar_faces']:>6} {row['transmitters']:>3} "
-              f"{row['receivers']:>6} {row['depth']:>5} {row['seconds']:>8.2f} {row['paths']:>8} {row['peak_mb']:>8.0f}",
-              flush=True)
-    (args.out / "bench_trace.json").write_text(json.dumps({"rays_per_tx": args.rays, "cases": rows}, indent=2))
+              f"{row['receivers']:>6} {row['layers']:>6} {row['depth']:>5} {row['seconds']:>8.2f} {row['paths']:>8} "
+              f"{row['peak_mb']:>8.0f}", flush=True)
+    one, seven = rows[-2], rows[-1]
+    ratio = seven["seconds"] / one["seconds"]
+    print(f"7 layers in one trace: {ratio:.2f} x the time of one layer (7 separate traces: 7 x)")
+    from maps.fileio import prepare_output_dir, write_json_atomic
+
+    out = prepare_output_dir(args.out)
+    write_json_atomic(out / "bench_trace.json", {"rays_per_tx": args.rays, "cases": rows,
+                                                 "seven_layers_over_one": ratio})
     print(f"wrote {args.out / 'bench_trace.json'}")
     return 0
 

@@ -55,7 +55,7 @@ def run(args) -> dict:
     channels = write_comparison(synthetic, real, out / "channels", labels=("sinroute", "InSite"))
     if synthetic.is_grid:
         a, b = align(synthetic, real)
-        pairs = random_pairs(a.nx, a.ny, args.pairs, args.seed)
+        pairs = random_pairs(a.nx, a.ny, args.pairs, args.seed, open_cells=~a.blocked_layers[0] & ~b.blocked_layers[0])
         plans = compare_plans(a, b, pairs, policies=args.policy or [])
         write_report(plans, out / "plans", labels=("sinroute", "InSite"))
     else:  # receiver points (a route): channels only, there is no grid to plan on

@@ -33,7 +33,8 @@ def _cell(text: str | None, option: str):
 
 def run(args) -> dict:
     from maps.errors import InputError
-    from planner import PLANNERS, GridGraph, default_start_goal, make_plan
+    from planner import GridGraph, make_plan
+    from planner.exact import planners_for
     from planner.plots import plot_sinr_paths
     from planner.runs import AGENT_NAMES, train_agents
     from raytrace.insite import import_insite
@@ -47,14 +48,14 @@ def run(args) -> dict:
         channel_map = channel_map.subsample(args.every)
     channels = channel_map.save(out / "real.npz")
     graph = GridGraph(channel_map)
-    default_start, default_goal = default_start_goal(graph.nx, graph.ny)
+    default_start, default_goal = graph.default_cells()
     start, goal = _cell(args.start, "--start") or default_start, _cell(args.goal, "--goal") or default_goal
     for cell, option in ((start, "--start"), (goal, "--goal")):
         if not (0 <= cell[0] < graph.nx and 0 <= cell[1] < graph.ny):
             raise InputError(f"{cell} is outside the {graph.nx} x {graph.ny} grid", key=option)
     print(f"imported {args.export}: {channel_map.num_tx} stations, {graph.nx} x {graph.ny} cells of "
           f"{channel_map.cell_m:g} m; from {start} to {goal}", flush=True)
-    plans = {m: make_plan(graph, m, start, goal, planner(graph, start, goal)) for m, planner in PLANNERS.items()}
+    plans = {m: make_plan(graph, m, start, goal, planner(graph, start, goal)) for m, planner in planners_for(graph).items()}
     evaluations = train_agents(channels, out, seed=args.seed, episodes=args.episodes, start=start, goal=goal)
     for algo, evaluation in evaluations.items():
         plans[AGENT_NAMES[algo]] = make_plan(graph, AGENT_NAMES[algo], start, goal,

@@ -11,7 +11,6 @@ that hold files sinroute did not write are only written into with ``--force``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import signal
@@ -35,12 +34,14 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"sinroute: error: {message} (see '{self.prog} --help')\n")
 
 
-def _cell(text: str) -> tuple[int, int]:
+def _cell(text: str) -> tuple[int, ...]:
     try:
-        ix, iy = (int(part) for part in text.split(","))
+        cell = tuple(int(part) for part in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected IX,IY (two integers, e.g. 6,19)") from None
-    return ix, iy
+        cell = ()
+    if len(cell) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected IX,IY or IX,IY,IZ (integers, e.g. 6,19 or 6,19,2)")
+    return cell
 
 
 def _int_range(low: int, high: int):
@@ -282,16 +283,28 @@ def cmd_trace(args) -> int:
 def _weights_from_args(args):
     from planner.graph import CostWeights
 
-    given = {name: getattr(args, name) for name in ("speed_mps", "w_handover_s", "w_sinr_s_per_db",
-                                                    "sinr_target_db", "sinr_floor_db")
-             if getattr(args, name) is not None}
+    given = {name: getattr(args, name) for name in WEIGHT_FLAGS if getattr(args, name) is not None}
     return CostWeights(**given)
+
+
+WEIGHT_FLAGS = ("speed_mps", "w_handover_s", "w_sinr_s_per_db", "sinr_target_db", "sinr_floor_db", "climb_mps",
+                "descent_mps")
 
 
 def _outage_threshold(args) -> float:
     from planner.metrics import DEFAULT_OUTAGE_THRESHOLD_DB
 
     return DEFAULT_OUTAGE_THRESHOLD_DB if args.outage_threshold_db is None else args.outage_threshold_db
+
+
+def _map_at_altitude(channel_map, altitude_m, source):
+    """The map, or its one layer at ``altitude_m`` (``--altitude-m``) above the ground."""
+    if altitude_m is None:
+        return channel_map
+    if not channel_map.is_layered:
+        raise InputError("the map has a single altitude; --altitude-m picks one layer of a layered map",
+                         source=str(source), key="--altitude-m")
+    return channel_map.layer(channel_map.layer_at(altitude_m))
 
 
 def _grid_of(channel_map, weights=None):
@@ -302,7 +315,7 @@ def _grid_of(channel_map, weights=None):
 
 def cmd_plan(args) -> int:
     from planner.exact import PLANNERS
-    from planner.metrics import default_start_goal, make_plan
+    from planner.metrics import make_plan
     from raytrace.channelmap import ChannelMap
 
     if args.method != "policy" and args.policy:
@@ -313,7 +326,7 @@ def cmd_plan(args) -> int:
     json_out = _out_suffix(args.json, (".json",), "--json", stdout=True) if args.json else None
     png_out = _out_suffix(args.png, (".png",), "--png", stdout=True) if args.png else None
     _stdout_outputs(json_out, png_out)
-    channel_map = ChannelMap.load(args.channels)
+    channel_map = _map_at_altitude(ChannelMap.load(args.channels), args.altitude_m, args.channels)
     graph = _grid_of(channel_map, _weights_from_args(args))
     extra = {}
     if args.method == "policy":
@@ -322,8 +335,8 @@ def cmd_plan(args) -> int:
         from planner.learning import greedy_rollout, load_policy
 
         algo, env_config, act, obs_dim = load_policy(args.policy)
-        start = graph.check_cell(args.start or env_config.start or default_start_goal(graph.nx, graph.ny)[0], "--start")
-        goal = graph.check_cell(args.goal or env_config.goal or default_start_goal(graph.nx, graph.ny)[1], "--goal")
+        start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
+        goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
         env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
         env = env_config.make(channel_map)
         if env.observation_space.shape[0] != obs_dim:
@@ -333,7 +346,7 @@ def cmd_plan(args) -> int:
         extra = {"policy": str(args.policy), "algo": algo}
         method = f"policy:{algo}"
     else:
-        default_start, default_goal = default_start_goal(graph.nx, graph.ny)
+        default_start, default_goal = graph.default_cells()
         start = graph.check_cell(args.start or default_start, "--start")
         goal = graph.check_cell(args.goal or default_goal, "--goal")
         method = args.method
@@ -379,15 +392,12 @@ def _check_training_cells(graph, start, goal) -> None:
     if graph.num_cells < 2:
         raise InputError(f"the map has a single cell ({graph.nx} x {graph.ny}); training needs a start and a "
                          f"different goal")
-    for cell, what in ((start, "--start"), (goal, "--goal")):
-        if cell is not None:
-            graph.check_cell(cell, what)
-    from planner.metrics import default_start_goal
-
-    default_start, default_goal = default_start_goal(graph.nx, graph.ny)
-    if tuple(start or default_start) == tuple(goal or default_goal):
-        raise InputError(f"the start and the goal are the same cell {tuple(start or default_start)}; give "
-                         f"different --start and --goal", key="--goal")
+    default_start, default_goal = graph.default_cells()
+    start = graph.check_cell(start or default_start, "--start")
+    goal = graph.check_cell(goal or default_goal, "--goal")
+    if start == goal:
+        raise InputError(f"the start and the goal are the same cell {start}; give different --start and --goal",
+                         key="--goal")
 
 
 def cmd_train(args) -> int:
@@ -397,7 +407,7 @@ def cmd_train(args) -> int:
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
         _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "start", "goal", "seed", "out", "force",
-                       "speed_mps", "w_handover_s", "w_sinr_s_per_db", "sinr_target_db", "sinr_floor_db"),
+                       *WEIGHT_FLAGS),
                 "--resume continues a run with the settings it was started with (only --episodes may grow)")
         run = Path(args.resume)
         if not run.is_dir():
@@ -440,7 +450,6 @@ def cmd_train(args) -> int:
 
 def cmd_pareto(args) -> int:
     from maps.fileio import prepare_output_dir
-    from planner.metrics import default_start_goal
     from planner.pareto import pareto_sweep, write_pareto
     from raytrace.channelmap import ChannelMap
 
@@ -448,7 +457,7 @@ def cmd_pareto(args) -> int:
     channel_map = ChannelMap.load(args.channels)
     weights = _weights_from_args(args)
     graph = _grid_of(channel_map, weights)
-    default_start, default_goal = default_start_goal(graph.nx, graph.ny)
+    default_start, default_goal = graph.default_cells()
     start = graph.check_cell(args.start or default_start, "--start")
     goal = graph.check_cell(args.goal or default_goal, "--goal")
     out = prepare_output_dir(args.out)
@@ -467,12 +476,14 @@ def cmd_import_insite(args) -> int:
 
     protect_inputs(dirs=[args.folder])
     out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
-    channel_map = import_insite(args.folder, rx_set=args.rx_set, tx_sets=args.tx_sets, tx_power_dbm=args.tx_power_dbm,
+    channel_map = import_insite(args.folder, rx_set=args.rx_set, rx_sets=args.rx_sets, tx_sets=args.tx_sets,
+                                tx_power_dbm=args.tx_power_dbm,
                                 noise_figure_db=args.noise_figure_db, frequency_hz=args.frequency_hz,
                                 bandwidth_hz=args.bandwidth_hz)
     channel_map.save(out)
     _emit({"out": str(out), **channel_map.summary(), "power_from": channel_map.meta["power_from"],
-           "rx_set": channel_map.meta["rx_set"], "tx_sets": channel_map.meta["tx_sets"]})
+           "rx_set": channel_map.meta["rx_set"], "rx_sets": channel_map.meta.get("rx_sets"),
+           "tx_sets": channel_map.meta["tx_sets"]})
     return 0
 
 
@@ -493,7 +504,6 @@ def cmd_compare_channels(args) -> int:
 def cmd_compare(args) -> int:
     from maps.fileio import prepare_output_dir
     from planner.compare_plans import align, compare_plans, parse_pairs_file, random_pairs, write_report
-    from planner.metrics import default_start_goal
     from raytrace.channelmap import ChannelMap
 
     given = sum(bool(x) for x in (args.pairs, args.random_pairs, args.start or args.goal))
@@ -507,9 +517,10 @@ def cmd_compare(args) -> int:
     if args.pairs:
         pairs = parse_pairs_file(args.pairs, a.nx, a.ny)
     elif args.random_pairs:
-        pairs = random_pairs(a.nx, a.ny, args.random_pairs, args.seed or 0)
+        pairs = random_pairs(a.nx, a.ny, args.random_pairs, args.seed or 0,
+                             open_cells=~a.blocked_layers[0] & ~b.blocked_layers[0])
     else:
-        start, goal = default_start_goal(a.nx, a.ny)
+        start, goal = graph.default_cells()
         pairs = [(graph.check_cell(args.start or start, "--start"), graph.check_cell(args.goal or goal, "--goal"))]
     out = prepare_output_dir(args.out)
     result = compare_plans(a, b, pairs, weights=_weights_from_args(args), policies=args.policy or [])
@@ -552,6 +563,10 @@ def _add_weight_options(parser: argparse.ArgumentParser) -> None:
                        help=f"SINR target [dB] (default {defaults.sinr_target_db:g})")
     group.add_argument("--sinr-floor-db", type=kind("sinr_floor_db"),
                        help=f"SINR counted for cells without coverage [dB] (default {defaults.sinr_floor_db:g})")
+    group.add_argument("--climb-mps", type=kind("climb_mps"),
+                       help=f"climb speed between altitude layers [m/s] (default {defaults.climb_mps:g})")
+    group.add_argument("--descent-mps", type=kind("descent_mps"),
+                       help=f"descent speed between altitude layers [m/s] (default {defaults.descent_mps:g})")
     group.add_argument("--outage-threshold-db", type=_float_range(-100.0, 100.0),
                        help=f"SINR below which a cell counts as outage in the metrics [dB] "
                             f"(default {DEFAULT_OUTAGE_THRESHOLD_DB:g})")
@@ -623,9 +638,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plan", help="plan a path on a channel map")
     p.add_argument("channels", help="channel map (.npz)")
-    p.add_argument("--method", choices=["optimal", "shortest", "policy", "vi"], default="optimal",
-                   help="optimal: least total cost (Dijkstra); shortest: fewest moves, ties by SINR; "
-                        "policy: greedy roll-out of a trained run (--policy); vi: value iteration on --reward")
+    p.add_argument("--method", choices=["optimal", "shortest", "fixed-altitude", "best-altitude", "policy", "vi"],
+                   default="optimal",
+                   help="optimal: least total cost (Dijkstra, in 3D on a layered map); shortest: fewest moves at the "
+                        "start's altitude, ties by SINR; fixed-altitude: least cost with every horizontal move at the "
+                        "start's altitude; best-altitude: the best such single altitude; policy: greedy roll-out of a "
+                        "trained run (--policy); vi: value iteration on --reward")
     p.add_argument("--policy", metavar="RUN", help="training run folder, for --method policy")
     p.add_argument("--reward", choices=["cost", "paper"], help="reward of --method vi (default paper)")
     p.add_argument("--gamma", type=_float_range(0.0, 1.0, low_open=True),
@@ -633,8 +651,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-bonus", type=_float_range(-1e9, 1e9),
                    help="paper reward where d + rho = 0 (--method vi; default 0)")
     p.add_argument("--max-steps", type=_int_range(1, MAX_ROLLOUT_STEPS), help="roll-out limit of --method vi (default 400)")
-    p.add_argument("--start", type=_cell, help="IX,IY of the start cell (default: the paper's A)")
-    p.add_argument("--goal", type=_cell, help="IX,IY of the goal cell (default: the paper's B)")
+    p.add_argument("--start", type=_cell, help="IX,IY[,IZ] of the start cell (default: the paper's A; on a layered "
+                                               "map IZ defaults to 0, the lowest layer, where a flight takes off)")
+    p.add_argument("--goal", type=_cell, help="IX,IY[,IZ] of the goal cell (default: the paper's B, lowest layer)")
+    p.add_argument("--altitude-m", type=_float_range(0.0, 2e4, low_open=True),
+                   help="plan on the one layer of a layered map at this altitude above the ground [m]")
     p.add_argument("--json", help="write the plan to this JSON file ('-': stdout)")
     p.add_argument("--png", help="write a SINR map with the path to this PNG ('-': stdout)")
     _add_weight_options(p)
@@ -644,6 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folder", help="folder with the p2m outputs (and the project's .txrx and .setup)")
     p.add_argument("--out", required=True, help="output channel map (.npz, or '-' for stdout)")
     p.add_argument("--rx-set", type=_int_range(0, 10**6), help="receiver set id (default: the one with most receivers)")
+    p.add_argument("--rx-sets", type=_int_list, help="receiver grid sets sharing one x-y grid at different heights, "
+                                                     "e.g. 23,9,10,11: stacked into altitude layers")
     p.add_argument("--tx-sets", type=_int_list, help="transmitter set ids, e.g. 1,2,3 (default: all)")
     p.add_argument("--tx-power-dbm", type=_float_range(-100.0, 100.0),
                    help="transmit power [dBm] when only pl/pg files exist and no .txrx says")

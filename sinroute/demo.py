@@ -1,127 +1,276 @@
-"""`sinroute demo`: the whole chain on the built-in default, into one folder, and the paper reproduced.
+"""`sinroute demo`: the whole chain on the built-in default, into one folder: the paper
+reproduced, and what planning in altitude buys.
 
-city.glb -> scenario.toml -> channels.npz -> plan_optimal.json, plan_shortest.json; then the
-actor-critic and the double DQN trained on the same map (one per core, at the same time), their
-plans, sinr_paths.png with all four paths, the paper's Figures 7 and 8 (residual distance and
-SINR along each path), table.md (Table II) and report.md, which holds it all together.
-``train=False`` skips the agents (a few seconds instead of about forty).
+Part 1, the paper's scenario (Pisa-like city, five isotropic gNBs, 20 x 20 cells at 150 m):
+city.glb -> scenario.toml -> channels.npz -> the optimal and shortest plans; the paper's own
+reward, faithfully, by value iteration (with and without a goal bonus); the actor-critic and the
+double DQN trained on the cost reward and on the paper's reward; sinr_paths.png, the paper's
+Figures 7 and 8, and Table II (table.md).
+
+Part 2, a realistic scenario (the same sites as an operator builds them: three TR 38.901
+sectors each with 10 degree downtilt, and the 30-120 m band in seven layers), from A to B at
+120 m: the shortest route at 120 m, the best single altitude, the optimum in 2D at 120 m, the
+optimum in 3D, and both agents trained in 3D, with the SINR per layer, the paths coloured by
+altitude and their altitude profiles (table_3d.md).
+
+report.md holds it all together; demo.json lists what ran. The trainings run two at a time,
+one per core. ``train=False`` skips the agents (a few seconds instead of about a minute and a half).
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
+from maps.errors import InputError
 from maps.fileio import json_text, prepare_output_dir, write_text_atomic
-from planner import PLANNERS, GridGraph, default_start_goal, make_plan
-from planner.plots import plot_along_paths, plot_sinr_paths
-from planner.runs import AGENT_NAMES, train_agents
-from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
+from planner.exact import (
+    best_altitude_path,
+    fixed_altitude_path,
+    optimal_path,
+    rollout_policy,
+    shortest_path,
+    value_iteration,
+)
+from planner.graph import GridGraph
+from planner.learning import EnvConfig
+from planner.metrics import make_plan
+from planner.plots import plot_altitude_profile, plot_along_paths, plot_sinr_layers, plot_sinr_paths
+from planner.runs import AGENT_NAMES, TrainingTask, run_trainings
+from raytrace.scenario import (
+    UAV_BAND_ALTITUDES_M,
+    default_scenario,
+    load_scenario,
+    scenario_to_toml,
+    sectorised,
+)
 from raytrace.tracer import check_trace_fits, resolve_city, trace
 
 from . import __version__
 
 #: The paper's Table II, for reference beside ours (its map is a Wireless InSite trace of real Pisa).
 PAPER_TABLE_II = {"AC (paper)": (2.626, 7, 5.7), "DDQN (paper)": (2.220, 7, 5.6)}
-
+#: The goal bonus the demo gives the paper's reward (undefined at the goal in the paper).
+PAPER_GOAL_BONUS = 100.0
+#: Roll-out limit of value iteration's policy [moves] (the environment's episode limit).
+VI_MAX_STEPS = 400
 
 PAPER_NOTE = (
     "The paper's rows come from its own channels (Wireless InSite over real Pisa, with reflections and "
     "diffraction) and its reward (SINR over residual distance); ours from sinroute's trace of the procedural "
-    "pisa-like city (line of sight and up to two specular reflections) and the cost reward (flight time, "
-    "handovers, SINR shortfall), whose exact optimum bounds every learned path.")
+    "pisa-like city (line of sight and up to two specular reflections). The cost reward (flight time, "
+    "handovers, SINR shortfall) has an exact optimum that bounds every learned path; the paper's reward is "
+    "also run as written (rows 'paper reward'), with a goal bonus of 100 where the paper leaves it undefined.")
+
+
+def _number(value, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
 
 
 def format_table(plans: dict) -> str:
     """Markdown table of plan metrics, the paper's Table II columns first."""
-    header = "| Model | Average SINR (dB) | Handovers | Distance (km) | Min SINR (dB) | Flight time (s) | Outage | Cost (s) |"
-    lines = [header, "|---|---:|---:|---:|---:|---:|---:|---:|"]
-
-    def number(value, digits):
-        return "n/a" if value is None else f"{value:.{digits}f}"
-
+    lines = ["| Model | Average SINR (dB) | Handovers | Distance (km) | Min SINR (dB) | Flight time (s) | Outage "
+             "| Cost (s) | Reaches B |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     for name, plan in plans.items():
         m = plan.metrics
-        lines.append(
-            f"| {name} | {number(m['avg_sinr_db'], 3)} | {m['handovers']} | {m['distance_km']:.2f} | "
-            f"{number(m['min_sinr_db'], 3)} | {m['flight_time_s']:.0f} | {m['outage_fraction']:.2f} | {m['cost']:.1f} |"
-        )
+        lines.append(f"| {name} | {_number(m['avg_sinr_db'], 3)} | {m['handovers']} | {m['distance_km']:.2f} | "
+                     f"{_number(m['min_sinr_db'], 3)} | {m['flight_time_s']:.0f} | {m['outage_fraction']:.2f} | "
+                     f"{m['cost']:.1f} | {'yes' if m['reached'] else 'no'} |")
     return "\n".join(lines)
 
 
+def _altitudes_text(plan) -> str:
+    altitudes = [a for a in plan.metrics["path_altitude_m"] if a is not None]
+    low, high = min(altitudes), max(altitudes)
+    return f"{low:g}" if low == high else f"{low:g}-{high:g}"
+
+
+def format_table_3d(plans: dict) -> str:
+    """Markdown table of the realistic scenario's plans."""
+    lines = ["| Plan | Altitudes (m) | Outage | Min SINR (dB) | Average SINR (dB) | Handovers | Flight time (s) "
+             "| Cost (s) | Reaches B |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+    for name, plan in plans.items():
+        m = plan.metrics
+        lines.append(f"| {name} | {_altitudes_text(plan)} | {100 * m['outage_fraction']:.0f} % | "
+                     f"{_number(m['min_sinr_db'], 2)} | {_number(m['avg_sinr_db'], 2)} | {m['handovers']} | "
+                     f"{m['flight_time_s']:.0f} | {m['cost']:.1f} | {'yes' if m['reached'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def what_planning_buys(plans: dict, baseline: str, best: str) -> str:
+    """One sentence, from the numbers: what the 3D optimum buys over the baseline route."""
+    b, o = plans[baseline].metrics, plans[best].metrics
+    saving = 100.0 * (1.0 - o["cost"] / b["cost"])
+    return (f"Choosing altitude and turns ({best}) instead of flying the {baseline} route cuts the cost by "
+            f"{saving:.0f} % ({b['cost']:.0f} s to {o['cost']:.0f} s): outage falls from "
+            f"{100 * b['outage_fraction']:.0f} % to {100 * o['outage_fraction']:.0f} % of the cells flown, the worst "
+            f"SINR rises from {_number(b['min_sinr_db'], 1)} to {_number(o['min_sinr_db'], 1)} dB and handovers go "
+            f"from {b['handovers']} to {o['handovers']}, for {o['flight_time_s'] - b['flight_time_s']:+.0f} s of "
+            f"flight time ({b['flight_time_s']:.0f} s to {o['flight_time_s']:.0f} s).")
+
+
+def uav_band_of(scenario):
+    """The realistic variant of a scenario: its sites as three TR 38.901 sectors with 10 degree
+    downtilt, its grid in the layers of :data:`UAV_BAND_ALTITUDES_M`."""
+    realistic = sectorised(scenario, downtilt_deg=10.0)
+    return replace(realistic, grid=replace(realistic.grid, altitudes_m=UAV_BAND_ALTITUDES_M))
+
+
 def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city: str = "pisa-like",
-             train: bool = True, episodes: int | None = None) -> dict:
-    """Run the chain into ``out``; returns Table II as markdown. Prints progress on stderr.
+             train: bool = True, episodes: int | None = None) -> str:
+    """Run both parts into ``out``; returns Table II and the realistic table as markdown.
+    Prints progress on stderr.
 
     The scenario and the city are read and checked before ``out`` is made, so that bad input
     leaves nothing behind; ``out`` must be new, empty or an earlier demo's folder.
     """
     started = time.perf_counter()
     scenario = load_scenario(scenario_path) if scenario_path else default_scenario()
+    if scenario.rx or scenario.grid.altitudes_m is not None:
+        raise InputError("the demo's scenario needs a grid at one altitude (no [[rx]] points, no altitudes_m): "
+                         "it derives the layers itself", source=scenario_path)
     scenario.check_supported()
+    realistic = uav_band_of(scenario)
     check_trace_fits(scenario)
+    check_trace_fits(realistic)
     city_obj = resolve_city(city, scenario, seed=seed)
     out = prepare_output_dir(out)
     written = []
+
+    def save_plan(plan, name):
+        plan.save_json(out / name)
+        written.append(name)
+
     if city_obj.num_faces:
         city_obj.save(out / "city.glb")
         written.append("city.glb")
     write_text_atomic(out / "scenario.toml", scenario_to_toml(scenario))
+    write_text_atomic(out / "scenario_3d.toml", scenario_to_toml(realistic))
+    written += ["scenario.toml", "scenario_3d.toml"]
     print(f"city: {city_obj.name}, {city_obj.num_buildings} buildings, {city_obj.num_faces} faces", file=sys.stderr)
 
+    # ---- part 1: the paper's scenario -------------------------------------------------------
     channel_map = trace(city_obj, scenario)
     channels_file = out / "channels.npz"
     channel_map.save(channels_file, immediate=True)  # the trainings read it from their own processes
-    written += ["scenario.toml", "channels.npz"]
-
     graph = GridGraph(channel_map)
-    start, goal = default_start_goal(graph.nx, graph.ny)
+    start, goal = graph.default_cells()
+    provenance = {"channel_map": str(channels_file), "source": "raytrace", "sinroute_version": __version__}
     plans = {}
-    for method, planner in PLANNERS.items():
-        path = planner(graph, start, goal)
-        plans[method] = make_plan(
-            graph, method, start, goal, path,
-            provenance={"channel_map": str(channels_file), "source": "raytrace", "sinroute_version": __version__},
-        )
-        plans[method].save_json(out / f"plan_{method}.json")
-        written.append(f"plan_{method}.json")
+    for method, planner in (("optimal", optimal_path), ("shortest", shortest_path)):
+        plans[method] = make_plan(graph, method, start, goal, planner(graph, start, goal), provenance=provenance)
+        save_plan(plans[method], f"plan_{method}.json")
+    for name, bonus, file in (("VI, paper reward", 0.0, "plan_vi_paper.json"),
+                              (f"VI, paper reward + goal bonus {PAPER_GOAL_BONUS:g}", PAPER_GOAL_BONUS,
+                               "plan_vi_paper_bonus.json")):
+        env = EnvConfig(channel_map=str(channels_file), start=start, goal=goal, reward="paper",
+                        goal_bonus=bonus).make(channel_map)
+        _, _, policy = value_iteration(env, gamma=0.96)
+        path = rollout_policy(env, policy, VI_MAX_STEPS)
+        plans[name] = make_plan(graph, "vi", start, goal, path,
+                                provenance={**provenance, "reward": "paper", "gamma": 0.96, "goal_bonus": bonus,
+                                            "max_steps": VI_MAX_STEPS})
+        save_plan(plans[name], file)
 
-    evaluations = train_agents(channels_file, out, seed=seed, episodes=episodes) if train else {}
-    for algo, evaluation in evaluations.items():
-        plans[AGENT_NAMES[algo]] = make_plan(
-            graph, AGENT_NAMES[algo], start, goal, [tuple(c) for c in evaluation["path"]],
-            provenance={"run": str(out / algo), "seed": seed, "episodes": evaluation["episodes"],
-                        "sinroute_version": __version__})
-        plans[AGENT_NAMES[algo]].save_json(out / f"plan_{algo}.json")
-        written += [f"plan_{algo}.json", f"{algo}/"]
+    # ---- part 2: the realistic scenario in layers ----------------------------------------------
+    layered = trace(city_obj, realistic)
+    layered_file = out / "channels_3d.npz"
+    layered.save(layered_file, immediate=True)
+    graph_3d = GridGraph(layered)
+    top = graph_3d.nz - 1
+    start_3d, goal_3d = (*start, top), (*goal, top)
+    provenance_3d = {**provenance, "channel_map": str(layered_file)}
+    top_m = f"{layered.altitude_m[top]:g} m"
+    plans_3d = {}
+    for name, planner in ((f"shortest at {top_m}", shortest_path), ("best single altitude", best_altitude_path),
+                          (f"optimum in 2D at {top_m}", fixed_altitude_path), ("optimum in 3D", optimal_path)):
+        plans_3d[name] = make_plan(graph_3d, name, start_3d, goal_3d, planner(graph_3d, start_3d, goal_3d),
+                                   provenance=provenance_3d)
+    written.append("plans_3d/")
 
-    paths = {name: plan.path for name, plan in plans.items()}
+    # ---- the agents ----------------------------------------------------------------------------
+    evaluations = {}
+    if train:
+        channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
+        tasks = {
+            "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
+            "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
+            "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d),
+            "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d),
+            "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes, start, goal, "paper",
+                                     PAPER_GOAL_BONUS),
+            "ddqn_paper": TrainingTask("ddqn", channels, str(out / "ddqn_paper"), seed, episodes, start, goal, "paper",
+                                       PAPER_GOAL_BONUS),
+        }
+        for folder in tasks:
+            prepare_output_dir(out / folder, what="run folder", keep=True)
+        evaluations = dict(zip(tasks, run_trainings(list(tasks.values()))))
+        labels = {"ac": AGENT_NAMES["ac"], "ddqn": AGENT_NAMES["ddqn"],
+                  "ac_paper": f"{AGENT_NAMES['ac']}, paper reward + goal bonus {PAPER_GOAL_BONUS:g}",
+                  "ddqn_paper": f"{AGENT_NAMES['ddqn']}, paper reward + goal bonus {PAPER_GOAL_BONUS:g}"}
+        for key, label in labels.items():
+            plans[label] = make_plan(graph, label, start, goal, [tuple(c) for c in evaluations[key]["path"]],
+                                     provenance={"run": str(out / key), "seed": seed,
+                                                 "episodes": evaluations[key]["episodes"],
+                                                 "sinroute_version": __version__})
+            save_plan(plans[label], f"plan_{key}.json")
+            written.append(f"{key}/")
+        for key in ("ac_3d", "ddqn_3d"):
+            label = f"{AGENT_NAMES[key[:-3]]} in 3D"
+            plans_3d[label] = make_plan(graph_3d, label, start_3d, goal_3d,
+                                        [tuple(c) for c in evaluations[key]["path"]],
+                                        provenance={"run": str(out / key), "seed": seed,
+                                                    "episodes": evaluations[key]["episodes"],
+                                                    "sinroute_version": __version__})
+            written.append(f"{key}/")
+    for name, plan in plans_3d.items():
+        plan.save_json(out / "plans_3d" / f"{_slug(name)}.json")
+
+    # ---- pictures, tables, report ----------------------------------------------------------------
+    paths = {name: plan.path for name, plan in plans.items() if not name.startswith("VI, paper reward") or
+             plan.metrics["reached"]}
     plot_sinr_paths(channel_map, paths, out / "sinr_paths.png", start=start, goal=goal,
-                    title=f"sinroute demo: {city_obj.name}, {len(paths)} plans from A to B")
+                    title=f"sinroute demo: {city_obj.name}, plans from A to B")
     plot_along_paths(channel_map, paths, goal, out / "fig7_residual_distance.png", out / "fig8_sinr_along_path.png")
+    paths_3d = {name: plan.path for name, plan in plans_3d.items()}
+    plot_sinr_layers(layered, out / "sinr_layers.png",
+                     title=f"SINR per altitude, {layered.num_tx // scenario.num_tx} sectors per site")
+    plot_sinr_paths(layered, paths_3d, out / "sinr_paths_3d.png", start=start_3d, goal=goal_3d,
+                    title="Plans in 3D from A to B (at the top layer), coloured by altitude")
+    plot_altitude_profile(layered, paths_3d, out / "altitude_profile.png")
+    written += ["sinr_paths.png", "fig7_residual_distance.png", "fig8_sinr_along_path.png", "sinr_layers.png",
+                "sinr_paths_3d.png", "altitude_profile.png", "table.md", "table_3d.md", "report.md", "demo.json"]
+
     table = format_table(plans)
-    paper = "\n".join(
-        f"| {name} | {sinr:.3f} | {handovers} | {km:.1f} | | | | |" for name, (sinr, handovers, km) in PAPER_TABLE_II.items()
-    )
+    paper = "\n".join(f"| {name} | {sinr:.3f} | {handovers} | {km:.1f} | | | | | |"
+                      for name, (sinr, handovers, km) in PAPER_TABLE_II.items())
+    table_3d = format_table_3d(plans_3d)
+    sentence = what_planning_buys(plans_3d, f"shortest at {top_m}", "optimum in 3D")
     write_text_atomic(out / "table.md", "# Plans from A to B (cf. the paper's Table II)\n\n" + table + "\n" + paper
                       + "\n\n" + PAPER_NOTE + "\n")
-    write_text_atomic(out / "report.md", _report(scenario, city_obj, channel_map, start, goal, table + "\n" + paper,
-                                                 evaluations, plans))
-    summary = {
-        "sinroute_version": __version__,
-        "city": city_obj.name,
-        "seed": seed,
-        "start": list(start),
-        "goal": list(goal),
-        "files": sorted([*written, "sinr_paths.png", "fig7_residual_distance.png", "fig8_sinr_along_path.png",
-                         "table.md", "report.md", "demo.json"]),
-        "seconds": round(time.perf_counter() - started, 2),
-    }
+    write_text_atomic(out / "table_3d.md", f"# Plans in the {_band(layered)} band from A to B\n\n" + table_3d
+                      + "\n\n" + sentence + "\n")
+    write_text_atomic(out / "report.md", _report(scenario, realistic, city_obj, channel_map, layered, start, goal,
+                                                 table + "\n" + paper, table_3d, sentence, evaluations, plans))
+    summary = {"sinroute_version": __version__, "city": city_obj.name, "seed": seed, "start": list(start),
+               "goal": list(goal), "start_3d": list(start_3d), "goal_3d": list(goal_3d), "trained": bool(train),
+               "episodes": episodes, "files": sorted(written), "seconds": round(time.perf_counter() - started, 2)}
     write_text_atomic(out / "demo.json", json_text(summary) + "\n")
     print(f"report: {out / 'report.md'}", file=sys.stderr)
-    print(f"wrote {', '.join(summary['files'])} to {out}/ in {summary['seconds']} s", file=sys.stderr)
-    return table
+    print(f"wrote {len(written)} files and folders to {out}/ in {summary['seconds']} s", file=sys.stderr)
+    return table + "\n" + paper + "\n\n" + table_3d + "\n\n" + sentence
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_").replace("__", "_")
+
+
+def _band(channel_map) -> str:
+    return f"{channel_map.altitude_m[0]:g}-{channel_map.altitude_m[-1]:g} m"
 
 
 def _range(values, unit: str) -> str:
@@ -129,14 +278,14 @@ def _range(values, unit: str) -> str:
     return f"{low:g} {unit}" if low == high else f"{low:g}-{high:g} {unit}"
 
 
-def _report(scenario, city, channel_map, start, goal, table: str, evaluations: dict, plans: dict) -> str:
-    """runs/demo/report.md: the paper's scenario, the map with the four paths, learning curves,
-    Figures 7 and 8 and Table II, readable on its own."""
+def _report(scenario, realistic, city, channel_map, layered, start, goal, table: str, table_3d: str, sentence: str,
+            evaluations: dict, plans: dict) -> str:
+    """runs/demo/report.md: both parts, readable on its own."""
     radio, grid, tracer = scenario.radio, scenario.grid, scenario.tracer
     sites = ", ".join(f"{t.name} ({t.x_m:g}, {t.y_m:g})" for t in scenario.tx)
     lines = [
-        "# sinroute demo: the paper's scenario reproduced", "",
-        "## Scenario", "",
+        "# sinroute demo: the paper's scenario reproduced, and what altitude buys", "",
+        "## Part 1: the paper's scenario", "",
         f"- City: {city.name} ({city.num_buildings} buildings, {city.num_faces} triangles), a procedural stand-in "
         "for the paper's Pisa.",
         f"- {scenario.num_tx} gNBs {scenario.tx[0].height_m:g} m above the ground at {sites} m, "
@@ -147,28 +296,51 @@ def _report(scenario, city, channel_map, start, goal, table: str, evaluations: d
         f"from A {tuple(start)} to B {tuple(goal)}.",
         f"- Tracer: line of sight and up to {tracer.max_reflections} specular reflections "
         f"(ground {'included' if tracer.ground_reflection else 'excluded'}), {tracer.combine} sum of paths.",
-        "",
-        "## SINR map and paths", "", "![SINR and paths](sinr_paths.png)", "",
+        "", "### SINR map and paths", "", "![SINR and paths](sinr_paths.png)", "",
     ]
     if evaluations:
-        lines += ["## Learning curves", ""]
-        for algo, evaluation in evaluations.items():
+        lines += ["### Learning curves", ""]
+        for key, evaluation in evaluations.items():
             m = evaluation["metrics"]
             gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
-            lines += [f"{AGENT_NAMES[algo]}: {evaluation['episodes']} episodes in {evaluation['train_seconds']:.0f} s "
-                      f"(seed {evaluation['seed']}); the greedy policy reaches B: {m['reached']}, cost gap to the "
-                      f"exact optimum {gap}. Run folder: `{algo}/`.", "", f"![{algo} learning curve]({algo}/learning_curve.png)", ""]
+            lines += [f"`{key}/` ({AGENT_NAMES[evaluation['algo']]}): {evaluation['episodes']} episodes in "
+                      f"{evaluation['train_seconds']:.0f} s (seed {evaluation['seed']}); the greedy policy reaches B: "
+                      f"{m['reached']}, cost gap to the exact optimum {gap}.", "",
+                      f"![{key} learning curve]({key}/learning_curve.png)", ""]
     else:
         lines += ["The agents were not trained in this run (`--no-train`).", ""]
+    vi = [name for name in plans if name.startswith("VI, paper reward")]
     lines += [
-        "## Residual distance to the destination (cf. Fig. 7)", "", "![Fig. 7](fig7_residual_distance.png)", "",
-        "## SINR along each path (cf. Fig. 8)", "", "![Fig. 8](fig8_sinr_along_path.png)", "",
-        "## Table II", "", table, "", PAPER_NOTE, "",
+        "### Residual distance to the destination (cf. Fig. 7)", "", "![Fig. 7](fig7_residual_distance.png)", "",
+        "### SINR along each path (cf. Fig. 8)", "", "![Fig. 8](fig8_sinr_along_path.png)", "",
+        "### Table II", "", table, "", PAPER_NOTE, "",
+        "The paper's reward as written: value iteration finds its true optimum. "
+        + " ".join(f"{name}: {'reaches B' if plans[name].metrics['reached'] else 'does not reach B'} "
+                   f"({plans[name].metrics['num_moves']} moves, {plans[name].metrics['distance_km']:.2f} km)."
+                   for name in vi)
+        + " Without a goal bonus the reward pays for hovering near high SINR close to B, so its optimum circles "
+          "instead of landing (the pictures leave such paths out).", "",
         "What differs from the paper: the city is procedural, not Pisa; the channels are traced by sinroute "
-        "(no diffraction), so the map is smoother and interference-limited at 150 m; the agents optimise the cost "
-        "reward, which makes the shortest route with few handovers optimal here, where the paper's reward "
-        "favours long detours through high SINR (7 handovers, 5.6-5.7 km against our "
-        + _range([p.metrics["distance_km"] for p in plans.values()], "km") + " and "
-        + _range([p.metrics["handovers"] for p in plans.values()], "handovers") + ").", "",
+        "(no diffraction), so the map is smoother and interference-limited at 150 m; under the cost reward the "
+        "shortest route with few handovers is optimal here, where the paper's reward favours long detours through "
+        "high SINR (7 handovers, 5.6-5.7 km against our "
+        + _range([p.metrics["distance_km"] for p in plans.values() if p.metrics["reached"]], "km") + ").", "",
+        f"## Part 2: the {_band(layered)} band with sectorised sites", "",
+        f"- The same sites as {realistic.num_tx} sectors: three TR 38.901 sectors per site (azimuths 30, 150 and "
+        f"270 degrees, 10 degree downtilt, {realistic.tx[0].power_dbm:.2f} dBm each, so each site radiates "
+        f"{scenario.tx[0].power_dbm:g} dBm).",
+        f"- The flight grid in {layered.nz} layers at {', '.join(f'{a:g}' for a in layered.altitude_m)} m above "
+        f"the ground; moves up and down one layer at {GridGraph(layered).weights.climb_mps:g} and "
+        f"{GridGraph(layered).weights.descent_mps:g} m/s. Cells inside buildings (roofs above the layer) are "
+        f"closed: {int(layered.blocked_layers.sum())} of {layered.nz * layered.nx * layered.ny}.",
+        f"- A and B are the cells of part 1 at the top layer ({layered.altitude_m[-1]:g} m, the usual regulatory "
+        "ceiling), where a fixed-altitude flight would cruise.", "",
+        "![SINR per layer](sinr_layers.png)", "", "![Plans in 3D](sinr_paths_3d.png)", "",
+        "![Altitude, SINR and serving station along each plan](altitude_profile.png)", "",
+        table_3d, "", sentence, "",
+        "The shortest route flies the fewest cells at the top layer; the best single altitude descends above A "
+        "to the one layer whose exact optimum costs least and climbs back above B; the 2D optimum keeps the top "
+        "layer but turns; the 3D optimum chooses altitude and turns together, so it bounds all of them and every "
+        "learned plan.", "",
     ]
     return "\n".join(lines)

@@ -11,9 +11,10 @@ SHARED = ROOT.parent / "shared"
 
 
 def make_channel_map(rx_power_dbm, cell_m=50.0, **kwargs) -> ChannelMap:
-    """A hand-made ChannelMap over a regular grid from a (num_tx, ny, nx) power array [dBm]."""
+    """A hand-made ChannelMap over a regular grid from a (num_tx, ny, nx) power array [dBm], or a
+    layered one from (num_tx, nz, ny, nx) (give ``altitude_m``)."""
     rx_power_dbm = np.asarray(rx_power_dbm, dtype=float)
-    num_tx, ny, nx = rx_power_dbm.shape
+    num_tx, ny, nx = rx_power_dbm.shape[0], rx_power_dbm.shape[-2], rx_power_dbm.shape[-1]
     defaults = dict(
         x_m=cell_m / 2 + cell_m * np.arange(nx),
         y_m=cell_m / 2 + cell_m * np.arange(ny),

@@ -52,7 +52,7 @@ def test_save_load_round_trip(tmp_path):
     assert back.meta == cm.meta
     assert back.noise_dbm == cm.noise_dbm
     with np.load(path) as raw:
-        assert int(raw["schema_version"]) == 1
+        assert int(raw["schema_version"]) == 2
         assert "sinr_db" not in raw.files and "serving" not in raw.files  # derived, never stored
         assert json.loads(str(raw["meta"])) == {"source": "x", "n": [1, 2]}
 

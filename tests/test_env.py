@@ -65,7 +65,8 @@ def test_off_grid_move_stays_and_costs_a_step(channel_map):
     env.reset()
     _, reward, terminated, _, info = env.step(1)  # west from the west edge
     assert info["cell"] == (0, 4) and not terminated and not info["handover"]
-    assert reward == pytest.approx(-env.graph.entry_cost_s[env.graph.index(0, 4)]) and reward < 0
+    stay = env.graph.index(0, 4)
+    assert reward == pytest.approx(-env.graph.move_cost_s(stay, stay)) and reward < 0
 
 
 def test_paper_reward_literally(channel_map):
