@@ -133,8 +133,10 @@ class ACAgent(VectorAgent):
         self.critic = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic_target.load_state_dict(self.critic.state_dict())
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate)
+        # foreach: one fused update per parameter group instead of one per tensor (the networks are tiny)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate, foreach=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate,
+                                                 foreach=True)
 
     @property
     def policy_network(self):
@@ -151,8 +153,9 @@ class ACAgent(VectorAgent):
         c = self.config
         keep = (1.0 - c.tau) if c.target_update == "tau" else c.critic_learning_rate  # paper: beta * old
         with torch.no_grad():
-            for target, online in zip(self.critic_target.parameters(), self.critic.parameters()):
-                target.mul_(keep).add_(online, alpha=1.0 - keep)
+            targets = list(self.critic_target.parameters())
+            torch._foreach_mul_(targets, keep)
+            torch._foreach_add_(targets, list(self.critic.parameters()), alpha=1.0 - keep)
 
     def step(self, episodes_done: int) -> list[dict]:
         """One step of every copy and one online update of actor and critic."""

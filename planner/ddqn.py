@@ -92,7 +92,7 @@ class DDQNAgent(VectorAgent):
         self.q = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target.load_state_dict(self.q.state_dict())
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate)
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate, foreach=True)
         size = config.buffer_size
         self.buffer = {
             "obs": np.zeros((size, obs_dim), np.float32), "next_obs": np.zeros((size, obs_dim), np.float32),
@@ -111,13 +111,19 @@ class DDQNAgent(VectorAgent):
         return c.epsilon_start + fraction * (c.epsilon_end - c.epsilon_start)
 
     def _store(self, obs, actions, reward, next_obs, terminated) -> None:
-        for i in range(len(actions)):
-            p = self.position
-            self.buffer["obs"][p], self.buffer["next_obs"][p] = obs[i], next_obs[i]
-            self.buffer["action"][p], self.buffer["reward"][p] = actions[i], reward[i]
-            self.buffer["terminated"][p] = terminated[i]
-            self.position = (p + 1) % self.config.buffer_size
-            self.filled = min(self.filled + 1, self.config.buffer_size)
+        """Append transitions to the ring buffer (the oldest are overwritten once it is full)."""
+        size = self.config.buffer_size
+        count = len(actions)
+        slots = (self.position + np.arange(count)) % size
+        if count > size:  # more at once than the buffer holds: the last ``size`` win, as one by one
+            slots, keep = slots[-size:], slice(count - size, count)
+        else:
+            keep = slice(0, count)
+        for name, values in (("obs", obs), ("next_obs", next_obs), ("action", actions), ("reward", reward),
+                             ("terminated", terminated)):
+            self.buffer[name][slots] = np.asarray(values)[keep]
+        self.position = int((self.position + count) % size)
+        self.filled = min(self.filled + count, size)
 
     def _update(self) -> float:
         c = self.config

@@ -19,8 +19,8 @@ AGENT_NAMES = {"ac": "actor-critic", "ddqn": "double DQN"}
 @dataclass(frozen=True)
 class TrainingTask:
     """One training: ``algo`` (``ac``, ``ddqn``) on the map ``channels`` into the folder ``run``,
-    with the environment's start, goal, reward and goal bonus and the run's seed and episodes
-    (None: the algorithm's default)."""
+    with the environment's start, goal, reward and goal bonus, the run's seed and episodes
+    (None: the algorithm's default) and ``overrides`` of other hyperparameters (name, value)."""
 
     algo: str
     channels: str
@@ -31,6 +31,7 @@ class TrainingTask:
     goal: tuple[int, ...] | None = None
     reward: str = "cost"
     goal_bonus: float = 0.0
+    overrides: tuple[tuple[str, object], ...] = ()
 
 
 def _train(task: TrainingTask):
@@ -40,7 +41,7 @@ def _train(task: TrainingTask):
     module, config_cls = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}[task.algo]
     env = EnvConfig(channel_map=task.channels, start=task.start, goal=task.goal, reward=task.reward,
                     goal_bonus=task.goal_bonus)
-    config = config_cls(env=env, seed=task.seed)
+    config = replace(config_cls(env=env, seed=task.seed), **dict(task.overrides))
     if task.episodes:
         config = replace(config, episodes=task.episodes)
     return task, module.train(config, task.run, replace=True, progress=False)  # the caller owns the folders

@@ -56,6 +56,16 @@ PAPER_TABLE_II = {"AC (paper)": (2.626, 7, 5.7), "DDQN (paper)": (2.220, 7, 5.6)
 PAPER_GOAL_BONUS = 100.0
 #: Roll-out limit of value iteration's policy [moves] (the environment's episode limit).
 VI_MAX_STEPS = 400
+#: Settings of the trainings in 3D (2,800 cells, 6 actions), where a random walk from a random
+#: cell seldom finds the one goal cell: exploring starts in a reverse curriculum (from the goal's
+#: neighbourhood out to the whole grid over the first half, for double DQN 70 %, of training)
+#: and, for double DQN, a shorter exploration and target interval. Measured on the default map.
+SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5)),
+               "ddqn": (("episodes", 4000), ("curriculum", 0.7), ("exploration_fraction", 0.3),
+                        ("target_update_interval", 100))}
+#: Training episodes of the runs on the paper's reward: illustrations of what that reward
+#: teaches, kept short so that the demo stays under two minutes.
+PAPER_REWARD_EPISODES = {"ac": 3000, "ddqn": 1500}
 
 PAPER_NOTE = (
     "The paper's rows come from its own channels (Wireless InSite over real Pisa, with reflections and "
@@ -196,14 +206,18 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     evaluations = {}
     if train:
         channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
+        # the longest first, so that the two workers finish together
         tasks = {
+            "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d,
+                                  overrides=SETTINGS_3D["ac"]),
+            "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d,
+                                    overrides=SETTINGS_3D["ddqn"]),
             "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
             "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
-            "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d),
-            "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d),
-            "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes, start, goal, "paper",
-                                     PAPER_GOAL_BONUS),
-            "ddqn_paper": TrainingTask("ddqn", channels, str(out / "ddqn_paper"), seed, episodes, start, goal, "paper",
+            "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes or PAPER_REWARD_EPISODES["ac"],
+                                     start, goal, "paper", PAPER_GOAL_BONUS),
+            "ddqn_paper": TrainingTask("ddqn", channels, str(out / "ddqn_paper"), seed,
+                                       episodes or PAPER_REWARD_EPISODES["ddqn"], start, goal, "paper",
                                        PAPER_GOAL_BONUS),
         }
         for folder in tasks:

@@ -356,3 +356,37 @@ def test_stacking_refuses_sets_on_other_grids(tmp_path, capsys):
     assert "receiver sets 4 and 9 do not share one x-y grid" in err and not (tmp_path / "x.npz").exists()
     assert main(["import-insite", str(project), "--rx-sets", "4,1", "--out", str(tmp_path / "x.npz")]) == 2
     assert "receiver set 1 is not a grid" in capsys.readouterr().err
+
+
+def test_learners_and_comparisons_run_on_layered_maps(tmp_path, capsys):
+    """The actor-critic, double DQN, goal-conditioned policy, pareto, compare and compare-channels
+    all take a layered map (short runs: they must work, not converge)."""
+    from planner.generalise import GeneraliseConfig, evaluate_pairs, train_goal_conditioned
+    from planner.ddqn import DDQNConfig
+
+    rng = np.random.default_rng(7)
+    m = layered_map(rng.uniform(-95, -60, (2, 3, 4, 5)))
+    other = layered_map(m.rx_power_dbm + rng.normal(0, 2, m.rx_power_dbm.shape))
+    a, b = m.save(tmp_path / "a.npz"), other.save(tmp_path / "b.npz")
+    for algo in ("ac", "ddqn"):
+        assert main(["train", str(a), "--algo", algo, "--start", "0,3,2", "--goal", "4,0,0", "--episodes", "30",
+                     "--out", str(tmp_path / algo)]) == 0
+        summary = json.loads(capsys.readouterr().out)
+        assert summary["episodes"] == 30
+        assert main(["plan", str(a), "--method", "policy", "--policy", str(tmp_path / algo)]) == 0
+        plan = json.loads(capsys.readouterr().out)
+        assert len(plan["path"][0]) == 3 and plan["start"] == [0, 3, 2]
+    config = GeneraliseConfig(agent=DDQNConfig(episodes=60, episode_steps=20, num_envs=4, learning_starts=50))
+    training = train_goal_conditioned(config, [m, other], tmp_path / "goal", progress=False)
+    assert training["episodes"] == 60
+    result = evaluate_pairs(tmp_path / "goal", m, [((0, 3, 2), (4, 0, 0)), ((1, 1, 0), (3, 2, 1))], max_steps=30)
+    assert result["pairs"] == 2 and 0.0 <= result["success_rate"] <= 1.0
+    assert main(["pareto", str(a), "--start", "0,3,2", "--goal", "4,0,0", "--out", str(tmp_path / "pareto")]) == 0
+    capsys.readouterr()
+    assert main(["compare", str(a), str(b), "--random-pairs", "3", "--out", str(tmp_path / "cmp")]) == 0
+    summary = json.loads(capsys.readouterr().out)["summary"]
+    assert set(summary) == {"optimal", "shortest", "fixed-altitude", "best-altitude"}
+    assert main(["compare-channels", str(a), str(b), "--out", str(tmp_path / "cc")]) == 0
+    metrics = json.loads((tmp_path / "cc" / "metrics.json").read_text())
+    assert [layer["altitude_m"] for layer in metrics["per_layer"]] == [30.0, 45.0, 60.0]
+    assert (tmp_path / "cc" / "per_layer.png").is_file()

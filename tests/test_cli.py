@@ -17,16 +17,28 @@ def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml):
     out = tmp_path / "demo"
     code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml, "--episodes", "150")
     assert code == 0
-    for name in ("city.glb", "scenario.toml", "channels.npz", "plan_optimal.json", "plan_shortest.json",
-                 "plan_ac.json", "plan_ddqn.json", "sinr_paths.png", "fig7_residual_distance.png",
-                 "fig8_sinr_along_path.png", "table.md", "report.md", "demo.json", "ac/learning_curve.png",
-                 "ddqn/metrics.csv"):
+    for name in ("city.glb", "scenario.toml", "scenario_3d.toml", "channels.npz", "channels_3d.npz",
+                 "plan_optimal.json", "plan_shortest.json", "plan_vi_paper.json", "plan_vi_paper_bonus.json",
+                 "plan_ac.json", "plan_ddqn.json", "plan_ac_paper.json", "plan_ddqn_paper.json",
+                 "sinr_paths.png", "fig7_residual_distance.png", "fig8_sinr_along_path.png", "sinr_layers.png",
+                 "sinr_paths_3d.png", "altitude_profile.png", "table.md", "table_3d.md", "report.md", "demo.json",
+                 "ac/learning_curve.png", "ddqn/metrics.csv", "ac_3d/policy.pt", "ddqn_3d/evaluation.json",
+                 "ac_paper/config.json", "ddqn_paper/config.json", "plans_3d/optimum_in_3d.json"):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
     for needle in ("## Table II", "| actor-critic |", "| double DQN |", "| AC (paper) | 2.626 | 7 | 5.7",
                    "| DDQN (paper) | 2.220 | 7 | 5.6", "![Fig. 7](fig7_residual_distance.png)",
-                   "(ac/learning_curve.png)", "What differs from the paper"):
+                   "(ac/learning_curve.png)", "What differs from the paper", "| VI, paper reward |",
+                   "paper reward + goal bonus 100 |", "| shortest at 120 m | 120 |", "| best single altitude |",
+                   "| optimum in 2D at 120 m | 120 |", "| optimum in 3D |", "| actor-critic in 3D |",
+                   "| double DQN in 3D |", "Choosing altitude and turns", "![SINR per layer](sinr_layers.png)"):
         assert needle in report, needle
+    table_3d = (out / "table_3d.md").read_text()
+    costs = {line.split("|")[1].strip(): float(line.split("|")[8]) for line in table_3d.splitlines()
+             if line.startswith("| ") and not line.startswith("| Plan")}
+    # the 3D optimum bounds every other plan of part 2, the learned ones included
+    assert all(costs["optimum in 3D"] <= cost + 1e-6 for cost in costs.values())
+    assert costs["best single altitude"] <= costs["optimum in 2D at 120 m"] + 1e-6
     assert len((out / "ddqn" / "metrics.csv").read_text().splitlines()) == 151
     assert (out / "sinr_paths.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "| optimal |" in stdout and "| shortest |" in stdout and "Average SINR (dB)" in stdout
@@ -48,6 +60,7 @@ def test_demo_without_training(tmp_path, capsys, small_scenario_toml):
     code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml, "--no-train")
     assert code == 0 and "| optimal |" in stdout and "actor-critic" not in stdout
     assert "not trained" in (out / "report.md").read_text() and not (out / "ac").exists()
+    assert "| optimum in 3D |" in stdout and (out / "sinr_layers.png").is_file()
 
 
 def test_city_info_scenario_trace_plan_chain(tmp_path, capsys, small_scenario_toml):
