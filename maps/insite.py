@@ -194,7 +194,8 @@ def _triangulate(vertices: np.ndarray) -> np.ndarray:
     return triangles
 
 
-def _is_float(text: str) -> bool:
+def is_number(text: str) -> bool:
+    """Whether ``text`` reads as a float (nan and inf too: callers refuse those as values)."""
     try:
         float(text)
     except ValueError:
@@ -225,8 +226,8 @@ def _faces(structure: Block, path: Path, ids: dict[int, str]):
         xyz = []
         for number, text in block.lines:
             values = text.split()
-            if _is_float(values[0]):  # vertex lines start with a number, keyword lines with a name
-                if len(values) < 3 or not all(_is_float(v) and math.isfinite(float(v)) for v in values[:3]):
+            if is_number(values[0]):  # vertex lines start with a number, keyword lines with a name
+                if len(values) < 3 or not all(is_number(v) and math.isfinite(float(v)) for v in values[:3]):
                     raise InputError(f"line {number}: a vertex must be x y z, finite numbers [m], got {text!r}",
                                      source=str(path))
                 xyz.append([float(v) for v in values[:3]])

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from maps.errors import InputError
-from maps.insite import Block, parse_keyword_file
+from maps.insite import Block, is_number, parse_keyword_file
 
 from .channelmap import ChannelMap
 from .paths import parse_p2m_name, paths_p2m_text, read_p2m_text, read_paths_p2m
@@ -182,11 +182,7 @@ class InsiteSet:
 
 def keyword_entry(block: Block, key: str) -> tuple[int, str] | None:
     """(line, value text) of the first ``key`` line of ``block`` itself, None if it has none."""
-    for number, text in block.lines:
-        parts = text.split(None, 1)
-        if parts and parts[0] == key:
-            return number, parts[1].strip() if len(parts) > 1 else ""
-    return None
+    return block.entry(key)
 
 
 def _within(value: float, low: float, high: float, low_open: bool = False) -> bool:
@@ -227,18 +223,10 @@ def _yes_no(block: Block, key: str, path: Path) -> bool:
     return found[1] == "yes"
 
 
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def _vertices(location: Block, path: Path) -> np.ndarray:
     """(n, 3) vertices [m] of a ``location`` block: its lines that start with a number, as many
     as its ``nVertices`` says, each ``x y z`` finite and within :data:`COORDINATE_LIMIT_M`."""
-    rows = [(number, text) for number, text in location.lines if _is_float(text.split()[0])]
+    rows = [(number, text) for number, text in location.lines if is_number(text.split()[0])]
     count = keyword_entry(location, "nVertices")
     if count is not None:
         expected = keyword_number(count[1], count[0], path, "nVertices", 0, math.inf, "a whole number >= 0", whole=True)
@@ -248,7 +236,7 @@ def _vertices(location: Block, path: Path) -> np.ndarray:
     vertices = []
     for number, text in rows:
         parts = text.split()
-        xyz = [float(v) if _is_float(v) else math.nan for v in parts[:3]]
+        xyz = [float(v) if is_number(v) else math.nan for v in parts[:3]]
         if len(xyz) < 3 or not all(_within(abs(v), 0.0, COORDINATE_LIMIT_M) for v in xyz):
             raise InputError(f"line {number}: a vertex must be 'x y z' [m], finite and within "
                              f"+-{COORDINATE_LIMIT_M:g} m, got {text!r}", source=str(path))

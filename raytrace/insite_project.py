@@ -25,7 +25,7 @@ import numpy as np
 
 from maps.city import City, drop_duplicate_faces
 from maps.errors import InputError, NotSupportedError
-from maps.insite import Block, parse_keyword_file
+from maps.insite import Block, is_number, parse_keyword_file
 from maps.sources import city_from_sources
 
 from .insite import COORDINATE_LIMIT_M, keyword_entry, keyword_number, read_setup, read_txrx
@@ -100,7 +100,7 @@ def _boundary(setup: Path, top: Block) -> np.ndarray | None:
             points = []
             for number, text in block.lines:
                 row = text.split()
-                if len(row) != 3 or not _is_number(row[0]):
+                if len(row) != 3 or not is_number(row[0]):
                     continue  # a keyword line (zmin, zmax, nVertices)
                 points.append([keyword_number(v, number, setup, "boundary", -COORDINATE_LIMIT_M, COORDINATE_LIMIT_M,
                                               f"a vertex 'x y z' within +-{COORDINATE_LIMIT_M:g} m")
@@ -108,15 +108,6 @@ def _boundary(setup: Path, top: Block) -> np.ndarray | None:
             if len(points) >= 3:
                 return np.asarray(points)
     return None
-
-
-def _is_number(text: str) -> bool:
-    """Whether ``text`` reads as a float (nan and inf too: those are refused as values, not skipped)."""
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def _antenna_number(block: Block, path: Path) -> int | None:
