@@ -444,6 +444,8 @@ def _city_fields(raw, path: Path, where: str) -> tuple[dict, dict]:
             fields = json.loads(raw)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise InputError(f"the {where} is not valid JSON ({exc})", source=source) from None
+        except RecursionError:
+            raise InputError(f"the {where} is nested too deeply to be sinroute's", source=source) from None
     if not isinstance(fields, dict):
         raise InputError(f"the {where} must be a JSON object, got {type(fields).__name__} {short_repr(fields)}",
                          source=source)

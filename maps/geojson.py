@@ -59,6 +59,8 @@ def city_from_geojson(
         data = json.loads(read_bytes(path).decode("utf-8-sig"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not valid JSON ({exc})", source=source) from None
+    except RecursionError:
+        raise InputError("JSON nested too deeply to read", source=source) from None
     features = data.get("features") if isinstance(data, dict) and data.get("type") == "FeatureCollection" else None
     if features is None:
         raise InputError("not a GeoJSON FeatureCollection", source=source)
@@ -93,6 +95,9 @@ def city_from_geojson(
                 polygon = shape(geometry)
         except (ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
             raise InputError(f"feature {index}: bad geometry ({type(exc).__name__}: {exc})", source=source) from None
+        except RecursionError:
+            raise InputError(f"feature {index}: coordinates nested too deeply for a Polygon or MultiPolygon",
+                             source=source) from None
         _check_coordinates(polygon, index, is_geographic, source)
         if polygon.is_empty:
             skipped["not_a_polygon"] += 1

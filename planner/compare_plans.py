@@ -175,6 +175,8 @@ def parse_pairs_file(path: str | Path, nx: int | None = None, ny: int | None = N
         data = json.loads(text)
     except json.JSONDecodeError:
         data = None
+    except RecursionError:
+        raise InputError("JSON nested too deeply to be a list of pairs", source=str(path)) from None
     if data is not None:
         if not isinstance(data, list):
             raise InputError("JSON pairs must be a list [[[sx, sy], [gx, gy]], ...]", source=str(path))
@@ -294,12 +296,15 @@ def write_report(result: dict, out: Path, labels=("A", "B")) -> None:
     def pct(v):
         return "n/a" if v is None else f"{100 * v:.2f} %"
 
+    def db(v):
+        return "n/a (no link both reach)" if v is None else f"{v:.2f} dB"
+
     lines = [f"# Plans on {labels[0]} flown on {labels[1]}", "",
              f"Common grid: {a.nx} x {a.ny} cells of {a.cell_m:g} m; cost weights {result['cost_weights']}.", "",
              "## Channels", "",
              f"Received power {labels[0]} - {labels[1]} over links both reach: median |error| "
-             f"{channel_metrics['rx_power']['median_abs_db']:.2f} dB, 90th percentile "
-             f"{channel_metrics['rx_power']['p90_abs_db']:.2f} dB, bias {channel_metrics['rx_power']['bias_db']:.2f} dB; "
+             f"{db(channel_metrics['rx_power']['median_abs_db'])}, 90th percentile "
+             f"{db(channel_metrics['rx_power']['p90_abs_db'])}, bias {db(channel_metrics['rx_power']['bias_db'])}; "
              f"links only one reaches {100 * channel_metrics['rx_power']['only_one_reaches']:.1f} %; serving station "
              f"agrees on {100 * channel_metrics['serving_agreement']:.1f} % of cells.", "",
              "![SINR side by side](channels/sinr_side_by_side.png)", "![SINR difference](channels/sinr_difference.png)", "",

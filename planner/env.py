@@ -50,6 +50,9 @@ from raytrace.channelmap import ChannelMap
 from .graph import MOVE_NAMES, CostWeights, GridGraph
 
 ENV_ID = "sinroute/UavGrid-v0"
+#: Most cells an environment models: its transition model ``P`` is a table (about 90 us and a
+#: few hundred bytes per cell to build), and the learned planners need far fewer cells to be useful.
+MAX_ENV_CELLS = 100_000
 REWARDS = ("cost", "paper")
 _PATCH_RANGE_DB = (-20.0, 30.0)
 
@@ -86,6 +89,11 @@ class UavGridEnv(gym.Env):
         if not (isinstance(goal_bonus, (int, float, np.integer, np.floating)) and np.isfinite(goal_bonus)
                 and abs(goal_bonus) <= 1e9):
             raise InputError(f"must be a finite number within +-1e9, got {goal_bonus!r}", key="goal_bonus")
+        cells = channel_map.nx * channel_map.ny * channel_map.nz
+        if cells > MAX_ENV_CELLS:
+            raise InputError(f"the map has {cells} cells; the environment (and every learned planner) models at most "
+                             f"{MAX_ENV_CELLS}: plan it exactly (plan --method optimal), or subsample it or pick one "
+                             f"layer (plan --altitude-m) first", key="channel_map")
         self.graph = GridGraph(channel_map, weights)
         default_start, default_goal = self.graph.default_cells()
         self.start = self.graph.check_cell(start if start is not None else default_start, "start")

@@ -401,6 +401,8 @@ def _read_json(path: Path):
         return json.loads(read_bytes(path).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InputError(f"not valid JSON ({exc})", source=str(path)) from None
+    except RecursionError:
+        raise InputError("JSON nested too deeply to be a sinroute run", source=str(path)) from None
 
 
 def begin_run(run: Path, *, replace: bool = False) -> Path:
@@ -434,8 +436,9 @@ def safe_torch_load(path: Path, what: str) -> dict:
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as exc:
-        lines = [line.strip() for line in str(exc).splitlines() if "WeightsUnpickler error" in line]
-        reason = lines[0].replace("WeightsUnpickler error: ", "") if lines else "unsafe content"
+        text = " ".join(str(exc).split())
+        found = text.split("WeightsUnpickler error:", 1)
+        reason = found[1].split(". ")[0].strip() if len(found) == 2 else "an object torch does not load safely"
         raise InputError(f"refused: the {what} holds more than tensors and plain data, and sinroute never runs "
                          f"code from a file ({reason[:200]})", source=str(path)) from None
     except Exception as exc:  # noqa: BLE001 - torch.load fails on damaged files with any type it meets

@@ -56,9 +56,13 @@ LIMITS = {
 
 
 def _float_array(value, name: str) -> np.ndarray:
-    """``value`` as a float array; an InputError naming ``name`` if it is not numeric."""
+    """``value`` as a float array; an InputError naming ``name`` if it is not real numbers (complex
+    numbers, dates, text and objects are refused, not cast)."""
+    raw = np.asarray(value) if not isinstance(value, np.ndarray) else value
+    if raw.dtype.kind not in "biuf" and not (raw.dtype.kind == "O" and raw.size == 0):
+        raise InputError(f"must be an array of real numbers, got {raw.dtype}", key=name)
     try:
-        array = np.asarray(value, dtype=float)
+        array = np.asarray(raw, dtype=float)
     except (TypeError, ValueError):
         raise InputError("must be an array of numbers", key=name) from None
     return array
@@ -154,8 +158,8 @@ class ChannelMap:
         if num_tx < 1:
             raise InputError("a channel map needs at least one transmitter", key="tx_names")
         names = self.tx_names.tolist()
-        if len(set(names)) != len(names) or any(not n.strip() for n in names):
-            raise InputError("transmitter names must be non-empty and distinct", key="tx_names")
+        if len(set(names)) != len(names) or any(not n.strip() or not n.isprintable() for n in names):
+            raise InputError("transmitter names must be non-empty, printable and distinct", key="tx_names")
         layered = self.rx_power_dbm.ndim == 4
         nz = self.rx_power_dbm.shape[1] if layered else 1
         if self.rx_power_dbm.shape not in ((num_tx, ny, nx), (num_tx, nz, ny, nx)):
@@ -505,3 +509,5 @@ class ChannelMap:
             raise InputError(str(exc), source=str(path)) from None
         except json.JSONDecodeError as exc:
             raise InputError(f"meta is not JSON ({exc})", source=str(path)) from None
+        except RecursionError:
+            raise InputError("meta is JSON nested too deeply to be sinroute's", source=str(path)) from None

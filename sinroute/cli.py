@@ -781,7 +781,10 @@ def main(argv: list[str] | None = None) -> int:
         _print_results(stdout_taken)
         return code
     except SinrouteError as exc:
-        print(f"sinroute: error: {exc}", file=sys.stderr)
+        print(f"sinroute: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line, whatever it quotes
+        return 2
+    except RecursionError:
+        print("sinroute: error: an input is nested too deeply to read", file=sys.stderr)
         return 2
     except BrokenPipeError:
         # the reader went away (``| head``): nothing left to say, and nobody to say it to
