@@ -51,17 +51,10 @@ def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndar
     on_a_least_path = np.abs(from_start[u] + edge_cost + to_goal[v] - least) <= tolerance
     du, dv = u[on_a_least_path], v[on_a_least_path]
 
-    score = graph.sinr_for_cost_db
-    best = np.full(n, -np.inf)
-    parent = np.full(n, -1, dtype=np.int64)
-    best[s] = score[s]
     # Edges in order of their tail's distance from the start: every edge into a node is
     # relaxed before that node's own edges, since costs are positive.
-    for k in np.lexsort((dv, du, from_start[du])):
-        a, b = du[k], dv[k]
-        candidate = best[a] + score[b]
-        if candidate > best[b]:
-            best[b], parent[b] = candidate, a
+    order = np.lexsort((dv, du, from_start[du]))
+    parent = _best_sinr_parents()(du[order], dv[order], graph.sinr_for_cost_db, s, n)
     # Walk the parents back; a simple path has at most n cells, so the walk is bounded.
     path = [g]
     for _ in range(n):
@@ -71,6 +64,33 @@ def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndar
             break
         path.append(int(parent[path[-1]]))
     raise ValueError("no parent chain from the goal back to the start (inconsistent least-cost edges)")
+
+
+_KERNEL = []
+
+
+def _best_sinr_parents():
+    """The compiled tie-break: over edges (a, b) in topological order, keep for every node the
+    parent of highest summed score (a map of a million cells whose SINR ties everywhere has
+    two million such edges; a Python loop over them took 5 s)."""
+    if not _KERNEL:
+        from maps.jit import compile_kernel
+
+        @compile_kernel()
+        def parents(tails, heads, score, start, num_nodes):
+            best = np.full(num_nodes, -np.inf)
+            parent = np.full(num_nodes, -1, dtype=np.int64)
+            best[start] = score[start]
+            for k in range(len(tails)):
+                a, b = tails[k], heads[k]
+                candidate = best[a] + score[b]
+                if candidate > best[b]:
+                    best[b] = candidate
+                    parent[b] = a
+            return parent
+
+        _KERNEL.append(parents)
+    return _KERNEL[0]
 
 
 def optimal_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int, ...]]:
