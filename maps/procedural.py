@@ -52,9 +52,16 @@ class CityPreset:
     squares: tuple[Square, ...] = ()
     building_material: str = "paper_concrete"
     ground_material: str = "concrete"
+    #: Where on Earth the city lies: (lon, lat) [deg] of the local point (x, y) [m], or None.
+    place: tuple[float, float, float, float] | None = None
 
+
+#: The Leaning Tower on Piazza dei Miracoli, Pisa (WGS 84 lon, lat [deg]), where the pisa-like
+#: city's tower stands: the paper's area, so that the demo's maps open at Pisa.
+PISA_TOWER_LONLAT = (10.39659, 43.72297)
 
 PISA_LIKE = CityPreset(
+    place=(*PISA_TOWER_LONLAT, 230.0, 520.0),
     squares=(
         Square("piazza dei miracoli", 230.0, 520.0, 70.0),
         Square("site g1", 170.0, 210.0, 30.0),
@@ -121,7 +128,8 @@ def _height(rng: np.random.Generator, preset: CityPreset) -> float:
     return float(np.clip(height, preset.height_min_m, preset.height_max_m))
 
 
-def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0) -> City:
+def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0,
+                    origin_lonlat: tuple[float, float] | None = None) -> City:
     """Generate a seeded procedural city.
 
     Parameters
@@ -130,13 +138,17 @@ def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0) -> Ci
         A name from :data:`PRESETS` or a preset object.
     seed : int
         Seed of the random generator; the same seed gives the same city.
+    origin_lonlat : (lon, lat), optional
+        Place the city's local (0, 0) there (``--origin-lonlat``), instead of the preset's place.
 
     Returns
     -------
     City
         Buildings (material ``preset.building_material``) and a ground plane over
-        [0, size_m] x [0, size_m] (material ``preset.ground_material``), in a local frame with
-        no CRS (``crs=None``).
+        [0, size_m] x [0, size_m] (material ``preset.ground_material``), in a local frame placed
+        on Earth (``crs``: the UTM zone, ``origin``: the frame's (0, 0) in it): at
+        ``origin_lonlat``, else where the preset says (the pisa-like city's tower on the Leaning
+        Tower of Pisa); no CRS for a preset without a place.
     """
     name = preset if isinstance(preset, str) else "custom"
     if isinstance(preset, str):
@@ -179,6 +191,25 @@ def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0) -> Ci
         "open_squares": [s.name for s in preset.squares],
         "dropped_slivers": dropped_small,
     }
+    crs, origin = _place(preset, origin_lonlat)
+    if crs is not None:
+        report["placed"] = ("at --origin-lonlat" if origin_lonlat is not None else
+                            f"local ({preset.place[2]:g}, {preset.place[3]:g}) m at lon {preset.place[0]}, lat "
+                            f"{preset.place[1]}")
     return city_from_footprints(footprints, window=box(0.0, 0.0, preset.size_m, preset.size_m),
                                 ground_material=preset.ground_material, report=report,
-                                crs=None, origin=None, name=f"{name} seed {seed}")
+                                crs=crs, origin=origin, name=f"{name} seed {seed}")
+
+
+def _place(preset: CityPreset, origin_lonlat) -> tuple[str | None, tuple[float, float] | None]:
+    """(crs, origin) of a procedural city: its local frame in the UTM zone of its place."""
+    from .geo import frame_for_lonlat
+
+    if origin_lonlat is not None:
+        frame = frame_for_lonlat(*origin_lonlat)
+        return frame.crs, frame.origin
+    if preset.place is None:
+        return None, None
+    lon, lat, x_m, y_m = preset.place
+    frame = frame_for_lonlat(lon, lat)
+    return frame.crs, (frame.origin[0] - x_m, frame.origin[1] - y_m)

@@ -241,6 +241,47 @@ class ChannelMap:
     def ny(self) -> int:
         return int(len(self.y_m))
 
+    # ---- where on Earth --------------------------------------------------------------------
+
+    @property
+    def crs(self) -> str | None:
+        """The projected CRS of the map's frame (``"EPSG:32632"``), None where unknown."""
+        crs = self.meta.get("crs")
+        return crs if isinstance(crs, str) and crs else None
+
+    @property
+    def origin(self) -> tuple[float, float] | None:
+        """The frame's (0, 0) in :attr:`crs` [m], None where unknown."""
+        origin = self.meta.get("origin")
+        if not (isinstance(origin, list) and len(origin) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin)):
+            return None
+        return float(origin[0]), float(origin[1])
+
+    def place(self, what: str = "this export") -> tuple[str, tuple[float, float]]:
+        """(crs, origin) of the map, or the InputError saying that ``what`` needs a place."""
+        if self.crs is None or self.origin is None:
+            raise InputError(f"the map does not know where on Earth it lies (no CRS and origin in its meta), which "
+                             f"{what} needs: trace a city with a place (OSM, GeoJSON, an InSite project with its "
+                             f"longitude and latitude, the pisa-like preset) or give --origin-lonlat LON,LAT")
+        from maps.geo import check_crs
+
+        return check_crs(self.crs, key="meta.crs"), self.origin
+
+    def projected_xy(self, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
+        """Local coordinates [m] -> easting, northing in :attr:`crs` [m]."""
+        _, (e0, n0) = self.place()
+        return np.asarray(x_m, dtype=float) + e0, np.asarray(y_m, dtype=float) + n0
+
+    def lonlat(self, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
+        """Local coordinates [m] -> WGS 84 longitude, latitude [deg] (pyproj)."""
+        from maps.geo import WGS84, transformer
+
+        crs, _ = self.place()
+        east, north = self.projected_xy(x_m, y_m)
+        lon, lat = transformer(crs, WGS84).transform(east, north)
+        return np.asarray(lon), np.asarray(lat)
+
     @property
     def nz(self) -> int:
         """Number of altitude layers (1 for a single-altitude map)."""

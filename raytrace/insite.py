@@ -476,6 +476,47 @@ def _radio(setup: dict, setup_path: Path | None, frequency_hz: float | None, ban
     return radio, origin
 
 
+def export_place(folder: Path, setup_path: Path | None) -> dict:
+    """``crs``, ``origin`` and ``place_from`` of an export's cartesian frame, or {} where unknown.
+
+    InSite puts a project at the longitude and latitude of the ``.setup``'s ``<globals>``
+    (0, 0 when the user set none); DeepMIMO's exports keep theirs in ``osm_gps_origin.txt``
+    (latitude, then longitude) beside or above the project. InSite's frame is a local tangent
+    plane there; the UTM zone of that point, with the point as origin, places it within
+    centimetres over a few kilometres.
+    """
+    from maps.geo import frame_for_lonlat
+
+    lonlat, where = None, None
+    if setup_path is not None:
+        globals_ = [b for b in _blocks(parse_keyword_file(setup_path)) if b.tag == "globals"]
+        if globals_:
+            try:
+                lon = float(globals_[0].value("longitude") or 0.0)
+                lat = float(globals_[0].value("latitude") or 0.0)
+            except ValueError:
+                raise InputError(f"line {globals_[0].line}: <globals> longitude and latitude must be numbers",
+                                 source=str(setup_path)) from None
+            if (lon, lat) != (0.0, 0.0):
+                lonlat, where = (lon, lat), f"<globals> of {setup_path.name}"
+    if lonlat is None:
+        for candidate in (folder / "osm_gps_origin.txt", folder.parent / "osm_gps_origin.txt"):
+            if candidate.is_file():
+                try:
+                    lat, lon = (float(v) for v in candidate.read_text().split()[:2])
+                except ValueError:
+                    raise InputError("expected the latitude and the longitude [deg], one per line",
+                                     source=str(candidate)) from None
+                lonlat, where = (lon, lat), f"{candidate.name} (DeepMIMO)"
+                break
+    if lonlat is None:
+        return {}
+    if not (math.isfinite(lonlat[0]) and math.isfinite(lonlat[1])):
+        raise InputError(f"the project's longitude and latitude {lonlat} are not finite", source=where)
+    frame = frame_for_lonlat(*lonlat)
+    return {"crs": frame.crs, "origin": list(frame.origin), "place_from": where}
+
+
 def _one_file(folder: Path, pattern: str) -> Path | None:
     found = sorted(p for p in folder.rglob(pattern) if p.is_file())
     return found[0] if found else None
@@ -673,6 +714,7 @@ def _import_set(folder: str | Path, rx_set: int | None, *, tx_sets: list[int] | 
         "noise_figure_from": nf_from,
         "noise": f"kTB at {temperature_k} K plus noise figure {nf} dB",
         "layout": "grid" if grid else "points",
+        **export_place(folder, setup_path),
     }
     common = dict(tx_names=_tx_names(tables, sets), tx_xyz_m=np.asarray(xyz_tx, dtype=float),
                   tx_power_dbm=np.asarray(p_tx), frequency_hz=radio["frequency_hz"], bandwidth_hz=radio["bandwidth_hz"],
@@ -887,9 +929,12 @@ def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: s
     write_text_atomic(path, "Format type:keyword version: 1.1.0\n" + "\n".join(txrx) + "\n")
     written.append(path)
 
-    max_reflections = ((m.meta.get("scenario") or {}).get("tracer") or {}).get("max_reflections", 0)
+    tracer = (m.meta.get("scenario") or {}).get("tracer") or {}
+    max_reflections = tracer.get("max_reflections", 0)
+    max_diffractions = tracer.get("max_diffractions", 0) if tracer.get("diffraction") else 0
     setup = ["Format type:keyword version: 1.1.0", f"begin_<project> {project}", "begin_<studyarea> sinroute",
-             f"max_reflections {max_reflections}", "end_<studyarea>", "begin_<Waveform> carrier",
+             f"max_reflections {max_reflections}", f"max_wedge_diffractions {max_diffractions}", "end_<studyarea>",
+             "begin_<Waveform> carrier",
              f"CarrierFrequency {m.frequency_hz:.3f}", f"bandwidth {m.bandwidth_hz:.3f}", "end_<Waveform>",
              "begin_<OutputRequests> ", "ReceivedPower yes", "Pathloss yes", "end_<OutputRequests>",
              "end_<project>"]

@@ -86,6 +86,13 @@ def _floats(count: int, what: str):
     return parse
 
 
+def _lonlat(text: str) -> tuple[float, float]:
+    values = _floats(2, "LON,LAT in degrees")(text)
+    if not (-180.0 <= values[0] <= 180.0 and -80.0 <= values[1] <= 84.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: longitude -180..180 and latitude -80..84 (the UTM range)")
+    return values
+
+
 def _int_list(text: str) -> list[int]:
     try:
         values = [int(v) for v in text.split(",")]
@@ -189,6 +196,8 @@ def cmd_city(args) -> int:
         _refuse(args, ("bbox", "center", "size_m", "default_height_m", "height_property", "crs", "origin",
                        "default_material"), "these options read a city with --from; a procedural city takes none")
         city = procedural_city(args.preset or "pisa-like", seed=args.seed or 0)
+    if args.origin_lonlat:
+        city = _placed(city, args.origin_lonlat)
     city.save(out)
     _emit({"out": str(out), **city.summary()})
     return 0
@@ -223,6 +232,20 @@ def cmd_scenario(args) -> int:
     return 0
 
 
+def _placed(city, origin_lonlat):
+    """``city`` with its local (0, 0) at ``--origin-lonlat``; refused for a city that has a place."""
+    from dataclasses import replace as replace_fields
+
+    from maps.geo import frame_for_lonlat
+
+    if city.crs is not None and city.report.get("source") not in ("procedural", None):
+        raise InputError(f"the city already lies at a place of its own ({city.crs}); --origin-lonlat places "
+                         f"cities without one (procedural, flat, empty, a mesh)", key="--origin-lonlat")
+    frame = frame_for_lonlat(*origin_lonlat)
+    return replace_fields(city, crs=frame.crs, origin=frame.origin,
+                          report={**city.report, "placed": f"at --origin-lonlat {origin_lonlat[0]},{origin_lonlat[1]}"})
+
+
 def _load_scenario_arg(path: str | None):
     from raytrace.scenario import default_scenario, load_scenario
 
@@ -253,6 +276,8 @@ def cmd_trace(args) -> int:
         if args.max_reflections is not None:
             scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=args.max_reflections))
         city = resolve_city(args.city or "pisa-like", scenario, seed=args.seed or 0)
+    if args.origin_lonlat:
+        city = _placed(city, args.origin_lonlat)
     scenario.check_supported()
     check_trace_fits(scenario)
     p2m_dir = None
@@ -529,6 +554,52 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from raytrace.channelmap import ChannelMap
+
+    from . import exports
+
+    outputs = {"geotiff": (".tif", ".tiff"), "geojson": (".geojson", ".json"), "kml": (".kml",), "qgc": (".plan",),
+               "waypoints": (".waypoints", ".txt")}
+    given = {name: getattr(args, name) for name in outputs if getattr(args, name)}
+    if not given:
+        raise InputError("give at least one of --geotiff, --geojson, --kml, --qgc, --waypoints", key="export")
+    is_map = Path(args.input).suffix.lower() == ".npz"
+    protect_inputs(files=[args.input, args.map])
+    if is_map:
+        _refuse(args, ("map", "geojson", "kml", "qgc", "waypoints"),
+                "a channel map exports to --geotiff; plans export with the map they were made on (PLAN.json --map MAP)")
+    elif not args.map:
+        raise InputError("a plan exports with the map it was made on: give --map MAP", key="--map")
+    for name, path in given.items():
+        given[name] = _out_suffix(path, outputs[name], f"--{name}", stdout=name != "geotiff")
+    _stdout_outputs(*given.values())
+    channel_map = ChannelMap.load(args.input if is_map else args.map)
+    channel_map.place("an export")
+    written = []
+    if "geotiff" in given:
+        from maps.fileio import check_output
+
+        for _, path in exports.geotiff_layers(channel_map, given["geotiff"]):
+            check_output(path)
+        written += exports.write_geotiff(channel_map, given["geotiff"])
+    if not is_map:
+        plan = exports.load_plan(args.input)
+        name = plan.get("method") or Path(args.input).stem
+        for key, writer in (("geojson", exports.write_geojson), ("kml", exports.write_kml)):
+            if key in given:
+                writer({name: plan}, channel_map, given[key])
+                written.append(given[key])
+        if "qgc" in given:
+            exports.write_qgc_plan(plan, channel_map, given["qgc"], source=args.input)
+            written.append(given["qgc"])
+        if "waypoints" in given:
+            exports.write_waypoints(plan, channel_map, given["waypoints"], source=args.input)
+            written.append(given["waypoints"])
+    _emit({"input": str(args.input), "crs": channel_map.crs, "written": written})
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -605,6 +676,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin", type=_floats(2, "easting,northing"),
                    help="local origin in the projected CRS [m] (default: the window's centre)")
     p.add_argument("--default-material", help="material of faces the source gives none (default concrete)")
+    p.add_argument("--origin-lonlat", type=_lonlat, help="put the local (0, 0) of a city without a place of its own "
+                                                          "(procedural, a mesh) at LON,LAT [deg] (the pisa-like "
+                                                          "preset lies at Pisa by default)")
     p.add_argument("--out", required=True, help="output mesh: .glb, .ply or .obj ('-': GLB on stdout)")
     p.set_defaults(func=cmd_city)
 
@@ -630,6 +704,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rx-set", type=_int_range(0, 10**6),
                    help="with --insite-project: the receiver grid set (default: the largest)")
     p.add_argument("--max-reflections", type=_int_range(0, 3), help="override tracer.max_reflections (0 to 3)")
+    p.add_argument("--origin-lonlat", type=_lonlat, help="put the local (0, 0) of a city without a place of its own "
+                                                          "at LON,LAT [deg], so that the map can be exported")
     p.add_argument("--out", required=True, help="output channel map (.npz, or '-' for stdout)")
     p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) into this "
                                      "new or sinroute-written folder")
@@ -726,6 +802,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_force(p, "--out")
     _add_weight_options(p)
     p.set_defaults(func=cmd_pareto)
+
+    p = sub.add_parser("export", help="maps and plans for GIS and flight software: GeoTIFF, GeoJSON, KML, "
+                                       "QGroundControl .plan, QGC WPL 110 waypoints")
+    p.add_argument("input", help="a channel map (.npz), or a plan (.json) with --map")
+    p.add_argument("--map", help="the channel map the plan was made on")
+    p.add_argument("--geotiff", help="GeoTIFF of the map: SINR, serving station, power per station (one file per "
+                                     "layer of a layered map: NAME_<altitude>m.tif)")
+    p.add_argument("--geojson", help="the plan as a GeoJSON LineString in WGS 84 with its metrics ('-': stdout)")
+    p.add_argument("--kml", help="the plan as KML for Google Earth ('-': stdout)")
+    p.add_argument("--qgc", help="a QGroundControl mission (.plan): take off, corners, land ('-': stdout)")
+    p.add_argument("--waypoints", help="the mission as a QGC WPL 110 file for ArduPilot ('-': stdout)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("demo", help="city -> channels -> optimal, shortest, actor-critic and double DQN paths -> "
                                      "pictures, Table II and report.md")

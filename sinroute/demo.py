@@ -258,6 +258,8 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     plot_altitude_profile(layered, paths_3d, out / "altitude_profile.png")
     written += ["sinr_paths.png", "fig7_residual_distance.png", "fig8_sinr_along_path.png", "sinr_layers.png",
                 "sinr_paths_3d.png", "altitude_profile.png", "table.md", "table_3d.md", "report.md", "demo.json"]
+    exported = _export(out, channel_map, layered, plans, plans_3d)
+    written += exported
 
     table = format_table(plans)
     paper = "\n".join(f"| {name} | {sinr:.3f} | {handovers} | {km:.1f} | | | | | |"
@@ -277,6 +279,28 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     print(f"report: {out / 'report.md'}", file=sys.stderr)
     print(f"wrote {len(written)} files and folders to {out}/ in {summary['seconds']} s", file=sys.stderr)
     return table + "\n" + paper + "\n\n" + table_3d + "\n\n" + sentence
+
+
+def _export(out: Path, channel_map, layered, plans: dict, plans_3d: dict) -> list[str]:
+    """sinr.tif, plans.geojson (every plan of both parts), plan_optimal.plan and gis_view.png, when
+    the city lies somewhere on Earth (the pisa-like preset lies at Pisa); none otherwise."""
+    from .exports import plans_geojson, plot_gis_view, write_geotiff, write_qgc_plan
+
+    if channel_map.crs is None or channel_map.origin is None:
+        print("the city has no place on Earth: no GeoTIFF, GeoJSON or mission (give --origin-lonlat to trace)",
+              file=sys.stderr)
+        return []
+    write_geotiff(channel_map, out / "sinr.tif", immediate=True)  # read back for gis_view.png
+    flat = {name: plan.to_dict() for name, plan in plans.items() if plan.metrics["reached"]}
+    collection = plans_geojson(flat, channel_map)
+    for feature in plans_geojson({name: plan.to_dict() for name, plan in plans_3d.items()}, layered)["features"]:
+        if feature["geometry"]["type"] == "LineString":
+            feature["properties"]["name"] = f"{feature['properties']['name']} (3D, sectorised sites)"
+            collection["features"].append(feature)
+    write_text_atomic(out / "plans.geojson", json_text(collection) + "\n")
+    write_qgc_plan(plans["optimal"].to_dict(), channel_map, out / "plan_optimal.plan")
+    plot_gis_view(out / "sinr.tif", flat, channel_map, out / "gis_view.png")
+    return ["sinr.tif", "plans.geojson", "plan_optimal.plan", "gis_view.png"]
 
 
 def _slug(name: str) -> str:
@@ -352,6 +376,12 @@ def _report(scenario, realistic, city, channel_map, layered, start, goal, table:
         "![SINR per layer](sinr_layers.png)", "", "![Plans in 3D](sinr_paths_3d.png)", "",
         "![Altitude, SINR and serving station along each plan](altitude_profile.png)", "",
         table_3d, "", sentence, "",
+        "## For GIS and flight software", "",
+        "Where the city lies on Earth (the pisa-like preset: its tower on the Leaning Tower of Pisa), `sinr.tif` "
+        "is part 1's map as a GeoTIFF (SINR, serving station, power per station), `plans.geojson` every plan of "
+        "both parts in WGS 84, and `plan_optimal.plan` the optimal plan as a QGroundControl mission. "
+        "`gis_view.png` is the GeoTIFF and the GeoJSON read back and drawn on longitude and latitude, as a GIS "
+        "shows them:", "", "![GIS view](gis_view.png)", "",
         "The shortest route flies the fewest cells at the top layer; the best single altitude descends above A "
         "to the one layer whose exact optimum costs least and climbs back above B; the 2D optimum keeps the top "
         "layer but turns; the 3D optimum chooses altitude and turns together, so it bounds all of them and every "
