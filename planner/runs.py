@@ -1,17 +1,18 @@
 """Train several agents side by side, one per core, on channel maps.
 
-Used by ``sinroute demo`` and the workflow scripts. Each training runs in its own (spawned)
+Used by ``sinroute demo``, the sweeps, the benchmarks and the workflow scripts, through the one
+executor of :mod:`maps.executor` (a local Ray by default). Each training runs in its own worker
 process with a single thread, so every run is as reproducible as one run alone and the batch
-takes about the time of its slowest pair.
+takes about the time of its slowest share.
 """
 
 from __future__ import annotations
 
-import multiprocessing
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+from maps.errors import InputError
 
 AGENT_NAMES = {"ac": "actor-critic", "ddqn": "double DQN"}
 
@@ -47,29 +48,41 @@ def _train(task: TrainingTask):
     return task, module.train(config, task.run, replace=True, progress=False)  # the caller owns the folders
 
 
-def run_trainings(tasks: list[TrainingTask], *, workers: int = 2) -> list[dict]:
-    """Run ``tasks``, ``workers`` at a time; returns each run's evaluation (greedy path, metrics
-    with the optimality gap), in the order of ``tasks``."""
-    results = []
-    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(tasks))),
-                             mp_context=multiprocessing.get_context("spawn")) as pool:
-        for task, evaluation in pool.map(_train, tasks):
-            m = evaluation["metrics"]
-            gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
-            print(f"trained {AGENT_NAMES[task.algo]} ({task.reward} reward) into {task.run} in "
-                  f"{evaluation['train_seconds']:.0f} s: reached B {m['reached']}, gap to the optimum {gap}",
-                  file=sys.stderr)
-            results.append(evaluation)
-    return results
+def run_trainings(tasks: list[TrainingTask], *, executor=None) -> list[dict]:
+    """Run ``tasks`` on ``executor`` (default: a local Ray on every core, shut down afterwards);
+    returns each run's evaluation (greedy path, metrics with the optimality gap), in the order of
+    ``tasks``. A training that fails raises its error after the others have finished."""
+    from maps.executor import Executor
+
+    own = executor is None
+    executor = executor or Executor("ray")
+    try:
+        results = executor.map(_train, [(task,) for task in tasks], desc="training", progress=False,
+                               fresh_process=False)
+    finally:
+        if own:
+            executor.close()
+    evaluations = []
+    for task, result in zip(tasks, results):
+        if not result.ok:
+            raise InputError(f"training {task.algo} into {task.run} failed: {result.error}")
+        _, evaluation = result.value
+        m = evaluation["metrics"]
+        gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
+        print(f"trained {AGENT_NAMES[task.algo]} ({task.reward} reward) into {task.run} in "
+              f"{evaluation['train_seconds']:.0f} s: reached B {m['reached']}, gap to the optimum {gap}",
+              file=sys.stderr)
+        evaluations.append(evaluation)
+    return evaluations
 
 
 def train_agents(channels: str | Path, out: str | Path, *, seed: int = 0, episodes: int | None = None,
                  start: tuple[int, ...] | None = None, goal: tuple[int, ...] | None = None,
-                 algos: tuple[str, ...] = ("ac", "ddqn")) -> dict:
+                 algos: tuple[str, ...] = ("ac", "ddqn"), executor=None) -> dict:
     """Train ``algos`` on the map ``channels`` into ``out/<algo>``, at the same time; returns each
     run's evaluation by algorithm."""
     out = Path(out)
     tasks = [TrainingTask(algo, str(Path(channels).resolve()), str(out / algo), seed, episodes,
                           None if start is None else tuple(start), None if goal is None else tuple(goal))
              for algo in algos]
-    return dict(zip(algos, run_trainings(tasks)))
+    return dict(zip(algos, run_trainings(tasks, executor=executor)))

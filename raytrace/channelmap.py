@@ -55,6 +55,17 @@ LIMITS = {
 }
 
 
+def _write_npz(path: Path, arrays: dict) -> None:
+    """``numpy.savez_compressed``, but with every member dated 1980-01-01 (numpy stamps the time
+    of writing), so that the same map always gives the same bytes, whichever process wrote it."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as archive:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with archive.open(info, "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+
 def _float_array(value, name: str) -> np.ndarray:
     """``value`` as a float array; an InputError naming ``name`` if it is not real numbers (complex
     numbers, dates, text and objects are refused, not cast)."""
@@ -508,7 +519,7 @@ class ChannelMap:
         if self.blocked is not None:
             arrays["blocked"] = self.blocked
         with atomic_path(path, immediate=immediate, suffix=".npz") as tmp:
-            np.savez_compressed(tmp, **arrays)
+            _write_npz(tmp, arrays)
         return path
 
     @classmethod

@@ -600,6 +600,24 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from maps.executor import executor_from_options
+
+    from .sweep import run_sweep
+
+    protect_inputs(files=[args.sweep])
+    with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
+        rows, failed = run_sweep(args.sweep, args.out, executor)
+    _emit({"out": str(args.out), "tasks": len(rows), "failed": failed,
+           "resumed": sum(r["status"] == "ok (resumed)" for r in rows), "index": str(Path(args.out) / "index.csv")})
+    if failed:
+        first = next(r for r in rows if r["status"] == "failed")
+        print(f"sinroute: {failed} of {len(rows)} tasks failed (see index.csv); the first, {first['task']}: "
+              f"{first['error']}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -814,6 +832,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--qgc", help="a QGroundControl mission (.plan): take off, corners, land ('-': stdout)")
     p.add_argument("--waypoints", help="the mission as a QGC WPL 110 file for ArduPilot ('-': stdout)")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("sweep", help="many scenes in one command: the product of a sweep file's axes, each map and "
+                                      "its jobs a task, on a local Ray, a Ray cluster or serially")
+    p.add_argument("sweep", help="sweep file (TOML; see scripts/sweeps/small.toml)")
+    p.add_argument("--out", required=True, help="output folder (tasks/, index.csv); re-running resumes")
+    p.add_argument("--address", help="join an existing Ray cluster (ray start --head prints its address)")
+    p.add_argument("--num-cpus", type=_int_range(1, 4096), help="cores of the local Ray (default: all)")
+    p.add_argument("--serial", action="store_true", help="no Ray: every task in this process, one after another")
+    _add_force(p, "--out")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("demo", help="city -> channels -> optimal, shortest, actor-critic and double DQN paths -> "
                                      "pictures, Table II and report.md")

@@ -1,0 +1,177 @@
+"""One executor for every batch of independent tasks: the tasks of a sweep, the tiles of a large
+trace, the seeds of a training benchmark.
+
+Two backends give the same results for the same tasks, because a task is a pure call of a
+module-level function on plain arguments (everything random in it is seeded by its arguments):
+
+- **Ray** (the default): a local Ray started in-process with ``num_cpus`` (default all cores; no
+  dashboard), or an existing cluster at ``address`` (started with ``ray start --head``; every
+  node needs sinroute installed). Each task runs in a fresh worker process (``max_calls=1``),
+  so its peak memory is its own, and a worker that dies mid-task (killed, out of memory) is
+  retried up to ``retries`` times on another.
+- **serial**: in this process, one task after another, for debugging (a task that kills its
+  process kills the batch; peak memory is this process's so far).
+
+A task that raises does not stop the others: its result carries the error line. Results come
+back in the order of the tasks; a progress bar counts finished tasks.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from .errors import InputError, SinrouteError
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """The outcome of one task: ``value`` when ``ok``, else ``error`` (one line); wall time [s],
+    peak resident memory of the process that ran it [MB], and the attempts Ray needed."""
+
+    ok: bool
+    value: Any
+    error: str | None
+    seconds: float
+    peak_mb: float
+    attempts: int = 1
+
+
+def _error_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if isinstance(exc, SinrouteError) else f"{type(exc).__name__}: {text}"
+
+
+def run_task(function: Callable, args: tuple, kwargs: dict) -> TaskResult:
+    """Call ``function(*args, **kwargs)`` and time it; exceptions become the result's error."""
+    started = time.perf_counter()
+    try:
+        value, ok, error = function(*args, **kwargs), True, None
+    except Exception as exc:  # noqa: BLE001 - a task's failure is data: recorded, the batch goes on
+        value, ok, error = None, False, _error_line(exc)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return TaskResult(ok, value, error, time.perf_counter() - started, peak_mb)
+
+
+def available_cpus() -> int:
+    """The cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+class Executor:
+    """Runs batches of tasks on Ray or serially (see the module docstring).
+
+    Parameters
+    ----------
+    backend : ``"ray"`` or ``"serial"``
+    num_cpus : int, optional
+        Cores of the local Ray (default: all this process may use); not with ``address``.
+    address : str, optional
+        An existing Ray cluster (``ray start --head`` prints it), e.g. ``"127.0.0.1:6379"``.
+    retries : int
+        Attempts after a worker dies mid-task (Ray only).
+    """
+
+    def __init__(self, backend: str = "ray", *, num_cpus: int | None = None, address: str | None = None,
+                 retries: int = 2):
+        if backend not in ("ray", "serial"):
+            raise InputError(f"must be 'ray' or 'serial', got {backend!r}", key="backend")
+        if backend == "serial" and (num_cpus is not None or address is not None):
+            raise InputError("a serial run uses no Ray: remove --num-cpus and --address", key="--serial")
+        if address is not None and num_cpus is not None:
+            raise InputError("--num-cpus sizes a local Ray; a cluster at --address has its own cores",
+                             key="--num-cpus")
+        if num_cpus is not None and not (isinstance(num_cpus, int) and 1 <= num_cpus <= 4096):
+            raise InputError(f"must be an integer from 1 to 4096, got {num_cpus!r}", key="--num-cpus")
+        if not (isinstance(retries, int) and 0 <= retries <= 10):
+            raise InputError(f"must be an integer from 0 to 10, got {retries!r}", key="retries")
+        self.backend, self.num_cpus, self.address, self.retries = backend, num_cpus, address, retries
+        self._started_ray = False
+
+    # ---- Ray ------------------------------------------------------------------------------------
+
+    def _ray(self):
+        import ray
+
+        if not ray.is_initialized():
+            options = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+            try:
+                if self.address is not None:
+                    ray.init(address=self.address, **options)
+                else:
+                    ray.init(num_cpus=self.num_cpus or available_cpus(), **options)
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                where = f"the Ray cluster at {self.address}" if self.address else "a local Ray"
+                raise InputError(f"cannot start or join {where} ({_error_line(exc)})", key="--address") from None
+            self._started_ray = True
+        return ray
+
+    def close(self) -> None:
+        """Shut down the local Ray this executor started (a joined cluster keeps running)."""
+        if self._started_ray:
+            import ray
+
+            ray.shutdown()
+            self._started_ray = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---- batches ----------------------------------------------------------------------------------
+
+    def map(self, function: Callable, tasks: Sequence[tuple | dict], *, desc: str = "tasks",
+            progress: bool | None = None, num_cpus_per_task: float = 1.0,
+            fresh_process: bool = True) -> list[TaskResult]:
+        """Run ``function`` on every task (a tuple of positional arguments, or a dict of keyword
+        arguments); returns their results in the order of ``tasks``. ``fresh_process``: each task
+        in a new worker (its own peak memory); False reuses workers, which saves the imports of
+        each task (trainings: torch)."""
+        from tqdm.auto import tqdm
+
+        calls = [((), t) if isinstance(t, dict) else (tuple(t), {}) for t in tasks]
+        results: list[TaskResult | None] = [None] * len(calls)
+        bar = tqdm(total=len(calls), desc=desc, unit="task", disable=None if progress is None else not progress)
+        try:
+            if self.backend == "serial":
+                for index, (args, kwargs) in enumerate(calls):
+                    results[index] = run_task(function, args, kwargs)
+                    bar.update(1)
+                return results
+            ray = self._ray()
+            remote = ray.remote(max_calls=1 if fresh_process else 0, max_retries=self.retries,
+                                retry_exceptions=False, num_cpus=num_cpus_per_task)(run_task)
+            pending = {remote.remote(function, args, kwargs): index for index, (args, kwargs) in enumerate(calls)}
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    index = pending.pop(ref)
+                    try:
+                        results[index] = ray.get(ref)
+                    except Exception as exc:  # noqa: BLE001 - the worker died more often than retried
+                        results[index] = TaskResult(False, None, f"the worker running this task died "
+                                                    f"{self.retries + 1} times ({_error_line(exc)[:200]})", 0.0, 0.0,
+                                                    self.retries + 1)
+                    bar.update(1)
+            return results
+        finally:
+            bar.close()
+
+
+def executor_from_options(serial: bool = False, num_cpus: int | None = None, address: str | None = None) -> Executor:
+    """The executor of the command-line options ``--serial``, ``--num-cpus``, ``--address``."""
+    return Executor("serial" if serial else "ray", num_cpus=num_cpus, address=address)
+
+
+def first_error(results: Iterable[TaskResult]) -> str | None:
+    """The first failed task's error line, or None when every task succeeded."""
+    return next((r.error for r in results if not r.ok), None)

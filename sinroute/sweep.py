@@ -1,0 +1,401 @@
+"""`sinroute sweep`: many scenes in one command, on one machine or a Ray cluster.
+
+A sweep file (TOML) names the axes; their product is the set of maps, and each map can carry jobs:
+
+    [sweep]      name (optional)
+    [[city]]     preset + seeds = [0, 1], or source = "file" / "sionna:NAME" (with, for OSM and
+                 GeoJSON, center_lonlat = [lon, lat] and size_m); one table per city entry
+    [scenario]   file = "s.toml" (optional: the paper's scenario)
+    [[variant]]  name and any of: altitude_m, altitudes_m, antenna ("isotropic" or "sectors"),
+                 downtilt_deg (of the sectors), max_reflections, rays_per_tx; none: the scenario as it is
+    [plans]      planners = ["optimal", "shortest", ...], pairs = [[[sx, sy], [gx, gy]], ...]
+                 (optional; default the paper's A and B)
+    [train]      algos = ["ac", "ddqn"], seeds = [0, 1], episodes (optional)
+    [compare]    real = "real.npz" (optional: plans on each map flown on that map)
+
+Every key is checked before anything runs: unknown keys and empty axes are errors naming the key.
+Each map is one task (city, trace, plans, compare); each (map, algo, seed) training another, run
+once its map exists. Tasks run on :mod:`maps.executor` (a local Ray, an existing cluster, or
+serially); the results do not depend on how: maps and plans are byte-identical.
+
+The output folder gets ``tasks/<task>/`` per task (its spec, map, plans, runs, ``task.json``)
+and ``index.csv``, one row per task (axis values, status, seconds, peak memory, median SINR,
+coverage, plan costs, training gap, error). Re-running the same command skips the tasks that
+finished with the same content; a failed task is recorded with its error and the others go on.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import tomllib
+from pathlib import Path
+
+from maps.errors import InputError
+from maps.fileio import json_text, prepare_output_dir, read_bytes, write_text_atomic
+
+from . import __version__
+
+TABLES = {"sweep": {"name"}, "city": {"preset", "seeds", "source", "center_lonlat", "size_m"},
+          "scenario": {"file"}, "variant": {"name", "altitude_m", "altitudes_m", "antenna", "downtilt_deg",
+                                              "max_reflections", "rays_per_tx"},
+          "plans": {"planners", "pairs"}, "train": {"algos", "seeds", "episodes"}, "compare": {"real"}}
+INDEX_COLUMNS = ("task", "kind", "city", "city_seed", "variant", "algo", "train_seed", "status", "seconds",
+                 "peak_mb", "median_sinr_db", "coverage", "optimal_cost_s", "shortest_cost_s", "train_reached",
+                 "train_gap", "error")
+MAX_TASKS = 10_000
+
+
+# ---- reading a sweep ---------------------------------------------------------------------------
+
+
+def _fail(message: str, source: str, key: str):
+    raise InputError(message, source=source, key=key)
+
+
+def _list(value, source: str, key: str, kind, *, allow_empty: bool = False) -> list:
+    if not isinstance(value, list) or (not value and not allow_empty):
+        _fail("must be a non-empty list" if not allow_empty else "must be a list", source, key)
+    if not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+        _fail(f"must hold {kind.__name__ if isinstance(kind, type) else 'values'} only, got {value!r}", source, key)
+    return value
+
+
+def read_sweep(path: str | Path) -> dict:
+    """The sweep file, checked: every table and key known, every axis non-empty, every value of
+    its kind; relative file names resolved against the sweep file's folder."""
+    from raytrace.scenario import load_scenario
+
+    source = str(path)
+    try:
+        data = tomllib.loads(read_bytes(path).decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not valid TOML: {exc}", source=source) from None
+    except RecursionError:
+        raise InputError("not a sweep: tables nested too deeply", source=source) from None
+    base = Path(path).resolve().parent
+    unknown = sorted(set(data) - set(TABLES))
+    if unknown:
+        _fail(f"unknown table; allowed: {', '.join(TABLES)}", source, unknown[0])
+    for table, keys in TABLES.items():
+        entries = data.get(table, [] if table in ("city", "variant") else {})
+        for k, entry in enumerate(entries if isinstance(entries, list) else [entries]):
+            where = f"{table}[{k}]" if isinstance(entries, list) else table
+            if not isinstance(entry, dict):
+                _fail("must be a table", source, where)
+            extra = sorted(set(entry) - keys)
+            if extra:
+                _fail(f"unknown key; allowed: {', '.join(sorted(keys))}", source, f"{where}.{extra[0]}")
+    cities = data.get("city")
+    if not isinstance(cities, list) or not cities:
+        _fail("at least one [[city]] table is needed", source, "city")
+    city_entries = []
+    for k, entry in enumerate(cities):
+        where = f"city[{k}]"
+        if ("preset" in entry) == ("source" in entry):
+            _fail("give preset (with seeds) or source, one of them", source, where)
+        if "preset" in entry:
+            from maps.procedural import PRESETS
+
+            if entry["preset"] not in PRESETS:
+                _fail(f"unknown preset; known: {', '.join(sorted(PRESETS))}", source, f"{where}.preset")
+            seeds = _list(entry.get("seeds", [0]), source, f"{where}.seeds", int)
+            if any(not 0 <= s < 2 ** 32 for s in seeds) or len(set(seeds)) != len(seeds):
+                _fail("seeds must be distinct integers from 0 to 2**32 - 1", source, f"{where}.seeds")
+            city_entries += [{"preset": entry["preset"], "seed": s} for s in seeds]
+        else:
+            if "seeds" in entry:
+                _fail("seeds pick procedural cities; a source is one city", source, f"{where}.seeds")
+            text = entry["source"]
+            if not isinstance(text, str) or not text:
+                _fail("must be a file name or sionna:NAME", source, f"{where}.source")
+            resolved = text if text.startswith("sionna:") else str((base / text).resolve())
+            city = {"source": resolved}
+            if "center_lonlat" in entry or "size_m" in entry:
+                center = _list(entry.get("center_lonlat"), source, f"{where}.center_lonlat", (int, float))
+                size = entry.get("size_m")
+                if len(center) != 2 or not isinstance(size, (int, float)) or not 0 < size <= 1e6:
+                    _fail("center_lonlat = [lon, lat] and size_m (0 to 1e6 m) go together", source, f"{where}.size_m")
+                city.update(center_lonlat=[float(v) for v in center], size_m=float(size))
+            city_entries.append(city)
+    scenario_file = (data.get("scenario") or {}).get("file")
+    if scenario_file is not None:
+        if not isinstance(scenario_file, str):
+            _fail("must be a file name", source, "scenario.file")
+        scenario_file = str((base / scenario_file).resolve())
+        load_scenario(scenario_file)  # checked now, before anything runs
+    variants = data.get("variant") or [{"name": "base"}]
+    names = []
+    for k, variant in enumerate(variants):
+        where = f"variant[{k}]"
+        name = variant.get("name")
+        if not isinstance(name, str) or not name or not all(c.isalnum() or c in "-_." for c in name):
+            _fail("every variant needs a name of letters, digits, - _ .", source, f"{where}.name")
+        names.append(name)
+        if variant.get("antenna", "isotropic") not in ("isotropic", "sectors"):
+            _fail("must be 'isotropic' or 'sectors'", source, f"{where}.antenna")
+        _variant_scenario(variant, scenario_file, source, where)  # every value checked before anything runs
+    if len(set(names)) != len(names):
+        _fail("variant names must be distinct", source, "variant.name")
+    plans = data.get("plans") or {}
+    planners = _list(plans.get("planners", ["optimal", "shortest"]), source, "plans.planners", str)
+    from planner.exact import PLANNERS
+
+    for name in planners:
+        if name not in PLANNERS:
+            _fail(f"unknown planner {name!r}; known: {', '.join(PLANNERS)}", source, "plans.planners")
+    pairs = plans.get("pairs")
+    if pairs is not None:
+        _list(pairs, source, "plans.pairs", list)
+        for pair in pairs:
+            if not (len(pair) == 2 and all(isinstance(c, list) and len(c) in (2, 3) and all(
+                    isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in c) for c in pair)):
+                _fail(f"each pair is [[sx, sy], [gx, gy]] (or with iz), got {pair!r}", source, "plans.pairs")
+    train = data.get("train")
+    if train is not None:
+        algos = _list(train.get("algos", ["ac"]), source, "train.algos", str)
+        if any(a not in ("ac", "ddqn") for a in algos):
+            _fail("algos are 'ac' and 'ddqn'", source, "train.algos")
+        seeds = _list(train.get("seeds", [0]), source, "train.seeds", int)
+        episodes = train.get("episodes")
+        if episodes is not None and not (isinstance(episodes, int) and not isinstance(episodes, bool)
+                                         and 1 <= episodes <= 10_000_000):
+            _fail("must be an integer from 1 to 10000000", source, "train.episodes")
+        train = {"algos": algos, "seeds": seeds, "episodes": episodes}
+    compare = data.get("compare")
+    if compare is not None:
+        real = compare.get("real")
+        if not isinstance(real, str):
+            _fail("must be a channel map file", source, "compare.real")
+        compare = {"real": str((base / real).resolve())}
+        from raytrace.channelmap import ChannelMap
+
+        ChannelMap.load(compare["real"])
+    count = len(city_entries) * len(variants) * (1 + (len(train["algos"]) * len(train["seeds"]) if train else 0))
+    if count > MAX_TASKS:
+        _fail(f"the sweep has {count} tasks; at most {MAX_TASKS}", source, "sweep")
+    return {"name": (data.get("sweep") or {}).get("name", Path(path).stem), "cities": city_entries,
+            "scenario_file": scenario_file, "variants": variants,
+            "plans": {"planners": planners, "pairs": pairs}, "train": train, "compare": compare}
+
+
+def _variant_scenario(variant: dict, scenario_file: str | None, source: str, where: str):
+    """The scenario of a variant: the base scenario with the variant's keys applied and checked."""
+    from raytrace.scenario import default_scenario, load_scenario, scenario_from_dict, sectorised
+
+    scenario = load_scenario(scenario_file) if scenario_file else default_scenario()
+    data = scenario.to_dict()
+    grid, tracer = data["grid"], data["tracer"]
+    if "altitude_m" in variant:
+        grid.pop("altitudes_m", None)
+        grid["altitude_m"] = variant["altitude_m"]
+    if "altitudes_m" in variant:
+        grid.pop("altitude_m", None)
+        grid["altitudes_m"] = variant["altitudes_m"]
+    for key in ("max_reflections", "rays_per_tx"):
+        if key in variant:
+            tracer[key] = variant[key]
+    try:
+        scenario = scenario_from_dict(data, source=f"{source} {where}")
+    except InputError as exc:
+        raise InputError(str(exc)) from None
+    if variant.get("antenna", "isotropic") == "sectors":
+        downtilt = variant.get("downtilt_deg", 10.0)
+        if isinstance(downtilt, bool) or not isinstance(downtilt, (int, float)) or not -90 <= downtilt <= 90:
+            _fail("must be a number of degrees from -90 to 90", source, f"{where}.downtilt_deg")
+        scenario = sectorised(scenario, downtilt_deg=float(downtilt))
+    return scenario
+
+
+# ---- tasks ----------------------------------------------------------------------------------------
+
+
+def _city_label(city: dict) -> str:
+    if "preset" in city:
+        return f"{city['preset']}-{city['seed']}"
+    return Path(city["source"].replace("sionna:", "sionna_")).stem
+
+
+def _digest(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def plan_tasks(sweep: dict, source: str) -> tuple[list[dict], list[dict]]:
+    """(map tasks, training tasks): every spec holds everything its task needs and a ``digest``
+    of its content (with the sinroute version), which names its folder and decides resumes."""
+    maps, trainings = [], []
+    for city in sweep["cities"]:
+        for k, variant in enumerate(sweep["variants"]):
+            scenario = _variant_scenario(variant, sweep["scenario_file"], source, f"variant[{k}]")
+            spec = {"kind": "map", "city": city, "variant": variant["name"], "scenario": scenario.to_dict(),
+                    "plans": sweep["plans"], "compare": sweep["compare"], "version": __version__}
+            spec["digest"] = _digest(spec)
+            spec["task"] = f"map-{_city_label(city)}-{variant['name']}-{spec['digest']}"
+            maps.append(spec)
+            for algo in (sweep["train"] or {}).get("algos", []):
+                for seed in sweep["train"]["seeds"]:
+                    train = {"kind": "train", "map_task": spec["task"], "algo": algo, "seed": seed,
+                             "episodes": sweep["train"]["episodes"], "version": __version__}
+                    train["digest"] = _digest(train)
+                    train["task"] = f"train-{_city_label(city)}-{variant['name']}-{algo}-{seed}-{train['digest']}"
+                    train.update(city=city, variant=variant["name"])
+                    trainings.append(train)
+    return maps, trainings
+
+
+def _finished(folder: Path, digest: str) -> dict | None:
+    """The recorded result of a task that finished with this content, else None."""
+    record = folder / "task.json"
+    if not record.is_file():
+        return None
+    try:
+        data = json.loads(record.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if data.get("status") == "ok" and data.get("digest") == digest else None
+
+
+def run_map_task(spec: dict, folder: str) -> dict:
+    """One map: the city, the trace, the plans (and the comparison) into ``folder``; returns the
+    row's metrics. A pure function of ``spec``: the same spec gives the same files."""
+    import numpy as np
+
+    from maps.procedural import procedural_city
+    from maps.sources import SourceOptions, city_from_sources
+    from planner.exact import PLANNERS
+    from planner.graph import GridGraph
+    from planner.metrics import make_plan
+    from raytrace.scenario import scenario_from_dict
+    from raytrace.tracer import trace
+
+    folder = Path(folder)
+    city_spec = spec["city"]
+    if "preset" in city_spec:
+        city = procedural_city(city_spec["preset"], seed=city_spec["seed"])
+    else:
+        window = None
+        if "center_lonlat" in city_spec:
+            from maps.geo import Window
+
+            window = Window(center=tuple(city_spec["center_lonlat"]), size_m=city_spec["size_m"])
+        city = city_from_sources([city_spec["source"]], SourceOptions(window=window))
+    scenario = scenario_from_dict(spec["scenario"], source=spec["task"])
+    channel_map = trace(city, scenario, progress=False)
+    channel_map.save(folder / "channels.npz", immediate=True)
+    sinr = channel_map.sinr_db[np.isfinite(channel_map.sinr_db)]
+    metrics = {"median_sinr_db": float(np.median(sinr)) if sinr.size else None,
+               "coverage": float(np.mean(channel_map.serving >= 0))}
+    graph = GridGraph(channel_map)
+    pairs = spec["plans"]["pairs"] or [graph.default_cells()]
+    for name in spec["plans"]["planners"]:
+        costs = []
+        for k, (start, goal) in enumerate(pairs):
+            start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
+            plan = make_plan(graph, name, start, goal, PLANNERS[name](graph, start, goal),
+                             provenance={"task": spec["task"], "sinroute_version": __version__})
+            plan.save_json(folder / f"plan_{name}_{k}.json")
+            costs.append(plan.cost)
+        metrics[f"{name}_cost_s"] = float(np.mean(costs))
+    if spec["compare"]:
+        from planner.compare_plans import compare_plans, write_report
+        from raytrace.channelmap import ChannelMap
+
+        real = ChannelMap.load(spec["compare"]["real"])
+        result = compare_plans(channel_map, real, [(graph.check_cell(s, "start"), graph.check_cell(g, "goal"))
+                                                    for s, g in pairs])
+        write_report(result, folder / "compare", labels=("traced", "real"))
+        metrics["compare_median_regret"] = result["summary"]["optimal"]["median_regret_on_B"]
+    return metrics
+
+
+def run_train_task(spec: dict, folder: str, channels: str) -> dict:
+    """One training on a map task's channels into ``folder/run``; returns its greedy metrics."""
+    from planner.runs import _train
+    from planner.runs import TrainingTask
+
+    _, evaluation = _train(TrainingTask(spec["algo"], channels, str(Path(folder) / "run"), spec["seed"],
+                                        spec["episodes"]))
+    m = evaluation["metrics"]
+    return {"train_reached": m["reached"], "train_gap": m["optimality_gap"]}
+
+
+def _task_call(kind: str, spec: dict, folder: str, channels: str | None = None) -> dict:
+    """What a worker runs: the task, then its ``task.json`` (status and metrics)."""
+    folder_path = Path(folder)
+    folder_path.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(folder_path / "spec.json", json_text(spec) + "\n", immediate=True)
+    metrics = run_map_task(spec, folder) if kind == "map" else run_train_task(spec, folder, channels)
+    write_text_atomic(folder_path / "task.json", json_text({"status": "ok", "digest": spec["digest"],
+                                                              "metrics": metrics}) + "\n", immediate=True)
+    return metrics
+
+
+# ---- running a sweep -------------------------------------------------------------------------------
+
+
+def run_sweep(path: str | Path, out: str | Path, executor) -> tuple[list[dict], int]:
+    """Read, check and run the sweep ``path`` into ``out``; returns the index rows and the number
+    of failed tasks."""
+    source = str(path)
+    sweep = read_sweep(path)
+    map_specs, train_specs = plan_tasks(sweep, source)
+    out = prepare_output_dir(out, what="sweep folder", keep=True)
+    tasks_dir = prepare_output_dir(out / "tasks", what="sweep folder", keep=True)
+    rows = {}
+
+    def run_stage(specs: list[dict], kind: str, channels_of=None):
+        todo = []
+        for spec in specs:
+            folder = tasks_dir / spec["task"]
+            done = _finished(folder, spec["digest"])
+            if done is not None:
+                rows[spec["task"]] = _row(spec, "ok (resumed)", done.get("metrics", {}), 0.0, 0.0, None)
+            elif channels_of is not None and channels_of(spec) is None:
+                rows[spec["task"]] = _row(spec, "skipped", {}, 0.0, 0.0, "its map task failed")
+            else:
+                todo.append(spec)
+        calls = [(kind, spec, str(tasks_dir / spec["task"]), channels_of(spec) if channels_of else None)
+                 for spec in todo]
+        for spec, result in zip(todo, executor.map(_task_call, calls, desc=f"{kind} tasks")):
+            if not result.ok:
+                # a failed task leaves no task.json, so a re-run tries it again
+                (tasks_dir / spec["task"] / "task.json").unlink(missing_ok=True)
+            rows[spec["task"]] = _row(spec, "ok" if result.ok else "failed", result.value or {}, result.seconds,
+                                      result.peak_mb, result.error)
+
+    run_stage(map_specs, "map")
+    map_ok = {spec["task"]: str(tasks_dir / spec["task"] / "channels.npz") for spec in map_specs
+              if rows[spec["task"]]["status"].startswith("ok")}
+    if train_specs:
+        run_stage(train_specs, "train", channels_of=lambda spec: map_ok.get(spec["map_task"]))
+    ordered = [rows[spec["task"]] for spec in (*map_specs, *train_specs)]
+    write_text_atomic(out / "index.csv", _csv(ordered))
+    write_text_atomic(out / "sweep.json", json_text({"sweep": source, "name": sweep["name"], "tasks": len(ordered),
+                                                      "failed": sum(r["status"] == "failed" for r in ordered),
+                                                      "backend": executor.backend,
+                                                      "sinroute_version": __version__}) + "\n")
+    return ordered, sum(r["status"] == "failed" for r in ordered)
+
+
+def _row(spec: dict, status: str, metrics: dict, seconds: float, peak_mb: float, error: str | None) -> dict:
+    city = spec["city"]
+    row = {"task": spec["task"], "kind": spec["kind"], "city": city.get("preset") or city.get("source"),
+           "city_seed": city.get("seed"), "variant": spec["variant"], "algo": spec.get("algo"),
+           "train_seed": spec.get("seed") if spec["kind"] == "train" else None, "status": status,
+           "seconds": round(seconds, 3), "peak_mb": round(peak_mb, 1), "error": error}
+    for key in INDEX_COLUMNS:
+        if key not in row:
+            value = metrics.get(key)
+            row[key] = round(value, 6) if isinstance(value, float) else value
+    return row
+
+
+def _csv(rows: list[dict]) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=INDEX_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if row.get(k) is None else row[k] for k in INDEX_COLUMNS})
+    return buffer.getvalue()

@@ -1,0 +1,156 @@
+"""Sweeps on the one executor: Ray (local, and a two-node cluster on this machine) equals serial,
+resumes skip finished tasks, failures are recorded, dead workers are retried."""
+
+import csv
+import json
+import os
+import shutil
+
+import cloudpickle
+import pytest
+
+from maps.errors import InputError
+from maps.executor import Executor
+from sinroute.cli import main
+from sinroute.sweep import read_sweep
+
+SWEEP = """
+[sweep]
+name = "test"
+
+[[city]]
+preset = "pisa-like"
+seeds = [0, 1]
+
+[[variant]]
+name = "low"
+altitude_m = 60.0
+
+[[variant]]
+name = "high"
+altitude_m = 150.0
+
+[scenario]
+file = "small.toml"
+
+[plans]
+planners = ["optimal", "shortest"]
+pairs = [[[0, 4], [5, 0]], [[1, 1], [4, 3]]]
+"""
+
+
+@pytest.fixture
+def sweep_file(tmp_path, small_scenario_toml):
+    path = tmp_path / "sweep.toml"
+    path.write_text(SWEEP)
+    return path
+
+
+def index(folder):
+    with open(folder / "index.csv") as handle:
+        return list(csv.DictReader(handle))
+
+
+def outputs(folder):
+    """Every map and plan of a sweep, by task and file name."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted((folder / "tasks").rglob("*"))
+            if p.suffix in (".npz", ".json") and p.name.startswith(("channels", "plan_"))}
+
+
+def without_timing(rows):
+    return [{k: v for k, v in row.items() if k not in ("seconds", "peak_mb")} for row in rows]
+
+
+def test_ray_equals_serial_and_resume_skips_finished_tasks(tmp_path, sweep_file, capsys):
+    serial, ray = tmp_path / "serial", tmp_path / "ray"
+    assert main(["sweep", str(sweep_file), "--out", str(serial), "--serial"]) == 0
+    assert main(["sweep", str(sweep_file), "--out", str(ray), "--num-cpus", "2"]) == 0
+    assert outputs(serial) == outputs(ray) and len(outputs(serial)) == 4 * (1 + 4)
+    assert without_timing(index(serial)) == without_timing(index(ray))
+    rows = index(serial)
+    assert len(rows) == 4 and {r["status"] for r in rows} == {"ok"}
+    assert {(r["city_seed"], r["variant"]) for r in rows} == {("0", "low"), ("0", "high"), ("1", "low"), ("1", "high")}
+    assert all(float(r["optimal_cost_s"]) <= float(r["shortest_cost_s"]) + 1e-9 for r in rows)
+    capsys.readouterr()
+    assert main(["sweep", str(sweep_file), "--out", str(serial), "--serial"]) == 0
+    assert json.loads(capsys.readouterr().out)["resumed"] == 4
+    assert {r["status"] for r in index(serial)} == {"ok (resumed)"}
+
+
+def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, sweep_file, capsys):
+    broken = tmp_path / "broken.glb"
+    broken.write_bytes(b"glTF not really")
+    sweep_file.write_text(SWEEP.replace('[[variant]]\nname = "low"', f'[[city]]\nsource = "{broken.name}"\n\n'
+                                                                         '[[variant]]\nname = "low"', 1))
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep_file), "--out", str(out), "--serial"]) == 1
+    err = capsys.readouterr().err
+    assert "2 of 6 tasks failed" in err and "broken.glb" in err
+    rows = index(out)
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert len(failed) == 2 and all("broken.glb" in r["error"] for r in failed)
+    assert sum(r["status"] == "ok" for r in rows) == 4
+
+
+@pytest.mark.parametrize("text, needle", [
+    ('[[city]]\npreset = "pisa-like"\nseeds = []\n', "city[0].seeds: must be a non-empty list"),
+    ('[[city]]\npreset = "pisa-like"\ncolour = 3\n', "city[0].colour: unknown key"),
+    ('[[city]]\npreset = "atlantis"\n', "city[0].preset: unknown preset"),
+    ("[sweep]\nname = 'x'\n", "at least one [[city]]"),
+    ('[[city]]\npreset = "pisa-like"\n[[variant]]\nname = "a"\naltitude_m = -5\n', "grid.altitude_m"),
+    ('[[city]]\npreset = "pisa-like"\n[plans]\nplanners = ["fastest"]\n', "unknown planner 'fastest'"),
+    ('[[city]]\npreset = "pisa-like"\n[train]\nalgos = ["ppo"]\n', "train.algos"),
+    ('[[city]]\npreset = "pisa-like"\n[jobs]\n', "jobs: unknown table"),
+])
+def test_bad_sweeps_are_refused_before_anything_runs(tmp_path, capsys, text, needle):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--serial"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(InputError):
+        read_sweep(path)
+
+
+def _dies_once(marker: str) -> str:
+    """Kill the worker the first time (as the kernel's OOM killer would), succeed on the retry."""
+    if not os.path.exists(marker):
+        open(marker, "w").close()
+        os._exit(1)
+    return "second attempt"
+
+
+def _raises() -> None:
+    raise ValueError("a task's own error")
+
+
+def test_a_dead_worker_is_retried_and_an_error_is_not(tmp_path):
+    import sys
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers need not import the tests
+    with Executor("ray", num_cpus=2, retries=2) as executor:
+        dead, error = executor.map(_dies_once, [(str(tmp_path / "marker"),)]), executor.map(_raises, [()])
+    assert dead[0].ok and dead[0].value == "second attempt"
+    assert not error[0].ok and error[0].error == "ValueError: a task's own error"
+
+
+def test_a_two_node_cluster_gives_the_same_index(tmp_path, sweep_file):
+    from ray.cluster_utils import Cluster
+
+    serial = tmp_path / "serial"
+    assert main(["sweep", str(sweep_file), "--out", str(serial), "--serial"]) == 0
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        assert main(["sweep", str(sweep_file), "--out", str(tmp_path / "cluster"), "--address",
+                     cluster.address]) == 0
+    finally:
+        import ray
+
+        ray.shutdown()
+        cluster.shutdown()
+    assert without_timing(index(serial)) == without_timing(index(tmp_path / "cluster"))
+    assert outputs(serial) == outputs(tmp_path / "cluster")
+    shutil.rmtree(tmp_path / "cluster")
