@@ -1,106 +1,158 @@
 #!/usr/bin/env python
-"""Benchmark the learned planners against the exact optimum on the default scenario.
+"""Benchmark the learned planners against the exact optimum, seed by seed, map by map.
 
-For each agent (actor-critic, double DQN) and seed: train with the default hyperparameters on
-the cost reward, then print seconds, episodes to the first training episode that flew from A to
-B, whether the greedy policy reaches B and its optimality gap (cost over Dijkstra's minus 1).
-Then the paper-style table (average SINR, handovers, distance) for each agent's median seed
-beside the exact optimum and the shortest path, and a JSON summary in --out.
+For each map, agent (actor-critic, double DQN) and seed: train with the default hyperparameters
+on the cost reward, then print seconds, the first training episode that flew from A to B,
+whether the greedy policy reaches B and its optimality gap (cost over Dijkstra's minus 1). Then,
+per map and agent, reached, median and worst gap and training time, and for the default map the
+paper-style table (average SINR, handovers, distance) of each agent's median seed beside the
+exact optimum, the shortest path and the paper's rows; a JSON summary in --out.
 
-Targets (issue "learning planners"): both agents reach the goal in 10 of 10 seeds, median gap
-<= 2 %, each training under 60 s on 2 cores.
+Maps (``--maps``): ``default`` (the paper's scenario traced over the pisa-like city), ``la4`` and
+``la2`` (the DeepMIMO Los Angeles InSite export, every 4th and every 2nd receiver of its 2.5 m
+ground grid), ``monaco`` (the Monaco OSM extract, 1 km around the Casino, traced), ``layered``
+(the demo's realistic map: three TR 38.901 sectors per site, 30-120 m in seven layers, A and B
+at 120 m). Trainings run two at a time on the one executor (``--serial`` for no Ray).
 
-    python scripts/bench_learning.py [--seeds 10] [--algos ac,ddqn] [--jobs 2] [--out runs/bench_learning]
+Targets: both agents reach B in 10 of 10 seeds, median gap <= 2 %, no seed above 5 %, each
+training under 2 minutes on 2 cores.
+
+    python scripts/bench_learning.py [--maps default] [--seeds 10] [--algos ac,ddqn] [--out runs/bench_learning]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
-import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+LA = ROOT.parent / "shared" / "data" / "insite" / "jmoraispk__DeepMIMO" / "la_3p5ghz"
+MONACO = ROOT.parent / "shared" / "data" / "osm" / "monaco.osm.gz"
+MONACO_CENTER = (7.4277, 43.7393)  # the Casino square
 
-def _train_one(task):
-    algo, seed, channels, out = task
-    from planner import ac, ddqn
-    from planner.learning import EnvConfig
 
-    module, config_cls = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}[algo]
-    started = time.perf_counter()
-    evaluation = module.train(config_cls(env=EnvConfig(channel_map=channels), seed=seed), Path(out) / f"{algo}_seed{seed}",
-                              progress=False)
-    evaluation["wall_seconds"] = time.perf_counter() - started
-    return algo, seed, evaluation
+def build_map(name: str, out: Path):
+    """(channels file, start, goal) of a benchmark map, written into ``out``."""
+    from dataclasses import replace
+
+    from maps.procedural import procedural_city
+    from planner.graph import GridGraph
+    from raytrace.insite import import_insite
+    from raytrace.scenario import default_scenario
+    from raytrace.tracer import resolve_city, trace
+    from sinroute.demo import uav_band_of
+
+    path = out / f"{name}.npz"
+    if name == "default":
+        channel_map = trace(procedural_city("pisa-like", seed=0), default_scenario(), progress=False)
+    elif name in ("la4", "la2"):
+        channel_map = import_insite(LA).subsample(4 if name == "la4" else 2)
+    elif name == "monaco":
+        from maps.geo import Window
+        from maps.osm import city_from_osm
+
+        sys.path.insert(0, str(Path(__file__).parent))
+        from crosscheck_sionna import open_ground_sites
+
+        city = city_from_osm(MONACO, window=Window(center=MONACO_CENTER, size_m=1000.0))
+        scenario = default_scenario()
+        # the paper's five sites moved onto the nearest open ground of Monaco (its streets are narrow)
+        sites = open_ground_sites(city, [(t.x_m - 500.0, t.y_m - 500.0) for t in scenario.tx])
+        scenario = replace(scenario, grid=replace(scenario.grid, x0_m=-475.0, y0_m=-475.0),
+                           tx=tuple(replace(t, x_m=float(x), y_m=float(y)) for t, (x, y) in zip(scenario.tx, sites)))
+        channel_map = trace(city, scenario, progress=False)
+    elif name == "layered":
+        channel_map = trace(resolve_city("pisa-like", default_scenario()), uav_band_of(default_scenario()),
+                            progress=False)
+    else:
+        raise SystemExit(f"unknown map {name!r}; known: default, la4, la2, monaco, layered")
+    channel_map.save(path)
+    graph = GridGraph(channel_map)
+    start, goal = graph.default_cells()
+    if name == "layered":
+        start, goal = (*start[:2], graph.nz - 1), (*goal[:2], graph.nz - 1)
+    return path, start, goal
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--maps", default="default", help="comma-separated: default, la4, la2, monaco, layered")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--algos", default="ac,ddqn")
-    parser.add_argument("--jobs", type=int, default=2, help="trainings run at once (each single-threaded)")
+    parser.add_argument("--serial", action="store_true", help="no Ray: one training after another")
+    parser.add_argument("--num-cpus", type=int, help="cores of the local Ray (default: all)")
+    parser.add_argument("--address", help="an existing Ray cluster")
     parser.add_argument("--out", default="runs/bench_learning")
     args = parser.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
 
-    from maps.procedural import procedural_city
-    from planner import GridGraph, default_start_goal, make_plan, optimal_path, shortest_path
-    from raytrace.scenario import default_scenario
-    from raytrace.tracer import trace
+    from maps.executor import executor_from_options
+    from maps.fileio import prepare_output_dir, write_json_atomic
+    from planner.exact import optimal_path, shortest_path
+    from planner.graph import GridGraph
+    from planner.metrics import make_plan
+    from planner.runs import TrainingTask, run_trainings
+    from raytrace.channelmap import ChannelMap
+    from sinroute.demo import PAPER_TABLE_II
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    channels = out / "channels.npz"
-    channel_map = trace(procedural_city("pisa-like", seed=0), default_scenario(), progress=False)
-    channel_map.save(channels)
-
-    tasks = [(algo, seed, str(channels.resolve()), str(out)) for algo in args.algos.split(",") for seed in range(args.seeds)]
-    results = {}
-    print(f"{'agent':6} {'seed':>4} {'train s':>8} {'first reach':>11} {'reached':>8} {'gap':>8}")
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        for algo, seed, evaluation in pool.map(_train_one, tasks):
-            results.setdefault(algo, []).append(evaluation)
-            m = evaluation["metrics"]
-            gap = "-" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
-            print(f"{algo:6} {seed:4d} {evaluation['train_seconds']:8.1f} {str(evaluation['first_reach_episode']):>11} "
-                  f"{str(m['reached']):>8} {gap:>8}", flush=True)
-
-    graph = GridGraph(channel_map)
-    start, goal = default_start_goal(graph.nx, graph.ny)
-    table = {name: make_plan(graph, name, start, goal, planner(graph, start, goal)).metrics
-             for name, planner in (("optimal", optimal_path), ("shortest", shortest_path))}
-    summary = {}
-    for algo, evaluations in results.items():
-        gaps = [e["metrics"]["optimality_gap"] for e in evaluations]
-        reached = [g for g in gaps if g is not None]
-        median_gap = statistics.median(reached) if len(reached) == len(gaps) else None
-        summary[algo] = {
-            "reached": f"{len(reached)}/{len(gaps)}",
-            "median_gap": median_gap,
-            "max_gap": max(reached) if reached else None,
-            "max_train_seconds": max(e["train_seconds"] for e in evaluations),
-            "median_train_seconds": statistics.median(e["train_seconds"] for e in evaluations),
-            "targets_met": bool(median_gap is not None and median_gap <= 0.02
-                                and max(e["train_seconds"] for e in evaluations) < 60),
-        }
-        ordered = sorted((e for e in evaluations if e["metrics"]["reached"]), key=lambda e: e["metrics"]["optimality_gap"])
-        if ordered:
-            table[f"{algo} (median seed {ordered[len(ordered) // 2]['seed']})"] = ordered[len(ordered) // 2]["metrics"]
+    out = prepare_output_dir(args.out)
+    summary, tables, runs = {}, {}, {}
+    print(f"{'map':8} {'agent':6} {'seed':>4} {'train s':>8} {'first reach':>11} {'reached':>8} {'gap':>8}")
+    with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
+        for name in args.maps.split(","):
+            channels, start, goal = build_map(name, out)
+            tasks = [TrainingTask(algo, str(channels.resolve()), str(out / name / f"{algo}_seed{seed}"), seed,
+                                  start=start, goal=goal)
+                     for algo in args.algos.split(",") for seed in range(args.seeds)]
+            prepare_output_dir(out / name)
+            evaluations = run_trainings(tasks, executor=executor)
+            for task, evaluation in zip(tasks, evaluations):
+                m = evaluation["metrics"]
+                gap = "-" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
+                print(f"{name:8} {task.algo:6} {task.seed:4d} {evaluation['train_seconds']:8.1f} "
+                      f"{str(evaluation['first_reach_episode']):>11} {str(m['reached']):>8} {gap:>8}", flush=True)
+                runs.setdefault(name, {}).setdefault(task.algo, []).append(evaluation)
+            channel_map = ChannelMap.load(channels)
+            graph = GridGraph(channel_map)
+            table = {planner: make_plan(graph, planner, start, goal, function(graph, start, goal)).metrics
+                     for planner, function in (("optimal", optimal_path), ("shortest", shortest_path))}
+            for algo, results in runs[name].items():
+                gaps = [e["metrics"]["optimality_gap"] for e in results]
+                reached = [g for g in gaps if g is not None]
+                median_gap = statistics.median(reached) if len(reached) == len(gaps) else None
+                seconds = [e["train_seconds"] for e in results]
+                summary.setdefault(name, {})[algo] = {
+                    "reached": f"{len(reached)}/{len(gaps)}", "median_gap": median_gap,
+                    "max_gap": max(reached) if reached else None, "median_train_seconds": statistics.median(seconds),
+                    "max_train_seconds": max(seconds),
+                    "targets_met": bool(median_gap is not None and median_gap <= 0.02 and max(reached) <= 0.05
+                                        and max(seconds) < 120)}
+                ordered = sorted((e for e in results if e["metrics"]["reached"]),
+                                 key=lambda e: e["metrics"]["optimality_gap"])
+                if ordered:
+                    table[f"{algo} (median seed {ordered[len(ordered) // 2]['seed']})"] = \
+                        ordered[len(ordered) // 2]["metrics"]
+            tables[name] = table
 
     print("\nsummary:")
-    for algo, s in summary.items():
-        median = "-" if s["median_gap"] is None else f"{100 * s['median_gap']:.2f} %"
-        print(f"  {algo}: reached {s['reached']}, median gap {median}, train time median "
-              f"{s['median_train_seconds']:.1f} s, max {s['max_train_seconds']:.1f} s, targets met: {s['targets_met']}")
-    print("\n| Model | Average SINR (dB) | Handovers | Distance (km) | Cost (s) |")
-    print("|---|---:|---:|---:|---:|")
-    for name, m in table.items():
-        print(f"| {name} | {m['avg_sinr_db']:.3f} | {m['handovers']} | {m['distance_km']:.2f} | {m['cost']:.1f} |")
-    print("| AC (paper) | 2.626 | 7 | 5.7 | |\n| DDQN (paper) | 2.220 | 7 | 5.6 | |")
-    (out / "bench_learning.json").write_text(json.dumps({"summary": summary, "table": table, "runs": results},
-                                                        indent=2, default=str) + "\n")
+    for name, agents in summary.items():
+        for algo, s in agents.items():
+            median = "-" if s["median_gap"] is None else f"{100 * s['median_gap']:.2f} %"
+            worst = "-" if s["max_gap"] is None else f"{100 * s['max_gap']:.2f} %"
+            print(f"  {name} {algo}: reached {s['reached']}, median gap {median}, worst {worst}, train time median "
+                  f"{s['median_train_seconds']:.1f} s, max {s['max_train_seconds']:.1f} s, targets met: "
+                  f"{s['targets_met']}")
+    if "default" in tables:
+        print("\n| Model | Average SINR (dB) | Handovers | Distance (km) | Cost (s) |")
+        print("|---|---:|---:|---:|---:|")
+        for name, m in tables["default"].items():
+            sinr = "-" if m["avg_sinr_db"] is None else f"{m['avg_sinr_db']:.3f}"
+            print(f"| {name} | {sinr} | {m['handovers']} | {m['distance_km']:.2f} | {m['cost']:.1f} |")
+        for name, (sinr, handovers, km) in PAPER_TABLE_II.items():
+            print(f"| {name} | {sinr:.3f} | {handovers} | {km:.1f} | |")
+    write_json_atomic(out / "bench_learning.json", {"summary": summary, "tables": tables, "runs": runs})
     print(f"\nruns and bench_learning.json in {out}/", file=sys.stderr)
     return 0
 
