@@ -472,6 +472,13 @@ def _city_fields(raw, path: Path, where: str) -> tuple[dict, dict]:
     for key in ("name", "crs"):
         if fields.get(key) is not None and not isinstance(fields[key], str):
             refuse(key, "null or a string")
+    if fields.get("crs") is not None:
+        from .geo import check_crs
+
+        try:
+            check_crs(fields["crs"], key="crs")
+        except InputError:
+            refuse("crs", "null or a CRS pyproj knows (such as \"EPSG:32632\")")
     if not isinstance(fields.get("report", {}), dict):
         refuse("report", "an object")
     custom = fields.get("custom_materials", {})
@@ -703,6 +710,13 @@ def _city_from_foreign_scene(scene: trimesh.Scene, path: Path, default_material:
             raise InputError(str(exc), source=str(path)) from None
     mesh = trimesh.util.concatenate(meshes)
     mesh.merge_vertices()
+    area = mesh.area_faces
+    if not (area > 0).any():
+        raise InputError(f"no triangle of the {len(mesh.faces)} has an area (every one has repeated or collinear "
+                         f"corners); a city needs faces that can block and reflect", source=str(path))
+    if not (area > 0).all():  # zero-area triangles block and reflect nothing: drop them
+        mesh.update_faces(area > 0)
+        mesh.remove_unreferenced_vertices()
     ground_z = float(mesh.bounds[0, 2])
     # Buildings: connected components that rise above the lowest level of the mesh.
     labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))

@@ -24,6 +24,9 @@ from .geo import WGS84, LocalFrame, Window, check_crs, frame_for_lonlat, transfo
 from .materials import DEFAULT_MATERIAL
 from .osm import MAX_HEIGHT_M, parse_length_m
 
+#: Footprints wider than this are broken features (the largest buildings span about 1.5 km) [m].
+MAX_FOOTPRINT_M = 5000.0
+
 
 def city_from_geojson(
     path: str | Path,
@@ -48,7 +51,8 @@ def city_from_geojson(
     usable height when ``default_height_m`` is None (``no_height``; with it they take it). A
     height is usable when it is a number or a length (``12 m``) above 0 and at most
     :data:`maps.osm.MAX_HEIGHT_M`; one given but unusable (NaN, infinite, 1e308, negative) is
-    also counted in ``heights_unusable``.
+    also counted in ``heights_unusable``. A footprint wider than :data:`MAX_FOOTPRINT_M` once
+    projected (a polygon around half the globe) is a broken feature: skipped as ``too_large``.
     """
     source = str(path)
     if default_height_m is not None and not (isinstance(default_height_m, (int, float))
@@ -140,10 +144,19 @@ def city_from_geojson(
     except InputError as exc:  # footprints near a pole, or outside the area of a projected CRS
         raise InputError(f"the footprints' centre {exc}", source=source) from None
     window_polygon = window.polygon_in(frame) if window is not None else None
-    footprints = [
-        Footprint(frame.geometry_from_crs(source_crs, g), h, rule=r, source_id=f"feature/{i}", material=material)
-        for i, (g, h, r) in enumerate(zip(geometries, heights, rules))
-    ]
+    footprints = []
+    skipped["too_large"] = 0
+    for i, (g, h, r) in enumerate(zip(geometries, heights, rules)):
+        polygon = frame.geometry_from_crs(source_crs, g)
+        x0, y0, x1, y1 = polygon.bounds
+        # a footprint beyond any building's size, or off the projection, is a broken feature
+        if not all(map(math.isfinite, (x0, y0, x1, y1))) or max(x1 - x0, y1 - y0) > MAX_FOOTPRINT_M:
+            skipped["too_large"] += 1
+            continue
+        footprints.append(Footprint(polygon, h, rule=r, source_id=f"feature/{i}", material=material))
+    if not footprints:
+        raise InputError(f"every footprint spans more than {MAX_FOOTPRINT_M:g} m (or lies off the map projection)",
+                         source=source)
     if window_polygon is not None:
         footprints = [f for f in footprints if f.polygon.intersects(window_polygon)]
         if not footprints:

@@ -32,6 +32,8 @@ from .geo import frame_for_lonlat
 from .materials import MATERIALS, fixed_material
 
 INSITE_GEOMETRY_SUFFIXES = (".city", ".ter", ".object")
+#: Largest |x|, |y|, |z| of a point [m]: InSite's frame is local around its reference point.
+COORDINATE_LIMIT_M = 1e7
 
 
 @dataclass
@@ -227,9 +229,9 @@ def _faces(structure: Block, path: Path, ids: dict[int, str]):
         for number, text in block.lines:
             values = text.split()
             if is_number(values[0]):  # vertex lines start with a number, keyword lines with a name
-                if len(values) < 3 or not all(is_number(v) and math.isfinite(float(v)) for v in values[:3]):
-                    raise InputError(f"line {number}: a vertex must be x y z, finite numbers [m], got {text!r}",
-                                     source=str(path))
+                if len(values) < 3 or not all(is_number(v) and abs(float(v)) <= COORDINATE_LIMIT_M for v in values[:3]):
+                    raise InputError(f"line {number}: a vertex must be x y z, finite numbers within "
+                                     f"+-{COORDINATE_LIMIT_M:g} m, got {text!r}", source=str(path))
                 xyz.append([float(v) for v in values[:3]])
         xyz = np.array(xyz, dtype=float).reshape(-1, 3)
         if len(xyz) != count:

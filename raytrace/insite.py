@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from maps.errors import InputError
-from maps.insite import Block, is_number, parse_keyword_file
+from maps.insite import COORDINATE_LIMIT_M, Block, is_number, parse_keyword_file
 
 from .channelmap import ChannelMap
 from .paths import parse_p2m_name, paths_p2m_text, read_p2m_text, read_paths_p2m
@@ -35,8 +35,6 @@ FREQUENCY_RANGE_HZ = (1e6, 1e12)
 #: Transmit powers [dBm] and receiver noise figures [dB] accepted, as for a scenario's stations.
 TX_POWER_RANGE_DBM = (-100.0, 100.0)
 NOISE_FIGURE_RANGE_DB = (0.0, 40.0)
-#: Largest |x|, |y|, |z| of a point [m]: InSite's frame is local around its reference point.
-COORDINATE_LIMIT_M = 1e7
 #: Received power at most [dBm]: no receiver gets more than the strongest accepted transmitter sends.
 RX_POWER_MAX_DBM = TX_POWER_RANGE_DBM[1]
 #: Path gain at most [dB]: a passive channel loses power; the margin covers antenna gains counted
@@ -84,8 +82,12 @@ def _refuse_first(bad: np.ndarray, lines: np.ndarray, path: Path, message) -> No
         raise InputError(f"line {lines[row]}: {message(row)}", source=str(path))
 
 
+#: The largest receiver number a p2m row may carry (InSite numbers receivers from 1).
+MAX_RECEIVER_NUMBER = 100_000_000
+
+
 def _check_table(path: Path, kind: str, data: np.ndarray, lines: np.ndarray) -> None:
-    """Every number of a table finite, receiver numbers whole and >= 1, points within
+    """Every number of a table finite, receiver numbers whole, from 1 to :data:`MAX_RECEIVER_NUMBER` and distinct, points within
     :data:`COORDINATE_LIMIT_M`, distances >= 0 and power/pg/pl values in :data:`P2M_VALUES`."""
     names = (*_P2M_COLUMNS, P2M_VALUES[kind][0] if kind in P2M_VALUES else f"{kind} value")
 
@@ -95,8 +97,14 @@ def _check_table(path: Path, kind: str, data: np.ndarray, lines: np.ndarray) -> 
 
     _refuse_first(~np.isfinite(data).all(axis=1), lines, path, first_not_finite)
     rx = data[:, 0]
-    _refuse_first((rx < 1) | (rx != np.round(rx)), lines, path,
-                  lambda row: f"receiver number must be a whole number >= 1, got {rx[row]:g}")
+    _refuse_first((rx < 1) | (rx > MAX_RECEIVER_NUMBER) | (rx != np.round(rx)), lines, path,
+                  lambda row: f"receiver number must be a whole number from 1 to {MAX_RECEIVER_NUMBER}, got {rx[row]:g}")
+    order = np.argsort(rx, kind="stable")
+    repeated = np.zeros(len(rx), dtype=bool)
+    repeated[order[1:]] = rx[order[1:]] == rx[order[:-1]]
+    _refuse_first(repeated, lines, path,
+                  lambda row: f"receiver {rx[row]:g} appears twice (first on line {lines[int(np.argmax(rx == rx[row]))]}); "
+                              f"each receiver has one row")
     _refuse_first((np.abs(data[:, 1:4]) > COORDINATE_LIMIT_M).any(axis=1), lines, path,
                   lambda row: f"x y z must lie within +-{COORDINATE_LIMIT_M:g} m, got {' '.join(f'{v:g}' for v in data[row, 1:4])}")
     _refuse_first(data[:, 4] < 0, lines, path, lambda row: f"distance must be >= 0 m, got {data[row, 4]:g}")
@@ -292,13 +300,16 @@ def read_txrx(path: str | Path) -> dict[int, InsiteSet]:
     return sets
 
 
+#: The most reflections per path Wireless InSite traces.
+MAX_INSITE_REFLECTIONS = 30
 FREQUENCY_ALLOWED = f"a carrier frequency from {FREQUENCY_RANGE_HZ[0]:g} to {FREQUENCY_RANGE_HZ[1]:g} Hz"
 BANDWIDTH_ALLOWED = "a bandwidth > 0 Hz, at most the carrier frequency"
 #: .setup key -> (result key, lowest, highest, lowest excluded, whole number, what is allowed)
 _SETUP_KEYS = {
     "CarrierFrequency": ("frequency_hz", *FREQUENCY_RANGE_HZ, False, False, FREQUENCY_ALLOWED),
     "bandwidth": ("bandwidth_hz", 0.0, FREQUENCY_RANGE_HZ[1], True, False, BANDWIDTH_ALLOWED),
-    "max_reflections": ("max_reflections", 0, math.inf, False, True, "a whole number >= 0"),
+    "max_reflections": ("max_reflections", 0, MAX_INSITE_REFLECTIONS, False, True,
+                        f"a whole number from 0 to {MAX_INSITE_REFLECTIONS} (InSite's own limit)"),
 }
 
 
@@ -306,7 +317,7 @@ def read_setup(path: str | Path) -> dict:
     """Carrier frequency [Hz], bandwidth [Hz] and max_reflections of a .setup file (None if absent).
 
     Checked: the carrier in :data:`FREQUENCY_RANGE_HZ`, the bandwidth > 0 and at most the
-    carrier, max_reflections a whole number >= 0. A key given twice with different values (two
+    carrier, max_reflections a whole number from 0 to :data:`MAX_INSITE_REFLECTIONS`. A key given twice with different values (two
     waveforms, two study areas) is refused: a channel map has one carrier.
     """
     path = Path(path)

@@ -148,6 +148,7 @@ MESH_CASES = {
     "foreign obj cut face": (_text("f.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 2"),
                              r"line 5: a face must be 'f' and at least 3 vertex indices"),
     "foreign obj no faces": (_text("f.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"), r"holds no triangle faces"),
+    "foreign obj degenerate": (_text("f.obj", "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n"), r"no triangle of the 1 has an area"),
     # sinroute's PLY
     "ply cut": (lambda p: _ply(p, lambda h, b: (h, b[:-10])),
                 r"truncated: the header's 12 vertices and 14 faces take 582 bytes, the file has 572"),
@@ -171,6 +172,8 @@ MESH_CASES = {
                                             r"faces use vertex indices 0 to 7, but the mesh has 3 vertices"),
     # GLB extras
     "glb version 99": (lambda p: _glb(p, {**GOOD_EXTRAS, "version": 99}), r"city format version 99 is not supported"),
+    "glb unknown crs": (lambda p: _glb(p, {**GOOD_EXTRAS, "crs": "EPSG:999999"}),
+                        r"crs: must be null or a CRS pyproj knows .*got 'EPSG:999999'"),
     "glb broken json": (lambda p: _glb(p, '{"version": 1,'), r"the sinroute_city entry of the extras is not valid JSON"),
     "glb json list": (lambda p: _glb(p, "[1, 2]"), r"the sinroute_city entry of the extras must be a JSON object, got list"),
     "glb json number": (lambda p: _glb(p, "5"), r"must be a JSON object, got int 5"),
@@ -429,10 +432,21 @@ def test_geojson_unusable_heights_are_counted(tmp_path):
                                             for i, h in enumerate(heights)])))
     city = city_from_geojson(path)
     assert city.num_buildings == 1 and city.building_height_m[0] == 20
-    assert city.report["skipped"] == {"not_a_polygon": 0, "no_height": 7}
+    assert city.report["skipped"] == {"not_a_polygon": 0, "no_height": 7, "too_large": 0}
     assert city.report["heights_unusable"] == 7
     city = city_from_geojson(path, default_height_m=10.0)
     assert sorted(city.building_height_m) == [10.0] * 7 + [20.0]
+
+
+def test_geojson_footprint_around_the_globe_is_skipped(tmp_path):
+    globe = [[[-170, -80], [170, -80], [170, 80], [-170, 80], [-170, -80]]]
+    path = tmp_path / "g.geojson"
+    path.write_text(json.dumps(_collection([_feature(20, coordinates=_ring()), _feature(20, coordinates=globe)])))
+    city = city_from_geojson(path)
+    assert city.num_buildings == 1 and city.report["skipped"]["too_large"] == 1
+    path.write_text(json.dumps(_collection([_feature(20, coordinates=globe)])))
+    with pytest.raises(InputError, match="every footprint spans more than 5000 m"):
+        city_from_geojson(path)
     with pytest.raises(InputError, match=r"--default-height-m: must be a number of metres above 0"):
         city_from_geojson(path, default_height_m=math.inf)
 
@@ -477,7 +491,8 @@ end_<city>
 
 
 INSITE_CASES = {
-    "nan vertex": (_insite_city(vertex="nan 0 10"), r"line 26: a vertex must be x y z, finite numbers \[m\], got 'nan 0 10'"),
+    "nan vertex": (_insite_city(vertex="nan 0 10"), r"line 26: a vertex must be x y z, finite numbers within \+-1e\+07 m, got 'nan 0 10'"),
+    "huge vertex": (_insite_city(vertex="1e300 0 10"), r"line 26: a vertex must be x y z, finite numbers within \+-1e\+07 m"),
     "inf vertex": (_insite_city(vertex="0 inf 10"), r"line 26: a vertex must be x y z, finite numbers"),
     "short vertex": (_insite_city(vertex="0 10"), r"line 26: a vertex must be x y z"),
     "permittivity nan": (_insite_city(permittivity="nan"), r"line 13: permittivity must be a finite number >= 1, got 'nan'"),

@@ -109,9 +109,10 @@ BANDWIDTH = "bandwidth 10000000.000000"
     (BANDWIDTH, "bandwidth 0", "bandwidth", "> 0 Hz, at most the carrier"),
     (BANDWIDTH, "bandwidth -1e6", "bandwidth", "> 0 Hz, at most the carrier"),
     (BANDWIDTH, "bandwidth 4e9", "bandwidth", "at most the carrier"),
-    ("max_reflections 3", "max_reflections 2.7", "max_reflections", "a whole number >= 0"),
-    ("max_reflections 3", "max_reflections -1", "max_reflections", "a whole number >= 0"),
-    ("max_reflections 3", "max_reflections nan", "max_reflections", "a whole number >= 0"),
+    ("max_reflections 3", "max_reflections 2.7", "max_reflections", "a whole number from 0 to 30"),
+    ("max_reflections 3", "max_reflections -1", "max_reflections", "a whole number from 0 to 30"),
+    ("max_reflections 3", "max_reflections nan", "max_reflections", "a whole number from 0 to 30"),
+    ("max_reflections 3", "max_reflections 99999999999999999999", "max_reflections", "a whole number from 0 to 30"),
 ])
 def test_bad_setup_values(tmp_path, old, new, key, allowed):
     folder = _la(tmp_path)
@@ -247,8 +248,10 @@ ROSSLYN_POWER = ROSSLYN_OUT / "model.power.t001_01.r002.p2m"
     (ROSSLYN_POWER, 3, "-inf", "z is -inf"),
     (ROSSLYN_POWER, 2, "1e8", "x y z must lie within +-1e+07 m"),
     (ROSSLYN_POWER, 4, "-1", "distance must be >= 0 m"),
-    (ROSSLYN_POWER, 0, "1.5", "receiver number must be a whole number >= 1"),
-    (ROSSLYN_POWER, 0, "0", "receiver number must be a whole number >= 1"),
+    (ROSSLYN_POWER, 0, "1.5", "receiver number must be a whole number from 1 to 100000000"),
+    (ROSSLYN_POWER, 0, "0", "receiver number must be a whole number from 1 to 100000000"),
+    (ROSSLYN_POWER, 0, "99999999999999999999", "receiver number must be a whole number from 1 to 100000000"),
+    (ROSSLYN_POWER, 0, "1", "receiver 1 appears twice (first on line"),
     (LA_PL, 5, "-500", "path loss -500 dB is out of range: allowed -50 to 250 dB (250: no path)"),
     (LA_PL, 5, "300", "allowed -50 to 250 dB"),
     (LA_PL, 5, "nan", "path loss is nan"),

@@ -36,7 +36,7 @@ def test_geojson_lonlat(tmp_path):
     city = city_from_geojson(path, height_property="h")
     assert city.num_buildings == 2 and city.crs == "EPSG:32632"
     assert sorted(city.building_height_m) == [12.0, 20.0]
-    assert city.report["skipped"] == {"not_a_polygon": 1, "no_height": 1}
+    assert city.report["skipped"] == {"not_a_polygon": 1, "no_height": 1, "too_large": 0}
     footprint_faces = city.mesh.face_normals[:, 2] > 0.99
     assert footprint_faces.any()
 
