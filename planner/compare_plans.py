@@ -23,6 +23,7 @@ from raytrace.compare import common_cells, common_layers, write_comparison
 from .exact import optimal_path, planners_for
 from .graph import CostWeights, GridGraph
 from .metrics import path_metrics
+from .settings import MAX_PAIRS
 
 
 def crop(channel_map: ChannelMap, ix: np.ndarray, iy: np.ndarray, iz: np.ndarray | None = None) -> ChannelMap:
@@ -213,10 +214,6 @@ def parse_pairs_file(path: str | Path, nx: int | None = None, ny: int | None = N
                     raise InputError(f"{place}: {what} {ix},{iy} is outside the common grid of the two maps "
                                      f"(ix 0..{nx - 1}, iy 0..{ny - 1})", source=str(path))
     return pairs
-
-
-#: Most (start, goal) pairs one comparison may hold (each pair runs Dijkstra four times).
-MAX_PAIRS = 100_000
 
 
 def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4,

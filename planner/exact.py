@@ -21,11 +21,10 @@ import scipy.sparse.csgraph
 from maps.errors import InputError
 
 from .graph import GridGraph
+from .settings import MAX_ROLLOUT_STEPS
 
 #: Value iteration stops after this many sweeps whatever the tolerance (each sweep is O(cells)).
 MAX_VALUE_ITERATIONS = 100_000
-#: Longest roll-out of a policy [moves].
-MAX_ROLLOUT_STEPS = 1_000_000
 
 
 def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndarray,

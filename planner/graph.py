@@ -20,7 +20,6 @@ case of the same graph, with the four horizontal moves only.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
 from functools import cached_property
 
 import numpy as np
@@ -28,85 +27,12 @@ import numpy as np
 from maps.errors import InputError
 from raytrace.channelmap import ChannelMap
 
+from .settings import WEIGHT_RANGES, CostWeights  # noqa: F401 (re-exported)
+
 #: Action order of the grid and of the environment: (dx, dy, dz) of E, W, N, S, up, down. A
 #: single-altitude map uses the first four.
 MOVES = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
 MOVE_NAMES = ("E", "W", "N", "S", "U", "D")
-
-#: Allowed range of every weight: (low, high, whether low itself is excluded). The bounds keep
-#: every move cost finite and positive on any grid sinroute can hold, so Dijkstra stays exact.
-WEIGHT_RANGES = {
-    "speed_mps": (0.01, 1000.0, False),
-    "w_handover_s": (0.0, 1e6, False),
-    "w_sinr_s_per_db": (0.0, 1e6, False),
-    "sinr_target_db": (-100.0, 100.0, False),
-    "sinr_floor_db": (-100.0, 100.0, False),
-    "climb_mps": (0.01, 1000.0, False),
-    "descent_mps": (0.01, 1000.0, False),
-}
-
-
-@dataclass(frozen=True)
-class CostWeights:
-    """Weights of the move cost; every plan records them, so that anyone can recompute its cost.
-
-    Attributes
-    ----------
-    speed_mps : float
-        UAV ground speed [m/s]; the paper's 10 m/s makes a 50 m move last 5 s.
-    w_handover_s : float
-        Cost of one handover [s]. 10 s, two 50 m moves: a detour of up to two extra moves
-        is worth it to avoid one handover (each costs signalling and, in NR, tens of ms of
-        interruption with a risk of failure that grows for aerial users).
-    w_sinr_s_per_db : float
-        Cost per dB of SINR shortfall below ``sinr_target_db`` in the cell entered [s/dB].
-        1 s/dB: crossing a cell 5 dB below target costs as much as one extra move.
-    sinr_target_db : float
-        SINR above which a cell costs only its flight time [dB]. 0 dB: where NR control
-        channels decode with margin and a 400 MHz carrier still gives ~400 Mbit/s.
-    sinr_floor_db : float
-        SINR counted for cells no station reaches (SINR -inf) [dB], so that the cost stays
-        finite and such cells can still be crossed at a price.
-    climb_mps, descent_mps : float
-        Vertical speeds up and down [m/s]: 5 and 3 m/s, typical limits of multirotors (descent
-        slower, to stay out of the vortex ring state); a 15 m layer step takes 3 s up, 5 s down.
-    """
-
-    speed_mps: float = 10.0
-    w_handover_s: float = 10.0
-    w_sinr_s_per_db: float = 1.0
-    sinr_target_db: float = 0.0
-    sinr_floor_db: float = -20.0
-    climb_mps: float = 5.0
-    descent_mps: float = 3.0
-
-    def __post_init__(self):
-        for name, (low, high, low_open) in WEIGHT_RANGES.items():
-            value = getattr(self, name)
-            ok = (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-                  and np.isfinite(value) and (value > low if low_open else value >= low) and value <= high)
-            if not ok:
-                relation = ">" if low_open else ">="
-                raise InputError(f"must be a number {relation} {low:g} and <= {high:g}, got {value!r}", key=name)
-
-    @classmethod
-    def from_dict(cls, data, *, source: str | None = None) -> CostWeights:
-        """CostWeights from a plan's or a run's ``cost_weights`` (weights it lacks, such as the
-        vertical speeds of plans made before altitude layers, take their defaults); unknown
-        keys are errors."""
-        if not isinstance(data, dict):
-            raise InputError("cost_weights must be an object", source=source)
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise InputError(f"unknown key {unknown[0]!r}; allowed: {', '.join(WEIGHT_RANGES)}", source=source,
-                             key="cost_weights")
-        try:
-            return cls(**data)
-        except InputError as exc:
-            raise InputError(str(exc), source=source) from None
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def default_start_goal(nx: int, ny: int) -> tuple[tuple[int, int], tuple[int, int]]:

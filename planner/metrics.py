@@ -9,11 +9,8 @@ import numpy as np
 
 from maps.fileio import write_json_atomic
 
-from .graph import GridGraph, default_start_goal  # noqa: F401 (default_start_goal: re-exported)
-
-#: SINR below which a cell counts as an outage [dB]: around -5 dB NR's control channels
-#: (PDCCH at its highest aggregation level) stop decoding reliably.
-DEFAULT_OUTAGE_THRESHOLD_DB = -5.0
+from .graph import GridGraph, default_start_goal
+from .settings import DEFAULT_OUTAGE_THRESHOLD_DB
 
 
 def path_metrics(

@@ -632,8 +632,7 @@ def cmd_demo(args) -> int:
 
 
 def _add_weight_options(parser: argparse.ArgumentParser) -> None:
-    from planner.graph import WEIGHT_RANGES, CostWeights
-    from planner.metrics import DEFAULT_OUTAGE_THRESHOLD_DB
+    from planner.settings import DEFAULT_OUTAGE_THRESHOLD_DB, WEIGHT_RANGES, CostWeights
 
     defaults = CostWeights()
 
@@ -668,10 +667,8 @@ def _add_force(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from maps.procedural import PRESETS
-    from planner.compare_plans import MAX_PAIRS
-    from planner.exact import MAX_ROLLOUT_STEPS
-    from planner.learning import MAX_EPISODES
+    from maps.presets import PRESETS
+    from planner.settings import MAX_EPISODES, MAX_PAIRS, MAX_ROLLOUT_STEPS
 
     parser = _Parser(prog="sinroute", description="sinroute: plan UAV flights through cellular coverage "
                      "(city -> channel map -> SINR- and handover-aware paths).")
