@@ -16,10 +16,17 @@ Observation Space
     ``include_goal`` (normalised goal cell, d values), ``sinr_patch`` (radius r: the (2r + 1)^2
     SINR values around the UAV in its layer, mapped from [-20, 30] dB to [0, 1], 0 outside the
     grid), ``include_serving`` (one-hot serving station, num_tx + 1 values, the last for "none").
+    With ``observation="fourier"`` every one of those values v is followed by sin(k pi v) and
+    cos(k pi v) for k = 1..``fourier_frequencies`` (the encoding sinroute's agents put in front
+    of their networks, :class:`planner.learning.FourierFeatures`), in ``Box(-1, 1)``.
 
 Starting State
     ``start`` (default: the paper's A, in the lowest layer of a layered map), or
-    ``options={"start": cell}`` in ``reset``.
+    ``options={"start": cell}`` in ``reset``. With ``exploring_starts`` = p > 0, every reset
+    without a start in its options (the automatic resets of vector envs and of Stable-Baselines3
+    included) begins, with probability p, in a uniformly random open cell other than the goal,
+    drawn from the env's ``np_random`` (so ``reset(seed=...)`` makes the draws reproducible);
+    ``info["from_start"]`` says which.
 
 Reward
     ``reward="cost"``: minus the planner's move cost [s] (:meth:`GridGraph.move_cost_s`, the
@@ -29,11 +36,20 @@ Reward
     (``distance_unit`` ``cells`` (of ``cell_m``) or ``km``; vertically by the layers' altitudes),
     rho 1 if the move handed over. d + rho = 0
     (reaching the goal without a handover) is undefined in the paper; there r = ``goal_bonus``.
-    Cells without coverage count as ``sinr_floor_db``.
+    Cells without coverage count as ``sinr_floor_db``. ``reward_scale`` multiplies every reward
+    (default 1; sinroute's agents learn on cost rewards times speed / cell size, so that a plain
+    move costs about -1: :func:`planner.learning.reward_scale_of`); ``info["reward_s"]`` keeps
+    the unscaled reward.
 
 Episode End
     Termination at the goal; truncation by the ``TimeLimit`` wrapper that ``register`` adds
     (``max_episode_steps``, default 400).
+
+Rendering
+    ``render_mode="rgb_array"``: ``render()`` returns the SINR map of the UAV's layer (uint8,
+    (ny * ``render_cell_px``, nx * ``render_cell_px``, 3), north up) with the goal (white
+    square), the cells flown since the reset (grey) and the UAV (black). ``"human"`` shows the
+    same frame in a matplotlib window after every step.
 """
 
 from __future__ import annotations
@@ -54,13 +70,19 @@ ENV_ID = "sinroute/UavGrid-v0"
 #: few hundred bytes per cell to build), and the learned planners need far fewer cells to be useful.
 MAX_ENV_CELLS = 100_000
 REWARDS = ("cost", "paper")
+OBSERVATIONS = ("xy", "fourier")
+
+
+def _is_real(value) -> bool:
+    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+            and bool(np.isfinite(value)))
 _PATCH_RANGE_DB = (-20.0, 30.0)
 
 
 class UavGridEnv(gym.Env):
     """See the module docstring."""
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(
         self,
@@ -75,6 +97,12 @@ class UavGridEnv(gym.Env):
         sinr_unit: str = "db",
         distance_unit: str = "cells",
         goal_bonus: float = 0.0,
+        exploring_starts: float = 0.0,
+        observation: str = "xy",
+        fourier_frequencies: int = 8,
+        reward_scale: float = 1.0,
+        render_mode: str | None = None,
+        render_cell_px: int = 8,
     ):
         if not isinstance(channel_map, ChannelMap):
             channel_map = ChannelMap.load(channel_map)
@@ -89,6 +117,20 @@ class UavGridEnv(gym.Env):
         if not (isinstance(goal_bonus, (int, float, np.integer, np.floating)) and np.isfinite(goal_bonus)
                 and abs(goal_bonus) <= 1e9):
             raise InputError(f"must be a finite number within +-1e9, got {goal_bonus!r}", key="goal_bonus")
+        if not (_is_real(exploring_starts) and 0.0 <= exploring_starts <= 1.0):
+            raise InputError(f"must be a number from 0 to 1, got {exploring_starts!r}", key="exploring_starts")
+        if observation not in OBSERVATIONS:
+            raise InputError(f"must be one of {', '.join(OBSERVATIONS)}, got {observation!r}", key="observation")
+        if not (isinstance(fourier_frequencies, (int, np.integer)) and not isinstance(fourier_frequencies, bool)
+                and 1 <= fourier_frequencies <= 64):
+            raise InputError(f"must be an integer from 1 to 64, got {fourier_frequencies!r}", key="fourier_frequencies")
+        if not (_is_real(reward_scale) and 1e-9 <= reward_scale <= 1e9):
+            raise InputError(f"must be a number from 1e-9 to 1e9, got {reward_scale!r}", key="reward_scale")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise InputError(f"must be None or one of {', '.join(self.metadata['render_modes'])}, got {render_mode!r}",
+                             key="render_mode")
+        if not (isinstance(render_cell_px, (int, np.integer)) and 1 <= render_cell_px <= 64):
+            raise InputError(f"must be an integer from 1 to 64, got {render_cell_px!r}", key="render_cell_px")
         cells = channel_map.nx * channel_map.ny * channel_map.nz
         if cells > MAX_ENV_CELLS:
             raise InputError(f"the map has {cells} cells; the environment (and every learned planner) models at most "
@@ -101,17 +143,31 @@ class UavGridEnv(gym.Env):
         self.reward_kind, self.sinr_unit, self.distance_unit = reward, sinr_unit, distance_unit
         self.goal_bonus = float(goal_bonus)
         self.include_goal, self.sinr_patch, self.include_serving = include_goal, int(sinr_patch), include_serving
+        self.exploring_starts, self.observation = float(exploring_starts), observation
+        self.fourier_frequencies, self.reward_scale = int(fourier_frequencies), float(reward_scale)
+        self.render_mode, self.render_cell_px = render_mode, int(render_cell_px)
 
         if self.start == self.goal and self.graph.num_cells > 1:
             raise InputError(f"the start and the goal are the same cell {self.start}", key="goal")
         self.position_dim = 3 if self.graph.layered else 2
         size = self.position_dim * (1 + include_goal) + (2 * self.sinr_patch + 1) ** 2 * (self.sinr_patch > 0)
         size += (channel_map.num_tx + 1) * include_serving
-        self.observation_space = spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
+        self.base_observation_dim = size
+        if observation == "fourier":
+            self._k_pi = np.pi * np.arange(1, self.fourier_frequencies + 1)
+            size *= 1 + 2 * self.fourier_frequencies
+            self.observation_space = spaces.Box(-1.0, 1.0, shape=(size,), dtype=np.float32)
+        else:
+            self.observation_space = spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
         self.action_space = spaces.Discrete(self.graph.num_actions)
         self._patch_db = self._padded_sinr()
         self.P = self._transition_model()
         self._cell = self.graph.index(*self.start)
+        goal_index = self.graph.index(*self.goal)
+        #: Cells an exploring start may begin in: open (not inside a building), not the goal.
+        self.open_cells = np.flatnonzero(~self.graph.blocked & (np.arange(self.graph.num_cells) != goal_index))
+        self._trail: list[int] = [self._cell]
+        self._figure = None
 
     # ---- model ---------------------------------------------------------------------------
 
@@ -183,7 +239,20 @@ class UavGridEnv(gym.Env):
             one_hot = [0.0] * (self.graph.channel_map.num_tx + 1)
             one_hot[int(self.graph.serving[self._cell])] = 1.0  # -1 (none) is the last entry
             parts += one_hot
-        return np.asarray(parts, dtype=np.float32)
+        base = np.asarray(parts, dtype=np.float32)
+        return self.encode(base) if self.observation == "fourier" else base
+
+    def encode(self, values: np.ndarray) -> np.ndarray:
+        """The Fourier encoding of base observations ``values`` (..., d): [v, sin(k pi v), cos(k pi v)]
+        as :class:`planner.learning.FourierFeatures` computes it (per value: the sines, then the cosines)."""
+        values = np.asarray(values, dtype=np.float64)
+        angles = values[..., :, None] * self._k_pi
+        features = np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).reshape(*values.shape[:-1], -1)
+        return np.concatenate([values, features], axis=-1).astype(np.float32)
+
+    def random_open_cell(self, rng: np.random.Generator) -> int:
+        """A uniformly random open cell other than the goal (an exploring start), drawn with ``rng``."""
+        return int(self.open_cells[rng.integers(0, len(self.open_cells))])
 
     def _get_info(self) -> dict:
         return {
@@ -196,9 +265,22 @@ class UavGridEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        start = (options or {}).get("start", self.start)
-        self._cell = self.graph.index(*self.graph.check_cell(start, "start"))
-        return self._get_obs(), self._get_info()
+        options = options or {}
+        if not isinstance(options, dict) or set(options) - {"start"}:
+            raise InputError(f"reset options may hold only 'start', got {options!r}", key="options")
+        from_start = True
+        if "start" in options:
+            self._cell = self.graph.index(*self.graph.check_cell(options["start"], "start"))
+        elif self.exploring_starts > 0 and len(self.open_cells) and self.np_random.random() < self.exploring_starts:
+            self._cell, from_start = self.random_open_cell(self.np_random), False
+        else:
+            self._cell = self.graph.index(*self.start)
+        self._trail = [self._cell]
+        info = self._get_info()
+        info["from_start"] = from_start
+        if self.render_mode == "human":
+            self.render()
+        return self._get_obs(), info
 
     def step(self, action):
         action = int(action)
@@ -208,9 +290,59 @@ class UavGridEnv(gym.Env):
         ((_, target, reward, terminated),) = self.P[self._cell][action]
         handover = bool(self.graph.serving[self._cell] != self.graph.serving[target])
         self._cell = target
+        self._trail.append(target)
         info = self._get_info()
         info["handover"] = handover
-        return self._get_obs(), float(reward), bool(terminated), False, info
+        info["reward_s"] = float(reward)
+        if self.render_mode == "human":
+            self.render()
+        return self._get_obs(), float(reward) * self.reward_scale, bool(terminated), False, info
+
+    # ---- rendering -------------------------------------------------------------------------
+
+    def _frame(self) -> np.ndarray:
+        """(ny * px, nx * px, 3) uint8: the SINR of the UAV's layer, north up, with trail, goal and UAV."""
+        from matplotlib import colormaps
+
+        graph, px = self.graph, self.render_cell_px
+        iz = int(graph.xyz(self._cell)[2][()])
+        low, high = _PATCH_RANGE_DB
+        sinr = np.clip(graph.channel_map.sinr_db_layers[iz], low, high)  # [ny, nx]
+        rgb = colormaps["viridis"]((sinr - low) / (high - low))[..., :3]
+        blocked = graph.blocked.reshape(graph.nz, graph.ny, graph.nx)[iz]
+        rgb[blocked] = 0.55
+        for cell in self._trail[:-1]:
+            x, y, z = (int(a[()]) for a in graph.xyz(cell))
+            if z == iz:
+                rgb[y, x] = 0.8 * rgb[y, x] + 0.2
+        gx, gy = self.goal[0], self.goal[1]
+        rgb[gy, gx] = 1.0
+        x, y = (int(a[()]) for a in graph.xyz(self._cell)[:2])
+        rgb[y, x] = 0.0
+        image = np.repeat(np.repeat(rgb[::-1], px, axis=0), px, axis=1)  # row 0 at the top: north up
+        return (255 * image).round().astype(np.uint8)
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._frame()
+        if self.render_mode == "human":
+            import matplotlib.pyplot as plt
+
+            if self._figure is None:
+                self._figure = plt.figure("sinroute UavGrid")
+                self._image = self._figure.gca().imshow(self._frame())
+                self._figure.gca().set_axis_off()
+            else:
+                self._image.set_data(self._frame())
+            plt.pause(1.0 / self.metadata["render_fps"])
+        return None
+
+    def close(self):
+        if self._figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._figure)
+            self._figure = None
 
 
 def register_env() -> None:

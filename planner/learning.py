@@ -26,6 +26,7 @@ from raytrace.channelmap import ChannelMap
 from .env import REWARDS, UavGridEnv
 from .exact import MAX_ROLLOUT_STEPS
 from .graph import CostWeights
+from .settings import MAX_EPISODES
 
 METRICS_COLUMNS = ("episode", "return", "length", "reached", "handovers", "avg_sinr_db", "from_start", "env_steps")
 
@@ -115,7 +116,7 @@ class VectorGrid:
         self.sinr_db = env.graph.sinr_db
         self.start = env.graph.index(*env.start)
         self.goal = env.graph.index(*env.goal)
-        self.open_cells = np.flatnonzero(~env.graph.blocked & (np.arange(n) != self.goal))
+        self.open_cells = env.open_cells  # the env's exploring starts draw from the same cells
         self.curriculum, self.progress = float(curriculum), 0.0
         if self.curriculum > 0:
             moves = moves_to_goal(env)
@@ -199,7 +200,7 @@ class VectorGrid:
             count = max(1, int(np.searchsorted(self.sorted_moves, radius, side="right")))
             cell = int(self.by_distance[self.rng.integers(0, count)])
         elif random_start:
-            cell = int(self.open_cells[self.rng.integers(0, len(self.open_cells))])  # any open cell but the goal
+            cell = self.env.random_open_cell(self.rng)  # any open cell but the goal, as the env's own resets
         self.cell[i], self.from_start[i] = cell, not random_start
 
 
@@ -285,8 +286,6 @@ class VectorAgent:
 
 #: Seeds are unsigned 32-bit integers (numpy's and torch's generators accept them all).
 MAX_SEED = 2 ** 32 - 1
-#: Most training episodes of one run.
-MAX_EPISODES = 10_000_000
 
 
 def check_fields(config, ranges: dict) -> None:
@@ -441,7 +440,7 @@ def safe_torch_load(path: Path, what: str) -> dict:
         reason = found[1].split(". ")[0].strip() if len(found) == 2 else "an object torch does not load safely"
         raise InputError(f"refused: the {what} holds more than tensors and plain data, and sinroute never runs "
                          f"code from a file ({reason[:200]})", source=str(path)) from None
-    except Exception as exc:  # noqa: BLE001 - torch.load fails on damaged files with any type it meets
+    except Exception as exc:  # torch.load fails on damaged files with any type it meets
         raise InputError(f"not a readable {what} (truncated or not written by sinroute: "
                          f"{type(exc).__name__})", source=str(path)) from None
     if not isinstance(payload, dict):

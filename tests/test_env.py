@@ -16,19 +16,114 @@ def channel_map():
     return make_channel_map(rng.uniform(-110, -60, size=(3, 5, 6)))
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"include_goal": True, "sinr_patch": 1, "include_serving": True},
-                                    {"reward": "paper"}])
+OPTIONS = [{}, {"include_goal": True, "sinr_patch": 1, "include_serving": True}, {"reward": "paper"},
+           {"exploring_starts": 0.5, "observation": "fourier", "fourier_frequencies": 4, "reward_scale": 0.2,
+            "render_mode": "rgb_array"}]
+
+
+@pytest.mark.parametrize("kwargs", OPTIONS)
 def test_gymnasium_check_env(channel_map, kwargs):
     from gymnasium.utils.env_checker import check_env
 
     env = gym.make(ENV_ID, channel_map=channel_map, start=(0, 4), goal=(5, 0), **kwargs)
-    check_env(env.unwrapped, skip_render_check=True)
+    check_env(env.unwrapped, skip_render_check="render_mode" not in kwargs)
 
 
-def test_stable_baselines3_check_env(channel_map):
+@pytest.mark.parametrize("kwargs", OPTIONS)
+def test_stable_baselines3_check_env(channel_map, kwargs):
+    import warnings
+
     from stable_baselines3.common.env_checker import check_env
 
-    check_env(UavGridEnv(channel_map, start=(0, 4), goal=(5, 0), include_goal=True, sinr_patch=1), warn=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning either (make_vec_env used to warn about rgb_array)
+        check_env(UavGridEnv(channel_map, start=(0, 4), goal=(5, 0), **kwargs), warn=True)
+
+
+def test_exploring_starts_apply_to_automatic_resets_and_follow_the_seed(channel_map):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    def starts(seed):
+        vec = make_vec_env(ENV_ID, n_envs=2, seed=seed, env_kwargs={"channel_map": channel_map, "start": (0, 4),
+                                                                     "goal": (5, 0), "exploring_starts": 0.5})
+        vec.reset()
+        cells = []
+        for _ in range(300):  # TimeLimit 400 never ends these; random actions reach the goal and reset
+            _, _, done, infos = vec.step(np.array([vec.action_space.sample(), vec.action_space.sample()]))
+            cells += [tuple(info["cell"]) for info, d in zip(infos, done) if d]
+        return vec, cells
+
+    vec, _ = starts(1)
+    env = vec.envs[0].unwrapped
+    firsts = []
+    for _ in range(200):
+        _, info = env.reset()
+        firsts.append((info["cell"], info["from_start"]))
+    random_share = np.mean([not f for _, f in firsts])
+    assert 0.35 < random_share < 0.65  # p = 0.5 over 200 resets without options
+    assert all(cell == (0, 4) for cell, f in firsts if f)
+    assert all(cell != (5, 0) for cell, _ in firsts)  # never the goal
+    assert len({cell for cell, f in firsts if not f}) > 10  # spread over the grid
+    _, info = env.reset(options={"start": (2, 2)})
+    assert info["cell"] == (2, 2) and info["from_start"]
+    a = UavGridEnv(channel_map, exploring_starts=1.0)
+    b = UavGridEnv(channel_map, exploring_starts=1.0)
+    assert [a.reset(seed=3 + k)[1]["cell"] for k in range(20)] == [b.reset(seed=3 + k)[1]["cell"] for k in range(20)]
+
+
+def test_fourier_observation_is_the_agents_encoding(channel_map):
+    import torch
+
+    from planner.learning import FourierFeatures
+
+    xy = UavGridEnv(channel_map, include_goal=True)
+    fourier = UavGridEnv(channel_map, include_goal=True, observation="fourier", fourier_frequencies=8)
+    for cell in [(0, 0), (3, 2), (5, 4)]:
+        base = xy.reset(options={"start": cell})[0]
+        encoded = fourier.reset(options={"start": cell})[0]
+        assert encoded.shape == fourier.observation_space.shape == (4 * 17,)
+        expected = FourierFeatures(8)(torch.from_numpy(base)).numpy()
+        np.testing.assert_allclose(encoded, expected, atol=1e-5)  # torch computes in float32
+        assert fourier.observation_space.contains(encoded)
+
+
+def test_reward_scale_scales_the_reward_and_info_keeps_seconds(channel_map):
+    plain = UavGridEnv(channel_map, start=(0, 4), goal=(5, 0))
+    scaled = UavGridEnv(channel_map, start=(0, 4), goal=(5, 0), reward_scale=0.2)
+    plain.reset(), scaled.reset()
+    for action in (0, 3, 0, 3):
+        _, r, *_ = plain.step(action)
+        _, r_scaled, _, _, info = scaled.step(action)
+        assert r_scaled == pytest.approx(0.2 * r) and info["reward_s"] == pytest.approx(r)
+
+
+def test_rgb_array_shows_the_map_the_trail_and_the_uav(channel_map):
+    env = UavGridEnv(channel_map, start=(0, 4), goal=(5, 0), render_mode="rgb_array", render_cell_px=4)
+    env.reset()
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape == (5 * 4, 6 * 4, 3)
+    # north up: the start (0, 4) is the top-left cell, black; the goal (5, 0) the bottom-right, white
+    assert (frame[:4, :4] == 0).all() and (frame[-4:, -4:] == 255).all()
+    env.step(0)
+    after = env.render()
+    assert (after[:4, 4:8] == 0).all() and not (after[:4, :4] == 0).all()  # moved east, the trail left behind
+    with pytest.raises(InputError, match="render_mode"):
+        UavGridEnv(channel_map, render_mode="movie")
+
+
+def test_human_render_draws_a_window_without_failing(channel_map, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    monkeypatch.setattr(plt, "pause", lambda seconds: None)  # no event loop in a test
+    env = UavGridEnv(channel_map, render_mode="human")
+    env.reset()
+    env.step(0)
+    assert env._figure is not None
+    env.close()
+    assert env._figure is None
 
 
 def test_make_from_a_file_with_the_papers_defaults(tmp_path):
@@ -83,5 +178,12 @@ def test_paper_reward_literally(channel_map):
 def test_bad_arguments(channel_map):
     with pytest.raises(InputError, match="reward"):
         UavGridEnv(channel_map, reward="fun")
+    for key, value in [("exploring_starts", 1.5), ("exploring_starts", float("nan")), ("observation", "pixels"),
+                       ("fourier_frequencies", 0), ("reward_scale", 0.0), ("reward_scale", float("inf")),
+                       ("render_cell_px", 0)]:
+        with pytest.raises(InputError, match=key):
+            UavGridEnv(channel_map, **{key: value})
+    with pytest.raises(InputError, match="reset options may hold only 'start'"):
+        UavGridEnv(channel_map).reset(options={"begin": (0, 0)})
     with pytest.raises(InputError, match="start: 9,9 is outside the grid"):
         UavGridEnv(channel_map, start=(9, 9))
