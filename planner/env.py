@@ -63,9 +63,9 @@ from gymnasium import spaces
 from maps.errors import InputError
 from raytrace.channelmap import ChannelMap
 
+from . import ENV_ID, MAX_EPISODE_STEPS, _register
 from .graph import MOVE_NAMES, CostWeights, GridGraph
 
-ENV_ID = "sinroute/UavGrid-v0"
 #: Most cells an environment models: its transition model ``P`` is a table (about 90 us and a
 #: few hundred bytes per cell to build), and the learned planners need far fewer cells to be useful.
 MAX_ENV_CELLS = 100_000
@@ -347,5 +347,4 @@ class UavGridEnv(gym.Env):
 
 def register_env() -> None:
     """Register ``sinroute/UavGrid-v0`` (idempotent); done on ``import planner``."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="planner.env:UavGridEnv", max_episode_steps=400)
+    _register(gym)

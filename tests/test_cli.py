@@ -160,3 +160,19 @@ def test_bad_cell_syntax_is_an_argparse_error(capsys):
 def test_console_entry_point_runs(tmp_path):
     result = subprocess.run([sys.executable, "-m", "sinroute", "scenario", "--default"], capture_output=True, text=True)
     assert result.returncode == 0 and "[[tx]]" in result.stdout
+
+
+def test_help_and_import_planner_load_no_heavy_module():
+    """``sinroute --help`` builds every option without numpy, Gymnasium, torch, trimesh or
+    matplotlib, and ``import planner`` (which registers the environment once Gymnasium loads)
+    imports none of them either: the command line answers at once (issue 17)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, planner, sinroute.cli as cli; cli.build_parser(); "
+            "print(sorted(m for m in ('numpy', 'gymnasium', 'torch', 'trimesh', 'matplotlib', 'numba') "
+            "if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert loaded == "[]"
+    code = "import planner, gymnasium; print(planner.ENV_ID in gymnasium.registry)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "True"
