@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from .city import City, load_city
 from .errors import InputError
@@ -10,7 +12,7 @@ from .geo import Window
 from .insite import INSITE_GEOMETRY_SUFFIXES, city_from_insite
 from .materials import DEFAULT_MATERIAL, get_material
 from .osm import DEFAULT_HEIGHT_M, city_from_osm
-from .sionna import SIONNA_PREFIX, city_from_sionna_xml
+from .sionna import SIONNA_PREFIX, city_from_sionna_xml, sionna_scene_path
 
 MESH_SUFFIXES = (".glb", ".gltf", ".ply", ".obj", ".stl", ".off", ".dae")
 
@@ -49,9 +51,8 @@ def _kind(source: str) -> str:
 
 
 def city_from_sources(sources: list[str], options: SourceOptions | None = None) -> City:
-    """Load a City from one source, or from several InSite .city/.ter files together."""
-    from .geojson import city_from_geojson
-
+    """Load a City from one source, or from several InSite .city/.ter files together; a source
+    read before comes from the cache (:mod:`maps.cache`)."""
     options = options or SourceOptions()
     get_material(options.material, source="--default-material")
     if not sources:
@@ -61,6 +62,33 @@ def city_from_sources(sources: list[str], options: SourceOptions | None = None) 
         raise InputError("several --from files can only be InSite .city/.ter files of one project",
                          source=",".join(sources))
     kind, source = kinds.pop(), sources[0]
+    if kind == "mesh":
+        return load_city(source, default_material=options.material)  # already one quick read
+    from .cache import cached_city
+
+    city, _ = cached_city(_input_files(kind, sources), {"kind": kind, "sources": list(sources), **asdict(options)},
+                          lambda: _read(kind, sources, options))
+    return city
+
+
+def _input_files(kind: str, sources: list[str]) -> list[Path]:
+    """Every file a source reads: the file itself, and for a Mitsuba scene the meshes its XML names."""
+    if kind != "sionna":
+        return [Path(s) for s in sources]
+    label = sources[0]
+    xml = sionna_scene_path(label[len(SIONNA_PREFIX):]) if label.startswith(SIONNA_PREFIX) else Path(label)
+    try:
+        text = xml.read_text(errors="replace")
+    except OSError:
+        return [xml]
+    named = re.findall(r'name\s*=\s*"filename"\s+value\s*=\s*"([^"]+)"', text)
+    return [xml] + sorted({xml.parent / name for name in named})
+
+
+def _read(kind: str, sources: list[str], options: SourceOptions) -> City:
+    from .geojson import city_from_geojson
+
+    source = sources[0]
     if kind == "insite":
         return city_from_insite(sources)
     if kind == "sionna":
@@ -68,8 +96,6 @@ def city_from_sources(sources: list[str], options: SourceOptions | None = None) 
     if kind == "osm":
         return city_from_osm(source, window=options.window, default_height_m=options.default_height_m,
                              material=options.material, origin=options.origin)
-    if kind == "geojson":
-        return city_from_geojson(source, height_property=options.height_property,
-                                 default_height_m=options.default_height_m, crs=options.crs,
-                                 window=options.window, material=options.material, origin=options.origin)
-    return load_city(source, default_material=options.material)
+    return city_from_geojson(source, height_property=options.height_property,
+                             default_height_m=options.default_height_m, crs=options.crs,
+                             window=options.window, material=options.material, origin=options.origin)

@@ -1,3 +1,5 @@
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -8,6 +10,8 @@ from raytrace.physics import thermal_noise_dbm
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
+# the tests' city cache (maps.cache) lives in a folder of their own, never the user's
+os.environ["SINROUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="sinroute-test-cache-")
 
 
 def make_channel_map(rx_power_dbm, cell_m=50.0, **kwargs) -> ChannelMap:

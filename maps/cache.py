@@ -1,0 +1,110 @@
+"""A cache of cities read from slow sources (Sionna scenes, OSM extracts, GeoJSON, InSite projects).
+
+Reading munich's PLY files or an OSM extract takes seconds; the same city from sinroute's own
+PLY takes a fraction of that. :func:`cached_city` keeps every city it builds as a PLY in
+the user's cache folder, under a key made of everything the city depends on:
+
+- the bytes of every input file (for a Mitsuba scene, every file of its folder: the XML and the
+  meshes it names), read in full and hashed (SHA-256), so an edited file is a new key;
+- the options of the read (window, heights, CRS, origin, material);
+- the source code of the readers (every module of :mod:`maps`), so a new version of sinroute
+  never reads a city an older one built.
+
+A key therefore never goes stale; an entry that cannot be read (cut, edited) is deleted and the
+city rebuilt. The folder is ``$SINROUTE_CACHE_DIR``, else ``$XDG_CACHE_HOME/sinroute``, else
+``~/.cache/sinroute``; its ``cities`` folder is safe to delete at any time.
+``SINROUTE_NO_CACHE=1`` turns the cache off. Writing is atomic, and a cache that cannot be
+written (a read-only home) is skipped: it only ever saves time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+from .errors import InputError
+
+#: Bump to drop every entry when the cached file's meaning changes.
+CACHE_FORMAT = 1
+#: Inputs larger than this together are read without the cache (hashing them would cost seconds).
+MAX_HASHED_BYTES = 1_000_000_000
+
+
+def cache_dir() -> Path | None:
+    """The cities' cache folder, or None when ``SINROUTE_NO_CACHE`` is set."""
+    if os.environ.get("SINROUTE_NO_CACHE", "").strip() not in ("", "0"):
+        return None
+    root = os.environ.get("SINROUTE_CACHE_DIR")
+    if not root:
+        base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        root = os.path.join(base, "sinroute")
+    return Path(root) / "cities"
+
+
+def _hash_file(digest, path: Path) -> None:
+    digest.update(str(path.name).encode() + b"\0")
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+
+
+def _code_digest() -> str:
+    digest = hashlib.sha256()
+    for module in sorted(Path(__file__).parent.glob("*.py")):
+        _hash_file(digest, module)
+    return digest.hexdigest()
+
+
+def city_key(files: list[Path], options: dict) -> str:
+    """The cache key of a city read from ``files`` (a folder is hashed file by file) with ``options``."""
+    digest = hashlib.sha256()
+    digest.update(json.dumps({"format": CACHE_FORMAT, "code": _code_digest(), "options": options},
+                             sort_keys=True, default=repr).encode())
+    total = 0
+    for item in files:
+        members = sorted(p for p in item.rglob("*") if p.is_file()) if item.is_dir() else [item]
+        digest.update(f"<{len(members)}>".encode())
+        for path in members:
+            total += path.stat().st_size
+            if total > MAX_HASHED_BYTES:
+                raise _TooLarge()
+            digest.update(str(path.relative_to(item) if item.is_dir() else path.name).encode())
+            _hash_file(digest, path)
+    return digest.hexdigest()
+
+
+class _TooLarge(Exception):
+    """Inputs too large to hash for a key: read without the cache."""
+
+
+def cached_city(files: list[Path], options: dict, build: Callable):
+    """The city ``build()`` makes from ``files`` with ``options``, from the cache when it holds it.
+
+    Returns (city, whether it came from the cache). Errors of ``build`` pass through untouched
+    (a bad input is never cached).
+    """
+    from .city import load_city
+
+    folder = cache_dir()
+    if folder is None or not all(f.exists() for f in files):
+        return build(), False
+    try:
+        key = city_key(files, options)
+    except (OSError, _TooLarge):
+        return build(), False
+    entry = folder / f"{key}.ply"
+    if entry.is_file():
+        try:
+            return load_city(entry), True
+        except (InputError, OSError, ValueError):
+            entry.unlink(missing_ok=True)  # cut or edited: rebuild
+    city = build()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        city.save(entry)
+    except (OSError, InputError):
+        pass  # a cache that cannot be written only costs the time it would have saved
+    return city, False

@@ -1,0 +1,91 @@
+"""The city cache (maps.cache): a second read of a slow source comes from the cache, equal to
+the first; an edited input, other options or other reader code make another key; a damaged
+entry is rebuilt; SINROUTE_NO_CACHE turns it off; a cache that cannot be written costs nothing."""
+
+import json
+
+import numpy as np
+import pytest
+
+from maps import cache
+from maps.errors import InputError
+from maps.sources import SourceOptions, city_from_sources
+
+
+def _geojson(path, height=20.0):
+    ring = [[10.40, 43.72], [10.4003, 43.72], [10.4003, 43.7203], [10.40, 43.7203], [10.40, 43.72]]
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"height": height}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+    return path
+
+
+def _same(a, b):
+    assert np.array_equal(a.mesh.vertices, b.mesh.vertices) and np.array_equal(a.mesh.faces, b.mesh.faces)
+    assert np.array_equal(a.face_material, b.face_material) and a.materials == b.materials
+    assert np.array_equal(a.face_building, b.face_building)
+    assert np.array_equal(a.building_height_m, b.building_height_m)
+    assert (a.crs, a.origin, a.name, a.report) == (b.crs, b.origin, b.name, b.report)
+
+
+@pytest.fixture
+def folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("SINROUTE_NO_CACHE", raising=False)
+    return tmp_path / "cache" / "cities"
+
+
+def test_second_read_comes_from_the_cache_and_equals_the_first(tmp_path, folder):
+    source = _geojson(tmp_path / "b.geojson")
+    first = city_from_sources([str(source)])
+    assert len(list(folder.glob("*.ply"))) == 1
+    calls = []
+    city, hit = cache.cached_city([source], {"kind": "geojson", "sources": [str(source)],
+                                            **__import__("dataclasses").asdict(SourceOptions())},
+                                  lambda: calls.append(1))
+    assert hit and not calls
+    _same(first, city)
+    _same(first, city_from_sources([str(source)]))
+
+
+def test_an_edited_input_or_other_options_are_another_key(tmp_path, folder):
+    source = _geojson(tmp_path / "b.geojson")
+    city_from_sources([str(source)])
+    _geojson(source, height=30.0)
+    assert city_from_sources([str(source)]).building_height_m.tolist() == [30.0]
+    assert "brick" in city_from_sources([str(source)], SourceOptions(material="brick")).materials
+    assert len(list(folder.glob("*.ply"))) == 3
+    key = cache.city_key([source], {"a": 1})
+    assert key != cache.city_key([source], {"a": 2})
+
+
+def test_the_readers_code_is_in_the_key(tmp_path, folder, monkeypatch):
+    source = _geojson(tmp_path / "b.geojson")
+    before = cache.city_key([source], {})
+    monkeypatch.setattr(cache, "_code_digest", lambda: "another version of sinroute")
+    assert cache.city_key([source], {}) != before
+
+
+def test_a_damaged_entry_is_rebuilt(tmp_path, folder):
+    source = _geojson(tmp_path / "b.geojson")
+    first = city_from_sources([str(source)])
+    (entry,) = folder.glob("*.ply")
+    entry.write_bytes(entry.read_bytes()[:200])
+    _same(first, city_from_sources([str(source)]))
+    assert entry.stat().st_size > 200
+
+
+def test_bad_inputs_are_never_cached_and_the_cache_can_be_off_or_unwritable(tmp_path, folder, monkeypatch):
+    bad = tmp_path / "bad.geojson"
+    bad.write_text("{")
+    with pytest.raises(InputError):
+        city_from_sources([str(bad)])
+    assert not list(folder.glob("*.ply"))
+    source = _geojson(tmp_path / "b.geojson")
+    monkeypatch.setenv("SINROUTE_NO_CACHE", "1")
+    city_from_sources([str(source)])
+    assert not folder.exists() or not list(folder.glob("*.ply"))
+    monkeypatch.delenv("SINROUTE_NO_CACHE")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(blocker))
+    assert city_from_sources([str(source)]).num_buildings == 1
