@@ -139,9 +139,17 @@ def _channel_metrics(pa: np.ndarray, pb: np.ndarray, sa: np.ndarray, sb: np.ndar
     }
 
 
+def _mechanisms(m: ChannelMap) -> list[str] | None:
+    """The propagation mechanisms a map holds: the tracer's list (line of sight, specular,
+    diffraction), None for a map that does not say (an InSite import: what InSite traced)."""
+    mechanisms = (m.meta.get("tracer") or {}).get("mechanisms") if isinstance(m.meta, dict) else None
+    return list(mechanisms) if mechanisms else None
+
+
 def compare_channels(a: ChannelMap, b: ChannelMap) -> dict:
     """Metrics of received power (per transmitter and over all) and of SINR and serving station,
-    over all common cells and, on layered maps, per common layer (``per_layer``)."""
+    over all common cells and, on layered maps, per common layer (``per_layer``); ``mechanisms``
+    says which propagation mechanisms each map holds (diffraction or not)."""
     ax, bx, ay, by = common_cells(a, b)
     la, lb = common_layers(a, b)
     pairs = match_transmitters(a, b)
@@ -153,6 +161,7 @@ def compare_channels(a: ChannelMap, b: ChannelMap) -> dict:
         "common_cells": int(len(ax) * len(ay) * len(la)),
         "cells_a": a.nx * a.ny * a.nz, "cells_b": b.nx * b.ny * b.nz,
         "transmitters": [[str(a.tx_names[i]), str(b.tx_names[j])] for i, j in pairs],
+        "mechanisms": [_mechanisms(a), _mechanisms(b)],
         **_channel_metrics(pa, pb, sa, sb, serving_a, serving_b, pairs, a.tx_names, b.tx_names),
     }
     if len(la) > 1 or a.is_layered or b.is_layered:

@@ -10,8 +10,10 @@ other references are turned into heights above the City's ground under the point
 A receiver set of points or a route is traced as points (a points ChannelMap, which the
 planner refuses but compare-channels compares). What sinroute cannot reproduce is refused or
 reported: antenna types other than isotropic and half-wave dipole are refused, and
-diffraction, transmission and diffuse scattering requested in the ``.setup`` are listed in the
-returned notes (sinroute traces line of sight and specular reflections only). The numbers of
+transmission and diffuse scattering requested in the ``.setup`` are listed in the returned notes.
+Wedge diffraction is traced when the ``.setup`` asks for it (``max_wedge_diffractions`` >= 1),
+with one diffraction and at most one reflection per diffracted path, which the notes say; a
+``.setup`` that does not give the key traces none, and says so. The numbers of
 the .setup and .txrx are checked as :mod:`raytrace.insite` checks them; a value the project does
 not give (bandwidth, noise figure, transmit power, max_reflections) takes a default that the
 notes state.
@@ -28,7 +30,8 @@ from maps.errors import InputError, NotSupportedError
 from maps.insite import Block, is_number, parse_keyword_file
 from maps.sources import city_from_sources
 
-from .insite import COORDINATE_LIMIT_M, keyword_entry, keyword_number, read_setup, read_txrx
+from .insite import (COORDINATE_LIMIT_M, MAX_INSITE_REFLECTIONS, keyword_entry, keyword_number, read_setup,
+                     read_txrx)
 from .scenario import MAX_REFLECTIONS_SUPPORTED, Grid, Radio, RxPoint, Scenario, TracerSettings, Transmitter
 
 #: Largest grid side traced [points], as a scenario's grid.nx and grid.ny allow.
@@ -157,8 +160,10 @@ def _antenna_of(role: Block | None, antennas: dict, txrx: Path, setup: Path, wha
 
 
 def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_reflections: int | None = None,
-                        rays_per_tx: int | None = None) -> tuple[City, Scenario, dict]:
-    """City, Scenario and notes of the InSite project in ``folder`` (see the module docstring)."""
+                        rays_per_tx: int | None = None,
+                        max_diffractions: int | None = None) -> tuple[City, Scenario, dict]:
+    """City, Scenario and notes of the InSite project in ``folder`` (see the module docstring);
+    ``max_reflections`` and ``max_diffractions`` (0 or 1) replace the .setup's."""
     from .tracer import ground_elevation_m
 
     folder = Path(folder)
@@ -170,6 +175,15 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
     setup = read_setup(setup_path)
     files, notes = _features(setup_path, setup_top)
     city = city_from_sources(files)
+    if city.crs is None:  # the features' references are at 0, 0: the project's own place, if it has one
+        from dataclasses import replace as _replace
+
+        from .insite import export_place
+
+        place = export_place(folder, setup_path)
+        if place:
+            city = _replace(city, crs=place["crs"], origin=tuple(place["origin"]))
+            notes.append(f"placed on Earth by the {place['place_from']}")
     city, dropped = drop_duplicate_faces(city)
     if dropped:
         notes.append(f"{dropped} triangles repeat another feature's (the same wall in two files); the first "
@@ -184,11 +198,15 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
                      f"({before} triangles -> {city.num_faces})")
     antennas = _antennas(setup_path, setup_top)
 
-    for key, what in (("max_transmissions", "transmissions"), ("max_wedge_diffractions", "diffractions")):
-        for _, text in (line for b in _walk(setup_top) for line in b.lines):
-            parts = text.split()
-            if parts and parts[0] == key and len(parts) > 1 and parts[1] not in ("0", "0.0"):
-                notes.append(f"the .setup asks for {parts[1]} {what}; sinroute traces specular reflections only")
+    asked_diffractions = None
+    for number, text in (line for b in _walk(setup_top) for line in b.lines):
+        parts = text.split()
+        if parts and parts[0] == "max_transmissions" and len(parts) > 1 and parts[1] not in ("0", "0.0"):
+            notes.append(f"the .setup asks for {parts[1]} transmissions; sinroute does not trace transmission")
+        if parts and parts[0] == "max_wedge_diffractions" and len(parts) > 1:
+            asked_diffractions = int(keyword_number(parts[1], number, setup_path, "max_wedge_diffractions", 0,
+                                                    MAX_INSITE_REFLECTIONS, f"a whole number from 0 to "
+                                                    f"{MAX_INSITE_REFLECTIONS}", whole=True))
     for block in _walk(setup_top):
         if block.tag == "diffuse_scattering" and (block.value("enabled") or "").strip() == "yes":
             notes.append("the .setup enables diffuse scattering; sinroute does not trace it")
@@ -275,7 +293,20 @@ def load_insite_project(folder: str | Path, *, rx_set: int | None = None, max_re
     if depth > MAX_REFLECTIONS_SUPPORTED:
         raise NotSupportedError(f"{setup_path}: max_reflections {depth}: sinroute traces up to "
                                 f"{MAX_REFLECTIONS_SUPPORTED}; pass --max-reflections to trace fewer")
-    tracer = TracerSettings(max_reflections=int(depth), **({"rays_per_tx": rays_per_tx} if rays_per_tx else {}))
+    if max_diffractions is not None and max_diffractions not in (0, 1):
+        raise InputError(f"must be 0 or 1, got {max_diffractions!r}", key="max_diffractions")
+    diffractions = max_diffractions if max_diffractions is not None else asked_diffractions
+    if diffractions is None:
+        diffractions = 0
+        notes.append("the .setup gives no max_wedge_diffractions; sinroute traces no diffraction")
+    elif diffractions >= 1:
+        if diffractions > 1:
+            notes.append(f"the .setup asks for {diffractions} wedge diffractions per path; sinroute traces one")
+        notes.append("diffraction traced: one edge per path, alone or with one reflection before or after it "
+                     "(D, R-D, D-R); paths with a diffraction and more reflections are not traced")
+    tracer = TracerSettings(max_reflections=int(depth), diffraction=diffractions >= 1,
+                            max_diffractions=min(int(diffractions), 1),
+                            **({"rays_per_tx": rays_per_tx} if rays_per_tx else {}))
     scenario = Scenario(radio=radio, grid=grid, tx=tuple(tx_list), tracer=tracer, rx=points)
     info = {"project": str(folder), "setup": str(setup_path), "txrx": str(txrx_path), "features": files,
             "rx_set": rx_set, "notes": notes}

@@ -7,7 +7,7 @@ Read from and written to TOML::
               altitudes_m (a list: altitude layers), antenna, polarization (of the receivers)
     [[tx]]    name, x_m, y_m, height_m (above ground), power_dbm, antenna, polarization,
               azimuth_deg, downtilt_deg
-    [tracer]  max_reflections, ground_reflection, combine, rays_per_tx
+    [tracer]  max_reflections, ground_reflection, combine, rays_per_tx, diffraction, max_diffractions
     [[rx]]    x_m, y_m, height_m (above ground): receiver points (a route, scattered points)
               traced instead of the grid; the receivers' antenna is still [grid]'s
 
@@ -128,13 +128,19 @@ class TracerSettings:
     ground_reflection : whether ground and terrain faces reflect (they always block);
     combine : ``incoherent`` (sum of path powers) or ``coherent`` (sum of complex amplitudes);
     rays_per_tx : rays shot from each transmitter to find candidate face sequences of depth 2
-    and more (depth 1 tries every face).
+    and more (depth 1 tries every face);
+    diffraction : whether building edges diffract (UTD; :mod:`raytrace.diffraction`): paths D and,
+    when ``max_reflections`` >= 1, R-D and D-R (one reflection before or after the edge). Off by
+    default: the paper's maps (150 m, line of sight nearly everywhere) stay as they were;
+    max_diffractions : diffractions per path, 0 or 1 (1 is what the tracer does).
     """
 
     max_reflections: int = 2
     ground_reflection: bool = True
     combine: str = "incoherent"
     rays_per_tx: int = 100_000
+    diffraction: bool = False
+    max_diffractions: int = 1
 
 
 @dataclass(frozen=True)
@@ -246,8 +252,9 @@ _RANGES = {
     "tx.downtilt_deg": (-90.0, 90.0, True, "between -90 and 90 degrees"),
     "tracer.max_reflections": (0, 3, True, "an integer from 0 to 3"),
     "tracer.rays_per_tx": (1000, 100_000_000, True, "an integer from 1000 to 100000000"),
+    "tracer.max_diffractions": (0, 1, True, "an integer from 0 to 1"),
 }
-_INTEGER_KEYS = {"grid.nx", "grid.ny", "tracer.max_reflections", "tracer.rays_per_tx"}
+_INTEGER_KEYS = {"grid.nx", "grid.ny", "tracer.max_reflections", "tracer.rays_per_tx", "tracer.max_diffractions"}
 
 
 def _check_number(value, range_key: str, source: str | None, key: str):
@@ -318,8 +325,12 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
     radio = _build(Radio, data.get("radio", {}), "radio", source, Radio())
     grid = _build(Grid, data.get("grid", {}), "grid", source, Grid())
     tracer = _build(TracerSettings, data.get("tracer", {}), "tracer", source, TracerSettings())
-    if not isinstance(tracer.ground_reflection, bool):
-        raise InputError(f"must be true or false, got {tracer.ground_reflection!r}", source=source, key="tracer.ground_reflection")
+    for flag in ("ground_reflection", "diffraction"):
+        if not isinstance(getattr(tracer, flag), bool):
+            raise InputError(f"must be true or false, got {getattr(tracer, flag)!r}", source=source, key=f"tracer.{flag}")
+    if tracer.diffraction and tracer.max_diffractions == 0:
+        raise InputError("diffraction = true with max_diffractions = 0 traces no diffraction; set max_diffractions "
+                         "= 1, or diffraction = false", source=source, key="tracer.max_diffractions")
     if tracer.combine not in COMBINE_MODES:
         raise InputError(
             f"must be one of {', '.join(COMBINE_MODES)}, got {tracer.combine!r}", source=source, key="tracer.combine"
@@ -341,8 +352,10 @@ def scenario_from_dict(data: dict, *, source: str | None = None) -> Scenario:
         if isinstance(table, dict) and "name" not in table:
             raise InputError("missing required key 'name'", source=source, key=f"tx[{index}]")
         tx = _build(Transmitter, table, f"tx[{index}]", source, range_prefix="tx")
-        if not isinstance(tx.name, str) or not tx.name.strip() or any(c.isspace() for c in tx.name):
-            raise InputError(f"must be a non-empty name without spaces, got {tx.name!r}", source=source, key=f"tx[{index}].name")
+        if not isinstance(tx.name, str) or not tx.name.strip() or any(c.isspace() for c in tx.name) \
+                or not tx.name.isprintable() or len(tx.name) > 100:
+            raise InputError(f"must be a name of 1 to 100 printable characters without spaces, got {tx.name!r}",
+                             source=source, key=f"tx[{index}].name")
         _check_antenna(tx.antenna, tx.polarization, source, f"tx[{index}]")
         txs.append(tx)
     names = [t.name for t in txs]
@@ -366,6 +379,8 @@ def load_scenario(path: str | os.PathLike) -> Scenario:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not valid TOML: {exc}", source=str(path)) from None
+    except RecursionError:
+        raise InputError("not a scenario: arrays or tables nested too deeply to read", source=str(path)) from None
     return scenario_from_dict(data, source=str(path))
 
 
@@ -397,6 +412,8 @@ _COMMENTS = {
     "ground_reflection": "ground and terrain reflect",
     "rays_per_tx": "rays shot per transmitter for candidates of depth >= 2",
     "combine": "incoherent (sum of powers) or coherent (sum of amplitudes)",
+    "diffraction": "building edges diffract (UTD): paths D, and R-D, D-R with reflections",
+    "max_diffractions": "diffractions per path, 0 or 1",
 }
 
 

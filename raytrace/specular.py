@@ -26,13 +26,13 @@ at grazing incidence both tend to -1 (the two-ray model's deep fades).
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 
 from maps.city import City
+from maps.jit import compile_kernel
 
 from .antennas import Antenna, spherical_unit_vectors
 from .faces import PlanarFaces
@@ -40,28 +40,7 @@ from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
 from .reflection import fresnel_half_space, slab_coefficients
 
 
-def _compile(**options):
-    """``numba.njit`` with the compiled code cached on disk: beside this file (the usual
-    ``__pycache__``), else in numba's user-wide cache, else in a folder of the temporary
-    directory; without a cache when none of them is writable (a read-only install with no home),
-    which costs the compilation at every start but never stops sinroute from starting."""
-
-    def decorate(function):
-        try:
-            return numba.njit(cache=True, **options)(function)
-        except RuntimeError:  # "cannot cache function ...: no locator available"
-            pass
-        if not numba.config.CACHE_DIR:
-            import tempfile
-
-            numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"sinroute-numba-cache-{os.getuid()}")
-            try:
-                return numba.njit(cache=True, **options)(function)
-            except RuntimeError:
-                pass
-        return numba.njit(cache=False, **options)(function)
-
-    return decorate
+_compile = compile_kernel
 
 
 def fibonacci_directions(num: int) -> np.ndarray:
@@ -264,11 +243,13 @@ def reflection_coefficients(city: City, faces: PlanarFaces, group: np.ndarray, t
 
 @dataclass(frozen=True, eq=False)
 class PathBatch:
-    """Paths of one transmitter with the same number of bounces k.
+    """Paths of one transmitter with the same k interactions.
 
-    rx : (p,) receiver index; faces : (p, k) planar face of each bounce; vertices_m : (p, k + 2, 3);
+    rx : (p,) receiver index; faces : (p, k) planar face of each reflection, or wedge
+    (:class:`~raytrace.edges.Wedges` row) of a diffraction; vertices_m : (p, k + 2, 3);
     amplitude : (p,) complex, relative to the transmitted power (|a|^2 is the path gain);
-    length_m : (p,) [m].
+    length_m : (p,) [m]; interactions : the k interaction codes joined by "-" (``"R-D"``), ""
+    meaning k reflections.
     """
 
     rx: np.ndarray
@@ -276,10 +257,16 @@ class PathBatch:
     vertices_m: np.ndarray
     amplitude: np.ndarray
     length_m: np.ndarray
+    interactions: str = ""
 
     @property
     def depth(self) -> int:
         return int(self.faces.shape[1])
+
+    @property
+    def interaction(self) -> str:
+        """The interaction string of every path of the batch (``""`` for line of sight, ``"R-R"``, ``"D-R"``)."""
+        return self.interactions or "-".join(["R"] * self.depth)
 
     @property
     def num_paths(self) -> int:
@@ -297,21 +284,33 @@ class PathBatch:
 
 
 def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: np.ndarray, frequency_hz: float,
-               tx_antenna: Antenna, rx_antenna: Antenna):
-    """Complex amplitudes (p,) and lengths (p,) of paths with ``vertices_m`` (p, k + 2, 3) bouncing on ``groups`` (p, k)."""
+               tx_antenna: Antenna, rx_antenna: Antenna, interactions: str = "", wedges=None):
+    """Complex amplitudes (p,) and lengths (p,) of paths with ``vertices_m`` (p, k + 2, 3) and
+    ``interactions`` (see :class:`PathBatch`) on ``groups`` (p, k): planar faces where they
+    reflect, ``wedges`` rows where they diffract (:mod:`raytrace.diffraction`)."""
     segments = np.diff(vertices_m, axis=1)
     lengths = np.linalg.norm(segments, axis=2)
     directions = segments / lengths[..., None]
     total = lengths.sum(axis=1)
     field = tx_antenna.field(directions[:, 0]).astype(complex)
-    for j in range(groups.shape[1]):
+    spreading = np.ones(len(total))  # relative to free space over the whole length
+    kinds = interactions.split("-") if interactions else ["R"] * groups.shape[1]
+    for j, kind in enumerate(kinds):
+        if kind == "D":
+            from .diffraction import diffract_field  # diffraction builds on this module
+
+            before, after = lengths[:, : j + 1].sum(axis=1), lengths[:, j + 1 :].sum(axis=1)
+            field = diffract_field(city, faces, wedges, groups[:, j], field, directions[:, j], directions[:, j + 1],
+                                   before, after, frequency_hz)
+            spreading = spreading * np.sqrt(total / (before * after))
+            continue
         normal = faces.normal[groups[:, j]]
         cos_t = np.abs(np.einsum("ij,ij->i", directions[:, j], normal))
         r_te, r_tm = reflection_coefficients(city, faces, groups[:, j], np.arccos(np.clip(cos_t, 0.0, 1.0)), frequency_hz)
         field = _reflect_field(field, directions[:, j], directions[:, j + 1], normal, r_te, r_tm)
     received = np.einsum("ij,ij->i", field, rx_antenna.field(-directions[:, -1]))
     lam = wavelength_m(frequency_hz)
-    amplitude = received * lam / (4.0 * np.pi * total) * np.exp(-2j * np.pi * total / lam)
+    amplitude = received * spreading * lam / (4.0 * np.pi * total) * np.exp(-2j * np.pi * total / lam)
     return amplitude, total
 
 
@@ -333,3 +332,6 @@ def warm_up() -> None:
 
     faces = planar_faces(city_from_parts([(ground_plane(-10, -10, 10, 10), "concrete", -1)], []))
     image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
+    from .diffraction import warm_up as warm_up_diffraction
+
+    warm_up_diffraction()

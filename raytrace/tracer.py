@@ -1,16 +1,20 @@
 """The tracer: a City and a Scenario in, a ChannelMap (and every path) out.
 
 A link's paths are its line of sight (the segment from the transmitter to the receiver crosses
-no face of the city) and the specular paths of up to ``tracer.max_reflections`` bounces off
+no face of the city), the specular paths of up to ``tracer.max_reflections`` bounces off
 building faces and, with ``tracer.ground_reflection``, the ground (:mod:`raytrace.specular`:
-exact image method over planar faces, candidates from ray shooting). Each path carries the
-antennas' patterns and polarisation and the faces' reflection coefficients; a link's power is
-the sum of its path powers (``incoherent``) or of their complex amplitudes (``coherent``).
-Ray queries go through trimesh, on Embree when ``embreex`` is installed.
+exact image method over planar faces, candidates from ray shooting), and, with
+``tracer.diffraction``, the paths diffracted once by a building edge, alone (D) or with one
+reflection before or after it (R-D, D-R) when ``max_reflections`` allows one
+(:mod:`raytrace.diffraction`: UTD on the wedges of :mod:`raytrace.edges`). Each path carries
+the antennas' patterns and polarisation and the faces' reflection (and the edges' diffraction)
+coefficients; a link's power is the sum of its path powers (``incoherent``) or of their complex
+amplitudes (``coherent``). Ray queries go through trimesh, on Embree when ``embreex`` is installed.
 """
 
 from __future__ import annotations
 
+import contextvars
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,15 +31,28 @@ from maps.sources import city_from_sources
 
 from .antennas import Antenna
 from .channelmap import ChannelMap
+from .diffraction import candidate_wedges, diffraction_points
+from .edges import Wedges, city_wedges
 from .faces import PlanarFaces, planar_faces
 from .paths import PathSet
 from .physics import thermal_noise_dbm
 from .scenario import Scenario
-from .specular import DELAY_PER_M, PathBatch, angles_deg, candidate_sequences, image_paths, path_field
+from .specular import (
+    DELAY_PER_M,
+    PathBatch,
+    angles_deg,
+    candidate_sequences,
+    image_paths,
+    path_field,
+)
 
 TRACER_VERSION = "image-1"
 # Paths weaker than this are dropped (a cross-polarised line of sight leaves ~1e-75 of rounding).
 MIN_PATH_GAIN_DB = -300.0
+#: Segments handed to one ray query, and receivers to one pass of the diffraction kernels
+#: (both bound the memory of large traces; the results do not depend on them).
+RAYS_PER_QUERY = 1 << 18
+RX_PER_DIFFRACTION_CHUNK = 2048
 
 
 @dataclass(frozen=True)
@@ -57,8 +74,14 @@ def ray_engine_name() -> str:
     return "embree" if trimesh.ray.has_embree else "triangle"
 
 
+#: Set by ``trace(tolerance_m=...)`` for the duration of a trace (a tile traces with the whole city's).
+_TOLERANCE_M = contextvars.ContextVar("tolerance_m", default=None)
+
+
 def _tolerance_m(city: City) -> float:
     """Offset that keeps a ray from hitting the face it starts or ends on, scaled with the scene."""
+    if _TOLERANCE_M.get() is not None:
+        return _TOLERANCE_M.get()
     if city.num_faces == 0:
         return 1e-6
     extent = float(np.linalg.norm(np.ptp(city.bounds_m, axis=0)))
@@ -90,9 +113,13 @@ def segments_blocked(city: City, start_m: np.ndarray, end_m: np.ndarray) -> np.n
     eps = _tolerance_m(city)
     directions = delta / np.where(distance_m > 0, distance_m, 1.0)[:, None]
     origins = start_m + eps * directions
-    locations, index_ray, _ = city.mesh.ray.intersects_location(origins, directions, multiple_hits=False)
-    hit_m = np.linalg.norm(locations - origins[index_ray], axis=1)
-    blocked[index_ray] = hit_m < distance_m[index_ray] - 2 * eps
+    # in chunks: a ray query holds about 1 kB per ray, and diffraction tests millions of segments
+    for first in range(0, len(delta), RAYS_PER_QUERY):
+        part = slice(first, first + RAYS_PER_QUERY)
+        locations, index_ray, _ = city.mesh.ray.intersects_location(origins[part], directions[part],
+                                                                    multiple_hits=False)
+        hit_m = np.linalg.norm(locations - origins[part][index_ray], axis=1)
+        blocked[first + index_ray] = hit_m < distance_m[part][index_ray] - 2 * eps
     return blocked
 
 
@@ -113,7 +140,8 @@ def _significant(batch: PathBatch) -> PathBatch:
         keep = 20.0 * np.log10(np.abs(batch.amplitude)) > MIN_PATH_GAIN_DB
     if keep.all():
         return batch
-    return PathBatch(batch.rx[keep], batch.faces[keep], batch.vertices_m[keep], batch.amplitude[keep], batch.length_m[keep])
+    return PathBatch(batch.rx[keep], batch.faces[keep], batch.vertices_m[keep], batch.amplitude[keep], batch.length_m[keep],
+                     batch.interactions)
 
 
 def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
@@ -131,11 +159,33 @@ def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_
     return index[clear], rx[clear], vertices[clear], len(rx)
 
 
+def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
+                     kind: str, wedge: np.ndarray, face: np.ndarray, tolerance_m: float):
+    """The unobstructed diffracted paths of ``kind`` (D, R-D, D-R) of candidates (``wedge``,
+    ``face``) (m,) from one transmitter (see :func:`raytrace.diffraction.diffraction_points`).
+
+    Returns (candidate index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
+    geometrically valid paths before the obstruction test). The segments that meet an edge are
+    tested to a point ``10 tolerance_m`` out of it, so that the edge's own faces never block them.
+    """
+    index, rx, points = diffraction_points(faces, wedges, tx_xyz_m, rx_xyz_m, kind, wedge, face, tolerance_m)
+    k = points.shape[1]
+    vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
+    tested = vertices.copy()
+    edge_column = 2 if kind == "R-D" else 1  # Q follows the bounce in R-D
+    tested[:, edge_column] += 10.0 * tolerance_m * wedges.bisector[wedge[index]]
+    starts, ends = tested[:, :-1].reshape(-1, 3), tested[:, 1:].reshape(-1, 3)
+    clear = ~segments_blocked(city, starts, ends).reshape(len(rx), k + 1).any(axis=1)
+    return index[clear], rx[clear], vertices[clear], len(rx)
+
+
 def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
-                      scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray) -> tuple[list[PathBatch], dict]:
-    """Every path from one transmitter to every receiver: line of sight and up to
-    ``scenario.tracer.max_reflections`` specular bounces. Returns the batches (one per depth)
-    and counts of candidates and paths per depth."""
+                      scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
+                      wedges: Wedges | None = None) -> tuple[list[PathBatch], dict]:
+    """Every path from one transmitter to every receiver: line of sight, up to
+    ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
+    the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches (one per depth, then
+    one per diffracted kind) and counts of candidates and paths per depth and kind."""
     tracer, radio = scenario.tracer, scenario.radio
     rx_antenna = scenario.grid.rx_antenna
     tolerance = _tolerance_m(city)
@@ -146,9 +196,12 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
     amplitude, length = path_field(city, faces, vertices, no_faces, radio.frequency_hz, tx_antenna, rx_antenna)
     batches = [_significant(PathBatch(visible, no_faces, vertices, amplitude, length))]
     stats = {"candidates": [0], "geometric": [len(visible)], "paths": [batches[0].num_paths]}
-    candidates = candidate_sequences(city, faces, tx_xyz_m, tracer.max_reflections, tracer.rays_per_tx,
-                                     reflective, tolerance)
-    for sequences in candidates:
+    diffraction = bool(tracer.diffraction and tracer.max_diffractions >= 1 and wedges is not None
+                       and wedges.num_wedges)
+    # R-D candidates come from rays bounced once: shoot to depth 2 even for one reflection
+    depth = max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
+    candidates = candidate_sequences(city, faces, tx_xyz_m, depth, tracer.rays_per_tx, reflective, tolerance)
+    for sequences in candidates[: tracer.max_reflections]:
         index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance)
         groups = sequences[index]
         amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna)
@@ -156,6 +209,28 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
         stats["candidates"].append(len(sequences))
         stats["geometric"].append(geometric)
         stats["paths"].append(batches[-1].num_paths)
+    if not diffraction:
+        return batches, stats
+    d_wedges, rd_pairs, dr_pairs = candidate_wedges(city, faces, wedges, tx_xyz_m, reflective,
+                                                    candidates[1] if len(candidates) > 1 else None,
+                                                    tracer.max_reflections >= 1, tolerance)
+    kinds = [("D", d_wedges, np.full(len(d_wedges), -1, dtype=np.int64)),
+             ("R-D", rd_pairs[:, 1], rd_pairs[:, 0]), ("D-R", dr_pairs[:, 0], dr_pairs[:, 1])]
+    stats["diffraction"] = {}
+    for kind, wedge, face in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]:
+        counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
+        for first in range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK):  # bounded memory on large grids
+            index, rx, vertices, geometric = diffracted_paths(city, faces, wedges, tx_xyz_m,
+                                                              rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK], kind,
+                                                              wedge, face, tolerance)
+            groups = {"D": wedge[index][:, None], "R-D": np.column_stack([face[index], wedge[index]]),
+                      "D-R": np.column_stack([wedge[index], face[index]])}[kind]
+            amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna,
+                                           interactions=kind, wedges=wedges)
+            batches.append(_significant(PathBatch(rx + first, groups, vertices, amplitude, length, kind)))
+            counts["geometric"] += geometric
+            counts["paths"] += batches[-1].num_paths
+        stats["diffraction"][kind] = counts
     return batches, stats
 
 
@@ -176,7 +251,7 @@ def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathS
     return PathSet(
         tx=np.concatenate([np.full(b.num_paths, t, dtype=np.int64) for t, b in parts]),
         rx=np.concatenate([b.rx for _, b in parts]).astype(np.int64),
-        interactions=np.concatenate([np.full(b.num_paths, "-".join(["R"] * b.depth), dtype=object) for _, b in parts]),
+        interactions=np.concatenate([np.full(b.num_paths, b.interaction, dtype=object) for _, b in parts]),
         vertices_m=np.concatenate(vertices), vertex_offsets=np.r_[0, np.cumsum(sizes)].astype(np.int64),
         power_dbm=power, phase_deg=np.degrees(np.angle(amplitude)),
         delay_s=np.concatenate([b.length_m for _, b in parts]) * DELAY_PER_M,
@@ -191,14 +266,23 @@ def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathS
 TRACE_BASE_BYTES = 250e6
 TRACE_BYTES_PER_RAY = 300.0
 TRACE_BYTES_PER_RX = (1000.0, 2500.0, 4000.0, 4000.0)  # by max_reflections 0..3
+#: Diffraction (measured the same way, 400 and 10,000 receivers): up to 150 MB for the chunk of
+#: receivers being traced, and about 6 kB per receiver and transmitter for the paths kept.
+DIFFRACTION_BASE_BYTES = 150e6
+DIFFRACTION_BYTES_PER_RX_TX = 6000.0
 
 
 def trace_memory_bytes(scenario: Scenario) -> float:
     """Estimated peak memory of tracing ``scenario`` [bytes] (see :data:`TRACE_BYTES_PER_RX`)."""
-    depth = scenario.tracer.max_reflections
-    rays = scenario.tracer.rays_per_tx if depth >= 2 else 0
+    tracer = scenario.tracer
+    depth = tracer.max_reflections
+    diffraction = tracer.diffraction and tracer.max_diffractions >= 1
+    rays = tracer.rays_per_tx if depth >= 2 or (diffraction and depth >= 1) else 0
     per_rx = TRACE_BYTES_PER_RX[min(depth, 3)] + 16.0 * scenario.num_tx
-    return TRACE_BASE_BYTES + TRACE_BYTES_PER_RAY * rays + per_rx * scenario.num_rx
+    if diffraction:
+        per_rx += DIFFRACTION_BYTES_PER_RX_TX * scenario.num_tx
+    return (TRACE_BASE_BYTES + (DIFFRACTION_BASE_BYTES if diffraction else 0.0) + TRACE_BYTES_PER_RAY * rays
+            + per_rx * scenario.num_rx)
 
 
 def available_memory_bytes() -> float:
@@ -222,11 +306,14 @@ def check_trace_fits(scenario: Scenario) -> None:
         raise InputError(
             f"this trace would need about {need / 1e9:.1f} GB of memory ({scenario.num_rx} receivers "
             f"({grid.nx} x {grid.ny} grid or [[rx]] points), {tracer.rays_per_tx} rays per transmitter, "
-            f"{tracer.max_reflections} reflections) and {have / 1e9:.1f} GB are available; use a coarser grid, "
-            f"fewer tracer.rays_per_tx or fewer reflections", key="scenario")
+            f"{tracer.max_reflections} reflections{', diffraction' if tracer.diffraction else ''}) and "
+            f"{have / 1e9:.1f} GB are available; trace it in tiles (--tile-cells), or use a coarser grid, fewer "
+            f"tracer.rays_per_tx, fewer reflections"
+            f"{' or no diffraction' if tracer.diffraction else ''}", key="scenario")
 
 
-def trace(city: City, scenario: Scenario, *, progress: bool | None = None, return_paths: bool = False):
+def trace(city: City, scenario: Scenario, *, progress: bool | None = None, return_paths: bool = False,
+          tolerance_m: float | None = None):
     """Trace ``scenario`` through ``city`` and return the channel map (and, with
     ``return_paths``, every path as a :class:`~raytrace.paths.PathSet`).
 
@@ -242,7 +329,18 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         Also return the paths; receivers are numbered x fastest (``iy * nx + ix``), or in the
         order of ``scenario.rx`` when the scenario has receiver points (then the map is a
         points map: ny = 1, ``points_xyz_m`` set).
+    tolerance_m : float, optional
+        The offset that keeps rays off the faces they start on (default: scaled with the city);
+        the tiles of :mod:`raytrace.tiles` pass the whole city's, so that each traces as it.
     """
+    token = _TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
+    try:
+        return _trace(city, scenario, progress=progress, return_paths=return_paths)
+    finally:
+        _TOLERANCE_M.reset(token)
+
+
+def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool):
     scenario.check_supported()
     check_trace_fits(scenario)
     grid, radio, tracer = scenario.grid, scenario.radio, scenario.tracer
@@ -274,12 +372,14 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     city, duplicates = drop_duplicate_faces(city)
     faces = planar_faces(city)
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
+    wedges = city_wedges(city, faces) if tracer.diffraction and tracer.max_diffractions >= 1 else None
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     stats, per_tx = {}, []
     bar = tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress)
     for index in bar:
         tx = scenario.tx[index]
-        batches, stats[tx.name] = trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective)
+        batches, stats[tx.name] = trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective,
+                                                    wedges)
         num_rx = len(rx_xyz)
         if tracer.combine == "coherent":
             total = sum(np.bincount(b.rx, weights=b.amplitude.real, minlength=num_rx)
@@ -307,9 +407,12 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     meta = {
         "source": "raytrace",
         "tracer": {"version": TRACER_VERSION, "ray_engine": ray_engine_name(),
-                   "mechanisms": ["los"] + ([f"specular x{tracer.max_reflections}"] if tracer.max_reflections else []),
+                   "mechanisms": (["los"] + ([f"specular x{tracer.max_reflections}"] if tracer.max_reflections else [])
+                                  + ([f"diffraction x{tracer.max_diffractions} (UTD: D"
+                                      + (", R-D, D-R" if tracer.max_reflections else "") + ")"] if wedges is not None else [])),
                    "ground_reflects": bool(tracer.ground_reflection), "combine": tracer.combine,
-                   "planar_faces": faces.num_faces, "duplicate_faces_dropped": duplicates},
+                   "planar_faces": faces.num_faces, "duplicate_faces_dropped": duplicates,
+                   **({"wedges": wedges.num_wedges} if wedges is not None else {})},
         "scenario": scenario.to_dict(),
         "city": {"name": city.name, "num_faces": city.num_faces, "num_buildings": city.num_buildings},
         "crs": city.crs,
@@ -318,6 +421,11 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         "paths_per_depth": {name: s["paths"] for name, s in stats.items()},
         "candidates_per_depth": {name: s["candidates"] for name, s in stats.items()},
     }
+    if wedges is not None:
+        meta["diffracted_paths"] = {name: {k: v["paths"] for k, v in s.get("diffraction", {}).items()}
+                                    for name, s in stats.items()}
+        meta["diffraction_candidates"] = {name: {k: v["candidates"] for k, v in s.get("diffraction", {}).items()}
+                                          for name, s in stats.items()}
     channel_map = ChannelMap(
         x_m=x_axis,
         y_m=y_axis,

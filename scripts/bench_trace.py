@@ -8,11 +8,14 @@ Cases (each in its own process, so peak memory (ru_maxrss) is the case's own):
 - the default city and gNBs with a 100 x 100 receiver grid (10 m cells), depth 2;
 - the default scenario with seven altitude layers (30, 45, ..., 120 m) traced in one run, depth 2,
   against the same grid at one altitude: the per-transmitter work (candidate face sequences
-  from the rays) is shared by all layers, so 7 layers cost well under 7 single traces.
+  from the rays) is shared by all layers, so 7 layers cost well under 7 single traces;
+- with edge diffraction (``[tracer] diffraction = true``: D, and R-D, D-R from depth 1): the
+  default scenario at depth 0, 1 and 2, ``florence`` at depth 2, the 100 x 100 grid at depth 2.
 
-Printed per case: scene, triangles, planar faces, transmitters, receivers, depth, seconds (the
-trace alone; kernels are compiled at install and cached), paths, peak MB; and a JSON summary.
-Target (issue "ray tracer"): the default demo at depth 2 stays under 5 s.
+Printed per case: scene, triangles, planar faces, transmitters, receivers, depth, diffraction,
+seconds (the trace alone; kernels are compiled at install and cached), paths, peak MB; and a
+JSON summary. Targets: the default demo at depth 2 stays under 5 s (issue "ray tracer"), with
+diffraction too (issue 13).
 
     python scripts/bench_trace.py [--rays 100000] [--out runs/bench_trace]
 """
@@ -28,13 +31,19 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 CASES = [
     {"scene": "pisa-like", "depth": 0}, {"scene": "pisa-like", "depth": 1}, {"scene": "pisa-like", "depth": 2},
     {"scene": "pisa-like", "depth": 3}, {"scene": "sionna:florence", "depth": 2},
     {"scene": "pisa-like", "depth": 2, "grid": 100},
     {"scene": "pisa-like", "depth": 2, "layers": [120.0]},
     {"scene": "pisa-like", "depth": 2, "layers": [30.0, 45.0, 60.0, 75.0, 90.0, 105.0, 120.0]},
+    {"scene": "pisa-like", "depth": 0, "diffraction": True}, {"scene": "pisa-like", "depth": 1, "diffraction": True},
+    {"scene": "pisa-like", "depth": 2, "diffraction": True}, {"scene": "sionna:florence", "depth": 2, "diffraction": True},
+    {"scene": "pisa-like", "depth": 2, "grid": 100, "diffraction": True},
 ]
+LAYER_CASES = (6, 7)  # the one-altitude and seven-layer rows compared at the end
 
 
 def run_case(case: dict, rays: int) -> dict:
@@ -63,13 +72,16 @@ def run_case(case: dict, rays: int) -> dict:
                                                   x0_m=500.0 / n, y0_m=500.0 / n))
     if "layers" in case:
         scenario = replace(scenario, grid=replace(scenario.grid, altitudes_m=tuple(case["layers"])))
-    scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=case["depth"], rays_per_tx=rays))
+    scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=case["depth"], rays_per_tx=rays,
+                                                diffraction=bool(case.get("diffraction", False))))
     started = time.perf_counter()
     _, paths = trace(city, scenario, progress=False, return_paths=True)
     seconds = time.perf_counter() - started
     return {"scene": case["scene"], "triangles": city.num_faces, "planar_faces": planar_faces(city).num_faces,
             "transmitters": scenario.num_tx, "receivers": scenario.num_rx, "layers": scenario.grid.nz,
-            "depth": case["depth"], "seconds": seconds, "paths": paths.num_paths,
+            "depth": case["depth"], "diffraction": scenario.tracer.diffraction, "seconds": seconds,
+            "paths": paths.num_paths,
+            "diffracted_paths": int((np.char.find(paths.interactions.astype(str), "D") >= 0).sum()),
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
@@ -83,7 +95,7 @@ def main(argv=None) -> int:
         print(json.dumps(run_case(json.loads(args.case), args.rays)))
         return 0
     header = (f"{'scene':<17} {'triangles':>9} {'faces':>6} {'tx':>3} {'rx':>6} {'layers':>6} {'depth':>5} "
-              f"{'seconds':>8} {'paths':>8} {'peak MB':>8}")
+              f"{'diffr.':>6} {'seconds':>8} {'paths':>8} {'peak MB':>8}")
     print(header)
     rows = []
     for case in CASES:
@@ -92,9 +104,9 @@ def main(argv=None) -> int:
         row = json.loads(done.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(f"{row['scene']:<17} {row['triangles']:>9} {row['planar_faces']:>6} {row['transmitters']:>3} "
-              f"{row['receivers']:>6} {row['layers']:>6} {row['depth']:>5} {row['seconds']:>8.2f} {row['paths']:>8} "
-              f"{row['peak_mb']:>8.0f}", flush=True)
-    one, seven = rows[-2], rows[-1]
+              f"{row['receivers']:>6} {row['layers']:>6} {row['depth']:>5} {'yes' if row['diffraction'] else 'no':>6} "
+              f"{row['seconds']:>8.2f} {row['paths']:>8} {row['peak_mb']:>8.0f}", flush=True)
+    one, seven = rows[LAYER_CASES[0]], rows[LAYER_CASES[1]]
     ratio = seven["seconds"] / one["seconds"]
     print(f"7 layers in one trace: {ratio:.2f} x the time of one layer (7 separate traces: 7 x)")
     from maps.fileio import prepare_output_dir, write_json_atomic

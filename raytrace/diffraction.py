@@ -1,0 +1,388 @@
+"""Edge diffraction by the uniform theory of diffraction: paths D, R-D and D-R.
+
+For one transmitter, over the wedges of the city (:mod:`raytrace.edges`, found once per city):
+
+1. **Candidates** (ray queries, Embree when installed).
+
+   - D: the wedges the transmitter sees: a wedge is a candidate when one of its sample points
+     (at most 3 m apart, just outside the edge) is in its line of sight.
+   - D-R: from every sample the transmitter sees, :data:`CONE_RAYS` rays on the Keller cone of
+     the incident ray (the directions a diffracted ray can take), spread over the wedge's
+     exterior; every reflecting face one of them hits first makes a pair (wedge, face).
+   - R-D: rays shot from the transmitter and bounced once (the specular candidates of depth 2):
+     a wedge bordering the face a ray hits after its bounce on face f makes a pair (f, wedge).
+
+2. **Exact diffraction points** (compiled with numba, both cores), per candidate and receiver.
+   The diffraction point Q makes the path stationary (Fermat, hence Keller's law: the incident and
+   diffracted rays make equal angles beta0 with the edge). For a source S and an observation
+   point O at positions t_s, t_o along the edge line and distances d_s, d_o from it, unfolding the
+   cone into a plane gives Q in closed form: t = t_s + (t_o - t_s) d_s / (d_s + d_o). With a
+   reflection before the edge (R-D), S is the transmitter's image in the face's plane; after it
+   (D-R), O is the receiver's image; the reflection point is where the straight line from the
+   image crosses the plane, and must lie inside the face, strictly between its neighbours. A path
+   is kept when Q is strictly inside the edge and both rays at Q are outside the wedge
+   (0 < phi', phi < n pi, angles around the edge from the 0-face).
+
+3. **Visibility**: every segment is checked for obstruction as for reflections
+   (:func:`raytrace.tracer.diffracted_paths`), from points just outside the edge.
+
+4. **Field** (:func:`diffract_field`): the field vector that reaches Q (antenna pattern and
+   polarisation, carried through a reflection as in :mod:`raytrace.specular`) is split in the
+   edge-fixed basis of the incident ray and leaves as E_d = -D_s (E . beta0') beta0 - D_h (E . phi') phi,
+   with the UTD coefficients of :func:`raytrace.reflection.utd_wedge_coefficients` (Kouyoumjian
+   and Pathak's four-term coefficient; Luebbers' reflection-coefficient form for lossy wedges).
+   With s' and s the lengths before and after the edge (a plane reflection keeps the spherical wave
+   of the image, so they are unfolded lengths), the distance parameter is
+   L = s s' sin^2 beta0 / (s + s') and the spreading factor sqrt(s' / (s (s + s'))); relative to
+   free space over the whole length the amplitude gains sqrt((s + s') / (s s')):
+   a = (E . F_rx) lambda / (4 pi (s + s')) e^{-jk (s + s')} sqrt((s + s') / (s s')).
+
+Conventions (Kouyoumjian and Pathak): s' and s are the unit propagation directions into and out
+of Q, e the edge direction; phi' = -(e x s') / |e x s'|, beta0' = s' x phi', phi = (e x s) / |e x s|,
+beta0 = s x phi. Soft (E along the edge) takes the faces' TE coefficients, hard the TM ones.
+
+The faces' coefficients R_0 and R_n (half-space Fresnel or ITU-R P.2040 slab, as for reflections)
+follow Luebbers (IEEE Trans. AP 32(1), 1984), the form ITU-R P.526-15 section 4.3 gives: R_0 at
+the grazing angle phi' of the incident ray on the 0-face, R_n at n pi - phi of the diffracted ray on
+the n-face, incidence cos theta = sin beta0 |sin psi| for a grazing angle psi. That form is not
+reciprocal (swapping transmitter and receiver changes a lossy wedge's coefficient by a few dB in
+the shadow), so each face's coefficient here is the mean of Luebbers' for the path and for the
+reverse path: R_0 = (R_0(phi') + R_0(phi)) / 2, R_n = (R_n(n pi - phi) + R_n(n pi - phi')) / 2. On
+the reflection boundaries, where the coefficients make the field continuous, both angles are the
+same and this is Luebbers' form exactly; a perfect conductor gives Kouyoumjian and Pathak's
+coefficient, which matches the exact wedge solutions (Sommerfeld's half-plane, the eigenfunction
+series of a right-angled wedge) to 0.1 dB (tests). Sionna RT 2.2 (``RadioMaterial._diffraction_matrix``)
+uses another form: around its ``simple_wedge`` scene its diffracted gains fit
+|R_0 (T_1 - T_4) + (T_2 - T_3)| to 1e-5 dB (T_i the four terms of
+:func:`~raytrace.reflection.utd_wedge_coefficients` in order, R_0 at the incident ray's angle),
+and made nearly perfectly conducting (1e7 S/m) they depart from Kouyoumjian and Pathak by 10 to
+30 dB away from the shadow and reflection boundaries; on the boundaries the two agree to 0.2 dB
+(``scripts/crosscheck_sionna.py`` measures both).
+Incoherent sums (the tracer's default) add |E_d|^2 to the line of sight's power in the lit
+region, so they are not continuous across the shadow boundary (about +1 dB on the lit side,
+-6 dB on the other); coherent sums are.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from maps.city import City
+
+from .edges import Wedges
+from .faces import PlanarFaces
+from .reflection import utd_wedge_coefficients
+from .specular import _compile, _first_hits, _inside, reflection_coefficients
+
+#: Rays shot on each visible sample's Keller cone for D-R candidates.
+CONE_RAYS = 24
+#: Rays at phi closer than this to a face of the wedge are not shot (they graze it) [rad].
+_CONE_MARGIN_RAD = 0.02
+
+
+# ---- 1. candidates --------------------------------------------------------------------------
+
+
+def visible_samples(city: City, wedges: Wedges, tx_xyz_m: np.ndarray) -> np.ndarray:
+    """(q,) indices of the wedge samples in line of sight of ``tx_xyz_m`` (3,)."""
+    from .tracer import segments_blocked
+
+    if len(wedges.sample_m) == 0:
+        return np.zeros(0, dtype=np.int64)
+    tx = np.broadcast_to(np.asarray(tx_xyz_m, dtype=float), wedges.sample_m.shape)
+    return np.flatnonzero(~segments_blocked(city, tx, wedges.sample_m))
+
+
+def keller_cone_directions(wedges: Wedges, wedge: np.ndarray, incident: np.ndarray, num: int) -> np.ndarray:
+    """(q, num, 3) unit directions on the Keller cones of ``incident`` rays (q, 3) at ``wedge`` (q,),
+    at phi = (i + 1/2) / num of the exterior, leaving :data:`_CONE_MARGIN_RAD` to either face."""
+    e = wedges.direction[wedge]
+    cos_beta = np.einsum("ij,ij->i", incident, e)
+    sin_beta = np.sqrt(np.maximum(0.0, 1.0 - cos_beta ** 2))
+    span = np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD
+    phi = _CONE_MARGIN_RAD + span[:, None] * (np.arange(num) + 0.5)[None, :] / num  # (q, num)
+    around = (np.cos(phi)[..., None] * wedges.tangent_0[wedge][:, None]
+              + np.sin(phi)[..., None] * wedges.normal_0[wedge][:, None])
+    return cos_beta[:, None, None] * e[:, None] + sin_beta[:, None, None] * around
+
+
+def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, reflective: np.ndarray,
+                     face_pairs: np.ndarray | None, with_reflection: bool, tolerance_m: float):
+    """Candidates of one transmitter: (wedges for D (m0,), (face, wedge) pairs for R-D (m1, 2),
+    (wedge, face) pairs for D-R (m2, 2)). ``face_pairs`` (m, 2): the planar faces hit by the rays
+    shot from the transmitter, first and after one bounce (specular candidates of depth 2)."""
+    none = np.zeros((0, 2), dtype=np.int64)
+    seen = visible_samples(city, wedges, tx_xyz_m)
+    d_wedges = np.unique(wedges.sample_wedge[seen])
+    if not with_reflection or len(seen) == 0:
+        return d_wedges, none, none
+    # D-R: what the diffracted rays on the Keller cones hit first
+    wedge = wedges.sample_wedge[seen]
+    incident = wedges.sample_m[seen] - tx_xyz_m
+    incident /= np.linalg.norm(incident, axis=1, keepdims=True)
+    directions = keller_cone_directions(wedges, wedge, incident, CONE_RAYS).reshape(-1, 3)
+    origins = np.repeat(wedges.sample_m[seen], CONE_RAYS, axis=0)
+    ray, tri, _ = _first_hits(city, origins, directions)
+    hit = faces.group_of_triangle[tri]
+    wedge_of_ray = np.repeat(wedge, CONE_RAYS)[ray]
+    ok = hit >= 0
+    ok[ok] = reflective[hit[ok]]
+    ok &= (hit != wedges.face_0[wedge_of_ray]) & (hit != wedges.face_n[wedge_of_ray])
+    dr_pairs = _unique_pairs(wedge_of_ray[ok], hit[ok], faces.num_faces)
+    # R-D: wedges bordering the face a once-bounced ray hits
+    rd_pairs = none
+    if face_pairs is not None and len(face_pairs):
+        owner, wedge_index = wedges.wedges_of_faces(face_pairs[:, 1])
+        first = face_pairs[owner, 0]
+        ok = (first != wedges.face_0[wedge_index]) & (first != wedges.face_n[wedge_index]) & reflective[first]
+        rd_pairs = _unique_pairs(first[ok], wedge_index[ok], wedges.num_wedges)
+    return d_wedges, rd_pairs, dr_pairs
+
+
+def _unique_pairs(a: np.ndarray, b: np.ndarray, num_b: int) -> np.ndarray:
+    """(m, 2) distinct rows (a, b), sorted, of non-negative ints with b < ``num_b``."""
+    key = np.unique(a.astype(np.int64) * num_b + b)
+    return np.column_stack([key // num_b, key % num_b])
+
+
+# ---- 2. exact diffraction points ------------------------------------------------------------
+
+
+@_compile(inline="always")
+def _outside(vx, vy, vz, w, normal_0, normal_n):
+    """Whether vector v leaves wedge w into its outside (0 < phi < n pi): a convex wedge is the
+    intersection of the half-spaces behind its two faces, so v is outside when it is in front of one."""
+    front_0 = vx * normal_0[w, 0] + vy * normal_0[w, 1] + vz * normal_0[w, 2]
+    front_n = vx * normal_n[w, 0] + vy * normal_n[w, 1] + vz * normal_n[w, 2]
+    scale = 1e-9 * np.sqrt(vx * vx + vy * vy + vz * vz)
+    return front_0 > scale or front_n > scale
+
+
+@_compile(inline="always")
+def _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side,
+                       normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
+    """Points of candidate ``s`` to receiver ``r`` into ``points`` (k, 3); False if there is no path.
+
+    ``sources[s]`` is the transmitter, or its image in the face before the edge (R-D).
+    """
+    w, before, after = pair_wedge[s], pair_before[s], pair_after[s]
+    sx, sy, sz = sources[s, 0], sources[s, 1], sources[s, 2]
+    ox, oy, oz = rx[r, 0], rx[r, 1], rx[r, 2]
+    if after >= 0:  # D-R: the receiver's image, when the receiver is on the edge's side of the face
+        distance = normal[after, 0] * ox + normal[after, 1] * oy + normal[after, 2] * oz - offset[after]
+        if distance * side[s] < 0.0 or distance == 0.0:  # the receiver is behind the face, seen from the edge
+            return False
+        ox -= 2.0 * distance * normal[after, 0]
+        oy -= 2.0 * distance * normal[after, 1]
+        oz -= 2.0 * distance * normal[after, 2]
+    ax, ay, az = origin[w, 0], origin[w, 1], origin[w, 2]
+    ex, ey, ez = direction[w, 0], direction[w, 1], direction[w, 2]
+    # positions along and distances from the edge line, then Keller's point
+    ts = (sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez
+    px, py, pz = sx - ax - ts * ex, sy - ay - ts * ey, sz - az - ts * ez
+    ds = np.sqrt(px * px + py * py + pz * pz)
+    to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
+    if (ts <= tol and to <= tol) or (ts >= length[w] - tol and to >= length[w] - tol):
+        return False  # Q lies between the two projections: beyond the same end of the edge
+    px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
+    do = np.sqrt(px * px + py * py + pz * pz)
+    if ds <= tol or do <= tol:  # a source or receiver on the edge line
+        return False
+    t = ts + (to - ts) * ds / (ds + do)
+    if t <= tol or t >= length[w] - tol:
+        return False
+    qx, qy, qz = ax + t * ex, ay + t * ey, az + t * ez
+    # incoming from (ix, iy, iz), outgoing towards (gx, gy, gz)
+    ix, iy, iz = sx, sy, sz
+    gx, gy, gz = ox, oy, oz
+    if before >= 0 or after >= 0:
+        # the segment image -> Q (R-D) or Q -> image (D-R) crosses the face's plane at the bounce
+        f = before
+        ux, uy, uz, bx, by, bz = qx - sx, qy - sy, qz - sz, sx, sy, sz
+        if before < 0:
+            f = after
+            ux, uy, uz, bx, by, bz = ox - qx, oy - qy, oz - qz, qx, qy, qz
+        denominator = normal[f, 0] * ux + normal[f, 1] * uy + normal[f, 2] * uz
+        if abs(denominator) < 1e-12:
+            return False
+        u = (offset[f] - (normal[f, 0] * bx + normal[f, 1] * by + normal[f, 2] * bz)) / denominator
+        if u <= 1e-9 or u >= 1.0 - 1e-9:
+            return False
+        fx, fy, fz = bx + u * ux, by + u * uy, bz + u * uz
+        if not _inside(fx, fy, fz, f, lo, hi, tri_offsets, tri_data, tol):
+            return False
+        if before >= 0:
+            ix, iy, iz = fx, fy, fz
+            points[0, 0], points[0, 1], points[0, 2] = fx, fy, fz
+            points[1, 0], points[1, 1], points[1, 2] = qx, qy, qz
+        else:
+            gx, gy, gz = fx, fy, fz
+            points[0, 0], points[0, 1], points[0, 2] = qx, qy, qz
+            points[1, 0], points[1, 1], points[1, 2] = fx, fy, fz
+    else:
+        points[0, 0], points[0, 1], points[0, 2] = qx, qy, qz
+    return (_outside(ix - qx, iy - qy, iz - qz, w, normal_0, normal_n)
+            and _outside(gx - qx, gy - qy, gz - qz, w, normal_0, normal_n))
+
+
+@_compile(parallel=True)
+def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+                      normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k):
+    m = pair_wedge.shape[0]
+    counts = np.zeros(m, dtype=np.int64)
+    for s in numba.prange(m):
+        points = np.empty((k, 3))
+        c = 0
+        for r in range(rx.shape[0]):
+            if _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
+                                  side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
+                c += 1
+        counts[s] = c
+    return counts
+
+
+@_compile(parallel=True)
+def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+                     normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, starts, counts, out_rx,
+                     out_points):
+    m = pair_wedge.shape[0]
+    for s in numba.prange(m):
+        if counts[s] == 0:
+            continue
+        points = np.empty((k, 3))
+        position = starts[s]
+        for r in range(rx.shape[0]):
+            if _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
+                                  side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
+                out_rx[position] = r
+                out_points[position] = points
+                position += 1
+
+
+KINDS = ("D", "R-D", "D-R")
+
+
+def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, kind: str,
+                       wedge: np.ndarray, face: np.ndarray, tolerance_m: float):
+    """Exact diffracted paths of ``kind`` (one of :data:`KINDS`) of candidates (``wedge`` (m,) and,
+    for R-D and D-R, the planar ``face`` (m,) reflected on before or after it) from one
+    transmitter to every receiver.
+
+    Returns (candidate index (p,), receiver index (p,), interaction points (p, k, 3) [m]: Q, or the
+    reflection point and Q in path order); obstruction is not checked here.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown diffracted path kind {kind!r}; known: {', '.join(KINDS)}")
+    wedge = np.ascontiguousarray(wedge, dtype=np.int64)
+    none = np.full(len(wedge), -1, dtype=np.int64)
+    face = none if kind == "D" else np.ascontiguousarray(face, dtype=np.int64)
+    before, after = (face, none) if kind == "R-D" else (none, face) if kind == "D-R" else (none, none)
+    k = 1 if kind == "D" else 2
+    m = len(wedge)
+    if m == 0 or len(rx_xyz_m) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, k, 3))
+    tx = np.asarray(tx_xyz_m, dtype=float)
+    # The side of the reflecting face's plane the whole edge lies on (+1, -1; 0 where the plane cuts
+    # it): the transmitter (R-D) or receiver (D-R) must be on that side, a quick test before Keller's.
+    face = np.where(before >= 0, before, after)
+    side = np.zeros(m)
+    bounce = face >= 0
+    if bounce.any():
+        n, offset = faces.normal[face[bounce]], faces.offset_m[face[bounce]]
+        ends = [wedges.origin_m[wedge[bounce]] + t * wedges.length_m[wedge[bounce], None] * wedges.direction[wedge[bounce]]
+                for t in (0.0, 1.0)]
+        side_a, side_b = (np.einsum("ij,ij->i", n, end) - offset for end in ends)
+        side[bounce] = np.where(side_a * side_b > 0, np.sign(side_a), 0.0)
+    sources = np.tile(tx, (m, 1))
+    mirrored = before >= 0
+    if mirrored.any():  # the transmitter's image in the face before the edge
+        n = faces.normal[before[mirrored]]
+        distance = n @ tx - faces.offset_m[before[mirrored]]
+        sources[mirrored] = tx - 2.0 * distance[:, None] * n
+        behind = np.zeros(m, dtype=bool)
+        behind[mirrored] = distance * side[mirrored] < 0
+        if behind.any():  # the transmitter cannot reach the edge through that face: drop the pair
+            keep = np.flatnonzero(~behind)
+            index, out_rx, points = diffraction_points(faces, wedges, tx, rx_xyz_m, kind, wedge[keep], face[keep],
+                                                       tolerance_m)
+            return keep[index], out_rx, points
+    rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
+    args = (wedge, before, after, sources, rx, wedges.origin_m, wedges.direction, wedges.length_m, side,
+            wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
+            faces.tri_data, float(tolerance_m), k)
+    counts = _count_diffracted(*args)
+    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
+    total = int(counts.sum())
+    out_rx = np.empty(total, dtype=np.int64)
+    out_points = np.empty((total, k, 3))
+    _fill_diffracted(*args, starts, counts, out_rx, out_points)
+    return np.repeat(np.arange(m), counts), out_rx, out_points
+
+
+# ---- 4. field ---------------------------------------------------------------------------------
+
+
+def angles_around(wedges: Wedges, wedge: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """(p,) angles [rad, 0..2 pi) of ``vector`` (p, 3) around ``wedge`` (p,), from the 0-face outwards."""
+    x = np.einsum("ij,ij->i", vector, wedges.tangent_0[wedge])
+    y = np.einsum("ij,ij->i", vector, wedges.normal_0[wedge])
+    return np.mod(np.arctan2(y, x), 2.0 * np.pi)
+
+
+def wedge_coefficients(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np.ndarray, s_in: np.ndarray,
+                       s_out: np.ndarray, s_in_m: np.ndarray, s_out_m: np.ndarray, frequency_hz: float):
+    """(D_s, D_h) complex (p,) [sqrt(m)] of incident directions ``s_in`` (p, 3) diffracted into
+    ``s_out`` (p, 3) at ``wedge`` (p,), ``s_in_m`` and ``s_out_m`` (p,) [m] before and after the edge."""
+    e = wedges.direction[wedge]
+    cos_beta = np.clip(np.abs(np.einsum("ij,ij->i", s_in, e)), 0.0, 1.0)
+    sin_beta = np.sqrt(1.0 - cos_beta ** 2)
+    phi_prime = angles_around(wedges, wedge, -s_in)
+    phi = angles_around(wedges, wedge, s_out)
+    # each face's coefficients at Luebbers' grazing angle of the path and of the reverse path,
+    # averaged (see the module docstring); incidence cos theta = sin beta0 |sin psi|
+    n = wedges.n[wedge]
+
+    def averaged(face, psi_forward, psi_reverse):
+        parts = [reflection_coefficients(city, faces, face, np.arccos(np.clip(sin_beta * np.abs(np.sin(psi)), 0.0, 1.0)),
+                                         frequency_hz) for psi in (psi_forward, psi_reverse)]
+        return 0.5 * (parts[0][0] + parts[1][0]), 0.5 * (parts[0][1] + parts[1][1])
+
+    r0 = averaged(wedges.face_0[wedge], phi_prime, phi)
+    rn = averaged(wedges.face_n[wedge], n * np.pi - phi, n * np.pi - phi_prime)
+    distance = s_in_m * s_out_m * sin_beta ** 2 / (s_in_m + s_out_m)
+    return utd_wedge_coefficients(phi, phi_prime, n, np.arccos(cos_beta), distance, frequency_hz, r0, rn)
+
+
+def diffract_field(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np.ndarray, field: np.ndarray,
+                   s_in: np.ndarray, s_out: np.ndarray, s_in_m: np.ndarray, s_out_m: np.ndarray,
+                   frequency_hz: float) -> np.ndarray:
+    """Field vectors (p, 3) complex after diffraction at ``wedge`` (p,) (see the module docstring);
+    the spreading factor is left to the caller."""
+    d_soft, d_hard = wedge_coefficients(city, faces, wedges, wedge, s_in, s_out, s_in_m, s_out_m, frequency_hz)
+    e = wedges.direction[wedge]
+    phi_in = -np.cross(e, s_in)
+    phi_in /= np.linalg.norm(phi_in, axis=1, keepdims=True)
+    beta_in = np.cross(s_in, phi_in)
+    phi_out = np.cross(e, s_out)
+    phi_out /= np.linalg.norm(phi_out, axis=1, keepdims=True)
+    beta_out = np.cross(s_out, phi_out)
+    e_beta = np.einsum("ij,ij->i", field, beta_in)
+    e_phi = np.einsum("ij,ij->i", field, phi_in)
+    return -(d_soft * e_beta)[:, None] * beta_out - (d_hard * e_phi)[:, None] * phi_out
+
+
+def warm_up() -> None:
+    """Compile the diffraction kernels now (numba caches them beside this file)."""
+    import trimesh
+
+    from maps.city import city_from_parts
+
+    from .edges import city_wedges
+    from .faces import planar_faces
+
+    city = city_from_parts([(trimesh.creation.box([2.0, 2.0, 2.0]), "concrete", 0)], [2.0])
+    faces = planar_faces(city)
+    wedges = city_wedges(city, faces)
+    one = np.zeros(1, dtype=np.int64)
+    diffraction_points(faces, wedges, np.array([5.0, 0.3, 0.2]), np.array([[-5.0, -0.2, 0.1]]), "D-R", one, one, 1e-6)
