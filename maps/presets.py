@@ -57,4 +57,14 @@ PISA_LIKE = CityPreset(
     )
 )
 
-PRESETS: dict[str, CityPreset] = {"pisa-like": PISA_LIKE}
+#: A city-scale preset for tiled traces: 5 km x 5 km of the same streets and buildings, with a
+#: site every kilometre (25 open squares at (500 + 1000 i, 500 + 1000 j) m) and the tower square.
+CITY_5KM_SITES = tuple((500.0 + 1000.0 * i, 500.0 + 1000.0 * j) for j in range(5) for i in range(5))
+CITY_5KM = CityPreset(
+    size_m=5000.0,
+    place=(*PISA_TOWER_LONLAT, 230.0, 520.0),
+    squares=(Square("piazza dei miracoli", 230.0, 520.0, 70.0),
+             *(Square(f"site s{k + 1}", x, y, 30.0) for k, (x, y) in enumerate(CITY_5KM_SITES))),
+)
+
+PRESETS: dict[str, CityPreset] = {"pisa-like": PISA_LIKE, "city-5km": CITY_5KM}

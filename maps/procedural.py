@@ -102,7 +102,18 @@ def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0,
         preset = PRESETS[preset]
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}", key="seed")
-    rng = np.random.default_rng(int(seed))
+    from dataclasses import asdict
+
+    from .cache import cached_city
+
+    options = {"procedural": asdict(preset), "name": name, "seed": int(seed),
+               "origin_lonlat": None if origin_lonlat is None else [float(v) for v in origin_lonlat]}
+    city, _ = cached_city([], options, lambda: _generate(preset, name, int(seed), origin_lonlat))
+    return city
+
+
+def _generate(preset: CityPreset, name: str, seed: int, origin_lonlat) -> City:
+    rng = np.random.default_rng(seed)
 
     open_space = shapely.union_all([Point(s.x_m, s.y_m).buffer(s.radius_m, 32) for s in preset.squares])
     footprints, heights = [], []

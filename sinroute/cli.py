@@ -279,14 +279,29 @@ def cmd_trace(args) -> int:
     if args.origin_lonlat:
         city = _placed(city, args.origin_lonlat)
     scenario.check_supported()
-    check_trace_fits(scenario)
+    if args.tile_cells is None:
+        for flag, value in (("--tile-margin-m", args.tile_margin_m), ("--address", args.address),
+                            ("--num-cpus", args.num_cpus), ("--serial", args.serial or None)):
+            if value is not None:
+                raise InputError("only with --tile-cells (the tiles run on the executor)", key=flag)
+        check_trace_fits(scenario)
+    elif args.p2m_dir:
+        raise InputError("a tiled trace keeps no paths; trace without --tile-cells to write p2m files",
+                         key="--p2m-dir")
     p2m_dir = None
     if args.p2m_dir:
         from maps.fileio import prepare_output_dir
 
         p2m_dir = prepare_output_dir(args.p2m_dir, what="--p2m-dir folder")
     started = time.perf_counter()
-    if p2m_dir:
+    if args.tile_cells is not None:
+        from maps.executor import executor_from_options
+        from raytrace.tiles import DEFAULT_MARGIN_M, trace_tiled
+
+        margin = DEFAULT_MARGIN_M if args.tile_margin_m is None else args.tile_margin_m
+        with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
+            channel_map, paths = trace_tiled(city, scenario, args.tile_cells, margin_m=margin, executor=executor), None
+    elif p2m_dir:
         channel_map, paths = trace(city, scenario, return_paths=True)
     else:
         channel_map, paths = trace(city, scenario), None
@@ -666,6 +681,14 @@ def _add_force(parser: argparse.ArgumentParser, what: str) -> None:
                              f"overwritten)")
 
 
+def _add_executor_options(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--address", help=f"run the {what} on an existing Ray cluster (ray start --head prints its "
+                                          f"address)")
+    parser.add_argument("--num-cpus", type=_int_range(1, 4096), help="cores of the local Ray (default: all)")
+    parser.add_argument("--serial", action="store_true",
+                        help=f"no Ray: every one of the {what} in this process, one after another")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from maps.presets import PRESETS
     from planner.settings import MAX_EPISODES, MAX_PAIRS, MAX_ROLLOUT_STEPS
@@ -725,6 +748,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) into this "
                                      "new or sinroute-written folder")
     _add_force(p, "--p2m-dir")
+    p.add_argument("--tile-cells", type=_int_range(2, 100_000),
+                   help="trace in tiles of N x N cells, each with the transmitters and geometry within its reach, "
+                        "in parallel, stitched into one map (for grids too large for one pass)")
+    p.add_argument("--tile-margin-m", type=_float_range(0.0, 1e5),
+                   help="geometry kept around each tile and its transmitters [m] (default 300)")
+    _add_executor_options(p, "tiles")
     p.set_defaults(func=cmd_trace)
 
     p = sub.add_parser("plan", help="plan a path on a channel map")
@@ -834,9 +863,7 @@ def build_parser() -> argparse.ArgumentParser:
                                       "its jobs a task, on a local Ray, a Ray cluster or serially")
     p.add_argument("sweep", help="sweep file (TOML; see scripts/sweeps/small.toml)")
     p.add_argument("--out", required=True, help="output folder (tasks/, index.csv); re-running resumes")
-    p.add_argument("--address", help="join an existing Ray cluster (ray start --head prints its address)")
-    p.add_argument("--num-cpus", type=_int_range(1, 4096), help="cores of the local Ray (default: all)")
-    p.add_argument("--serial", action="store_true", help="no Ray: every task in this process, one after another")
+    _add_executor_options(p, "tasks")
     _add_force(p, "--out")
     p.set_defaults(func=cmd_sweep)
 
