@@ -73,7 +73,7 @@ from maps.city import City
 from .edges import Wedges
 from .faces import PlanarFaces
 from .reflection import utd_wedge_coefficients
-from .specular import _compile, _first_hits, _inside, reflection_coefficients
+from .specular import _compile, _first_hits, _inside, count_then_fill, reflection_coefficients
 
 #: Rays shot on each visible sample's Keller cone for D-R candidates.
 CONE_RAYS = 24
@@ -311,13 +311,7 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
     args = (wedge, before, after, sources, rx, wedges.origin_m, wedges.direction, wedges.length_m, side,
             wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), k)
-    counts = _count_diffracted(*args)
-    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
-    total = int(counts.sum())
-    out_rx = np.empty(total, dtype=np.int64)
-    out_points = np.empty((total, k, 3))
-    _fill_diffracted(*args, starts, counts, out_rx, out_points)
-    return np.repeat(np.arange(m), counts), out_rx, out_points
+    return count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)
 
 
 # ---- 4. field ---------------------------------------------------------------------------------

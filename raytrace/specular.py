@@ -39,7 +39,6 @@ from .faces import PlanarFaces
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
 from .reflection import fresnel_half_space, slab_coefficients
 
-
 _compile = compile_kernel
 
 
@@ -198,12 +197,19 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     args = (images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m))
-    counts = _count_paths(*args)
+    return count_then_fill(_count_paths, _fill_paths, args, m, k)
+
+
+def count_then_fill(count, fill, args: tuple, m: int, k: int):
+    """Run a pair of compiled kernels: ``count(*args)`` paths per candidate (m,), then
+    ``fill(*args, starts, counts, out_rx, out_points)`` into arrays of that size; returns
+    (candidate index (p,), receiver index (p,), points (p, k, 3))."""
+    counts = count(*args)
     starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
     total = int(counts.sum())
     out_rx = np.empty(total, dtype=np.int64)
     out_points = np.empty((total, k, 3))
-    _fill_paths(*args, starts, counts, out_rx, out_points)
+    fill(*args, starts, counts, out_rx, out_points)
     return np.repeat(np.arange(m), counts), out_rx, out_points
 
 

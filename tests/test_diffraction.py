@@ -15,7 +15,6 @@ import pytest
 import trimesh
 from scipy.special import fresnel
 
-from maps.buildings import ground_plane
 from maps.city import city_from_parts
 from maps.materials import MATERIALS, fixed_material
 from raytrace.diffraction import candidate_wedges
@@ -28,6 +27,7 @@ from raytrace.specular import candidate_sequences
 from raytrace.tracer import _tolerance_m, diffracted_paths, trace
 
 from .conftest import SHARED
+from .test_specular import _town
 
 FREQUENCY_HZ = 28e9
 K = 2 * np.pi / wavelength_m(FREQUENCY_HZ)
@@ -246,15 +246,6 @@ def test_a_building_corner_gives_the_keller_point_and_the_utd_gain(polarization,
     assert np.all(paths.power_dbm <= -free_space_path_loss_db(paths.length_m, FREQUENCY_HZ) + 1e-9)
 
 
-def _town():
-    """Three blocks on the ground (the town of test_specular)."""
-    parts = [(ground_plane(-400, -400, 400, 400), "concrete", -1)]
-    for i, (center, size) in enumerate([([60, 0, 20], [20, 60, 40]), ([-40, 70, 30], [50, 20, 60]),
-                                        ([-60, -60, 15], [30, 30, 30])]):
-        box = trimesh.creation.box(size)
-        box.apply_translation(center)
-        parts.append((box, "brick" if i == 1 else "concrete", i))
-    return city_from_parts(parts, [40.0, 60.0, 30.0])
 
 
 def _one_link(a, b, **tracer):
