@@ -26,6 +26,7 @@ at grazing incidence both tend to -1 (the two-ray model's deep fades).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numba
@@ -42,8 +43,32 @@ from .reflection import fresnel_half_space, slab_coefficients
 _compile = compile_kernel
 
 
+@functools.lru_cache(maxsize=4)
 def fibonacci_directions(num: int) -> np.ndarray:
-    """(num, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    """(num, 3) unit vectors spread evenly over the sphere (Fibonacci lattice); read-only, cached
+    (every transmitter shoots the same directions)."""
+    directions = _fibonacci(num)
+    directions.flags.writeable = False
+    return directions
+
+
+def unique_rows(rows: np.ndarray, base: int) -> np.ndarray:
+    """``np.unique(rows, axis=0)`` of non-negative ints below ``base``, through one int64 key per
+    row (the same rows in the same lexicographic order, several times faster)."""
+    m, k = rows.shape
+    if k == 0 or m == 0 or base ** k >= 2 ** 62:
+        return np.unique(rows, axis=0)
+    key = np.zeros(m, dtype=np.int64)
+    for j in range(k):
+        key = key * base + rows[:, j]
+    key = np.unique(key)
+    out = np.empty((len(key), k), dtype=np.int64)
+    for j in range(k - 1, -1, -1):
+        key, out[:, j] = np.divmod(key, base)
+    return out
+
+
+def _fibonacci(num: int) -> np.ndarray:
     i = np.arange(num) + 0.5
     z = 1.0 - 2.0 * i / num
     r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
@@ -52,9 +77,31 @@ def fibonacci_directions(num: int) -> np.ndarray:
 
 
 def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
-    """(ray index, triangle index, location) of the first face each ray hits."""
+    """(ray index, triangle index, location) of the first face each ray hits (``directions`` unit).
+
+    On Embree the query goes to trimesh's Embree scene directly and the hit point is computed as
+    trimesh computes it (the ray's crossing of the triangle's plane, in float64, dropping rays
+    within 1e-5 of parallel to it), without trimesh's per-call copies: the same hits, faster.
+    """
     if len(origins) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    scene = getattr(city.mesh.ray, "_scene", None)
+    if scene is not None and hasattr(scene, "run"):
+        origins = np.asarray(origins, dtype=np.float64)
+        directions = np.asarray(directions, dtype=np.float64)
+        tri = np.asarray(scene.run(origins, directions), dtype=np.int64)
+        ray = np.flatnonzero(tri != -1)
+        tri = tri[ray]
+        normals = city.mesh.face_normals[tri]
+        d, o = directions[ray], origins[ray]
+        from trimesh.util import diagonal_dot, unitize
+
+        d = unitize(d)  # as trimesh does, so that the points are its points to the last bit
+        along = diagonal_dot(d, normals)
+        valid = np.abs(along) > 1e-5
+        ray, tri, d, o = ray[valid], tri[valid], d[valid], o[valid]
+        distance = diagonal_dot(city.mesh.triangles[tri, 0] - o, normals[valid]) / along[valid]
+        return ray, tri, d * distance[:, None] + o
     index_tri, index_ray, locations = city.mesh.ray.intersects_id(
         origins, directions, multiple_hits=False, return_locations=True)
     return np.asarray(index_ray, dtype=np.int64), np.asarray(index_tri, dtype=np.int64), np.asarray(locations, dtype=float)
@@ -85,7 +132,7 @@ def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, ma
         if depth > 1:
             fresh = sequences[:, -1] != sequences[:, -2]
             sequences, ray, group, location = sequences[fresh], ray[fresh], group[fresh], location[fresh]
-            out.append(np.unique(sequences, axis=0))
+            out.append(unique_rows(sequences, faces.num_faces))
         if depth == max_depth or len(ray) == 0:
             break
         d = directions[ray]
