@@ -87,16 +87,15 @@ def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     scene = getattr(city.mesh.ray, "_scene", None)
     if scene is not None and hasattr(scene, "run"):
+        from trimesh.util import diagonal_dot, unitize
+
         origins = np.asarray(origins, dtype=np.float64)
-        directions = np.asarray(directions, dtype=np.float64)
+        directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
         tri = np.asarray(scene.run(origins, directions), dtype=np.int64)
         ray = np.flatnonzero(tri != -1)
         tri = tri[ray]
         normals = city.mesh.face_normals[tri]
         d, o = directions[ray], origins[ray]
-        from trimesh.util import diagonal_dot, unitize
-
-        d = unitize(d)  # as trimesh does, so that the points are its points to the last bit
         along = diagonal_dot(d, normals)
         valid = np.abs(along) > 1e-5
         ray, tri, d, o = ray[valid], tri[valid], d[valid], o[valid]

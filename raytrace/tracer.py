@@ -40,6 +40,7 @@ from .scenario import Scenario
 from .specular import (
     DELAY_PER_M,
     PathBatch,
+    _first_hits,
     angles_deg,
     candidate_sequences,
     image_paths,
@@ -116,8 +117,7 @@ def segments_blocked(city: City, start_m: np.ndarray, end_m: np.ndarray) -> np.n
     # in chunks: a ray query holds about 1 kB per ray, and diffraction tests millions of segments
     for first in range(0, len(delta), RAYS_PER_QUERY):
         part = slice(first, first + RAYS_PER_QUERY)
-        locations, index_ray, _ = city.mesh.ray.intersects_location(origins[part], directions[part],
-                                                                    multiple_hits=False)
+        index_ray, _, locations = _first_hits(city, origins[part], directions[part])
         hit_m = np.linalg.norm(locations - origins[part][index_ray], axis=1)
         blocked[first + index_ray] = hit_m < distance_m[part][index_ray] - 2 * eps
     return blocked

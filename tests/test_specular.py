@@ -240,3 +240,19 @@ def test_a_wall_given_twice_reflects_once():
     assert paths_twice.num_paths == paths_once.num_paths == 2
     assert cm_twice.rx_power_dbm[0, 0, 0] == pytest.approx(cm_once.rx_power_dbm[0, 0, 0], abs=1e-9)  # concrete kept
     assert cm_twice.meta["tracer"]["duplicate_faces_dropped"] == 12
+
+
+def test_first_hits_are_trimesh_hits_to_the_bit():
+    """The direct Embree query gives trimesh's own hits and points (ray order aside)."""
+    from maps.procedural import procedural_city
+    from raytrace.specular import _first_hits
+
+    city = procedural_city("pisa-like", seed=0)
+    rng = np.random.default_rng(0)
+    origins = rng.uniform(0, 1000, (20_000, 3)) * [1, 1, 0.05]
+    directions = rng.normal(size=(20_000, 3))
+    ray, tri, points = _first_hits(city, origins, directions)
+    theirs_points, theirs_ray, theirs_tri = city.mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+    order = np.argsort(theirs_ray)
+    assert np.array_equal(ray, theirs_ray[order]) and np.array_equal(tri, theirs_tri[order])
+    assert np.array_equal(points, theirs_points[order])
