@@ -127,7 +127,9 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
     check_trace_fits(replace(scenario, grid=replace(grid, nx=min(grid.nx, tile_cells), ny=min(grid.ny, tile_cells))))
     city, _ = drop_duplicate_faces(city)
     tasks = tile_tasks(city, scenario, int(tile_cells), float(margin_m), _tolerance_m(city))
-    results = (executor or Executor("serial")).map(trace_tile, tasks, desc="tiles", progress=progress)
+    # workers are reused: a tile's imports and compiled kernels load once per worker, not per tile
+    results = (executor or Executor("serial")).map(trace_tile, tasks, desc="tiles", progress=progress,
+                                                   fresh_process=False)
     error = first_error(results)
     if error is not None:
         raise InputError(f"a tile failed: {error}")
@@ -167,7 +169,7 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
                                             max(len(r.value["tx"]) for r in results)],
                   "seconds_per_tile": [round(min(r.seconds for r in results), 3),
                                        round(max(r.seconds for r in results), 3)],
-                  "peak_mb_per_task": round(max(r.peak_mb for r in results), 1)},
+                  "peak_mb_per_worker": round(max(r.peak_mb for r in results), 1)},
     })
     return ChannelMap(x_m=grid.x_m, y_m=grid.y_m, z_m=z_m, rx_power_dbm=power, tx_names=[t.name for t in scenario.tx],
                       tx_xyz_m=np.column_stack([tx_xy, tx_z]), tx_power_dbm=[t.power_dbm for t in scenario.tx],
