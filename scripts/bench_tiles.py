@@ -88,11 +88,23 @@ def _plan_times(channel_map) -> dict:
     return out
 
 
-def city_5km(args) -> dict:
+def _tiled(city, scenario, args, out: dict, name: str):
+    """The tiled trace on a local Ray with 2 workers, timed into ``out`` and saved as ``name``."""
     from maps.executor import Executor
+    from raytrace.tiles import trace_tiled
+
+    with Executor("ray", num_cpus=2) as executor:
+        started = time.perf_counter()
+        tiled = trace_tiled(city, scenario, args.tile_cells, executor=executor, progress=True)
+        out["tiled_s"] = round(time.perf_counter() - started, 2)
+    out["tiles"] = tiled.meta["tiles"]
+    tiled.save(args.out / name)
+    return tiled
+
+
+def city_5km(args) -> dict:
     from maps.procedural import procedural_city
     from raytrace.scenario import load_scenario
-    from raytrace.tiles import trace_tiled
     from raytrace.tracer import trace
 
     out = {}
@@ -104,12 +116,7 @@ def city_5km(args) -> dict:
     out["city_cached_s"] = round(time.perf_counter() - started, 2)
     out["triangles"], out["buildings"] = city.num_faces, city.num_buildings
     scenario = load_scenario(ROOT / "scripts" / "scenarios" / "city_5km.toml")
-    with Executor("ray", num_cpus=2) as executor:
-        started = time.perf_counter()
-        tiled = trace_tiled(city, scenario, args.tile_cells, executor=executor, progress=True)
-        out["tiled_s"] = round(time.perf_counter() - started, 2)
-    out["tiles"] = tiled.meta["tiles"]
-    tiled.save(args.out / "city_5km.npz")
+    tiled = _tiled(city, scenario, args, out, "city_5km.npz")
     sinr = tiled.sinr_db[np.isfinite(tiled.sinr_db)]
     out["median_sinr_db"] = round(float(np.median(sinr)), 2)
     out["planning"] = _plan_times(tiled)
@@ -132,10 +139,8 @@ def monaco(args) -> dict:
     sys.path.insert(0, str(Path(__file__).parent))
     from crosscheck_sionna import open_ground_sites
 
-    from maps.executor import Executor
     from maps.osm import city_from_osm
     from raytrace.scenario import Transmitter, default_scenario
-    from raytrace.tiles import trace_tiled
 
     started = time.perf_counter()
     city = city_from_osm(MONACO)
@@ -156,12 +161,7 @@ def monaco(args) -> dict:
                        grid=replace(base.grid, nx=nx, ny=ny, cell_m=cell, x0_m=float(x0 + cell / 2),
                                     y0_m=float(y0 + cell / 2)))
     out.update({"sites": len(sites), "grid": [nx, ny], "extent_m": [round(x1 - x0), round(y1 - y0)]})
-    with Executor("ray", num_cpus=2) as executor:
-        started = time.perf_counter()
-        tiled = trace_tiled(city, scenario, args.tile_cells, executor=executor, progress=True)
-        out["tiled_s"] = round(time.perf_counter() - started, 2)
-    out["tiles"] = tiled.meta["tiles"]
-    tiled.save(args.out / "monaco_whole.npz")
+    tiled = _tiled(city, scenario, args, out, "monaco_whole.npz")
     out["coverage"] = round(float(np.isfinite(tiled.sinr_db).mean()), 3)
     out["planning"] = _plan_times(tiled)
     return out
