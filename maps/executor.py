@@ -65,6 +65,24 @@ def available_cpus() -> int:
         return os.cpu_count() or 1
 
 
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Refuse, in one line, a ``host:port`` no Ray head answers at (Ray itself retries for minutes)."""
+    import socket
+
+    host, _, port = address.rpartition(":")
+    if address == "auto" or "://" in address:
+        return  # Ray resolves these itself
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"must be HOST:PORT of a Ray head (ray start --head prints it), got {address!r}",
+                         key="--address")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise InputError(f"no Ray head answers at {address} ({exc.strerror or type(exc).__name__}); start one "
+                         f"with ray start --head, or leave --address out for a local Ray", key="--address") from None
+
+
 class Executor:
     """Runs batches of tasks on Ray or serially (see the module docstring).
 
@@ -101,6 +119,8 @@ class Executor:
         import ray
 
         if not ray.is_initialized():
+            if self.address is not None:
+                _check_reachable(self.address)
             options = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             try:
                 if self.address is not None:
