@@ -5,7 +5,9 @@ A procedural city (one per seed) or a real one (any source ``sinroute city --fro
 or GeoJSON file, ``sionna:NAME``, InSite .city/.ter, a mesh) -> traced channel maps at several
 flight altitudes, with the scenario of your choice (default: the paper's). For every (city,
 altitude) it writes ``<city>_<altitude>m.npz`` and a SINR heatmap PNG, and ``index.json`` listing
-them with their SINR range, coverage and trace time; it prints where everything went.
+them with their SINR range, coverage and trace time; it prints where everything went. Each map is
+a task on the executor of ``sinroute sweep`` (a local Ray on every core, ``--address`` for a
+cluster, ``--serial`` for none).
 
     python scripts/workflow_synthetic_channels.py --seeds 0,1,2 --altitudes 100,150 --out runs/synthetic
     python scripts/workflow_synthetic_channels.py --city sionna:munich --scenario s.toml --altitudes 150
@@ -34,12 +36,29 @@ def _numbers(text: str, kind, option: str) -> list:
     return values
 
 
+def trace_one(city_spec: str, seed: int, scenario, label: str, out: str) -> dict:
+    """One (city, altitude) map: traced, saved with its SINR picture; its index entry."""
+    from planner.plots import plot_sinr_paths
+    from raytrace.tracer import resolve_city, trace
+
+    city = resolve_city(city_spec, scenario, seed=seed)
+    altitude = scenario.grid.altitude_m
+    started = time.perf_counter()
+    channel_map = trace(city, scenario, progress=False)
+    seconds = time.perf_counter() - started
+    stem = f"{label}_{altitude:g}m"
+    channel_map.save(Path(out) / f"{stem}.npz")
+    plot_sinr_paths(channel_map, {}, Path(out) / f"{stem}.png", title=f"{label}, {altitude:g} m")
+    sinr = channel_map.sinr_db
+    return {"city": label, "seed": seed, "altitude_m": altitude, "channels": f"{stem}.npz", "picture": f"{stem}.png",
+            "trace_seconds": round(seconds, 3), "coverage": float(np.mean(channel_map.serving >= 0)),
+            "sinr_db_range": [float(np.nanmin(sinr)), float(np.nanmax(sinr))]}
+
+
 def run(args) -> dict:
     from maps.errors import InputError
     from maps.procedural import PRESETS
-    from planner.plots import plot_sinr_paths
     from raytrace.scenario import default_scenario, load_scenario
-    from raytrace.tracer import resolve_city, trace
 
     scenario = load_scenario(args.scenario) if args.scenario else default_scenario()
     if args.max_reflections is not None:
@@ -55,29 +74,28 @@ def run(args) -> dict:
         raise InputError("altitudes must be > 0 m", key="--altitudes")
     seeds = _numbers(args.seeds, int, "--seeds") if args.city in PRESETS else [0]
     out = Path(args.out)
+    from maps.executor import executor_from_options, first_error
     from maps.fileio import prepare_output_dir, write_json_atomic
 
     out = prepare_output_dir(out)
-    entries = []
+    tasks = []
     for seed in seeds:
-        city = resolve_city(args.city, scenario, seed=seed)
         label = f"{args.city}-seed{seed}" if args.city in PRESETS else Path(args.city.replace(":", "_")).stem
         for altitude in altitudes:
             s = replace(scenario, grid=replace(scenario.grid, altitude_m=altitude))
             s.check_supported()
-            started = time.perf_counter()
-            channel_map = trace(city, s, progress=False)
-            seconds = time.perf_counter() - started
-            stem = f"{label}_{altitude:g}m"
-            channel_map.save(out / f"{stem}.npz")
-            plot_sinr_paths(channel_map, {}, out / f"{stem}.png", title=f"{label}, {altitude:g} m")
-            sinr = channel_map.sinr_db
-            entries.append({"city": label, "seed": seed, "altitude_m": altitude, "channels": f"{stem}.npz",
-                            "picture": f"{stem}.png", "trace_seconds": round(seconds, 3),
-                            "coverage": float(np.mean(channel_map.serving >= 0)),
-                            "sinr_db_range": [float(np.nanmin(sinr)), float(np.nanmax(sinr))]})
-            print(f"{stem}: traced in {seconds:.2f} s, SINR {entries[-1]['sinr_db_range'][0]:.1f} .. "
-                  f"{entries[-1]['sinr_db_range'][1]:.1f} dB, coverage {100 * entries[-1]['coverage']:.0f} %", flush=True)
+            tasks.append({"city_spec": args.city, "seed": seed, "scenario": s, "label": label, "out": str(out)})
+    # one task per (city, altitude) on the executor of ``sinroute sweep`` (local Ray, --address, --serial)
+    with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
+        results = executor.map(trace_one, tasks, desc="maps")
+    error = first_error(results)
+    if error is not None:
+        raise InputError(f"a map failed: {error}")
+    entries = [r.value for r in results]
+    for entry in entries:
+        print(f"{Path(entry['channels']).stem}: traced in {entry['trace_seconds']:.2f} s, SINR "
+              f"{entry['sinr_db_range'][0]:.1f} .. {entry['sinr_db_range'][1]:.1f} dB, coverage "
+              f"{100 * entry['coverage']:.0f} %", flush=True)
     index = {"city": args.city, "scenario": scenario.to_dict(), "maps": entries}
     write_json_atomic(out / "index.json", index)
     print(f"channel maps, pictures and index.json in {out}/")
@@ -95,6 +113,9 @@ def main(argv=None) -> int:
     parser.add_argument("--grid", help="nx,ny,cell_m overriding the scenario's grid")
     parser.add_argument("--max-reflections", type=int, help="override tracer.max_reflections (0 to 3)")
     parser.add_argument("--out", default="runs/synthetic")
+    parser.add_argument("--address", help="run the maps on an existing Ray cluster")
+    parser.add_argument("--num-cpus", type=int, help="cores of the local Ray (default: all)")
+    parser.add_argument("--serial", action="store_true", help="no Ray: one map after another in this process")
     args = parser.parse_args(argv)
     try:
         run(args)
