@@ -51,14 +51,19 @@ def max_gain_dbi(antenna) -> float:
             "tr38901": TR38901_MAX_GAIN_DBI}[antenna.pattern]
 
 
-def crop_city(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray) -> City:
-    """The triangles of ``city`` whose x-y bounding boxes meet the box [``lo_xy``, ``hi_xy``], with
-    their materials and buildings, and the city's place."""
-    import trimesh
-
+def crop_mask(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray) -> np.ndarray:
+    """(num_faces,) bool: the triangles whose x-y bounding boxes meet the box [``lo_xy``, ``hi_xy``]."""
     triangles = np.asarray(city.mesh.triangles)
     lo, hi = triangles[:, :, :2].min(axis=1), triangles[:, :, :2].max(axis=1)
-    keep = ((hi >= lo_xy) & (lo <= hi_xy)).all(axis=1)
+    return ((hi >= lo_xy) & (lo <= hi_xy)).all(axis=1)
+
+
+def crop_city(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray, keep: np.ndarray | None = None) -> City:
+    """The triangles of ``city`` whose x-y bounding boxes meet the box [``lo_xy``, ``hi_xy``] (or
+    ``keep``), with their materials and buildings, and the city's place."""
+    import trimesh
+
+    keep = crop_mask(city, lo_xy, hi_xy) if keep is None else keep
     if keep.all():
         return city
     mesh = trimesh.Trimesh(city.mesh.vertices, city.mesh.faces[keep], process=False)
@@ -68,9 +73,32 @@ def crop_city(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray) -> City:
                 origin=city.origin, name=city.name, report=city.report, custom_materials=city.custom_materials)
 
 
-def tile_tasks(city: City, scenario: Scenario, tile_cells: int, margin_m: float, tolerance_m: float) -> list[dict]:
+def shared_candidates(city: City, scenario: Scenario, tolerance_m: float) -> tuple[list, object]:
+    """Every transmitter's candidate face sequences of depth 2 and more in the whole ``city``
+    (they do not depend on the receivers), shot once for all the tiles; and the city's planar faces."""
+    from .faces import planar_faces
+    from .specular import candidate_sequences
+    from .tracer import ground_elevation_m
+
+    tracer = scenario.tracer
+    faces = planar_faces(city)
+    reflective = ~faces.is_ground | bool(tracer.ground_reflection)
+    diffraction = tracer.diffraction and tracer.max_diffractions >= 1
+    depth = max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
+    tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
+    tx_z = ground_elevation_m(city, tx_xy) + np.array([t.height_m for t in scenario.tx])
+    out = []
+    for xyz in np.column_stack([tx_xy, tx_z]):
+        out.append(candidate_sequences(city, faces, xyz, depth, tracer.rays_per_tx, reflective, tolerance_m)[1:]
+                   if depth >= 2 else [])
+    return out, faces
+
+
+def tile_tasks(city: City, scenario: Scenario, tile_cells: int, margin_m: float, tolerance_m: float,
+               candidates: list | None = None, faces=None) -> list[dict]:
     """One task per tile: its cropped city, its scenario (the tile's grid, the transmitters that
-    reach it) and where it goes in the whole map."""
+    reach it), the transmitters' shared candidates (see :func:`shared_candidates`) and where it
+    goes in the whole map."""
     from .physics import free_space_path_loss_db, thermal_noise_dbm
 
     grid, radio = scenario.grid, scenario.radio
@@ -92,18 +120,24 @@ def tile_tasks(city: City, scenario: Scenario, tile_cells: int, margin_m: float,
             lo = np.minimum(cell_lo - grid.cell_m / 2, tx_xy[reach].min(axis=0)) - margin_m
             hi = np.maximum(cell_hi + grid.cell_m / 2, tx_xy[reach].max(axis=0)) + margin_m
             tile_grid = replace(grid, nx=int(nx), ny=int(ny), x0_m=float(xs[0]), y0_m=float(ys[0]))
-            tasks.append({"city": crop_city(city, lo, hi), "tolerance_m": tolerance_m, "where": (int(ix0), int(iy0)),
+            keep = crop_mask(city, lo, hi)
+            shared = None
+            if candidates is not None:
+                shared = {"tx": [candidates[i] for i in reach], "num_groups": faces.num_faces,
+                          "group_of_triangle": faces.group_of_triangle[keep]}
+            tasks.append({"city": crop_city(city, lo, hi, keep), "tolerance_m": tolerance_m,
+                          "where": (int(ix0), int(iy0)), "shared": shared,
                           "scenario": replace(scenario, grid=tile_grid, tx=tuple(scenario.tx[i] for i in reach)),
                           "tx": reach.tolist()})
     return tasks
 
 
-def trace_tile(city: City, scenario: Scenario, tolerance_m: float, where, tx) -> dict:
+def trace_tile(city: City, scenario: Scenario, tolerance_m: float, where, tx, shared=None) -> dict:
     """Trace one tile (a task of :func:`trace_tiled`): its map and where it goes."""
     from .tracer import trace
 
     return {"where": where, "tx": tx, "faces": int(city.num_faces),
-            "map": trace(city, scenario, progress=False, tolerance_m=tolerance_m)}
+            "map": trace(city, scenario, progress=False, tolerance_m=tolerance_m, shared_candidates=shared)}
 
 
 def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: float = DEFAULT_MARGIN_M,
@@ -126,7 +160,9 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
     grid = scenario.grid
     check_trace_fits(replace(scenario, grid=replace(grid, nx=min(grid.nx, tile_cells), ny=min(grid.ny, tile_cells))))
     city, _ = drop_duplicate_faces(city)
-    tasks = tile_tasks(city, scenario, int(tile_cells), float(margin_m), _tolerance_m(city))
+    tolerance = _tolerance_m(city)
+    candidates, faces = shared_candidates(city, scenario, tolerance)
+    tasks = tile_tasks(city, scenario, int(tile_cells), float(margin_m), tolerance, candidates, faces)
     # workers are reused: a tile's imports and compiled kernels load once per worker, not per tile
     results = (executor or Executor("serial")).map(trace_tile, tasks, desc="tiles", progress=progress,
                                                    fresh_process=False)

@@ -181,11 +181,14 @@ def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
 
 def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                       scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
-                      wedges: Wedges | None = None) -> tuple[list[PathBatch], dict]:
+                      wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None
+                      ) -> tuple[list[PathBatch], dict]:
     """Every path from one transmitter to every receiver: line of sight, up to
     ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
     the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches (one per depth, then
-    one per diffracted kind) and counts of candidates and paths per depth and kind."""
+    one per diffracted kind) and counts of candidates and paths per depth and kind.
+    ``deeper_candidates``: the candidate face sequences of depth 2 and more, when they are known
+    (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays."""
     tracer, radio = scenario.tracer, scenario.radio
     rx_antenna = scenario.grid.rx_antenna
     tolerance = _tolerance_m(city)
@@ -200,7 +203,11 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
                        and wedges.num_wedges)
     # R-D candidates come from rays bounced once: shoot to depth 2 even for one reflection
     depth = max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
-    candidates = candidate_sequences(city, faces, tx_xyz_m, depth, tracer.rays_per_tx, reflective, tolerance)
+    if deeper_candidates is None:
+        candidates = candidate_sequences(city, faces, tx_xyz_m, depth, tracer.rays_per_tx, reflective, tolerance)
+    else:
+        candidates = candidate_sequences(city, faces, tx_xyz_m, min(depth, 1), tracer.rays_per_tx, reflective,
+                                         tolerance) + list(deeper_candidates[: max(depth - 1, 0)])
     for sequences in candidates[: tracer.max_reflections]:
         index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance)
         groups = sequences[index]
@@ -313,7 +320,7 @@ def check_trace_fits(scenario: Scenario) -> None:
 
 
 def trace(city: City, scenario: Scenario, *, progress: bool | None = None, return_paths: bool = False,
-          tolerance_m: float | None = None):
+          tolerance_m: float | None = None, shared_candidates: dict | None = None):
     """Trace ``scenario`` through ``city`` and return the channel map (and, with
     ``return_paths``, every path as a :class:`~raytrace.paths.PathSet`).
 
@@ -332,15 +339,38 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     tolerance_m : float, optional
         The offset that keeps rays off the faces they start on (default: scaled with the city);
         the tiles of :mod:`raytrace.tiles` pass the whole city's, so that each traces as it.
+    shared_candidates : dict, optional
+        Candidate face sequences of depth 2 and more found in a larger city that holds this one
+        (the tiles': ``{"tx": [per transmitter, a list of (m, k) arrays of that city's planar
+        faces, k = 2, 3, ...], "num_groups": its number of planar faces, "group_of_triangle":
+        (num_faces,) its planar face of each triangle of this one}``); they are mapped onto this city's planar faces, sequences through faces it
+        lacks dropped, instead of shooting rays again.
     """
     token = _TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
     try:
-        return _trace(city, scenario, progress=progress, return_paths=return_paths)
+        return _trace(city, scenario, progress=progress, return_paths=return_paths, shared=shared_candidates)
     finally:
         _TOLERANCE_M.reset(token)
 
 
-def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool):
+def _mapped_candidates(shared: dict, faces: PlanarFaces) -> list[list[np.ndarray]]:
+    """``shared["tx"]`` mapped from the larger city's planar faces onto ``faces`` (see :func:`trace`)."""
+    theirs = np.asarray(shared["group_of_triangle"], dtype=np.int64)
+    ours = faces.group_of_triangle
+    both = (theirs >= 0) & (ours >= 0)
+    mapping = np.full(int(shared["num_groups"]), -1, dtype=np.int64)
+    mapping[theirs[both]] = ours[both]  # a planar face of theirs is one of ours: same plane, same material
+    out = []
+    for per_depth in shared["tx"]:
+        mapped = []
+        for sequences in per_depth:
+            here = mapping[np.asarray(sequences, dtype=np.int64)]
+            mapped.append(here[(here >= 0).all(axis=1)])  # sequences through faces this city lacks: dropped
+        out.append(mapped)
+    return out
+
+
+def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool, shared: dict | None = None):
     scenario.check_supported()
     check_trace_fits(scenario)
     grid, radio, tracer = scenario.grid, scenario.radio, scenario.tracer
@@ -372,6 +402,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     city, duplicates = drop_duplicate_faces(city)
     faces = planar_faces(city)
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
+    deeper = _mapped_candidates(shared, faces) if shared is not None else [None] * scenario.num_tx
     wedges = city_wedges(city, faces) if tracer.diffraction and tracer.max_diffractions >= 1 else None
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     stats, per_tx = {}, []
@@ -379,7 +410,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     for index in bar:
         tx = scenario.tx[index]
         batches, stats[tx.name] = trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective,
-                                                    wedges)
+                                                    wedges, deeper[index])
         num_rx = len(rx_xyz)
         if tracer.combine == "coherent":
             total = sum(np.bincount(b.rx, weights=b.amplitude.real, minlength=num_rx)

@@ -91,3 +91,15 @@ def test_trace_tile_cells_on_the_command_line(tmp_path):
     bad = subprocess.run([*run, "--out", str(tmp_path / "x.npz"), "--serial"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--serial: only with --tile-cells" in bad.stderr
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_tiles_with_diffraction_equal_the_untiled_trace(city):
+    """The shared candidates feed the R-D candidates too (rays bounced once)."""
+    scenario = _scenario(depth=1)
+    scenario = replace(scenario, grid=replace(scenario.grid, nx=6, ny=5, altitude_m=30.0),
+                       tracer=replace(scenario.tracer, diffraction=True))
+    whole = trace(city, scenario, progress=False)
+    tiled = trace_tiled(city, scenario, 3, margin_m=2000.0, progress=False)
+    assert np.array_equal(np.isfinite(whole.rx_power_dbm), np.isfinite(tiled.rx_power_dbm))
+    both = np.isfinite(whole.rx_power_dbm)
+    assert np.abs(whole.rx_power_dbm[both] - tiled.rx_power_dbm[both]).max() <= 0.01
