@@ -19,6 +19,11 @@ or serially) with
   reflection of a 1 km link 5 dB plus a reflection below its direct path, and the README
   measures what tiles change on a 5 km city.
 
+Each transmitter's candidate face sequences of depth 2 and more (the rays it shoots and bounces,
+which do not depend on the receivers) are found once, in the whole city, and mapped onto each
+tile's planar faces (:func:`shared_candidates`), so a tile costs what its cells cost, and every
+tile tries the very candidates the untiled trace tries.
+
 The tiles are stitched into one ChannelMap equal to the untiled trace (to 0.01 dB, tested) where
 the margin holds the whole city. A tile's memory is its receivers' (the trace's cost grows with
 receivers and rays, :func:`raytrace.tracer.trace_memory_bytes`), not the city's.
