@@ -159,6 +159,8 @@ class Executor:
         from tqdm.auto import tqdm
 
         calls = [((), t) if isinstance(t, dict) else (tuple(t), {}) for t in tasks]
+        if not calls:
+            return []  # nothing to run: no Ray to start
         results: list[TaskResult | None] = [None] * len(calls)
         bar = tqdm(total=len(calls), desc=desc, unit="task", disable=None if progress is None else not progress)
         try:

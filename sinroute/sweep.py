@@ -350,8 +350,10 @@ def run_sweep(path: str | Path, out: str | Path, executor) -> tuple[list[dict], 
         for spec in specs:
             folder = tasks_dir / spec["task"]
             done = _finished(folder, spec["digest"])
-            if done is not None:
-                rows[spec["task"]] = _row(spec, "ok (resumed)", done.get("metrics", {}), 0.0, 0.0, None)
+            if done is not None:  # the seconds and memory of the run that did it
+                cost = [v if isinstance(v, (int, float)) and not isinstance(v, bool) else 0.0
+                        for v in (done.get("seconds", 0.0), done.get("peak_mb", 0.0))]
+                rows[spec["task"]] = _row(spec, "ok (resumed)", done.get("metrics", {}), *cost, None)
             elif channels_of is not None and channels_of(spec) is None:
                 rows[spec["task"]] = _row(spec, "skipped", {}, 0.0, 0.0, "its map task failed")
             else:
@@ -359,9 +361,14 @@ def run_sweep(path: str | Path, out: str | Path, executor) -> tuple[list[dict], 
         calls = [(kind, spec, str(tasks_dir / spec["task"]), channels_of(spec) if channels_of else None)
                  for spec in todo]
         for spec, result in zip(todo, executor.map(_task_call, calls, desc=f"{kind} tasks")):
+            record = tasks_dir / spec["task"] / "task.json"
             if not result.ok:
                 # a failed task leaves no task.json, so a re-run tries it again
-                (tasks_dir / spec["task"] / "task.json").unlink(missing_ok=True)
+                record.unlink(missing_ok=True)
+            elif record.is_file():  # what the run cost, for the index of a resumed sweep
+                done = json.loads(record.read_text())
+                write_text_atomic(record, json_text({**done, "seconds": round(result.seconds, 3),
+                                                     "peak_mb": round(result.peak_mb, 1)}) + "\n")
             rows[spec["task"]] = _row(spec, "ok" if result.ok else "failed", result.value or {}, result.seconds,
                                       result.peak_mb, result.error)
 

@@ -74,7 +74,11 @@ def test_ray_equals_serial_and_resume_skips_finished_tasks(tmp_path, sweep_file,
     capsys.readouterr()
     assert main(["sweep", str(sweep_file), "--out", str(serial), "--serial"]) == 0
     assert json.loads(capsys.readouterr().out)["resumed"] == 4
-    assert {r["status"] for r in index(serial)} == {"ok (resumed)"}
+    resumed = index(serial)
+    assert {r["status"] for r in resumed} == {"ok (resumed)"}
+    # a resumed row keeps what the run that did the task cost (rounded as task.json keeps it)
+    assert [round(float(r["seconds"]), 2) for r in resumed] == [round(float(r["seconds"]), 2) for r in rows]
+    assert all(float(r["seconds"]) > 0 for r in resumed)
 
 
 def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, sweep_file, capsys):
