@@ -36,7 +36,7 @@ def test_stable_baselines3_check_env(channel_map, kwargs):
     from stable_baselines3.common.env_checker import check_env
 
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # no warning either (make_vec_env used to warn about rgb_array)
+        warnings.simplefilter("error", UserWarning)  # check_env warns with UserWarnings: none here
         check_env(UavGridEnv(channel_map, start=(0, 4), goal=(5, 0), **kwargs), warn=True)
 
 
