@@ -187,3 +187,23 @@ def test_bad_arguments(channel_map):
         UavGridEnv(channel_map).reset(options={"begin": (0, 0)})
     with pytest.raises(InputError, match="start: 9,9 is outside the grid"):
         UavGridEnv(channel_map, start=(9, 9))
+
+
+def test_a_short_stable_baselines3_ppo_run_through_make_vec_env_warns_nothing(tmp_path, channel_map):
+    import warnings
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    channel_map.save(tmp_path / "c.npz")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        vec = make_vec_env(ENV_ID, n_envs=2, seed=0, env_kwargs={
+            "channel_map": str(tmp_path / "c.npz"), "start": (0, 4), "goal": (5, 0), "exploring_starts": 0.9,
+            "observation": "fourier", "reward_scale": 0.2, "render_mode": "rgb_array", "max_episode_steps": 50})
+        model = PPO("MlpPolicy", vec, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+        model.learn(total_timesteps=256)
+    assert model.num_timesteps >= 256
+    frames = vec.get_images()
+    assert len(frames) == 2 and frames[0].shape == (5 * 8, 6 * 8, 3)
+    vec.close()
