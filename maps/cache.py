@@ -7,8 +7,9 @@ the user's cache folder, under a key made of everything the city depends on:
 - the bytes of every input file (for a Mitsuba scene, every file of its folder: the XML and the
   meshes it names), read in full and hashed (SHA-256), so an edited file is a new key;
 - the options of the read (window, heights, CRS, origin, material);
-- the source code of the readers (every module of :mod:`maps`), so a new version of sinroute
-  never reads a city an older one built.
+- the source code of the readers (every module of :mod:`maps`) and the versions of the libraries
+  they build with (numpy, trimesh, shapely, pyproj, osmium, mapbox-earcut), so a new version of
+  sinroute or of a library never reads a city an older one built.
 
 A key therefore never goes stale; an entry that cannot be read (cut, edited) is deleted and the
 city rebuilt. The folder is ``$SINROUTE_CACHE_DIR``, else ``$XDG_CACHE_HOME/sinroute``, else
@@ -51,10 +52,22 @@ def _hash_file(digest, path: Path) -> None:
             digest.update(block)
 
 
+#: Libraries whose versions a city may depend on (mesh building, footprints, projections, OSM).
+LIBRARIES = ("numpy", "trimesh", "shapely", "pyproj", "osmium", "mapbox-earcut")
+
+
 def _code_digest() -> str:
+    """The readers' source code and the versions of the libraries they build cities with."""
+    from importlib import metadata
+
     digest = hashlib.sha256()
     for module in sorted(Path(__file__).parent.glob("*.py")):
         _hash_file(digest, module)
+    for library in LIBRARIES:
+        try:
+            digest.update(f"{library}={metadata.version(library)}".encode())
+        except metadata.PackageNotFoundError:
+            digest.update(f"{library}=none".encode())
     return digest.hexdigest()
 
 
