@@ -7,6 +7,20 @@ The command line prints the message on one line and exits with status 2.
 
 from __future__ import annotations
 
+import math
+import numbers
+
+
+def is_finite_number(value) -> bool:
+    """Whether ``value`` is a real, finite number (Python or numpy; a bool is not one): the check
+    every number a user hands in passes before its range is checked."""
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float (10 ** 400)
+        return False
+
 
 class SinrouteError(Exception):
     """Base class of every error sinroute raises on purpose."""

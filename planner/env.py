@@ -60,10 +60,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from maps.errors import InputError
+from maps.errors import InputError, is_finite_number
 from raytrace.channelmap import ChannelMap
 
-from . import ENV_ID, MAX_EPISODE_STEPS, _register
+from . import ENV_ID, MAX_EPISODE_STEPS, _register  # noqa: F401 (ENV_ID, MAX_EPISODE_STEPS: re-exported)
 from .graph import MOVE_NAMES, CostWeights, GridGraph
 
 #: Most cells an environment models: its transition model ``P`` is a table (about 90 us and a
@@ -71,11 +71,6 @@ from .graph import MOVE_NAMES, CostWeights, GridGraph
 MAX_ENV_CELLS = 100_000
 REWARDS = ("cost", "paper")
 OBSERVATIONS = ("xy", "fourier")
-
-
-def _is_real(value) -> bool:
-    return (isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-            and bool(np.isfinite(value)))
 _PATCH_RANGE_DB = (-20.0, 30.0)
 
 
@@ -114,17 +109,16 @@ class UavGridEnv(gym.Env):
             raise InputError(f"must be 'cells' or 'km', got {distance_unit!r}", key="distance_unit")
         if not (isinstance(sinr_patch, (int, np.integer)) and 0 <= sinr_patch <= 10):
             raise InputError(f"must be an integer from 0 to 10, got {sinr_patch!r}", key="sinr_patch")
-        if not (isinstance(goal_bonus, (int, float, np.integer, np.floating)) and np.isfinite(goal_bonus)
-                and abs(goal_bonus) <= 1e9):
+        if not (is_finite_number(goal_bonus) and abs(goal_bonus) <= 1e9):
             raise InputError(f"must be a finite number within +-1e9, got {goal_bonus!r}", key="goal_bonus")
-        if not (_is_real(exploring_starts) and 0.0 <= exploring_starts <= 1.0):
+        if not (is_finite_number(exploring_starts) and 0.0 <= exploring_starts <= 1.0):
             raise InputError(f"must be a number from 0 to 1, got {exploring_starts!r}", key="exploring_starts")
         if observation not in OBSERVATIONS:
             raise InputError(f"must be one of {', '.join(OBSERVATIONS)}, got {observation!r}", key="observation")
         if not (isinstance(fourier_frequencies, (int, np.integer)) and not isinstance(fourier_frequencies, bool)
                 and 1 <= fourier_frequencies <= 64):
             raise InputError(f"must be an integer from 1 to 64, got {fourier_frequencies!r}", key="fourier_frequencies")
-        if not (_is_real(reward_scale) and 1e-9 <= reward_scale <= 1e9):
+        if not (is_finite_number(reward_scale) and 1e-9 <= reward_scale <= 1e9):
             raise InputError(f"must be a number from 1e-9 to 1e9, got {reward_scale!r}", key="reward_scale")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InputError(f"must be None or one of {', '.join(self.metadata['render_modes'])}, got {render_mode!r}",

@@ -4,11 +4,9 @@ The planner's modules take them from here."""
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import asdict, dataclass, fields
 
-from maps.errors import InputError
+from maps.errors import InputError, is_finite_number
 
 #: SINR below which a cell counts as an outage [dB]: around -5 dB NR's control channels
 #: (PDCCH at its highest aggregation level) stop decoding reliably.
@@ -70,8 +68,7 @@ class CostWeights:
     def __post_init__(self):
         for name, (low, high, low_open) in WEIGHT_RANGES.items():
             value = getattr(self, name)
-            ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
-                  and math.isfinite(value) and (value > low if low_open else value >= low) and value <= high)
+            ok = is_finite_number(value) and (value > low if low_open else value >= low) and value <= high
             if not ok:
                 relation = ">" if low_open else ">="
                 raise InputError(f"must be a number {relation} {low:g} and <= {high:g}, got {value!r}", key=name)
