@@ -20,6 +20,7 @@ written (a read-only home) is skipped: it only ever saves time.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -56,6 +57,7 @@ def _hash_file(digest, path: Path) -> None:
 LIBRARIES = ("numpy", "trimesh", "shapely", "pyproj", "osmium", "mapbox-earcut")
 
 
+@functools.cache
 def _code_digest() -> str:
     """The readers' source code and the versions of the libraries they build cities with."""
     from importlib import metadata

@@ -92,6 +92,12 @@ class Antenna:
     def rotation(self) -> np.ndarray:
         return _rotation(self.azimuth_deg, self.downtilt_deg)
 
+    @property
+    def max_gain_dbi(self) -> float:
+        """The pattern's largest gain [dBi] (at boresight; the dipole's broadside)."""
+        return {"isotropic": 0.0, "dipole": 10.0 * float(np.log10(DIPOLE_DIRECTIVITY)),
+                "tr38901": TR38901_MAX_GAIN_DBI}[self.pattern]
+
     def gain(self, direction: np.ndarray) -> np.ndarray:
         """Linear power gain towards global unit ``direction`` (n, 3)."""
         local = np.asarray(direction, dtype=float) @ self.rotation  # R^T d, row-wise

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
+from trimesh.util import diagonal_dot, unitize
 
 from maps.city import City
 from maps.jit import compile_kernel
@@ -87,8 +88,6 @@ def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     scene = getattr(city.mesh.ray, "_scene", None)
     if scene is not None and hasattr(scene, "run"):
-        from trimesh.util import diagonal_dot, unitize
-
         origins = np.asarray(origins, dtype=np.float64)
         directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
         tri = np.asarray(scene.run(origins, directions), dtype=np.int64)

@@ -48,14 +48,6 @@ DEFAULT_MARGIN_M = 300.0
 MAX_TILE_CELLS = 100_000
 
 
-def max_gain_dbi(antenna) -> float:
-    """The largest gain of an antenna's pattern [dBi]."""
-    from .antennas import DIPOLE_DIRECTIVITY, TR38901_MAX_GAIN_DBI
-
-    return {"isotropic": 0.0, "dipole": 10.0 * np.log10(DIPOLE_DIRECTIVITY),
-            "tr38901": TR38901_MAX_GAIN_DBI}[antenna.pattern]
-
-
 def crop_mask(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray) -> np.ndarray:
     """(num_faces,) bool: the triangles whose x-y bounding boxes meet the box [``lo_xy``, ``hi_xy``]."""
     triangles = np.asarray(city.mesh.triangles)
@@ -63,12 +55,11 @@ def crop_mask(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray) -> np.ndarray:
     return ((hi >= lo_xy) & (lo <= hi_xy)).all(axis=1)
 
 
-def crop_city(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray, keep: np.ndarray | None = None) -> City:
-    """The triangles of ``city`` whose x-y bounding boxes meet the box [``lo_xy``, ``hi_xy``] (or
-    ``keep``), with their materials and buildings, and the city's place."""
+def crop_city(city: City, keep: np.ndarray) -> City:
+    """The triangles ``keep`` ((num_faces,) bool, e.g. :func:`crop_mask`) of ``city``, with their
+    materials and buildings, and the city's place."""
     import trimesh
 
-    keep = crop_mask(city, lo_xy, hi_xy) if keep is None else keep
     if keep.all():
         return city
     mesh = trimesh.Trimesh(city.mesh.vertices, city.mesh.faces[keep], process=False)
@@ -78,22 +69,20 @@ def crop_city(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray, keep: np.ndarray
                 origin=city.origin, name=city.name, report=city.report, custom_materials=city.custom_materials)
 
 
-def shared_candidates(city: City, scenario: Scenario, tolerance_m: float) -> tuple[list, object]:
-    """Every transmitter's candidate face sequences of depth 2 and more in the whole ``city``
-    (they do not depend on the receivers), shot once for all the tiles; and the city's planar faces."""
+def shared_candidates(city: City, scenario: Scenario, tx_xyz_m: np.ndarray, tolerance_m: float) -> tuple[list, object]:
+    """Every transmitter's (``tx_xyz_m`` (num_tx, 3) [m]) candidate face sequences of depth 2 and
+    more in the whole ``city`` (they do not depend on the receivers), shot once for all the tiles;
+    and the city's planar faces."""
     from .faces import planar_faces
     from .specular import candidate_sequences
-    from .tracer import ground_elevation_m
+    from .tracer import candidate_depth
 
     tracer = scenario.tracer
     faces = planar_faces(city)
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
-    diffraction = tracer.diffraction and tracer.max_diffractions >= 1
-    depth = max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
-    tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
-    tx_z = ground_elevation_m(city, tx_xy) + np.array([t.height_m for t in scenario.tx])
+    depth = candidate_depth(tracer)
     out = []
-    for xyz in np.column_stack([tx_xy, tx_z]):
+    for xyz in tx_xyz_m:
         out.append(candidate_sequences(city, faces, xyz, depth, tracer.rays_per_tx, reflective, tolerance_m)[1:]
                    if depth >= 2 else [])
     return out, faces
@@ -109,7 +98,7 @@ def tile_tasks(city: City, scenario: Scenario, tile_cells: int, margin_m: float,
     grid, radio = scenario.grid, scenario.radio
     noise_dbm = thermal_noise_dbm(radio.bandwidth_hz, radio.noise_figure_db, radio.temperature_k)
     tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
-    best_dbm = np.array([t.power_dbm + max_gain_dbi(t.tx_antenna) for t in scenario.tx]) + max_gain_dbi(grid.rx_antenna)
+    best_dbm = np.array([t.power_dbm + t.tx_antenna.max_gain_dbi for t in scenario.tx]) + grid.rx_antenna.max_gain_dbi
     tasks = []
     for iy0 in range(0, grid.ny, tile_cells):
         for ix0 in range(0, grid.nx, tile_cells):
@@ -130,7 +119,7 @@ def tile_tasks(city: City, scenario: Scenario, tile_cells: int, margin_m: float,
             if candidates is not None:
                 shared = {"tx": [candidates[i] for i in reach], "num_groups": faces.num_faces,
                           "group_of_triangle": faces.group_of_triangle[keep]}
-            tasks.append({"city": crop_city(city, lo, hi, keep), "tolerance_m": tolerance_m,
+            tasks.append({"city": crop_city(city, keep), "tolerance_m": tolerance_m,
                           "where": (int(ix0), int(iy0)), "shared": shared,
                           "scenario": replace(scenario, grid=tile_grid, tx=tuple(scenario.tx[i] for i in reach)),
                           "tx": reach.tolist()})
@@ -166,7 +155,9 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
     check_trace_fits(replace(scenario, grid=replace(grid, nx=min(grid.nx, tile_cells), ny=min(grid.ny, tile_cells))))
     city, _ = drop_duplicate_faces(city)
     tolerance = _tolerance_m(city)
-    candidates, faces = shared_candidates(city, scenario, tolerance)
+    tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
+    tx_xyz = np.column_stack([tx_xy, ground_elevation_m(city, tx_xy) + np.array([t.height_m for t in scenario.tx])])
+    candidates, faces = shared_candidates(city, scenario, tx_xyz, tolerance)
     tasks = tile_tasks(city, scenario, int(tile_cells), float(margin_m), tolerance, candidates, faces)
     # workers are reused: a tile's imports and compiled kernels load once per worker, not per tile
     results = (executor or Executor("serial")).map(trace_tile, tasks, desc="tiles", progress=progress,
@@ -194,8 +185,6 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
     z_m = z[:, 0, 0].copy() if flat else z
     if not layered:
         power, blocked, z_m = power[:, 0], blocked[0], (np.float64(z_m[0]) if flat else z_m[0])
-    tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
-    tx_z = ground_elevation_m(city, tx_xy) + np.array([t.height_m for t in scenario.tx])
     first = results[0].value["map"]
     meta = {key: value for key, value in first.meta.items()
             if key not in ("links_blocked", "paths_per_depth", "candidates_per_depth", "diffracted_paths",
@@ -213,7 +202,7 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
                   "peak_mb_per_worker": round(max(r.peak_mb for r in results), 1)},
     })
     return ChannelMap(x_m=grid.x_m, y_m=grid.y_m, z_m=z_m, rx_power_dbm=power, tx_names=[t.name for t in scenario.tx],
-                      tx_xyz_m=np.column_stack([tx_xy, tx_z]), tx_power_dbm=[t.power_dbm for t in scenario.tx],
+                      tx_xyz_m=tx_xyz, tx_power_dbm=[t.power_dbm for t in scenario.tx],
                       frequency_hz=first.frequency_hz, bandwidth_hz=first.bandwidth_hz,
                       noise_figure_db=first.noise_figure_db, noise_dbm=first.noise_dbm, meta=meta,
                       altitude_m=np.asarray(grid.layer_altitudes_m, dtype=float),

@@ -179,6 +179,13 @@ def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     return index[clear], rx[clear], vertices[clear], len(rx)
 
 
+def candidate_depth(tracer) -> int:
+    """How deep a transmitter's candidate rays bounce: ``max_reflections``, and at least 2 with
+    diffraction and reflections (R-D candidates come from rays bounced once)."""
+    diffraction = tracer.diffraction and tracer.max_diffractions >= 1
+    return max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
+
+
 def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                       scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
                       wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None
@@ -201,8 +208,7 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
     stats = {"candidates": [0], "geometric": [len(visible)], "paths": [batches[0].num_paths]}
     diffraction = bool(tracer.diffraction and tracer.max_diffractions >= 1 and wedges is not None
                        and wedges.num_wedges)
-    # R-D candidates come from rays bounced once: shoot to depth 2 even for one reflection
-    depth = max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
+    depth = candidate_depth(tracer) if diffraction else tracer.max_reflections
     if deeper_candidates is None:
         candidates = candidate_sequences(city, faces, tx_xyz_m, depth, tracer.rays_per_tx, reflective, tolerance)
     else:

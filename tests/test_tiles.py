@@ -13,7 +13,7 @@ from maps.errors import InputError
 from maps.procedural import procedural_city
 from raytrace.channelmap import ChannelMap
 from raytrace.scenario import Transmitter, default_scenario
-from raytrace.tiles import crop_city, tile_tasks, trace_tiled
+from raytrace.tiles import crop_city, crop_mask, tile_tasks, trace_tiled
 from raytrace.tracer import _tolerance_m, trace
 
 
@@ -53,7 +53,7 @@ def test_a_tile_keeps_the_geometry_around_it_and_its_transmitters(city):
         tx = np.array([[t.x_m, t.y_m] for t in task["scenario"].tx])
         low = np.minimum(grid.x_m.min() - 45.0, tx[:, 0].min()) - 50.0
         assert (lo[:, 0] >= low - 1e-9).all()  # nothing entirely west of the box
-    box = crop_city(city, np.array([0.0, 0.0]), np.array([100.0, 100.0]))
+    box = crop_city(city, crop_mask(city, np.array([0.0, 0.0]), np.array([100.0, 100.0])))
     assert 0 < box.num_faces < city.num_faces and box.crs == city.crs
 
 
