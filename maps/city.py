@@ -328,11 +328,18 @@ def drop_duplicate_faces(city: City, tolerance_m: float = 1e-3) -> tuple[City, i
     dropped = int((~keep).sum())
     if dropped == 0:
         return city, 0
+    return city_subset(city, keep, report={**city.report, "duplicate_faces_dropped": dropped}), dropped
+
+
+def city_subset(city: City, keep: np.ndarray, *, report: dict | None = None) -> City:
+    """The triangles ``keep`` ((num_faces,) bool) of ``city`` with their materials and buildings,
+    the city's buildings, materials and place (the vertex array is shared, unused ones included),
+    and ``report`` (default the city's)."""
     mesh = trimesh.Trimesh(city.mesh.vertices, city.mesh.faces[keep], process=False)
     return City(mesh=mesh, face_material=city.face_material[keep], materials=city.materials,
                 face_building=city.face_building[keep], building_height_m=city.building_height_m, crs=city.crs,
-                origin=city.origin, name=city.name, report={**city.report, "duplicate_faces_dropped": dropped},
-                custom_materials=city.custom_materials), dropped
+                origin=city.origin, name=city.name, report=city.report if report is None else report,
+                custom_materials=city.custom_materials)
 
 
 def clip_city(city: City, polygon_xy) -> City:

@@ -35,7 +35,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from maps.city import City
+from maps.city import City, city_subset
 from maps.errors import InputError
 
 from .channelmap import ChannelMap
@@ -56,17 +56,9 @@ def crop_mask(city: City, lo_xy: np.ndarray, hi_xy: np.ndarray) -> np.ndarray:
 
 
 def crop_city(city: City, keep: np.ndarray) -> City:
-    """The triangles ``keep`` ((num_faces,) bool, e.g. :func:`crop_mask`) of ``city``, with their
-    materials and buildings, and the city's place."""
-    import trimesh
-
-    if keep.all():
-        return city
-    mesh = trimesh.Trimesh(city.mesh.vertices, city.mesh.faces[keep], process=False)
-    mesh.remove_unreferenced_vertices()
-    return City(mesh=mesh, face_material=city.face_material[keep], materials=city.materials,
-                face_building=city.face_building[keep], building_height_m=city.building_height_m, crs=city.crs,
-                origin=city.origin, name=city.name, report=city.report, custom_materials=city.custom_materials)
+    """The triangles ``keep`` ((num_faces,) bool, e.g. :func:`crop_mask`) of ``city`` (see
+    :func:`maps.city.city_subset`); ``city`` itself when every one is kept."""
+    return city if keep.all() else city_subset(city, keep)
 
 
 def shared_candidates(city: City, scenario: Scenario, tx_xyz_m: np.ndarray, tolerance_m: float) -> tuple[list, object]:
