@@ -14,6 +14,7 @@ key) and what is allowed: the ranges are the constants below.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -535,13 +536,18 @@ def _one_file(folder: Path, pattern: str) -> Path | None:
 
 def _txrx_file(folder: Path, setup_path: Path | None) -> Path | None:
     """The .txrx the .setup names in its ``txrx_sets`` block when it is in the folder (a project
-    folder may hold several, e.g. a base and a per-run one), else the first one found."""
+    folder may hold several, e.g. a base and a per-run one), else the first one found.
+
+    The name is joined and normalised as text, not resolved: a project reached through a symbolic
+    link keeps the folder's own spelling, so the path stays inside ``folder``; a name leading out
+    of the folder is not followed."""
     if setup_path is not None:
+        inside = Path(os.path.normpath(folder))
         for block in _blocks(parse_keyword_file(setup_path)):
             name = block.value("filename") if block.tag == "txrx_sets" else None
             if name:
-                candidate = (setup_path.parent / name.replace("\\", "/")).resolve()
-                if candidate.is_file():
+                candidate = Path(os.path.normpath(setup_path.parent / name.replace("\\", "/")))
+                if candidate.is_relative_to(inside) and candidate.is_file():
                     return candidate
     return _one_file(folder, "*.txrx")
 

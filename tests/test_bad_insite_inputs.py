@@ -380,3 +380,14 @@ def test_a_set_with_a_point_without_files_is_refused(tmp_path):
              "model.power.t002_01.r002.p2m", "no transmitter set has a file for every point")
     with pytest.raises(InputError, match=r"^--tx-sets: transmitter set 1 \(Tx\) point 2 of 2 .*leave set 1 out"):
         import_insite(folder, tx_sets=[1])
+
+
+def test_an_export_reached_through_a_symbolic_link_imports(tmp_path):
+    """The .txrx the .setup names is found by name inside the folder as given, not resolved out of
+    it (a data folder reached through a link used to end in a ValueError traceback)."""
+    folder = _la(tmp_path / "real")
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    through_link = import_insite(tmp_path / "link" / folder.name)
+    direct = import_insite(folder)
+    assert np.array_equal(through_link.rx_power_dbm, direct.rx_power_dbm)
+    assert through_link.meta["txrx"] == direct.meta["txrx"] == "insite.txrx"
