@@ -43,13 +43,15 @@ import torch
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, mlp, run_training
+from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, masked, mlp,
+                       run_training)
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 AC_RANGES = {
-    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES), "episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
+    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES),
+    "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
     "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
     "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
     "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
@@ -63,7 +65,8 @@ class ACConfig:
     """Hyperparameters of a double actor-critic run; every field is saved with the run.
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
-    episode_steps : truncation of training episodes; num_envs : copies stepped together;
+    episode_steps : truncation of training episodes (None: from the map,
+    :func:`planner.learning.auto_episode_steps`); num_envs : copies stepped together;
     gamma : discount; actor_learning_rate, critic_learning_rate : Adam (the paper's lambda and
     beta); target_update : ``tau`` (conventional) or ``paper`` (the paper's formula, literally);
     tau : mixing factor of the conventional soft update; actor_signal : ``advantage`` (default)
@@ -78,13 +81,15 @@ class ACConfig:
     frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); curriculum : share of training over which exploring starts move
     out from the goal to the whole grid (0: uniform from the start; see
-    :class:`planner.learning.VectorGrid`); checkpoint_every : episodes between checkpoints.
+    :class:`planner.learning.VectorGrid`); mask_stays : never choose (nor bootstrap from) a
+    move that leaves the UAV in place (:func:`planner.learning.valid_moves`); checkpoint_every :
+    episodes between checkpoints.
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
     episodes: int = 10_000
-    episode_steps: int = 100
+    episode_steps: int | None = None
     num_envs: int = 16
     gamma: float = 0.99
     actor_learning_rate: float = 0.001
@@ -100,6 +105,7 @@ class ACConfig:
     fourier: int = 8
     reward_scale: float | None = None
     curriculum: float = 0.0
+    mask_stays: bool = True
     checkpoint_every: int = 1000
 
     def __post_init__(self):
@@ -110,8 +116,9 @@ class ACConfig:
         for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
             if getattr(self, key) not in allowed:
                 raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(self, key)!r}", key=key)
-        if not isinstance(self.normalize_signal, bool):
-            raise InputError(f"must be true or false, got {self.normalize_signal!r}", key="normalize_signal")
+        for key in ("normalize_signal", "mask_stays"):
+            if not isinstance(getattr(self, key), bool):
+                raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
 
     @classmethod
     def paper(cls, **overrides) -> "ACConfig":
@@ -161,14 +168,16 @@ class ACAgent(VectorAgent):
         """One step of every copy and one online update of actor and critic."""
         c = self.config
         obs = torch.from_numpy(self.vec.observe())
-        logits = self.actor(obs)
+        mask = self.vec.action_masks() if c.mask_stays else None
+        logits = masked(self.actor(obs), mask)
         with torch.no_grad():
             actions = self._sample(logits)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
         next_obs_t = torch.from_numpy(next_obs)
         action_t = torch.from_numpy(actions)
         with torch.no_grad():
-            next_actions = torch.from_numpy(self._sample(self.actor(next_obs_t)))
+            next_mask = self.vec.next_masks if c.mask_stays else None
+            next_actions = torch.from_numpy(self._sample(masked(self.actor(next_obs_t), next_mask)))
             next_q = self.critic_target(next_obs_t).gather(1, next_actions[:, None]).squeeze(1)
             target = (torch.from_numpy(reward * self.scale).float()
                       + c.gamma * (1.0 - torch.from_numpy(terminated).float()) * next_q)
@@ -214,5 +223,5 @@ class ACAgent(VectorAgent):
 def train(config: ACConfig, run: str | Path, *, resume: bool = False, replace: bool = False,
           progress: bool | None = None, channel_map=None) -> dict:
     """Train the double actor-critic into the folder ``run``; returns the greedy policy's evaluation."""
-    return run_training(ACAgent(config, channel_map), config, Path(run), resume=resume, replace=replace,
-                        progress=progress)
+    agent = ACAgent(config, channel_map)  # settings left to the map are decided in agent.config
+    return run_training(agent, agent.config, Path(run), resume=resume, replace=replace, progress=progress)

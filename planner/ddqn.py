@@ -21,11 +21,13 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, mlp, run_training
+from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, masked, mlp,
+                       run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
-    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES), "episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
+    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES),
+    "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
     "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "learning_rate": ("open", 0.0, 1.0),
     "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
     "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
@@ -40,7 +42,8 @@ class DDQNConfig:
     """Hyperparameters of a double-DQN run; every field is saved with the run.
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
-    episode_steps : truncation of training episodes (the greedy evaluation uses the env's);
+    episode_steps : truncation of training episodes (None: from the map,
+    :func:`planner.learning.auto_episode_steps`; the greedy evaluation uses the env's);
     num_envs : environment copies stepped together; gamma : discount; learning_rate : Adam;
     buffer_size : replay capacity [transitions]; batch_size : transitions per update;
     learning_starts : transitions collected before the first update; updates_per_step :
@@ -51,13 +54,14 @@ class DDQNConfig:
     policy is always evaluated from the start); hidden : hidden layer widths; reward_scale : factor on rewards (None: 1 / time of a move);
     curriculum : share of training over which exploring starts move out from the goal to the
     whole grid (0: uniform from the start; see :class:`planner.learning.VectorGrid`);
-    checkpoint_every : episodes between checkpoints.
+    mask_stays : never choose (nor bootstrap from) a move that leaves the UAV in place
+    (:func:`planner.learning.valid_moves`); checkpoint_every : episodes between checkpoints.
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
     episodes: int = 3000
-    episode_steps: int = 100
+    episode_steps: int | None = None
     num_envs: int = 8
     gamma: float = 0.99
     learning_rate: float = 1e-3
@@ -74,6 +78,7 @@ class DDQNConfig:
     fourier: int = 8
     reward_scale: float | None = None
     curriculum: float = 0.0
+    mask_stays: bool = True
     checkpoint_every: int = 500
 
     def __post_init__(self):
@@ -81,6 +86,8 @@ class DDQNConfig:
             raise InputError("must be an environment config", key="env")
         check_fields(self, DDQN_RANGES)
         self.hidden = check_hidden(self.hidden)
+        if not isinstance(self.mask_stays, bool):
+            raise InputError(f"must be true or false, got {self.mask_stays!r}", key="mask_stays")
 
 
 class DDQNAgent(VectorAgent):
@@ -97,7 +104,7 @@ class DDQNAgent(VectorAgent):
         self.buffer = {
             "obs": np.zeros((size, obs_dim), np.float32), "next_obs": np.zeros((size, obs_dim), np.float32),
             "action": np.zeros(size, np.int64), "reward": np.zeros(size, np.float32),
-            "terminated": np.zeros(size, np.float32),
+            "terminated": np.zeros(size, np.float32), "next_mask": np.ones((size, num_actions), bool),
         }
         self.position = self.filled = self.gradient_steps = 0
 
@@ -110,7 +117,7 @@ class DDQNAgent(VectorAgent):
         fraction = min(1.0, episodes_done / max(1.0, c.exploration_fraction * c.episodes))
         return c.epsilon_start + fraction * (c.epsilon_end - c.epsilon_start)
 
-    def _store(self, obs, actions, reward, next_obs, terminated) -> None:
+    def _store(self, obs, actions, reward, next_obs, terminated, next_mask) -> None:
         """Append transitions to the ring buffer (the oldest are overwritten once it is full)."""
         size = self.config.buffer_size
         count = len(actions)
@@ -120,7 +127,7 @@ class DDQNAgent(VectorAgent):
         else:
             keep = slice(0, count)
         for name, values in (("obs", obs), ("next_obs", next_obs), ("action", actions), ("reward", reward),
-                             ("terminated", terminated)):
+                             ("terminated", terminated), ("next_mask", next_mask)):
             self.buffer[name][slots] = np.asarray(values)[keep]
         self.position = int((self.position + count) % size)
         self.filled = min(self.filled + count, size)
@@ -132,8 +139,9 @@ class DDQNAgent(VectorAgent):
         action = torch.from_numpy(self.buffer["action"][index])
         reward = torch.from_numpy(self.buffer["reward"][index])
         terminated = torch.from_numpy(self.buffer["terminated"][index])
+        next_mask = self.buffer["next_mask"][index] if c.mask_stays else None
         with torch.no_grad():
-            next_action = self.q(next_obs).argmax(dim=1, keepdim=True)  # the online net chooses
+            next_action = masked(self.q(next_obs), next_mask).argmax(dim=1, keepdim=True)  # the online net chooses
             next_value = self.q_target(next_obs).gather(1, next_action).squeeze(1)  # the target scores
             target = reward + c.gamma * (1.0 - terminated) * next_value
         value = self.q(obs).gather(1, action[:, None]).squeeze(1)
@@ -149,12 +157,18 @@ class DDQNAgent(VectorAgent):
     def step(self, episodes_done: int) -> list[dict]:
         """One step of every environment copy, then the updates; returns finished episodes."""
         obs = self.vec.observe()
+        mask = self.vec.action_masks() if self.config.mask_stays else None
         with torch.no_grad():
-            greedy = self.q(torch.from_numpy(obs)).argmax(dim=1).numpy()
+            greedy = masked(self.q(torch.from_numpy(obs)), mask).argmax(dim=1).numpy()
         explore = self.rng.random(len(greedy)) < self.epsilon(episodes_done)
-        actions = np.where(explore, self.rng.integers(0, self.num_actions, len(greedy)), greedy)
+        if mask is None:
+            random_actions = self.rng.integers(0, self.num_actions, len(greedy))
+        else:  # uniform among the allowed moves: the k-th allowed one for k drawn below their count
+            k = (self.rng.random(len(greedy)) * mask.sum(axis=1)).astype(np.int64)
+            random_actions = np.argmax(np.cumsum(mask, axis=1) > k[:, None], axis=1)
+        actions = np.where(explore, random_actions, greedy)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
-        self._store(obs, actions, reward * self.scale, next_obs, terminated)
+        self._store(obs, actions, reward * self.scale, next_obs, terminated, self.vec.next_masks)
         if self.filled >= self.config.learning_starts:
             for _ in range(self.config.updates_per_step):
                 self._update()
@@ -178,5 +192,5 @@ class DDQNAgent(VectorAgent):
 def train(config: DDQNConfig, run: str | Path, *, resume: bool = False, replace: bool = False,
           progress: bool | None = None, channel_map=None) -> dict:
     """Train double DQN into the folder ``run``; returns the greedy policy's evaluation."""
-    return run_training(DDQNAgent(config, channel_map), config, Path(run), resume=resume, replace=replace,
-                        progress=progress)
+    agent = DDQNAgent(config, channel_map)  # settings left to the map are decided in agent.config
+    return run_training(agent, agent.config, Path(run), resume=resume, replace=replace, progress=progress)

@@ -16,6 +16,12 @@ Observation Space
     ``include_goal`` (normalised goal cell, d values), ``sinr_patch`` (radius r: the (2r + 1)^2
     SINR values around the UAV in its layer, mapped from [-20, 30] dB to [0, 1], 0 outside the
     grid), ``include_serving`` (one-hot serving station, num_tx + 1 values, the last for "none").
+    ``relative_goal`` (with ``include_goal``): instead of the absolute cell and goal, the goal's
+    offset from the UAV, d moves along each axis mapped to d / (|d| + 16) in (-1, 1), so that
+    the observation does not depend on the grid's size (a goal-conditioned policy then plans on
+    maps of any shape). ``move_features``: for every action, 1 if that move hands over to another
+    station and 1 if it leaves the UAV in place (the grid's edge or a building), 2 x actions
+    values that do not depend on the number of stations.
     With ``observation="fourier"`` every one of those values v is followed by sin(k pi v) and
     cos(k pi v) for k = 1..``fourier_frequencies`` (the encoding sinroute's agents put in front
     of their networks, :class:`planner.learning.FourierFeatures`), in ``Box(-1, 1)``.
@@ -72,6 +78,8 @@ MAX_ENV_CELLS = 100_000
 REWARDS = ("cost", "paper")
 OBSERVATIONS = ("xy", "fourier")
 _PATCH_RANGE_DB = (-20.0, 30.0)
+#: Moves at which the goal's offset feature d / (|d| + scale) is 1/2 (relative_goal).
+GOAL_OFFSET_SCALE = 16.0
 
 
 class UavGridEnv(gym.Env):
@@ -96,6 +104,8 @@ class UavGridEnv(gym.Env):
         observation: str = "xy",
         fourier_frequencies: int = 8,
         reward_scale: float = 1.0,
+        relative_goal: bool = False,
+        move_features: bool = False,
         render_mode: str | None = None,
         render_cell_px: int = 8,
     ):
@@ -125,6 +135,13 @@ class UavGridEnv(gym.Env):
                              key="render_mode")
         if not (isinstance(render_cell_px, (int, np.integer)) and 1 <= render_cell_px <= 64):
             raise InputError(f"must be an integer from 1 to 64, got {render_cell_px!r}", key="render_cell_px")
+        for key, value in (("include_goal", include_goal), ("include_serving", include_serving),
+                           ("relative_goal", relative_goal), ("move_features", move_features)):
+            if not isinstance(value, (bool, np.bool_)):
+                raise InputError(f"must be true or false, got {value!r}", key=key)
+        if relative_goal and not include_goal:
+            raise InputError("needs include_goal=True (the goal's offset replaces the absolute position)",
+                             key="relative_goal")
         cells = channel_map.nx * channel_map.ny * channel_map.nz
         if cells > MAX_ENV_CELLS:
             raise InputError(f"the map has {cells} cells; the environment (and every learned planner) models at most "
@@ -136,7 +153,8 @@ class UavGridEnv(gym.Env):
         self.goal = self.graph.check_cell(goal if goal is not None else default_goal, "goal")
         self.reward_kind, self.sinr_unit, self.distance_unit = reward, sinr_unit, distance_unit
         self.goal_bonus = float(goal_bonus)
-        self.include_goal, self.sinr_patch, self.include_serving = include_goal, int(sinr_patch), include_serving
+        self.include_goal, self.sinr_patch, self.include_serving = bool(include_goal), int(sinr_patch), bool(include_serving)
+        self.relative_goal, self.move_features = bool(relative_goal), bool(move_features)
         self.exploring_starts, self.observation = float(exploring_starts), observation
         self.fourier_frequencies, self.reward_scale = int(fourier_frequencies), float(reward_scale)
         self.render_mode, self.render_cell_px = render_mode, int(render_cell_px)
@@ -144,17 +162,18 @@ class UavGridEnv(gym.Env):
         if self.start == self.goal and self.graph.num_cells > 1:
             raise InputError(f"the start and the goal are the same cell {self.start}", key="goal")
         self.position_dim = 3 if self.graph.layered else 2
-        size = self.position_dim * (1 + include_goal) + (2 * self.sinr_patch + 1) ** 2 * (self.sinr_patch > 0)
-        size += (channel_map.num_tx + 1) * include_serving
+        positions = 1 if self.relative_goal else 1 + self.include_goal
+        size = self.position_dim * positions + (2 * self.sinr_patch + 1) ** 2 * (self.sinr_patch > 0)
+        size += (channel_map.num_tx + 1) * self.include_serving + 2 * self.graph.num_actions * self.move_features
         self.base_observation_dim = size
         if observation == "fourier":
             self._k_pi = np.pi * np.arange(1, self.fourier_frequencies + 1)
             size *= 1 + 2 * self.fourier_frequencies
-            self.observation_space = spaces.Box(-1.0, 1.0, shape=(size,), dtype=np.float32)
-        else:
-            self.observation_space = spaces.Box(0.0, 1.0, shape=(size,), dtype=np.float32)
+        low = -1.0 if observation == "fourier" or self.relative_goal else 0.0
+        self.observation_space = spaces.Box(low, 1.0, shape=(size,), dtype=np.float32)
         self.action_space = spaces.Discrete(self.graph.num_actions)
         self._patch_db = self._padded_sinr()
+        self._move_table = self._moves() if self.move_features else None
         self.P = self._transition_model()
         self._cell = self.graph.index(*self.start)
         goal_index = self.graph.index(*self.goal)
@@ -218,14 +237,45 @@ class UavGridEnv(gym.Env):
 
     @property
     def goal_slice(self) -> slice:
-        """Where the goal sits in the observation (with ``include_goal``)."""
+        """Where the goal sits in the observation (with ``include_goal``); with ``relative_goal``
+        the goal's offset from the UAV (:meth:`goal_features`)."""
+        if self.relative_goal:
+            return slice(0, self.position_dim)
         return slice(self.position_dim, 2 * self.position_dim)
+
+    def goal_features(self, cells: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """(..., position_dim) float32: what the goal slice holds for UAV cells ``cells`` and goal
+        cells ``goals`` (indices, broadcast): the normalised goal, or with ``relative_goal`` each
+        axis' offset d [moves] as d / (|d| + 16)."""
+        gx, gy, gz = self.graph.xyz(np.asarray(goals))
+        if not self.relative_goal:
+            out = [gx / max(self.graph.nx - 1, 1), gy / max(self.graph.ny - 1, 1), gz / max(self.graph.nz - 1, 1)]
+        else:
+            ux, uy, uz = self.graph.xyz(np.asarray(cells))
+            out = [d / (np.abs(d) + GOAL_OFFSET_SCALE) for d in (gx - ux, gy - uy, gz - uz)]
+        return np.stack(np.broadcast_arrays(*out[: self.position_dim]), axis=-1).astype(np.float32)
+
+    def _moves(self) -> np.ndarray:
+        """(num_cells, 2 * num_actions): per action, whether it hands over, then whether it stays."""
+        n, num_actions = self.graph.num_cells, self.graph.num_actions
+        table = np.zeros((n, 2 * num_actions), dtype=np.float32)
+        serving = self.graph.serving
+        for s in range(n):
+            for a in range(num_actions):
+                t = self.next_cell(s, a)
+                table[s, a] = float(serving[t] != serving[s])
+                table[s, num_actions + a] = float(t == s)
+        return table
 
     def _get_obs(self) -> np.ndarray:
         ix, iy, iz = (int(a[()]) for a in self.graph.xyz(self._cell))
-        parts = self._normalised(ix, iy, iz)
-        if self.include_goal:
-            parts += self._normalised(*self.goal)
+        goal = self.graph.index(*self.goal)
+        if self.relative_goal:
+            parts = self.goal_features(self._cell, goal).tolist()
+        else:
+            parts = self._normalised(ix, iy, iz)
+            if self.include_goal:
+                parts += self._normalised(*self.goal)
         if self.sinr_patch:
             r = self.sinr_patch
             parts += self._patch_db[iz, iy : iy + 2 * r + 1, ix : ix + 2 * r + 1].ravel().tolist()
@@ -233,6 +283,8 @@ class UavGridEnv(gym.Env):
             one_hot = [0.0] * (self.graph.channel_map.num_tx + 1)
             one_hot[int(self.graph.serving[self._cell])] = 1.0  # -1 (none) is the last entry
             parts += one_hot
+        if self.move_features:
+            parts += self._move_table[self._cell].tolist()
         base = np.asarray(parts, dtype=np.float32)
         return self.encode(base) if self.observation == "fourier" else base
 
@@ -243,6 +295,14 @@ class UavGridEnv(gym.Env):
         angles = values[..., :, None] * self._k_pi
         features = np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).reshape(*values.shape[:-1], -1)
         return np.concatenate([values, features], axis=-1).astype(np.float32)
+
+    def action_masks(self) -> np.ndarray:
+        """(num_actions,) bool: True for the moves that leave the UAV's cell (a move off the grid or
+        into a building keeps it in place at a cost and is never optimal; a cell walled in on
+        every side keeps all). The method sb3-contrib's MaskablePPO looks for; sinroute's agents
+        and greedy rollouts use the same rule (:func:`planner.learning.valid_moves`)."""
+        moves = np.array([self.next_cell(self._cell, a) != self._cell for a in range(self.graph.num_actions)])
+        return moves if moves.any() else np.ones_like(moves)
 
     def random_open_cell(self, rng: np.random.Generator) -> int:
         """A uniformly random open cell other than the goal (an exploring start), drawn with ``rng``."""

@@ -24,7 +24,7 @@ from raytrace.channelmap import ChannelMap
 from .ddqn import DDQNAgent, DDQNConfig
 from .env import UavGridEnv
 from .exact import optimal_path
-from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything
+from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything, valid_moves
 from .metrics import path_metrics
 
 
@@ -41,42 +41,54 @@ class TaskGrid:
     """``num_envs`` copies of UavGridEnv over several maps, each episode with its own map, goal
     and start drawn by ``rng``; the interface of :class:`planner.learning.VectorGrid`.
 
-    Moves and rewards come from each map's environment (``next_cell``, ``reward_of``, the cost
-    reward, which does not depend on the goal); an episode terminates when it enters its goal.
+    The maps may differ in size and in their stations when the observation does not depend on
+    them (``relative_goal`` and ``move_features`` instead of ``include_serving``): every map's
+    cells are numbered one after the other in one index space (``offsets``). Moves and rewards
+    come from each map's environment (``next_cell``, ``reward_of``, the cost reward, which does
+    not depend on the goal); an episode terminates when it enters its goal.
     """
 
     def __init__(self, envs: list[UavGridEnv], num_envs: int, max_episode_steps: int, rng: np.random.Generator,
                  holdout: int = HOLDOUT):
-        shapes = {(e.graph.nx, e.graph.ny, e.observation_space.shape) for e in envs}
-        if len(shapes) != 1:
-            raise InputError("the maps of a goal-conditioned run need the same grid and number of stations")
+        if len({e.observation_space.shape for e in envs}) != 1:
+            raise InputError("the maps of a goal-conditioned run need observations of one size: with the "
+                             "absolute position or the serving station's one-hot, the same grid and stations; "
+                             "with relative_goal and move_features, the same kind of map (layered or not)")
         if any(e.reward_kind != "cost" or not e.include_goal for e in envs):
             raise InputError("goal-conditioned training uses reward='cost' and include_goal=True")
+        if len({e.action_space.n for e in envs}) != 1:
+            raise InputError("the maps of a goal-conditioned run must all be layered or all single-altitude")
         self.env, self.envs = envs[0], envs
-        n, num_actions = self.env.graph.num_cells, self.env.action_space.n
-        self.next_cell = np.zeros((len(envs), n, num_actions), dtype=np.int64)
-        self.reward = np.zeros((len(envs), n, num_actions))
-        self.obs_table = np.zeros((len(envs), n, self.env.observation_space.shape[0]), dtype=np.float32)
+        sizes = [e.graph.num_cells for e in envs]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        total, num_actions = int(self.offsets[-1]), self.env.action_space.n
+        self.next_cell = np.zeros((total, num_actions), dtype=np.int64)
+        self.reward = np.zeros((total, num_actions))
+        self.obs_table = np.zeros((total, self.env.observation_space.shape[0]), dtype=np.float32)
+        open_cells = []
         for m, env in enumerate(envs):
-            for s in range(n):
+            base = int(self.offsets[m])
+            for s in range(env.graph.num_cells):
                 for a in range(num_actions):
                     t = env.next_cell(s, a)
-                    self.next_cell[m, s, a], self.reward[m, s, a] = t, env.reward_of(s, t)
+                    self.next_cell[base + s, a], self.reward[base + s, a] = base + t, env.reward_of(s, t)
                 env._cell = s
-                self.obs_table[m, s] = env._get_obs()  # the goal slots (env.goal_slice) are set per copy
-        self.serving = np.stack([e.graph.serving for e in envs])
-        self.sinr_db = np.stack([e.graph.sinr_db for e in envs])
-        self.goal_xy = np.array([self.env._normalised(*self.env.graph.cell(g)) for g in range(n)], dtype=np.float32)
+                self.obs_table[base + s] = env._get_obs()  # the goal slots (env.goal_slice) are set per copy
+            cells = np.flatnonzero(~env.graph.blocked)  # a flight starts and ends outside buildings
+            if len(cells) < 2:
+                raise InputError(f"map {m} has fewer than two open cells")
+            open_cells.append(cells)
+        self.open_cells = open_cells  # per map, local indices
+        self.valid = valid_moves(self.next_cell)
+        self.serving = np.concatenate([e.graph.serving for e in envs])
+        self.sinr_db = np.concatenate([e.graph.sinr_db for e in envs])
+        self.map_of = np.repeat(np.arange(len(envs)), sizes)
         self.goal_slice = self.env.goal_slice
-        # cells a flight may start or end in: inside no building on any of the maps
-        self.open_cells = np.flatnonzero(~np.any([e.graph.blocked for e in envs], axis=0))
-        if len(self.open_cells) < 2:
-            raise InputError("the maps share fewer than two open cells")
         self.num_envs, self.max_episode_steps, self.rng, self.holdout = num_envs, max_episode_steps, rng, holdout
         self.trajectories = [[] for _ in range(num_envs)]  # (cell, action, reward, next_cell) per copy
         self.finished_trajectories = []  # (map, trajectory) of episodes that ended in the last step
         self.map = np.zeros(num_envs, dtype=np.int64)
-        self.goal = np.zeros(num_envs, dtype=np.int64)
+        self.goal = np.zeros(num_envs, dtype=np.int64)  # global indices, as cell
         self.cell = np.zeros(num_envs, dtype=np.int64)
         self.steps = np.zeros(num_envs, dtype=np.int64)
         self.returns = np.zeros(num_envs)
@@ -87,20 +99,27 @@ class TaskGrid:
 
     @property
     def obs_dim(self) -> int:
-        return int(self.obs_table.shape[2])
+        return int(self.obs_table.shape[1])
 
     def _obs(self, maps, cells, goals) -> np.ndarray:
-        obs = self.obs_table[maps, cells].copy()
-        obs[:, self.goal_slice] = self.goal_xy[goals]
+        """Observations of global ``cells`` with global ``goals`` on ``maps``."""
+        obs = self.obs_table[cells].copy()
+        maps, cells, goals = np.broadcast_arrays(np.asarray(maps), np.asarray(cells), np.asarray(goals))
+        for m in np.unique(maps):
+            rows = maps == m
+            base = self.offsets[m]
+            obs[rows, self.goal_slice] = self.envs[m].goal_features(cells[rows] - base, goals[rows] - base)
         return obs
 
     def observe(self) -> np.ndarray:
         return self._obs(self.map, self.cell, self.goal)
 
+    def action_masks(self) -> np.ndarray:
+        return self.valid[self.cell]
+
     def _reset_copy(self, i: int) -> None:
-        n = self.obs_table.shape[1]
-        cells = self.open_cells
-        self.map[i] = self.rng.integers(len(self.envs))
+        m = int(self.rng.integers(len(self.envs)))
+        cells, n = self.open_cells[m], self.envs[m].graph.num_cells
         # Pairs that are_held_out() are kept for evaluation; about one pair in ``holdout`` is, so
         # a draw is kept with probability >= 1 - 1/holdout; the bound only stops a degenerate grid.
         for _ in range(10_000):
@@ -111,22 +130,24 @@ class TaskGrid:
                 break
         else:
             raise InputError("no training pair is left outside the held-out pairs on this grid")
-        self.goal[i], self.cell[i] = goal, start
+        base = int(self.offsets[m])
+        self.map[i], self.goal[i], self.cell[i] = m, base + goal, base + start
         self.steps[i] = self.handovers[i] = 0
         self.returns[i] = 0.0
-        self.sinr_sum[i] = self.sinr_db[self.map[i], self.cell[i]]
+        self.sinr_sum[i] = self.sinr_db[self.cell[i]]
 
     def step(self, actions: np.ndarray):
         m, u = self.map, self.cell
-        v = self.next_cell[m, u, actions]
-        reward = self.reward[m, u, actions]
+        v = self.next_cell[u, actions]
+        reward = self.reward[u, actions]
         terminated = v == self.goal
         self.steps += 1
         truncated = (self.steps >= self.max_episode_steps) & ~terminated
         self.returns += reward
-        self.handovers += self.serving[m, u] != self.serving[m, v]
-        self.sinr_sum += self.sinr_db[m, v]
+        self.handovers += self.serving[u] != self.serving[v]
+        self.sinr_sum += self.sinr_db[v]
         next_obs = self._obs(m, v, self.goal)
+        self.next_masks = self.valid[v]
         for i in range(self.num_envs):
             self.trajectories[i].append((int(u[i]), int(actions[i]), float(reward[i]), int(v[i])))
         self.cell = v
@@ -169,7 +190,7 @@ class HindsightDDQN(DDQNAgent):
                 goals = next_cells[future]
                 maps = np.full(length, m)
                 self._store(vec._obs(maps, cells, goals), actions, rewards, vec._obs(maps, next_cells, goals),
-                            (next_cells == goals).astype(np.float32))
+                            (next_cells == goals).astype(np.float32), vec.valid[next_cells])
         return finished
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from raytrace.channelmap import ChannelMap
 
 from .env import REWARDS, UavGridEnv
 from .exact import MAX_ROLLOUT_STEPS
-from .graph import CostWeights
+from .graph import CostWeights, GridGraph
 from .settings import MAX_EPISODES
 
 METRICS_COLUMNS = ("episode", "return", "length", "reached", "handovers", "avg_sinr_db", "from_start", "env_steps")
@@ -37,8 +37,10 @@ class EnvConfig:
 
     channel_map : path of the ChannelMap (.npz); start, goal : (ix, iy) or (ix, iy, iz), None
     for the paper's A and B (in the lowest layer of a layered map); reward : ``cost`` or ``paper``; goal_bonus : paper reward at d + rho = 0;
-    max_episode_steps : truncation; include_goal, sinr_patch, include_serving : observation
-    extras (see :class:`planner.env.UavGridEnv`); weights : the CostWeights as a dict.
+    max_episode_steps : truncation; include_goal, sinr_patch, include_serving, relative_goal,
+    move_features : observation extras (see :class:`planner.env.UavGridEnv`); ``sinr_patch``
+    and ``move_features`` None adapt to the map (:meth:`resolved`); weights : the CostWeights
+    as a dict.
     """
 
     channel_map: str = ""
@@ -48,8 +50,10 @@ class EnvConfig:
     goal_bonus: float = 0.0
     max_episode_steps: int = 400
     include_goal: bool = False
-    sinr_patch: int = 0
+    sinr_patch: int | None = None
     include_serving: bool = False
+    relative_goal: bool = False
+    move_features: bool | None = None
     weights: dict | None = None
 
     def __post_init__(self):
@@ -62,15 +66,37 @@ class EnvConfig:
                 raise InputError(f"must be two or three non-negative integers (ix, iy[, iz]), got {cell!r}", key=key)
         if self.reward not in REWARDS:
             raise InputError(f"must be one of {', '.join(REWARDS)}, got {self.reward!r}", key="reward")
-        for key in ("include_goal", "include_serving"):
-            if not isinstance(getattr(self, key), bool):
+        for key in ("include_goal", "include_serving", "relative_goal", "move_features"):
+            if not (isinstance(getattr(self, key), bool) or (key == "move_features" and self.move_features is None)):
                 raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
         check_fields(self, {"goal_bonus": ("float", -1e9, 1e9), "max_episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
-                            "sinr_patch": ("int", 0, 10)})
+                            "sinr_patch": ("int_or_none", 0, 10)})
         if self.weights is not None:
             CostWeights.from_dict(self.weights)
 
+    def resolved(self, channel_map: ChannelMap | None = None) -> "EnvConfig":
+        """This config with the settings left to the map (None) decided from it.
+
+        On a map where at least ``LOCAL_FEATURES_SHARE`` of the cells lie inside buildings or are
+        reached by no station (a ground grid with holes, such as an InSite export at street
+        level) the cost of the next move differs sharply from cell to cell: a cell without
+        coverage costs ``w_sinr_s_per_db`` times ``sinr_target_db - sinr_floor_db`` more than
+        its neighbour, 20 moves' time by default. A network that sees only (x, y) must carve those
+        cliffs out of a smooth function; there the observation adds the SINR around the UAV
+        (``sinr_patch`` 1) and, per move, whether it hands over or stays (``move_features``).
+        On smooth maps (the paper's aerial grid) the observation stays the paper's (x, y)."""
+        if self.sinr_patch is not None and self.move_features is not None:
+            return self
+        channel_map = channel_map if channel_map is not None else ChannelMap.load(self.channel_map)
+        graph = GridGraph(channel_map, CostWeights(**self.weights) if self.weights else None)
+        rough = float(np.mean(graph.blocked | (graph.serving < 0))) >= LOCAL_FEATURES_SHARE
+        return replace(self, sinr_patch=(1 if rough else 0) if self.sinr_patch is None else self.sinr_patch,
+                       move_features=rough if self.move_features is None else self.move_features)
+
     def make(self, channel_map: ChannelMap | None = None) -> UavGridEnv:
+        if self.sinr_patch is None or self.move_features is None:
+            channel_map = channel_map if channel_map is not None else ChannelMap.load(self.channel_map)
+            return self.resolved(channel_map).make(channel_map)
         return UavGridEnv(
             channel_map if channel_map is not None else self.channel_map,
             start=self.start,
@@ -80,8 +106,30 @@ class EnvConfig:
             include_goal=self.include_goal,
             sinr_patch=self.sinr_patch,
             include_serving=self.include_serving,
+            relative_goal=self.relative_goal,
+            move_features=self.move_features,
             goal_bonus=self.goal_bonus,
         )
+
+
+#: Share of a map's cells inside buildings or without coverage from which the agents see what
+#: lies around them (:meth:`EnvConfig.resolved`); the paper's map has none, the DeepMIMO LA ground
+#: grid 54 %, the layered realistic demo map 0.8 %.
+LOCAL_FEATURES_SHARE = 0.02
+#: Training episodes are cut after this many times the most moves any open cell needs to the
+#: goal, and never before 100 steps (:func:`auto_episode_steps`).
+EPISODE_STEPS_PER_MOVE = 2.5
+MIN_EPISODE_STEPS = 100
+
+
+def auto_episode_steps(env: UavGridEnv) -> int:
+    """Truncation of training episodes on ``env``'s map: ``EPISODE_STEPS_PER_MOVE`` times the
+    fewest moves to the goal from the farthest open cell (an exploring start can begin there,
+    and a policy still learning needs slack), at least ``MIN_EPISODE_STEPS`` (the paper's
+    20 x 20 grid: its farthest cell is 31 moves away, so 100 as before), at most the rollout limit."""
+    moves = moves_to_goal(env)[env.open_cells]
+    farthest = float(moves[np.isfinite(moves)].max()) if np.isfinite(moves).any() else 0.0
+    return int(min(MAX_ROLLOUT_STEPS, max(MIN_EPISODE_STEPS, np.ceil(EPISODE_STEPS_PER_MOVE * farthest))))
 
 
 class VectorGrid:
@@ -112,6 +160,7 @@ class VectorGrid:
                 ((_, t, r, done),) = env.P[s][a]
                 self.next_cell[s, a], self.reward[s, a], self.terminal[s, a] = t, r, done
         self.obs_table = np.stack([self._obs_of(env, s) for s in range(n)]).astype(np.float32)
+        self.valid = valid_moves(self.next_cell)
         self.serving = env.graph.serving
         self.sinr_db = env.graph.sinr_db
         self.start = env.graph.index(*env.start)
@@ -155,6 +204,10 @@ class VectorGrid:
     def observe(self) -> np.ndarray:
         return self.obs_table[self.cell]
 
+    def action_masks(self) -> np.ndarray:
+        """(num_envs, num_actions) bool: the moves that leave each copy's cell (see :func:`valid_moves`)."""
+        return self.valid[self.cell]
+
     def step(self, actions: np.ndarray):
         """Step every copy; returns (next_obs, reward, terminated, truncated, finished_episodes).
 
@@ -172,6 +225,7 @@ class VectorGrid:
         self.handovers += self.serving[u] != self.serving[v]
         self.sinr_sum += self.sinr_db[v]
         next_obs = self.obs_table[v]
+        self.next_masks = self.valid[v]  # the moves out of the cells entered, for bootstrapping
         finished = []
         for i in np.flatnonzero(terminated | truncated):
             finished.append({
@@ -202,6 +256,26 @@ class VectorGrid:
         elif random_start:
             cell = self.env.random_open_cell(self.rng)  # any open cell but the goal, as the env's own resets
         self.cell[i], self.from_start[i] = cell, not random_start
+
+
+def valid_moves(next_cell: np.ndarray) -> np.ndarray:
+    """(cells, actions) bool from a table of next cells: True for the moves that leave the cell.
+
+    A move off the grid or into a building leaves the UAV in place at a cost and is never part
+    of an optimal plan, so the agents (``mask_stays``) and every greedy rollout choose among the
+    others (invalid-action masking, Huang and Ontanon 2022); a cell walled in on every side keeps
+    all its moves so that a choice is always left."""
+    valid = next_cell != np.arange(len(next_cell))[:, None]
+    valid[~valid.any(axis=1)] = True
+    return valid
+
+
+def masked(values, mask):
+    """``values`` (logits or Q-values, a tensor) where ``mask`` (numpy bool) allows, -1e9 elsewhere
+    (a finite number, so that softmax, log-softmax and entropies stay free of NaN)."""
+    if mask is None:
+        return values
+    return torch.where(torch.from_numpy(np.asarray(mask)), values, torch.tensor(-1e9, dtype=values.dtype))
 
 
 def moves_to_goal(env: UavGridEnv) -> np.ndarray:
@@ -263,13 +337,20 @@ class VectorAgent:
     name = "agent"
 
     def __init__(self, config, channel_map=None, vec=None):
-        self.config = config
         self.rng = seed_everything(config.seed)
         if vec is None:
-            vec = VectorGrid(config.env.make(channel_map), config.num_envs, config.episode_steps,
+            # settings left to the map (None) are decided here and recorded in the run's config
+            if channel_map is None:
+                channel_map = ChannelMap.load(config.env.channel_map)
+            config = replace(config, env=config.env.resolved(channel_map))
+            env = config.env.make(channel_map)
+            if config.episode_steps is None:
+                config = replace(config, episode_steps=auto_episode_steps(env))
+            vec = VectorGrid(env, config.num_envs, config.episode_steps,
                              config.exploring_starts, self.rng, curriculum=getattr(config, "curriculum", 0.0))
         else:
             self.rng = vec.rng
+        self.config = config
         self.vec = vec
         self.scale = reward_scale_of(vec.env, config.reward_scale)
         self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
@@ -296,8 +377,9 @@ def check_fields(config, ranges: dict) -> None:
     built from checked command-line flags."""
     for name, (kind, low, high) in ranges.items():
         value = getattr(config, name)
-        if kind == "float_or_none" and value is None:
+        if kind in ("float_or_none", "int_or_none") and value is None:
             continue
+        kind = {"float_or_none": "float", "int_or_none": "int"}.get(kind, kind)
         is_int = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
         is_number = is_int or (isinstance(value, (float, np.floating)) and bool(np.isfinite(value)))
         if kind == "int":
@@ -324,7 +406,7 @@ def check_hidden(hidden) -> tuple[int, ...]:
 
 #: Version of the files of a training run (config.json, checkpoint.pt, policy.pt); runs of
 #: other versions are refused with the reason instead of being misread.
-RUN_FORMAT = 2
+RUN_FORMAT = 3
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
@@ -533,13 +615,27 @@ def write_config(run: Path, algo: str, config) -> None:
 # ---- policies -------------------------------------------------------------------------------
 
 
-def greedy_rollout(env: UavGridEnv, act, max_steps: int) -> list[tuple[int, int]]:
-    """Cells visited by the greedy policy ``act(obs) -> action`` from the env's start."""
+def greedy_rollout(env: UavGridEnv, act, max_steps: int, *, loop_guard: bool = True) -> list[tuple[int, int]]:
+    """Cells visited by the greedy policy ``act(obs, mask) -> action`` from the env's start.
+
+    The policy chooses among the moves that leave the cell (:meth:`UavGridEnv.action_masks`).
+    With ``loop_guard`` it also chooses among the moves into cells this flight has not visited
+    yet while there are any: every move costs time, so no optimal plan enters a cell twice, and
+    a greedy policy whose values are off by more than a move's cost between two neighbours
+    would otherwise fly between them until ``max_steps`` (the policy's own preference among the
+    remaining moves is kept). :func:`evaluate` reports the flight without the guard as well."""
     obs, info = env.reset(seed=0)
     path = [info["cell"]]
+    visited = {env.graph.index(*info["cell"])}
     for _ in range(max_steps):
-        obs, _, terminated, _, info = env.step(act(obs))
+        mask = env.action_masks()
+        if loop_guard:
+            here = env.graph.index(*path[-1])
+            fresh = mask & np.array([env.next_cell(here, a) not in visited for a in range(len(mask))])
+            mask = fresh if fresh.any() else mask
+        obs, _, terminated, _, info = env.step(act(obs, mask))
         path.append(info["cell"])
+        visited.add(env.graph.index(*info["cell"]))
         if terminated:
             break
     return path
@@ -569,9 +665,10 @@ def load_policy(run: str | os.PathLike):
         raise InputError(f"not a sinroute policy ({type(exc).__name__}: {str(exc)[:160]})", source=str(path)) from None
     network.eval()
 
-    def act(obs) -> int:
+    def act(obs, mask=None) -> int:
+        """The greedy action, among those ``mask`` allows (all when None)."""
         with torch.no_grad():
-            return int(torch.argmax(network(torch.as_tensor(obs, dtype=torch.float32))).item())
+            return int(torch.argmax(masked(network(torch.as_tensor(obs, dtype=torch.float32)), mask)).item())
 
     return algo, env_config, act, int(obs_dim)
 
@@ -607,14 +704,25 @@ def optimum_of(env: UavGridEnv) -> tuple[list[tuple[int, int]], float]:
 
 
 def evaluate(env: UavGridEnv, act, max_steps: int) -> dict:
-    """Greedy roll-out of ``act`` with the exact planners' metrics and ``optimality_gap``."""
+    """Greedy roll-out of ``act`` (with the loop guard of :func:`greedy_rollout`) with the exact
+    planners' metrics and ``optimality_gap``; ``without_loop_guard`` says whether the policy
+    alone reaches the goal, with its gap and moves."""
     from .metrics import path_metrics
 
-    path = greedy_rollout(env, act, max_steps)
-    metrics = path_metrics(env.graph, path, env.goal)
     _, best = optimum_of(env)
-    metrics["optimal_cost"] = best
-    metrics["optimality_gap"] = (metrics["cost"] / best - 1.0) if metrics["reached"] and best > 0 else None
+
+    def flight(loop_guard: bool):
+        path = greedy_rollout(env, act, max_steps, loop_guard=loop_guard)
+        metrics = path_metrics(env.graph, path, env.goal)
+        metrics["optimal_cost"] = best
+        metrics["optimality_gap"] = (metrics["cost"] / best - 1.0) if metrics["reached"] and best > 0 else None
+        return path, metrics
+
+    path, metrics = flight(True)
+    raw_path, raw = flight(False)
+    metrics["loop_guard"] = True
+    metrics["without_loop_guard"] = {"reached": raw["reached"], "optimality_gap": raw["optimality_gap"],
+                                     "moves": len(raw_path) - 1, "same_path": raw_path == path}
     return {"path": [list(c) for c in path], "metrics": metrics}
 
 

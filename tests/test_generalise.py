@@ -37,7 +37,7 @@ def test_task_grid_follows_the_environment(traced_map):
 
 def test_training_never_draws_held_out_pairs(traced_map):
     vec = TaskGrid(_envs(traced_map), 64, 1, np.random.default_rng(0))  # every step ends every episode
-    n = vec.obs_table.shape[1]
+    n = vec.obs_table.shape[0]
     for _ in range(50):
         assert not any(is_held_out(c, g, n) for c, g in zip(vec.cell, vec.goal))
         vec.step(np.zeros(64, dtype=np.int64))
@@ -52,16 +52,18 @@ def test_hindsight_transitions_are_real_transitions(traced_map):
         agent.step(k)
     b, filled = agent.buffer, agent.filled
     lookup = {}
-    for s in range(vec.obs_table.shape[1]):
-        lookup[tuple(np.delete(vec.obs_table[0, s], [2, 3]))] = s
-    goal_of = {tuple(xy): g for g, xy in enumerate(vec.goal_xy)}
+    for s in range(vec.obs_table.shape[0]):
+        lookup[tuple(np.delete(vec.obs_table[s], [2, 3]))] = s
+    n = vec.obs_table.shape[0]
+    goal_of = {tuple(xy): g for g, xy in enumerate(vec.env.goal_features(np.zeros(n, dtype=np.int64), np.arange(n)))}
     relabelled_terminals = 0
     for i in range(filled):
         s, t = lookup[tuple(np.delete(b["obs"][i], [2, 3]))], lookup[tuple(np.delete(b["next_obs"][i], [2, 3]))]
         goal = goal_of[tuple(b["obs"][i][2:4])]
-        assert vec.next_cell[0, s, b["action"][i]] == t
-        assert b["reward"][i] == pytest.approx(vec.reward[0, s, b["action"][i]] * agent.scale)
+        assert vec.next_cell[s, b["action"][i]] == t
+        assert b["reward"][i] == pytest.approx(vec.reward[s, b["action"][i]] * agent.scale)
         assert bool(b["terminated"][i]) == (t == goal)
+        np.testing.assert_array_equal(b["next_mask"][i], vec.valid[t])
         relabelled_terminals += bool(b["terminated"][i])
     assert relabelled_terminals > 40  # hindsight gives many goal-reaching transitions
 
