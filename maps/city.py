@@ -29,14 +29,59 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from .errors import InputError, short_repr
 from .fileio import atomic_path, read_bytes, require_file, write_bytes_atomic
 from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
+
+class _LazyModule:
+    """A module imported on its first attribute: trimesh costs about a second of imports, and
+    ``sinroute info`` of a city file sinroute wrote (:func:`city_summary`) needs none of it."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr):
+        import importlib
+
+        return getattr(importlib.import_module(self._name), attr)
+
+
+trimesh = _LazyModule("trimesh")
+
 CITY_FORMAT_VERSION = 1
 CITY_SUFFIXES = (".glb", ".ply", ".obj")
+
+
+def _summary(name, heights, num_faces, bounds_m, material_faces: dict, crs, origin, custom_materials,
+             report) -> dict:
+    """What :meth:`City.summary` says, from the parts of a city (shared with :func:`city_summary`)."""
+    heights = np.asarray(heights, dtype=float)
+    out = {
+        "kind": "city",
+        "name": name,
+        "num_buildings": int(len(heights)),
+        "num_faces": int(num_faces),
+        "bounds_m": np.round(np.asarray(bounds_m, dtype=float), 3).tolist(),
+        "height_m": (
+            {
+                "min": round(float(heights.min()), 3),
+                "median": round(float(np.median(heights)), 3),
+                "max": round(float(heights.max()), 3),
+            }
+            if len(heights)
+            else None
+        ),
+        "crs": crs,
+        "origin": None if origin is None else [float(v) for v in origin],
+        "materials": {str(n): int(c) for n, c in sorted(material_faces.items())},
+    }
+    if custom_materials:
+        out["custom_materials"] = {n: material_to_dict(m) for n, m in sorted(custom_materials.items())}
+    if report:
+        out["report"] = report
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,32 +168,9 @@ class City:
 
     def summary(self) -> dict:
         """JSON-ready description, as ``sinroute info`` prints it."""
-        heights = self.building_height_m
         names, counts = np.unique(self.face_material_names(), return_counts=True) if self.num_faces else ([], [])
-        out = {
-            "kind": "city",
-            "name": self.name,
-            "num_buildings": self.num_buildings,
-            "num_faces": self.num_faces,
-            "bounds_m": np.round(self.bounds_m, 3).tolist(),
-            "height_m": (
-                {
-                    "min": round(float(heights.min()), 3),
-                    "median": round(float(np.median(heights)), 3),
-                    "max": round(float(heights.max()), 3),
-                }
-                if len(heights)
-                else None
-            ),
-            "crs": self.crs,
-            "origin": None if self.origin is None else [float(v) for v in self.origin],
-            "materials": {str(n): int(c) for n, c in zip(names, counts)},
-        }
-        if self.custom_materials:
-            out["custom_materials"] = {n: material_to_dict(m) for n, m in sorted(self.custom_materials.items())}
-        if self.report:
-            out["report"] = self.report
-        return out
+        return _summary(self.name, self.building_height_m, self.num_faces, self.bounds_m, dict(zip(names, counts)),
+                        self.crs, self.origin, self.custom_materials, self.report)
 
     # ---- saving -------------------------------------------------------------------------
 
@@ -542,6 +564,104 @@ def _city_from_glb_scene(scene: trimesh.Scene, raw_fields, path: Path) -> City:
             parts.append((meshes[material], material, _run_length_decode(pairs)))
     heights = kwargs.pop("building_height_m")
     return _checked_city(path, city_from_parts, parts, heights, **kwargs)
+
+
+def city_summary(path: str | os.PathLike) -> dict:
+    """``load_city(path).summary()``, read without trimesh when ``path`` is a GLB file that
+    sinroute wrote (``sinroute info`` answers in a fraction of a second): the summary needs the
+    faces per material, the vertices' bounds and the sinroute fields, which the GLB's JSON and
+    binary chunks hold directly. Every check the full reader makes is made; a file this reader
+    does not recognise as sinroute's plain layout, or that fails a check, goes to the full
+    reader (:func:`load_city`), so that the answer and any error message are the same."""
+    path = require_file(path)
+    if path.suffix.lower() == ".glb":
+        try:
+            summary = _glb_summary(path, read_bytes(path))
+        except (InputError, ValueError, KeyError, TypeError, IndexError, OverflowError, RecursionError):
+            summary = None
+        if summary is not None:
+            return summary
+    return load_city(path).summary()
+
+
+_GLB_COMPONENTS = {5125: np.dtype("<u4"), 5126: np.dtype("<f4")}
+
+
+def _glb_summary(path: Path, data: bytes) -> dict | None:
+    """The summary of a GLB in the layout :meth:`City.save` writes (one triangle mesh per
+    material, POSITION float32 and uint32 indices, nodes without transforms); None otherwise."""
+    import struct
+
+    if len(data) < 28 or data[:4] != b"glTF":
+        return None
+    version, length = struct.unpack_from("<II", data, 4)
+    json_length, json_type = struct.unpack_from("<I4s", data, 12)
+    if version != 2 or length != len(data) or json_type != b"JSON" or 20 + json_length + 8 > len(data):
+        return None
+    gltf = json.loads(data[20:20 + json_length])
+    bin_length, bin_type = struct.unpack_from("<I4s", data, 20 + json_length)
+    binary = data[28 + json_length:28 + json_length + bin_length]
+    if bin_type != b"BIN\x00" or len(binary) != bin_length:
+        return None
+    scenes = gltf.get("scenes")
+    raw_fields = (scenes[gltf.get("scene", 0)].get("extras") or {}).get("sinroute_city") if scenes else None
+    if raw_fields is None:
+        return None
+    kwargs, fields = _city_fields(raw_fields, path, "sinroute_city entry of the extras")
+    runs = fields.get("face_building", {})
+    if not isinstance(runs, dict):
+        return None
+
+    def array(index: int, kind: str) -> np.ndarray:
+        accessor = gltf["accessors"][index]
+        view = gltf["bufferViews"][accessor["bufferView"]]
+        dtype = _GLB_COMPONENTS[accessor["componentType"]]
+        width = {"SCALAR": 1, "VEC3": 3}[accessor["type"]]
+        if accessor["type"] != kind or view.get("buffer", 0) != 0 or view.get("byteStride") not in (None, width * dtype.itemsize):
+            raise ValueError("not sinroute's layout")
+        start = view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
+        count = accessor["count"]
+        if start + count * width * dtype.itemsize > view.get("byteOffset", 0) + view["byteLength"] or \
+                view.get("byteOffset", 0) + view["byteLength"] > len(binary):
+            raise ValueError("accessor outside the buffer")
+        return np.frombuffer(binary, dtype=dtype, count=count * width, offset=start).reshape(count, width)
+
+    nodes = gltf.get("nodes", [])
+    if any(set(node) - {"name", "mesh"} for node in nodes) or len({n.get("mesh") for n in nodes}) != len(nodes):
+        return None  # transforms, children or a mesh used twice: the full reader decides
+    faces_of, lows, highs = {}, [], []
+    for node in nodes:
+        mesh = gltf["meshes"][node["mesh"]]
+        (primitive,) = mesh["primitives"]
+        if primitive.get("mode", 4) != 4 or set(primitive["attributes"]) != {"POSITION"}:
+            return None
+        vertices = array(primitive["attributes"]["POSITION"], "VEC3").astype(float)
+        indices = array(primitive["indices"], "SCALAR").ravel()
+        if len(indices) % 3 or mesh.get("name") != node.get("name") or node.get("name") in faces_of:
+            return None
+        check_mesh(vertices, indices.reshape(-1, 3).astype(np.int64))
+        if len(indices):
+            faces_of[node["name"]] = len(indices) // 3
+            used = vertices[np.unique(indices)]
+            lows.append(used.min(axis=0))
+            highs.append(used.max(axis=0))
+    materials = sorted(faces_of)
+    unknown = [m for m in materials if m not in kwargs["custom_materials"] and m not in MATERIALS]
+    if unknown or set(runs) - set(faces_of) and any(c for pairs in runs.values() for _, c in pairs):
+        return None
+    heights = kwargs["building_height_m"]
+    for material, count in faces_of.items():
+        pairs = runs.get(material, [])
+        if not (isinstance(pairs, list) and all(map(_is_run, pairs))) or sum(c for _, c in pairs) != count:
+            return None
+        if pairs and max(b for b, c in pairs if c) >= len(heights):
+            return None
+    num_faces = sum(faces_of.values())
+    if num_faces == 0:
+        return None
+    bounds = np.array([np.min(lows, axis=0), np.max(highs, axis=0)])
+    return _summary(kwargs["name"], heights, num_faces, bounds, faces_of, kwargs["crs"], kwargs["origin"],
+                    kwargs["custom_materials"], kwargs["report"])
 
 
 #: The layout of sinroute's PLY files, after the ``comment`` lines (vertex and face counts).

@@ -43,8 +43,8 @@ import torch
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, masked, mlp,
-                       run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, is_rough, masked,
+                       mlp, run_training)
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
@@ -56,7 +56,7 @@ AC_RANGES = {
     "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
     "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
-    "curriculum": ("float", 0.0, 1.0),
+    "curriculum": ("float", 0.0, 1.0), "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
 }
 
 
@@ -81,7 +81,12 @@ class ACConfig:
     frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); curriculum : share of training over which exploring starts move
     out from the goal to the whole grid (0: uniform from the start; see
-    :class:`planner.learning.VectorGrid`); mask_stays : never choose (nor bootstrap from) a
+    :class:`planner.learning.VectorGrid`); max_grad_norm : clip each network's gradient to this
+    norm before its Adam step (None: no clipping, as the paper; ``"auto"``: 1 on a rough map,
+    :func:`planner.learning.is_rough`, none elsewhere. On the LA ground grid, whose cells differ
+    by 20 moves' cost, the critic's squared TD errors without clipping blew the actor into
+    wandering in 3 seeds of 10; on the smooth paper map clipping at 1 slowed the critic so much
+    that 1 seed of 10 never found B); mask_stays : never choose (nor bootstrap from) a
     move that leaves the UAV in place (:func:`planner.learning.valid_moves`); checkpoint_every :
     episodes between checkpoints.
     """
@@ -106,12 +111,16 @@ class ACConfig:
     reward_scale: float | None = None
     curriculum: float = 0.0
     mask_stays: bool = True
+    max_grad_norm: float | str | None = "auto"
     checkpoint_every: int = 1000
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
             raise InputError("must be an environment config", key="env")
-        check_fields(self, AC_RANGES)
+        if self.max_grad_norm == "auto":
+            check_fields(self, {k: v for k, v in AC_RANGES.items() if k != "max_grad_norm"})
+        else:
+            check_fields(self, AC_RANGES)
         self.hidden = check_hidden(self.hidden)
         for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
             if getattr(self, key) not in allowed:
@@ -125,7 +134,7 @@ class ACConfig:
         """The paper's settings taken literally: gamma 0.96, its soft-update formula, raw (x, y),
         no entropy bonus; the rest as the defaults."""
         return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", normalize_signal=False,
-                           fourier=0, entropy_coef=0.0,
+                           fourier=0, entropy_coef=0.0, max_grad_norm=None,
                            entropy_coef_end=0.0),
                        **overrides)
 
@@ -144,6 +153,11 @@ class ACAgent(VectorAgent):
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate, foreach=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate,
                                                  foreach=True)
+
+    def adapt(self, config: ACConfig, env) -> ACConfig:
+        if config.max_grad_norm == "auto":
+            return replace(config, max_grad_norm=1.0 if is_rough(env.graph) else None)
+        return config
 
     @property
     def policy_network(self):
@@ -188,6 +202,8 @@ class ACAgent(VectorAgent):
         critic_loss = (eta ** 2).mean()
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
+        if c.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.critic.parameters(), c.max_grad_norm, foreach=True)
         self.critic_optimizer.step()
 
         log_pi = torch.log_softmax(logits, dim=-1)
@@ -204,6 +220,8 @@ class ACAgent(VectorAgent):
         actor_loss = actor_loss - entropy_coef * entropy.mean()
         self.actor_optimizer.zero_grad()
         actor_loss.backward()
+        if c.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.actor.parameters(), c.max_grad_norm, foreach=True)
         self.actor_optimizer.step()
         self._soft_update()
         return finished

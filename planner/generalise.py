@@ -1,8 +1,10 @@
 """A goal-conditioned planner: one policy for many (start, goal) pairs and many maps.
 
-The observation carries the goal, a local SINR patch and the serving station
-(``include_goal``, ``sinr_patch``, ``include_serving`` of :class:`planner.env.UavGridEnv`),
-so that the policy can act on maps and goals it has not seen. Training draws, for every
+The observation carries the goal as an offset from the UAV, a local SINR patch and, per move,
+whether it hands over or stays (``include_goal`` with ``relative_goal``, ``sinr_patch``,
+``move_features`` of :class:`planner.env.UavGridEnv`): nothing in it depends on the grid's
+size or on the number of stations, so one policy trained on several cities plans on maps and
+goals it has not seen, an InSite grid of another shape included. Training draws, for every
 episode, a map, a goal and a start at random (:class:`TaskGrid`) and runs the double-DQN
 agent of :mod:`planner.ddqn` on them, on the cost reward. Evaluation flies the greedy policy
 through ``UavGridEnv`` itself on held-out pairs and maps, against Dijkstra.
@@ -197,18 +199,29 @@ class HindsightDDQN(DDQNAgent):
 @dataclass
 class GeneraliseConfig:
     """A goal-conditioned run: the DDQN hyperparameters (``agent``), the observation extras and
-    the truncation of training episodes; ``agent.env`` only carries the observation flags."""
+    the truncation of training episodes; ``agent.env`` only carries the observation flags.
+    ``relative_goal`` and ``move_features`` (default) make the observation independent of the
+    grid and of the stations; ``include_serving`` (the station's one-hot) ties it to maps with
+    as many stations, and ``relative_goal=False`` (the absolute cell) to one grid size."""
 
     agent: DDQNConfig = field(default_factory=lambda: DDQNConfig(episodes=20_000, episode_steps=80, num_envs=16,
                                                                 exploration_fraction=0.3, buffer_size=100_000))
     sinr_patch: int = 1
-    include_serving: bool = True
+    include_serving: bool = False
+    relative_goal: bool = True
+    move_features: bool = True
     relabel: int = 4
+
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(include_goal=True, sinr_patch=self.sinr_patch, include_serving=self.include_serving,
+                         relative_goal=self.relative_goal, move_features=self.move_features)
 
 
 def _envs(maps: list[ChannelMap], config: GeneraliseConfig, start=None, goal=None) -> list[UavGridEnv]:
-    return [UavGridEnv(cm, start=start, goal=goal, include_goal=True, sinr_patch=config.sinr_patch,
-                       include_serving=config.include_serving) for cm in maps]
+    flags = config.env_config()
+    return [UavGridEnv(cm, start=start, goal=goal, include_goal=True, sinr_patch=flags.sinr_patch,
+                       include_serving=flags.include_serving, relative_goal=flags.relative_goal,
+                       move_features=flags.move_features) for cm in maps]
 
 
 def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run: str | Path,
@@ -218,8 +231,7 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
     from tqdm.auto import tqdm
 
     run = prepare_output_dir(run, what="run folder")
-    agent_config = replace(config.agent, env=EnvConfig(include_goal=True, sinr_patch=config.sinr_patch,
-                                                       include_serving=config.include_serving))
+    agent_config = replace(config.agent, env=config.env_config())
     rng = seed_everything(agent_config.seed)
     vec = TaskGrid(_envs(maps, config), agent_config.num_envs, agent_config.episode_steps, rng)
     agent = HindsightDDQN(agent_config, vec, relabel=config.relabel)  # shares vec's generator
@@ -244,15 +256,18 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
 
 
 def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple], max_steps: int = 200) -> dict:
-    """Success rate and optimality gaps of a goal-conditioned policy on (start, goal) pairs."""
-    _, env_flags, act, obs_dim = load_policy(run)
+    """Success rate and optimality gaps of a goal-conditioned policy on (start, goal) pairs of
+    ``channel_map`` (of any size when the policy's observation is relative)."""
+    _, flags, act, obs_dim = load_policy(run)
 
     gaps, reached = [], 0
     for start, goal in pairs:
-        env = UavGridEnv(channel_map, start=start, goal=goal, include_goal=True, sinr_patch=env_flags.sinr_patch,
-                         include_serving=env_flags.include_serving)
+        env = UavGridEnv(channel_map, start=start, goal=goal, include_goal=True, sinr_patch=flags.sinr_patch or 0,
+                         include_serving=flags.include_serving, relative_goal=flags.relative_goal,
+                         move_features=bool(flags.move_features))
         if env.observation_space.shape[0] != obs_dim:
-            raise InputError("the policy's observation does not fit this map (grid or stations differ)")
+            raise InputError("the policy's observation does not fit this map: it was trained with the absolute "
+                             "position or the stations' one-hot, on another grid or number of stations")
         path = greedy_rollout(env, act, max_steps)
         metrics = path_metrics(env.graph, path, goal)
         best = env.graph.path_cost_s([env.graph.index(*c) for c in optimal_path(env.graph, start, goal)])
@@ -264,14 +279,18 @@ def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple],
             "p90_gap": float(np.quantile(gaps, 0.9)) if gaps else None}
 
 
-def held_out_pairs(nx: int, ny: int, count: int, rng: np.random.Generator, min_moves: int = 5) -> list[tuple]:
-    """``count`` (start, goal) pairs, at least ``min_moves`` apart, that training never draws."""
+def held_out_pairs(nx: int, ny: int, count: int, rng: np.random.Generator, min_moves: int = 5,
+                   open_cells: np.ndarray | None = None) -> list[tuple]:
+    """``count`` (start, goal) pairs, at least ``min_moves`` apart, that training never draws,
+    both in ``open_cells`` ((ny, nx) bool; default: every cell)."""
     pairs = []
     for _ in range(1000 * count):  # about one draw in 5 * 2 is kept on a 20 x 20 grid
         if len(pairs) == count:
             break
         a = (int(rng.integers(nx)), int(rng.integers(ny)))
         b = (int(rng.integers(nx)), int(rng.integers(ny)))
+        if open_cells is not None and not (open_cells[a[1], a[0]] and open_cells[b[1], b[0]]):
+            continue
         index_a, index_b = a[1] * nx + a[0], b[1] * nx + b[0]
         if abs(a[0] - b[0]) + abs(a[1] - b[1]) >= min_moves and is_held_out(index_a, index_b, nx * ny):
             pairs.append((a, b))

@@ -88,8 +88,7 @@ class EnvConfig:
         if self.sinr_patch is not None and self.move_features is not None:
             return self
         channel_map = channel_map if channel_map is not None else ChannelMap.load(self.channel_map)
-        graph = GridGraph(channel_map, CostWeights(**self.weights) if self.weights else None)
-        rough = float(np.mean(graph.blocked | (graph.serving < 0))) >= LOCAL_FEATURES_SHARE
+        rough = is_rough(GridGraph(channel_map, CostWeights(**self.weights) if self.weights else None))
         return replace(self, sinr_patch=(1 if rough else 0) if self.sinr_patch is None else self.sinr_patch,
                        move_features=rough if self.move_features is None else self.move_features)
 
@@ -120,6 +119,13 @@ LOCAL_FEATURES_SHARE = 0.02
 #: goal, and never before 100 steps (:func:`auto_episode_steps`).
 EPISODE_STEPS_PER_MOVE = 2.5
 MIN_EPISODE_STEPS = 100
+
+
+def is_rough(graph: GridGraph) -> bool:
+    """Whether at least ``LOCAL_FEATURES_SHARE`` of the map's cells are inside buildings or reached
+    by no station: where the defaults that adapt to the map change (:meth:`EnvConfig.resolved`,
+    the actor-critic's ``max_grad_norm``)."""
+    return float(np.mean(graph.blocked | (graph.serving < 0))) >= LOCAL_FEATURES_SHARE
 
 
 def auto_episode_steps(env: UavGridEnv) -> int:
@@ -350,10 +356,14 @@ class VectorAgent:
                              config.exploring_starts, self.rng, curriculum=getattr(config, "curriculum", 0.0))
         else:
             self.rng = vec.rng
-        self.config = config
+        self.config = self.adapt(config, vec.env)
         self.vec = vec
         self.scale = reward_scale_of(vec.env, config.reward_scale)
         self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
+
+    def adapt(self, config, env: UavGridEnv):
+        """``config`` with the agent's own settings left to the map decided (none here)."""
+        return config
 
     def random_state(self) -> dict:
         return {"rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}

@@ -1,7 +1,11 @@
 #!/usr/bin/env python
 """Goal-conditioned planner: train on many (start, goal) pairs over several procedural cities,
 then report the success rate and the optimality gap on pairs it never trained on, on the
-training cities and on cities it never saw.
+training cities, on cities it never saw, on an unseen city traced on a grid of another size
+(30 x 24 cells of 8 m) and on a real InSite export of another shape and station count (the
+DeepMIMO LA ground grid at every 4th receiver, 21 x 15 cells, 3 stations, 54 % of it without
+coverage). The policy's observation (goal offset, SINR patch, move features) does not depend on
+the grid's size or the stations.
 
     python scripts/bench_generalisation.py [--train-seeds 0,1,2,3] [--test-seeds 10,11] [--episodes 20000]
 """
@@ -25,6 +29,9 @@ def main(argv=None) -> int:
     parser.add_argument("--pairs", type=int, default=200, help="held-out pairs per map")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/bench_generalisation")
+    parser.add_argument("--insite", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "insite"
+                                                / "jmoraispk__DeepMIMO" / "la_3p5ghz"),
+                        help="an InSite export to evaluate on ('' for none)")
     args = parser.parse_args(argv)
 
     from maps.procedural import procedural_city
@@ -40,6 +47,16 @@ def main(argv=None) -> int:
 
     train_maps = {int(s): city_map(int(s)) for s in args.train_seeds.split(",")}
     test_maps = {int(s): city_map(int(s)) for s in args.test_seeds.split(",")}
+    other_maps = {}
+    unseen = int(args.test_seeds.split(",")[0])
+    grid = replace(scenario.grid, nx=30, ny=24, cell_m=8.0)
+    other_maps[f"unseen city seed {unseen}, 30 x 24 cells of 8 m"] = trace(
+        procedural_city("pisa-like", seed=unseen), replace(scenario, grid=grid), progress=False)
+    if args.insite:
+        from raytrace.insite import import_insite
+
+        la = import_insite(args.insite).subsample(4)
+        other_maps[f"InSite {Path(args.insite).name} every 4, {la.nx} x {la.ny}, {la.num_tx} stations"] = la
     config = GeneraliseConfig()
     config = replace(config, agent=replace(config.agent, episodes=args.episodes, seed=args.seed))
     summary = train_goal_conditioned(config, list(train_maps.values()), out, progress=True)
@@ -47,16 +64,17 @@ def main(argv=None) -> int:
           f"(training success {100 * summary['training_success_rate']:.1f} %)")
     rng = np.random.default_rng(1234)
     results = {}
-    print(f"{'map':28} {'pairs':>5} {'success':>8} {'median gap':>10} {'p90 gap':>8}")
-    for label, maps in (("training city", train_maps), ("unseen city", test_maps)):
-        for seed, cm in maps.items():
-            pairs = held_out_pairs(cm.nx, cm.ny, args.pairs, rng)
-            r = evaluate_pairs(out, cm, pairs)
-            results[f"{label} seed {seed}"] = r
-            gap = "-" if r["median_gap"] is None else f"{100 * r['median_gap']:.2f} %"
-            p90 = "-" if r["p90_gap"] is None else f"{100 * r['p90_gap']:.1f} %"
-            print(f"{label + ' seed ' + str(seed):28} {r['pairs']:5d} {100 * r['success_rate']:7.1f}% {gap:>10} {p90:>8}")
-    print("No imported InSite map is evaluated: the policy's observation is tied to one grid size.")
+    named = {f"training city seed {k}": cm for k, cm in train_maps.items()}
+    named.update({f"unseen city seed {k}": cm for k, cm in test_maps.items()})
+    named.update(other_maps)
+    print(f"{'map':52} {'pairs':>5} {'success':>8} {'median gap':>10} {'p90 gap':>8}")
+    for label, cm in named.items():
+        pairs = held_out_pairs(cm.nx, cm.ny, args.pairs, rng)
+        r = evaluate_pairs(out, cm, pairs)
+        results[label] = r
+        gap = "-" if r["median_gap"] is None else f"{100 * r['median_gap']:.2f} %"
+        p90 = "-" if r["p90_gap"] is None else f"{100 * r['p90_gap']:.1f} %"
+        print(f"{label:52} {r['pairs']:5d} {100 * r['success_rate']:7.1f}% {gap:>10} {p90:>8}", flush=True)
     (out / "bench_generalisation.json").write_text(json.dumps({"training": summary, "evaluation": results}, indent=2) + "\n")
     return 0
 

@@ -210,9 +210,9 @@ def cmd_info(args) -> int:
 
         summary = ChannelMap.load(path).summary()
     else:
-        from maps.city import load_city
+        from maps.city import city_summary
 
-        summary = load_city(path).summary()
+        summary = city_summary(path)
     _emit({"file": str(path), **summary})
     return 0
 
@@ -362,7 +362,9 @@ def cmd_plan(args) -> int:
         raise InputError("only with --method policy", key="--policy")
     if args.method != "vi":
         _refuse(args, ("reward", "gamma", "goal_bonus", "max_steps"), "these options set up --method vi")
-    protect_inputs(files=[args.channels, Path(args.policy) / "policy.pt" if args.policy else None])
+    policy_file = None if not args.policy else (Path(args.policy) if Path(args.policy).is_file()
+                                                else Path(args.policy) / "policy.pt")
+    protect_inputs(files=[args.channels, policy_file])
     json_out = _out_suffix(args.json, (".json",), "--json", stdout=True) if args.json else None
     png_out = _out_suffix(args.png, (".png",), "--png", stdout=True) if args.png else None
     _stdout_outputs(json_out, png_out)
@@ -371,10 +373,29 @@ def cmd_plan(args) -> int:
     extra = {}
     if args.method == "policy":
         if not args.policy:
-            raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train')", key="--policy")
-        from planner.learning import greedy_rollout, load_policy
+            raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train', or a "
+                             "Stable-Baselines3 model .zip)", key="--policy")
+        from planner.learning import EnvConfig, greedy_rollout, load_policy
+        from planner.sb3 import is_sb3_zip, load_sb3_policy, observation_options
 
-        algo, env_config, act, obs_dim = load_policy(args.policy)
+        if is_sb3_zip(args.policy):
+            family, obs_dim, num_actions, act = load_sb3_policy(args.policy)
+            if num_actions != graph.num_actions:
+                raise InputError(f"the model has {num_actions} actions; this map's env has {graph.num_actions}",
+                                 source=args.policy)
+            options = observation_options(obs_dim, graph.layered)
+            start = graph.check_cell(args.start or graph.default_cells()[0], "--start")
+            goal = graph.check_cell(args.goal or graph.default_cells()[1], "--goal")
+            from planner.env import UavGridEnv
+
+            env = UavGridEnv(channel_map, start=start, goal=goal, weights=graph.weights, **options)
+            path = greedy_rollout(env, act, EnvConfig().max_episode_steps)
+            extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options}
+            method = f"policy:sb3-{family}"
+            algo = None
+        else:
+            algo, env_config, act, obs_dim = load_policy(args.policy)
+    if args.method == "policy" and algo is not None:
         start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
         goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
         env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
@@ -385,7 +406,7 @@ def cmd_plan(args) -> int:
         path = greedy_rollout(env, act, env_config.max_episode_steps)
         extra = {"policy": str(args.policy), "algo": algo}
         method = f"policy:{algo}"
-    else:
+    elif args.method != "policy":
         default_start, default_goal = graph.default_cells()
         start = graph.check_cell(args.start or default_start, "--start")
         goal = graph.check_cell(args.goal or default_goal, "--goal")
@@ -764,7 +785,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "start's altitude, ties by SINR; fixed-altitude: least cost with every horizontal move at the "
                         "start's altitude; best-altitude: the best such single altitude; policy: greedy roll-out of a "
                         "trained run (--policy); vi: value iteration on --reward")
-    p.add_argument("--policy", metavar="RUN", help="training run folder, for --method policy")
+    p.add_argument("--policy", metavar="RUN", help="training run folder or a Stable-Baselines3 model .zip (DQN, "
+                   "PPO, A2C on observation xy or fourier), for --method policy")
     p.add_argument("--reward", choices=["cost", "paper"], help="reward of --method vi (default paper)")
     p.add_argument("--gamma", type=_float_range(0.0, 1.0, low_open=True),
                    help="discount of --method vi, in (0, 1] (default the paper's 0.96)")

@@ -176,3 +176,37 @@ def test_help_and_import_planner_load_no_heavy_module():
     assert loaded == "[]"
     code = "import planner, gymnasium; print(planner.ENV_ID in gymnasium.registry)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "True"
+
+
+def test_info_of_a_city_sinroute_wrote_needs_no_trimesh_and_says_what_the_full_reader_says(tmp_path):
+    """``sinroute info city.glb`` reads sinroute's own GLB layout without trimesh (about a second
+    of imports); the summary equals the full reader's, and a file the fast path does not take
+    (foreign, damaged) gets the full reader's answer or error (issue 17)."""
+    import subprocess
+    import sys
+
+    from dataclasses import replace
+
+    from maps.city import city_summary, load_city
+    from maps.materials import MATERIALS
+    from maps.procedural import procedural_city
+
+    city = procedural_city("pisa-like", seed=3)
+    city.save(tmp_path / "a.glb")
+    custom = replace(city, custom_materials={"glass_x": replace(MATERIALS["glass"], name="glass_x")},
+                     materials=tuple("glass_x" if m == city.materials[-1] else m for m in city.materials))
+    custom.save(tmp_path / "b.glb")
+    for name in ("a.glb", "b.glb"):
+        assert city_summary(tmp_path / name) == load_city(tmp_path / name).summary()
+    code = (f"import sys; from sinroute.cli import main; main(['info', {str(tmp_path / 'a.glb')!r}]); "
+            "print('trimesh' in sys.modules, file=sys.stderr)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stderr.strip().endswith("False") and '"num_faces"' in result.stdout
+    # damaged: the fast path declines and the full reader names the file
+    data = (tmp_path / "a.glb").read_bytes()
+    (tmp_path / "cut.glb").write_bytes(data[: len(data) // 2])
+    with pytest.raises(Exception) as fast:
+        city_summary(tmp_path / "cut.glb")
+    with pytest.raises(Exception) as full:
+        load_city(tmp_path / "cut.glb")
+    assert str(fast.value) == str(full.value) and "cut.glb" in str(fast.value)

@@ -18,7 +18,9 @@ def channel_map():
 
 OPTIONS = [{}, {"include_goal": True, "sinr_patch": 1, "include_serving": True}, {"reward": "paper"},
            {"exploring_starts": 0.5, "observation": "fourier", "fourier_frequencies": 4, "reward_scale": 0.2,
-            "render_mode": "rgb_array"}]
+            "render_mode": "rgb_array"},
+           {"include_goal": True, "relative_goal": True, "sinr_patch": 1, "move_features": True,
+            "observation": "fourier", "fourier_frequencies": 2}]
 
 
 @pytest.mark.parametrize("kwargs", OPTIONS)

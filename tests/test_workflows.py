@@ -69,3 +69,23 @@ def test_workflow_compare_synthetic_real(tmp_path):
     for name in ("synth.npz", "real.npz", "channels/metrics.json", "plans/report.md", "plans/metrics.json"):
         assert (out / name).is_file(), name
     assert ChannelMap.load(out / "synth.npz").nx == ChannelMap.load(out / "real.npz").nx == 21
+
+
+def test_workflow_train_on_insite_every_4_reaches_b_with_the_defaults(tmp_path):
+    """Issue 16: the DeepMIMO LA ground grid at every 4th receiver (21 x 15 cells, 54 % of them
+    without coverage), default episodes and seed 0: both agents reach B. The 10-seed figures are
+    scripts/bench_learning.py --maps la4; here only bounds, since a training's float path differs
+    between CPUs."""
+    out = tmp_path / "train4"
+    done = _script("workflow_train_on_insite.py", LA, "--every", "4", "--out", out)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    for algo in ("ac", "ddqn"):
+        run = summary["runs"][algo]
+        assert run["reached"], (algo, run)
+        assert 0.0 <= run["optimality_gap"] <= 0.25, (algo, run)
+        assert run["train_seconds"] < 240
+        config = json.loads((out / algo / "config.json").read_text())
+        # the map is rough (cells without coverage): the agents see around them, decided from the map
+        assert config["env"]["sinr_patch"] == 1 and config["env"]["move_features"] is True
+        assert config["episode_steps"] >= 100
