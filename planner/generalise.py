@@ -255,9 +255,11 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
     return summary
 
 
-def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple], max_steps: int = 200) -> dict:
+def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple], max_steps: int = 200,
+                   *, loop_guard: bool = True) -> dict:
     """Success rate and optimality gaps of a goal-conditioned policy on (start, goal) pairs of
-    ``channel_map`` (of any size when the policy's observation is relative)."""
+    ``channel_map`` (of any size when the policy's observation is relative), flown with or
+    without the loop guard of :func:`planner.learning.greedy_rollout`."""
     _, flags, act, obs_dim = load_policy(run)
 
     gaps, reached = [], 0
@@ -268,7 +270,7 @@ def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple],
         if env.observation_space.shape[0] != obs_dim:
             raise InputError("the policy's observation does not fit this map: it was trained with the absolute "
                              "position or the stations' one-hot, on another grid or number of stations")
-        path = greedy_rollout(env, act, max_steps)
+        path = greedy_rollout(env, act, max_steps, loop_guard=loop_guard)
         metrics = path_metrics(env.graph, path, goal)
         best = env.graph.path_cost_s([env.graph.index(*c) for c in optimal_path(env.graph, start, goal)])
         if metrics["reached"]:

@@ -67,14 +67,16 @@ def main(argv=None) -> int:
     named = {f"training city seed {k}": cm for k, cm in train_maps.items()}
     named.update({f"unseen city seed {k}": cm for k, cm in test_maps.items()})
     named.update(other_maps)
-    print(f"{'map':52} {'pairs':>5} {'success':>8} {'median gap':>10} {'p90 gap':>8}")
+    print(f"{'map':52} {'pairs':>5} {'success':>8} {'median gap':>10} {'p90 gap':>8} {'success, no guard':>17}")
     for label, cm in named.items():
         pairs = held_out_pairs(cm.nx, cm.ny, args.pairs, rng)
         r = evaluate_pairs(out, cm, pairs)
+        r["without_loop_guard"] = evaluate_pairs(out, cm, pairs, loop_guard=False)
         results[label] = r
         gap = "-" if r["median_gap"] is None else f"{100 * r['median_gap']:.2f} %"
         p90 = "-" if r["p90_gap"] is None else f"{100 * r['p90_gap']:.1f} %"
-        print(f"{label:52} {r['pairs']:5d} {100 * r['success_rate']:7.1f}% {gap:>10} {p90:>8}", flush=True)
+        raw = 100 * r["without_loop_guard"]["success_rate"]
+        print(f"{label:52} {r['pairs']:5d} {100 * r['success_rate']:7.1f}% {gap:>10} {p90:>8} {raw:16.1f}%", flush=True)
     (out / "bench_generalisation.json").write_text(json.dumps({"training": summary, "evaluation": results}, indent=2) + "\n")
     return 0
 
