@@ -67,6 +67,10 @@ SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5)),
 #: teaches, kept short so that the demo stays under two minutes.
 PAPER_REWARD_EPISODES = {"ac": 3000, "ddqn": 1500}
 
+GUARD_NOTE = ("'yes (loop guard)': the learned policy reaches B only because its greedy rollout never enters "
+              "a cell twice while another move is left (every move costs time, so no optimal plan does); "
+              "flown by its argmax alone it goes back and forth short of B (evaluation.json: without_loop_guard).")
+
 PAPER_NOTE = (
     "The paper's rows come from its own channels (Wireless InSite over real Pisa, with reflections and "
     "diffraction) and its reward (SINR over residual distance); ours from sinroute's trace of the procedural "
@@ -79,6 +83,20 @@ def _number(value, digits: int) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 
+def _reaches(plan) -> str:
+    """'yes', 'no', or 'yes (loop guard)' for a learned policy that reaches B only because its
+    greedy rollout never re-enters a cell (:func:`planner.learning.greedy_rollout`)."""
+    if not plan.metrics["reached"]:
+        return "no"
+    return "yes (loop guard)" if (plan.provenance or {}).get("needs_loop_guard") else "yes"
+
+
+def _needs_guard(evaluation: dict) -> bool:
+    """Whether the policy reaches B only with the loop guard."""
+    return bool(evaluation["metrics"]["reached"]
+                and not evaluation["metrics"].get("without_loop_guard", {}).get("reached", True))
+
+
 def format_table(plans: dict) -> str:
     """Markdown table of plan metrics, the paper's Table II columns first."""
     lines = ["| Model | Average SINR (dB) | Handovers | Distance (km) | Min SINR (dB) | Flight time (s) | Outage "
@@ -88,7 +106,7 @@ def format_table(plans: dict) -> str:
         m = plan.metrics
         lines.append(f"| {name} | {_number(m['avg_sinr_db'], 3)} | {m['handovers']} | {m['distance_km']:.2f} | "
                      f"{_number(m['min_sinr_db'], 3)} | {m['flight_time_s']:.0f} | {m['outage_fraction']:.2f} | "
-                     f"{m['cost']:.1f} | {'yes' if m['reached'] else 'no'} |")
+                     f"{m['cost']:.1f} | {_reaches(plan)} |")
     return "\n".join(lines)
 
 
@@ -107,7 +125,7 @@ def format_table_3d(plans: dict) -> str:
         m = plan.metrics
         lines.append(f"| {name} | {_altitudes_text(plan)} | {100 * m['outage_fraction']:.0f} % | "
                      f"{_number(m['min_sinr_db'], 2)} | {_number(m['avg_sinr_db'], 2)} | {m['handovers']} | "
-                     f"{m['flight_time_s']:.0f} | {m['cost']:.1f} | {'yes' if m['reached'] else 'no'} |")
+                     f"{m['flight_time_s']:.0f} | {m['cost']:.1f} | {_reaches(plan)} |")
     return "\n".join(lines)
 
 
@@ -230,6 +248,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
             plans[label] = make_plan(graph, label, start, goal, [tuple(c) for c in evaluations[key]["path"]],
                                      provenance={"run": str(out / key), "seed": seed,
                                                  "episodes": evaluations[key]["episodes"],
+                                                 "needs_loop_guard": _needs_guard(evaluations[key]),
                                                  "sinroute_version": __version__})
             save_plan(plans[label], f"plan_{key}.json")
             written.append(f"{key}/")
@@ -239,6 +258,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
                                         [tuple(c) for c in evaluations[key]["path"]],
                                         provenance={"run": str(out / key), "seed": seed,
                                                     "episodes": evaluations[key]["episodes"],
+                                                    "needs_loop_guard": _needs_guard(evaluations[key]),
                                                     "sinroute_version": __version__})
             written.append(f"{key}/")
     for name, plan in plans_3d.items():
@@ -343,7 +363,8 @@ def _report(scenario, realistic, city, channel_map, layered, start, goal, table:
             gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
             lines += [f"`{key}/` ({AGENT_NAMES[evaluation['algo']]}): {evaluation['episodes']} episodes in "
                       f"{evaluation['train_seconds']:.0f} s (seed {evaluation['seed']}); the greedy policy reaches B: "
-                      f"{m['reached']}, cost gap to the exact optimum {gap}.", "",
+                      f"{m['reached']}{' (only with the loop guard)' if _needs_guard(evaluation) else ''}, "
+                      f"cost gap to the exact optimum {gap}.", "",
                       f"![{key} learning curve]({key}/learning_curve.png)", ""]
     else:
         lines += ["The agents were not trained in this run (`--no-train`).", ""]
@@ -351,7 +372,7 @@ def _report(scenario, realistic, city, channel_map, layered, start, goal, table:
     lines += [
         "### Residual distance to the destination (cf. Fig. 7)", "", "![Fig. 7](fig7_residual_distance.png)", "",
         "### SINR along each path (cf. Fig. 8)", "", "![Fig. 8](fig8_sinr_along_path.png)", "",
-        "### Table II", "", table, "", PAPER_NOTE, "",
+        "### Table II", "", table, "", PAPER_NOTE, "", GUARD_NOTE, "",
         "The paper's reward as written: value iteration finds its true optimum. "
         + " ".join(f"{name}: {'reaches B' if plans[name].metrics['reached'] else 'does not reach B'} "
                    f"({plans[name].metrics['num_moves']} moves, {plans[name].metrics['distance_km']:.2f} km)."
