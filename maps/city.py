@@ -32,23 +32,11 @@ import numpy as np
 
 from .errors import InputError, short_repr
 from .fileio import atomic_path, read_bytes, require_file, write_bytes_atomic
+from .lazy import LazyModule
 from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
 
-class _LazyModule:
-    """A module imported on its first attribute: trimesh costs about a second of imports, and
-    ``sinroute info`` of a city file sinroute wrote (:func:`city_summary`) needs none of it."""
-
-    def __init__(self, name: str):
-        self._name = name
-
-    def __getattr__(self, attr):
-        import importlib
-
-        return getattr(importlib.import_module(self._name), attr)
-
-
-trimesh = _LazyModule("trimesh")
+trimesh = LazyModule("trimesh")  # imported on first use: city_summary needs none of it
 
 CITY_FORMAT_VERSION = 1
 CITY_SUFFIXES = (".glb", ".ply", ".obj")

@@ -11,12 +11,15 @@ import math
 from dataclasses import dataclass
 from functools import lru_cache
 
+import re
+
 import numpy as np
-import pyproj
-import shapely
-from shapely.geometry import Polygon, box
 
 from .errors import InputError
+from .lazy import LazyModule
+
+pyproj = LazyModule("pyproj")
+shapely = LazyModule("shapely")
 
 WGS84 = "EPSG:4326"
 
@@ -39,8 +42,16 @@ def transformer(src: str, dst: str) -> pyproj.Transformer:
     return pyproj.Transformer.from_crs(src, dst, always_xy=True)
 
 
+_WGS84_UTM = re.compile(r"EPSG:32[67](0[1-9]|[1-5][0-9]|60)")
+
+
 def check_crs(crs: str, *, key: str = "--crs") -> str:
-    """Normalise a CRS string ("EPSG:32632", "urn:ogc:def:crs:EPSG::32632", ...) or fail clearly."""
+    """Normalise a CRS string ("EPSG:32632", "urn:ogc:def:crs:EPSG::32632", ...) or fail clearly.
+
+    The WGS 84 UTM zones sinroute places cities in (EPSG:32601-32660 north, 32701-32760 south)
+    are known without asking pyproj."""
+    if isinstance(crs, str) and _WGS84_UTM.fullmatch(crs):
+        return crs
     try:
         parsed = pyproj.CRS.from_user_input(crs)
     except pyproj.exceptions.CRSError:
@@ -113,8 +124,10 @@ class Window:
         lon0, lat0, lon1, lat1 = self.bbox
         return ((lon0 + lon1) / 2, (lat0 + lat1) / 2)
 
-    def polygon_in(self, frame: LocalFrame) -> Polygon:
+    def polygon_in(self, frame: LocalFrame) -> "shapely.Polygon":
         """The window as a polygon in the local frame [m]."""
+        from shapely.geometry import box
+
         if self.center is not None:
             cx, cy = frame.from_crs(WGS84, [self.center[0]], [self.center[1]])
             half = self.size_m / 2

@@ -192,3 +192,21 @@ def test_a_real_city_traces_and_keeps_its_place_on_earth():
     # 10 m buildings between 5 m stations and 20 m receivers block some links, not all
     blocked = np.isneginf(channel_map.rx_power_dbm)
     assert 0 < blocked.mean() < 1
+
+
+def test_the_utm_zones_known_without_pyproj_are_the_ones_pyproj_knows():
+    """check_crs answers the WGS 84 UTM zones (EPSG:32601-32660, 32701-32760) without importing
+    pyproj (sinroute info of a city stays light); pyproj agrees on every one, and the codes
+    around them still go to pyproj."""
+
+    import pyproj
+
+    from maps.geo import _WGS84_UTM, check_crs
+
+    for code in list(range(32601, 32661)) + list(range(32701, 32761)):
+        crs = f"EPSG:{code}"
+        assert _WGS84_UTM.fullmatch(crs) and check_crs(crs) == crs
+        assert "UTM zone" in pyproj.CRS.from_user_input(crs).name
+    for outside in ("EPSG:32600", "EPSG:32661", "EPSG:32700", "EPSG:32761", "EPSG:326010"):
+        assert not _WGS84_UTM.fullmatch(outside)
+    assert check_crs("EPSG:4326") == "EPSG:4326"

@@ -199,7 +199,7 @@ def test_info_of_a_city_sinroute_wrote_needs_no_trimesh_and_says_what_the_full_r
     for name in ("a.glb", "b.glb"):
         assert city_summary(tmp_path / name) == load_city(tmp_path / name).summary()
     code = (f"import sys; from sinroute.cli import main; main(['info', {str(tmp_path / 'a.glb')!r}]); "
-            "print('trimesh' in sys.modules, file=sys.stderr)")
+            "print('trimesh' in sys.modules or 'pyproj' in sys.modules, file=sys.stderr)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stderr.strip().endswith("False") and '"num_faces"' in result.stdout
     # damaged: the fast path declines and the full reader names the file
