@@ -87,7 +87,7 @@ class ACConfig:
     by 20 moves' cost, the critic's squared TD errors without clipping blew the actor into
     wandering in 3 seeds of 10; on the smooth paper map clipping at 1 slowed the critic so much
     that 1 seed of 10 never found B); mask_stays : never choose (nor bootstrap from) a
-    move that leaves the UAV in place (:func:`planner.learning.valid_moves`); checkpoint_every :
+    move that leaves the UAV in place (:func:`planner.env.valid_moves`); checkpoint_every :
     episodes between checkpoints.
     """
 

@@ -55,7 +55,7 @@ class DDQNConfig:
     curriculum : share of training over which exploring starts move out from the goal to the
     whole grid (0: uniform from the start; see :class:`planner.learning.VectorGrid`);
     mask_stays : never choose (nor bootstrap from) a move that leaves the UAV in place
-    (:func:`planner.learning.valid_moves`); checkpoint_every : episodes between checkpoints.
+    (:func:`planner.env.valid_moves`); checkpoint_every : episodes between checkpoints.
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)

@@ -82,6 +82,19 @@ _PATCH_RANGE_DB = (-20.0, 30.0)
 GOAL_OFFSET_SCALE = 16.0
 
 
+def valid_moves(next_cell: np.ndarray) -> np.ndarray:
+    """(cells, actions) bool from a table of next cells (indices): True for the moves that leave
+    the cell.
+
+    A move off the grid or into a building leaves the UAV in place at a cost and is never part
+    of an optimal plan, so the agents (``mask_stays``) and every greedy rollout choose among the
+    others (invalid-action masking, Huang and Ontanon 2022); a cell walled in on every side keeps
+    all its moves so that a choice is always left."""
+    valid = next_cell != np.arange(len(next_cell))[:, None]
+    valid[~valid.any(axis=1)] = True
+    return valid
+
+
 class UavGridEnv(gym.Env):
     """See the module docstring."""
 
@@ -173,8 +186,13 @@ class UavGridEnv(gym.Env):
         self.observation_space = spaces.Box(low, 1.0, shape=(size,), dtype=np.float32)
         self.action_space = spaces.Discrete(self.graph.num_actions)
         self._patch_db = self._padded_sinr()
-        self._move_table = self._moves() if self.move_features else None
         self.P = self._transition_model()
+        # the cells the moves reach, the goal's included (P keeps the UAV at its goal, terminated)
+        next_cells = np.array([[self.next_cell(s, a) for a in range(self.graph.num_actions)]
+                               for s in range(self.graph.num_cells)], dtype=np.int64).reshape(-1, self.graph.num_actions)
+        #: (num_cells, num_actions) bool: the moves that leave each cell (:func:`valid_moves`)
+        self.valid_moves = valid_moves(next_cells)
+        self._move_table = self._moves(next_cells) if self.move_features else None
         self._cell = self.graph.index(*self.start)
         goal_index = self.graph.index(*self.goal)
         #: Cells an exploring start may begin in: open (not inside a building), not the goal.
@@ -227,13 +245,13 @@ class UavGridEnv(gym.Env):
         scaled = (np.clip(self.graph.channel_map.sinr_db_layers, low, high) - low) / (high - low)
         return np.pad(scaled, ((0, 0), (r, r), (r, r)), constant_values=0.0)  # [nz, ny + 2r, nx + 2r]
 
-    def _normalised(self, *cell: int) -> list[float]:
-        """The cell's coordinates in [0, 1] (ix, iy, and iz on a layered map)."""
-        ix, iy = cell[0], cell[1]
-        out = [ix / max(self.graph.nx - 1, 1), iy / max(self.graph.ny - 1, 1)]
-        if self.graph.layered:
-            out.append((cell[2] if len(cell) > 2 else 0) / max(self.graph.nz - 1, 1))
-        return out
+    def _scaled(self, cells) -> np.ndarray:
+        """(..., position_dim) float64: the cells' (indices) coordinates in [0, 1], ix / (nx - 1),
+        iy / (ny - 1), and iz / (nz - 1) on a layered map."""
+        graph = self.graph
+        xyz = graph.xyz(np.asarray(cells))
+        scaled = [v / max(n - 1, 1) for v, n in zip(xyz, (graph.nx, graph.ny, graph.nz))]
+        return np.stack(scaled[: self.position_dim], axis=-1)
 
     @property
     def goal_slice(self) -> slice:
@@ -247,35 +265,25 @@ class UavGridEnv(gym.Env):
         """(..., position_dim) float32: what the goal slice holds for UAV cells ``cells`` and goal
         cells ``goals`` (indices, broadcast): the normalised goal, or with ``relative_goal`` each
         axis' offset d [moves] as d / (|d| + 16)."""
-        gx, gy, gz = self.graph.xyz(np.asarray(goals))
+        cells, goals = np.broadcast_arrays(np.asarray(cells), np.asarray(goals))
         if not self.relative_goal:
-            out = [gx / max(self.graph.nx - 1, 1), gy / max(self.graph.ny - 1, 1), gz / max(self.graph.nz - 1, 1)]
-        else:
-            ux, uy, uz = self.graph.xyz(np.asarray(cells))
-            out = [d / (np.abs(d) + GOAL_OFFSET_SCALE) for d in (gx - ux, gy - uy, gz - uz)]
-        return np.stack(np.broadcast_arrays(*out[: self.position_dim]), axis=-1).astype(np.float32)
+            return self._scaled(goals).astype(np.float32)
+        offsets = [g - u for g, u in zip(self.graph.xyz(goals), self.graph.xyz(cells))]
+        out = [d / (np.abs(d) + GOAL_OFFSET_SCALE) for d in offsets[: self.position_dim]]
+        return np.stack(out, axis=-1).astype(np.float32)
 
-    def _moves(self) -> np.ndarray:
-        """(num_cells, 2 * num_actions): per action, whether it hands over, then whether it stays."""
-        n, num_actions = self.graph.num_cells, self.graph.num_actions
-        table = np.zeros((n, 2 * num_actions), dtype=np.float32)
+    def _moves(self, next_cells: np.ndarray) -> np.ndarray:
+        """(num_cells, 2 * num_actions) float32 from the (num_cells, num_actions) next cells: per
+        action, whether it hands over, then whether it stays."""
         serving = self.graph.serving
-        for s in range(n):
-            for a in range(num_actions):
-                t = self.next_cell(s, a)
-                table[s, a] = float(serving[t] != serving[s])
-                table[s, num_actions + a] = float(t == s)
-        return table
+        here = np.arange(len(next_cells))[:, None]
+        return np.concatenate([serving[next_cells] != serving[here], next_cells == here], axis=1).astype(np.float32)
 
     def _get_obs(self) -> np.ndarray:
         ix, iy, iz = (int(a[()]) for a in self.graph.xyz(self._cell))
-        goal = self.graph.index(*self.goal)
-        if self.relative_goal:
-            parts = self.goal_features(self._cell, goal).tolist()
-        else:
-            parts = self._normalised(ix, iy, iz)
-            if self.include_goal:
-                parts += self._normalised(*self.goal)
+        parts = [] if self.relative_goal else self._scaled(self._cell).tolist()
+        if self.include_goal:
+            parts += self.goal_features(self._cell, self.graph.index(*self.goal)).tolist()
         if self.sinr_patch:
             r = self.sinr_patch
             parts += self._patch_db[iz, iy : iy + 2 * r + 1, ix : ix + 2 * r + 1].ravel().tolist()
@@ -297,12 +305,10 @@ class UavGridEnv(gym.Env):
         return np.concatenate([values, features], axis=-1).astype(np.float32)
 
     def action_masks(self) -> np.ndarray:
-        """(num_actions,) bool: True for the moves that leave the UAV's cell (a move off the grid or
-        into a building keeps it in place at a cost and is never optimal; a cell walled in on
-        every side keeps all). The method sb3-contrib's MaskablePPO looks for; sinroute's agents
-        and greedy rollouts use the same rule (:func:`planner.learning.valid_moves`)."""
-        moves = np.array([self.next_cell(self._cell, a) != self._cell for a in range(self.graph.num_actions)])
-        return moves if moves.any() else np.ones_like(moves)
+        """(num_actions,) bool: True for the moves that leave the UAV's cell (:func:`valid_moves`).
+        The method sb3-contrib's MaskablePPO looks for; sinroute's agents and greedy rollouts use
+        the same table."""
+        return self.valid_moves[self._cell].copy()
 
     def random_open_cell(self, rng: np.random.Generator) -> int:
         """A uniformly random open cell other than the goal (an exploring start), drawn with ``rng``."""

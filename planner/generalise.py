@@ -26,7 +26,8 @@ from raytrace.channelmap import ChannelMap
 from .ddqn import DDQNAgent, DDQNConfig
 from .env import UavGridEnv
 from .exact import optimal_path
-from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything, valid_moves
+from .env import UavGridEnv, valid_moves
+from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything
 from .metrics import path_metrics
 
 

@@ -23,7 +23,7 @@ from maps.errors import InputError
 from maps.fileio import atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
-from .env import REWARDS, UavGridEnv
+from .env import REWARDS, UavGridEnv, valid_moves
 from .exact import MAX_ROLLOUT_STEPS
 from .graph import CostWeights, GridGraph
 from .settings import MAX_EPISODES
@@ -166,7 +166,7 @@ class VectorGrid:
                 ((_, t, r, done),) = env.P[s][a]
                 self.next_cell[s, a], self.reward[s, a], self.terminal[s, a] = t, r, done
         self.obs_table = np.stack([self._obs_of(env, s) for s in range(n)]).astype(np.float32)
-        self.valid = valid_moves(self.next_cell)
+        self.valid = env.valid_moves
         self.serving = env.graph.serving
         self.sinr_db = env.graph.sinr_db
         self.start = env.graph.index(*env.start)
@@ -264,20 +264,9 @@ class VectorGrid:
         self.cell[i], self.from_start[i] = cell, not random_start
 
 
-def valid_moves(next_cell: np.ndarray) -> np.ndarray:
-    """(cells, actions) bool from a table of next cells: True for the moves that leave the cell.
-
-    A move off the grid or into a building leaves the UAV in place at a cost and is never part
-    of an optimal plan, so the agents (``mask_stays``) and every greedy rollout choose among the
-    others (invalid-action masking, Huang and Ontanon 2022); a cell walled in on every side keeps
-    all its moves so that a choice is always left."""
-    valid = next_cell != np.arange(len(next_cell))[:, None]
-    valid[~valid.any(axis=1)] = True
-    return valid
-
-
 def masked(values, mask):
-    """``values`` (logits or Q-values, a tensor) where ``mask`` (numpy bool) allows, -1e9 elsewhere
+    """``values`` (logits or Q-values, a tensor) where ``mask`` (numpy bool, :func:`planner.env.valid_moves`)
+    allows, -1e9 elsewhere
     (a finite number, so that softmax, log-softmax and entropies stay free of NaN)."""
     if mask is None:
         return values
