@@ -633,16 +633,14 @@ def _glb_summary(path: Path, data: bytes) -> dict | None:
             used = vertices[np.unique(indices)]
             lows.append(used.min(axis=0))
             highs.append(used.max(axis=0))
-    materials = sorted(faces_of)
-    unknown = [m for m in materials if m not in kwargs["custom_materials"] and m not in MATERIALS]
-    if unknown or set(runs) - set(faces_of) and any(c for pairs in runs.values() for _, c in pairs):
+    if any(m not in kwargs["custom_materials"] and m not in MATERIALS for m in faces_of):
         return None
     heights = kwargs["building_height_m"]
-    for material, count in faces_of.items():
-        pairs = runs.get(material, [])
+    for material in set(faces_of) | set(runs):  # runs of a material without faces must count none
+        count, pairs = faces_of.get(material, 0), runs.get(material, [])
         if not (isinstance(pairs, list) and all(map(_is_run, pairs))) or sum(c for _, c in pairs) != count:
             return None
-        if pairs and max(b for b, c in pairs if c) >= len(heights):
+        if max((b for b, c in pairs if c), default=-1) >= len(heights):
             return None
     num_faces = sum(faces_of.values())
     if num_faces == 0:

@@ -24,9 +24,8 @@ from maps.fileio import json_text, prepare_output_dir, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 from .ddqn import DDQNAgent, DDQNConfig
-from .env import UavGridEnv
-from .exact import optimal_path
 from .env import UavGridEnv, valid_moves
+from .exact import optimal_path
 from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything
 from .metrics import path_metrics
 
@@ -218,11 +217,8 @@ class GeneraliseConfig:
                          relative_goal=self.relative_goal, move_features=self.move_features)
 
 
-def _envs(maps: list[ChannelMap], config: GeneraliseConfig, start=None, goal=None) -> list[UavGridEnv]:
-    flags = config.env_config()
-    return [UavGridEnv(cm, start=start, goal=goal, include_goal=True, sinr_patch=flags.sinr_patch,
-                       include_serving=flags.include_serving, relative_goal=flags.relative_goal,
-                       move_features=flags.move_features) for cm in maps]
+def _envs(maps: list[ChannelMap], config: GeneraliseConfig) -> list[UavGridEnv]:
+    return [config.env_config().make(cm) for cm in maps]
 
 
 def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run: str | Path,
@@ -265,9 +261,7 @@ def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple],
 
     gaps, reached = [], 0
     for start, goal in pairs:
-        env = UavGridEnv(channel_map, start=start, goal=goal, include_goal=True, sinr_patch=flags.sinr_patch or 0,
-                         include_serving=flags.include_serving, relative_goal=flags.relative_goal,
-                         move_features=bool(flags.move_features))
+        env = replace(flags, start=start, goal=goal).make(channel_map)
         if env.observation_space.shape[0] != obs_dim:
             raise InputError("the policy's observation does not fit this map: it was trained with the absolute "
                              "position or the stations' one-hot, on another grid or number of stations")

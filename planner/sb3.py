@@ -65,9 +65,10 @@ def _entry(archive: zipfile.ZipFile, name: str, limit: int, source: str) -> byte
 
 
 def _shape_of(space: dict, key: str, source: str) -> list[int]:
+    """The space's shape from its readable ``_shape`` field (a list, or its JSON text)."""
     try:
-        return [int(v) for v in json.loads(space["_shape"])] if isinstance(space["_shape"], str) \
-            else [int(v) for v in space["_shape"]]
+        shape = space["_shape"]
+        return [int(v) for v in (json.loads(shape) if isinstance(shape, str) else shape)]
     except (KeyError, TypeError, ValueError):
         raise InputError(f"data: {key} has no readable _shape", source=source) from None
 

@@ -353,6 +353,41 @@ def _grid_of(channel_map, weights=None):
     return GridGraph(channel_map, weights)
 
 
+def _plan_with_policy(args, channel_map, graph):
+    """(start, goal, path, extra, method) of ``plan --method policy``: a sinroute run folder, or a
+    Stable-Baselines3 model .zip (read without unpickling, :mod:`planner.sb3`)."""
+    if not args.policy:
+        raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train', or a "
+                         "Stable-Baselines3 model .zip)", key="--policy")
+    from planner.learning import EnvConfig, greedy_rollout, load_policy
+    from planner.sb3 import is_sb3_zip, load_sb3_policy, observation_options
+
+    if is_sb3_zip(args.policy):
+        family, obs_dim, num_actions, act = load_sb3_policy(args.policy)
+        if num_actions != graph.num_actions:
+            raise InputError(f"the model has {num_actions} actions; this map's env has {graph.num_actions}",
+                             source=args.policy)
+        options = observation_options(obs_dim, graph.layered)
+        start = graph.check_cell(args.start or graph.default_cells()[0], "--start")
+        goal = graph.check_cell(args.goal or graph.default_cells()[1], "--goal")
+        from planner.env import UavGridEnv
+
+        env = UavGridEnv(channel_map, start=start, goal=goal, weights=graph.weights, **options)
+        path = greedy_rollout(env, act, EnvConfig().max_episode_steps)
+        extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options}
+        return start, goal, path, extra, f"policy:sb3-{family}"
+    algo, env_config, act, obs_dim = load_policy(args.policy)
+    start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
+    goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
+    env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
+    env = env_config.make(channel_map)
+    if env.observation_space.shape[0] != obs_dim:
+        raise InputError("the policy's observation does not fit this map (another grid or number of "
+                         "stations)", source=args.policy)
+    path = greedy_rollout(env, act, env_config.max_episode_steps)
+    return start, goal, path, {"policy": str(args.policy), "algo": algo}, f"policy:{algo}"
+
+
 def cmd_plan(args) -> int:
     from planner.exact import PLANNERS
     from planner.metrics import make_plan
@@ -372,41 +407,8 @@ def cmd_plan(args) -> int:
     graph = _grid_of(channel_map, _weights_from_args(args))
     extra = {}
     if args.method == "policy":
-        if not args.policy:
-            raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train', or a "
-                             "Stable-Baselines3 model .zip)", key="--policy")
-        from planner.learning import EnvConfig, greedy_rollout, load_policy
-        from planner.sb3 import is_sb3_zip, load_sb3_policy, observation_options
-
-        if is_sb3_zip(args.policy):
-            family, obs_dim, num_actions, act = load_sb3_policy(args.policy)
-            if num_actions != graph.num_actions:
-                raise InputError(f"the model has {num_actions} actions; this map's env has {graph.num_actions}",
-                                 source=args.policy)
-            options = observation_options(obs_dim, graph.layered)
-            start = graph.check_cell(args.start or graph.default_cells()[0], "--start")
-            goal = graph.check_cell(args.goal or graph.default_cells()[1], "--goal")
-            from planner.env import UavGridEnv
-
-            env = UavGridEnv(channel_map, start=start, goal=goal, weights=graph.weights, **options)
-            path = greedy_rollout(env, act, EnvConfig().max_episode_steps)
-            extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options}
-            method = f"policy:sb3-{family}"
-            algo = None
-        else:
-            algo, env_config, act, obs_dim = load_policy(args.policy)
-    if args.method == "policy" and algo is not None:
-        start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
-        goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
-        env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
-        env = env_config.make(channel_map)
-        if env.observation_space.shape[0] != obs_dim:
-            raise InputError("the policy's observation does not fit this map (another grid or number of "
-                             "stations)", source=args.policy)
-        path = greedy_rollout(env, act, env_config.max_episode_steps)
-        extra = {"policy": str(args.policy), "algo": algo}
-        method = f"policy:{algo}"
-    elif args.method != "policy":
+        start, goal, path, extra, method = _plan_with_policy(args, channel_map, graph)
+    else:
         default_start, default_goal = graph.default_cells()
         start = graph.check_cell(args.start or default_start, "--start")
         goal = graph.check_cell(args.goal or default_goal, "--goal")
