@@ -149,10 +149,13 @@ class ACAgent(VectorAgent):
         self.critic = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.critic_target.load_state_dict(self.critic.state_dict())
-        # foreach: one fused update per parameter group instead of one per tensor (the networks are tiny)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate, foreach=True)
+        # the soft update's tensors (load_state_dict copies into them, so the lists stay valid)
+        self._target_parameters = list(self.critic_target.parameters())
+        self._critic_parameters = list(self.critic.parameters())
+        # fused: one kernel per update instead of one per tensor and operation (the networks are tiny)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate,
-                                                 foreach=True)
+                                                 fused=True)
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
         if config.max_grad_norm == "auto":
@@ -174,55 +177,56 @@ class ACAgent(VectorAgent):
         c = self.config
         keep = (1.0 - c.tau) if c.target_update == "tau" else c.critic_learning_rate  # paper: beta * old
         with torch.no_grad():
-            targets = list(self.critic_target.parameters())
-            torch._foreach_mul_(targets, keep)
-            torch._foreach_add_(targets, list(self.critic.parameters()), alpha=1.0 - keep)
+            torch._foreach_lerp_(self._target_parameters, self._critic_parameters, 1.0 - keep)  # keep old + (1-keep) new
 
     def step(self, episodes_done: int) -> list[dict]:
         """One step of every copy and one online update of actor and critic."""
         c = self.config
-        obs = torch.from_numpy(self.vec.observe())
+        # the three networks share one input encoding: computed once per batch of observations
+        features = self.actor.encode(torch.from_numpy(self.vec.observe()))
         mask = self.vec.action_masks() if c.mask_stays else None
-        logits = masked(self.actor(obs), mask)
+        logits = masked(self.actor.head(features), mask)
         with torch.no_grad():
             actions = self._sample(logits)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
-        next_obs_t = torch.from_numpy(next_obs)
         action_t = torch.from_numpy(actions)
         with torch.no_grad():
+            next_features = self.actor.encode(torch.from_numpy(next_obs))
             next_mask = self.vec.next_masks if c.mask_stays else None
-            next_actions = torch.from_numpy(self._sample(masked(self.actor(next_obs_t), next_mask)))
-            next_q = self.critic_target(next_obs_t).gather(1, next_actions[:, None]).squeeze(1)
+            next_actions = torch.from_numpy(self._sample(masked(self.actor.head(next_features), next_mask)))
+            next_q = self.critic_target.head(next_features).gather(1, next_actions[:, None]).squeeze(1)
             target = (torch.from_numpy(reward * self.scale).float()
                       + c.gamma * (1.0 - torch.from_numpy(terminated).float()) * next_q)
-        q_all = self.critic(obs)
+        q_all = self.critic.head(features)
         q = q_all.gather(1, action_t[:, None]).squeeze(1)
         eta = target - q  # the TD error
-
         critic_loss = (eta ** 2).mean()
-        self.critic_optimizer.zero_grad()
-        critic_loss.backward()
-        if c.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(self.critic.parameters(), c.max_grad_norm, foreach=True)
-        self.critic_optimizer.step()
 
         log_pi = torch.log_softmax(logits, dim=-1)
-        entropy = -(log_pi.exp() * log_pi).sum(dim=1)
-        if c.actor_signal == "td":
-            signal = eta.detach()
-        else:
-            signal = (target - (log_pi.exp() * q_all).sum(dim=1)).detach()  # target - V(s)
-            if c.normalize_signal:
-                signal = (signal - signal.mean()) / (signal.std() + 1e-8)
+        pi = log_pi.exp()
+        entropy = -(pi * log_pi).sum(dim=1)
+        with torch.no_grad():  # the actor's signal is held fixed
+            if c.actor_signal == "td":
+                signal = eta.detach()
+            else:
+                signal = target - (pi * q_all).sum(dim=1)  # target - V(s)
+                if c.normalize_signal:
+                    signal = (signal - signal.mean()) / (signal.std() + 1e-8)
         actor_loss = -(signal * log_pi.gather(1, action_t[:, None]).squeeze(1)).mean()
         progress = min(1.0, episodes_done / max(1, c.episodes))
         entropy_coef = c.entropy_coef + progress * (c.entropy_coef_end - c.entropy_coef)
         actor_loss = actor_loss - entropy_coef * entropy.mean()
+
+        # one backward pass for both losses: the critic's loss does not depend on the actor's
+        # parameters nor the actor's (through the detached signal) on the critic's, so each
+        # network gets exactly the gradient of its own loss
+        self.critic_optimizer.zero_grad()
         self.actor_optimizer.zero_grad()
-        actor_loss.backward()
-        if c.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(self.actor.parameters(), c.max_grad_norm, foreach=True)
-        self.actor_optimizer.step()
+        (critic_loss + actor_loss).backward()
+        for network, optimizer in ((self.critic, self.critic_optimizer), (self.actor, self.actor_optimizer)):
+            if c.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(network.parameters(), c.max_grad_norm, foreach=True)
+            optimizer.step()
         self._soft_update()
         return finished
 

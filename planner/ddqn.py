@@ -99,7 +99,7 @@ class DDQNAgent(VectorAgent):
         self.q = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
         self.q_target.load_state_dict(self.q.state_dict())
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate, foreach=True)
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate, fused=True)
         size = config.buffer_size
         self.buffer = {
             "obs": np.zeros((size, obs_dim), np.float32), "next_obs": np.zeros((size, obs_dim), np.float32),
@@ -141,8 +141,9 @@ class DDQNAgent(VectorAgent):
         terminated = torch.from_numpy(self.buffer["terminated"][index])
         next_mask = self.buffer["next_mask"][index] if c.mask_stays else None
         with torch.no_grad():
-            next_action = masked(self.q(next_obs), next_mask).argmax(dim=1, keepdim=True)  # the online net chooses
-            next_value = self.q_target(next_obs).gather(1, next_action).squeeze(1)  # the target scores
+            next_features = self.q.encode(next_obs)  # both networks' input encoding, computed once
+            next_action = masked(self.q.head(next_features), next_mask).argmax(dim=1, keepdim=True)  # online chooses
+            next_value = self.q_target.head(next_features).gather(1, next_action).squeeze(1)  # the target scores
             target = reward + c.gamma * (1.0 - terminated) * next_value
         value = self.q(obs).gather(1, action[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(value, target)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from maps.errors import InputError
 from maps.fileio import atomic_path, json_text, write_text_atomic
@@ -301,7 +302,30 @@ class FourierFeatures(nn.Module):
         return torch.cat([x, features], dim=-1)
 
 
-def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (64, 64, 64), fourier: int = 0) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """An ``nn.Sequential`` of [FourierFeatures], (Linear, ReLU) x n, Linear (the state-dict keys
+    of the policy files), run as ``head(encode(x))`` with the layers' functions called directly:
+    no module call per layer, and an agent whose networks share one encoding computes it once per
+    batch (together these were a third of a training step on these tiny networks)."""
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """The network's input features of ``x`` (its Fourier features, or ``x`` itself)."""
+        return self[0](x) if isinstance(self[0], FourierFeatures) else x
+
+    def head(self, features: torch.Tensor) -> torch.Tensor:
+        """The network's output from ``encode(x)``."""
+        for layer in self:
+            if isinstance(layer, nn.Linear):
+                features = F.linear(features, layer.weight, layer.bias)
+            elif isinstance(layer, nn.ReLU):
+                features = torch.relu(features)
+        return features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encode(x))
+
+
+def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (64, 64, 64), fourier: int = 0) -> MLP:
     """Fully connected network with ReLU between layers (the paper's 3 x 64), optionally on
     :class:`FourierFeatures` of its inputs (``fourier`` frequencies; 0 = the raw inputs)."""
     layers, width = [], in_dim
@@ -312,7 +336,7 @@ def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (64, 64, 64), fouri
         layers += [nn.Linear(width, size), nn.ReLU()]
         width = size
     layers.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 def seed_everything(seed: int) -> np.random.Generator:
