@@ -112,6 +112,7 @@ class Executor:
             raise InputError(f"must be an integer from 0 to 10, got {retries!r}", key="retries")
         self.backend, self.num_cpus, self.address, self.retries = backend, num_cpus, address, retries
         self._started_ray = False
+        self._warm_up: list = []
 
     # ---- Ray ------------------------------------------------------------------------------------
 
@@ -156,23 +157,70 @@ class Executor:
         arguments); returns their results in the order of ``tasks``. ``fresh_process``: each task
         in a new worker (its own peak memory); False reuses workers, which saves the imports of
         each task (trainings: torch)."""
+        return self.submit(function, tasks, desc=desc, progress=progress, num_cpus_per_task=num_cpus_per_task,
+                           fresh_process=fresh_process).results()
+
+    def submit(self, function: Callable, tasks: Sequence[tuple | dict], *, desc: str = "tasks",
+               progress: bool | None = None, num_cpus_per_task: float = 1.0,
+               fresh_process: bool = True) -> "Batch":
+        """As :meth:`map`, but returns at once: on Ray the tasks run while the caller goes on, and
+        :meth:`Batch.results` waits for them (a serial batch runs in ``results``)."""
+        return Batch(self, function, tasks, desc=desc, progress=progress, num_cpus_per_task=num_cpus_per_task,
+                     fresh_process=fresh_process)
+
+    def warm_up(self, *modules: str) -> None:
+        """Start the local Ray and have each of its workers import ``modules`` now, without
+        waiting, so that the first tasks of a later batch (with ``fresh_process=False``) find them
+        imported (torch takes seconds). Nothing to do on the serial backend."""
+        if self.backend == "serial":
+            return
+        ray = self._ray()
+        remote = ray.remote(num_cpus=1)(_import_modules)
+        self._warm_up = [remote.remote(modules) for _ in range(max(1, int(ray.available_resources().get("CPU", 1))))]
+
+
+def _import_modules(modules: tuple[str, ...]) -> None:
+    import importlib
+
+    for name in modules:
+        importlib.import_module(name)
+
+
+class Batch:
+    """Tasks submitted by :meth:`Executor.submit`; :meth:`results` returns their results in the
+    order of the tasks, once all have finished."""
+
+    def __init__(self, executor: Executor, function: Callable, tasks: Sequence[tuple | dict], *, desc: str,
+                 progress: bool | None, num_cpus_per_task: float, fresh_process: bool):
+        self.executor, self.function = executor, function
+        self.calls = [((), t) if isinstance(t, dict) else (tuple(t), {}) for t in tasks]
+        self.desc, self.progress = desc, progress
+        self.pending: dict = {}
+        if self.calls and executor.backend == "ray":
+            ray = executor._ray()
+            remote = ray.remote(max_calls=1 if fresh_process else 0, max_retries=executor.retries,
+                                retry_exceptions=False, num_cpus=num_cpus_per_task)(run_task)
+            self.pending = {remote.remote(function, args, kwargs): index
+                            for index, (args, kwargs) in enumerate(self.calls)}
+
+    def results(self) -> list[TaskResult]:
         from tqdm.auto import tqdm
 
-        calls = [((), t) if isinstance(t, dict) else (tuple(t), {}) for t in tasks]
-        if not calls:
-            return []  # nothing to run: no Ray to start
-        results: list[TaskResult | None] = [None] * len(calls)
-        bar = tqdm(total=len(calls), desc=desc, unit="task", disable=None if progress is None else not progress)
+        if not self.calls:
+            return []  # nothing to run: no Ray was started
+        results: list[TaskResult | None] = [None] * len(self.calls)
+        bar = tqdm(total=len(self.calls), desc=self.desc, unit="task",
+                   disable=None if self.progress is None else not self.progress)
         try:
-            if self.backend == "serial":
-                for index, (args, kwargs) in enumerate(calls):
-                    results[index] = run_task(function, args, kwargs)
+            if self.executor.backend == "serial":
+                for index, (args, kwargs) in enumerate(self.calls):
+                    results[index] = run_task(self.function, args, kwargs)
                     bar.update(1)
                 return results
-            ray = self._ray()
-            remote = ray.remote(max_calls=1 if fresh_process else 0, max_retries=self.retries,
-                                retry_exceptions=False, num_cpus=num_cpus_per_task)(run_task)
-            pending = {remote.remote(function, args, kwargs): index for index, (args, kwargs) in enumerate(calls)}
+            import ray
+
+            retries = self.executor.retries
+            pending = self.pending
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
                 for ref in done:
@@ -181,8 +229,8 @@ class Executor:
                         results[index] = ray.get(ref)
                     except Exception as exc:  # noqa: BLE001 - the worker died more often than retried
                         results[index] = TaskResult(False, None, f"the worker running this task died "
-                                                    f"{self.retries + 1} times ({_error_line(exc)[:200]})", 0.0, 0.0,
-                                                    self.retries + 1)
+                                                    f"{retries + 1} times ({_error_line(exc)[:200]})", 0.0, 0.0,
+                                                    retries + 1)
                     bar.update(1)
             return results
         finally:

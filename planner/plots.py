@@ -24,19 +24,25 @@ _EXTRA_COLORS = ("tab:green", "magenta", "tab:orange", "cyan", "tab:red", "tab:b
 _LINESTYLES = ("-", "--", ":", "-.", (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 1)))
 
 
-def _serving_borders(serving: np.ndarray, x: np.ndarray, y: np.ndarray, cell_m: float):
-    """Segments [(x0, x1), (y0, y1)] along cell edges where the serving station (ny, nx) changes."""
+def _serving_borders(serving: np.ndarray, x: np.ndarray, y: np.ndarray, cell_m: float) -> np.ndarray:
+    """(n, 2, 2) segments [[x0, y0], [x1, y1]] along cell edges where the serving station (ny, nx) changes."""
     half = cell_m / 2
-    segments = []
     iy, ix = np.nonzero(serving[:, 1:] != serving[:, :-1])
-    for j, i in zip(iy, ix):
-        xe = (x[i] + x[i + 1]) / 2
-        segments.append(((xe, xe), (y[j] - half, y[j] + half)))
+    xe = (x[ix] + x[ix + 1]) / 2
+    vertical = np.stack([np.stack([xe, y[iy] - half], -1), np.stack([xe, y[iy] + half], -1)], 1)
     iy, ix = np.nonzero(serving[1:, :] != serving[:-1, :])
-    for j, i in zip(iy, ix):
-        ye = (y[j] + y[j + 1]) / 2
-        segments.append(((x[i] - half, x[i] + half), (ye, ye)))
-    return segments
+    ye = (y[iy] + y[iy + 1]) / 2
+    horizontal = np.stack([np.stack([x[ix] - half, ye], -1), np.stack([x[ix] + half, ye], -1)], 1)
+    return np.concatenate([vertical, horizontal]).reshape(-1, 2, 2)
+
+
+def _draw_serving_borders(ax, serving: np.ndarray, x: np.ndarray, y: np.ndarray, cell_m: float, *,
+                          linewidth: float, alpha: float, label: str | None = None) -> None:
+    """The serving-station borders as one line collection (one artist, however many edges)."""
+    segments = _serving_borders(serving, x, y, cell_m)
+    if len(segments):
+        ax.add_collection(LineCollection(segments, colors="red", linewidths=linewidth, alpha=alpha, label=label),
+                          autolim=False)
 
 
 def transmitter_sites(channel_map: ChannelMap, tolerance_m: float = 1.0) -> list[dict]:
@@ -120,9 +126,8 @@ def plot_sinr_paths(
         ax.plot([], [], "s", color="0.6", label="inside a building")
     ax.set_xlim(x_edges[0], x_edges[-1])
     ax.set_ylim(y_edges[0], y_edges[-1])
-    borders = _serving_borders(channel_map.serving_layers[layer], x, y, cell)
-    for i, (xs, ys) in enumerate(borders):
-        ax.plot(xs, ys, color="red", linewidth=1.0, alpha=0.8, label="serving-station border" if i == 0 else None)
+    _draw_serving_borders(ax, channel_map.serving_layers[layer], x, y, cell, linewidth=1.0, alpha=0.8,
+                          label="serving-station border")
     _draw_stations(ax, channel_map)
     altitudes = [a for p in paths.values() for a in _path_xyz(channel_map, p)[2]]
     climbing = channel_map.is_layered and len(set(np.round(altitudes, 6))) > 1
@@ -193,8 +198,7 @@ def plot_sinr_layers(channel_map: ChannelMap, out_png: str | os.PathLike, *, tit
         if blocked.any():
             ax.pcolormesh(x_edges, y_edges, np.ma.masked_where(~blocked, np.ones(blocked.shape)), cmap="Greys",
                           vmin=0, vmax=1.6, shading="flat")
-        for xs, ys in _serving_borders(channel_map.serving_layers[iz], x, y, cell):
-            ax.plot(xs, ys, color="red", linewidth=0.6, alpha=0.7)
+        _draw_serving_borders(ax, channel_map.serving_layers[iz], x, y, cell, linewidth=0.6, alpha=0.7)
         sites = transmitter_sites(channel_map)
         if sites:
             xyz = np.array([s["xyz_m"] for s in sites])

@@ -9,6 +9,7 @@ takes about the time of its slowest share.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -57,23 +58,35 @@ def run_trainings(tasks: list[TrainingTask], *, executor=None) -> list[dict]:
     own = executor is None
     executor = executor or Executor("ray")
     try:
-        results = executor.map(_train, [(task,) for task in tasks], desc="training", progress=False,
-                               fresh_process=False)
+        return start_trainings(tasks, executor)()
     finally:
         if own:
             executor.close()
-    evaluations = []
-    for task, result in zip(tasks, results):
-        if not result.ok:
-            raise InputError(f"training {task.algo} into {task.run} failed: {result.error}")
-        _, evaluation = result.value
-        m = evaluation["metrics"]
-        gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
-        print(f"trained {AGENT_NAMES[task.algo]} ({task.reward} reward) into {task.run} in "
-              f"{evaluation['train_seconds']:.0f} s: reached B {m['reached']}, gap to the optimum {gap}",
-              file=sys.stderr)
-        evaluations.append(evaluation)
-    return evaluations
+
+
+def start_trainings(tasks: list[TrainingTask], executor) -> Callable[[], list[dict]]:
+    """Submit ``tasks`` to ``executor`` and return at once; calling the returned function waits
+    for them and returns what :func:`run_trainings` returns (on Ray the trainings run meanwhile:
+    the caller can plan and draw what does not need them). Workers are reused, so the imports of
+    torch happen once per worker (see :meth:`maps.executor.Executor.warm_up`)."""
+    batch = executor.submit(_train, [(task,) for task in tasks], desc="training", progress=False,
+                            fresh_process=False)
+
+    def results() -> list[dict]:
+        evaluations = []
+        for task, result in zip(tasks, batch.results()):
+            if not result.ok:
+                raise InputError(f"training {task.algo} into {task.run} failed: {result.error}")
+            _, evaluation = result.value
+            m = evaluation["metrics"]
+            gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
+            print(f"trained {AGENT_NAMES[task.algo]} ({task.reward} reward) into {task.run} in "
+                  f"{evaluation['train_seconds']:.0f} s: reached B {m['reached']}, gap to the optimum {gap}",
+                  file=sys.stderr)
+            evaluations.append(evaluation)
+        return evaluations
+
+    return results
 
 
 def train_agents(channels: str | Path, out: str | Path, *, seed: int = 0, episodes: int | None = None,

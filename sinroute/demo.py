@@ -25,6 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from maps.errors import InputError
+from maps.executor import Executor
 from maps.fileio import json_text, prepare_output_dir, write_text_atomic
 from planner.exact import (
     best_altitude_path,
@@ -38,7 +39,7 @@ from planner.graph import GridGraph
 from planner.learning import EnvConfig
 from planner.metrics import make_plan
 from planner.plots import plot_altitude_profile, plot_along_paths, plot_sinr_layers, plot_sinr_paths
-from planner.runs import AGENT_NAMES, TrainingTask, run_trainings
+from planner.runs import AGENT_NAMES, TrainingTask, start_trainings
 from raytrace.scenario import (
     UAV_BAND_ALTITUDES_M,
     default_scenario,
@@ -63,6 +64,14 @@ VI_MAX_STEPS = 400
 SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5)),
                "ddqn": (("episodes", 4000), ("curriculum", 0.7), ("exploration_fraction", 0.3),
                         ("target_update_interval", 100))}
+#: The order the demo's trainings start in on the two workers, so that both finish together.
+#: Measured on 2 cores: double DQN in 3D 63 s, double DQN 40 s, actor-critic on the paper's reward
+#: 39 s, double DQN on the paper's reward 28 s, actor-critic 35 s, actor-critic in 3D 24 s; in this
+#: order one worker runs 63 + 28 + 24 s and the other 40 + 39 + 35 s (longest first would leave one
+#: worker idle for the last 18 s).
+TRAINING_ORDER = ("ddqn_3d", "ddqn", "ac_paper", "ddqn_paper", "ac", "ac_3d")
+#: What the training workers import while the channels are traced (:meth:`Executor.warm_up`).
+WORKER_MODULES = ("planner.ac", "planner.ddqn", "planner.plots")
 #: Training episodes of the runs on the paper's reward: illustrations of what that reward
 #: teaches, kept short so that the demo stays under two minutes.
 PAPER_REWARD_EPISODES = {"ac": 3000, "ddqn": 1500}
@@ -181,66 +190,60 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     written += ["scenario.toml", "scenario_3d.toml"]
     print(f"city: {city_obj.name}, {city_obj.num_buildings} buildings, {city_obj.num_faces} faces", file=sys.stderr)
 
-    # ---- part 1: the paper's scenario -------------------------------------------------------
-    channel_map = trace(city_obj, scenario)
-    channels_file = out / "channels.npz"
-    channel_map.save(channels_file, immediate=True)  # the trainings read it from their own processes
-    graph = GridGraph(channel_map)
-    start, goal = graph.default_cells()
-    provenance = {"channel_map": str(channels_file), "source": "raytrace", "sinroute_version": __version__}
-    plans = {}
-    for method, planner in (("optimal", optimal_path), ("shortest", shortest_path)):
-        plans[method] = make_plan(graph, method, start, goal, planner(graph, start, goal), provenance=provenance)
-        save_plan(plans[method], f"plan_{method}.json")
-    for name, bonus, file in (("VI, paper reward", 0.0, "plan_vi_paper.json"),
-                              (f"VI, paper reward + goal bonus {PAPER_GOAL_BONUS:g}", PAPER_GOAL_BONUS,
-                               "plan_vi_paper_bonus.json")):
-        env = EnvConfig(channel_map=str(channels_file), start=start, goal=goal, reward="paper",
-                        goal_bonus=bonus).make(channel_map)
-        _, _, policy = value_iteration(env, gamma=0.96)
-        path = rollout_policy(env, policy, VI_MAX_STEPS)
-        plans[name] = make_plan(graph, "vi", start, goal, path,
-                                provenance={**provenance, "reward": "paper", "gamma": 0.96, "goal_bonus": bonus,
-                                            "max_steps": VI_MAX_STEPS})
-        save_plan(plans[name], file)
+    executor = Executor("ray") if train else None
+    try:
+        if executor is not None:
+            executor.warm_up(*WORKER_MODULES)  # the workers import torch while this process traces
+        # ---- the channel maps: the paper's scenario, and the realistic one in layers ---------------
+        channel_map = trace(city_obj, scenario)
+        channels_file = out / "channels.npz"
+        channel_map.save(channels_file, immediate=True)  # the trainings read it from their own processes
+        layered = trace(city_obj, realistic)
+        layered_file = out / "channels_3d.npz"
+        layered.save(layered_file, immediate=True)
+        graph, graph_3d = GridGraph(channel_map), GridGraph(layered)
+        start, goal = graph.default_cells()
+        top = graph_3d.nz - 1
+        start_3d, goal_3d = (*start, top), (*goal, top)
+        trained = _start_trainings(executor, out, channels_file, layered_file, seed, episodes, start, goal,
+                                   start_3d, goal_3d) if train else None
 
-    # ---- part 2: the realistic scenario in layers ----------------------------------------------
-    layered = trace(city_obj, realistic)
-    layered_file = out / "channels_3d.npz"
-    layered.save(layered_file, immediate=True)
-    graph_3d = GridGraph(layered)
-    top = graph_3d.nz - 1
-    start_3d, goal_3d = (*start, top), (*goal, top)
-    provenance_3d = {**provenance, "channel_map": str(layered_file)}
-    top_m = f"{layered.altitude_m[top]:g} m"
-    plans_3d = {}
-    for name, planner in ((f"shortest at {top_m}", shortest_path), ("best single altitude", best_altitude_path),
-                          (f"optimum in 2D at {top_m}", fixed_altitude_path), ("optimum in 3D", optimal_path)):
-        plans_3d[name] = make_plan(graph_3d, name, start_3d, goal_3d, planner(graph_3d, start_3d, goal_3d),
-                                   provenance=provenance_3d)
-    written.append("plans_3d/")
+        # ---- part 1: the paper's scenario (while the agents train) ---------------------------------
+        provenance = {"channel_map": str(channels_file), "source": "raytrace", "sinroute_version": __version__}
+        plans = {}
+        for method, planner in (("optimal", optimal_path), ("shortest", shortest_path)):
+            plans[method] = make_plan(graph, method, start, goal, planner(graph, start, goal), provenance=provenance)
+            save_plan(plans[method], f"plan_{method}.json")
+        for name, bonus, file in (("VI, paper reward", 0.0, "plan_vi_paper.json"),
+                                  (f"VI, paper reward + goal bonus {PAPER_GOAL_BONUS:g}", PAPER_GOAL_BONUS,
+                                   "plan_vi_paper_bonus.json")):
+            env = EnvConfig(channel_map=str(channels_file), start=start, goal=goal, reward="paper",
+                            goal_bonus=bonus).make(channel_map)
+            _, _, policy = value_iteration(env, gamma=0.96)
+            path = rollout_policy(env, policy, VI_MAX_STEPS)
+            plans[name] = make_plan(graph, "vi", start, goal, path,
+                                    provenance={**provenance, "reward": "paper", "gamma": 0.96, "goal_bonus": bonus,
+                                                "max_steps": VI_MAX_STEPS})
+            save_plan(plans[name], file)
 
-    # ---- the agents ----------------------------------------------------------------------------
-    evaluations = {}
+        # ---- part 2: the realistic scenario in layers ----------------------------------------------
+        provenance_3d = {**provenance, "channel_map": str(layered_file)}
+        top_m = f"{layered.altitude_m[top]:g} m"
+        plans_3d = {}
+        for name, planner in ((f"shortest at {top_m}", shortest_path), ("best single altitude", best_altitude_path),
+                              (f"optimum in 2D at {top_m}", fixed_altitude_path), ("optimum in 3D", optimal_path)):
+            plans_3d[name] = make_plan(graph_3d, name, start_3d, goal_3d, planner(graph_3d, start_3d, goal_3d),
+                                       provenance=provenance_3d)
+        written.append("plans_3d/")
+        plot_sinr_layers(layered, out / "sinr_layers.png",
+                         title=f"SINR per altitude, {layered.num_tx // scenario.num_tx} sectors per site")
+
+        # ---- the agents ----------------------------------------------------------------------------
+        evaluations = dict(zip(trained[0], trained[1]())) if train else {}
+    finally:
+        if executor is not None:
+            executor.close()
     if train:
-        channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
-        # the longest first, so that the two workers finish together
-        tasks = {
-            "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d,
-                                  overrides=SETTINGS_3D["ac"]),
-            "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d,
-                                    overrides=SETTINGS_3D["ddqn"]),
-            "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
-            "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
-            "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes or PAPER_REWARD_EPISODES["ac"],
-                                     start, goal, "paper", PAPER_GOAL_BONUS),
-            "ddqn_paper": TrainingTask("ddqn", channels, str(out / "ddqn_paper"), seed,
-                                       episodes or PAPER_REWARD_EPISODES["ddqn"], start, goal, "paper",
-                                       PAPER_GOAL_BONUS),
-        }
-        for folder in tasks:
-            prepare_output_dir(out / folder, what="run folder", keep=True)
-        evaluations = dict(zip(tasks, run_trainings(list(tasks.values()))))
         labels = {"ac": AGENT_NAMES["ac"], "ddqn": AGENT_NAMES["ddqn"],
                   "ac_paper": f"{AGENT_NAMES['ac']}, paper reward + goal bonus {PAPER_GOAL_BONUS:g}",
                   "ddqn_paper": f"{AGENT_NAMES['ddqn']}, paper reward + goal bonus {PAPER_GOAL_BONUS:g}"}
@@ -271,8 +274,6 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
                     title=f"sinroute demo: {city_obj.name}, plans from A to B")
     plot_along_paths(channel_map, paths, goal, out / "fig7_residual_distance.png", out / "fig8_sinr_along_path.png")
     paths_3d = {name: plan.path for name, plan in plans_3d.items()}
-    plot_sinr_layers(layered, out / "sinr_layers.png",
-                     title=f"SINR per altitude, {layered.num_tx // scenario.num_tx} sectors per site")
     plot_sinr_paths(layered, paths_3d, out / "sinr_paths_3d.png", start=start_3d, goal=goal_3d,
                     title="Plans in 3D from A to B (at the top layer), coloured by altitude")
     plot_altitude_profile(layered, paths_3d, out / "altitude_profile.png")
@@ -299,6 +300,29 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
     print(f"report: {out / 'report.md'}", file=sys.stderr)
     print(f"wrote {len(written)} files and folders to {out}/ in {summary['seconds']} s", file=sys.stderr)
     return table + "\n" + paper + "\n\n" + table_3d + "\n\n" + sentence
+
+
+def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Path, seed: int, episodes, start, goal,
+                     start_3d, goal_3d):
+    """Submit the demo's six trainings; returns their keys and the function that waits for their
+    evaluations (:func:`planner.runs.start_trainings`)."""
+    channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
+    tasks = {
+        "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d,
+                              overrides=SETTINGS_3D["ac"]),
+        "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d,
+                                overrides=SETTINGS_3D["ddqn"]),
+        "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
+        "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
+        "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes or PAPER_REWARD_EPISODES["ac"],
+                                 start, goal, "paper", PAPER_GOAL_BONUS),
+        "ddqn_paper": TrainingTask("ddqn", channels, str(out / "ddqn_paper"), seed,
+                                   episodes or PAPER_REWARD_EPISODES["ddqn"], start, goal, "paper", PAPER_GOAL_BONUS),
+    }
+    for folder in tasks:
+        prepare_output_dir(out / folder, what="run folder", keep=True)
+    keys = sorted(tasks, key=TRAINING_ORDER.index)
+    return keys, start_trainings([tasks[k] for k in keys], executor)
 
 
 def _export(out: Path, channel_map, layered, plans: dict, plans_3d: dict) -> list[str]:

@@ -139,6 +139,38 @@ def test_a_dead_worker_is_retried_and_an_error_is_not(tmp_path):
     assert not error[0].ok and error[0].error == "ValueError: a task's own error"
 
 
+def _worker_state(name: str) -> tuple[int, bool]:
+    import sys
+
+    return os.getpid(), name in sys.modules
+
+
+def _wait_for(path: str) -> str:
+    import time
+
+    for _ in range(600):  # at most a minute
+        if os.path.exists(path):
+            return "saw it"
+        time.sleep(0.1)
+    return "gave up"
+
+
+def test_submit_runs_while_the_caller_goes_on_and_warm_workers_keep_their_imports(tmp_path):
+    import sys
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    marker = tmp_path / "written after submit"
+    with Executor("ray", num_cpus=2) as executor:
+        executor.warm_up("colorsys")  # a module nothing else here imports
+        batch = executor.submit(_wait_for, [(str(marker),)], fresh_process=False)
+        marker.touch()  # the task can only see this if submit returned before it finished
+        assert [r.value for r in batch.results()] == ["saw it"]
+        states = executor.map(_worker_state, [("colorsys",)] * 4, fresh_process=False)
+    assert all(r.ok and r.value[1] for r in states)
+    serial = Executor("serial").submit(_worker_state, [("colorsys",)])
+    assert serial.results()[0].value[0] == os.getpid()
+
+
 def test_a_two_node_cluster_gives_the_same_index(tmp_path, sweep_file):
     from ray.cluster_utils import Cluster
 
