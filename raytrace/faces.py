@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maps.city import City
+from maps.city import City, row_groups
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,8 +85,8 @@ def planar_faces(city: City, normal_tol: float = 1e-4, offset_tol_m: float = 1e-
     ])
     group_of_triangle = np.full(num, -1, dtype=np.int64)
     if good.any():
-        _, inverse = np.unique(keys[good], axis=0, return_inverse=True)
-        group_of_triangle[good] = inverse.ravel()
+        _, inverse = row_groups(keys[good])
+        group_of_triangle[good] = inverse
     num_groups = int(group_of_triangle.max()) + 1 if good.any() else 0
 
     order = np.argsort(group_of_triangle[good], kind="stable")

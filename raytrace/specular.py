@@ -197,42 +197,150 @@ def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets,
     return True
 
 
+#: Receivers per leaf of the receiver tree (:func:`receiver_tree`).
+RX_PER_LEAF = 16
+
+
+def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF):
+    """A bounding-box tree over the receivers (n, 3), split at the median of the widest axis down
+    to ``leaf`` receivers: (order (n,) receiver indices leaf by leaf, box lo (N, 3), hi (N, 3),
+    first (N,), end (N,) ranges into ``order``, left (N,), right (N,) children, -1 at leaves);
+    node 0 is the root. Depth <= log2(n / leaf) + 1."""
+    n = len(rx_xyz_m)
+    order = np.arange(n)
+    nodes = []  # [first, end, left, right]
+    stack = [(0, n, -1, 0)]  # (first, end, parent, side)
+    while stack:  # every node splits its range in two non-empty halves: at most 2 n nodes
+        first, end, parent, side = stack.pop()
+        index = len(nodes)
+        nodes.append([first, end, -1, -1])
+        if parent >= 0:
+            nodes[parent][2 + side] = index
+        if end - first > leaf:
+            points = rx_xyz_m[order[first:end]]
+            axis = int(np.argmax(points.max(axis=0) - points.min(axis=0)))
+            order[first:end] = order[first:end][np.argsort(points[:, axis], kind="stable")]
+            middle = (first + end) // 2
+            stack += [(middle, end, index, 1), (first, middle, index, 0)]
+    nodes = np.array(nodes, dtype=np.int64).reshape(-1, 4)
+    ordered = np.concatenate([rx_xyz_m[order], rx_xyz_m[order[-1:]]])  # a last row so that every end indexes
+    bounds = nodes[:, :2].ravel()  # reduceat over [first, end) of every node: the even results
+    lo = np.minimum.reduceat(ordered, bounds, axis=0)[::2]
+    hi = np.maximum.reduceat(ordered, bounds, axis=0)[::2]
+    return (order, np.ascontiguousarray(lo), np.ascontiguousarray(hi), nodes[:, 0].copy(), nodes[:, 1].copy(),
+            nodes[:, 2].copy(), nodes[:, 3].copy())
+
+
+@_compile(inline="always")
+def _box_misses(ix, iy, iz, nx, ny, nz, offset, glo, ghi, tol, blo, bhi):
+    """True when no receiver in the box [blo, bhi] can see the image (ix, iy, iz) through face g's
+    box [glo, ghi] (+- tol) in its plane (n . p = offset): the box lies wholly on the image's side
+    of the plane, or wholly beyond it with the central projection of its corners from the image
+    onto the plane (which bounds that of every point of the box) clear of the face's box. False
+    whenever in doubt (the box straddles the plane): its receivers are then tested one by one."""
+    s_image = nx * ix + ny * iy + nz * iz - offset
+    if abs(s_image) < 1e-9:
+        return False
+    # the signed distances of the box's corners lie in s_center +- extent
+    s_center = (nx * (blo[0] + bhi[0]) + ny * (blo[1] + bhi[1]) + nz * (blo[2] + bhi[2])) / 2 - offset
+    extent = (abs(nx) * (bhi[0] - blo[0]) + abs(ny) * (bhi[1] - blo[1]) + abs(nz) * (bhi[2] - blo[2])) / 2
+    if s_image > 0:
+        if s_center - extent > 1e-9:
+            return True  # the box on the image's side: no segment from the image to it crosses the plane
+        if s_center + extent > -1e-9:
+            return False  # the box straddles the plane
+    else:
+        if s_center + extent < -1e-9:
+            return True
+        if s_center - extent < 1e-9:
+            return False
+    lx, ly, lz = np.inf, np.inf, np.inf
+    ux, uy, uz = -np.inf, -np.inf, -np.inf
+    corners = 8 if bhi[2] > blo[2] else 4  # a flat box (a grid at one height) has four
+    for corner in range(corners):
+        cx = bhi[0] if corner & 1 else blo[0]
+        cy = bhi[1] if corner & 2 else blo[1]
+        cz = bhi[2] if corner & 4 else blo[2]
+        s_corner = nx * cx + ny * cy + nz * cz - offset
+        t = s_image / (s_image - s_corner)
+        px, py, pz = ix + t * (cx - ix), iy + t * (cy - iy), iz + t * (cz - iz)
+        lx, ly, lz = min(lx, px), min(ly, py), min(lz, pz)
+        ux, uy, uz = max(ux, px), max(uy, py), max(uz, pz)
+    margin = tol + 1e-6
+    return (ux < glo[0] - margin or lx > ghi[0] + margin or uy < glo[1] - margin or ly > ghi[1] + margin
+            or uz < glo[2] - margin or lz > ghi[2] + margin)
+
+
+@_compile(inline="always")
+def _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo, box_hi,
+              first, end, left, right, points, stack, out_rx, out_points, position):
+    """The receivers sequence ``s`` reaches, through the receiver tree: boxes whose receivers
+    cannot meet the last face of the sequence (:func:`_box_misses`) are skipped whole. Writes
+    them from ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room (the fill
+    pass); returns how many there are."""
+    k = sequences.shape[1]
+    g = sequences[s, k - 1]
+    nx, ny, nz = normal[g, 0], normal[g, 1], normal[g, 2]
+    ix, iy, iz = images[s, k - 1, 0], images[s, k - 1, 1], images[s, k - 1, 2]
+    count = 0
+    top = 1
+    stack[0] = 0
+    while top > 0:  # each node is pushed at most once: at most (number of nodes) rounds
+        top -= 1
+        node = stack[top]
+        if _box_misses(ix, iy, iz, nx, ny, nz, offset[g], lo[g], hi[g], tol, box_lo[node], box_hi[node]):
+            continue
+        if left[node] < 0:
+            for i in range(first[node], end[node]):
+                r = order[i]
+                if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                              points):
+                    if len(out_rx) > 0:
+                        out_rx[position + count] = r
+                        out_points[position + count] = points
+                    count += 1
+        else:
+            stack[top] = right[node]
+            stack[top + 1] = left[node]
+            top += 2
+    return count
+
+
 @_compile(parallel=True)
-def _count_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol):
+def _count_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo, box_hi,
+                 first, end, left, right):
     m, k = sequences.shape
     counts = np.zeros(m, dtype=np.int64)
+    no_rx = np.zeros(0, dtype=np.int64)
+    no_points = np.zeros((0, k, 3))
     for s in numba.prange(m):
         points = np.empty((k, 3))
-        c = 0
-        for r in range(rx.shape[0]):
-            if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
-                c += 1
-        counts[s] = c
+        stack = np.empty(len(first) + 1, dtype=np.int64)
+        counts[s] = _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
+                              box_lo, box_hi, first, end, left, right, points, stack, no_rx, no_points, 0)
     return counts
 
 
 @_compile(parallel=True)
-def _fill_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, starts, counts,
-                out_rx, out_points):
+def _fill_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo, box_hi,
+                first, end, left, right, starts, counts, out_rx, out_points):
     m, k = sequences.shape
     for s in numba.prange(m):
         if counts[s] == 0:
             continue
         points = np.empty((k, 3))
-        position = starts[s]
-        for r in range(rx.shape[0]):
-            if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
-                out_rx[position] = r
-                out_points[position] = points
-                position += 1
+        stack = np.empty(len(first) + 1, dtype=np.int64)
+        _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
+                  box_hi, first, end, left, right, points, stack, out_rx, out_points, starts[s])
 
 
 def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, sequences: np.ndarray,
-                tolerance_m: float):
+                tolerance_m: float, tree=None):
     """Exact specular paths of the candidate ``sequences`` (m, k) from one transmitter to every receiver.
 
     Returns (sequence index (p,), receiver index (p,), bounce points (p, k, 3) [m]) of the paths
-    whose bounce points all lie on their faces (obstruction is not checked here).
+    whose bounce points all lie on their faces (obstruction is not checked here), ordered by
+    sequence, then receiver. ``tree``: :func:`receiver_tree` of ``rx_xyz_m`` (built when None).
     """
     m, k = sequences.shape
     if m == 0 or len(rx_xyz_m) == 0:
@@ -240,9 +348,12 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     sequences = np.ascontiguousarray(sequences, dtype=np.int64)
     images = mirror_images(faces, tx_xyz_m, sequences)
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
+    tree = receiver_tree(rx) if tree is None else tree
     args = (images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
-            faces.tri_data, float(tolerance_m))
-    return count_then_fill(_count_paths, _fill_paths, args, m, k)
+            faces.tri_data, float(tolerance_m), *tree)
+    index, rx_index, points = count_then_fill(_count_paths, _fill_paths, args, m, k)
+    ordered = np.lexsort((rx_index, index))  # the tree visits receivers leaf by leaf
+    return index[ordered], rx_index[ordered], points[ordered]
 
 
 def count_then_fill(count, fill, args: tuple, m: int, k: int):

@@ -45,6 +45,7 @@ from .specular import (
     candidate_sequences,
     image_paths,
     path_field,
+    receiver_tree,
 )
 
 TRACER_VERSION = "image-1"
@@ -145,14 +146,15 @@ def _significant(batch: PathBatch) -> PathBatch:
 
 
 def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
-                   sequences: np.ndarray, tolerance_m: float):
-    """The unobstructed specular paths of the face ``sequences`` (m, k) from one transmitter.
+                   sequences: np.ndarray, tolerance_m: float, rx_tree=None):
+    """The unobstructed specular paths of the face ``sequences`` (m, k) from one transmitter
+    (``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers, built when None).
 
     Returns (sequence index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
     geometrically valid paths before the obstruction test).
     """
     k = sequences.shape[1]
-    index, rx, points = image_paths(faces, tx_xyz_m, rx_xyz_m, sequences, tolerance_m)
+    index, rx, points = image_paths(faces, tx_xyz_m, rx_xyz_m, sequences, tolerance_m, rx_tree)
     vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
     starts, ends = vertices[:, :-1].reshape(-1, 3), vertices[:, 1:].reshape(-1, 3)
     clear = ~segments_blocked(city, starts, ends).reshape(len(rx), k + 1).any(axis=1)
@@ -188,14 +190,16 @@ def candidate_depth(tracer) -> int:
 
 def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                       scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
-                      wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None
-                      ) -> tuple[list[PathBatch], dict]:
+                      wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None,
+                      rx_tree=None) -> tuple[list[PathBatch], dict]:
     """Every path from one transmitter to every receiver: line of sight, up to
     ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
     the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches (one per depth, then
     one per diffracted kind) and counts of candidates and paths per depth and kind.
     ``deeper_candidates``: the candidate face sequences of depth 2 and more, when they are known
-    (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays."""
+    (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays.
+    ``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers (one per trace serves
+    every transmitter; built here when None)."""
     tracer, radio = scenario.tracer, scenario.radio
     rx_antenna = scenario.grid.rx_antenna
     tolerance = _tolerance_m(city)
@@ -214,8 +218,11 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
     else:
         candidates = candidate_sequences(city, faces, tx_xyz_m, min(depth, 1), tracer.rays_per_tx, reflective,
                                          tolerance) + list(deeper_candidates[: max(depth - 1, 0)])
+    if rx_tree is None and tracer.max_reflections >= 1:
+        rx_tree = receiver_tree(rx_xyz_m)
     for sequences in candidates[: tracer.max_reflections]:
-        index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance)
+        index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance,
+                                                        rx_tree)
         groups = sequences[index]
         amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna)
         batches.append(_significant(PathBatch(rx, groups, vertices, amplitude, length)))
@@ -411,12 +418,13 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     deeper = _mapped_candidates(shared, faces) if shared is not None else [None] * scenario.num_tx
     wedges = city_wedges(city, faces) if tracer.diffraction and tracer.max_diffractions >= 1 else None
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
+    rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 else None  # shared by the transmitters
     stats, per_tx = {}, []
     bar = tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress)
     for index in bar:
         tx = scenario.tx[index]
         batches, stats[tx.name] = trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective,
-                                                    wedges, deeper[index])
+                                                    wedges, deeper[index], rx_tree)
         num_rx = len(rx_xyz)
         if tracer.combine == "coherent":
             total = sum(np.bincount(b.rx, weights=b.amplitude.real, minlength=num_rx)

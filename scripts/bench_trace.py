@@ -14,10 +14,15 @@ Cases (each in its own process, so peak memory (ru_maxrss) is the case's own):
 
 Printed per case: scene, triangles, planar faces, transmitters, receivers, depth, diffraction,
 seconds (the trace alone; kernels are compiled at install and cached), paths, peak MB; and a
-JSON summary. Targets: the default demo at depth 2 stays under 5 s (issue "ray tracer"), with
+JSON summary. Where Sionna RT is installed (``--sionna auto``, the default), the cases on a Sionna
+scene are also traced by Sionna RT's PathSolver in the same run, on the same transmitters and
+receivers (``scripts/crosscheck_sionna.py``'s set-up: isotropic V antennas, LoS and specular
+reflection, diffraction where the case has it, ``samples_per_src`` 1e6), each in its own process
+after sinroute's: the Sionna column is its warm call (the second; the first compiles), and the
+ratio is Sionna's time over sinroute's. Targets: the default demo at depth 2 stays under 5 s (issue "ray tracer"), with
 diffraction too (issue 13).
 
-    python scripts/bench_trace.py [--rays 100000] [--out runs/bench_trace]
+    python scripts/bench_trace.py [--rays 100000] [--sionna auto|no] [--out runs/bench_trace]
 """
 
 from __future__ import annotations
@@ -85,27 +90,64 @@ def run_case(case: dict, rays: int) -> dict:
             "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
 
 
+def run_sionna_case(case: dict, samples: int) -> dict:
+    """Sionna RT's PathSolver on the transmitters and receivers of a Sionna-scene case."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from crosscheck_sionna import TARGETS, open_ground_sites, worker_sionna
+
+    from maps.sources import city_from_sources
+
+    sites = open_ground_sites(city_from_sources([case["scene"]]), TARGETS)
+    result = worker_sionna(case["scene"].split(":", 1)[1], sites, case["depth"], samples,
+                           diffraction=bool(case.get("diffraction", False)))
+    return {"seconds": result["seconds"], "seconds_cold": result["seconds_cold"], "paths": result["num_paths"],
+            "peak_mb": result["peak_mb"]}
+
+
+def sionna_available() -> bool:
+    """Whether Sionna RT imports here (in a child process: Mitsuba and Dr.Jit stay out of this one)."""
+    done = subprocess.run([sys.executable, "-c", "import sionna.rt"], capture_output=True)
+    return done.returncode == 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rays", type=int, default=100_000, help="rays_per_tx (default 100000, the tracer's default)")
     parser.add_argument("--out", type=Path, default=Path("runs/bench_trace"))
+    parser.add_argument("--sionna", choices=("auto", "no"), default="auto",
+                        help="also trace the Sionna-scene cases with Sionna RT where it is installed (default)")
+    parser.add_argument("--samples", type=int, default=1_000_000, help="Sionna's samples_per_src (default 1e6)")
     parser.add_argument("--case", help=argparse.SUPPRESS)
+    parser.add_argument("--sionna-case", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.case is not None:
         print(json.dumps(run_case(json.loads(args.case), args.rays)))
         return 0
+    if args.sionna_case is not None:
+        print(json.dumps(run_sionna_case(json.loads(args.sionna_case), args.samples)))
+        return 0
+    with_sionna = args.sionna == "auto" and sionna_available()
     header = (f"{'scene':<17} {'triangles':>9} {'faces':>6} {'tx':>3} {'rx':>6} {'layers':>6} {'depth':>5} "
-              f"{'diffr.':>6} {'seconds':>8} {'paths':>8} {'peak MB':>8}")
+              f"{'diffr.':>6} {'seconds':>8} {'paths':>8} {'peak MB':>8}"
+              + (f" {'Sionna s':>9} {'ratio':>6} {'Sionna MB':>9}" if with_sionna else ""))
     print(header)
     rows = []
     for case in CASES:
         done = subprocess.run([sys.executable, __file__, "--case", json.dumps(case), "--rays", str(args.rays)],
                               check=True, capture_output=True, text=True)
         row = json.loads(done.stdout.strip().splitlines()[-1])
+        sionna_text = ""
+        if with_sionna and case["scene"].startswith("sionna:"):
+            done = subprocess.run([sys.executable, __file__, "--sionna-case", json.dumps(case),
+                                   "--samples", str(args.samples)], check=True, capture_output=True, text=True)
+            row["sionna"] = json.loads(done.stdout.strip().splitlines()[-1])
+            row["sionna_over_sinroute"] = row["sionna"]["seconds"] / row["seconds"]
+            sionna_text = (f" {row['sionna']['seconds']:>9.1f} {row['sionna_over_sinroute']:>5.0f}x "
+                           f"{row['sionna']['peak_mb']:>9.0f}")
         rows.append(row)
         print(f"{row['scene']:<17} {row['triangles']:>9} {row['planar_faces']:>6} {row['transmitters']:>3} "
               f"{row['receivers']:>6} {row['layers']:>6} {row['depth']:>5} {'yes' if row['diffraction'] else 'no':>6} "
-              f"{row['seconds']:>8.2f} {row['paths']:>8} {row['peak_mb']:>8.0f}", flush=True)
+              f"{row['seconds']:>8.2f} {row['paths']:>8} {row['peak_mb']:>8.0f}{sionna_text}", flush=True)
     one, seven = rows[LAYER_CASES[0]], rows[LAYER_CASES[1]]
     ratio = seven["seconds"] / one["seconds"]
     print(f"7 layers in one trace: {ratio:.2f} x the time of one layer (7 separate traces: 7 x)")
@@ -113,7 +155,8 @@ def main(argv=None) -> int:
 
     out = prepare_output_dir(args.out)
     write_json_atomic(out / "bench_trace.json", {"rays_per_tx": args.rays, "cases": rows,
-                                                 "seven_layers_over_one": ratio})
+                                                 "seven_layers_over_one": ratio, "sionna": with_sionna,
+                                                 "sionna_samples_per_src": args.samples if with_sionna else None})
     print(f"wrote {args.out / 'bench_trace.json'}")
     return 0
 

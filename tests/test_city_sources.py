@@ -210,3 +210,24 @@ def test_the_utm_zones_known_without_pyproj_are_the_ones_pyproj_knows():
     for outside in ("EPSG:32600", "EPSG:32661", "EPSG:32700", "EPSG:32761", "EPSG:326010"):
         assert not _WGS84_UTM.fullmatch(outside)
     assert check_crs("EPSG:4326") == "EPSG:4326"
+
+
+def test_row_groups_are_numpys_unique_rows():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from hypothesis.extra.numpy import arrays
+
+    from maps.city import row_groups
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.integers(0, 60).flatmap(lambda n: st.integers(1, 9).flatmap(
+        lambda k: arrays(np.int64, (n, k), elements=st.integers(-3, 3)))))
+    def check(keys):
+        first, inverse = row_groups(keys)
+        if len(keys) == 0:
+            assert len(first) == len(inverse) == 0
+            return
+        _, expected_first, expected_inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        assert np.array_equal(first, expected_first) and np.array_equal(inverse, expected_inverse.ravel())
+
+    check()

@@ -256,3 +256,28 @@ def test_first_hits_are_trimesh_hits_to_the_bit():
     order = np.argsort(theirs_ray)
     assert np.array_equal(ray, theirs_ray[order]) and np.array_equal(tri, theirs_tri[order])
     assert np.array_equal(points, theirs_points[order])
+
+
+@pytest.mark.parametrize("depth", [1, 2])
+def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
+    """image_paths with the receiver tree (any leaf size) finds exactly the paths of walking
+    back from every receiver, in the same order (sequence, then receiver)."""
+    from raytrace.specular import _walk_back, mirror_images, receiver_tree
+
+    city = _town()
+    faces = planar_faces(city)
+    tx = np.array([0.0, 0.0, 12.0])
+    rng = np.random.default_rng(3)
+    rx = np.column_stack([rng.uniform(-150, 150, 70), rng.uniform(-150, 150, 70), rng.uniform(2, 80, 70)])
+    rx[:20, 2] = 40.0  # some flat boxes too
+    tol = _tolerance_m(city)
+    sequences = np.array([s for s in product(range(faces.num_faces), repeat=depth)
+                          if all(a != b for a, b in zip(s, s[1:]))], dtype=np.int64)
+    images = mirror_images(faces, tx, sequences)
+    expected = [(s, r) for s in range(len(sequences)) for r in range(len(rx))
+                if _walk_back(s, r, images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m,
+                              faces.tri_offsets, faces.tri_data, tol, np.empty((depth, 3)))]
+    assert len(expected) > 10
+    for leaf in (1, 4, 16, len(rx)):
+        index, receivers, _ = image_paths(faces, tx, rx, sequences, tol, receiver_tree(rx, leaf))
+        assert list(zip(index.tolist(), receivers.tolist())) == expected

@@ -1,0 +1,193 @@
+#!/usr/bin/env python
+"""Where a trace's time goes, against the ray-query bound of the same Embree.
+
+Traces one scene (default: Sionna RT's ``munich`` as ``scripts/crosscheck_sionna.py`` sets it up:
+five transmitters 25 m above open ground, 20 x 20 receivers at 150 m, depth 2) with every stage of
+the tracer timed:
+
+- **candidates**: the candidate face sequences of each transmitter (rays shot and bounced);
+- **image kernels**: the compiled image-method kernels (bounce points of every candidate and receiver);
+- **visibility**: the obstruction tests of every segment (line of sight and the bounced paths' legs);
+- **fields**: amplitudes, Fresnel and slab coefficients, antenna patterns;
+- **rest**: everything else inside ``trace`` (faces, bookkeeping, the channel map).
+
+Inside candidates and visibility, the time of Embree's own ray queries (``scene.run``) and the
+rays it answered are counted. Then the bound: Embree alone, on the same scene, answering as many
+rays as the trace asked (random origins and directions from the transmitters), i.e. the time no
+tracer that shoots those rays with this Embree can go under; and the issue's bound, the depth-2
+candidate rays (``rays_per_tx`` x depth x transmitters) at that rate.
+
+The best of ``--repeats`` runs (kernels compiled and cached at install). Run it alone on the machine.
+
+    python scripts/bench_trace_split.py [--scene munich] [--depth 2] [--repeats 3] [--out runs/bench_trace_split]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+STAGES = ("candidates", "image kernels", "visibility", "fields")
+
+
+class StageClock:
+    """Exclusive time per stage, and Embree's queries (time and rays) per stage they ran in."""
+
+    def __init__(self):
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+        self.embree_s = dict.fromkeys(STAGES + ("rest",), 0.0)
+        self.embree_rays = dict.fromkeys(STAGES + ("rest",), 0)
+        self.stack: list[str] = []
+
+    @contextmanager
+    def stage(self, name: str):
+        if self.stack:  # a stage inside another (visibility inside candidates, say) counts as the outer
+            yield
+            return
+        self.stack.append(name)
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - started
+            self.stack.pop()
+
+    def wrap(self, module, attribute: str, name: str) -> None:
+        original = getattr(module, attribute)
+
+        def timed(*args, **kwargs):
+            with self.stage(name):
+                return original(*args, **kwargs)
+
+        setattr(module, attribute, timed)
+
+    def wrap_embree(self, cls) -> None:
+        original = cls.run
+        clock = self
+
+        def run(self, origins, directions, **kwargs):
+            started = time.perf_counter()
+            try:
+                return original(self, origins, directions, **kwargs)
+            finally:
+                where = clock.stack[-1] if clock.stack else "rest"
+                clock.embree_s[where] += time.perf_counter() - started
+                clock.embree_rays[where] += len(origins)
+
+        cls.run = run
+
+
+def _setup(scene: str, depth: int, rays: int):
+    from crosscheck_sionna import GRID_CELL_M, GRID_N, RX_ALTITUDE_M, TARGETS, TX_HEIGHT_M, _receivers, open_ground_sites
+
+    from maps.sources import city_from_sources
+    from raytrace.scenario import Grid, Scenario, TracerSettings, Transmitter
+
+    city = city_from_sources([f"sionna:{scene}"])
+    sites = open_ground_sites(city, TARGETS)
+    rx = _receivers()
+    scenario = Scenario(
+        grid=Grid(x0_m=float(rx[0, 0]), y0_m=float(rx[0, 1]), nx=GRID_N, ny=GRID_N, cell_m=GRID_CELL_M,
+                  altitude_m=RX_ALTITUDE_M),
+        tx=tuple(Transmitter(f"t{i}", float(x), float(y), TX_HEIGHT_M, 0.0) for i, (x, y) in enumerate(sites)),
+        tracer=TracerSettings(max_reflections=depth, ground_reflection=True, combine="incoherent", rays_per_tx=rays),
+    )
+    return city, scenario
+
+
+def embree_rate(city, tx_xyz_m: np.ndarray, num_rays: int, seed: int = 0) -> float:
+    """Rays per second Embree answers on ``city`` (first hits of random rays from the transmitters)."""
+    rng = np.random.default_rng(seed)
+    directions = rng.normal(size=(num_rays, 3))
+    directions /= np.linalg.norm(directions, axis=1)[:, None]
+    origins = tx_xyz_m[rng.integers(0, len(tx_xyz_m), num_rays)]
+    scene = city.mesh.ray._scene
+    scene.run(origins[:1000], directions[:1000])  # warm
+    started = time.perf_counter()
+    scene.run(origins, directions)
+    return num_rays / (time.perf_counter() - started)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", default="munich", help="a Sionna RT scene (default munich)")
+    parser.add_argument("--depth", type=int, default=2, choices=(0, 1, 2, 3))
+    parser.add_argument("--rays", type=int, default=100_000, help="candidate rays per transmitter")
+    parser.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (1 to 20)")
+    parser.add_argument("--out", default="runs/bench_trace_split")
+    args = parser.parse_args(argv)
+    if not 1 <= args.repeats <= 20:
+        parser.error("--repeats must be from 1 to 20")
+
+    import trimesh.ray.ray_pyembree as embree
+
+    from raytrace import tracer
+    from raytrace.specular import warm_up
+
+    warm_up()
+    city, scenario = _setup(args.scene, args.depth, args.rays)
+    tx_xyz = tracer.trace(city, scenario, progress=False).tx_xyz_m  # loads the scene into Embree, the kernels
+    best = None
+    for _ in range(args.repeats):
+        clock = StageClock()
+        saved = {name: getattr(tracer, name) for name in
+                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field")}
+        saved_run = embree._EmbreeWrap.run
+        try:
+            for attribute, stage in (("candidate_sequences", "candidates"), ("image_paths", "image kernels"),
+                                     ("segments_blocked", "visibility"), ("path_field", "fields")):
+                clock.wrap(tracer, attribute, stage)
+            clock.wrap_embree(embree._EmbreeWrap)
+            started = time.perf_counter()
+            tracer.trace(city, scenario, progress=False)
+            total = time.perf_counter() - started
+        finally:
+            for name, function in saved.items():
+                setattr(tracer, name, function)
+            embree._EmbreeWrap.run = saved_run
+        if best is None or total < best[0]:
+            best = (total, clock)
+    total, clock = best
+    rays = sum(clock.embree_rays.values())
+    rate = max(embree_rate(city, tx_xyz, max(rays, 100_000)) for _ in range(3))
+    candidate_rays = args.rays * args.depth * len(scenario.tx) if args.depth >= 2 else 0
+    rows = []
+    for stage in STAGES:
+        rows.append({"stage": stage, "seconds": round(clock.seconds[stage], 4),
+                     "embree_seconds": round(clock.embree_s[stage], 4), "embree_rays": clock.embree_rays[stage]})
+    rest = total - sum(clock.seconds.values())
+    summary = {
+        "scene": args.scene, "depth": args.depth, "rays_per_tx": args.rays, "transmitters": len(scenario.tx),
+        "receivers": scenario.num_rx, "faces": city.num_faces, "trace_seconds": round(total, 4),
+        "stages": rows, "rest_seconds": round(rest, 4), "embree_rays": rays,
+        "embree_seconds": round(sum(clock.embree_s.values()), 4),
+        "embree_rays_per_second": round(rate), "bound_seconds": round(rays / rate, 4),
+        "candidate_rays": candidate_rays, "candidate_bound_seconds": round(candidate_rays / rate, 4),
+        "repeats": args.repeats,
+    }
+    print(f"{args.scene}, depth {args.depth}: {len(scenario.tx)} tx x {scenario.num_rx} rx, "
+          f"{city.num_faces} triangles; trace {total:.3f} s (best of {args.repeats})")
+    print(f"{'stage':15s} {'seconds':>8s} {'share':>6s} {'Embree s':>9s} {'rays':>10s}")
+    for row in rows:
+        print(f"{row['stage']:15s} {row['seconds']:8.3f} {100 * row['seconds'] / total:5.1f}% "
+              f"{row['embree_seconds']:9.3f} {row['embree_rays']:10d}")
+    print(f"{'rest':15s} {rest:8.3f} {100 * rest / total:5.1f}%")
+    print(f"Embree alone on this scene: {rate / 1e6:.2f} M rays/s; the {rays} rays the trace asked: "
+          f"{rays / rate:.3f} s (the bound); the depth-2 candidate rays alone ({candidate_rays}): "
+          f"{candidate_rays / rate:.3f} s")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
