@@ -97,8 +97,9 @@ def planar_faces(city: City, normal_tol: float = 1e-4, offset_tol_m: float = 1e-
 
     # plane of each group: area-weighted mean normal and offset
     weight = double_area[members]
-    mean_normal = np.zeros((num_groups, 3))
-    np.add.at(mean_normal, groups, normal[members] * weight[:, None])
+    weighted = normal[members] * weight[:, None]
+    mean_normal = np.column_stack([np.bincount(groups, weights=weighted[:, j], minlength=num_groups)
+                                   for j in range(3)]).reshape(num_groups, 3).astype(float)
     mean_normal /= np.linalg.norm(mean_normal, axis=1, keepdims=True)
     mean_offset = np.bincount(groups, weights=offset[members] * weight, minlength=num_groups) / np.bincount(
         groups, weights=weight, minlength=num_groups)
@@ -108,10 +109,11 @@ def planar_faces(city: City, normal_tol: float = 1e-4, offset_tol_m: float = 1e-
     d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
     tri_data = np.column_stack([a, v0, v1, d00, d01, d11, 1.0 / (d00 * d11 - d01 ** 2)])
 
-    lo = np.full((num_groups, 3), np.inf)
-    hi = np.full((num_groups, 3), -np.inf)
-    np.minimum.at(lo, groups, tri.min(axis=1))
-    np.maximum.at(hi, groups, tri.max(axis=1))
+    if num_groups:  # members are ordered by group: each group's triangles are one run
+        lo = np.minimum.reduceat(tri.min(axis=1), tri_offsets[:-1], axis=0)
+        hi = np.maximum.reduceat(tri.max(axis=1), tri_offsets[:-1], axis=0)
+    else:
+        lo, hi = np.zeros((0, 3)), np.zeros((0, 3))
     first = members[tri_offsets[:-1]] if num_groups else np.zeros(0, dtype=np.int64)
     return PlanarFaces(
         normal=mean_normal, offset_m=mean_offset,

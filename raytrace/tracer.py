@@ -301,7 +301,8 @@ def trace_memory_bytes(scenario: Scenario) -> float:
     per_rx = TRACE_BYTES_PER_RX[min(depth, 3)] + 16.0 * scenario.num_tx
     if diffraction:
         per_rx += DIFFRACTION_BYTES_PER_RX_TX * scenario.num_tx
-    return (TRACE_BASE_BYTES + (DIFFRACTION_BASE_BYTES if diffraction else 0.0) + TRACE_BYTES_PER_RAY * rays
+    at_once = tracing_threads(scenario.num_tx)  # transmitters traced at the same time, each with its rays
+    return (TRACE_BASE_BYTES + at_once * ((DIFFRACTION_BASE_BYTES if diffraction else 0.0) + TRACE_BYTES_PER_RAY * rays)
             + per_rx * scenario.num_rx)
 
 
@@ -383,6 +384,60 @@ def _mapped_candidates(shared: dict, faces: PlanarFaces) -> list[list[np.ndarray
     return out
 
 
+#: Environment variable that sets how many transmitters are traced at once (default: the cores).
+THREADS_VARIABLE = "SINROUTE_TRACE_THREADS"
+
+
+def tracing_threads(num_tx: int) -> int:
+    """Transmitters traced at once: ``$SINROUTE_TRACE_THREADS`` (1 to 256), else one per core this
+    process may use; at most ``num_tx``."""
+    value = os.environ.get(THREADS_VARIABLE)
+    if value is not None:
+        if not (value.strip().isdigit() and 1 <= int(value) <= 256):
+            raise InputError(f"must be an integer from 1 to 256, got {value!r}", key=THREADS_VARIABLE)
+        cores = int(value)
+    else:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except AttributeError:  # not on Linux
+            cores = os.cpu_count() or 1
+    return max(1, min(cores, num_tx))
+
+
+def _per_transmitter(one, num_tx: int, city: City, bar):
+    """``one(index)`` for every transmitter, in the order of the transmitters, on
+    :func:`tracing_threads` threads: Embree's ray queries, numpy and the compiled kernels let go of
+    the GIL, so the transmitters' work (candidates, image kernels, visibility, fields) keeps every
+    core busy, not only inside the kernels. Each thread runs the kernels on one core of its own;
+    every transmitter's result is the same as traced alone (nothing is shared but read-only data)."""
+    threads = tracing_threads(num_tx)
+    if threads == 1:
+        for index in range(num_tx):
+            yield one(index)
+            bar.update(1)
+        bar.close()
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numba
+
+    if city.num_faces:  # fill trimesh's caches (the Embree scene, triangles, normals) before the threads read them
+        getattr(city.mesh.ray, "_scene", None)
+        _ = city.mesh.triangles, city.mesh.face_normals
+
+    def run(index):
+        numba.set_num_threads(1)  # per thread: the threads share the cores, not each kernel
+        return one(index)
+
+    context = contextvars.copy_context()  # the tolerance override, in every thread
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        futures = [pool.submit(context.copy().run, run, index) for index in range(num_tx)]
+        for future in futures:  # in order; a failure is raised as it comes
+            yield future.result()
+            bar.update(1)
+    bar.close()
+
+
 def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool, shared: dict | None = None):
     scenario.check_supported()
     check_trace_fits(scenario)
@@ -420,11 +475,16 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 else None  # shared by the transmitters
     stats, per_tx = {}, []
-    bar = tqdm(range(scenario.num_tx), desc="tracing", unit="tx", disable=None if progress is None else not progress)
-    for index in bar:
+    bar = tqdm(total=scenario.num_tx, desc="tracing", unit="tx", disable=None if progress is None else not progress)
+
+    def one(index):
         tx = scenario.tx[index]
-        batches, stats[tx.name] = trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective,
-                                                    wedges, deeper[index], rx_tree)
+        return trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective, wedges,
+                                 deeper[index], rx_tree)
+
+    for index, (batches, tx_stats) in enumerate(_per_transmitter(one, scenario.num_tx, city, bar)):
+        tx = scenario.tx[index]
+        stats[tx.name] = tx_stats
         num_rx = len(rx_xyz)
         if tracer.combine == "coherent":
             total = sum(np.bincount(b.rx, weights=b.amplitude.real, minlength=num_rx)

@@ -17,7 +17,10 @@ rays as the trace asked (random origins and directions from the transmitters), i
 tracer that shoots those rays with this Embree can go under; and the issue's bound, the depth-2
 candidate rays (``rays_per_tx`` x depth x transmitters) at that rate.
 
-The best of ``--repeats`` runs (kernels compiled and cached at install). Run it alone on the machine.
+The split is of a trace with ``SINROUTE_TRACE_THREADS=1`` (one transmitter at a time, so that
+each stage is timed alone; the compiled kernels still use every core); the trace as it runs by
+default (the transmitters on every core at once) is timed beside it. The best of ``--repeats``
+runs (kernels compiled and cached at install). Run it alone on the machine.
 
     python scripts/bench_trace_split.py [--scene munich] [--depth 2] [--repeats 3] [--out runs/bench_trace_split]
 """
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -135,6 +139,12 @@ def main(argv=None) -> int:
     warm_up()
     city, scenario = _setup(args.scene, args.depth, args.rays)
     tx_xyz = tracer.trace(city, scenario, progress=False).tx_xyz_m  # loads the scene into Embree, the kernels
+    threaded = []
+    for _ in range(args.repeats):
+        started = time.perf_counter()
+        tracer.trace(city, scenario, progress=False)
+        threaded.append(time.perf_counter() - started)
+    os.environ[tracer.THREADS_VARIABLE] = "1"
     best = None
     for _ in range(args.repeats):
         clock = StageClock()
@@ -171,10 +181,11 @@ def main(argv=None) -> int:
         "embree_seconds": round(sum(clock.embree_s.values()), 4),
         "embree_rays_per_second": round(rate), "bound_seconds": round(rays / rate, 4),
         "candidate_rays": candidate_rays, "candidate_bound_seconds": round(candidate_rays / rate, 4),
-        "repeats": args.repeats,
+        "repeats": args.repeats, "threaded_seconds": round(min(threaded), 4),
     }
     print(f"{args.scene}, depth {args.depth}: {len(scenario.tx)} tx x {scenario.num_rx} rx, "
-          f"{city.num_faces} triangles; trace {total:.3f} s (best of {args.repeats})")
+          f"{city.num_faces} triangles; trace {min(threaded):.3f} s on every core, {total:.3f} s one transmitter at a time "
+          f"(best of {args.repeats}); the split of the latter:")
     print(f"{'stage':15s} {'seconds':>8s} {'share':>6s} {'Embree s':>9s} {'rays':>10s}")
     for row in rows:
         print(f"{row['stage']:15s} {row['seconds']:8.3f} {100 * row['seconds'] / total:5.1f}% "

@@ -187,3 +187,32 @@ def test_slab_ground_uses_the_slab_coefficient():
     lam = 299_792_458.0 / 28e9
     expected = 23 + 10 * np.log10((1 / d1**2 + abs(r_tm) ** 2 / d2**2) * (lam / (4 * np.pi)) ** 2)
     assert cm.rx_power_dbm[0, 0, 0] == pytest.approx(expected, abs=1e-6)
+
+
+def test_transmitters_on_threads_give_the_trace_of_one_at_a_time(monkeypatch):
+    from dataclasses import replace
+
+    from maps.procedural import procedural_city
+
+    city = procedural_city("pisa-like", seed=0)
+    scenario = default_scenario()
+    scenario = replace(scenario, grid=replace(scenario.grid, nx=8, ny=8, cell_m=125.0, x0_m=62.5, y0_m=62.5))
+    runs = {}
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("SINROUTE_TRACE_THREADS", threads)
+        runs[threads] = trace(city, scenario, progress=False, return_paths=True)
+    (one, one_paths) = runs["1"]
+    for threads in ("2", "3"):
+        many, many_paths = runs[threads]
+        assert np.array_equal(one.rx_power_dbm, many.rx_power_dbm)
+        for name in ("tx", "rx", "power_dbm", "vertices_m", "delay_s"):
+            assert np.array_equal(getattr(one_paths, name), getattr(many_paths, name)), name
+
+
+@pytest.mark.parametrize("value", ["0", "two", "-1", "1e3", "257"])
+def test_a_bad_thread_count_is_refused_naming_the_variable(monkeypatch, value):
+    from maps.errors import InputError
+
+    monkeypatch.setenv("SINROUTE_TRACE_THREADS", value)
+    with pytest.raises(InputError, match="SINROUTE_TRACE_THREADS.*from 1 to 256"):
+        trace(flat_city(default_scenario()), default_scenario(), progress=False)
