@@ -14,6 +14,7 @@ amplitudes (``coherent``). Ray queries go through trimesh, on Embree when ``embr
 
 from __future__ import annotations
 
+import collections
 import contextvars
 import os
 from dataclasses import dataclass
@@ -431,9 +432,15 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
 
     context = contextvars.copy_context()  # the tolerance override, in every thread
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        futures = [pool.submit(context.copy().run, run, index) for index in range(num_tx)]
-        for future in futures:  # in order; a failure is raised as it comes
-            yield future.result()
+        # at most ``threads`` transmitters ahead of the one handed back (their paths wait in memory),
+        # one more queued so that a thread that finishes early finds work
+        window = min(num_tx, threads + 1)
+        pending = collections.deque(pool.submit(context.copy().run, run, index) for index in range(window))
+        for index in range(num_tx):  # in order; a failure is raised as it comes
+            result = pending.popleft().result()
+            if index + window < num_tx:
+                pending.append(pool.submit(context.copy().run, run, index + window))
+            yield result
             bar.update(1)
     bar.close()
 
