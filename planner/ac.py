@@ -207,7 +207,7 @@ class ACAgent(VectorAgent):
         entropy = -(pi * log_pi).sum(dim=1)
         with torch.no_grad():  # the actor's signal is held fixed
             if c.actor_signal == "td":
-                signal = eta.detach()
+                signal = eta.detach()  # computed with the graph, above
             else:
                 signal = target - (pi * q_all).sum(dim=1)  # target - V(s)
                 if c.normalize_signal:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -201,12 +202,26 @@ def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets,
 RX_PER_LEAF = 16
 
 
-def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF):
-    """A bounding-box tree over the receivers (n, 3), split at the median of the widest axis down
-    to ``leaf`` receivers: (order (n,) receiver indices leaf by leaf, box lo (N, 3), hi (N, 3),
-    first (N,), end (N,) ranges into ``order``, left (N,), right (N,) children, -1 at leaves);
-    node 0 is the root. Depth <= log2(n / leaf) + 1."""
+class ReceiverTree(NamedTuple):
+    """A bounding-box tree over n receivers with N nodes, node 0 the root (passed to the kernels
+    as its seven arrays, in this order)."""
+
+    order: np.ndarray  # (n,) receiver indices, leaf by leaf
+    lo_m: np.ndarray  # (N, 3) each node's box, lowest corner [m]
+    hi_m: np.ndarray  # (N, 3) highest corner [m]
+    first: np.ndarray  # (N,) each node's receivers: order[first:end]
+    end: np.ndarray  # (N,)
+    left: np.ndarray  # (N,) children, -1 at leaves
+    right: np.ndarray  # (N,)
+
+
+def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF) -> ReceiverTree:
+    """The :class:`ReceiverTree` of the receivers ``rx_xyz_m`` (n, 3) [m], split at the median of
+    the widest axis down to ``leaf`` receivers per leaf. Depth <= log2(n / leaf) + 1."""
     n = len(rx_xyz_m)
+    if n == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return ReceiverTree(empty, np.zeros((0, 3)), np.zeros((0, 3)), empty, empty, empty, empty)
     order = np.arange(n)
     nodes = []  # [first, end, left, right]
     stack = [(0, n, -1, 0)]  # (first, end, parent, side)
@@ -227,8 +242,8 @@ def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF):
     bounds = nodes[:, :2].ravel()  # reduceat over [first, end) of every node: the even results
     lo = np.minimum.reduceat(ordered, bounds, axis=0)[::2]
     hi = np.maximum.reduceat(ordered, bounds, axis=0)[::2]
-    return (order, np.ascontiguousarray(lo), np.ascontiguousarray(hi), nodes[:, 0].copy(), nodes[:, 1].copy(),
-            nodes[:, 2].copy(), nodes[:, 3].copy())
+    return ReceiverTree(order, np.ascontiguousarray(lo), np.ascontiguousarray(hi), nodes[:, 0].copy(),
+                        nodes[:, 1].copy(), nodes[:, 2].copy(), nodes[:, 3].copy())
 
 
 @_compile(inline="always")
@@ -335,7 +350,7 @@ def _fill_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_
 
 
 def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, sequences: np.ndarray,
-                tolerance_m: float, tree=None):
+                tolerance_m: float, tree: ReceiverTree | None = None):
     """Exact specular paths of the candidate ``sequences`` (m, k) from one transmitter to every receiver.
 
     Returns (sequence index (p,), receiver index (p,), bounce points (p, k, 3) [m]) of the paths

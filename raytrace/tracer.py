@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from maps.buildings import ground_plane, surface_elevation_m
 from maps.city import City, city_from_parts, drop_duplicate_faces
 from maps.errors import InputError
+from maps.executor import available_cpus
 from maps.procedural import PRESETS, procedural_city
 from maps.sources import city_from_sources
 
@@ -398,10 +399,7 @@ def tracing_threads(num_tx: int) -> int:
             raise InputError(f"must be an integer from 1 to 256, got {value!r}", key=THREADS_VARIABLE)
         cores = int(value)
     else:
-        try:
-            cores = len(os.sched_getaffinity(0))
-        except AttributeError:  # not on Linux
-            cores = os.cpu_count() or 1
+        cores = available_cpus()
     return max(1, min(cores, num_tx))
 
 

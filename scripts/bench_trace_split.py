@@ -90,21 +90,12 @@ class StageClock:
 
 
 def _setup(scene: str, depth: int, rays: int):
-    from crosscheck_sionna import GRID_CELL_M, GRID_N, RX_ALTITUDE_M, TARGETS, TX_HEIGHT_M, _receivers, open_ground_sites
+    from crosscheck_sionna import TARGETS, open_ground_sites, sinroute_scenario
 
     from maps.sources import city_from_sources
-    from raytrace.scenario import Grid, Scenario, TracerSettings, Transmitter
 
     city = city_from_sources([f"sionna:{scene}"])
-    sites = open_ground_sites(city, TARGETS)
-    rx = _receivers()
-    scenario = Scenario(
-        grid=Grid(x0_m=float(rx[0, 0]), y0_m=float(rx[0, 1]), nx=GRID_N, ny=GRID_N, cell_m=GRID_CELL_M,
-                  altitude_m=RX_ALTITUDE_M),
-        tx=tuple(Transmitter(f"t{i}", float(x), float(y), TX_HEIGHT_M, 0.0) for i, (x, y) in enumerate(sites)),
-        tracer=TracerSettings(max_reflections=depth, ground_reflection=True, combine="incoherent", rays_per_tx=rays),
-    )
-    return city, scenario
+    return city, sinroute_scenario(open_ground_sites(city, TARGETS), depth, rays)
 
 
 def embree_rate(city, tx_xyz_m: np.ndarray, num_rays: int, seed: int = 0) -> float:

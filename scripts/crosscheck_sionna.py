@@ -100,23 +100,32 @@ def _sionna_interactions(codes) -> str:
     return "-".join({1: "R", 8: "D"}.get(int(c), "?") for c in codes)
 
 
-def worker_sinroute(scene: str, sites: np.ndarray, depth: int, rays: int, altitude_m: float = RX_ALTITUDE_M,
-                    diffraction: bool = False) -> dict:
-    from maps.sources import city_from_sources
+def sinroute_scenario(sites: np.ndarray, depth: int, rays: int, altitude_m: float = RX_ALTITUDE_M,
+                      diffraction: bool = False):
+    """sinroute's scenario of the comparison: the transmitters at ``sites`` (x, y) [m], ``TX_HEIGHT_M``
+    above the ground, the receivers of :func:`_receivers` at ``altitude_m``, LoS, ``depth``
+    reflections (ground included), ``rays`` candidate rays per transmitter, incoherent sums."""
     from raytrace.scenario import Grid, Scenario, TracerSettings, Transmitter
-    from raytrace.specular import warm_up
-    from raytrace.tracer import trace
 
-    warm_up()  # loads the cached kernels (compiles them if the cache is cold)
-    city = city_from_sources([f"sionna:{scene}"])
     rx = _receivers(altitude_m)
-    scenario = Scenario(
+    return Scenario(
         grid=Grid(x0_m=float(rx[0, 0]), y0_m=float(rx[0, 1]), nx=GRID_N, ny=GRID_N, cell_m=GRID_CELL_M,
                   altitude_m=altitude_m),
         tx=tuple(Transmitter(f"t{i}", float(x), float(y), TX_HEIGHT_M, 0.0) for i, (x, y) in enumerate(sites)),
         tracer=TracerSettings(max_reflections=depth, ground_reflection=True, combine="incoherent", rays_per_tx=rays,
                               diffraction=diffraction),
     )
+
+
+def worker_sinroute(scene: str, sites: np.ndarray, depth: int, rays: int, altitude_m: float = RX_ALTITUDE_M,
+                    diffraction: bool = False) -> dict:
+    from maps.sources import city_from_sources
+    from raytrace.specular import warm_up
+    from raytrace.tracer import trace
+
+    warm_up()  # loads the cached kernels (compiles them if the cache is cold)
+    city = city_from_sources([f"sionna:{scene}"])
+    scenario = sinroute_scenario(sites, depth, rays, altitude_m, diffraction)
     started = time.perf_counter()
     channel_map, paths = trace(city, scenario, progress=False, return_paths=True)
     seconds = time.perf_counter() - started

@@ -206,7 +206,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
         top = graph_3d.nz - 1
         start_3d, goal_3d = (*start, top), (*goal, top)
         trained = _start_trainings(executor, out, channels_file, layered_file, seed, episodes, start, goal,
-                                   start_3d, goal_3d) if train else None
+                                   start_3d, goal_3d) if train else dict
 
         # ---- part 1: the paper's scenario (while the agents train) ---------------------------------
         provenance = {"channel_map": str(channels_file), "source": "raytrace", "sinroute_version": __version__}
@@ -239,7 +239,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
                          title=f"SINR per altitude, {layered.num_tx // scenario.num_tx} sectors per site")
 
         # ---- the agents ----------------------------------------------------------------------------
-        evaluations = dict(zip(trained[0], trained[1]())) if train else {}
+        evaluations = trained()  # waits for the trainings ({} without them)
     finally:
         if executor is not None:
             executor.close()
@@ -304,8 +304,8 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
 
 def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Path, seed: int, episodes, start, goal,
                      start_3d, goal_3d):
-    """Submit the demo's six trainings; returns their keys and the function that waits for their
-    evaluations (:func:`planner.runs.start_trainings`)."""
+    """Submit the demo's six trainings; returns the function that waits for them and returns their
+    evaluations by key (``ac``, ``ddqn_3d``, ...; :func:`planner.runs.start_trainings`)."""
     channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
     tasks = {
         "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d,
@@ -322,7 +322,8 @@ def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Pat
     for folder in tasks:
         prepare_output_dir(out / folder, what="run folder", keep=True)
     keys = sorted(tasks, key=TRAINING_ORDER.index)
-    return keys, start_trainings([tasks[k] for k in keys], executor)
+    wait = start_trainings([tasks[k] for k in keys], executor)
+    return lambda: dict(zip(keys, wait()))
 
 
 def _export(out: Path, channel_map, layered, plans: dict, plans_3d: dict) -> list[str]:
