@@ -73,7 +73,8 @@ from maps.city import City
 from .edges import Wedges
 from .faces import PlanarFaces
 from .reflection import utd_wedge_coefficients
-from .specular import _compile, _first_hits, _inside, count_then_fill, reflection_coefficients
+from .specular import (ReceiverTree, _compile, _inside, count_then_fill, first_faces, receiver_tree,
+                       reflection_coefficients)
 
 #: Rays shot on each visible sample's Keller cone for D-R candidates.
 CONE_RAYS = 24
@@ -123,7 +124,7 @@ def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     incident /= np.linalg.norm(incident, axis=1, keepdims=True)
     directions = keller_cone_directions(wedges, wedge, incident, CONE_RAYS).reshape(-1, 3)
     origins = np.repeat(wedges.sample_m[seen], CONE_RAYS, axis=0)
-    ray, tri, _ = _first_hits(city, origins, directions)
+    ray, tri = first_faces(city, origins, directions)
     hit = faces.group_of_triangle[tri]
     wedge_of_ray = np.repeat(wedge, CONE_RAYS)[ray]
     ok = hit >= 0
@@ -226,51 +227,157 @@ def _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, o
             and _outside(gx - qx, gy - qy, gz - qz, w, normal_0, normal_n))
 
 
+@_compile(inline="always")
+def _most_in_front(normal, w, ax, ay, az, cx, cy, cz, hx, hy, hz):
+    """The largest signed distance in front of the plane through (ax, ay, az) with normal
+    ``normal[w]`` of the box of centre (cx, cy, cz) and half extents (hx, hy, hz)."""
+    mx, my, mz = normal[w, 0], normal[w, 1], normal[w, 2]
+    return mx * (cx - ax) + my * (cy - ay) + mz * (cz - az) + abs(mx) * hx + abs(my) * hy + abs(mz) * hz
+
+
+@_compile(inline="always")
+def _box_has_no_keller_point(s, pair_wedge, pair_after, sources, origin, direction, length, side, normal_0, normal_n,
+                             normal, offset, tol, blo, bhi):
+    """True when no receiver in the box [blo, bhi] can have a diffraction point of candidate ``s``:
+    Keller's point of every one of them lies beyond the same end of the edge, or (D-R) they are all
+    behind the face after the edge, or (D, R-D) all inside the wedge. Bounds every receiver's
+    position along the edge line and distance from it by the box's; False whenever in doubt."""
+    w, after = pair_wedge[s], pair_after[s]
+    ax, ay, az = origin[w, 0], origin[w, 1], origin[w, 2]
+    ex, ey, ez = direction[w, 0], direction[w, 1], direction[w, 2]
+    cx, cy, cz = (blo[0] + bhi[0]) / 2, (blo[1] + bhi[1]) / 2, (blo[2] + bhi[2]) / 2
+    hx, hy, hz = (bhi[0] - blo[0]) / 2, (bhi[1] - blo[1]) / 2, (bhi[2] - blo[2]) / 2
+    margin = 1e-7 * (1.0 + length[w] + abs(cx - ax) + abs(cy - ay) + abs(cz - az) + hx + hy + hz)
+    # the edge's frame: e along it, u = normal_0 x e (the 0-face's tangent) and v = normal_0 across it
+    vx, vy, vz = normal_0[w, 0], normal_0[w, 1], normal_0[w, 2]
+    ux, uy, uz = vy * ez - vz * ey, vz * ex - vx * ez, vx * ey - vy * ex
+    # a receiver's (its image's, D-R) coordinate along each is p . f + constant, f the axis mirrored
+    fx, fy, fz, gx, gy, gz, kx, ky, kz = ex, ey, ez, ux, uy, uz, vx, vy, vz
+    if after >= 0:
+        nx, ny, nz = normal[after, 0], normal[after, 1], normal[after, 2]
+        distance = nx * cx + ny * cy + nz * cz - offset[after]
+        extent = abs(nx) * hx + abs(ny) * hy + abs(nz) * hz
+        if side[s] > 0 and distance + extent < -margin or side[s] < 0 and distance - extent > margin:
+            return True  # every receiver behind the face, seen from the edge
+        cx, cy, cz = cx - 2.0 * distance * nx, cy - 2.0 * distance * ny, cz - 2.0 * distance * nz
+        dot = nx * ex + ny * ey + nz * ez
+        fx, fy, fz = ex - 2.0 * dot * nx, ey - 2.0 * dot * ny, ez - 2.0 * dot * nz
+        dot = nx * ux + ny * uy + nz * uz
+        gx, gy, gz = ux - 2.0 * dot * nx, uy - 2.0 * dot * ny, uz - 2.0 * dot * nz
+        dot = nx * vx + ny * vy + nz * vz
+        kx, ky, kz = vx - 2.0 * dot * nx, vy - 2.0 * dot * ny, vz - 2.0 * dot * nz
+    elif (_most_in_front(normal_0, w, ax, ay, az, cx, cy, cz, hx, hy, hz) < -margin
+          and _most_in_front(normal_n, w, ax, ay, az, cx, cy, cz, hx, hy, hz) < -margin):
+        return True  # the receiver ends the diffracted ray, which must leave the wedge: all inside it
+    sx, sy, sz = sources[s, 0], sources[s, 1], sources[s, 2]
+    ts = (sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez
+    px, py, pz = sx - ax - ts * ex, sy - ay - ts * ey, sz - az - ts * ez
+    ds = np.sqrt(px * px + py * py + pz * pz)
+    if ds <= tol + margin:
+        return False
+    to_center = (cx - ax) * ex + (cy - ay) * ey + (cz - az) * ez
+    to_extent = abs(fx) * hx + abs(fy) * hy + abs(fz) * hz
+    to_lo, to_hi = to_center - to_extent, to_center + to_extent
+    if ts <= tol and to_hi <= tol - margin or ts >= length[w] - tol and to_lo >= length[w] - tol + margin:
+        return True
+    # t = ts + (to - ts) g with g = ds / (ds + do) decreasing in the distance do from the edge line,
+    # which lies within that of the rectangle the box's coordinates along u and v span; (to - ts) g
+    # is bilinear, so its extremes over the rectangle of (to, g) are at its corners
+    u_center = (cx - ax) * ux + (cy - ay) * uy + (cz - az) * uz
+    u_extent = abs(gx) * hx + abs(gy) * hy + abs(gz) * hz
+    v_center = (cx - ax) * vx + (cy - ay) * vy + (cz - az) * vz
+    v_extent = abs(kx) * hx + abs(ky) * hy + abs(kz) * hz
+    u_near, v_near = max(0.0, abs(u_center) - u_extent), max(0.0, abs(v_center) - v_extent)
+    u_far, v_far = abs(u_center) + u_extent, abs(v_center) + v_extent
+    g_hi = ds / (ds + np.sqrt(u_near * u_near + v_near * v_near))
+    g_lo = ds / (ds + np.sqrt(u_far * u_far + v_far * v_far))
+    a, b = to_lo - ts, to_hi - ts
+    t_lo = ts + min(min(a * g_lo, a * g_hi), min(b * g_lo, b * g_hi))
+    t_hi = ts + max(max(a * g_lo, a * g_hi), max(b * g_lo, b * g_hi))
+    return t_hi <= tol - margin or t_lo >= length[w] - tol + margin
+
+
+@_compile(inline="always")
+def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+                   normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, points, stack, out_rx,
+                   out_points, position):
+    """The receivers candidate ``s`` reaches, through the receiver tree: boxes where it can have no
+    diffraction point (:func:`_box_has_no_keller_point`) are skipped whole. Writes them from
+    ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room (the fill pass); returns
+    how many there are. ``tree``: the arrays of the :class:`~raytrace.specular.ReceiverTree` as one
+    tuple (a call of more than 30 arguments would not compile inline)."""
+    order, box_lo, box_hi, first, end, left, right = tree
+    count = 0
+    top = 1
+    stack[0] = 0
+    while top > 0:  # each node is pushed at most once: at most (number of nodes) rounds
+        top -= 1
+        node = stack[top]
+        if _box_has_no_keller_point(s, pair_wedge, pair_after, sources, origin, direction, length, side, normal_0,
+                                    normal_n, normal, offset, tol, box_lo[node], box_hi[node]):
+            continue
+        if left[node] < 0:
+            for i in range(first[node], end[node]):
+                r = order[i]
+                if _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction,
+                                      length, side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data,
+                                      tol, points):
+                    if len(out_rx) > 0:
+                        out_rx[position + count] = r
+                        out_points[position + count] = points
+                    count += 1
+        else:
+            stack[top] = right[node]
+            stack[top + 1] = left[node]
+            top += 2
+    return count
+
+
 @_compile(parallel=True)
 def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
-                      normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k):
+                      normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
+                      end, left, right):
     m = pair_wedge.shape[0]
     counts = np.zeros(m, dtype=np.int64)
+    no_rx = np.zeros(0, dtype=np.int64)
+    no_points = np.zeros((0, k, 3))
     for s in numba.prange(m):
         points = np.empty((k, 3))
-        c = 0
-        for r in range(rx.shape[0]):
-            if _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
-                                  side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
-                c += 1
-        counts[s] = c
+        stack = np.empty(len(first) + 1, dtype=np.int64)
+        counts[s] = _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
+                                   side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                   (order, box_lo, box_hi, first, end, left, right), points, stack, no_rx,
+                                   no_points, 0)
     return counts
 
 
 @_compile(parallel=True)
 def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
-                     normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, starts, counts, out_rx,
-                     out_points):
+                     normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
+                     end, left, right, starts, counts, out_rx, out_points):
     m = pair_wedge.shape[0]
     for s in numba.prange(m):
         if counts[s] == 0:
             continue
         points = np.empty((k, 3))
-        position = starts[s]
-        for r in range(rx.shape[0]):
-            if _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
-                                  side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
-                out_rx[position] = r
-                out_points[position] = points
-                position += 1
+        stack = np.empty(len(first) + 1, dtype=np.int64)
+        _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+                       normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                       (order, box_lo, box_hi, first, end, left, right), points, stack, out_rx, out_points, starts[s])
 
 
 KINDS = ("D", "R-D", "D-R")
 
 
 def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, kind: str,
-                       wedge: np.ndarray, face: np.ndarray, tolerance_m: float):
+                       wedge: np.ndarray, face: np.ndarray, tolerance_m: float, tree: ReceiverTree | None = None):
     """Exact diffracted paths of ``kind`` (one of :data:`KINDS`) of candidates (``wedge`` (m,) and,
     for R-D and D-R, the planar ``face`` (m,) reflected on before or after it) from one
     transmitter to every receiver.
 
     Returns (candidate index (p,), receiver index (p,), interaction points (p, k, 3) [m]: Q, or the
-    reflection point and Q in path order); obstruction is not checked here.
+    reflection point and Q in path order), ordered by candidate, then receiver; obstruction is not
+    checked here. ``tree``: :func:`~raytrace.specular.receiver_tree` of ``rx_xyz_m`` (built when None).
     """
     if kind not in KINDS:
         raise ValueError(f"unknown diffracted path kind {kind!r}; known: {', '.join(KINDS)}")
@@ -305,13 +412,16 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
         if behind.any():  # the transmitter cannot reach the edge through that face: drop the pair
             keep = np.flatnonzero(~behind)
             index, out_rx, points = diffraction_points(faces, wedges, tx, rx_xyz_m, kind, wedge[keep], face[keep],
-                                                       tolerance_m)
+                                                       tolerance_m, tree)
             return keep[index], out_rx, points
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
+    tree = receiver_tree(rx) if tree is None else tree
     args = (wedge, before, after, sources, rx, wedges.origin_m, wedges.direction, wedges.length_m, side,
             wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
-            faces.tri_data, float(tolerance_m), k)
-    return count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)
+            faces.tri_data, float(tolerance_m), k, *tree)
+    index, rx_index, points = count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)
+    ordered = np.lexsort((rx_index, index))  # the tree visits receivers leaf by leaf
+    return index[ordered], rx_index[ordered], points[ordered]
 
 
 # ---- 4. field ---------------------------------------------------------------------------------

@@ -78,6 +78,22 @@ def _fibonacci(num: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
+def first_faces(city: City, origins: np.ndarray, directions: np.ndarray):
+    """(ray index, triangle index) of the first face each ray hits (``directions`` unit): the hits
+    of :func:`_first_hits` without their locations."""
+    wrap = _embree_scene(city)
+    if wrap is None or len(origins) == 0:
+        ray, tri, _ = _first_hits(city, origins, directions)
+        return ray, tri
+    origins = np.asarray(origins, dtype=np.float64)
+    directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
+    tri = np.asarray(wrap.run(origins, directions), dtype=np.int64)
+    ray = np.flatnonzero(tri != -1)
+    tri = tri[ray]
+    valid = np.abs(diagonal_dot(directions[ray], city.mesh.face_normals[tri])) > 1e-5  # as _first_hits drops
+    return ray[valid], tri[valid]
+
+
 def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
     """(ray index, triangle index, location) of the first face each ray hits (``directions`` unit).
 
@@ -104,6 +120,32 @@ def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
     index_tri, index_ray, locations = city.mesh.ray.intersects_id(
         origins, directions, multiple_hits=False, return_locations=True)
     return np.asarray(index_ray, dtype=np.int64), np.asarray(index_tri, dtype=np.int64), np.asarray(locations, dtype=float)
+
+
+def _embree_scene(city: City):
+    """trimesh's Embree wrapper of the city's mesh (its ``scene``, ``origin`` and ``scale``), or
+    None without Embree."""
+    scene = getattr(city.mesh.ray, "_scene", None)
+    return scene if scene is not None and hasattr(scene, "run") and hasattr(scene, "scale") else None
+
+
+def occluded(city: City, origins: np.ndarray, directions: np.ndarray, distance_m: np.ndarray) -> np.ndarray | None:
+    """(n,) bool: whether a face of the city lies on ray i (``directions`` unit) within
+    ``distance_m[i]`` of its origin (Embree's occlusion query: it stops at the first face found
+    and never looks past the distance), or None without Embree."""
+    wrap = _embree_scene(city)
+    if wrap is None:
+        return None
+    blocked = np.zeros(len(origins), dtype=bool)
+    live = np.flatnonzero(distance_m > 0)
+    if len(live) == 0:
+        return blocked
+    dtype = np.float32  # Embree's (trimesh builds the scene in float32, scaled and shifted)
+    scaled = ((origins[live] - wrap.origin) * wrap.scale).astype(dtype)
+    tfar = (distance_m[live] * wrap.scale).astype(dtype)
+    hit = np.asarray(wrap.scene.run(scaled, directions[live].astype(dtype), dists=tfar, query="OCCLUDED"))
+    blocked[live] = hit >= 0
+    return blocked
 
 
 def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, max_depth: int, num_rays: int,

@@ -46,6 +46,7 @@ from .specular import (
     angles_deg,
     candidate_sequences,
     image_paths,
+    occluded,
     path_field,
     receiver_tree,
 )
@@ -120,6 +121,10 @@ def segments_blocked(city: City, start_m: np.ndarray, end_m: np.ndarray) -> np.n
     # in chunks: a ray query holds about 1 kB per ray, and diffraction tests millions of segments
     for first in range(0, len(delta), RAYS_PER_QUERY):
         part = slice(first, first + RAYS_PER_QUERY)
+        hit = occluded(city, origins[part], directions[part], distance_m[part] - 2 * eps)
+        if hit is not None:  # Embree: an occlusion query up to the end of the segment
+            blocked[part] = hit
+            continue
         index_ray, _, locations = _first_hits(city, origins[part], directions[part])
         hit_m = np.linalg.norm(locations - origins[part][index_ray], axis=1)
         blocked[first + index_ray] = hit_m < distance_m[part][index_ray] - 2 * eps
@@ -164,15 +169,17 @@ def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_
 
 
 def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
-                     kind: str, wedge: np.ndarray, face: np.ndarray, tolerance_m: float):
+                     kind: str, wedge: np.ndarray, face: np.ndarray, tolerance_m: float, rx_tree=None):
     """The unobstructed diffracted paths of ``kind`` (D, R-D, D-R) of candidates (``wedge``,
-    ``face``) (m,) from one transmitter (see :func:`raytrace.diffraction.diffraction_points`).
+    ``face``) (m,) from one transmitter (see :func:`raytrace.diffraction.diffraction_points`;
+    ``rx_tree`` the receivers' tree, built when None).
 
     Returns (candidate index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
     geometrically valid paths before the obstruction test). The segments that meet an edge are
     tested to a point ``10 tolerance_m`` out of it, so that the edge's own faces never block them.
     """
-    index, rx, points = diffraction_points(faces, wedges, tx_xyz_m, rx_xyz_m, kind, wedge, face, tolerance_m)
+    index, rx, points = diffraction_points(faces, wedges, tx_xyz_m, rx_xyz_m, kind, wedge, face, tolerance_m,
+                                           rx_tree)
     k = points.shape[1]
     vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
     tested = vertices.copy()
@@ -220,7 +227,7 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
     else:
         candidates = candidate_sequences(city, faces, tx_xyz_m, min(depth, 1), tracer.rays_per_tx, reflective,
                                          tolerance) + list(deeper_candidates[: max(depth - 1, 0)])
-    if rx_tree is None and tracer.max_reflections >= 1:
+    if rx_tree is None and (tracer.max_reflections >= 1 or diffraction):
         rx_tree = receiver_tree(rx_xyz_m)
     for sequences in candidates[: tracer.max_reflections]:
         index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance,
@@ -239,12 +246,15 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
     kinds = [("D", d_wedges, np.full(len(d_wedges), -1, dtype=np.int64)),
              ("R-D", rd_pairs[:, 1], rd_pairs[:, 0]), ("D-R", dr_pairs[:, 0], dr_pairs[:, 1])]
     stats["diffraction"] = {}
+    chunks = range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK)  # bounded memory on large grids
+    trees = ([rx_tree] if len(chunks) == 1 and rx_tree is not None
+             else [receiver_tree(rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK]) for first in chunks])
     for kind, wedge, face in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]:
         counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
-        for first in range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK):  # bounded memory on large grids
+        for first, tree in zip(chunks, trees):
             index, rx, vertices, geometric = diffracted_paths(city, faces, wedges, tx_xyz_m,
                                                               rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK], kind,
-                                                              wedge, face, tolerance)
+                                                              wedge, face, tolerance, tree)
             groups = {"D": wedge[index][:, None], "R-D": np.column_stack([face[index], wedge[index]]),
                       "D-R": np.column_stack([wedge[index], face[index]])}[kind]
             amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna,
@@ -478,7 +488,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     deeper = _mapped_candidates(shared, faces) if shared is not None else [None] * scenario.num_tx
     wedges = city_wedges(city, faces) if tracer.diffraction and tracer.max_diffractions >= 1 else None
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
-    rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 else None  # shared by the transmitters
+    rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all
     stats, per_tx = {}, []
     bar = tqdm(total=scenario.num_tx, desc="tracing", unit="tx", disable=None if progress is None else not progress)
 

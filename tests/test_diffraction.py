@@ -309,6 +309,36 @@ def test_candidates_find_the_paths_exhaustive_enumeration_finds():
             assert sets[0] <= sets[1] and len(sets[0]) >= share * len(sets[1]), kind
 
 
+@pytest.mark.parametrize("kind", ["D", "R-D", "D-R"])
+def test_the_receiver_tree_skips_only_receivers_no_diffracted_path_reaches(kind):
+    """diffraction_points with the receiver tree (any leaf size) finds exactly the points of
+    testing every (candidate, receiver) pair, in the same order (candidate, then receiver)."""
+    from raytrace.diffraction import diffraction_points
+    from raytrace.specular import ReceiverTree, receiver_tree
+
+    city = _town()
+    faces, tol = planar_faces(city), _tolerance_m(city)
+    wedges = city_wedges(city, faces)
+    rng = np.random.default_rng(4)
+    rx = np.column_stack([rng.uniform(-150, 150, 90), rng.uniform(-150, 150, 90), rng.uniform(2, 80, 90)])
+    rx[:30, 2] = 40.0  # some flat boxes too
+    n = len(rx)
+    # one leaf whose box is far larger than the town: never skipped, so every pair is tested
+    every_pair = ReceiverTree(np.arange(n), np.full((1, 3), -1e9), np.full((1, 3), 1e9), np.array([0]),
+                              np.array([n]), np.array([-1]), np.array([-1]))
+    every_wedge = np.arange(wedges.num_wedges)
+    pair_w, pair_f = (v.ravel() for v in np.meshgrid(every_wedge, np.arange(faces.num_faces)))
+    own = (pair_f == wedges.face_0[pair_w]) | (pair_f == wedges.face_n[pair_w])
+    wedge, face = (every_wedge, np.full(wedges.num_wedges, -1)) if kind == "D" else (pair_w[~own], pair_f[~own])
+    for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
+        expected = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol, every_pair)
+        assert len(expected[0]) > 20
+        assert np.all(np.diff(expected[0] * n + expected[1]) > 0)  # by candidate, then receiver
+        for leaf in (n, 16, 4, 1):
+            found = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol, receiver_tree(rx, leaf))
+            assert all(np.array_equal(a, b) for a, b in zip(found, expected)), leaf
+
+
 def test_receivers_inside_buildings_get_no_diffracted_path():
     city = _corner_city()
     scenario = Scenario(grid=Grid(x0_m=-30.0, y0_m=-30.0, nx=4, ny=4, cell_m=20.0, altitude_m=10.0),
