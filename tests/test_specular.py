@@ -242,6 +242,29 @@ def test_a_wall_given_twice_reflects_once():
     assert cm_twice.meta["tracer"]["duplicate_faces_dropped"] == 12
 
 
+def test_the_occlusion_query_blocks_the_segments_the_first_hits_block():
+    """Embree's occlusion query (used for every obstruction test) says a segment is blocked
+    exactly when the first face hit lies before its end; first_faces are _first_hits' faces."""
+    from maps.procedural import procedural_city
+    from raytrace.specular import _first_hits, first_faces, occluded
+
+    city = procedural_city("pisa-like", seed=0)
+    if occluded(city, np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.ones(1)) is None:
+        pytest.skip("Embree is not installed")
+    rng = np.random.default_rng(5)
+    starts = rng.uniform(0, 1000, (20_000, 3)) * [1, 1, 0.06]
+    ends = rng.uniform(0, 1000, (20_000, 3)) * [1, 1, 0.2]
+    distance = np.linalg.norm(ends - starts, axis=1)
+    directions = (ends - starts) / distance[:, None]
+    ray, tri, points = _first_hits(city, starts, directions)
+    expected = np.zeros(len(starts), dtype=bool)
+    expected[ray] = np.linalg.norm(points - starts[ray], axis=1) < distance[ray] - 1e-3
+    blocked = occluded(city, starts, directions, distance - 1e-3)
+    assert 0.2 < expected.mean() < 0.95
+    assert np.array_equal(blocked, expected)
+    assert all(np.array_equal(a, b) for a, b in zip(first_faces(city, starts, directions), (ray, tri)))
+
+
 def test_first_hits_are_trimesh_hits_to_the_bit():
     """The direct Embree query gives trimesh's own hits and points (ray order aside)."""
     from maps.procedural import procedural_city
