@@ -11,8 +11,8 @@ the tracer timed:
 - **fields**: amplitudes, Fresnel and slab coefficients, antenna patterns;
 - **rest**: everything else inside ``trace`` (faces, bookkeeping, the channel map).
 
-Inside candidates and visibility, the time of Embree's own ray queries (``scene.run``) and the
-rays it answered are counted. Then the bound: Embree alone, on the same scene, answering as many
+Inside candidates and visibility, the time of Embree's own ray queries (``scene.run``, and the
+occlusion queries of the obstruction tests) and the rays it answered are counted. Then the bound: Embree alone, on the same scene, answering as many
 rays as the trace asked (random origins and directions from the transmitters), i.e. the time no
 tracer that shoots those rays with this Embree can go under; and the issue's bound, the depth-2
 candidate rays (``rays_per_tx`` x depth x transmitters) at that rate.
@@ -88,6 +88,23 @@ class StageClock:
 
         cls.run = run
 
+    def wrap_occlusion(self, module, attribute: str) -> None:
+        """Count ``module.attribute`` (:func:`raytrace.specular.occluded`: Embree's occlusion query,
+        which goes to the Embree scene past trimesh's wrapper) as Embree's."""
+        original = getattr(module, attribute)
+        clock = self
+
+        def occluded(city, origins, directions, distance_m):
+            started = time.perf_counter()
+            try:
+                return original(city, origins, directions, distance_m)
+            finally:
+                where = clock.stack[-1] if clock.stack else "rest"
+                clock.embree_s[where] += time.perf_counter() - started
+                clock.embree_rays[where] += len(origins)
+
+        setattr(module, attribute, occluded)
+
 
 def _setup(scene: str, depth: int, rays: int):
     from crosscheck_sionna import TARGETS, open_ground_sites, sinroute_scenario
@@ -140,13 +157,14 @@ def main(argv=None) -> int:
     for _ in range(args.repeats):
         clock = StageClock()
         saved = {name: getattr(tracer, name) for name in
-                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field")}
+                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field", "occluded")}
         saved_run = embree._EmbreeWrap.run
         try:
             for attribute, stage in (("candidate_sequences", "candidates"), ("image_paths", "image kernels"),
                                      ("segments_blocked", "visibility"), ("path_field", "fields")):
                 clock.wrap(tracer, attribute, stage)
             clock.wrap_embree(embree._EmbreeWrap)
+            clock.wrap_occlusion(tracer, "occluded")
             started = time.perf_counter()
             tracer.trace(city, scenario, progress=False)
             total = time.perf_counter() - started
