@@ -78,7 +78,8 @@ class ACConfig:
     exploring starts instead of 90 %, 1 seed in 10 on the default map with reflections ended
     pressed against the grid's edge); exploring_starts : share of training episodes
     that begin in a random cell; hidden : hidden layer widths (the paper's 3 x 64); fourier :
-    frequencies of the input encoding (0 = raw (x, y)); reward_scale : factor on rewards
+    frequencies of the input encoding, the env's ``observation="fourier"`` (0 = the env's
+    observation as it is: raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); curriculum : share of training over which exploring starts move
     out from the goal to the whole grid (0: uniform from the start; see
     :class:`planner.learning.VectorGrid`); max_grad_norm : clip each network's gradient to this
@@ -145,9 +146,9 @@ class ACAgent(VectorAgent):
     def __init__(self, config: ACConfig, channel_map=None, vec=None):
         super().__init__(config, channel_map, vec)
         obs_dim, num_actions = self.obs_dim, self.num_actions
-        self.actor = mlp(obs_dim, num_actions, config.hidden, config.fourier)
-        self.critic = mlp(obs_dim, num_actions, config.hidden, config.fourier)
-        self.critic_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.actor = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+        self.critic = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+        self.critic_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.critic_target.load_state_dict(self.critic.state_dict())
         # the soft update's tensors (load_state_dict copies into them, so the lists stay valid)
         self._target_parameters = list(self.critic_target.parameters())

@@ -51,7 +51,8 @@ class DDQNConfig:
     copies of the online network into the target; epsilon_start, epsilon_end,
     exploration_fraction : epsilon decays linearly over that fraction of the episodes;
     exploring_starts : share of training episodes that begin in a random cell (the greedy
-    policy is always evaluated from the start); hidden : hidden layer widths; reward_scale : factor on rewards (None: 1 / time of a move);
+    policy is always evaluated from the start); hidden : hidden layer widths; fourier : frequencies of the
+    input encoding, the env's ``observation="fourier"`` (0: the env's observation as it is); reward_scale : factor on rewards (None: 1 / time of a move);
     curriculum : share of training over which exploring starts move out from the goal to the
     whole grid (0: uniform from the start; see :class:`planner.learning.VectorGrid`);
     mask_stays : never choose (nor bootstrap from) a move that leaves the UAV in place
@@ -96,8 +97,8 @@ class DDQNAgent(VectorAgent):
     def __init__(self, config: DDQNConfig, channel_map=None, vec=None):
         super().__init__(config, channel_map, vec)
         obs_dim, num_actions = self.obs_dim, self.num_actions
-        self.q = mlp(obs_dim, num_actions, config.hidden, config.fourier)
-        self.q_target = mlp(obs_dim, num_actions, config.hidden, config.fourier)
+        self.q = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+        self.q_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.q_target.load_state_dict(self.q.state_dict())
         self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate, fused=True)
         size = config.buffer_size

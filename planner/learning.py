@@ -24,7 +24,7 @@ from maps.errors import InputError
 from maps.fileio import atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
-from .env import REWARDS, UavGridEnv, valid_moves
+from .env import OBSERVATIONS, REWARDS, UavGridEnv, valid_moves
 from .exact import MAX_ROLLOUT_STEPS
 from .graph import CostWeights, GridGraph
 from .settings import MAX_EPISODES
@@ -41,7 +41,8 @@ class EnvConfig:
     max_episode_steps : truncation; include_goal, sinr_patch, include_serving, relative_goal,
     move_features : observation extras (see :class:`planner.env.UavGridEnv`); ``sinr_patch``
     and ``move_features`` None adapt to the map (:meth:`resolved`); weights : the CostWeights
-    as a dict.
+    as a dict; observation, fourier_frequencies : the env's ``xy`` or ``fourier`` observation
+    (sinroute's agents set them from their ``fourier`` setting: the encoding is the env's).
     """
 
     channel_map: str = ""
@@ -56,6 +57,8 @@ class EnvConfig:
     relative_goal: bool = False
     move_features: bool | None = None
     weights: dict | None = None
+    observation: str = "xy"
+    fourier_frequencies: int = 8
 
     def __post_init__(self):
         if not isinstance(self.channel_map, str):
@@ -71,7 +74,9 @@ class EnvConfig:
             if not (isinstance(getattr(self, key), bool) or (key == "move_features" and self.move_features is None)):
                 raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
         check_fields(self, {"goal_bonus": ("float", -1e9, 1e9), "max_episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
-                            "sinr_patch": ("int_or_none", 0, 10)})
+                            "sinr_patch": ("int_or_none", 0, 10), "fourier_frequencies": ("int", 1, 64)})
+        if self.observation not in OBSERVATIONS:
+            raise InputError(f"must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}", key="observation")
         if self.weights is not None:
             CostWeights.from_dict(self.weights)
 
@@ -109,6 +114,8 @@ class EnvConfig:
             relative_goal=self.relative_goal,
             move_features=self.move_features,
             goal_bonus=self.goal_bonus,
+            observation=self.observation,
+            fourier_frequencies=self.fourier_frequencies,
         )
 
 
@@ -289,7 +296,10 @@ class FourierFeatures(nn.Module):
     """[sin(k pi x), cos(k pi x)] for k = 1..num_frequencies of every input, plus the inputs.
 
     A fixed encoding of the normalised coordinates: plain MLPs on (x, y) fit smooth functions
-    first (spectral bias) and blur the sharp value changes a grid has near the goal.
+    first (spectral bias) and blur the sharp value changes a grid has near the goal. The agents'
+    runs get it from the env (``observation="fourier"``, :meth:`planner.env.UavGridEnv.encode`,
+    tested equal); as a network layer it remains for the goal-conditioned policy, whose goal
+    features are composed per copy, and for the policies of format 3.
     """
 
     def __init__(self, num_frequencies: int):
@@ -347,6 +357,19 @@ def seed_everything(seed: int) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
+def encoded_env(env: EnvConfig, fourier: int) -> EnvConfig:
+    """The EnvConfig of an agent whose ``fourier`` setting asks for that many frequencies of the
+    Fourier encoding (0: the observation as ``env`` has it): the env's ``fourier`` observation, so
+    that the encoding is computed once per cell by the env (:meth:`planner.env.UavGridEnv.encode`)
+    and the networks take it as it is. An env that already encodes must agree."""
+    if not fourier:
+        return env
+    if env.observation == "fourier" and env.fourier_frequencies != fourier:
+        raise InputError(f"the env's Fourier observation has {env.fourier_frequencies} frequencies, the agent's "
+                         f"fourier setting {fourier}; set one of them", key="env.fourier_frequencies")
+    return replace(env, observation="fourier", fourier_frequencies=int(fourier))
+
+
 class VectorAgent:
     """What both agents set up the same way: the seeded generator, the batch of environments
     (``vec``: a :class:`VectorGrid` made from ``config.env``, or any object with its interface,
@@ -361,14 +384,18 @@ class VectorAgent:
             # settings left to the map (None) are decided here and recorded in the run's config
             if channel_map is None:
                 channel_map = ChannelMap.load(config.env.channel_map)
-            config = replace(config, env=config.env.resolved(channel_map))
+            config = replace(config, env=encoded_env(config.env, config.fourier).resolved(channel_map))
             env = config.env.make(channel_map)
             if config.episode_steps is None:
                 config = replace(config, episode_steps=auto_episode_steps(env))
             vec = VectorGrid(env, config.num_envs, config.episode_steps,
                              config.exploring_starts, self.rng, curriculum=getattr(config, "curriculum", 0.0))
+            self.network_fourier = 0  # the env encodes (encoded_env)
         else:
             self.rng = vec.rng
+            # a batch of environments handed in (the goal-conditioned TaskGrid composes each copy's
+            # goal features into raw observations): the networks keep their own Fourier layer
+            self.network_fourier = config.fourier
         self.config = self.adapt(config, vec.env)
         self.vec = vec
         self.scale = reward_scale_of(vec.env, config.reward_scale)
@@ -428,8 +455,12 @@ def check_hidden(hidden) -> tuple[int, ...]:
 # ---- run folders ----------------------------------------------------------------------------
 
 #: Version of the files of a training run (config.json, checkpoint.pt, policy.pt); runs of
-#: other versions are refused with the reason instead of being misread.
-RUN_FORMAT = 3
+#: other versions are refused with the reason instead of being misread. Format 4: the env
+#: computes the Fourier encoding (``EnvConfig.observation``); format 3's networks had their own
+#: Fourier layer and an ``xy`` env: its ``policy.pt`` files still plan (:data:`POLICY_FORMATS`).
+RUN_FORMAT = 4
+#: Formats of ``policy.pt`` that :func:`load_policy` reads.
+POLICY_FORMATS = (3, 4)
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
@@ -529,7 +560,7 @@ def load_checkpoint(path: Path) -> dict:
     return safe_torch_load(path, "checkpoint")
 
 
-def safe_torch_load(path: Path, what: str) -> dict:
+def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMAT,)) -> dict:
     """``torch.load(path, weights_only=True)``: tensors and plain data only, never code; every
     failure is an InputError naming the file."""
     import pickle
@@ -550,9 +581,9 @@ def safe_torch_load(path: Path, what: str) -> dict:
                          f"{type(exc).__name__})", source=str(path)) from None
     if not isinstance(payload, dict):
         raise InputError(f"not a sinroute {what} (not a dictionary)", source=str(path))
-    if payload.get("run_format") != RUN_FORMAT:
+    if payload.get("run_format") not in formats:
         raise InputError(f"{what} of run format {payload.get('run_format')!r}; this sinroute reads format "
-                         f"{RUN_FORMAT} (train again)", source=str(path))
+                         f"{' or '.join(map(str, formats))} (train again)", source=str(path))
     return payload
 
 
@@ -672,7 +703,7 @@ def load_policy(run: str | os.PathLike):
         raise InputError("no such run folder", source=str(run))
     if not path.is_file():
         raise InputError("no policy.pt: not a finished training run", source=str(run))
-    payload = safe_torch_load(path, "policy")
+    payload = safe_torch_load(path, "policy", POLICY_FORMATS)
     try:
         algo, obs_dim, num_actions = payload["algo"], payload["obs_dim"], payload["num_actions"]
         hidden, fourier, state_dict = payload["hidden"], payload["fourier"], payload["state_dict"]
@@ -698,10 +729,12 @@ def load_policy(run: str | os.PathLike):
 
 def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: int, num_actions: int) -> None:
     """``policy.pt``: the network whose argmax is the greedy action (actor logits or Q-values),
-    with what rebuilds it (``config.hidden``, ``config.fourier``) and the run's EnvConfig."""
+    with what rebuilds it (``config.hidden``, the frequencies of its own Fourier layer: 0 since
+    format 4, the env encodes) and the run's EnvConfig."""
+    own = network[0].k_pi.numel() if isinstance(network[0], FourierFeatures) else 0
     save_torch(run / "policy.pt", {
         "algo": algo, "env": asdict(config.env), "obs_dim": obs_dim, "num_actions": num_actions,
-        "hidden": list(config.hidden), "fourier": config.fourier, "state_dict": network.state_dict(),
+        "hidden": list(config.hidden), "fourier": int(own), "state_dict": network.state_dict(),
     })
 
 

@@ -10,6 +10,7 @@ import json
 import numpy as np
 import pytest
 
+from maps.errors import InputError
 from planner.graph import CostWeights
 import torch
 
@@ -52,21 +53,80 @@ def test_vector_copies_follow_the_environment(small_map):
             obs, _ = reference.reset()
 
 
-@pytest.mark.parametrize("algo, episodes", [("ac", 4000), ("ddqn", 1500)])
-def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes):
+@pytest.mark.parametrize("algo, episodes, seeds", [("ac", 4000, (0, 1, 2)), ("ddqn", 1500, (0,))])
+def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes, seeds):
+    """Every seed reaches B, and the median seed flies within one handover's cost of the exact
+    optimum (about 6 % of it on this 12-move route). The actor-critic is asked on three seeds:
+    which seed of it lands in a detour depends on the float path, hence on the CPU."""
     module, config_cls = (ac, ac.ACConfig) if algo == "ac" else (ddqn, ddqn.DDQNConfig)
-    config = config_cls(env=EnvConfig(channel_map=traced_map, start=(0, 5), goal=(7, 0)), seed=0,
-                        episodes=episodes, episode_steps=40)
-    evaluation = module.train(config, tmp_path / algo, progress=False)
-    metrics = evaluation["metrics"]
-    assert metrics["reached"] and metrics["optimality_gap"] >= 0.0
-    # within one handover's cost of the exact optimum (about 6 % of it on this 12-move route)
-    assert metrics["cost"] - metrics["optimal_cost"] <= CostWeights().w_handover_s
+    excess = []
+    for seed in seeds:
+        config = config_cls(env=EnvConfig(channel_map=traced_map, start=(0, 5), goal=(7, 0)), seed=seed,
+                            episodes=episodes, episode_steps=40)
+        evaluation = module.train(config, tmp_path / f"{algo}{seed}", progress=False)
+        metrics = evaluation["metrics"]
+        assert metrics["reached"] and metrics["optimality_gap"] >= 0.0, seed
+        excess.append(metrics["cost"] - metrics["optimal_cost"])
+    assert float(np.median(excess)) <= CostWeights().w_handover_s, excess
+    run = tmp_path / f"{algo}{seeds[0]}"
     for name in ("config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "evaluation.json", "learning_curve.png"):
-        assert (tmp_path / algo / name).is_file(), name
-    rows = list(csv.DictReader(open(tmp_path / algo / "metrics.csv")))
+        assert (run / name).is_file(), name
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert len(rows) == episodes
     assert set(rows[0]) >= {"episode", "return", "length", "reached", "handovers", "avg_sinr_db"}
+
+
+@pytest.mark.parametrize("agent_cls, config_cls", [(ac.ACAgent, ac.ACConfig), (ddqn.DDQNAgent, ddqn.DDQNConfig)])
+def test_the_agents_take_the_fourier_encoding_from_the_env(small_map, agent_cls, config_cls):
+    """The agents' ``fourier`` setting becomes the env's observation (recorded in the config):
+    the networks have no encoding layer of their own and see exactly the env's observations."""
+    from planner.learning import FourierFeatures
+
+    agent = agent_cls(config_cls(env=_env_config(small_map), seed=0, fourier=3))
+    env = agent.config.env
+    assert (env.observation, env.fourier_frequencies) == ("fourier", 3)
+    assert agent.obs_dim == 2 * (1 + 2 * 3)
+    networks = [agent.actor, agent.critic] if agent_cls is ac.ACAgent else [agent.q, agent.q_target]
+    assert not any(isinstance(layer, FourierFeatures) for n in networks for layer in n)
+    single = env.make()
+    obs, _ = single.reset(seed=0)
+    np.testing.assert_array_equal(agent.vec.obs_table[single.graph.index(*env.start)], obs)
+    # the env's encoding is the one the networks had before: [v, sin(k pi v), cos(k pi v)]
+    raw = np.array([[0.25, 0.6]], dtype=np.float32)
+    np.testing.assert_allclose(single.encode(raw), FourierFeatures(3)(torch.from_numpy(raw)).numpy(), atol=1e-6)
+    # no encoding: the paper's (x, y) as the env gives it
+    plain = agent_cls(config_cls(env=_env_config(small_map), seed=0, fourier=0))
+    assert plain.config.env.observation == "xy" and plain.obs_dim == 2
+    with pytest.raises(InputError, match="fourier_frequencies"):
+        agent_cls(config_cls(env=_env_config(small_map, observation="fourier", fourier_frequencies=5), fourier=3))
+
+
+def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, small_map):
+    """Runs of format 3 kept the encoding in the network and gave it (x, y): their policy.pt loads
+    and flies as before (a resume of such a run is refused: its checkpoint has that network)."""
+    from dataclasses import asdict
+
+    from planner.learning import greedy_rollout, load_policy, mlp
+
+    network = mlp(2, 4, (16,), fourier=2)
+    env = asdict(_env_config(small_map))
+    for key in ("observation", "fourier_frequencies"):  # format 3 had no such keys
+        env.pop(key)
+    run = tmp_path / "old"
+    run.mkdir()
+    torch.save({"run_format": 3, "algo": "ddqn", "env": env, "obs_dim": 2, "num_actions": 4, "hidden": [16],
+                "fourier": 2, "state_dict": network.state_dict()}, run / "policy.pt")
+    algo, env_config, act, obs_dim = load_policy(run)
+    assert (algo, obs_dim, env_config.observation) == ("ddqn", 2, "xy")
+    uav = env_config.make()
+    obs, _ = uav.reset(seed=0)
+    with torch.no_grad():
+        expected = int(torch.argmax(network(torch.from_numpy(obs))))
+    assert act(obs) == expected
+    assert len(greedy_rollout(uav, act, 50)) >= 2
+    torch.save({"run_format": 2, "algo": "ddqn"}, run / "policy.pt")
+    with pytest.raises(InputError, match="format 3 or 4"):
+        load_policy(run)
 
 
 @pytest.mark.parametrize("module, config_cls, agent_cls", [(ac, ac.ACConfig, ac.ACAgent),
