@@ -22,9 +22,9 @@ Observation Space
     maps of any shape). ``move_features``: for every action, 1 if that move hands over to another
     station and 1 if it leaves the UAV in place (the grid's edge or a building), 2 x actions
     values that do not depend on the number of stations.
-    With ``observation="fourier"`` every one of those values v is followed by sin(k pi v) and
-    cos(k pi v) for k = 1..``fourier_frequencies`` (the encoding sinroute's agents put in front
-    of their networks, :class:`planner.learning.FourierFeatures`), in ``Box(-1, 1)``.
+    With ``observation="fourier"`` those values are followed, for each value v in turn, by
+    sin(k pi v) for k = 1..``fourier_frequencies``, then cos(k pi v) (the encoding sinroute's
+    agents train on, :class:`planner.fourier.FourierFeatures`), in ``Box(-1, 1)``.
 
 Starting State
     ``start`` (default: the paper's A, in the lowest layer of a layered map), or
@@ -180,7 +180,6 @@ class UavGridEnv(gym.Env):
         size += (channel_map.num_tx + 1) * self.include_serving + 2 * self.graph.num_actions * self.move_features
         self.base_observation_dim = size
         if observation == "fourier":
-            self._k_pi = np.pi * np.arange(1, self.fourier_frequencies + 1)
             size *= 1 + 2 * self.fourier_frequencies
         low = -1.0 if observation == "fourier" or self.relative_goal else 0.0
         self.observation_space = spaces.Box(low, 1.0, shape=(size,), dtype=np.float32)
@@ -297,12 +296,12 @@ class UavGridEnv(gym.Env):
         return self.encode(base) if self.observation == "fourier" else base
 
     def encode(self, values: np.ndarray) -> np.ndarray:
-        """The Fourier encoding of base observations ``values`` (..., d): [v, sin(k pi v), cos(k pi v)]
-        as :class:`planner.learning.FourierFeatures` computes it (per value: the sines, then the cosines)."""
-        values = np.asarray(values, dtype=np.float64)
-        angles = values[..., :, None] * self._k_pi
-        features = np.concatenate([np.sin(angles), np.cos(angles)], axis=-1).reshape(*values.shape[:-1], -1)
-        return np.concatenate([values, features], axis=-1).astype(np.float32)
+        """The Fourier encoding of base observations ``values`` (..., d): the d values, then per value
+        sin(k pi v) and cos(k pi v) for k = 1..n (the sines, then the cosines), by :class:`planner.fourier.FourierFeatures` itself,
+        in float32 (torch is imported the first time)."""
+        from .fourier import fourier_encode
+
+        return fourier_encode(values, self.fourier_frequencies)
 
     def action_masks(self) -> np.ndarray:
         """(num_actions,) bool: True for the moves that leave the UAV's cell (:func:`valid_moves`).

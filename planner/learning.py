@@ -25,6 +25,7 @@ from maps.fileio import atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 from .env import OBSERVATIONS, REWARDS, UavGridEnv, valid_moves
+from .fourier import FourierFeatures
 from .exact import MAX_ROLLOUT_STEPS
 from .graph import CostWeights, GridGraph
 from .settings import MAX_EPISODES
@@ -290,26 +291,6 @@ def moves_to_goal(env: UavGridEnv) -> np.ndarray:
     u, v = graph.edges
     matrix = scipy.sparse.csr_matrix((np.ones(len(u)), (v, u)), shape=(graph.num_cells, graph.num_cells))
     return scipy.sparse.csgraph.shortest_path(matrix, unweighted=True, indices=graph.index(*env.goal))
-
-
-class FourierFeatures(nn.Module):
-    """[sin(k pi x), cos(k pi x)] for k = 1..num_frequencies of every input, plus the inputs.
-
-    A fixed encoding of the normalised coordinates: plain MLPs on (x, y) fit smooth functions
-    first (spectral bias) and blur the sharp value changes a grid has near the goal. The agents'
-    runs get it from the env (``observation="fourier"``, :meth:`planner.env.UavGridEnv.encode`,
-    tested equal); as a network layer it remains for the goal-conditioned policy, whose goal
-    features are composed per copy, and for the policies of format 3.
-    """
-
-    def __init__(self, num_frequencies: int):
-        super().__init__()
-        self.register_buffer("k_pi", torch.pi * torch.arange(1, num_frequencies + 1, dtype=torch.float32))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        angles = x[..., :, None] * self.k_pi  # [..., in_dim, num_frequencies]
-        features = torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1).flatten(-2)
-        return torch.cat([x, features], dim=-1)
 
 
 class MLP(nn.Sequential):

@@ -91,9 +91,12 @@ def test_the_agents_take_the_fourier_encoding_from_the_env(small_map, agent_cls,
     single = env.make()
     obs, _ = single.reset(seed=0)
     np.testing.assert_array_equal(agent.vec.obs_table[single.graph.index(*env.start)], obs)
-    # the env's encoding is the one the networks had before: [v, sin(k pi v), cos(k pi v)]
-    raw = np.array([[0.25, 0.6]], dtype=np.float32)
-    np.testing.assert_allclose(single.encode(raw), FourierFeatures(3)(torch.from_numpy(raw)).numpy(), atol=1e-6)
+    # the env's encoding is, to the bit, the layer the networks had in front before
+    raw = np.array([[0.25, 0.6], [1.0, 0.0]], dtype=np.float32)
+    assert np.array_equal(single.encode(raw), FourierFeatures(3)(torch.from_numpy(raw)).numpy())
+    k = np.arange(1, 4)
+    np.testing.assert_allclose(single.encode(raw)[0], np.r_[0.25, 0.6, np.sin(0.25 * k * np.pi), np.cos(0.25 * k * np.pi),
+                                                             np.sin(0.6 * k * np.pi), np.cos(0.6 * k * np.pi)], atol=1e-6)
     # no encoding: the paper's (x, y) as the env gives it
     plain = agent_cls(config_cls(env=_env_config(small_map), seed=0, fourier=0))
     assert plain.config.env.observation == "xy" and plain.obs_dim == 2
