@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, masked, mlp,
-                       run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, VectorGrid, check_fields, check_hidden,
+                       masked, mlp, run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
@@ -102,8 +102,13 @@ class DDQNAgent(VectorAgent):
         self.q_target.load_state_dict(self.q.state_dict())
         self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate, fused=True)
         size = config.buffer_size
+        # On a VectorGrid every observation is a row of its obs_table: the buffer keeps the cells
+        # (an encoded observation is 34 to 323 values) and looks the rows up when it samples.
+        self.by_cell = isinstance(self.vec, VectorGrid)
+        shape = (size,) if self.by_cell else (size, obs_dim)
+        kind = np.int64 if self.by_cell else np.float32
         self.buffer = {
-            "obs": np.zeros((size, obs_dim), np.float32), "next_obs": np.zeros((size, obs_dim), np.float32),
+            "obs": np.zeros(shape, kind), "next_obs": np.zeros(shape, kind),
             "action": np.zeros(size, np.int64), "reward": np.zeros(size, np.float32),
             "terminated": np.zeros(size, np.float32), "next_mask": np.ones((size, num_actions), bool),
         }
@@ -136,7 +141,10 @@ class DDQNAgent(VectorAgent):
     def _update(self) -> float:
         c = self.config
         index = self.rng.integers(0, self.filled, size=c.batch_size)
-        obs, next_obs = (torch.from_numpy(self.buffer[k][index]) for k in ("obs", "next_obs"))
+        if self.by_cell:
+            obs, next_obs = (torch.from_numpy(self.vec.obs_table[self.buffer[k][index]]) for k in ("obs", "next_obs"))
+        else:
+            obs, next_obs = (torch.from_numpy(self.buffer[k][index]) for k in ("obs", "next_obs"))
         action = torch.from_numpy(self.buffer["action"][index])
         reward = torch.from_numpy(self.buffer["reward"][index])
         terminated = torch.from_numpy(self.buffer["terminated"][index])
@@ -170,6 +178,8 @@ class DDQNAgent(VectorAgent):
             random_actions = np.argmax(np.cumsum(mask, axis=1) > k[:, None], axis=1)
         actions = np.where(explore, random_actions, greedy)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
+        if self.by_cell:
+            obs, next_obs = self.vec.stepped_cells
         self._store(obs, actions, reward * self.scale, next_obs, terminated, self.vec.next_masks)
         if self.filled >= self.config.learning_starts:
             for _ in range(self.config.updates_per_step):

@@ -278,7 +278,8 @@ class UavGridEnv(gym.Env):
         here = np.arange(len(next_cells))[:, None]
         return np.concatenate([serving[next_cells] != serving[here], next_cells == here], axis=1).astype(np.float32)
 
-    def _get_obs(self) -> np.ndarray:
+    def _get_obs(self, raw: bool = False) -> np.ndarray:
+        """The observation of the UAV's cell (``raw``: before the Fourier encoding)."""
         ix, iy, iz = (int(a[()]) for a in self.graph.xyz(self._cell))
         parts = [] if self.relative_goal else self._scaled(self._cell).tolist()
         if self.include_goal:
@@ -293,15 +294,17 @@ class UavGridEnv(gym.Env):
         if self.move_features:
             parts += self._move_table[self._cell].tolist()
         base = np.asarray(parts, dtype=np.float32)
-        return self.encode(base) if self.observation == "fourier" else base
+        return base if raw else self.encode(base) if self.observation == "fourier" else base
 
     def encode(self, values: np.ndarray) -> np.ndarray:
         """The Fourier encoding of base observations ``values`` (..., d): the d values, then per value
         sin(k pi v) and cos(k pi v) for k = 1..n (the sines, then the cosines), by :class:`planner.fourier.FourierFeatures` itself,
         in float32 (torch is imported the first time)."""
-        from .fourier import fourier_encode
+        from .fourier import FourierFeatures, fourier_encode
 
-        return fourier_encode(values, self.fourier_frequencies)
+        if getattr(self, "_fourier", None) is None:
+            self._fourier = FourierFeatures(self.fourier_frequencies)  # built once: a step encodes one row
+        return fourier_encode(values, self._fourier)
 
     def action_masks(self) -> np.ndarray:
         """(num_actions,) bool: True for the moves that leave the UAV's cell (:func:`valid_moves`).

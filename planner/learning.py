@@ -175,6 +175,8 @@ class VectorGrid:
                 ((_, t, r, done),) = env.P[s][a]
                 self.next_cell[s, a], self.reward[s, a], self.terminal[s, a] = t, r, done
         self.obs_table = np.stack([self._obs_of(env, s) for s in range(n)]).astype(np.float32)
+        if env.observation == "fourier":  # the whole table at once (the same bits as cell by cell)
+            self.obs_table = env.encode(self.obs_table)
         self.valid = env.valid_moves
         self.serving = env.graph.serving
         self.sinr_db = env.graph.sinr_db
@@ -200,7 +202,7 @@ class VectorGrid:
     @staticmethod
     def _obs_of(env: UavGridEnv, cell: int) -> np.ndarray:
         env._cell = cell
-        return env._get_obs()
+        return env._get_obs(raw=True)
 
     def state(self) -> dict:
         """Episode state of every copy, for checkpoints (tensors, which ``torch.load`` reads
@@ -232,6 +234,7 @@ class VectorGrid:
         """
         u = self.cell
         v = self.next_cell[u, actions]
+        self.stepped_cells = (u, v)  # observations are obs_table rows: a learner may keep these instead
         reward = self.reward[u, actions]
         terminated = self.terminal[u, actions]
         self.steps += 1
@@ -371,12 +374,11 @@ class VectorAgent:
                 config = replace(config, episode_steps=auto_episode_steps(env))
             vec = VectorGrid(env, config.num_envs, config.episode_steps,
                              config.exploring_starts, self.rng, curriculum=getattr(config, "curriculum", 0.0))
-            self.network_fourier = 0  # the env encodes (encoded_env)
         else:
             self.rng = vec.rng
-            # a batch of environments handed in (the goal-conditioned TaskGrid composes each copy's
-            # goal features into raw observations): the networks keep their own Fourier layer
-            self.network_fourier = config.fourier
+        # the networks encode only what the env does not (the goal-conditioned TaskGrid composes each
+        # copy's goal features into raw observations: its networks keep their own Fourier layer)
+        self.network_fourier = 0 if vec.env.observation == "fourier" else config.fourier
         self.config = self.adapt(config, vec.env)
         self.vec = vec
         self.scale = reward_scale_of(vec.env, config.reward_scale)

@@ -228,11 +228,15 @@ def _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, o
 
 
 @_compile(inline="always")
-def _most_in_front(normal, w, ax, ay, az, cx, cy, cz, hx, hy, hz):
-    """The largest signed distance in front of the plane through (ax, ay, az) with normal
-    ``normal[w]`` of the box of centre (cx, cy, cz) and half extents (hx, hy, hz)."""
+def _most_in_front(normal, w, ax, ay, az, ex, ey, ez, length, cx, cy, cz, hx, hy, hz):
+    """The largest signed distance of the box of centre (cx, cy, cz) and half extents (hx, hy, hz)
+    in front of the plane with normal ``normal[w]`` through any point a + t e of the edge,
+    0 <= t <= ``length`` (a face's normal is perpendicular to the edge only to the welding of its
+    vertices, so the plane through the diffraction point can lie up to length |e . n| further back)."""
     mx, my, mz = normal[w, 0], normal[w, 1], normal[w, 2]
-    return mx * (cx - ax) + my * (cy - ay) + mz * (cz - az) + abs(mx) * hx + abs(my) * hy + abs(mz) * hz
+    along = mx * ex + my * ey + mz * ez
+    return (mx * (cx - ax) + my * (cy - ay) + mz * (cz - az) + abs(mx) * hx + abs(my) * hy + abs(mz) * hz
+            + length * max(0.0, -along))
 
 
 @_compile(inline="always")
@@ -266,8 +270,8 @@ def _box_has_no_keller_point(s, pair_wedge, pair_after, sources, origin, directi
         gx, gy, gz = ux - 2.0 * dot * nx, uy - 2.0 * dot * ny, uz - 2.0 * dot * nz
         dot = nx * vx + ny * vy + nz * vz
         kx, ky, kz = vx - 2.0 * dot * nx, vy - 2.0 * dot * ny, vz - 2.0 * dot * nz
-    elif (_most_in_front(normal_0, w, ax, ay, az, cx, cy, cz, hx, hy, hz) < -margin
-          and _most_in_front(normal_n, w, ax, ay, az, cx, cy, cz, hx, hy, hz) < -margin):
+    elif (_most_in_front(normal_0, w, ax, ay, az, ex, ey, ez, length[w], cx, cy, cz, hx, hy, hz) < -margin
+          and _most_in_front(normal_n, w, ax, ay, az, ex, ey, ez, length[w], cx, cy, cz, hx, hy, hz) < -margin):
         return True  # the receiver ends the diffracted ray, which must leave the wedge: all inside it
     sx, sy, sz = sources[s, 0], sources[s, 1], sources[s, 2]
     ts = (sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez

@@ -76,7 +76,7 @@ def test_exploring_starts_apply_to_automatic_resets_and_follow_the_seed(channel_
 def test_fourier_observation_is_the_agents_encoding(channel_map):
     import torch
 
-    from planner.learning import FourierFeatures
+    from planner.fourier import FourierFeatures
 
     xy = UavGridEnv(channel_map, include_goal=True)
     fourier = UavGridEnv(channel_map, include_goal=True, observation="fourier", fourier_frequencies=8)
@@ -84,8 +84,11 @@ def test_fourier_observation_is_the_agents_encoding(channel_map):
         base = xy.reset(options={"start": cell})[0]
         encoded = fourier.reset(options={"start": cell})[0]
         assert encoded.shape == fourier.observation_space.shape == (4 * 17,)
-        expected = FourierFeatures(8)(torch.from_numpy(base)).numpy()
-        np.testing.assert_allclose(encoded, expected, atol=1e-5)  # torch computes in float32
+        assert np.array_equal(encoded, FourierFeatures(8)(torch.from_numpy(base)).numpy())  # the same bits
+        # and in closed form: the values, then per value sin(k pi v) for k = 1..8 and cos(k pi v)
+        angles = base.astype(float)[:, None] * np.pi * np.arange(1, 9)
+        closed = np.concatenate([base, np.concatenate([np.sin(angles), np.cos(angles)], axis=1).ravel()])
+        np.testing.assert_allclose(encoded, closed, atol=1e-5)  # float32 against float64
         assert fourier.observation_space.contains(encoded)
 
 

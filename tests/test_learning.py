@@ -178,8 +178,10 @@ def test_soft_update(small_map, config, keep):
 
 def test_double_q_target_uses_online_choice_and_target_score(small_map):
     agent = ddqn.DDQNAgent(ddqn.DDQNConfig(env=_env_config(small_map), batch_size=4, learning_starts=1))
-    obs = agent.vec.obs_table[:4]
-    agent._store(obs, np.zeros(4, dtype=np.int64), -np.ones(4), obs, np.zeros(4), np.ones((4, 4), bool))
+    cells = np.arange(4)  # on a VectorGrid the buffer keeps cells: their observations are obs_table rows
+    assert agent.by_cell and agent.buffer["obs"].shape == (agent.config.buffer_size,)
+    obs = agent.vec.obs_table[cells]
+    agent._store(cells, np.zeros(4, dtype=np.int64), -np.ones(4), cells, np.zeros(4), np.ones((4, 4), bool))
     with torch.no_grad():
         for p in agent.q_target.parameters():
             p.mul_(2.0)  # make the two networks differ

@@ -244,7 +244,9 @@ def test_a_wall_given_twice_reflects_once():
 
 def test_the_occlusion_query_blocks_the_segments_the_first_hits_block():
     """Embree's occlusion query (used for every obstruction test) says a segment is blocked
-    exactly when the first face hit lies before its end; first_faces are _first_hits' faces."""
+    exactly when the first face hit lies before its end, on 20,000 random segments (it also
+    counts a face the segment merely grazes, |d . n| <= 1e-5, which the first-hit query drops:
+    none of these does); first_faces are _first_hits' faces."""
     from maps.procedural import procedural_city
     from raytrace.specular import _first_hits, first_faces, occluded
 
