@@ -78,6 +78,22 @@ def _fibonacci(num: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
+def _embree_hits(city: City, wrap, origins: np.ndarray, directions: np.ndarray):
+    """First hits on trimesh's Embree wrapper ``wrap``, as trimesh finds them: (ray index, triangle
+    index, unit directions (p, 3), origins (p, 3), face normals (p, 3), direction . normal (p,)) of
+    the rays whose first face is not within 1e-5 of parallel to them."""
+    origins = np.asarray(origins, dtype=np.float64)
+    directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
+    tri = np.asarray(wrap.run(origins, directions), dtype=np.int64)
+    ray = np.flatnonzero(tri != -1)
+    tri = tri[ray]
+    normals = city.mesh.face_normals[tri]
+    d, o = directions[ray], origins[ray]
+    along = diagonal_dot(d, normals)
+    valid = np.abs(along) > 1e-5
+    return ray[valid], tri[valid], d[valid], o[valid], normals[valid], along[valid]
+
+
 def first_faces(city: City, origins: np.ndarray, directions: np.ndarray):
     """(ray index, triangle index) of the first face each ray hits (``directions`` unit): the hits
     of :func:`_first_hits` without their locations."""
@@ -85,13 +101,8 @@ def first_faces(city: City, origins: np.ndarray, directions: np.ndarray):
     if wrap is None or len(origins) == 0:
         ray, tri, _ = _first_hits(city, origins, directions)
         return ray, tri
-    origins = np.asarray(origins, dtype=np.float64)
-    directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
-    tri = np.asarray(wrap.run(origins, directions), dtype=np.int64)
-    ray = np.flatnonzero(tri != -1)
-    tri = tri[ray]
-    valid = np.abs(diagonal_dot(directions[ray], city.mesh.face_normals[tri])) > 1e-5  # as _first_hits drops
-    return ray[valid], tri[valid]
+    ray, tri, *_ = _embree_hits(city, wrap, origins, directions)
+    return ray, tri
 
 
 def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
@@ -103,19 +114,10 @@ def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
     """
     if len(origins) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-    scene = getattr(city.mesh.ray, "_scene", None)
-    if scene is not None and hasattr(scene, "run"):
-        origins = np.asarray(origins, dtype=np.float64)
-        directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
-        tri = np.asarray(scene.run(origins, directions), dtype=np.int64)
-        ray = np.flatnonzero(tri != -1)
-        tri = tri[ray]
-        normals = city.mesh.face_normals[tri]
-        d, o = directions[ray], origins[ray]
-        along = diagonal_dot(d, normals)
-        valid = np.abs(along) > 1e-5
-        ray, tri, d, o = ray[valid], tri[valid], d[valid], o[valid]
-        distance = diagonal_dot(city.mesh.triangles[tri, 0] - o, normals[valid]) / along[valid]
+    wrap = _embree_scene(city)
+    if wrap is not None:
+        ray, tri, d, o, normals, along = _embree_hits(city, wrap, origins, directions)
+        distance = diagonal_dot(city.mesh.triangles[tri, 0] - o, normals) / along
         return ray, tri, d * distance[:, None] + o
     index_tri, index_ray, locations = city.mesh.ray.intersects_id(
         origins, directions, multiple_hits=False, return_locations=True)

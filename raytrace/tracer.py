@@ -190,6 +190,15 @@ def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     return index[clear], rx[clear], vertices[clear], len(rx)
 
 
+def diffraction_chunk_trees(rx_xyz_m: np.ndarray, rx_tree=None) -> list:
+    """The receiver trees of the chunks of :data:`RX_PER_DIFFRACTION_CHUNK` receivers the
+    diffracted paths are traced in (``rx_tree``, the whole set's, when there is one chunk)."""
+    chunks = range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK)
+    if len(chunks) == 1 and rx_tree is not None:
+        return [rx_tree]
+    return [receiver_tree(rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK]) for first in chunks]
+
+
 def candidate_depth(tracer) -> int:
     """How deep a transmitter's candidate rays bounce: ``max_reflections``, and at least 2 with
     diffraction and reflections (R-D candidates come from rays bounced once)."""
@@ -200,7 +209,7 @@ def candidate_depth(tracer) -> int:
 def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                       scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
                       wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None,
-                      rx_tree=None) -> tuple[list[PathBatch], dict]:
+                      rx_tree=None, chunk_trees=None) -> tuple[list[PathBatch], dict]:
     """Every path from one transmitter to every receiver: line of sight, up to
     ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
     the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches (one per depth, then
@@ -208,7 +217,8 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
     ``deeper_candidates``: the candidate face sequences of depth 2 and more, when they are known
     (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays.
     ``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers (one per trace serves
-    every transmitter; built here when None)."""
+    every transmitter; built here when None). ``chunk_trees``: :func:`diffraction_chunk_trees` of
+    the receivers (built here when None)."""
     tracer, radio = scenario.tracer, scenario.radio
     rx_antenna = scenario.grid.rx_antenna
     tolerance = _tolerance_m(city)
@@ -247,8 +257,7 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
              ("R-D", rd_pairs[:, 1], rd_pairs[:, 0]), ("D-R", dr_pairs[:, 0], dr_pairs[:, 1])]
     stats["diffraction"] = {}
     chunks = range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK)  # bounded memory on large grids
-    trees = ([rx_tree] if len(chunks) == 1 and rx_tree is not None
-             else [receiver_tree(rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK]) for first in chunks])
+    trees = chunk_trees if chunk_trees is not None else diffraction_chunk_trees(rx_xyz_m, rx_tree)
     for kind, wedge, face in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]:
         counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
         for first, tree in zip(chunks, trees):
@@ -489,13 +498,14 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     wedges = city_wedges(city, faces) if tracer.diffraction and tracer.max_diffractions >= 1 else None
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all
+    chunk_trees = diffraction_chunk_trees(rx_xyz, rx_tree) if wedges is not None else None
     stats, per_tx = {}, []
     bar = tqdm(total=scenario.num_tx, desc="tracing", unit="tx", disable=None if progress is None else not progress)
 
     def one(index):
         tx = scenario.tx[index]
         return trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective, wedges,
-                                 deeper[index], rx_tree)
+                                 deeper[index], rx_tree, chunk_trees)
 
     for index, (batches, tx_stats) in enumerate(_per_transmitter(one, scenario.num_tx, city, bar)):
         tx = scenario.tx[index]
