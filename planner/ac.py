@@ -43,8 +43,8 @@ import torch
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, check_fields, check_hidden, is_rough, masked,
-                       mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, FusedAdam, VectorAgent, check_fields, check_hidden,
+                       is_rough, masked, mlp, run_training)
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
@@ -153,10 +153,10 @@ class ACAgent(VectorAgent):
         # the soft update's tensors (load_state_dict copies into them, so the lists stay valid)
         self._target_parameters = list(self.critic_target.parameters())
         self._critic_parameters = list(self.critic.parameters())
-        # fused: one kernel per update instead of one per tensor and operation (the networks are tiny)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_learning_rate, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_learning_rate,
-                                                 fused=True)
+        # fused: one kernel per update instead of one per tensor and operation (the networks are tiny),
+        # called without torch's Python around it (FusedAdam)
+        self.actor_optimizer = FusedAdam(self.actor.parameters(), lr=config.actor_learning_rate)
+        self.critic_optimizer = FusedAdam(self.critic.parameters(), lr=config.critic_learning_rate)
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
         if config.max_grad_norm == "auto":

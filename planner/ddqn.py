@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, VectorAgent, VectorGrid, check_fields, check_hidden,
-                       masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, FusedAdam, VectorAgent, VectorGrid, check_fields,
+                       check_hidden, masked, mlp, run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
@@ -100,7 +100,7 @@ class DDQNAgent(VectorAgent):
         self.q = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.q_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.q_target.load_state_dict(self.q.state_dict())
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=config.learning_rate, fused=True)
+        self.optimizer = FusedAdam(self.q.parameters(), lr=config.learning_rate)
         size = config.buffer_size
         # On a VectorGrid every observation is a row of its obs_table: the buffer keeps the cells
         # (an encoded observation is 34 to 323 values) and looks the rows up when it samples.

@@ -185,10 +185,12 @@ class UavGridEnv(gym.Env):
         self.observation_space = spaces.Box(low, 1.0, shape=(size,), dtype=np.float32)
         self.action_space = spaces.Discrete(self.graph.num_actions)
         self._patch_db = self._padded_sinr()
+        #: (num_cells, num_actions) tables of the model: next cell, reward (unscaled) and
+        #: terminated (the goal keeps the UAV in place, terminated, at reward 0)
+        self.next_cells, self.rewards, self.terminals = self._tables()
         self.P = self._transition_model()
         # the cells the moves reach, the goal's included (P keeps the UAV at its goal, terminated)
-        next_cells = np.array([[self.next_cell(s, a) for a in range(self.graph.num_actions)]
-                               for s in range(self.graph.num_cells)], dtype=np.int64).reshape(-1, self.graph.num_actions)
+        next_cells = self.graph.next_cells
         #: (num_cells, num_actions) bool: the moves that leave each cell (:func:`valid_moves`)
         self.valid_moves = valid_moves(next_cells)
         self._move_table = self._moves(next_cells) if self.move_features else None
@@ -203,38 +205,53 @@ class UavGridEnv(gym.Env):
 
     def next_cell(self, index: int, action: int) -> int:
         """Cell index after ``action`` from ``index`` (the same cell for a move off the grid)."""
-        target = self.graph.step(index, action)
-        return index if target is None else target
+        return int(self.graph.next_cells[index, action])
 
     def reward_of(self, u: int, v: int) -> float:
         """Reward of the move u -> v (indices)."""
-        if self.reward_kind == "cost":
-            return -float(self.graph.move_cost_s(u, v))
-        sinr_db = float(self.graph.sinr_for_cost_db[v])
-        sinr = sinr_db if self.sinr_unit == "db" else 10.0 ** (sinr_db / 10.0)
+        return float(self.rewards_of(np.array([u]), np.array([v]))[0])
+
+    def rewards_of(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Rewards of the moves u -> v (index arrays of one shape), float64."""
         graph = self.graph
-        (vx, vy, vz), (gx, gy, gz) = (tuple(int(a[()]) for a in graph.xyz(i)) for i in (v, graph.index(*self.goal)))
-        rise_m = float(graph.altitude_m[vz] - graph.altitude_m[gz]) if graph.layered else 0.0
-        distance_m = float(np.sqrt(((vx - gx) ** 2 + (vy - gy) ** 2) * graph.cell_m ** 2 + rise_m ** 2))
+        u, v = np.asarray(u, dtype=np.int64), np.asarray(v, dtype=np.int64)
+        if self.reward_kind == "cost":
+            return -np.asarray(graph.move_cost_s(u, v), dtype=float)
+        sinr_db = graph.sinr_for_cost_db[v]
+        if self.sinr_unit == "db":
+            sinr = sinr_db
+        else:  # Python's power, value by value, as the model always computed it
+            sinr = np.array([10.0 ** (x / 10.0) for x in sinr_db.ravel().tolist()]).reshape(sinr_db.shape)
+        (vx, vy, vz), (gx, gy, gz) = graph.xyz(v), (int(a[()]) for a in graph.xyz(graph.index(*self.goal)))
+        rise_m = graph.altitude_m[vz] - graph.altitude_m[gz] if graph.layered else np.zeros(v.shape)
+        distance_m = np.sqrt(((vx - gx) ** 2 + (vy - gy) ** 2) * graph.cell_m ** 2 + rise_m * rise_m)
         distance = distance_m / (1000.0 if self.distance_unit == "km" else graph.cell_m)
-        rho = float(self.graph.serving[u] != self.graph.serving[v])
-        if distance + rho == 0.0:
-            return self.goal_bonus
-        return sinr / (distance + rho)
+        rho = (graph.serving[u] != graph.serving[v]).astype(float)
+        denominator = distance + rho
+        at_goal = denominator == 0.0
+        return np.where(at_goal, self.goal_bonus, sinr / np.where(at_goal, 1.0, denominator))
 
     def _transition_model(self) -> dict:
-        """``P[s][a] = [(1.0, s', r, terminated)]``, as Gymnasium's toy-text environments."""
-        goal = self.graph.index(*self.goal)
+        """``P[s][a] = [(1.0, s', r, terminated)]``, as Gymnasium's toy-text environments, from
+        the tables ``next_cells``, ``rewards`` and ``terminals`` (:meth:`_tables`)."""
         model = {}
-        for s in range(self.graph.num_cells):
-            if s == goal:
-                model[s] = {a: [(1.0, s, 0.0, True)] for a in range(self.graph.num_actions)}
-                continue
-            model[s] = {}
-            for a in range(self.graph.num_actions):
-                t = self.next_cell(s, a)
-                model[s][a] = [(1.0, t, self.reward_of(s, t), t == goal)]
+        for s, (targets, rewards, ends) in enumerate(zip(self.next_cells.tolist(), self.rewards.tolist(),
+                                                          self.terminals.tolist())):
+            model[s] = {a: [(1.0, t, r, done)] for a, (t, r, done) in enumerate(zip(targets, rewards, ends))}
         return model
+
+    def _tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(num_cells, num_actions) next cells, rewards and terminated flags of the model: the
+        goal keeps the UAV in place, terminated, at reward 0."""
+        goal = self.graph.index(*self.goal)
+        next_cells = self.graph.next_cells.copy()
+        here = np.repeat(np.arange(self.graph.num_cells)[:, None], self.graph.num_actions, axis=1)
+        rewards = self.rewards_of(here, next_cells)
+        next_cells[goal], rewards[goal] = goal, 0.0
+        terminals = next_cells == goal
+        for table in (next_cells, rewards, terminals):
+            table.flags.writeable = False
+        return next_cells, rewards, terminals
 
     # ---- observations ----------------------------------------------------------------------
 

@@ -214,14 +214,8 @@ def value_iteration(env, gamma: float = 0.96, tol: float = 1e-9, max_iterations:
     """
     gamma = check_gamma(gamma)
     max_iterations = min(int(max_iterations), MAX_VALUE_ITERATIONS)
-    num_cells, num_actions = env.graph.num_cells, env.action_space.n
-    next_cell = np.zeros((num_cells, num_actions), dtype=np.int64)
-    reward = np.zeros((num_cells, num_actions))
-    terminal = np.zeros((num_cells, num_actions), dtype=bool)
-    for s in range(num_cells):
-        for a in range(num_actions):
-            ((_, t, r, done),) = env.P[s][a]
-            next_cell[s, a], reward[s, a], terminal[s, a] = t, r, done
+    num_cells = env.graph.num_cells
+    next_cell, reward, terminal = env.next_cells, env.rewards, env.terminals  # the tables of env.P
     goal = env.graph.index(*env.goal)
     value = np.zeros(num_cells)
     for _ in range(max_iterations):

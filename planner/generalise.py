@@ -70,10 +70,11 @@ class TaskGrid:
         open_cells = []
         for m, env in enumerate(envs):
             base = int(self.offsets[m])
+            targets = env.graph.next_cells  # the moves of every cell, the env's goal included
+            here = np.repeat(np.arange(env.graph.num_cells)[:, None], num_actions, axis=1)
+            rows = slice(base, base + env.graph.num_cells)
+            self.next_cell[rows], self.reward[rows] = base + targets, env.rewards_of(here, targets)
             for s in range(env.graph.num_cells):
-                for a in range(num_actions):
-                    t = env.next_cell(s, a)
-                    self.next_cell[base + s, a], self.reward[base + s, a] = base + t, env.reward_of(s, t)
                 env._cell = s
                 self.obs_table[base + s] = env._get_obs()  # the goal slots (env.goal_slice) are set per copy
             cells = np.flatnonzero(~env.graph.blocked)  # a flight starts and ends outside buildings

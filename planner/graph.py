@@ -143,6 +143,23 @@ class GridGraph:
             return None if self.blocked[target] else target
         return None
 
+    @cached_property
+    def next_cells(self) -> np.ndarray:
+        """(num_cells, num_actions) int64: the cell each move reaches, as :meth:`step`, and the
+        cell itself where the move leaves the grid or enters a building."""
+        index = np.arange(self.num_cells, dtype=np.int64)
+        ix, iy, iz = self.xyz(index)
+        out = np.repeat(index[:, None], self.num_actions, axis=1)
+        for a, (dx, dy, dz) in enumerate(MOVES[: self.num_actions]):
+            jx, jy, jz = ix + dx, iy + dy, iz + dz
+            inside = (jx >= 0) & (jx < self.nx) & (jy >= 0) & (jy < self.ny) & (jz >= 0) & (jz < self.nz)
+            target = (jz * self.ny + jy) * self.nx + jx
+            ok = inside.copy()
+            ok[inside] = ~self.blocked[target[inside]]
+            out[ok, a] = target[ok]
+        out.flags.writeable = False
+        return out
+
     # ---- costs ---------------------------------------------------------------------------
 
     @cached_property

@@ -151,7 +151,8 @@ class VectorGrid:
     """``num_envs`` copies of a UavGridEnv stepped together, with automatic reset.
 
     Arrays come from the environment: ``next_cell[s, a]``, ``reward[s, a]``, ``terminal[s, a]``
-    from ``env.P``, and ``obs_table[s]`` from its observation of cell ``s``.
+    from its model (``env.next_cells``, ``env.rewards``, ``env.terminals``, the tables of
+    ``env.P``), and ``obs_table[s]`` from its observation of cell ``s``.
 
     Exploring starts: a share ``exploring_starts`` of the episodes begins in a uniformly random
     open cell other than the goal (drawn with ``rng``) instead of the env's start, so that the
@@ -167,13 +168,7 @@ class VectorGrid:
                  exploring_starts: float = 0.0, rng: np.random.Generator | None = None, curriculum: float = 0.0):
         n, num_actions = env.graph.num_cells, env.action_space.n
         self.env = env
-        self.next_cell = np.zeros((n, num_actions), dtype=np.int64)
-        self.reward = np.zeros((n, num_actions))
-        self.terminal = np.zeros((n, num_actions), dtype=bool)
-        for s in range(n):
-            for a in range(num_actions):
-                ((_, t, r, done),) = env.P[s][a]
-                self.next_cell[s, a], self.reward[s, a], self.terminal[s, a] = t, r, done
+        self.next_cell, self.reward, self.terminal = env.next_cells, env.rewards, env.terminals
         self.obs_table = np.stack([self._obs_of(env, s) for s in range(n)]).astype(np.float32)
         if env.observation == "fourier":  # the whole table at once (the same bits as cell by cell)
             self.obs_table = env.encode(self.obs_table)
@@ -308,12 +303,28 @@ class MLP(nn.Sequential):
 
     def head(self, features: torch.Tensor) -> torch.Tensor:
         """The network's output from ``encode(x)``."""
-        for layer in self:
-            if isinstance(layer, nn.Linear):
-                features = F.linear(features, layer.weight, layer.bias)
-            elif isinstance(layer, nn.ReLU):
-                features = torch.relu(features)
+        for weight_bias in self._layers():
+            features = torch.relu(features) if weight_bias is None else F.linear(features, *weight_bias)
         return features
+
+    def _layers(self) -> tuple:
+        """(weight, bias) of each Linear and None for each ReLU, in order: looked up once (the
+        parameters stay the same tensors: ``load_state_dict`` copies into them), as a module
+        attribute lookup per layer and call was a tenth of a training step."""
+        layers = self.__dict__.get("_weights")
+        if layers is None:
+            layers = tuple((layer.weight, layer.bias) if isinstance(layer, nn.Linear) else None
+                           for layer in self if isinstance(layer, (nn.Linear, nn.ReLU)))
+            self.__dict__["_weights"] = layers
+        return layers
+
+    def _apply(self, fn, *args, **kwargs):  # .to(), .double(), ...: the parameters may be replaced
+        self.__dict__.pop("_weights", None)
+        return super()._apply(fn, *args, **kwargs)
+
+    def load_state_dict(self, *args, **kwargs):  # assign=True replaces the parameters
+        self.__dict__.pop("_weights", None)
+        return super().load_state_dict(*args, **kwargs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.encode(x))
@@ -331,6 +342,53 @@ def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (64, 64, 64), fouri
         width = size
     layers.append(nn.Linear(width, out_dim))
     return MLP(*layers)
+
+
+class FusedAdam:
+    """``torch.optim.Adam(params, lr, fused=True)`` with a lean ``step`` and ``zero_grad``.
+
+    Once the state exists (after the first step, done by torch's own ``step``), a step calls
+    the same fused kernel on the same tensors as torch's Adam does (``torch._foreach_add_`` on
+    the step counts, then ``torch._fused_adam_``): the same bits (tests/test_learning.py), without
+    the Python around it (parameter grouping, profiler records, hooks), about 0.3 ms per step, a
+    tenth to a fifth of a training step on these tiny networks. ``state_dict`` and
+    ``load_state_dict`` are torch's, so checkpoints are unchanged; the state is looked up at every
+    step, so a loaded state is used at once.
+    """
+
+    def __init__(self, params, lr: float):
+        self.adam = torch.optim.Adam(params, lr=lr, fused=True)
+        (self.group,) = self.adam.param_groups
+        self.params = list(self.group["params"])
+
+    @property
+    def param_groups(self):
+        return self.adam.param_groups
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def step(self) -> None:
+        group, state = self.group, self.adam.state
+        states = [state.get(p) for p in self.params]
+        if not all(states) or any(p.grad is None for p in self.params):
+            self.adam.step()  # the first step creates the state
+            return
+        beta1, beta2 = group["betas"]
+        steps = [s["step"] for s in states]
+        with torch.no_grad():
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(self.params, [p.grad for p in self.params], [s["exp_avg"] for s in states],
+                               [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=group["lr"],
+                               beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
+                               maximize=False, grad_scale=None, found_inf=None)
+
+    def state_dict(self) -> dict:
+        return self.adam.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.adam.load_state_dict(state)
 
 
 def seed_everything(seed: int) -> np.random.Generator:

@@ -35,8 +35,8 @@ from planner.exact import (
     shortest_path,
     value_iteration,
 )
+from planner.env import UavGridEnv
 from planner.graph import GridGraph
-from planner.learning import EnvConfig
 from planner.metrics import make_plan
 from planner.plots import plot_altitude_profile, plot_along_paths, plot_sinr_layers, plot_sinr_paths
 from planner.runs import AGENT_NAMES, TrainingTask, start_trainings
@@ -217,8 +217,7 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
         for name, bonus, file in (("VI, paper reward", 0.0, "plan_vi_paper.json"),
                                   (f"VI, paper reward + goal bonus {PAPER_GOAL_BONUS:g}", PAPER_GOAL_BONUS,
                                    "plan_vi_paper_bonus.json")):
-            env = EnvConfig(channel_map=str(channels_file), start=start, goal=goal, reward="paper",
-                            goal_bonus=bonus).make(channel_map)
+            env = UavGridEnv(channel_map, start=start, goal=goal, reward="paper", goal_bonus=bonus)  # no torch here
             _, _, policy = value_iteration(env, gamma=0.96)
             path = rollout_policy(env, policy, VI_MAX_STEPS)
             plans[name] = make_plan(graph, "vi", start, goal, path,

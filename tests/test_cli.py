@@ -55,10 +55,20 @@ def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml):
     assert not list(out.glob(".*tmp*")), "temporary files left behind"
 
 
-def test_demo_without_training(tmp_path, capsys, small_scenario_toml):
+def test_demo_without_training(tmp_path, small_scenario_toml):
+    """The demo's own process plans, runs value iteration and draws without torch (1.6 s of
+    imports: only its training workers need it, issue 12)."""
+    import subprocess
+    import sys
+
     out = tmp_path / "demo"
-    code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml, "--no-train")
-    assert code == 0 and "| optimal |" in stdout and "actor-critic" not in stdout
+    code = (f"import sys; from sinroute.cli import main; code = main(['demo', '--out', {str(out)!r}, '--scenario', "
+            f"{str(small_scenario_toml)!r}, '--no-train']); print('torch' in sys.modules, file=sys.stderr); "
+            "sys.exit(code)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    stdout = result.stdout
+    assert result.returncode == 0 and result.stderr.strip().endswith("False")
+    assert "| optimal |" in stdout and "actor-critic" not in stdout
     assert "not trained" in (out / "report.md").read_text() and not (out / "ac").exists()
     assert "| optimum in 3D |" in stdout and (out / "sinr_layers.png").is_file()
 

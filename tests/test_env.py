@@ -212,3 +212,42 @@ def test_a_short_stable_baselines3_ppo_run_through_make_vec_env_warns_nothing(tm
     frames = vec.get_images()
     assert len(frames) == 2 and frames[0].shape == (5 * 8, 6 * 8, 3)
     vec.close()
+
+
+@pytest.mark.parametrize("reward", [{"reward": "cost"}, {"reward": "paper", "goal_bonus": 2.0},
+                                    {"reward": "paper", "sinr_unit": "linear", "distance_unit": "km"}])
+def test_the_model_tables_are_the_move_by_move_definition(reward):
+    """env.P and its tables, computed for all cells at once, against the definition written out
+    move by move: the cell a move reaches (GridGraph.step), the planner's cost or the paper's
+    formula, and the goal kept in place, terminated, at reward 0; on a layered map with buildings."""
+    rng = np.random.default_rng(3)
+    altitudes = np.array([30.0, 45.0, 75.0])
+    blocked = np.zeros((3, 4, 5), dtype=bool)
+    blocked[0, 1, 2] = blocked[0, 2, 2] = blocked[1, 1, 2] = True
+    power = rng.uniform(-120, -60, size=(2, 3, 4, 5))
+    power[:, 2, 0, 4] = -np.inf  # a cell no station reaches
+    m = make_channel_map(power, z_m=altitudes, altitude_m=altitudes, blocked=blocked)
+    env = UavGridEnv(m, start=(0, 3, 0), goal=(4, 0, 2), **reward)
+    graph, goal = env.graph, env.graph.index(4, 0, 2)
+    gx, gy, gz = 4, 0, 2
+    for s in range(graph.num_cells):
+        for a in range(6):
+            ((p, t, r, done),) = env.P[s][a]
+            assert (t, r, done) == (env.next_cells[s, a], env.rewards[s, a], env.terminals[s, a]) and p == 1.0
+            if s == goal:
+                assert (t, r, done) == (goal, 0.0, True)
+                continue
+            step = graph.step(s, a)
+            assert t == (s if step is None else step) and done == (t == goal)
+            if reward["reward"] == "cost":
+                assert r == -float(graph.move_cost_s(s, t))
+                continue
+            sinr_db = float(graph.sinr_for_cost_db[t])
+            sinr = sinr_db if reward.get("sinr_unit", "db") == "db" else 10.0 ** (sinr_db / 10.0)
+            vx, vy, vz = (int(v[()]) for v in graph.xyz(t))
+            rise = altitudes[vz] - altitudes[gz]
+            d = np.sqrt(((vx - gx) ** 2 + (vy - gy) ** 2) * 50.0 ** 2 + rise ** 2)
+            d /= 1000.0 if reward.get("distance_unit") == "km" else 50.0
+            rho = float(graph.serving[s] != graph.serving[t])
+            assert r == pytest.approx(reward["goal_bonus"] if d + rho == 0 else sinr / (d + rho), rel=1e-12)
+    assert env.reward_of(graph.index(0, 3, 0), graph.index(1, 3, 0)) == env.rewards[graph.index(0, 3, 0), 0]

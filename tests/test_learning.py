@@ -287,3 +287,45 @@ def test_learning_cli_errors(tmp_path, small_map, capsys, argv, needle):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and needle in err[0]
     assert not (tmp_path / "r").exists()
+
+
+def test_fused_adam_takes_torchs_fused_adam_steps_to_the_bit():
+    """FusedAdam calls torch's fused kernel itself once the state exists: parameters and state
+    equal torch.optim.Adam(fused=True)'s to the bit, through a state saved and loaded midway."""
+    from planner.learning import FusedAdam, mlp
+
+    torch.manual_seed(0)
+    ours, theirs = mlp(6, 4, (16, 16)), mlp(6, 4, (16, 16))
+    theirs.load_state_dict(ours.state_dict())
+    fast, reference = FusedAdam(ours.parameters(), lr=3e-3), torch.optim.Adam(theirs.parameters(), lr=3e-3, fused=True)
+    x = torch.randn(32, 6)
+    for step in range(12):
+        for network, optimizer in ((ours, fast), (theirs, reference)):
+            optimizer.zero_grad()
+            ((network(x) - step) ** 2).mean().backward()
+            optimizer.step()
+        if step == 5:  # a checkpoint's round trip: the loaded state is used at once
+            fast.load_state_dict(fast.state_dict())
+    assert all(p.grad is not None for p in ours.parameters())
+    fast.zero_grad()
+    assert all(p.grad is None for p in ours.parameters())
+    for a, b in zip(ours.parameters(), theirs.parameters()):
+        assert torch.equal(a, b)
+    mine, torchs = fast.state_dict()["state"], reference.state_dict()["state"]
+    for key in mine:
+        assert all(torch.equal(mine[key][k], torchs[key][k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+    assert float(mine[0]["step"]) == 12.0
+
+
+def test_the_networks_follow_replaced_parameters():
+    """MLP.head looks its layers' weights up once; a conversion or an assigning load replaces
+    them, and the network then computes with the new ones."""
+    from planner.learning import mlp
+
+    torch.manual_seed(1)
+    network, other = mlp(3, 2, (8,)), mlp(3, 2, (8,))
+    x = torch.randn(5, 3)
+    network(x)  # the weights are looked up
+    network.load_state_dict(other.state_dict(), assign=True)
+    assert torch.equal(network(x), other(x))
+    assert network.double()(x.double()).dtype == torch.float64
