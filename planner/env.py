@@ -72,8 +72,8 @@ from raytrace.channelmap import ChannelMap
 from . import ENV_ID, MAX_EPISODE_STEPS, _register  # noqa: F401 (ENV_ID, MAX_EPISODE_STEPS: re-exported)
 from .graph import MOVE_NAMES, CostWeights, GridGraph
 
-#: Most cells an environment models: its transition model ``P`` is a table (about 90 us and a
-#: few hundred bytes per cell to build), and the learned planners need far fewer cells to be useful.
+#: Most cells an environment models: its transition model ``P`` is a table (about 8 us and a few
+#: hundred bytes per cell to build), and the learned planners need far fewer cells to be useful.
 MAX_ENV_CELLS = 100_000
 REWARDS = ("cost", "paper")
 OBSERVATIONS = ("xy", "fourier")

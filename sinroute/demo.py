@@ -65,10 +65,11 @@ SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5)),
                "ddqn": (("episodes", 4000), ("curriculum", 0.7), ("exploration_fraction", 0.3),
                         ("target_update_interval", 100))}
 #: The order the demo's trainings start in on the two workers, so that both finish together.
-#: Measured on 2 cores: double DQN in 3D 63 s, double DQN 40 s, actor-critic on the paper's reward
-#: 39 s, double DQN on the paper's reward 28 s, actor-critic 35 s, actor-critic in 3D 24 s; in this
-#: order one worker runs 63 + 28 + 24 s and the other 40 + 39 + 35 s (longest first would leave one
-#: worker idle for the last 18 s).
+#: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 51.5 s, double DQN
+#: 33.2 s, actor-critic on the paper's reward 30.8 s, double DQN on the paper's reward 21.8 s,
+#: actor-critic 28.3 s, actor-critic in 3D 19.5 s; in this order one worker runs 51.5 + 21.8 +
+#: 19.5 s and the other 33.2 + 30.8 + 28.3 s (longest first would leave one worker idle for the
+#: last 15 s).
 TRAINING_ORDER = ("ddqn_3d", "ddqn", "ac_paper", "ddqn_paper", "ac", "ac_3d")
 #: What the training workers import while the channels are traced (:meth:`Executor.warm_up`).
 WORKER_MODULES = ("planner.ac", "planner.ddqn", "planner.plots")
