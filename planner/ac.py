@@ -43,8 +43,8 @@ import torch
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, FusedAdam, VectorAgent, check_fields, check_hidden,
-                       is_rough, masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, check_fields,
+                       check_hidden, is_rough, masked, mlp, run_training)
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
@@ -56,7 +56,7 @@ AC_RANGES = {
     "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
     "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
-    "curriculum": ("float", 0.0, 1.0), "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
+    "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float", 0.0, 1.0), "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
 }
 
 
@@ -89,7 +89,9 @@ class ACConfig:
     wandering in 3 seeds of 10; on the smooth paper map clipping at 1 slowed the critic so much
     that 1 seed of 10 never found B); mask_stays : never choose (nor bootstrap from) a
     move that leaves the UAV in place (:func:`planner.env.valid_moves`); checkpoint_every :
-    episodes between checkpoints.
+    episodes between checkpoints; eval_every, select_policy : the greedy policy is flown from the
+    start every ``eval_every`` episodes and policy.pt keeps the one of highest return (``best``)
+    or the last (``last``; :func:`planner.learning.run_training`).
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -114,6 +116,8 @@ class ACConfig:
     mask_stays: bool = True
     max_grad_norm: float | str | None = "auto"
     checkpoint_every: int = 1000
+    eval_every: int = 100
+    select_policy: str = "best"
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -123,7 +127,8 @@ class ACConfig:
         else:
             check_fields(self, AC_RANGES)
         self.hidden = check_hidden(self.hidden)
-        for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS)):
+        for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS),
+                             ("select_policy", SELECT_POLICIES)):
             if getattr(self, key) not in allowed:
                 raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(self, key)!r}", key=key)
         for key in ("normalize_signal", "mask_stays"):
@@ -133,10 +138,10 @@ class ACConfig:
     @classmethod
     def paper(cls, **overrides) -> "ACConfig":
         """The paper's settings taken literally: gamma 0.96, its soft-update formula, raw (x, y),
-        no entropy bonus; the rest as the defaults."""
+        no entropy bonus, the last policy kept; the rest as the defaults."""
         return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", normalize_signal=False,
                            fourier=0, entropy_coef=0.0, max_grad_norm=None,
-                           entropy_coef_end=0.0),
+                           entropy_coef_end=0.0, select_policy="last"),
                        **overrides)
 
 

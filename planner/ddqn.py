@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, EnvConfig, FusedAdam, VectorAgent, VectorGrid, check_fields,
-                       check_hidden, masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, VectorGrid,
+                       check_fields, check_hidden, masked, mlp, run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
@@ -33,7 +33,7 @@ DDQN_RANGES = {
     "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
     "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open", 0.0, 1.0),
     "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
-    "checkpoint_every": ("int", 1, MAX_EPISODES), "curriculum": ("float", 0.0, 1.0),
+    "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float", 0.0, 1.0),
 }
 
 
@@ -56,7 +56,10 @@ class DDQNConfig:
     curriculum : share of training over which exploring starts move out from the goal to the
     whole grid (0: uniform from the start; see :class:`planner.learning.VectorGrid`);
     mask_stays : never choose (nor bootstrap from) a move that leaves the UAV in place
-    (:func:`planner.env.valid_moves`); checkpoint_every : episodes between checkpoints.
+    (:func:`planner.env.valid_moves`); checkpoint_every : episodes between checkpoints;
+    eval_every, select_policy : the greedy policy is flown from the start every ``eval_every``
+    episodes and policy.pt keeps the one of highest return (``best``) or the last (``last``;
+    :func:`planner.learning.run_training`).
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -81,6 +84,8 @@ class DDQNConfig:
     curriculum: float = 0.0
     mask_stays: bool = True
     checkpoint_every: int = 500
+    eval_every: int = 100
+    select_policy: str = "best"
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -89,6 +94,9 @@ class DDQNConfig:
         self.hidden = check_hidden(self.hidden)
         if not isinstance(self.mask_stays, bool):
             raise InputError(f"must be true or false, got {self.mask_stays!r}", key="mask_stays")
+        if self.select_policy not in SELECT_POLICIES:
+            raise InputError(f"must be one of {', '.join(SELECT_POLICIES)}, got {self.select_policy!r}",
+                             key="select_policy")
 
 
 class DDQNAgent(VectorAgent):

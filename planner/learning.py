@@ -9,6 +9,7 @@ rewards, only batched.
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import os
@@ -499,9 +500,11 @@ def check_hidden(hidden) -> tuple[int, ...]:
 #: other versions are refused with the reason instead of being misread. Format 4: the env
 #: computes the Fourier encoding (``EnvConfig.observation``); format 3's networks had their own
 #: Fourier layer and an ``xy`` env: its ``policy.pt`` files still plan (:data:`POLICY_FORMATS`).
-RUN_FORMAT = 4
-#: Formats of ``policy.pt`` that :func:`load_policy` reads.
-POLICY_FORMATS = (3, 4)
+#: Format 5: ``select_policy`` and ``eval_every`` (:func:`run_training`).
+RUN_FORMAT = 5
+#: Formats of ``policy.pt`` that :func:`load_policy` reads (format 5 added the policy selection
+#: to config.json and checkpoint.pt; its policy.pt is format 4's).
+POLICY_FORMATS = (3, 4, 5)
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
@@ -601,6 +604,12 @@ def load_checkpoint(path: Path) -> dict:
     return safe_torch_load(path, "checkpoint")
 
 
+def _either(values) -> str:
+    """'3', '3 or 4', '3, 4 or 5'."""
+    text = [str(v) for v in values]
+    return text[0] if len(text) == 1 else f"{', '.join(text[:-1])} or {text[-1]}"
+
+
 def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMAT,)) -> dict:
     """``torch.load(path, weights_only=True)``: tensors and plain data only, never code; every
     failure is an InputError naming the file."""
@@ -624,7 +633,7 @@ def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMA
         raise InputError(f"not a sinroute {what} (not a dictionary)", source=str(path))
     if payload.get("run_format") not in formats:
         raise InputError(f"{what} of run format {payload.get('run_format')!r}; this sinroute reads format "
-                         f"{' or '.join(map(str, formats))} (train again)", source=str(path))
+                         f"{_either(formats)} (train again)", source=str(path))
     return payload
 
 
@@ -667,10 +676,12 @@ def save_torch(path: Path, payload: dict) -> None:
         torch.save(_plain({"run_format": RUN_FORMAT, **payload}), tmp)
 
 
-def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_return: float | None = None) -> None:
+def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_return: float | None = None,
+                        flights=(), selected_episode: int | None = None) -> None:
     """Return of the episodes flown from the start A (and its moving average) against the
     episode, beside the exact optimum; episodes from exploring starts are faint grey dots,
-    since their returns belong to other starts."""
+    since their returns belong to other starts. ``flights``: (episode, return, reached) of the
+    greedy policy's flights from A, drawn as a line; ``selected_episode`` marks the policy saved."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -691,6 +702,12 @@ def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_
         ax.plot(e[window - 1 :], smooth, color="tab:blue", linewidth=2, label=f"moving average ({window})")
         hit = reached[from_start]
         ax.scatter(e[hit], r[hit], s=8, color="tab:green", label="reached B", zorder=3)
+    if len(flights):
+        f = np.array([(e, r) for e, r, _ in flights], dtype=float)
+        ax.plot(f[:, 0], f[:, 1], color="tab:orange", linewidth=1.2, marker=".", markersize=3,
+                label="greedy policy from A", zorder=4)
+    if selected_episode is not None:
+        ax.axvline(selected_episode, color="tab:orange", linestyle=":", label=f"policy saved (episode {selected_episode})")
     if optimum_return is not None:
         ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum (Dijkstra)")
     ax.set_xlabel("training episode")
@@ -759,13 +776,18 @@ def load_policy(run: str | os.PathLike):
     except (KeyError, TypeError, RuntimeError, ValueError) as exc:
         raise InputError(f"not a sinroute policy ({type(exc).__name__}: {str(exc)[:160]})", source=str(path)) from None
     network.eval()
+    return algo, env_config, greedy_act(network), int(obs_dim)
+
+
+def greedy_act(network: nn.Module):
+    """``act(obs, mask=None) -> action``: the argmax of ``network`` (actor logits or Q-values)
+    among the moves ``mask`` allows (all when None)."""
 
     def act(obs, mask=None) -> int:
-        """The greedy action, among those ``mask`` allows (all when None)."""
         with torch.no_grad():
             return int(torch.argmax(masked(network(torch.as_tensor(obs, dtype=torch.float32)), mask)).item())
 
-    return algo, env_config, act, int(obs_dim)
+    return act
 
 
 def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: int, num_actions: int) -> None:
@@ -823,6 +845,18 @@ def evaluate(env: UavGridEnv, act, max_steps: int) -> dict:
     return {"path": [list(c) for c in path], "metrics": metrics}
 
 
+#: How the policy a run saves is chosen (``select_policy``): ``best``, the greedy policy of
+#: highest return from the start among those flown every ``eval_every`` episodes and at the end
+#: (later ones win ties); ``last``, the network as training left it.
+SELECT_POLICIES = ("best", "last")
+
+
+def greedy_return(env: UavGridEnv, path: list) -> float:
+    """The env's (unscaled) return of a flight along ``path`` (cells from its start)."""
+    index = np.array([env.graph.index(*c) for c in path], dtype=np.int64)
+    return float(np.sum(env.rewards_of(index[:-1], index[1:]))) if len(index) > 1 else 0.0
+
+
 def run_training(agent, config, run: Path, *, resume: bool = False, replace: bool = False,
                  progress: bool | None = None) -> dict:
     """Train ``agent`` (an object of :mod:`planner.ac` or :mod:`planner.ddqn`) into ``run``.
@@ -834,6 +868,14 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
     ``config.episodes`` (the checkpoint must come from the same algorithm and settings); the
     result is the same as an uninterrupted run. The folder is locked while the run writes it.
     Exactly ``config.episodes`` episodes are counted, whatever the copies finish in one step.
+
+    Policy selection: every ``config.eval_every`` episodes and at the end, the greedy policy is
+    flown from the start (as ``plan --method policy`` flies it, loop guard included) and its
+    return in the env's reward recorded; with ``select_policy="best"`` policy.pt holds the
+    network of the highest such return (the agent's own objective: the optimum is never looked
+    at), as an evaluation callback keeps its best model. Training is not affected by it.
+    ``evaluation.json`` reports the saved policy, the last one (``last_policy``) and every
+    greedy flight (``greedy_flights``).
     """
     import time
 
@@ -865,6 +907,8 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                 agent.vec.load_state(state["vec"])
                 log.rows = list(state["metrics"])
                 counters = dict(state["counters"])
+                flights = [tuple(f) for f in state["greedy_flights"]]
+                best = dict(state["best_policy"]) if state["best_policy"] is not None else None
             except (KeyError, TypeError, RuntimeError, ValueError) as exc:
                 raise InputError(f"checkpoint.pt does not fit this run ({type(exc).__name__})",
                                  source=str(run)) from None
@@ -873,18 +917,33 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                                  f"{config.episodes} asked for", key="--episodes")
         else:
             counters = {"episodes": 0, "env_steps": 0, "seconds": 0.0}
+            flights, best = [], None  # (episode, return, reached) of each greedy flight; the best one's network
         write_config(run, agent.name, config)
         saved_config = json.loads(json_text(config_to_json(config)))
+        env = agent.vec.env
+        eval_env = config.env.make(env.graph.channel_map)
+        act = greedy_act(agent.policy_network)
+
+        def fly_greedy():
+            nonlocal best
+            path = greedy_rollout(eval_env, act, config.env.max_episode_steps)
+            value = greedy_return(eval_env, path)
+            flights.append((counters["episodes"], value, path[-1] == eval_env.goal))
+            if best is None or value >= best["return"]:  # later policies win ties
+                best = {"episode": counters["episodes"], "return": value,
+                        "state_dict": {k: v.clone() for k, v in agent.policy_network.state_dict().items()}}
 
         def checkpoint():
             save_torch(checkpoint_path, {"algo": agent.name, "config": saved_config, "agent": agent.state_dict(),
-                                         "vec": agent.vec.state(), "metrics": log.rows, "counters": counters})
+                                         "vec": agent.vec.state(), "metrics": log.rows, "counters": counters,
+                                         "greedy_flights": [list(f) for f in flights], "best_policy": best})
             log.write()
 
         started = time.perf_counter() - counters["seconds"]
         bar = tqdm(total=config.episodes, initial=counters["episodes"], desc=f"training {agent.name}", unit="ep",
                    disable=None if progress is None else not progress)
         next_checkpoint = (counters["episodes"] // config.checkpoint_every + 1) * config.checkpoint_every
+        next_flight = (counters["episodes"] // config.eval_every + 1) * config.eval_every
         # every step of the copies finishes an episode at least every episode_steps steps, so this
         # loop ends after at most episodes * episode_steps steps
         while counters["episodes"] < config.episodes:
@@ -895,25 +954,44 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                 counters["episodes"] += 1
                 log.add({"episode": counters["episodes"], **episode, "env_steps": counters["env_steps"]})
                 bar.update(1)
+            if counters["episodes"] >= next_flight and counters["episodes"] < config.episodes:
+                fly_greedy()
+                next_flight = (counters["episodes"] // config.eval_every + 1) * config.eval_every
             if counters["episodes"] >= next_checkpoint and counters["episodes"] < config.episodes:
                 counters["seconds"] = time.perf_counter() - started
                 checkpoint()
                 next_checkpoint += config.checkpoint_every
         bar.close()
+        if not flights or flights[-1][0] != counters["episodes"]:
+            fly_greedy()  # the last policy
         counters["seconds"] = time.perf_counter() - started
         checkpoint()
 
-        env = agent.vec.env
-        save_policy(run, agent.name, config, agent.policy_network, agent.vec.obs_dim, env.action_space.n)
-        _, _, act, _ = load_policy(run)
-        evaluation = evaluate(config.env.make(env.graph.channel_map), act, config.env.max_episode_steps)
+        last = evaluate(eval_env, act, config.env.max_episode_steps)
+        selected = best if config.select_policy == "best" else None
+        if selected is not None and selected["episode"] != counters["episodes"]:
+            network = copy.deepcopy(agent.policy_network)
+            network.load_state_dict(selected["state_dict"])
+        else:
+            network, selected = agent.policy_network, {"episode": counters["episodes"]}
+        save_policy(run, agent.name, config, network, agent.vec.obs_dim, env.action_space.n)
+        _, _, saved_act, _ = load_policy(run)
+        evaluation = evaluate(eval_env, saved_act, config.env.max_episode_steps)
         first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
-        evaluation.update({"algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],
-                           "env_steps": counters["env_steps"], "train_seconds": round(counters["seconds"], 3),
-                           "first_reach_episode": first_reach})
+        lm = last["metrics"]
+        evaluation.update({
+            "algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],
+            "env_steps": counters["env_steps"], "train_seconds": round(counters["seconds"], 3),
+            "first_reach_episode": first_reach, "select_policy": config.select_policy,
+            "policy_episode": selected["episode"],
+            "last_policy": {"episode": counters["episodes"], "reached": lm["reached"],
+                            "optimality_gap": lm["optimality_gap"], "cost": lm["cost"],
+                            "same_path": last["path"] == evaluation["path"]},
+            "greedy_flights": [{"episode": e, "return": r, "reached": bool(hit)} for e, r, hit in flights]})
         write_text_atomic(run / "evaluation.json", json_text(evaluation) + "\n", immediate=True)
         optimum = -evaluation["metrics"]["optimal_cost"] if env.reward_kind == "cost" else None
-        plot_learning_curve(log.rows, run / "learning_curve.png", optimum_return=optimum,
+        plot_learning_curve(log.rows, run / "learning_curve.png", optimum_return=optimum, flights=flights,
+                            selected_episode=selected["episode"] if config.select_policy == "best" else None,
                             title=f"{agent.name} on {Path(config.env.channel_map).name}, reward {env.reward_kind}, "
                                   f"seed {config.seed}")
     return evaluation

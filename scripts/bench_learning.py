@@ -17,7 +17,11 @@ at 120 m). Trainings run two at a time on the one executor (``--serial`` for no 
 Targets: both agents reach B in 10 of 10 seeds, median gap <= 2 %, no seed above 5 %, each
 training under 2 minutes on 2 cores.
 
-    python scripts/bench_learning.py [--maps default] [--seeds 10] [--algos ac,ddqn] [--out runs/bench_learning]
+    python scripts/bench_learning.py [--maps default] [--seeds 10] [--algos ac,ddqn] [--set KEY=VALUE]
+                                     [--out runs/bench_learning]
+
+Each run's saved policy is the greedy policy of highest return flown during training (the
+default ``select_policy``); the last policy's reach and gap are printed beside it.
 """
 
 from __future__ import annotations
@@ -84,8 +88,21 @@ def main(argv=None) -> int:
     parser.add_argument("--serial", action="store_true", help="no Ray: one training after another")
     parser.add_argument("--num-cpus", type=int, help="cores of the local Ray (default: all)")
     parser.add_argument("--address", help="an existing Ray cluster")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a hyperparameter of every training (JSON value), e.g. --set normalize_signal=true")
     parser.add_argument("--out", default="runs/bench_learning")
     args = parser.parse_args(argv)
+    import json
+
+    overrides = []
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            overrides.append((key, json.loads(value)))
+        except json.JSONDecodeError:
+            raise SystemExit(f"--set {item!r}: the value must be JSON (true, 0.5, \"best\")") from None
     sys.path.insert(0, str(ROOT))
 
     from maps.executor import executor_from_options
@@ -99,20 +116,24 @@ def main(argv=None) -> int:
 
     out = prepare_output_dir(args.out)
     summary, tables, runs = {}, {}, {}
-    print(f"{'map':8} {'agent':6} {'seed':>4} {'train s':>8} {'first reach':>11} {'reached':>8} {'gap':>8}")
+    print(f"{'map':8} {'agent':6} {'seed':>4} {'train s':>8} {'first reach':>11} {'reached':>8} {'gap':>8} "
+          f"{'policy of':>9} {'last: reached':>13} {'gap':>8}")
     with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
         for name in args.maps.split(","):
             channels, start, goal = build_map(name, out)
             tasks = [TrainingTask(algo, str(channels.resolve()), str(out / name / f"{algo}_seed{seed}"), seed,
-                                  start=start, goal=goal)
+                                  start=start, goal=goal, overrides=tuple(overrides))
                      for algo in args.algos.split(",") for seed in range(args.seeds)]
             prepare_output_dir(out / name)
             evaluations = run_trainings(tasks, executor=executor)
             for task, evaluation in zip(tasks, evaluations):
                 m = evaluation["metrics"]
                 gap = "-" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
+                last = evaluation["last_policy"]
+                last_gap = "-" if last["optimality_gap"] is None else f"{100 * last['optimality_gap']:.2f} %"
                 print(f"{name:8} {task.algo:6} {task.seed:4d} {evaluation['train_seconds']:8.1f} "
-                      f"{str(evaluation['first_reach_episode']):>11} {str(m['reached']):>8} {gap:>8}", flush=True)
+                      f"{str(evaluation['first_reach_episode']):>11} {str(m['reached']):>8} {gap:>8} "
+                      f"{evaluation['policy_episode']:>9} {str(last['reached']):>13} {last_gap:>8}", flush=True)
                 runs.setdefault(name, {}).setdefault(task.algo, []).append(evaluation)
             channel_map = ChannelMap.load(channels)
             graph = GridGraph(channel_map)
@@ -123,9 +144,16 @@ def main(argv=None) -> int:
                 reached = [g for g in gaps if g is not None]
                 median_gap = statistics.median(reached) if len(reached) == len(gaps) else None
                 seconds = [e["train_seconds"] for e in results]
+                last_gaps = [e["last_policy"]["optimality_gap"] for e in results]
+                last_reached = [g for g in last_gaps if g is not None]
                 summary.setdefault(name, {})[algo] = {
                     "reached": f"{len(reached)}/{len(gaps)}", "median_gap": median_gap,
-                    "max_gap": max(reached) if reached else None, "median_train_seconds": statistics.median(seconds),
+                    "max_gap": max(reached) if reached else None,
+                    "last_policy": {"reached": f"{len(last_reached)}/{len(last_gaps)}",
+                                    "median_gap": statistics.median(last_reached)
+                                    if len(last_reached) == len(last_gaps) else None,
+                                    "max_gap": max(last_reached) if last_reached else None},
+                    "median_train_seconds": statistics.median(seconds),
                     "max_train_seconds": max(seconds),
                     "targets_met": bool(median_gap is not None and median_gap <= 0.02 and max(reached) <= 0.05
                                         and max(seconds) < 120)}
@@ -141,9 +169,13 @@ def main(argv=None) -> int:
         for algo, s in agents.items():
             median = "-" if s["median_gap"] is None else f"{100 * s['median_gap']:.2f} %"
             worst = "-" if s["max_gap"] is None else f"{100 * s['max_gap']:.2f} %"
+            last = s["last_policy"]
+            last_median = "-" if last["median_gap"] is None else f"{100 * last['median_gap']:.2f} %"
+            last_worst = "-" if last["max_gap"] is None else f"{100 * last['max_gap']:.2f} %"
             print(f"  {name} {algo}: reached {s['reached']}, median gap {median}, worst {worst}, train time median "
                   f"{s['median_train_seconds']:.1f} s, max {s['max_train_seconds']:.1f} s, targets met: "
-                  f"{s['targets_met']}")
+                  f"{s['targets_met']}; the last policies: reached {last['reached']}, median gap {last_median}, "
+                  f"worst {last_worst}")
     if "default" in tables:
         print("\n| Model | Average SINR (dB) | Handovers | Distance (km) | Cost (s) |")
         print("|---|---:|---:|---:|---:|")
@@ -152,7 +184,8 @@ def main(argv=None) -> int:
             print(f"| {name} | {sinr} | {m['handovers']} | {m['distance_km']:.2f} | {m['cost']:.1f} |")
         for name, (sinr, handovers, km) in PAPER_TABLE_II.items():
             print(f"| {name} | {sinr:.3f} | {handovers} | {km:.1f} | |")
-    write_json_atomic(out / "bench_learning.json", {"summary": summary, "tables": tables, "runs": runs})
+    write_json_atomic(out / "bench_learning.json", {"summary": summary, "tables": tables, "runs": runs,
+                                                    "overrides": dict(overrides)})
     print(f"\nruns and bench_learning.json in {out}/", file=sys.stderr)
     return 0
 

@@ -507,7 +507,8 @@ def cmd_train(args) -> int:
            "train_seconds": evaluation["train_seconds"], "first_reach_episode": evaluation["first_reach_episode"],
            "reached": m["reached"], "cost": m["cost"], "optimal_cost": m["optimal_cost"],
            "optimality_gap": m["optimality_gap"], "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
-           "distance_km": m["distance_km"]})
+           "distance_km": m["distance_km"], "select_policy": evaluation["select_policy"],
+           "policy_episode": evaluation["policy_episode"], "last_policy": evaluation["last_policy"]})
     return 0
 
 

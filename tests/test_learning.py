@@ -128,7 +128,7 @@ def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, s
     assert act(obs) == expected
     assert len(greedy_rollout(uav, act, 50)) >= 2
     torch.save({"run_format": 2, "algo": "ddqn"}, run / "policy.pt")
-    with pytest.raises(InputError, match="format 3 or 4"):
+    with pytest.raises(InputError, match="format 3, 4 or 5"):
         load_policy(run)
 
 
@@ -157,7 +157,68 @@ def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, mo
     assert (tmp_path / "c" / "metrics.csv").read_text() == reference
     a = json.loads((tmp_path / "a" / "evaluation.json").read_text())
     c = json.loads((tmp_path / "c" / "evaluation.json").read_text())
-    assert a["path"] == c["path"]
+    assert a["path"] == c["path"] and a["greedy_flights"] == c["greedy_flights"]
+    assert a["policy_episode"] == c["policy_episode"]
+
+
+def _check_flight_episodes(episodes, every, total, num_envs):
+    """A greedy flight after the step that crosses each multiple of ``every`` (a step finishes
+    at most ``num_envs`` episodes; ``total`` lies more than that beyond the last multiple), and
+    one at the end."""
+    multiples = list(range(every, total, every))
+    assert len(episodes) == len(multiples) + 1 and episodes[-1] == total
+    assert all(m <= e < m + num_envs for m, e in zip(multiples, episodes))
+
+
+def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small_map, monkeypatch):
+    """Every eval_every episodes and at the end the greedy policy flies from A; policy.pt holds
+    the network of the flight of highest return, later flights winning ties. The returns are
+    scripted here, so the choice is known; the network saved is the one that flew then."""
+    from planner import learning
+    from planner.learning import safe_torch_load
+
+    scripted = iter([-5.0, -1.0, -3.0, -1.0, -9.0, -7.0])  # the best: the second -1, at episode 80
+    networks = {}
+
+    def scripted_return(env, path):
+        agent_network = learning._current_policy_network
+        networks[len(networks)] = {k: v.clone() for k, v in agent_network.state_dict().items()}
+        return next(scripted)
+
+    real_init = ac.ACAgent.__init__
+
+    def init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        learning._current_policy_network = self.actor
+
+    monkeypatch.setattr(ac.ACAgent, "__init__", init)
+    monkeypatch.setattr(learning, "greedy_return", scripted_return)
+    config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=120, episode_steps=40, eval_every=20)
+    evaluation = ac.train(config, tmp_path / "run", progress=False)
+    episodes = [f["episode"] for f in evaluation["greedy_flights"]]
+    _check_flight_episodes(episodes, 20, 120, config.num_envs)
+    assert len(episodes) == 6 and evaluation["policy_episode"] == episodes[3]
+    assert evaluation["last_policy"]["episode"] == 120
+    saved = safe_torch_load(tmp_path / "run" / "policy.pt", "policy", learning.POLICY_FORMATS)["state_dict"]
+    assert all(torch.equal(saved[k], networks[3][k]) for k in saved)  # the fourth flight's network
+    assert not all(torch.equal(saved[k], networks[5][k]) for k in saved)  # not the last one
+    assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 0
+
+
+def test_select_policy_last_keeps_the_last_network(tmp_path, small_map):
+    from planner.learning import greedy_return
+
+    config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=75, episode_steps=40, eval_every=25,
+                         select_policy="last")
+    evaluation = ac.train(config, tmp_path / "run", progress=False)
+    flights = evaluation["greedy_flights"]
+    _check_flight_episodes([f["episode"] for f in flights], 25, 75, config.num_envs)
+    assert evaluation["policy_episode"] == 75
+    env = UavGridEnv(small_map, start=(0, 4), goal=(5, 0))
+    assert greedy_return(env, [tuple(c) for c in evaluation["path"]]) == pytest.approx(flights[-1]["return"])
+    assert evaluation["last_policy"]["same_path"]
+    with pytest.raises(InputError, match="select_policy"):
+        ddqn.DDQNConfig(env=_env_config(small_map), select_policy="first")
 
 
 @pytest.mark.parametrize("config, keep", [(ac.ACConfig.paper, 0.003), (ac.ACConfig, 0.95)])
