@@ -907,8 +907,11 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                 agent.vec.load_state(state["vec"])
                 log.rows = list(state["metrics"])
                 counters = dict(state["counters"])
-                flights = [tuple(f) for f in state["greedy_flights"]]
+                flights = [(int(e), float(r), bool(hit)) for e, r, hit in state["greedy_flights"]]
                 best = dict(state["best_policy"]) if state["best_policy"] is not None else None
+                if best is not None:  # the best network must fit this run's policy network
+                    copy.deepcopy(agent.policy_network).load_state_dict(best["state_dict"])
+                    best["episode"], best["return"] = int(best["episode"]), float(best["return"])
             except (KeyError, TypeError, RuntimeError, ValueError) as exc:
                 raise InputError(f"checkpoint.pt does not fit this run ({type(exc).__name__})",
                                  source=str(run)) from None
