@@ -26,6 +26,15 @@ but gives the actor the advantage r + gamma Q'(s', a') - V(s), with V(s) = sum_a
 the same target against the state's value instead of the action's. ``actor_signal="td"`` is the
 paper's eta, literally.
 
+The bootstrap. The paper's a' is drawn from pi, so the critic learns the values of the current,
+still stochastic, policy; the default (``bootstrap="greedy"``) takes a' as the online critic's
+best allowed move, scored by the target critic (the double-Q estimate of the double DQN), so
+the critic learns the values of the best plan and the actor follows them. Measured on 10 seeds
+each, with the policy selection of :func:`planner.learning.run_training`: with ``policy`` one
+default-map seed held a path of 3 handovers (23.9 %) from its first episodes and five of ten LA
+seeds one 2 moves longer (4.65 %), median 2.3 %; with ``greedy`` the default map's worst seed is
+1.9 % and LA's median 0.00 %.
+
 Why the other defaults differ from the paper: at gamma 0.96 the discounted optimum of the cost
 reward is not the cheapest path (on the default map it costs 4.4 % more than Dijkstra's), so
 the default gamma is 0.99; the Fourier input encoding and exploring starts are what make a
@@ -48,6 +57,10 @@ from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, Fused
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
+#: What the critic's target bootstraps from: ``policy``, the target critic at an action drawn
+#: from the actor (the paper's Q'(s', a'), a' ~ pi); ``greedy``, the target critic at the online
+#: critic's best allowed action (the double-Q estimate of the double DQN's target).
+BOOTSTRAPS = ("policy", "greedy")
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 AC_RANGES = {
     "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES),
@@ -70,7 +83,8 @@ class ACConfig:
     gamma : discount; actor_learning_rate, critic_learning_rate : Adam (the paper's lambda and
     beta); target_update : ``tau`` (conventional) or ``paper`` (the paper's formula, literally);
     tau : mixing factor of the conventional soft update; actor_signal : ``advantage`` (default)
-    or ``td`` (the paper's eta, literally); normalize_signal : standardise the advantage over
+    or ``td`` (the paper's eta, literally); bootstrap : what the critic's target takes at the
+    next state (:data:`BOOTSTRAPS`); normalize_signal : standardise the advantage over
     the batch of copies (keeps its scale, hence the actor's steps, independent of the
     reward's); entropy_coef : weight of an entropy bonus on the actor (0 = the paper's loss),
     annealed linearly to entropy_coef_end over the episodes (without it the policy collapses
@@ -105,6 +119,7 @@ class ACConfig:
     target_update: str = "tau"
     tau: float = 0.05
     actor_signal: str = "advantage"
+    bootstrap: str = "greedy"
     normalize_signal: bool = False
     entropy_coef: float = 0.1
     entropy_coef_end: float = 0.01
@@ -128,7 +143,7 @@ class ACConfig:
             check_fields(self, AC_RANGES)
         self.hidden = check_hidden(self.hidden)
         for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS),
-                             ("select_policy", SELECT_POLICIES)):
+                             ("bootstrap", BOOTSTRAPS), ("select_policy", SELECT_POLICIES)):
             if getattr(self, key) not in allowed:
                 raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(self, key)!r}", key=key)
         for key in ("normalize_signal", "mask_stays"):
@@ -137,10 +152,11 @@ class ACConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "ACConfig":
-        """The paper's settings taken literally: gamma 0.96, its soft-update formula, raw (x, y),
-        no entropy bonus, the last policy kept; the rest as the defaults."""
-        return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", normalize_signal=False,
-                           fourier=0, entropy_coef=0.0, max_grad_norm=None,
+        """The paper's settings taken literally: gamma 0.96, its soft-update formula, its TD error
+        for the actor with a' drawn from the actor, raw (x, y), no entropy bonus, the last policy
+        kept; the rest as the defaults."""
+        return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", bootstrap="policy",
+                           normalize_signal=False, fourier=0, entropy_coef=0.0, max_grad_norm=None,
                            entropy_coef_end=0.0, select_policy="last"),
                        **overrides)
 
@@ -179,6 +195,15 @@ class ACAgent(VectorAgent):
         draws = self.rng.random((len(probabilities), 1)) * cumulative[:, -1:]
         return np.minimum((draws > cumulative).sum(axis=1), probabilities.shape[1] - 1)
 
+    def _bootstrap(self, next_features: torch.Tensor, next_mask) -> torch.Tensor:
+        """Q'(s', a') of the critic's target: a' drawn from the actor (``policy``) or the online
+        critic's best allowed move (``greedy``), scored by the target critic."""
+        if self.config.bootstrap == "policy":
+            next_actions = torch.from_numpy(self._sample(masked(self.actor.head(next_features), next_mask)))
+        else:
+            next_actions = masked(self.critic.head(next_features), next_mask).argmax(dim=1)
+        return self.critic_target.head(next_features).gather(1, next_actions[:, None]).squeeze(1)
+
     def _soft_update(self) -> None:
         c = self.config
         keep = (1.0 - c.tau) if c.target_update == "tau" else c.critic_learning_rate  # paper: beta * old
@@ -198,9 +223,7 @@ class ACAgent(VectorAgent):
         action_t = torch.from_numpy(actions)
         with torch.no_grad():
             next_features = self.actor.encode(torch.from_numpy(next_obs))
-            next_mask = self.vec.next_masks if c.mask_stays else None
-            next_actions = torch.from_numpy(self._sample(masked(self.actor.head(next_features), next_mask)))
-            next_q = self.critic_target.head(next_features).gather(1, next_actions[:, None]).squeeze(1)
+            next_q = self._bootstrap(next_features, self.vec.next_masks if c.mask_stays else None)
             target = (torch.from_numpy(reward * self.scale).float()
                       + c.gamma * (1.0 - torch.from_numpy(terminated).float()) * next_q)
         q_all = self.critic.head(features)

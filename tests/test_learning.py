@@ -237,6 +237,29 @@ def test_soft_update(small_map, config, keep):
         torch.testing.assert_close(target, keep * before + (1 - keep) * online)
 
 
+@pytest.mark.parametrize("bootstrap", ["policy", "greedy"])
+def test_actor_critic_bootstrap(small_map, bootstrap):
+    """The critic's target at s': the target critic at a' drawn from the actor (the paper's), or
+    at the online critic's best allowed move (the default, the double-Q estimate)."""
+    agent = ac.ACAgent(ac.ACConfig(env=_env_config(small_map), bootstrap=bootstrap))
+    with torch.no_grad():
+        for p in agent.critic_target.parameters():
+            p.mul_(2.0)  # make the two critics differ
+        x = torch.from_numpy(agent.vec.obs_table[:8])
+        mask = agent.vec.valid[:8]
+        agent.rng = np.random.default_rng(5)
+        got = agent._bootstrap(x, mask)
+        if bootstrap == "greedy":
+            q = agent.critic(x).masked_fill(~torch.from_numpy(mask), -torch.inf)
+            chosen = q.argmax(1)
+            assert all(mask[i, a] for i, a in enumerate(chosen.tolist()))
+        else:
+            agent.rng = np.random.default_rng(5)
+            chosen = torch.from_numpy(agent._sample(agent.actor(x).masked_fill(~torch.from_numpy(mask), -torch.inf)))
+        assert torch.equal(got, agent.critic_target(x).gather(1, chosen[:, None]).squeeze(1))
+    assert ac.ACConfig.paper().bootstrap == "policy" and ac.ACConfig().bootstrap == "greedy"
+
+
 def test_double_q_target_uses_online_choice_and_target_score(small_map):
     agent = ddqn.DDQNAgent(ddqn.DDQNConfig(env=_env_config(small_map), batch_size=4, learning_starts=1))
     cells = np.arange(4)  # on a VectorGrid the buffer keeps cells: their observations are obs_table rows
