@@ -60,16 +60,18 @@ VI_MAX_STEPS = 400
 #: Settings of the trainings in 3D (2,800 cells, 6 actions), where a random walk from a random
 #: cell seldom finds the one goal cell: exploring starts in a reverse curriculum (from the goal's
 #: neighbourhood out to the whole grid over the first half, for double DQN 70 %, of training)
-#: and, for double DQN, a shorter exploration and target interval. Measured on the default map.
-SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5)),
+#: and, for double DQN, a shorter exploration and target interval; the actor-critic bootstraps
+#: from its own policy there (the paper's a' ~ pi: 13 % in 20 s from seed 0, against 54 % in 44 s
+#: with the default greedy bootstrap). Measured on the default map.
+SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5), ("bootstrap", "policy")),
                "ddqn": (("episodes", 4000), ("curriculum", 0.7), ("exploration_fraction", 0.3),
                         ("target_update_interval", 100))}
 #: The order the demo's trainings start in on the two workers, so that both finish together.
-#: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 51.5 s, double DQN
-#: 33.2 s, actor-critic on the paper's reward 30.8 s, double DQN on the paper's reward 21.8 s,
-#: actor-critic 28.3 s, actor-critic in 3D 19.5 s; in this order one worker runs 51.5 + 21.8 +
-#: 19.5 s and the other 33.2 + 30.8 + 28.3 s (longest first would leave one worker idle for the
-#: last 15 s).
+#: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 53.7 s, double DQN
+#: 35.4 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's reward 22.8 s,
+#: actor-critic 30.2 s, actor-critic in 3D 20.5 s; in this order one worker runs 53.7 + 22.8 +
+#: 20.5 s and the other 35.4 + 23.9 + 30.2 s (the best split of these six; longest first would
+#: leave one worker idle for the last 14 s).
 TRAINING_ORDER = ("ddqn_3d", "ddqn", "ac_paper", "ddqn_paper", "ac", "ac_3d")
 #: What the training workers import while the channels are traced (:meth:`Executor.warm_up`).
 WORKER_MODULES = ("planner.ac", "planner.ddqn", "planner.plots")
