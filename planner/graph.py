@@ -201,18 +201,15 @@ class GridGraph:
 
     @cached_property
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
-        """(u, v) index arrays of every move inside the grid and outside buildings."""
-        iz, iy, ix = np.meshgrid(np.arange(self.nz), np.arange(self.ny), np.arange(self.nx), indexing="ij")
-        ix, iy, iz = ix.ravel(), iy.ravel(), iz.ravel()
+        """(u, v) index arrays of every move inside the grid and outside buildings, move by move
+        (:data:`MOVES`), each in the order of the cells."""
+        cells = np.arange(self.num_cells, dtype=np.int64)
         us, vs = [], []
-        for dx, dy, dz in MOVES[: self.num_actions]:
-            jx, jy, jz = ix + dx, iy + dy, iz + dz
-            ok = (jx >= 0) & (jx < self.nx) & (jy >= 0) & (jy < self.ny) & (jz >= 0) & (jz < self.nz)
-            u = (iz[ok] * self.ny + iy[ok]) * self.nx + ix[ok]
-            v = (jz[ok] * self.ny + jy[ok]) * self.nx + jx[ok]
-            open_ = ~self.blocked[u] & ~self.blocked[v]
-            us.append(u[open_])
-            vs.append(v[open_])
+        for a in range(self.num_actions):
+            targets = self.next_cells[:, a]
+            moves = (targets != cells) & ~self.blocked
+            us.append(cells[moves])
+            vs.append(targets[moves])
         return np.concatenate(us), np.concatenate(vs)
 
     def path_cost_s(self, path_indices) -> float:
