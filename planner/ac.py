@@ -3,7 +3,8 @@
 Read top to bottom: the config (with the ``paper`` preset), the agent and ``train``.
 
 The actor pi(a|s) and the critic Q(s, a) are MLPs; a target critic Q' gives the bootstrap.
-For a transition (s, a, r, s') and a' drawn from pi(.|s'), the TD error is
+For a transition (s, a, r, s') and a' drawn from pi(.|s') (the paper's; the default a' is the
+critic's best move, see "The bootstrap" below), the TD error is
 
     eta = r + gamma * (1 - terminated) * Q'(s', a') - Q(s, a)
 

@@ -323,9 +323,9 @@ class MLP(nn.Sequential):
         self.__dict__.pop("_weights", None)
         return super()._apply(fn, *args, **kwargs)
 
-    def load_state_dict(self, *args, **kwargs):  # assign=True replaces the parameters
-        self.__dict__.pop("_weights", None)
-        return super().load_state_dict(*args, **kwargs)
+    def _load_from_state_dict(self, *args, **kwargs):  # every load, also from a parent: assign=True replaces
+        self.__dict__.pop("_weights", None)             # the parameters (assigning one directly is not followed)
+        return super()._load_from_state_dict(*args, **kwargs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.encode(x))
@@ -359,28 +359,28 @@ class FusedAdam:
 
     def __init__(self, params, lr: float):
         self.adam = torch.optim.Adam(params, lr=lr, fused=True)
-        (self.group,) = self.adam.param_groups
-        self.params = list(self.group["params"])
 
     @property
     def param_groups(self):
         return self.adam.param_groups
 
     def zero_grad(self) -> None:
-        for p in self.params:
+        for p in self.adam.param_groups[0]["params"]:
             p.grad = None
 
     def step(self) -> None:
-        group, state = self.group, self.adam.state
-        states = [state.get(p) for p in self.params]
-        if not all(states) or any(p.grad is None for p in self.params):
+        # the group is read at every step: load_state_dict replaces torch's group dictionaries
+        (group,), state = self.adam.param_groups, self.adam.state
+        params = group["params"]
+        states = [state.get(p) for p in params]
+        if not all(states) or any(p.grad is None for p in params):
             self.adam.step()  # the first step creates the state
             return
         beta1, beta2 = group["betas"]
         steps = [s["step"] for s in states]
         with torch.no_grad():
             torch._foreach_add_(steps, 1)
-            torch._fused_adam_(self.params, [p.grad for p in self.params], [s["exp_avg"] for s in states],
+            torch._fused_adam_(params, [p.grad for p in params], [s["exp_avg"] for s in states],
                                [s["exp_avg_sq"] for s in states], [], steps, amsgrad=False, lr=group["lr"],
                                beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"], eps=group["eps"],
                                maximize=False, grad_scale=None, found_inf=None)
@@ -845,10 +845,20 @@ def evaluate(env: UavGridEnv, act, max_steps: int) -> dict:
     return {"path": [list(c) for c in path], "metrics": metrics}
 
 
-#: How the policy a run saves is chosen (``select_policy``): ``best``, the greedy policy of
-#: highest return from the start among those flown every ``eval_every`` episodes and at the end
-#: (later ones win ties); ``last``, the network as training left it.
+#: How the policy a run saves is chosen (``select_policy``): ``best``, the greedy policy flown
+#: from the start every ``eval_every`` episodes and at the end that reached the goal with the
+#: highest return (of highest return if none reached it; later ones win ties); ``last``, the
+#: network as training left it.
 SELECT_POLICIES = ("best", "last")
+
+
+def _flight(episode, value, reached, episodes: int) -> tuple[int, float, bool]:
+    """A greedy flight read back from a checkpoint, checked: (episode, return, reached)."""
+    if not (isinstance(episode, int) and not isinstance(episode, bool) and 0 <= episode <= episodes):
+        raise ValueError(f"flight episode {episode!r}")
+    if not (isinstance(value, (int, float)) and np.isfinite(value)) or not isinstance(reached, bool):
+        raise ValueError(f"flight return {value!r}")
+    return episode, float(value), reached
 
 
 def greedy_return(env: UavGridEnv, path: list) -> float:
@@ -872,8 +882,9 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
     Policy selection: every ``config.eval_every`` episodes and at the end, the greedy policy is
     flown from the start (as ``plan --method policy`` flies it, loop guard included) and its
     return in the env's reward recorded; with ``select_policy="best"`` policy.pt holds the
-    network of the highest such return (the agent's own objective: the optimum is never looked
-    at), as an evaluation callback keeps its best model. Training is not affected by it.
+    network of the highest such return among the flights that reached the goal (among all if
+    none did): the env's own termination and reward, the optimum is never looked at; as an
+    evaluation callback keeps its best model. Training is not affected by it.
     ``evaluation.json`` reports the saved policy, the last one (``last_policy``) and every
     greedy flight (``greedy_flights``).
     """
@@ -907,11 +918,14 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                 agent.vec.load_state(state["vec"])
                 log.rows = list(state["metrics"])
                 counters = dict(state["counters"])
-                flights = [(int(e), float(r), bool(hit)) for e, r, hit in state["greedy_flights"]]
+                flights = [_flight(*f, counters["episodes"]) for f in state["greedy_flights"]]
                 best = dict(state["best_policy"]) if state["best_policy"] is not None else None
-                if best is not None:  # the best network must fit this run's policy network
+                if best is not None:  # one of the flights, and a network that fits this run's
                     copy.deepcopy(agent.policy_network).load_state_dict(best["state_dict"])
-                    best["episode"], best["return"] = int(best["episode"]), float(best["return"])
+                    best["episode"], best["return"], best["reached"] = _flight(
+                        best["episode"], best["return"], best["reached"], counters["episodes"])
+                    if (best["episode"], best["return"], best["reached"]) not in flights:
+                        raise ValueError("the best policy is none of the flights")
             except (KeyError, TypeError, RuntimeError, ValueError) as exc:
                 raise InputError(f"checkpoint.pt does not fit this run ({type(exc).__name__})",
                                  source=str(run)) from None
@@ -931,9 +945,11 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
             nonlocal best
             path = greedy_rollout(eval_env, act, config.env.max_episode_steps)
             value = greedy_return(eval_env, path)
-            flights.append((counters["episodes"], value, path[-1] == eval_env.goal))
-            if best is None or value >= best["return"]:  # later policies win ties
-                best = {"episode": counters["episodes"], "return": value,
+            reached = path[-1] == eval_env.goal
+            flights.append((counters["episodes"], value, reached))
+            # a flight that reaches the goal beats one that does not, then the higher return; later ones win ties
+            if best is None or (reached, value) >= (best["reached"], best["return"]):
+                best = {"episode": counters["episodes"], "return": value, "reached": reached,
                         "state_dict": {k: v.clone() for k, v in agent.policy_network.state_dict().items()}}
 
         def checkpoint():

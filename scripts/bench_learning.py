@@ -103,7 +103,21 @@ def main(argv=None) -> int:
             overrides.append((key, json.loads(value)))
         except json.JSONDecodeError:
             raise SystemExit(f"--set {item!r}: the value must be JSON (true, 0.5, \"best\")") from None
+
     sys.path.insert(0, str(ROOT))
+    from dataclasses import fields
+
+    from planner.ac import ACConfig
+    from planner.ddqn import DDQNConfig
+
+    for algo in args.algos.split(","):
+        config_cls = {"ac": ACConfig, "ddqn": DDQNConfig}.get(algo)
+        if config_cls is None:
+            raise SystemExit(f"--algos: unknown agent {algo!r}; known: ac, ddqn")
+        unknown = [key for key, _ in overrides if key not in {f.name for f in fields(config_cls)}]
+        if unknown:
+            raise SystemExit(f"--set {unknown[0]}: not a hyperparameter of {algo} (give --algos to train only the "
+                             f"agents it belongs to)")
 
     from maps.executor import executor_from_options
     from maps.fileio import prepare_output_dir, write_json_atomic

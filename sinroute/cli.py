@@ -492,6 +492,9 @@ def cmd_train(args) -> int:
         graph = _grid_of(channel_map, _weights_from_args(args))
         _check_training_cells(graph, args.start, args.goal)
         algo = args.algo or "ac"
+        if args.preset == "paper" and algo != "ac":
+            raise InputError("the paper states hyperparameters for its actor-critic only (gamma, learning rates, "
+                             "network); use --preset paper with --algo ac, or leave --preset out", key="--preset")
         module, config_cls = modules[algo]
         env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
                         reward=args.reward or "cost", goal_bonus=args.goal_bonus or 0.0,
@@ -851,7 +854,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cost: minus the planner's move cost (default); paper: SINR / (d + rho)")
     p.add_argument("--goal-bonus", type=_float_range(-1e9, 1e9), help="paper reward where d + rho = 0 (default 0)")
     p.add_argument("--preset", choices=["default", "paper"],
-                   help="paper: the paper's hyperparameters taken literally (see planner/ac.py)")
+                   help="paper: the paper's hyperparameters taken literally (actor-critic only; see planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
     p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES), help="training episodes (default: the algorithm's)")

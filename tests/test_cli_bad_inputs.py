@@ -124,6 +124,7 @@ ARGV_CASES = [
     (["train", "{good}", "--out", "{tmp}/run", "--episodes", "0"], "argument --episodes"),
     (["train", "{good}", "--out", "{tmp}/run", "--seed", "-1"], "argument --seed"),
     (["train", "{one}", "--out", "{tmp}/run"], "single cell"),
+    (["train", "{good}", "--out", "{tmp}/run", "--algo", "ddqn", "--preset", "paper"], "--preset: the paper states"),
     (["train", "{good}", "--out", "{tmp}/run", "--start", "1,0", "--goal", "1,0"], "the start and the goal are the same"),
     (["train", "--resume", "{tmp}/run", "--seed", "3"], "--resume continues a run"),
     (["train", "--resume", "{tmp}/good.npz"], "not a training run"),

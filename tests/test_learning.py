@@ -136,7 +136,7 @@ def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, s
                                                            (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent)])
 def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls):
     config = config_cls(env=_env_config(small_map), seed=3, episodes=80, episode_steps=40, checkpoint_every=30,
-                        **({"learning_starts": 200} if module is ddqn else {}))
+                        eval_every=20, **({"learning_starts": 200} if module is ddqn else {}))
     module.train(config, tmp_path / "a", progress=False)
     module.train(config, tmp_path / "b", progress=False)
     reference = (tmp_path / "a" / "metrics.csv").read_text()
@@ -158,7 +158,9 @@ def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, mo
     a = json.loads((tmp_path / "a" / "evaluation.json").read_text())
     c = json.loads((tmp_path / "c" / "evaluation.json").read_text())
     assert a["path"] == c["path"] and a["greedy_flights"] == c["greedy_flights"]
-    assert a["policy_episode"] == c["policy_episode"]
+    assert len(a["greedy_flights"]) >= 4 and a["policy_episode"] == c["policy_episode"]
+    policies = [torch.load(tmp_path / r / "policy.pt", weights_only=True)["state_dict"] for r in ("a", "c")]
+    assert all(torch.equal(policies[0][k], policies[1][k]) for k in policies[0])
 
 
 def _check_flight_episodes(episodes, every, total, num_envs):
@@ -172,33 +174,44 @@ def _check_flight_episodes(episodes, every, total, num_envs):
 
 def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small_map, monkeypatch):
     """Every eval_every episodes and at the end the greedy policy flies from A; policy.pt holds
-    the network of the flight of highest return, later flights winning ties. The returns are
-    scripted here, so the choice is known; the network saved is the one that flew then."""
+    the network of the flight of highest return among those that reach the goal, later flights
+    winning ties. Flights and returns are scripted here, so the choice is known; the network
+    saved is the one that flew then."""
     from planner import learning
     from planner.learning import safe_torch_load
 
-    scripted = iter([-5.0, -1.0, -3.0, -1.0, -9.0, -7.0])  # the best: the second -1, at episode 80
-    networks = {}
+    returns = [-5.0, -1.0, -3.0, -2.0, -9.0, -7.0]
+    reaches = [True, False, True, True, True, False]  # the best: -2 at the fourth flight (-1 misses B)
+    networks, agents = [], []
+    real_rollout = learning.greedy_rollout
+
+    def scripted_rollout(env, act, max_steps, loop_guard=True):
+        path = real_rollout(env, act, max_steps, loop_guard=loop_guard)
+        if len(networks) < len(returns):  # the flights during training; the evaluations after are real
+            networks.append({k: v.clone() for k, v in agents[0].actor.state_dict().items()})
+            k = len(networks) - 1
+            path = [env.start, env.goal] if reaches[k] else [env.start]
+        return path
 
     def scripted_return(env, path):
-        agent_network = learning._current_policy_network
-        networks[len(networks)] = {k: v.clone() for k, v in agent_network.state_dict().items()}
-        return next(scripted)
+        return returns[len(networks) - 1]
 
     real_init = ac.ACAgent.__init__
 
     def init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
-        learning._current_policy_network = self.actor
+        agents.append(self)
 
     monkeypatch.setattr(ac.ACAgent, "__init__", init)
+    monkeypatch.setattr(learning, "greedy_rollout", scripted_rollout)
     monkeypatch.setattr(learning, "greedy_return", scripted_return)
     config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=120, episode_steps=40, eval_every=20)
     evaluation = ac.train(config, tmp_path / "run", progress=False)
-    episodes = [f["episode"] for f in evaluation["greedy_flights"]]
+    flights = evaluation["greedy_flights"]
+    episodes = [f["episode"] for f in flights]
     _check_flight_episodes(episodes, 20, 120, config.num_envs)
-    assert len(episodes) == 6 and evaluation["policy_episode"] == episodes[3]
-    assert evaluation["last_policy"]["episode"] == 120
+    assert [f["return"] for f in flights] == returns and [f["reached"] for f in flights] == reaches
+    assert evaluation["policy_episode"] == episodes[3] and evaluation["last_policy"]["episode"] == 120
     saved = safe_torch_load(tmp_path / "run" / "policy.pt", "policy", learning.POLICY_FORMATS)["state_dict"]
     assert all(torch.equal(saved[k], networks[3][k]) for k in saved)  # the fourth flight's network
     assert not all(torch.equal(saved[k], networks[5][k]) for k in saved)  # not the last one
@@ -388,8 +401,14 @@ def test_fused_adam_takes_torchs_fused_adam_steps_to_the_bit():
             optimizer.zero_grad()
             ((network(x) - step) ** 2).mean().backward()
             optimizer.step()
-        if step == 5:  # a checkpoint's round trip: the loaded state is used at once
-            fast.load_state_dict(fast.state_dict())
+        if step == 5:  # a checkpoint's round trip, into a fresh optimizer as a resume does
+            import io
+
+            buffer = io.BytesIO()
+            torch.save(fast.state_dict(), buffer)
+            buffer.seek(0)
+            fast = FusedAdam(ours.parameters(), lr=1.0)  # the loaded state's lr (3e-3) must win
+            fast.load_state_dict(torch.load(buffer, weights_only=True))
     assert all(p.grad is not None for p in ours.parameters())
     fast.zero_grad()
     assert all(p.grad is None for p in ours.parameters())
@@ -412,4 +431,7 @@ def test_the_networks_follow_replaced_parameters():
     network(x)  # the weights are looked up
     network.load_state_dict(other.state_dict(), assign=True)
     assert torch.equal(network(x), other(x))
+    parent, third = torch.nn.ModuleDict({"net": network}), mlp(3, 2, (8,))
+    parent.load_state_dict({f"net.{k}": v for k, v in third.state_dict().items()}, assign=True)  # a recursive load
+    assert torch.equal(network(x), third(x))
     assert network.double()(x.double()).dtype == torch.float64
