@@ -212,7 +212,9 @@ class UavGridEnv(gym.Env):
         return float(self.rewards_of(np.array([u]), np.array([v]))[0])
 
     def rewards_of(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Rewards of the moves u -> v (index arrays of one shape), float64."""
+        """Rewards of the moves u -> v (index arrays of one shape), float64, unscaled: minus the
+        move's cost [s] (``cost``), or SINR (dB or linear) over distance to the goal plus the
+        handover (``paper``)."""
         graph = self.graph
         u, v = np.asarray(u, dtype=np.int64), np.asarray(v, dtype=np.int64)
         if self.reward_kind == "cost":
@@ -240,13 +242,17 @@ class UavGridEnv(gym.Env):
             model[s] = {a: [(1.0, t, r, done)] for a, (t, r, done) in enumerate(zip(targets, rewards, ends))}
         return model
 
+    def move_rewards(self) -> np.ndarray:
+        """(num_cells, num_actions) float64: the reward of every move of the grid
+        (``GridGraph.next_cells``), the goal's own moves included (the model's goal row is not)."""
+        here = np.repeat(np.arange(self.graph.num_cells)[:, None], self.graph.num_actions, axis=1)
+        return self.rewards_of(here, self.graph.next_cells)
+
     def _tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(num_cells, num_actions) next cells, rewards and terminated flags of the model: the
         goal keeps the UAV in place, terminated, at reward 0."""
         goal = self.graph.index(*self.goal)
-        next_cells = self.graph.next_cells.copy()
-        here = np.repeat(np.arange(self.graph.num_cells)[:, None], self.graph.num_actions, axis=1)
-        rewards = self.rewards_of(here, next_cells)
+        next_cells, rewards = self.graph.next_cells.copy(), self.move_rewards()
         next_cells[goal], rewards[goal] = goal, 0.0
         terminals = next_cells == goal
         for table in (next_cells, rewards, terminals):

@@ -34,9 +34,8 @@ class FourierFeatures(nn.Module):
         return torch.cat([x, features], dim=-1)
 
 
-def fourier_encode(values: np.ndarray, encoding: "FourierFeatures | int") -> np.ndarray:
-    """``encoding`` (a :class:`FourierFeatures`, or its number of frequencies) of ``values``
-    (..., d) float32, as a float32 array (..., d (1 + 2 n)); row by row or all at once, the same bits."""
-    layer = encoding if isinstance(encoding, FourierFeatures) else FourierFeatures(int(encoding))
+def fourier_encode(values: np.ndarray, layer: FourierFeatures) -> np.ndarray:
+    """``layer``'s encoding of ``values`` (..., d) float32, as a float32 array (..., d (1 + 2 n));
+    row by row or all at once, the same bits."""
     with torch.no_grad():
         return layer(torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32))).numpy()

@@ -70,10 +70,8 @@ class TaskGrid:
         open_cells = []
         for m, env in enumerate(envs):
             base = int(self.offsets[m])
-            targets = env.graph.next_cells  # the moves of every cell, the env's goal included
-            here = np.repeat(np.arange(env.graph.num_cells)[:, None], num_actions, axis=1)
-            rows = slice(base, base + env.graph.num_cells)
-            self.next_cell[rows], self.reward[rows] = base + targets, env.rewards_of(here, targets)
+            rows = slice(base, base + env.graph.num_cells)  # every cell's moves, the env's goal included
+            self.next_cell[rows], self.reward[rows] = base + env.graph.next_cells, env.move_rewards()
             for s in range(env.graph.num_cells):
                 env._cell = s
                 self.obs_table[base + s] = env._get_obs()  # the goal slots (env.goal_slice) are set per copy

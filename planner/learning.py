@@ -312,19 +312,19 @@ class MLP(nn.Sequential):
         """(weight, bias) of each Linear and None for each ReLU, in order: looked up once (the
         parameters stay the same tensors: ``load_state_dict`` copies into them), as a module
         attribute lookup per layer and call was a tenth of a training step."""
-        layers = self.__dict__.get("_weights")
+        layers = self.__dict__.get("_layer_weights")
         if layers is None:
             layers = tuple((layer.weight, layer.bias) if isinstance(layer, nn.Linear) else None
                            for layer in self if isinstance(layer, (nn.Linear, nn.ReLU)))
-            self.__dict__["_weights"] = layers
+            self.__dict__["_layer_weights"] = layers
         return layers
 
     def _apply(self, fn, *args, **kwargs):  # .to(), .double(), ...: the parameters may be replaced
-        self.__dict__.pop("_weights", None)
+        self.__dict__.pop("_layer_weights", None)
         return super()._apply(fn, *args, **kwargs)
 
     def _load_from_state_dict(self, *args, **kwargs):  # every load, also from a parent: assign=True replaces
-        self.__dict__.pop("_weights", None)             # the parameters (assigning one directly is not followed)
+        self.__dict__.pop("_layer_weights", None)  # the parameters (assigning one directly is not followed)
         return super()._load_from_state_dict(*args, **kwargs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -359,10 +359,6 @@ class FusedAdam:
 
     def __init__(self, params, lr: float):
         self.adam = torch.optim.Adam(params, lr=lr, fused=True)
-
-    @property
-    def param_groups(self):
-        return self.adam.param_groups
 
     def zero_grad(self) -> None:
         for p in self.adam.param_groups[0]["params"]:
@@ -938,14 +934,14 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
         write_config(run, agent.name, config)
         saved_config = json.loads(json_text(config_to_json(config)))
         env = agent.vec.env
-        eval_env = config.env.make(env.graph.channel_map)
+        # the copies step their own tables (VectorGrid): the env itself is free for the greedy flights
         act = greedy_act(agent.policy_network)
 
         def fly_greedy():
             nonlocal best
-            path = greedy_rollout(eval_env, act, config.env.max_episode_steps)
-            value = greedy_return(eval_env, path)
-            reached = path[-1] == eval_env.goal
+            path = greedy_rollout(env, act, config.env.max_episode_steps)
+            value = greedy_return(env, path)
+            reached = path[-1] == env.goal
             flights.append((counters["episodes"], value, reached))
             # a flight that reaches the goal beats one that does not, then the higher return; later ones win ties
             if best is None or (reached, value) >= (best["reached"], best["return"]):
@@ -986,7 +982,6 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
         counters["seconds"] = time.perf_counter() - started
         checkpoint()
 
-        last = evaluate(eval_env, act, config.env.max_episode_steps)
         selected = best if config.select_policy == "best" else None
         if selected is not None and selected["episode"] != counters["episodes"]:
             network = copy.deepcopy(agent.policy_network)
@@ -995,7 +990,8 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
             network, selected = agent.policy_network, {"episode": counters["episodes"]}
         save_policy(run, agent.name, config, network, agent.vec.obs_dim, env.action_space.n)
         _, _, saved_act, _ = load_policy(run)
-        evaluation = evaluate(eval_env, saved_act, config.env.max_episode_steps)
+        evaluation = evaluate(env, saved_act, config.env.max_episode_steps)
+        last = evaluation if network is agent.policy_network else evaluate(env, act, config.env.max_episode_steps)
         first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
         lm = last["metrics"]
         evaluation.update({
