@@ -64,19 +64,33 @@ ACTOR_SIGNALS = ("advantage", "td")
 BOOTSTRAPS = ("policy", "greedy")
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 AC_RANGES = {
-    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES),
+    "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
     "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
     "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
     "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
-    "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float", 0.0, 1.0), "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
+    "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float_or_none", 0.0, 1.0), "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
 }
+
+
+#: What ``episodes``, ``curriculum`` and ``bootstrap`` left None become: (on one altitude, on a
+#: layered map). On one altitude, 10,000 episodes (most of them short once B is found) with the
+#: greedy bootstrap. On the layered map (2,800 cells) no training from those ever flew from A to
+#: B; the exploring starts move out from the goal over half of training (a reverse curriculum,
+#: :class:`planner.learning.VectorGrid`) and the critic bootstraps from the actor, which measured
+#: better there (13 % against 54 % on seed 0); 8,000 episodes, as the longer 3D episodes cost
+#: more each (README, "Learned planners").
+MAP_DEFAULTS = {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy")}
 
 
 @dataclass
 class ACConfig:
     """Hyperparameters of a double actor-critic run; every field is saved with the run.
+
+    ``episodes``, ``curriculum`` and ``bootstrap`` left None are decided by the map
+    (:data:`MAP_DEFAULTS`), ``max_grad_norm="auto"`` by its roughness; the run's config.json
+    records what they became.
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
     episode_steps : truncation of training episodes (None: from the map,
@@ -111,7 +125,7 @@ class ACConfig:
 
     env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
-    episodes: int = 10_000
+    episodes: int | None = None
     episode_steps: int | None = None
     num_envs: int = 16
     gamma: float = 0.99
@@ -120,7 +134,7 @@ class ACConfig:
     target_update: str = "tau"
     tau: float = 0.05
     actor_signal: str = "advantage"
-    bootstrap: str = "greedy"
+    bootstrap: str | None = None
     normalize_signal: bool = False
     entropy_coef: float = 0.1
     entropy_coef_end: float = 0.01
@@ -128,7 +142,7 @@ class ACConfig:
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8
     reward_scale: float | None = None
-    curriculum: float = 0.0
+    curriculum: float | None = None
     mask_stays: bool = True
     max_grad_norm: float | str | None = "auto"
     checkpoint_every: int = 1000
@@ -145,7 +159,7 @@ class ACConfig:
         self.hidden = check_hidden(self.hidden)
         for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS),
                              ("bootstrap", BOOTSTRAPS), ("select_policy", SELECT_POLICIES)):
-            if getattr(self, key) not in allowed:
+            if getattr(self, key) not in allowed and not (key == "bootstrap" and self.bootstrap is None):
                 raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(self, key)!r}", key=key)
         for key in ("normalize_signal", "mask_stays"):
             if not isinstance(getattr(self, key), bool):
@@ -164,6 +178,7 @@ class ACConfig:
 
 class ACAgent(VectorAgent):
     name = "ac"
+    MAP_DEFAULTS = MAP_DEFAULTS
 
     def __init__(self, config: ACConfig, channel_map=None, vec=None):
         super().__init__(config, channel_map, vec)
@@ -181,6 +196,7 @@ class ACAgent(VectorAgent):
         self.critic_optimizer = FusedAdam(self.critic.parameters(), lr=config.critic_learning_rate)
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
+        config = super().adapt(config, env)
         if config.max_grad_norm == "auto":
             return replace(config, max_grad_norm=1.0 if is_rough(env.graph) else None)
         return config

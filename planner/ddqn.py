@@ -26,20 +26,34 @@ from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, Fused
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
-    "seed": ("int", 0, MAX_SEED), "episodes": ("int", 1, MAX_EPISODES),
+    "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
     "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "learning_rate": ("open", 0.0, 1.0),
     "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
     "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
-    "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open", 0.0, 1.0),
+    "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open_or_none", 0.0, 1.0),
     "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
-    "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float", 0.0, 1.0),
+    "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float_or_none", 0.0, 1.0),
 }
+
+
+#: What ``episodes``, ``curriculum`` and ``exploration_fraction`` left None become: (on one
+#: altitude, on a layered map). On one altitude (the paper's map, the LA ground grid at every 4th
+#: and 2nd receiver, Monaco) 3,000 episodes with epsilon decaying over half of them and exploring
+#: starts uniform over the grid reach B within 0.4 % in 10 of 10 seeds. On the layered map
+#: (30-120 m in 7 layers, 2,800 cells) those never once flew from A to B: a random walk from a
+#: random cell seldom finds the one goal cell among 2,800. There the exploring starts move out
+#: from the goal over 70 % of training (a reverse curriculum, :class:`planner.learning.VectorGrid`),
+#: epsilon decays over 30 % and the budget is 6,000 episodes (README, "Learned planners").
+MAP_DEFAULTS = {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "exploration_fraction": (0.5, 0.3)}
 
 
 @dataclass
 class DDQNConfig:
     """Hyperparameters of a double-DQN run; every field is saved with the run.
+
+    ``episodes``, ``exploration_fraction`` and ``curriculum`` left None are decided by the map
+    (:data:`MAP_DEFAULTS`) and recorded so in the run's config.json.
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
     episode_steps : truncation of training episodes (None: from the map,
@@ -64,7 +78,7 @@ class DDQNConfig:
 
     env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
-    episodes: int = 3000
+    episodes: int | None = None
     episode_steps: int | None = None
     num_envs: int = 8
     gamma: float = 0.99
@@ -76,12 +90,12 @@ class DDQNConfig:
     target_update_interval: int = 250
     epsilon_start: float = 1.0
     epsilon_end: float = 0.02
-    exploration_fraction: float = 0.5
+    exploration_fraction: float | None = None
     exploring_starts: float = 0.75
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8
     reward_scale: float | None = None
-    curriculum: float = 0.0
+    curriculum: float | None = None
     mask_stays: bool = True
     checkpoint_every: int = 500
     eval_every: int = 100
@@ -101,6 +115,7 @@ class DDQNConfig:
 
 class DDQNAgent(VectorAgent):
     name = "ddqn"
+    MAP_DEFAULTS = MAP_DEFAULTS
 
     def __init__(self, config: DDQNConfig, channel_map=None, vec=None):
         super().__init__(config, channel_map, vec)

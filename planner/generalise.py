@@ -231,6 +231,7 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
     rng = seed_everything(agent_config.seed)
     vec = TaskGrid(_envs(maps, config), agent_config.num_envs, agent_config.episode_steps, rng)
     agent = HindsightDDQN(agent_config, vec, relabel=config.relabel)  # shares vec's generator
+    agent_config = agent.config  # with the settings left to the map decided
     started = time.perf_counter()
     done, reached = 0, 0
     with tqdm(total=agent_config.episodes, desc="training goal-conditioned ddqn", unit="ep",
@@ -244,7 +245,8 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
             bar.update(len(finished))
     seconds = time.perf_counter() - started
     save_policy(run, "ddqn-goal", agent_config, agent.q, vec.obs_dim, vec.env.action_space.n)
-    write_text_atomic(run / "config.json", json_text(asdict(config)) + "\n")
+    decided = replace(config, agent=replace(agent_config, env=config.agent.env))  # what the map decided included
+    write_text_atomic(run / "config.json", json_text(asdict(decided)) + "\n")
     summary = {"episodes": done, "train_seconds": round(seconds, 2), "training_success_rate": reached / max(done, 1),
                "maps": [cm.meta.get("city", {}).get("name") for cm in maps]}
     write_text_atomic(run / "training.json", json_text(summary) + "\n")

@@ -427,21 +427,30 @@ class VectorAgent:
             env = config.env.make(channel_map)
             if config.episode_steps is None:
                 config = replace(config, episode_steps=auto_episode_steps(env))
+            config = self.adapt(config, env)
             vec = VectorGrid(env, config.num_envs, config.episode_steps,
-                             config.exploring_starts, self.rng, curriculum=getattr(config, "curriculum", 0.0))
+                             config.exploring_starts, self.rng, curriculum=config.curriculum)
         else:
             self.rng = vec.rng
+            config = self.adapt(config, vec.env)
         # the networks encode only what the env does not (the goal-conditioned TaskGrid composes each
         # copy's goal features into raw observations: its networks keep their own Fourier layer)
         self.network_fourier = 0 if vec.env.observation == "fourier" else config.fourier
-        self.config = self.adapt(config, vec.env)
+        self.config = config
         self.vec = vec
         self.scale = reward_scale_of(vec.env, config.reward_scale)
         self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
 
+    #: The settings an agent leaves to the map when they are None: ``{field: (value on one
+    #: altitude, value on a layered map)}`` (:meth:`adapt`).
+    MAP_DEFAULTS: dict = {}
+
     def adapt(self, config, env: UavGridEnv):
-        """``config`` with the agent's own settings left to the map decided (none here)."""
-        return config
+        """``config`` with the settings left to the map (None) decided from ``MAP_DEFAULTS``, by
+        whether the map has several altitudes (:attr:`planner.graph.GridGraph.layered`)."""
+        layered = bool(env.graph.layered)
+        return replace(config, **{name: values[layered] for name, values in self.MAP_DEFAULTS.items()
+                                  if getattr(config, name) is None})
 
     def random_state(self) -> dict:
         return {"rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}
@@ -460,14 +469,16 @@ MAX_SEED = 2 ** 32 - 1
 def check_fields(config, ranges: dict) -> None:
     """Raise the InputError naming the field when a field of the dataclass ``config`` is out of
     ``ranges[field] = (kind, low, high)``: kind ``int`` (an integer in [low, high]), ``float`` (a
-    finite number in [low, high]), ``open`` (a finite number in (low, high]), or ``float_or_none``
-    (None, or as ``float``). A config read back from ``config.json`` is thereby as safe as one
+    finite number in [low, high]), ``open`` (a finite number in (low, high]), or ``float_or_none``,
+    ``int_or_none``, ``open_or_none`` (None, or as the kind named; None leaves the value to the
+    map, :meth:`VectorAgent.adapt`). A config read back from ``config.json`` is thereby as safe as one
     built from checked command-line flags."""
     for name, (kind, low, high) in ranges.items():
         value = getattr(config, name)
-        if kind in ("float_or_none", "int_or_none") and value is None:
-            continue
-        kind = {"float_or_none": "float", "int_or_none": "int"}.get(kind, kind)
+        if kind.endswith("_or_none"):
+            if value is None:
+                continue
+            kind = kind[: -len("_or_none")]
         is_int = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
         is_number = is_int or (isinstance(value, (float, np.floating)) and bool(np.isfinite(value)))
         if kind == "int":

@@ -57,15 +57,10 @@ PAPER_TABLE_II = {"AC (paper)": (2.626, 7, 5.7), "DDQN (paper)": (2.220, 7, 5.6)
 PAPER_GOAL_BONUS = 100.0
 #: Roll-out limit of value iteration's policy [moves] (the environment's episode limit).
 VI_MAX_STEPS = 400
-#: Settings of the trainings in 3D (2,800 cells, 6 actions), where a random walk from a random
-#: cell seldom finds the one goal cell: exploring starts in a reverse curriculum (from the goal's
-#: neighbourhood out to the whole grid over the first half, for double DQN 70 %, of training)
-#: and, for double DQN, a shorter exploration and target interval; the actor-critic bootstraps
-#: from its own policy there (the paper's a' ~ pi: 13 % in 20 s from seed 0, against 54 % in 44 s
-#: with the default greedy bootstrap). Measured on the default map.
-SETTINGS_3D = {"ac": (("episodes", 5000), ("curriculum", 0.5), ("bootstrap", "policy")),
-               "ddqn": (("episodes", 4000), ("curriculum", 0.7), ("exploration_fraction", 0.3),
-                        ("target_update_interval", 100))}
+#: Training episodes of the actor-critic in 3D: its map-adaptive default is 8,000
+#: (:data:`planner.ac.MAP_DEFAULTS`), more than the demo's two minutes leave it. Every other
+#: training, in 3D included, takes its defaults from the map (:meth:`planner.learning.VectorAgent.adapt`).
+AC_3D_EPISODES = 5000
 #: The order the demo's trainings start in on the two workers, so that both finish together.
 #: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 53.7 s, double DQN
 #: 35.4 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's reward 22.8 s,
@@ -310,10 +305,8 @@ def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Pat
     evaluations by key (``ac``, ``ddqn_3d``, ...; :func:`planner.runs.start_trainings`)."""
     channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
     tasks = {
-        "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes, start_3d, goal_3d,
-                              overrides=SETTINGS_3D["ac"]),
-        "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d,
-                                overrides=SETTINGS_3D["ddqn"]),
+        "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes or AC_3D_EPISODES, start_3d, goal_3d),
+        "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d),
         "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
         "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
         "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes or PAPER_REWARD_EPISODES["ac"],

@@ -76,6 +76,38 @@ def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes, seeds):
     assert set(rows[0]) >= {"episode", "return", "length", "reached", "handovers", "avg_sinr_db"}
 
 
+@pytest.mark.parametrize("module, agent_cls, config_cls",
+                         [(ac, ac.ACAgent, ac.ACConfig), (ddqn, ddqn.DDQNAgent, ddqn.DDQNConfig)])
+def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module, agent_cls, config_cls):
+    """Settings left None become MAP_DEFAULTS' one-altitude value on a single layer and its layered
+    value on a map of several altitudes (the curriculum reaching the vector of copies); a value
+    given is kept; config.json records what they became, and a run read back resolves the same."""
+    from planner.learning import read_run_config
+
+    layered_path = tmp_path / "layered.npz"
+    altitudes = np.array([30.0, 60.0, 90.0])
+    make_channel_map(np.random.default_rng(5).uniform(-100, -60, size=(2, 3, 4, 5)), z_m=altitudes,
+                     altitude_m=altitudes).save(layered_path)
+    layered_env = EnvConfig(channel_map=str(layered_path), start=(0, 3, 2), goal=(4, 0, 2))
+    names = sorted(module.MAP_DEFAULTS)
+    assert all(getattr(config_cls(), name) is None for name in names)
+    for env, layered in ((_env_config(small_map), 0), (layered_env, 1)):
+        agent = agent_cls(config_cls(env=env, seed=0))
+        assert {n: getattr(agent.config, n) for n in names} == {n: v[layered] for n, v in module.MAP_DEFAULTS.items()}
+        assert agent.vec.curriculum == agent.config.curriculum
+    assert module.MAP_DEFAULTS["curriculum"][1] > 0 and module.MAP_DEFAULTS["episodes"][1] > 0
+    given = agent_cls(config_cls(env=layered_env, seed=0, episodes=7, curriculum=0.25))
+    assert (given.config.episodes, given.config.curriculum, given.vec.curriculum) == (7, 0.25, 0.25)
+    run = tmp_path / "run"
+    module.train(config_cls(env=layered_env, seed=0, episodes=3, episode_steps=5, eval_every=1), run, progress=False)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["curriculum"] == module.MAP_DEFAULTS["curriculum"][1] and saved["episodes"] == 3
+    _, read_back = read_run_config(run, {module.__name__.split(".")[-1]: config_cls})
+    assert agent_cls(read_back).config == read_back
+    with pytest.raises(InputError, match="episodes"):
+        config_cls(episodes=0)
+
+
 @pytest.mark.parametrize("agent_cls, config_cls", [(ac.ACAgent, ac.ACConfig), (ddqn.DDQNAgent, ddqn.DDQNConfig)])
 def test_the_agents_take_the_fourier_encoding_from_the_env(small_map, agent_cls, config_cls):
     """The agents' ``fourier`` setting becomes the env's observation (recorded in the config):
@@ -270,7 +302,8 @@ def test_actor_critic_bootstrap(small_map, bootstrap):
             agent.rng = np.random.default_rng(5)
             chosen = torch.from_numpy(agent._sample(agent.actor(x).masked_fill(~torch.from_numpy(mask), -torch.inf)))
         assert torch.equal(got, agent.critic_target(x).gather(1, chosen[:, None]).squeeze(1))
-    assert ac.ACConfig.paper().bootstrap == "policy" and ac.ACConfig().bootstrap == "greedy"
+    assert ac.ACConfig.paper().bootstrap == "policy" and ac.ACConfig().bootstrap is None  # None: from the map
+    assert ac.ACAgent(ac.ACConfig(env=_env_config(small_map))).config.bootstrap == "greedy"  # one altitude
 
 
 def test_double_q_target_uses_online_choice_and_target_score(small_map):
