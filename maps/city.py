@@ -21,6 +21,7 @@ that index them and materials that are known (:data:`maps.materials.MATERIALS` o
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -128,6 +129,27 @@ class City:
         heights = np.asarray(self.building_height_m)
         if heights.ndim != 1 or not np.isfinite(heights).all():
             raise ValueError("building_height_m must be a list of finite numbers [m]")
+
+    def derived(self, name: str, build):
+        """``build()``, computed once per content of this city and kept with it (the tracer's
+        duplicate-free mesh, planar faces and edges, which cost a fifth of a trace of a large
+        scene: a second trace of the same city, as a sweep or the demo makes, skips them). The
+        value is kept under ``name`` with a fingerprint of the mesh (trimesh's hash, which follows
+        every change of its arrays) and of the faces' materials and buildings: a city changed
+        since is given a new value, never a stale one. Not pickled (a copy sent to another
+        process computes its own)."""
+        stamp = (hash(self.mesh), hashlib.blake2b(np.ascontiguousarray(self.face_material).tobytes()
+                                                  + np.ascontiguousarray(self.face_building).tobytes(),
+                                                  digest_size=16).digest())
+        kept = self.__dict__.setdefault("_derived", {})
+        if name in kept and kept[name][0] == stamp:
+            return kept[name][1]
+        value = build()
+        kept[name] = (stamp, value)
+        return value
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_derived"}
 
     @property
     def num_faces(self) -> int:

@@ -462,6 +462,12 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
     bar.close()
 
 
+def _traceable(city: City):
+    """(the city without duplicate triangles, how many were dropped, its planar faces)."""
+    city, duplicates = drop_duplicate_faces(city)
+    return city, duplicates, planar_faces(city)
+
+
 def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool, shared: dict | None = None):
     scenario.check_supported()
     check_trace_fits(scenario)
@@ -490,12 +496,13 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     if np.any(np.linalg.norm(rx_xyz[None] - tx_xyz[:, None], axis=2) <= 0):
         raise InputError("a receiver coincides with a transmitter; the free-space loss is undefined there")
 
-    # The same triangle twice (two source files defining one wall) would reflect twice.
-    city, duplicates = drop_duplicate_faces(city)
-    faces = planar_faces(city)
+    # The same triangle twice (two source files defining one wall) would reflect twice. What the
+    # trace derives from the city alone is kept with it (City.derived): a second trace skips it.
+    city, duplicates, faces = city.derived("tracer.faces", lambda: _traceable(city))
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
     deeper = _mapped_candidates(shared, faces) if shared is not None else [None] * scenario.num_tx
-    wedges = city_wedges(city, faces) if tracer.diffraction and tracer.max_diffractions >= 1 else None
+    wedges = (city.derived("tracer.wedges", lambda: city_wedges(city, faces))
+              if tracer.diffraction and tracer.max_diffractions >= 1 else None)
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all
     chunk_trees = diffraction_chunk_trees(rx_xyz, rx_tree) if wedges is not None else None

@@ -18,9 +18,11 @@ around Sionna's ``simple_wedge`` (a right-angled concrete wedge), lit region, bo
 the shadow.
 
 Each tracer runs in its own process, so wall time and peak memory (ru_maxrss) are each its own.
-Sionna is timed twice: the first call includes Dr.Jit's kernel compilation, the second is warm;
-the speed-up is quoted against the warm one. sinroute's time is the trace alone (its numba
-kernels are compiled at install and cached).
+Both tracers are timed twice on the scene loaded: Sionna's first call includes Dr.Jit's kernel
+compilation, sinroute's the building of Embree's BVH of the scene and of the planar faces and
+edges it keeps with the city (``City.derived``; its numba kernels are compiled at install and
+cached); the second calls are warm. The speed-up is quoted warm against warm, and cold against
+cold beside it.
 
 Printed per case: the median, 90th and 99th percentile of |path gain difference| (dB) over links
 both tracers reach (path gain = sum of |a|^2 over a link's paths, i.e. incoherent), the share of
@@ -126,14 +128,16 @@ def worker_sinroute(scene: str, sites: np.ndarray, depth: int, rays: int, altitu
     warm_up()  # loads the cached kernels (compiles them if the cache is cold)
     city = city_from_sources([f"sionna:{scene}"])
     scenario = sinroute_scenario(sites, depth, rays, altitude_m, diffraction)
-    started = time.perf_counter()
-    channel_map, paths = trace(city, scenario, progress=False, return_paths=True)
-    seconds = time.perf_counter() - started
+    times = []
+    for _ in range(2):  # the first trace of the loaded scene, then again, as Sionna is timed
+        started = time.perf_counter()
+        channel_map, paths = trace(city, scenario, progress=False, return_paths=True)
+        times.append(time.perf_counter() - started)
     gain_db = channel_map.rx_power_dbm.reshape(len(sites), -1)  # 0 dBm transmitters: power = path gain
     records = [[int(paths.tx[i]), int(paths.rx[i]), float(paths.power_dbm[i]),
                 paths.vertices(i)[1:-1].ravel().tolist(), str(paths.interactions[i])] for i in range(paths.num_paths)]
     kinds = collections.Counter(str(k) for k in paths.interactions)
-    return {"seconds": seconds, "peak_mb": _peak_mb(), "gain_db": gain_db.tolist(),
+    return {"seconds": times[1], "seconds_cold": times[0], "peak_mb": _peak_mb(), "gain_db": gain_db.tolist(),
             "paths_by_depth": np.bincount(paths.num_interactions, minlength=depth + 1).tolist(),
             "paths_by_kind": dict(sorted(kinds.items())), "num_paths": paths.num_paths, "paths": records}
 
@@ -446,7 +450,8 @@ def main(argv=None) -> int:
         metrics.update({
             "depth": depth, "diffraction": diffraction, "rx_altitude_m": altitude,
             "sinroute_seconds": ours["seconds"], "sionna_seconds": theirs["seconds"],
-            "sionna_seconds_cold": theirs["seconds_cold"], "speedup": theirs["seconds"] / ours["seconds"],
+            "sinroute_seconds_cold": ours["seconds_cold"], "sionna_seconds_cold": theirs["seconds_cold"],
+            "speedup": theirs["seconds"] / ours["seconds"], "speedup_cold": theirs["seconds_cold"] / ours["seconds_cold"],
             "sinroute_peak_mb": ours["peak_mb"], "sionna_peak_mb": theirs["peak_mb"],
             "sinroute_paths_by_depth": ours["paths_by_depth"], "sionna_paths_by_depth": theirs["paths_by_depth"],
             "sinroute_paths_by_kind": ours["paths_by_kind"], "sionna_paths_by_kind": theirs["paths_by_kind"],
@@ -475,7 +480,8 @@ def main(argv=None) -> int:
               f"{pm['only_sinroute']}, only Sionna {pm['only_sionna']}; reported twice or more: sinroute "
               f"{pm['repeated_sinroute']}, Sionna {pm['repeated_sionna']}", flush=True)
         print(f"         time sinroute {m['sinroute_seconds']:.2f} s, Sionna {m['sionna_seconds']:.2f} s warm "
-              f"({m['sionna_seconds_cold']:.2f} s cold): {m['speedup']:.1f}x; peak memory sinroute "
+              f"({m['sinroute_seconds_cold']:.2f} s and {m['sionna_seconds_cold']:.2f} s cold): {m['speedup']:.1f}x "
+              f"warm, {m['speedup_cold']:.1f}x cold; peak memory sinroute "
               f"{m['sinroute_peak_mb']:.0f} MB, Sionna {m['sionna_peak_mb']:.0f} MB", flush=True)
     summary = {"scene": args.scene, "sites_m": sites.tolist(), "frequency_hz": FREQUENCY_HZ,
                "tx_height_m": TX_HEIGHT_M, "grid": [GRID_N, GRID_N, GRID_CELL_M],

@@ -62,11 +62,10 @@ VI_MAX_STEPS = 400
 #: training, in 3D included, takes its defaults from the map (:meth:`planner.learning.VectorAgent.adapt`).
 AC_3D_EPISODES = 5000
 #: The order the demo's trainings start in on the two workers, so that both finish together.
-#: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 53.7 s, double DQN
-#: 35.4 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's reward 22.8 s,
-#: actor-critic 30.2 s, actor-critic in 3D 20.5 s; in this order one worker runs 53.7 + 22.8 +
-#: 20.5 s and the other 35.4 + 23.9 + 30.2 s (the best split of these six; longest first would
-#: leave one worker idle for the last 14 s).
+#: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 71.6 s, double DQN
+#: 34.6 s, actor-critic 30.3 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's
+#: reward 22.7 s, actor-critic in 3D 20.7 s; in this order one worker runs 71.6 + 30.3 s and the
+#: other 34.6 + 23.9 + 22.7 + 20.7 s (101.9 s each, the best split of these six).
 TRAINING_ORDER = ("ddqn_3d", "ddqn", "ac_paper", "ddqn_paper", "ac", "ac_3d")
 #: What the training workers import while the channels are traced (:meth:`Executor.warm_up`).
 WORKER_MODULES = ("planner.ac", "planner.ddqn", "planner.plots")

@@ -216,3 +216,44 @@ def test_a_bad_thread_count_is_refused_naming_the_variable(monkeypatch, value):
     monkeypatch.setenv("SINROUTE_TRACE_THREADS", value)
     with pytest.raises(InputError, match="SINROUTE_TRACE_THREADS.*from 1 to 256"):
         trace(flat_city(default_scenario()), default_scenario(), progress=False)
+
+
+def test_what_a_trace_derives_from_the_city_is_kept_and_never_stale():
+    """City.derived computes once per content: a second trace of the same city reuses the planar
+    faces and gives the same map to the bit; a city whose mesh or materials changed in place gets
+    new ones (its trace equals that of a fresh city with the change); a pickled copy carries none."""
+    import pickle
+
+    from maps.city import City
+
+    city = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
+    calls = []
+
+    def probe():
+        calls.append(1)
+        return len(calls)
+
+    assert city.derived("probe", probe) == 1 and city.derived("probe", probe) == 1
+    scenario = _small_scenario(max_reflections=2)
+    first = trace(city, scenario, progress=False)
+    kept = city.__dict__["_derived"]["tracer.faces"][1]
+    again = trace(city, scenario, progress=False)
+    assert city.__dict__["_derived"]["tracer.faces"][1] is kept
+    np.testing.assert_array_equal(first.rx_power_dbm, again.rx_power_dbm)
+    assert "_derived" not in pickle.loads(pickle.dumps(city)).__dict__
+
+    vertices = city.mesh.vertices.copy()
+    vertices[np.unique(city.mesh.faces[city.face_building == 0])] += [0.0, 80.0, 0.0]  # the box 80 m north
+    fresh = City(mesh=trimesh.Trimesh(vertices, city.mesh.faces.copy(), process=False),
+                 face_material=city.face_material.copy(), materials=city.materials,
+                 face_building=city.face_building.copy(), building_height_m=city.building_height_m)
+    city.mesh.vertices = vertices  # the same city object, changed in place
+    assert city.derived("probe", probe) == 2  # recomputed: the mesh changed
+    moved = trace(city, scenario, progress=False)
+    assert city.__dict__["_derived"]["tracer.faces"][1] is not kept
+    np.testing.assert_array_equal(moved.rx_power_dbm, trace(fresh, scenario, progress=False).rx_power_dbm)
+    assert not np.array_equal(moved.rx_power_dbm, first.rx_power_dbm)
+    city.face_building[city.face_building == 0] = -1  # the box's faces become ground's
+    assert city.derived("probe", probe) == 3
+    city.face_material[0] = city.face_material[0]  # an assignment that changes nothing
+    assert city.derived("probe", probe) == 3
