@@ -100,10 +100,12 @@ class EnvConfig:
         return replace(self, sinr_patch=(1 if rough else 0) if self.sinr_patch is None else self.sinr_patch,
                        move_features=rough if self.move_features is None else self.move_features)
 
-    def make(self, channel_map: ChannelMap | None = None) -> UavGridEnv:
+    def make(self, channel_map: ChannelMap | None = None, **options) -> UavGridEnv:
+        """The env of this config; ``options`` are the env's training options that a run sets
+        rather than the map (``exploring_starts``, ``reward_scale``: :class:`VectorAgent`)."""
         if self.sinr_patch is None or self.move_features is None:
             channel_map = channel_map if channel_map is not None else ChannelMap.load(self.channel_map)
-            return self.resolved(channel_map).make(channel_map)
+            return self.resolved(channel_map).make(channel_map, **options)
         return UavGridEnv(
             channel_map if channel_map is not None else self.channel_map,
             start=self.start,
@@ -118,6 +120,7 @@ class EnvConfig:
             goal_bonus=self.goal_bonus,
             observation=self.observation,
             fourier_frequencies=self.fourier_frequencies,
+            **options,
         )
 
 
@@ -155,9 +158,12 @@ class VectorGrid:
     from its model (``env.next_cells``, ``env.rewards``, ``env.terminals``, the tables of
     ``env.P``), and ``obs_table[s]`` from its observation of cell ``s``.
 
-    Exploring starts: a share ``exploring_starts`` of the episodes begins in a uniformly random
-    open cell other than the goal (drawn with ``rng``) instead of the env's start, so that the
-    goal is found early; every episode says whether it began at the start (``from_start``).
+    Exploring starts: the env's own option (``env.exploring_starts``, :class:`planner.env.UavGridEnv`),
+    applied as the env applies it: that share of the episodes begins in a uniformly random open
+    cell other than the goal (drawn with ``rng``, the run's generator, where the env would draw
+    with its ``np_random``) instead of the env's start, so that the goal is found early; every
+    episode says whether it began at the start (``from_start``). Rewards are the env's unscaled
+    ones (its tables); a learner multiplies them by ``env.reward_scale``.
     With ``curriculum`` > 0 (a reverse curriculum, Florensa et al. 2017) those cells are drawn
     among the ones at most r moves from the goal, r growing linearly from 1 to the farthest
     cell over the first ``curriculum`` share of training (``progress``, set by the training
@@ -166,7 +172,7 @@ class VectorGrid:
     """
 
     def __init__(self, env: UavGridEnv, num_envs: int, max_episode_steps: int,
-                 exploring_starts: float = 0.0, rng: np.random.Generator | None = None, curriculum: float = 0.0):
+                 rng: np.random.Generator | None = None, curriculum: float = 0.0):
         n, num_actions = env.graph.num_cells, env.action_space.n
         self.env = env
         self.next_cell, self.reward, self.terminal = env.next_cells, env.rewards, env.terminals
@@ -187,7 +193,7 @@ class VectorGrid:
             self.by_distance = reachable[order]  # open cells, nearest to the goal first
             self.sorted_moves = moves[reachable][order]
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
-        self.exploring_starts, self.rng = exploring_starts, rng or np.random.default_rng(0)
+        self.exploring_starts, self.rng = env.exploring_starts, rng or np.random.default_rng(0)
         self.cell = np.full(num_envs, self.start)
         self.from_start = np.ones(num_envs, dtype=bool)
         self.steps = np.zeros(num_envs, dtype=np.int64)
@@ -424,16 +430,18 @@ class VectorAgent:
             if channel_map is None:
                 channel_map = ChannelMap.load(config.env.channel_map)
             config = replace(config, env=encoded_env(config.env, config.fourier).resolved(channel_map))
-            env = config.env.make(channel_map)
+            # the run's exploring starts and reward scale are options of its env, as an SB3 user sets them
+            env = config.env.make(channel_map, exploring_starts=config.exploring_starts,
+                                  reward_scale=default_reward_scale(config.env, channel_map, config.reward_scale))
             if config.episode_steps is None:
                 config = replace(config, episode_steps=auto_episode_steps(env))
             config = self.adapt(config, env)
-            vec = VectorGrid(env, config.num_envs, config.episode_steps,
-                             config.exploring_starts, self.rng, curriculum=config.curriculum)
+            vec = VectorGrid(env, config.num_envs, config.episode_steps, self.rng, curriculum=config.curriculum)
+            self.scale = env.reward_scale
         else:
             self.rng = vec.rng
             config = self.adapt(config, vec.env)
-        # the networks encode only what the env does not (the goal-conditioned TaskGrid composes each
+            # the networks encode only what the env does not (the goal-conditioned TaskGrid composes each
         # copy's goal features into raw observations: its networks keep their own Fourier layer)
         self.network_fourier = 0 if vec.env.observation == "fourier" else config.fourier
         self.config = config
@@ -743,7 +751,7 @@ def greedy_rollout(env: UavGridEnv, act, max_steps: int, *, loop_guard: bool = T
     a greedy policy whose values are off by more than a move's cost between two neighbours
     would otherwise fly between them until ``max_steps`` (the policy's own preference among the
     remaining moves is kept). :func:`evaluate` reports the flight without the guard as well."""
-    obs, info = env.reset(seed=0)
+    obs, info = env.reset(seed=0, options={"start": env.start})  # never an exploring start
     path = [info["cell"]]
     visited = {env.graph.index(*info["cell"])}
     for _ in range(max_steps):
@@ -809,6 +817,15 @@ def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: i
 
 
 # ---- the training loop both agents share ------------------------------------------------------
+
+
+def default_reward_scale(env: EnvConfig, channel_map: ChannelMap, scale: float | None) -> float:
+    """:func:`reward_scale_of` the env that ``env`` makes on ``channel_map``, before it is made."""
+    if scale is not None:
+        return float(scale)
+    if env.reward == "cost":
+        return (CostWeights(**env.weights) if env.weights else CostWeights()).speed_mps / channel_map.cell_m
+    return 1.0
 
 
 def reward_scale_of(env: UavGridEnv, scale: float | None) -> float:

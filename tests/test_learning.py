@@ -76,6 +76,31 @@ def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes, seeds):
     assert set(rows[0]) >= {"episode", "return", "length", "reached", "handovers", "avg_sinr_db"}
 
 
+@pytest.mark.parametrize("agent_cls, config_cls", [(ac.ACAgent, ac.ACConfig), (ddqn.DDQNAgent, ddqn.DDQNConfig)])
+def test_the_agents_take_exploring_starts_and_reward_scale_from_their_env(small_map, agent_cls, config_cls):
+    """The run's exploring starts and reward scale are options of the env it trains on (as an SB3
+    user sets them): the copies draw exploring starts at the env's share, the learner scales by
+    the env's reward_scale (1 / time of a move by default) and logs the env's unscaled rewards;
+    greedy flights start at the env's start whatever its exploring starts."""
+    from planner.learning import greedy_rollout
+
+    agent = agent_cls(config_cls(env=_env_config(small_map), seed=0, exploring_starts=0.6))
+    env = agent.vec.env
+    assert env.exploring_starts == agent.vec.exploring_starts == 0.6
+    assert env.reward_scale == agent.scale == pytest.approx(env.graph.weights.speed_mps / env.graph.cell_m)
+    assert agent_cls(config_cls(env=_env_config(small_map), reward_scale=0.5)).vec.env.reward_scale == 0.5
+    starts = []
+    for _ in range(400):
+        agent.vec._reset_copy(0)
+        starts.append(bool(agent.vec.from_start[0]))
+    assert 0.3 < 1 - np.mean(starts) < 0.9  # about 60 % exploring
+    _, reward, _, _, _ = agent.vec.step(np.zeros(agent.vec.num_envs, dtype=np.int64))
+    cells = agent.vec.stepped_cells[0]
+    assert np.array_equal(reward, env.rewards[cells, 0])  # unscaled, in the env's units
+    path = greedy_rollout(env, lambda obs, mask: int(np.flatnonzero(mask)[0]), 5)
+    assert path[0] == env.start
+
+
 @pytest.mark.parametrize("module, agent_cls, config_cls",
                          [(ac, ac.ACAgent, ac.ACConfig), (ddqn, ddqn.DDQNAgent, ddqn.DDQNConfig)])
 def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module, agent_cls, config_cls):
