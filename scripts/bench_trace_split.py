@@ -9,7 +9,9 @@ the tracer timed:
 - **image kernels**: the compiled image-method kernels (bounce points of every candidate and receiver);
 - **visibility**: the obstruction tests of every segment (line of sight and the bounced paths' legs);
 - **fields**: amplitudes, Fresnel and slab coefficients, antenna patterns;
-- **rest**: everything else inside ``trace`` (faces, bookkeeping, the channel map).
+- **rest**: everything else inside ``trace`` (the receivers' tree, bookkeeping, the channel map;
+  what the trace derives from the city alone, its planar faces, is kept from the first trace,
+  which also builds Embree's BVH: :meth:`maps.city.City.derived`).
 
 Inside candidates and visibility, the time of Embree's own ray queries (``scene.run``, and the
 occlusion queries of the obstruction tests) and the rays it answered are counted. Then the bound: Embree alone, on the same scene, answering as many
