@@ -27,6 +27,9 @@ def main(argv=None) -> int:
     parser.add_argument("--test-seeds", default="10,11")
     parser.add_argument("--episodes", type=int, default=20_000)
     parser.add_argument("--pairs", type=int, default=200, help="held-out pairs per map")
+    parser.add_argument("--street-level", type=float, metavar="M",
+                        help="also train on the training cities traced at M m above the ground (cells inside "
+                             "buildings and without coverage, as on an InSite ground grid)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/bench_generalisation")
     parser.add_argument("--insite", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "insite"
@@ -46,6 +49,12 @@ def main(argv=None) -> int:
         return trace(procedural_city("pisa-like", seed=seed), scenario, progress=False)
 
     train_maps = {int(s): city_map(int(s)) for s in args.train_seeds.split(",")}
+    street_maps = {}
+    if args.street_level is not None:
+        if not (np.isfinite(args.street_level) and 0.5 <= args.street_level <= 100.0):
+            raise SystemExit(f"--street-level: must be a number from 0.5 to 100 m, got {args.street_level}")
+        street = replace(scenario, grid=replace(scenario.grid, altitude_m=float(args.street_level)))
+        street_maps = {s: trace(procedural_city("pisa-like", seed=s), street, progress=False) for s in train_maps}
     test_maps = {int(s): city_map(int(s)) for s in args.test_seeds.split(",")}
     other_maps = {}
     unseen = int(args.test_seeds.split(",")[0])
@@ -59,17 +68,19 @@ def main(argv=None) -> int:
         other_maps[f"InSite {Path(args.insite).name} every 4, {la.nx} x {la.ny}, {la.num_tx} stations"] = la
     config = GeneraliseConfig()
     config = replace(config, agent=replace(config.agent, episodes=args.episodes, seed=args.seed))
-    summary = train_goal_conditioned(config, list(train_maps.values()), out, progress=True)
+    summary = train_goal_conditioned(config, list(train_maps.values()) + list(street_maps.values()), out, progress=True)
     print(f"trained {summary['episodes']} episodes in {summary['train_seconds']} s "
           f"(training success {100 * summary['training_success_rate']:.1f} %)")
     rng = np.random.default_rng(1234)
     results = {}
     named = {f"training city seed {k}": cm for k, cm in train_maps.items()}
+    named.update({f"training city seed {k} at {args.street_level:g} m": cm for k, cm in street_maps.items()})
     named.update({f"unseen city seed {k}": cm for k, cm in test_maps.items()})
     named.update(other_maps)
     print(f"{'map':52} {'pairs':>5} {'success':>8} {'median gap':>10} {'p90 gap':>8} {'success, no guard':>17}")
     for label, cm in named.items():
-        pairs = held_out_pairs(cm.nx, cm.ny, args.pairs, rng)
+        open_cells = None if cm.blocked is None else ~np.asarray(cm.blocked).reshape(cm.ny, cm.nx)
+        pairs = held_out_pairs(cm.nx, cm.ny, args.pairs, rng, open_cells=open_cells)
         r = evaluate_pairs(out, cm, pairs)
         r["without_loop_guard"] = evaluate_pairs(out, cm, pairs, loop_guard=False)
         results[label] = r
