@@ -53,8 +53,8 @@ import torch
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, check_fields,
-                       check_hidden, is_rough, masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, check_choices,
+                       check_fields, check_hidden, is_rough, masked, mlp, run_training)
 
 TARGET_UPDATES = ("tau", "paper")
 ACTOR_SIGNALS = ("advantage", "td")
@@ -157,10 +157,8 @@ class ACConfig:
         else:
             check_fields(self, AC_RANGES)
         self.hidden = check_hidden(self.hidden)
-        for key, allowed in (("target_update", TARGET_UPDATES), ("actor_signal", ACTOR_SIGNALS),
-                             ("bootstrap", BOOTSTRAPS), ("select_policy", SELECT_POLICIES)):
-            if getattr(self, key) not in allowed and not (key == "bootstrap" and self.bootstrap is None):
-                raise InputError(f"must be one of {', '.join(allowed)}, got {getattr(self, key)!r}", key=key)
+        check_choices(self, {"target_update": TARGET_UPDATES, "actor_signal": ACTOR_SIGNALS,
+                             "bootstrap": BOOTSTRAPS + (None,), "select_policy": SELECT_POLICIES})
         for key in ("normalize_signal", "mask_stays"):
             if not isinstance(getattr(self, key), bool):
                 raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)

@@ -22,7 +22,7 @@ from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
 from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, VectorGrid,
-                       check_fields, check_hidden, masked, mlp, run_training)
+                       check_choices, check_fields, check_hidden, masked, mlp, run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
@@ -108,9 +108,7 @@ class DDQNConfig:
         self.hidden = check_hidden(self.hidden)
         if not isinstance(self.mask_stays, bool):
             raise InputError(f"must be true or false, got {self.mask_stays!r}", key="mask_stays")
-        if self.select_policy not in SELECT_POLICIES:
-            raise InputError(f"must be one of {', '.join(SELECT_POLICIES)}, got {self.select_policy!r}",
-                             key="select_policy")
+        check_choices(self, {"select_policy": SELECT_POLICIES})
 
 
 class DDQNAgent(VectorAgent):

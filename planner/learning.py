@@ -70,15 +70,13 @@ class EnvConfig:
             if cell is not None and not (isinstance(cell, (tuple, list)) and len(cell) in (2, 3) and all(
                     isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 0 for v in cell)):
                 raise InputError(f"must be two or three non-negative integers (ix, iy[, iz]), got {cell!r}", key=key)
-        if self.reward not in REWARDS:
-            raise InputError(f"must be one of {', '.join(REWARDS)}, got {self.reward!r}", key="reward")
+        check_choices(self, {"reward": REWARDS})
         for key in ("include_goal", "include_serving", "relative_goal", "move_features"):
             if not (isinstance(getattr(self, key), bool) or (key == "move_features" and self.move_features is None)):
                 raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
         check_fields(self, {"goal_bonus": ("float", -1e9, 1e9), "max_episode_steps": ("int", 1, MAX_ROLLOUT_STEPS),
                             "sinr_patch": ("int_or_none", 0, 10), "fourier_frequencies": ("int", 1, 64)})
-        if self.observation not in OBSERVATIONS:
-            raise InputError(f"must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}", key="observation")
+        check_choices(self, {"observation": OBSERVATIONS})
         if self.weights is not None:
             CostWeights.from_dict(self.weights)
 
@@ -499,6 +497,17 @@ def check_fields(config, ranges: dict) -> None:
             what = "an integer" if kind == "int" else "a number"
             low_text = f"> {low:g}" if kind == "open" else f">= {low:g}"
             raise InputError(f"must be {what} {low_text} and <= {high:g}, got {value!r}", key=name)
+
+
+def check_choices(config, choices: dict) -> None:
+    """Raise the InputError naming the field when a field of ``config`` is none of
+    ``choices[field]`` (a tuple of names; None among them where the field may be left to the map)."""
+    for name, allowed in choices.items():
+        value = getattr(config, name)
+        if not any(value is option or (isinstance(value, str) and value == option) for option in allowed):
+            names = ", ".join(option for option in allowed if option is not None)
+            left = " (or null: from the map)" if None in allowed else ""
+            raise InputError(f"must be one of {names}{left}, got {value!r}", key=name)
 
 
 def check_hidden(hidden) -> tuple[int, ...]:
