@@ -439,12 +439,12 @@ class VectorAgent:
         else:
             self.rng = vec.rng
             config = self.adapt(config, vec.env)
-            # the networks encode only what the env does not (the goal-conditioned TaskGrid composes each
+            self.scale = reward_scale_of(vec.env, config.reward_scale)
+        # the networks encode only what the env does not (the goal-conditioned TaskGrid composes each
         # copy's goal features into raw observations: its networks keep their own Fourier layer)
         self.network_fourier = 0 if vec.env.observation == "fourier" else config.fourier
         self.config = config
         self.vec = vec
-        self.scale = reward_scale_of(vec.env, config.reward_scale)
         self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
 
     #: The settings an agent leaves to the map when they are None: ``{field: (value on one
@@ -855,13 +855,14 @@ def optimum_of(env: UavGridEnv) -> tuple[list[tuple[int, int]], float]:
     return path, env.graph.path_cost_s([env.graph.index(*c) for c in path])
 
 
-def evaluate(env: UavGridEnv, act, max_steps: int) -> dict:
+def evaluate(env: UavGridEnv, act, max_steps: int, *, optimal_cost: float | None = None) -> dict:
     """Greedy roll-out of ``act`` (with the loop guard of :func:`greedy_rollout`) with the exact
     planners' metrics and ``optimality_gap``; ``without_loop_guard`` says whether the policy
-    alone reaches the goal, with its gap and moves."""
+    alone reaches the goal, with its gap and moves. ``optimal_cost``: the Dijkstra optimum's cost
+    [s] on this env when the caller has it (else it is computed)."""
     from .metrics import path_metrics
 
-    _, best = optimum_of(env)
+    best = optimum_of(env)[1] if optimal_cost is None else float(optimal_cost)
 
     def flight(loop_guard: bool):
         path = greedy_rollout(env, act, max_steps, loop_guard=loop_guard)
@@ -1028,7 +1029,8 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
         save_policy(run, agent.name, config, network, agent.vec.obs_dim, env.action_space.n)
         _, _, saved_act, _ = load_policy(run)
         evaluation = evaluate(env, saved_act, config.env.max_episode_steps)
-        last = evaluation if network is agent.policy_network else evaluate(env, act, config.env.max_episode_steps)
+        last = evaluation if network is agent.policy_network else evaluate(
+            env, act, config.env.max_episode_steps, optimal_cost=evaluation["metrics"]["optimal_cost"])
         first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
         lm = last["metrics"]
         evaluation.update({
