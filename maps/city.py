@@ -135,9 +135,10 @@ class City:
         duplicate-free mesh, planar faces and edges, which cost a fifth of a trace of a large
         scene: a second trace of the same city, as a sweep or the demo makes, skips them). The
         value is kept under ``name`` with a fingerprint of the mesh (trimesh's hash, which follows
-        every change of its arrays) and of the faces' materials and buildings: a city changed
-        since is given a new value, never a stale one. Not pickled (a copy sent to another
-        process computes its own)."""
+        changes made through the mesh: assigning its vertices or faces, editing them in place,
+        its transforms; as trimesh's own caches, not an edit through a plain numpy view of them)
+        and of the faces' materials and buildings: a city changed since is given a new value.
+        Not pickled (a copy sent to another process computes its own)."""
         stamp = (hash(self.mesh), hashlib.blake2b(np.ascontiguousarray(self.face_material).tobytes()
                                                   + np.ascontiguousarray(self.face_building).tobytes(),
                                                   digest_size=16).digest())

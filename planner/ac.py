@@ -166,11 +166,11 @@ class ACConfig:
     @classmethod
     def paper(cls, **overrides) -> "ACConfig":
         """The paper's settings taken literally: gamma 0.96, its soft-update formula, its TD error
-        for the actor with a' drawn from the actor, raw (x, y), no entropy bonus, the last policy
-        kept; the rest as the defaults."""
+        for the actor with a' drawn from the actor, raw (x, y), no entropy bonus, no curriculum,
+        the last policy kept; the rest as the defaults (the episodes from the map)."""
         return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", bootstrap="policy",
                            normalize_signal=False, fourier=0, entropy_coef=0.0, max_grad_norm=None,
-                           entropy_coef_end=0.0, select_policy="last"),
+                           entropy_coef_end=0.0, select_policy="last", curriculum=0.0),
                        **overrides)
 
 
@@ -180,6 +180,7 @@ class ACAgent(VectorAgent):
 
     def __init__(self, config: ACConfig, channel_map=None, vec=None):
         super().__init__(config, channel_map, vec)
+        config = self.config  # with the settings left to the map decided
         obs_dim, num_actions = self.obs_dim, self.num_actions
         self.actor = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.critic = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)

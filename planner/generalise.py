@@ -172,8 +172,13 @@ class HindsightDDQN(DDQNAgent):
     for that goal; it terminates when it enters the new goal."""
 
     name = "ddqn-goal"
+    #: The double DQN's, but no curriculum: a TaskGrid draws its own starts and goals.
+    MAP_DEFAULTS = {**DDQNAgent.MAP_DEFAULTS, "curriculum": (0.0, 0.0)}
 
     def __init__(self, config: DDQNConfig, vec: TaskGrid, relabel: int = 4):
+        if config.curriculum:
+            raise InputError("a goal-conditioned run draws its own starts and goals; it has no curriculum",
+                             key="curriculum")
         super().__init__(config, vec=vec)
         self.relabel = relabel
 

@@ -101,6 +101,9 @@ class EnvConfig:
     def make(self, channel_map: ChannelMap | None = None, **options) -> UavGridEnv:
         """The env of this config; ``options`` are the env's training options that a run sets
         rather than the map (``exploring_starts``, ``reward_scale``: :class:`VectorAgent`)."""
+        unknown = sorted(set(options) - {"exploring_starts", "reward_scale"})
+        if unknown:
+            raise InputError(f"unknown env option {unknown[0]!r}; known: exploring_starts, reward_scale", key="options")
         if self.sinr_patch is None or self.move_features is None:
             channel_map = channel_map if channel_map is not None else ChannelMap.load(self.channel_map)
             return self.resolved(channel_map).make(channel_map, **options)
@@ -169,7 +172,7 @@ class VectorGrid:
     cell, starts near it do, and the values spread back from there.
     """
 
-    def __init__(self, env: UavGridEnv, num_envs: int, max_episode_steps: int,
+    def __init__(self, env: UavGridEnv, num_envs: int, max_episode_steps: int, *,
                  rng: np.random.Generator | None = None, curriculum: float = 0.0):
         n, num_actions = env.graph.num_cells, env.action_space.n
         self.env = env
@@ -434,7 +437,7 @@ class VectorAgent:
             if config.episode_steps is None:
                 config = replace(config, episode_steps=auto_episode_steps(env))
             config = self.adapt(config, env)
-            vec = VectorGrid(env, config.num_envs, config.episode_steps, self.rng, curriculum=config.curriculum)
+            vec = VectorGrid(env, config.num_envs, config.episode_steps, rng=self.rng, curriculum=config.curriculum)
             self.scale = env.reward_scale
         else:
             self.rng = vec.rng
@@ -828,23 +831,24 @@ def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: i
 # ---- the training loop both agents share ------------------------------------------------------
 
 
-def default_reward_scale(env: EnvConfig, channel_map: ChannelMap, scale: float | None) -> float:
-    """:func:`reward_scale_of` the env that ``env`` makes on ``channel_map``, before it is made."""
+def _reward_scale(reward: str, speed_mps: float, cell_m: float, scale: float | None) -> float:
     if scale is not None:
         return float(scale)
-    if env.reward == "cost":
-        return (CostWeights(**env.weights) if env.weights else CostWeights()).speed_mps / channel_map.cell_m
-    return 1.0
+    return speed_mps / cell_m if reward == "cost" else 1.0
+
+
+def default_reward_scale(env: EnvConfig, channel_map: ChannelMap, scale: float | None) -> float:
+    """:func:`reward_scale_of` the env that ``env`` makes on ``channel_map``, before it is made."""
+    weights = CostWeights(**env.weights) if env.weights else CostWeights()
+    return _reward_scale(env.reward, weights.speed_mps, channel_map.cell_m, scale)
 
 
 def reward_scale_of(env: UavGridEnv, scale: float | None) -> float:
     """Factor applied to rewards before learning: by default 1 / (flight time of one move), so a
-    plain move costs about -1 (the logged returns stay in the environment's units)."""
-    if scale is not None:
-        return float(scale)
-    if env.reward_kind == "cost":
-        return env.graph.weights.speed_mps / env.graph.cell_m
-    return 1.0
+    plain move costs about -1 (the logged returns stay in the environment's units). A run on a
+    VectorGrid sets it as its env's ``reward_scale``; the goal-conditioned TaskGrid's envs keep
+    1 and its learner applies this factor itself."""
+    return _reward_scale(env.reward_kind, env.graph.weights.speed_mps, env.graph.cell_m, scale)
 
 
 def optimum_of(env: UavGridEnv) -> tuple[list[tuple[int, int]], float]:

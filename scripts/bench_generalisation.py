@@ -36,6 +36,8 @@ def main(argv=None) -> int:
                                                 / "jmoraispk__DeepMIMO" / "la_3p5ghz"),
                         help="an InSite export to evaluate on ('' for none)")
     args = parser.parse_args(argv)
+    if args.street_level is not None and not (np.isfinite(args.street_level) and 0.5 <= args.street_level <= 100.0):
+        raise SystemExit(f"--street-level: must be a number from 0.5 to 100 m, got {args.street_level}")
 
     from maps.procedural import procedural_city
     from planner.generalise import GeneraliseConfig, evaluate_pairs, held_out_pairs, train_goal_conditioned
@@ -51,8 +53,6 @@ def main(argv=None) -> int:
     train_maps = {int(s): city_map(int(s)) for s in args.train_seeds.split(",")}
     street_maps = {}
     if args.street_level is not None:
-        if not (np.isfinite(args.street_level) and 0.5 <= args.street_level <= 100.0):
-            raise SystemExit(f"--street-level: must be a number from 0.5 to 100 m, got {args.street_level}")
         street = replace(scenario, grid=replace(scenario.grid, altitude_m=float(args.street_level)))
         street_maps = {s: trace(procedural_city("pisa-like", seed=s), street, progress=False) for s in train_maps}
     test_maps = {int(s): city_map(int(s)) for s in args.test_seeds.split(",")}

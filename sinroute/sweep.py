@@ -36,6 +36,8 @@ from pathlib import Path
 from maps.errors import InputError
 from maps.fileio import json_text, prepare_output_dir, read_bytes, write_text_atomic
 
+from planner.runs import DEFAULTS_REVISION
+
 from . import __version__
 
 TABLES = {"sweep": {"name"}, "city": {"preset", "seeds", "source", "center_lonlat", "size_m"},
@@ -237,7 +239,8 @@ def plan_tasks(sweep: dict, source: str) -> tuple[list[dict], list[dict]]:
             for algo in (sweep["train"] or {}).get("algos", []):
                 for seed in sweep["train"]["seeds"]:
                     train = {"kind": "train", "map_task": spec["task"], "algo": algo, "seed": seed,
-                             "episodes": sweep["train"]["episodes"], "version": __version__}
+                             "episodes": sweep["train"]["episodes"], "version": __version__,
+                             "defaults": DEFAULTS_REVISION}
                     train["digest"] = _digest(train)
                     train["task"] = f"train-{_city_label(city)}-{variant['name']}-{algo}-{seed}-{train['digest']}"
                     train.update(city=city, variant=variant["name"])

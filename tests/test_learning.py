@@ -97,8 +97,12 @@ def test_the_agents_take_exploring_starts_and_reward_scale_from_their_env(small_
     _, reward, _, _, _ = agent.vec.step(np.zeros(agent.vec.num_envs, dtype=np.int64))
     cells = agent.vec.stepped_cells[0]
     assert np.array_equal(reward, env.rewards[cells, 0])  # unscaled, in the env's units
-    path = greedy_rollout(env, lambda obs, mask: int(np.flatnonzero(mask)[0]), 5)
-    assert path[0] == env.start
+    always = _env_config(small_map).make(exploring_starts=1.0)
+    assert always.reset(seed=0)[1]["cell"] != always.start  # its own resets always explore
+    path = greedy_rollout(always, lambda obs, mask: int(np.flatnonzero(mask)[0]), 5)
+    assert path[0] == always.start
+    with pytest.raises(InputError, match="unknown env option 'start'"):
+        _env_config(small_map).make(start=(0, 0))
 
 
 @pytest.mark.parametrize("module, agent_cls, config_cls",
@@ -126,7 +130,7 @@ def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module,
     run = tmp_path / "run"
     module.train(config_cls(env=layered_env, seed=0, episodes=3, episode_steps=5, eval_every=1), run, progress=False)
     saved = json.loads((run / "config.json").read_text())
-    assert saved["curriculum"] == module.MAP_DEFAULTS["curriculum"][1] and saved["episodes"] == 3
+    assert saved["episodes"] == 3 and all(saved[n] == v[1] for n, v in module.MAP_DEFAULTS.items() if n != "episodes")
     _, read_back = read_run_config(run, {module.__name__.split(".")[-1]: config_cls})
     assert agent_cls(read_back).config == read_back
     with pytest.raises(InputError, match="episodes"):

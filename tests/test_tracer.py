@@ -257,3 +257,28 @@ def test_what_a_trace_derives_from_the_city_is_kept_and_never_stale():
     assert city.derived("probe", probe) == 3
     city.face_material[0] = city.face_material[0]  # an assignment that changes nothing
     assert city.derived("probe", probe) == 3
+
+
+def test_a_city_with_duplicates_keeps_its_clean_copy_and_edges_across_traces():
+    """A city with a duplicated triangle: the duplicate-free copy, its planar faces and (with
+    diffraction) its edges are computed once and reused by the next trace, to the same map."""
+    from maps.city import City
+    from raytrace.scenario import TracerSettings
+
+    box = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
+    faces = np.vstack([box.mesh.faces, box.mesh.faces[:1]])  # the first triangle twice
+    city = City(mesh=trimesh.Trimesh(box.mesh.vertices.copy(), faces, process=False),
+                face_material=np.r_[box.face_material, box.face_material[:1]], materials=box.materials,
+                face_building=np.r_[box.face_building, box.face_building[:1]], building_height_m=box.building_height_m)
+    scenario = _small_scenario(max_reflections=1)
+    scenario = Scenario(grid=scenario.grid, tx=scenario.tx,
+                        tracer=TracerSettings(max_reflections=1, diffraction=True, max_diffractions=1))
+    first = trace(city, scenario, progress=False)
+    clean, dropped, _ = city.__dict__["_derived"]["tracer.faces"][1]
+    assert dropped == 1 and clean is not city and clean.num_faces == city.num_faces - 1
+    wedges = clean.__dict__["_derived"]["tracer.wedges"][1]
+    again = trace(city, scenario, progress=False)
+    assert city.__dict__["_derived"]["tracer.faces"][1][0] is clean
+    assert clean.__dict__["_derived"]["tracer.wedges"][1] is wedges and wedges.num_wedges > 0
+    np.testing.assert_array_equal(first.rx_power_dbm, again.rx_power_dbm)
+    np.testing.assert_array_equal(first.rx_power_dbm, trace(clean, scenario, progress=False).rx_power_dbm)
