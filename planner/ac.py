@@ -78,9 +78,9 @@ AC_RANGES = {
 #: layered map). On one altitude, 10,000 episodes (most of them short once B is found) with the
 #: greedy bootstrap. On the layered map (2,800 cells) no training from those ever flew from A to
 #: B; the exploring starts move out from the goal over half of training (a reverse curriculum,
-#: :class:`planner.learning.VectorGrid`) and the critic bootstraps from the actor, which measured
-#: better there (13 % against 54 % on seed 0); 8,000 episodes, as the longer 3D episodes cost
-#: more each (README, "Learned planners").
+#: :class:`planner.learning.VectorGrid`) and the critic bootstraps from the actor (measured on 10
+#: seeds: 9 reach B, median 14.9 %; the greedy bootstrap on 4: 13.8-67.5 %); 8,000 episodes, as
+#: the longer 3D episodes cost more each. Neither meets the 5 % target there (README, "Learned planners").
 MAP_DEFAULTS = {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy")}
 
 
