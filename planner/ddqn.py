@@ -31,20 +31,23 @@ DDQN_RANGES = {
     "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "learning_rate": ("open", 0.0, 1.0),
     "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
     "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
-    "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open_or_none", 0.0, 1.0),
+    "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0),
+    "exploration_fraction": ("open_or_none", 0.0, 1.0),
     "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
-    "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float_or_none", 0.0, 1.0),
+    "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES),
+    "curriculum": ("float_or_none", 0.0, 1.0),
 }
 
 
 #: What ``episodes``, ``curriculum`` and ``exploration_fraction`` left None become: (on one
 #: altitude, on a layered map). On one altitude 3,000 episodes with epsilon decaying over half of
 #: them and exploring starts uniform over the grid reach B within 0.4 % in 10 of 10 seeds (the
-#: paper's map, the LA ground grid at every 4th receiver, Monaco; at every 2nd, 0 % in 2 of 2). On the layered map
-#: (30-120 m in 7 layers, 2,800 cells) those never once flew from A to B: a random walk from a
-#: random cell seldom finds the one goal cell among 2,800. There the exploring starts move out
-#: from the goal over 70 % of training (a reverse curriculum, :class:`planner.learning.VectorGrid`),
-#: epsilon decays over 30 % and the budget is 6,000 episodes (README, "Learned planners").
+#: paper's map, the LA ground grid at every 4th receiver, Monaco; at every 2nd, 0 % in 2 of 2).
+#: On the layered map (30-120 m in 7 layers, 2,800 cells) those never once flew from A to B: a
+#: random walk from a random cell seldom finds the one goal cell among 2,800. There the exploring
+#: starts move out from the goal over 70 % of training (a reverse curriculum,
+#: :class:`planner.learning.VectorGrid`), epsilon decays over 30 % and the budget is 6,000
+#: episodes (README, "Learned planners").
 MAP_DEFAULTS = {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "exploration_fraction": (0.5, 0.3)}
 
 

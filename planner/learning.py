@@ -194,13 +194,18 @@ class VectorGrid:
             self.by_distance = reachable[order]  # open cells, nearest to the goal first
             self.sorted_moves = moves[reachable][order]
         self.num_envs, self.max_episode_steps = num_envs, max_episode_steps
-        self.exploring_starts, self.rng = env.exploring_starts, rng or np.random.default_rng(0)
+        self.rng = rng or np.random.default_rng(0)
         self.cell = np.full(num_envs, self.start)
         self.from_start = np.ones(num_envs, dtype=bool)
         self.steps = np.zeros(num_envs, dtype=np.int64)
         self.returns = np.zeros(num_envs)
         self.handovers = np.zeros(num_envs, dtype=np.int64)
         self.sinr_sum = np.array([self.sinr_db[self.start]] * num_envs)
+
+    @property
+    def exploring_starts(self) -> float:
+        """Share of episodes that begin in a random open cell: the env's option."""
+        return self.env.exploring_starts
 
     @staticmethod
     def _obs_of(env: UavGridEnv, cell: int) -> np.ndarray:
@@ -423,6 +428,9 @@ class VectorAgent:
     and the network sizes; and their random state, for checkpoints."""
 
     name = "agent"
+    #: The settings an agent leaves to the map when they are None: ``{field: (value on one
+    #: altitude, value on a layered map)}`` (:meth:`adapt`).
+    MAP_DEFAULTS: dict = {}
 
     def __init__(self, config, channel_map=None, vec=None):
         self.rng = seed_everything(config.seed)
@@ -449,10 +457,6 @@ class VectorAgent:
         self.config = config
         self.vec = vec
         self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
-
-    #: The settings an agent leaves to the map when they are None: ``{field: (value on one
-    #: altitude, value on a layered map)}`` (:meth:`adapt`).
-    MAP_DEFAULTS: dict = {}
 
     def adapt(self, config, env: UavGridEnv):
         """``config`` with the settings left to the map (None) decided from ``MAP_DEFAULTS``, by
@@ -507,6 +511,7 @@ def check_choices(config, choices: dict) -> None:
     ``choices[field]`` (a tuple of names; None among them where the field may be left to the map)."""
     for name, allowed in choices.items():
         value = getattr(config, name)
+        # by identity (None) or as strings: ``in`` would compare a numpy array given as a value elementwise
         if not any(value is option or (isinstance(value, str) and value == option) for option in allowed):
             names = ", ".join(option for option in allowed if option is not None)
             left = " (or null: from the map)" if None in allowed else ""

@@ -857,8 +857,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: the paper's hyperparameters taken literally (actor-critic only; see planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
-    p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES), help="training episodes (default: the algorithm's for the map, MAP_DEFAULTS in "
-                        "planner/ac.py and planner/ddqn.py)")
+    p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),
+                   help="training episodes (default: the algorithm's for the map, MAP_DEFAULTS in planner/ac.py "
+                        "and planner/ddqn.py)")
     p.add_argument("--seed", type=SEED, help="seed (default 0)")
     p.add_argument("--out", metavar="RUN", help="new run folder to write")
     p.add_argument("--resume", metavar="RUN", help="continue a run from its checkpoint")

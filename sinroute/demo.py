@@ -304,7 +304,8 @@ def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Pat
     evaluations by key (``ac``, ``ddqn_3d``, ...; :func:`planner.runs.start_trainings`)."""
     channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
     tasks = {
-        "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes or AC_3D_EPISODES, start_3d, goal_3d),
+        "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes or AC_3D_EPISODES,
+                              start_3d, goal_3d),
         "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d),
         "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
         "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),

@@ -35,7 +35,6 @@ from pathlib import Path
 
 from maps.errors import InputError
 from maps.fileio import json_text, prepare_output_dir, read_bytes, write_text_atomic
-
 from planner.runs import DEFAULTS_REVISION
 
 from . import __version__
