@@ -14,6 +14,11 @@ the user's cache folder, under a key made of everything the city depends on:
 A key therefore never goes stale; an entry that cannot be read (cut, edited) is deleted and the
 city rebuilt. The folder is ``$SINROUTE_CACHE_DIR``, else ``$XDG_CACHE_HOME/sinroute``, else
 ``~/.cache/sinroute``; its ``cities`` folder is safe to delete at any time.
+
+:func:`cached_arrays` keeps what is computed from a city's content alone in the same way, as
+numpy arrays (``.npz``, read without pickle) in another folder beside ``cities``: the tracer's
+planar faces and edges (``traced``, :mod:`raytrace.tracer`), which cost a first trace of a
+large scene in a new process more than its Embree scene does; keyed by :func:`content_key`.
 ``SINROUTE_NO_CACHE=1`` turns the cache off. Writing is atomic, and a cache that cannot be
 written (a read-only home) is skipped: it only ever saves time.
 """
@@ -35,15 +40,21 @@ CACHE_FORMAT = 1
 MAX_HASHED_BYTES = 1_000_000_000
 
 
-def cache_dir() -> Path | None:
-    """The cities' cache folder, or None when ``SINROUTE_NO_CACHE`` is set."""
+def cache_root() -> Path | None:
+    """sinroute's cache folder, or None when ``SINROUTE_NO_CACHE`` is set."""
     if os.environ.get("SINROUTE_NO_CACHE", "").strip() not in ("", "0"):
         return None
     root = os.environ.get("SINROUTE_CACHE_DIR")
     if not root:
         base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
         root = os.path.join(base, "sinroute")
-    return Path(root) / "cities"
+    return Path(root)
+
+
+def cache_dir() -> Path | None:
+    """The cities' cache folder, or None when ``SINROUTE_NO_CACHE`` is set."""
+    root = cache_root()
+    return None if root is None else root / "cities"
 
 
 def _hash_file(digest, path: Path) -> None:
@@ -58,14 +69,15 @@ LIBRARIES = ("numpy", "trimesh", "shapely", "pyproj", "osmium", "mapbox-earcut")
 
 
 @functools.cache
-def _code_digest() -> str:
-    """The readers' source code and the versions of the libraries they build cities with."""
+def _code_digest(extra: tuple[Path, ...] = (), libraries: tuple[str, ...] = ()) -> str:
+    """The readers' source code and the versions of the libraries they build cities with (and
+    the source files ``extra`` and versions of ``libraries`` besides)."""
     from importlib import metadata
 
     digest = hashlib.sha256()
-    for module in sorted(Path(__file__).parent.glob("*.py")):
+    for module in sorted(Path(__file__).parent.glob("*.py")) + list(extra):
         _hash_file(digest, module)
-    for library in LIBRARIES:
+    for library in LIBRARIES + libraries:
         try:
             digest.update(f"{library}={metadata.version(library)}".encode())
         except metadata.PackageNotFoundError:
@@ -123,3 +135,56 @@ def cached_city(files: list[Path], options: dict, build: Callable):
     except (OSError, InputError):
         pass  # a cache that cannot be written only costs the time it would have saved
     return city, False
+
+
+def content_key(city, what: str, code: tuple[Path, ...] = (), libraries: tuple[str, ...] = (),
+                options: dict | None = None) -> str:
+    """The cache key of ``what`` computed from ``city``'s content alone: its mesh (vertices and
+    triangles), the faces' materials and buildings, the source files ``code`` that compute it
+    (with :mod:`maps`' own and its libraries', and ``libraries``' versions) and ``options``."""
+    import numpy as np
+
+    digest = hashlib.sha256()
+    digest.update(json.dumps({"format": CACHE_FORMAT, "what": what, "options": options or {},
+                              "code": _code_digest(tuple(code), tuple(libraries))},
+                             sort_keys=True, default=repr).encode())
+    for array in (city.mesh.vertices, city.mesh.faces, city.face_material, city.face_building):
+        array = np.ascontiguousarray(array)
+        digest.update(f"{array.dtype.str}{array.shape}".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def cached_arrays(folder_name: str, key: str, names: tuple[str, ...], build: Callable[[], dict]) -> tuple[dict, bool]:
+    """The arrays ``build()`` returns (a dict with the keys ``names``), from
+    ``<cache>/<folder_name>/<key>.npz`` when it holds them; returns (arrays, whether they came
+    from the cache). An entry that cannot be read or lacks one of ``names`` is deleted and built
+    again; a cache that cannot be written is skipped."""
+    import io
+    import zipfile
+
+    import numpy as np
+
+    from .fileio import write_bytes_atomic
+
+    root = cache_root()
+    if root is None:
+        return build(), False
+    entry = root / folder_name / f"{key}.npz"
+    if entry.is_file():
+        try:
+            with np.load(entry, allow_pickle=False) as stored:
+                if set(stored.files) == set(names):
+                    return {name: stored[name] for name in names}, True
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+            pass
+        entry.unlink(missing_ok=True)  # cut, edited or of another layout: rebuild
+    arrays = build()
+    buffer = io.BytesIO()
+    np.savez(buffer, **{name: np.asarray(arrays[name]) for name in names})
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(entry, buffer.getvalue())
+    except (OSError, InputError):
+        pass  # a cache that cannot be written only costs the time it would have saved
+    return arrays, False

@@ -360,27 +360,37 @@ def row_groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order[new], inverse
 
 
-def drop_duplicate_faces(city: City, tolerance_m: float = 1e-3) -> tuple[City, int]:
-    """``city`` without triangles that repeat another one (same three corners within ``tolerance_m``).
-
-    Of each set of copies the one of the lowest building index is kept, ground (-1) last: when two
-    InSite features define the same wall, the first file's (and its material) stays. Returns the
-    city and the number of triangles dropped.
-    """
+def duplicate_faces(city: City, tolerance_m: float = 1e-3) -> np.ndarray:
+    """(num_faces,) bool: the triangles of ``city`` that repeat another one (same three corners
+    within ``tolerance_m``). Of each set of copies the one of the lowest building index is not
+    marked, ground (-1) last: when two InSite features define the same wall, the first file's
+    (and its material) stays."""
     if city.num_faces == 0:
-        return city, 0
+        return np.zeros(0, dtype=bool)
     corners = np.round(city.mesh.triangles / tolerance_m).astype(np.int64)
     corners = np.sort(corners.view([("x", np.int64), ("y", np.int64), ("z", np.int64)]).reshape(len(corners), 3), axis=1)
     key = corners.view(np.int64).reshape(len(corners), 9)
     rank = np.where(city.face_building < 0, np.iinfo(np.int32).max, city.face_building)
     order = np.lexsort((np.arange(city.num_faces), rank))
     first, _ = row_groups(key[order])
-    keep = np.zeros(city.num_faces, dtype=bool)
-    keep[order[first]] = True
-    dropped = int((~keep).sum())
+    duplicate = np.ones(city.num_faces, dtype=bool)
+    duplicate[order[first]] = False
+    return duplicate
+
+
+def drop_duplicate_faces(city: City, tolerance_m: float = 1e-3) -> tuple[City, int]:
+    """``city`` without triangles that repeat another one (:func:`duplicate_faces`). Returns the
+    city and the number of triangles dropped."""
+    return without_duplicates(city, duplicate_faces(city, tolerance_m))
+
+
+def without_duplicates(city: City, duplicate: np.ndarray) -> tuple[City, int]:
+    """(``city`` without the triangles ``duplicate`` ((num_faces,) bool, :func:`duplicate_faces`;
+    ``city`` itself when there are none), how many were dropped, which its report records)."""
+    dropped = int(np.count_nonzero(duplicate))
     if dropped == 0:
         return city, 0
-    return city_subset(city, keep, report={**city.report, "duplicate_faces_dropped": dropped}), dropped
+    return city_subset(city, ~duplicate, report={**city.report, "duplicate_faces_dropped": dropped}), dropped
 
 
 def city_subset(city: City, keep: np.ndarray, *, report: dict | None = None) -> City:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import collections
 import contextvars
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,8 @@ import trimesh
 from tqdm.auto import tqdm
 
 from maps.buildings import ground_plane, surface_elevation_m
-from maps.city import City, city_from_parts, drop_duplicate_faces
+from maps.cache import cached_arrays, content_key
+from maps.city import City, city_from_parts, duplicate_faces, without_duplicates
 from maps.errors import InputError
 from maps.executor import available_cpus
 from maps.procedural import PRESETS, procedural_city
@@ -462,10 +463,40 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
     bar.close()
 
 
+#: What the tracer's cached arrays are computed with, besides :mod:`maps` (:func:`maps.cache.content_key`).
+_DERIVED_CODE = tuple(Path(__file__).with_name(name) for name in ("faces.py", "edges.py"))
+_FACE_FIELDS = tuple(f.name for f in fields(PlanarFaces))
+_WEDGE_FIELDS = tuple(f.name for f in fields(Wedges))
+
+
+def _stored(city: City, what: str, names: tuple[str, ...], build) -> dict:
+    """The arrays ``names`` that ``build()`` computes from ``city``'s content alone, from the disk
+    cache when this content was traced before, in this process or another
+    (:func:`maps.cache.cached_arrays`, folder ``traced``; keyed by the content, the code that
+    computes them and the ray engine, whose queries find the edges inside buildings)."""
+    key = content_key(city, what, _DERIVED_CODE, ("embreex",), {"engine": ray_engine_name()})
+    return cached_arrays("traced", key, names, build)[0]
+
+
 def _traceable(city: City):
     """(the city without duplicate triangles, how many were dropped, its planar faces)."""
-    city, duplicates = drop_duplicate_faces(city)
-    return city, duplicates, planar_faces(city)
+    def build():
+        duplicate = duplicate_faces(city)
+        faces = planar_faces(without_duplicates(city, duplicate)[0])
+        return {"duplicate": duplicate, **{name: getattr(faces, name) for name in _FACE_FIELDS}}
+
+    arrays = _stored(city, "tracer.faces", ("duplicate",) + _FACE_FIELDS, build)
+    clean, dropped = without_duplicates(city, arrays["duplicate"])
+    return clean, dropped, PlanarFaces(**{name: arrays[name] for name in _FACE_FIELDS})
+
+
+def _city_wedges(city: City, faces: PlanarFaces) -> Wedges:
+    """:func:`raytrace.edges.city_wedges` of ``city`` (without duplicates) and its ``faces``, from the disk cache."""
+    def build():
+        wedges = city_wedges(city, faces)
+        return {name: getattr(wedges, name) for name in _WEDGE_FIELDS}
+
+    return Wedges(**_stored(city, "tracer.wedges", _WEDGE_FIELDS, build))
 
 
 def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool, shared: dict | None = None):
@@ -501,7 +532,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     city, duplicates, faces = city.derived("tracer.faces", lambda: _traceable(city))
     reflective = ~faces.is_ground | bool(tracer.ground_reflection)
     deeper = _mapped_candidates(shared, faces) if shared is not None else [None] * scenario.num_tx
-    wedges = (city.derived("tracer.wedges", lambda: city_wedges(city, faces))
+    wedges = (city.derived("tracer.wedges", lambda: _city_wedges(city, faces))
               if tracer.diffraction and tracer.max_diffractions >= 1 else None)
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all

@@ -89,3 +89,35 @@ def test_bad_inputs_are_never_cached_and_the_cache_can_be_off_or_unwritable(tmp_
     blocker.write_text("not a folder")
     monkeypatch.setenv("SINROUTE_CACHE_DIR", str(blocker))
     assert city_from_sources([str(source)]).num_buildings == 1
+
+
+def test_cached_arrays_are_read_back_and_rebuilt_when_their_layout_changed(tmp_path, folder, monkeypatch):
+    """cached_arrays: a second call reads what the first built (equal, without building); an entry
+    without one of the names asked for is built again; a city's content key follows every array
+    of the city; a cache folder that cannot be written still returns the arrays."""
+    calls = []
+
+    def build():
+        calls.append(1)
+        return {"a": np.arange(5.0), "b": np.array([True, False])}
+
+    first, hit = cache.cached_arrays("probe", "k", ("a", "b"), build)
+    again, hit_again = cache.cached_arrays("probe", "k", ("a", "b"), build)
+    assert (hit, hit_again, len(calls)) == (False, True, 1)
+    assert all(np.array_equal(first[n], again[n]) and first[n].dtype == again[n].dtype for n in "ab")
+    wider, hit = cache.cached_arrays("probe", "k", ("a", "b", "c"), lambda: {**build(), "c": np.zeros(1)})
+    assert not hit and len(calls) == 2 and set(wider) == {"a", "b", "c"}
+
+    city = city_from_sources([str(_geojson(tmp_path / "b.geojson"))])
+    key = cache.content_key(city, "probe")
+    assert cache.content_key(city, "probe") == key != cache.content_key(city, "other")
+    for change in (lambda: city.mesh.vertices.__setitem__((0, 2), city.mesh.vertices[0, 2] + 1.0),
+                   lambda: city.face_building.__setitem__(0, city.face_building[0] + 1),
+                   lambda: city.face_material.__setitem__(0, 1)):  # (an index that is not valid, only other bytes)
+        change()
+        assert cache.content_key(city, "probe") != key
+        key = cache.content_key(city, "probe")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(blocker))
+    assert cache.cached_arrays("probe", "k", ("a", "b"), build)[1] is False and len(calls) == 3

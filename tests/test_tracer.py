@@ -282,3 +282,58 @@ def test_a_city_with_duplicates_keeps_its_clean_copy_and_edges_across_traces():
     assert clean.__dict__["_derived"]["tracer.wedges"][1] is wedges and wedges.num_wedges > 0
     np.testing.assert_array_equal(first.rx_power_dbm, again.rx_power_dbm)
     np.testing.assert_array_equal(first.rx_power_dbm, trace(clean, scenario, progress=False).rx_power_dbm)
+
+
+def test_faces_and_edges_come_from_the_disk_cache_in_a_new_process(tmp_path, monkeypatch):
+    """A copy of a city with a duplicated triangle (as another process, or the next command, has
+    it: nothing kept in memory) reads its planar faces, duplicates and edges from the disk cache,
+    without computing them, and traces the same map to the bit as without the cache; a damaged
+    entry is computed again; another content is another entry (the edges are keyed by the
+    duplicate-free city, so the city without its duplicate shares them)."""
+    import pickle
+
+    from maps.city import City
+    from raytrace import tracer as tracer_module
+    from raytrace.scenario import TracerSettings
+
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("SINROUTE_NO_CACHE", raising=False)
+    box = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
+    faces = np.vstack([box.mesh.faces, box.mesh.faces[:1]])  # the first triangle twice
+    city = City(mesh=trimesh.Trimesh(box.mesh.vertices.copy(), faces, process=False),
+                face_material=np.r_[box.face_material, box.face_material[:1]], materials=box.materials,
+                face_building=np.r_[box.face_building, box.face_building[:1]], building_height_m=box.building_height_m)
+    plain = _small_scenario(max_reflections=1)
+    scenario = Scenario(grid=plain.grid, tx=plain.tx,
+                        tracer=TracerSettings(max_reflections=1, diffraction=True, max_diffractions=1))
+    monkeypatch.setenv("SINROUTE_NO_CACHE", "1")
+    expected = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False, return_paths=True)
+    assert not (tmp_path / "cache").exists()
+    monkeypatch.delenv("SINROUTE_NO_CACHE")
+    first = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False)
+    entries = sorted((tmp_path / "cache" / "traced").glob("*.npz"))
+    assert len(entries) == 2  # the faces (with the duplicates) and the edges
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("computed again")
+
+    for name in ("planar_faces", "city_wedges", "duplicate_faces"):
+        monkeypatch.setattr(tracer_module, name, refuse)
+    copy = pickle.loads(pickle.dumps(city))
+    cached, cached_paths = trace(copy, scenario, progress=False, return_paths=True)
+    clean, dropped, _ = copy.__dict__["_derived"]["tracer.faces"][1]
+    assert dropped == 1 and clean.num_faces == city.num_faces - 1
+    assert clean.report["duplicate_faces_dropped"] == 1
+    for result in (first, cached):
+        np.testing.assert_array_equal(result.rx_power_dbm, expected[0].rx_power_dbm)
+    for name in ("tx", "rx", "power_dbm", "vertices_m", "delay_s"):
+        assert np.array_equal(getattr(cached_paths, name), getattr(expected[1], name)), name
+    monkeypatch.undo()
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
+
+    entries[0].write_bytes(entries[0].read_bytes()[:100])  # cut
+    again = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False)
+    np.testing.assert_array_equal(again.rx_power_dbm, expected[0].rx_power_dbm)
+    assert entries[0].stat().st_size > 100  # written again
+    trace(box, scenario, progress=False)  # without the duplicate: another entry of faces; its edges
+    assert len(list((tmp_path / "cache" / "traced").glob("*.npz"))) == 3  # are those of the clean copy
