@@ -13,7 +13,7 @@ the user's cache folder, under a key made of everything the city depends on:
 
 A key therefore never goes stale; an entry that cannot be read (cut, edited) is deleted and the
 city rebuilt. The folder is ``$SINROUTE_CACHE_DIR``, else ``$XDG_CACHE_HOME/sinroute``, else
-``~/.cache/sinroute``; its ``cities`` folder is safe to delete at any time.
+``~/.cache/sinroute``; its ``cities`` and ``traced`` folders are safe to delete at any time.
 
 :func:`cached_arrays` keeps what is computed from a city's content alone in the same way, as
 numpy arrays (``.npz``, read without pickle) in another folder beside ``cities``: the tracer's
