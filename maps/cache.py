@@ -123,18 +123,16 @@ def cached_city(files: list[Path], options: dict, build: Callable):
     except (OSError, _TooLarge):
         return build(), False
     entry = folder / f"{key}.ply"
-    if entry.is_file():
-        try:
-            return load_city(entry), True
-        except (InputError, OSError, ValueError):
-            entry.unlink(missing_ok=True)  # cut or edited: rebuild
+    city = _read_entry(entry, lambda: load_city(entry))
+    if city is not None:
+        return city, True
     city = build()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        city.save(entry)
-    except (OSError, InputError):
-        pass  # a cache that cannot be written only costs the time it would have saved
+    _write_entry(entry, lambda tmp: tmp.write_bytes(city._ply_bytes()))
     return city, False
+
+
+#: The most the ``traced`` folder holds [bytes]; past it, the entries read longest ago are deleted.
+MAX_TRACED_BYTES = 2_000_000_000
 
 
 def content_key(city, what: str, code: tuple[Path, ...] = (), libraries: tuple[str, ...] = (),
@@ -155,36 +153,107 @@ def content_key(city, what: str, code: tuple[Path, ...] = (), libraries: tuple[s
     return digest.hexdigest()
 
 
-def cached_arrays(folder_name: str, key: str, names: tuple[str, ...], build: Callable[[], dict]) -> tuple[dict, bool]:
+def cached_arrays(folder_name: str, key: Callable[[], str], names: tuple[str, ...], build: Callable[[], dict],
+                  check: Callable[[dict], bool] | None = None) -> tuple[dict, bool]:
     """The arrays ``build()`` returns (a dict with the keys ``names``), from
-    ``<cache>/<folder_name>/<key>.npz`` when it holds them; returns (arrays, whether they came
-    from the cache). An entry that cannot be read or lacks one of ``names`` is deleted and built
-    again; a cache that cannot be written is skipped."""
-    import io
-    import zipfile
-
+    ``<cache>/<folder_name>/<key()>.npz`` when it holds them; returns (arrays, whether they came
+    from the cache). What is read is checked (``check``: whether the arrays are what ``build``
+    would give, their dtypes, shapes and ranges); an entry that cannot be read, lacks one of
+    ``names`` or fails ``check`` is deleted and built again. The key is computed only when the
+    cache is on; the folder keeps at most :data:`MAX_TRACED_BYTES`."""
     import numpy as np
-
-    from .fileio import write_bytes_atomic
 
     root = cache_root()
     if root is None:
         return build(), False
-    entry = root / folder_name / f"{key}.npz"
-    if entry.is_file():
-        try:
-            with np.load(entry, allow_pickle=False) as stored:
-                if set(stored.files) == set(names):
-                    return {name: stored[name] for name in names}, True
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile):
-            pass
-        entry.unlink(missing_ok=True)  # cut, edited or of another layout: rebuild
+    entry = root / folder_name / f"{key()}.npz"
+
+    def load():
+        with np.load(entry, allow_pickle=False) as stored:
+            if set(stored.files) != set(names):
+                return None
+            arrays = {name: stored[name] for name in names}
+        return arrays if check is None or check(arrays) else None
+
+    arrays = _read_entry(entry, load)
+    if arrays is not None:
+        return arrays, True
     arrays = build()
-    buffer = io.BytesIO()
-    np.savez(buffer, **{name: np.asarray(arrays[name]) for name in names})
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            np.savez(handle, **{name: np.asarray(arrays[name]) for name in names})
+
+    if _write_entry(entry, save):
+        _prune(entry.parent, MAX_TRACED_BYTES)
+    return arrays, False
+
+
+# ---- entries ----------------------------------------------------------------------------------
+# An entry is a regular file of the cache folder, read whole or not at all. Only a regular file
+# counts: a symlink, a folder or a special file (a FIFO, a device) in its place is neither read
+# nor written (a FIFO would block a read, a link would send the write elsewhere). Every failure
+# to read or write one is a miss: the cache only ever saves time, and a command never fails or
+# waits because of it.
+
+
+def _is_regular(entry: Path) -> bool | None:
+    """True for a regular file, False for anything else in its place, None when there is nothing
+    (or nothing that can be looked at)."""
+    import stat
+
+    try:
+        return stat.S_ISREG(os.lstat(entry).st_mode)
+    except OSError:
+        return None
+
+
+def _read_entry(entry: Path, load: Callable):
+    """``load()`` of the regular file ``entry``, or None (missing, not a regular file, unreadable,
+    damaged: a damaged one is deleted)."""
+    if not _is_regular(entry):
+        return None
+    try:
+        value = load()
+    except Exception:  # noqa: BLE001 - whatever a damaged entry makes a reader raise (zip, header, memory) is a miss
+        value = None
+    try:
+        if value is None:
+            entry.unlink()
+        else:
+            os.utime(entry)  # read now: the last to be pruned
+    except OSError:
+        pass
+    return value
+
+
+def _write_entry(entry: Path, save: Callable[[Path], None]) -> bool:
+    """Write ``entry`` by ``save(temporary path)`` and a rename, at once (not at the end of the
+    command's transaction); skipped when something other than a regular file is in its place or
+    the folder cannot be written. Returns whether it was written."""
+    from .fileio import atomic_path
+
+    if _is_regular(entry) is False:
+        return False
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(entry, buffer.getvalue())
-    except (OSError, InputError):
-        pass  # a cache that cannot be written only costs the time it would have saved
-    return arrays, False
+        with atomic_path(entry, immediate=True) as tmp:
+            save(tmp)
+        return True
+    except (OSError, InputError, ValueError):
+        return False  # a cache that cannot be written only costs the time it would have saved
+
+
+def _prune(folder: Path, max_bytes: int) -> None:
+    """Delete the entries of ``folder`` read longest ago until it holds at most ``max_bytes``."""
+    try:
+        entries = [(item.stat().st_mtime, item.stat().st_size, item) for item in folder.iterdir()
+                   if _is_regular(item) and not item.name.startswith(".")]
+        total = sum(size for _, size, _ in entries)
+        for _, size, item in sorted(entries):
+            if total <= max_bytes:
+                break
+            item.unlink(missing_ok=True)
+            total -= size
+    except OSError:
+        pass

@@ -463,19 +463,72 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
     bar.close()
 
 
-#: What the tracer's cached arrays are computed with, besides :mod:`maps` (:func:`maps.cache.content_key`).
-_DERIVED_CODE = tuple(Path(__file__).with_name(name) for name in ("faces.py", "edges.py"))
+#: What the tracer's cached arrays are computed with, besides :mod:`maps` (:func:`maps.cache.content_key`):
+#: the functions that compute them, and this module, which calls them with their tolerances.
+_DERIVED_CODE = tuple(Path(__file__).with_name(name) for name in ("faces.py", "edges.py", "tracer.py"))
 _FACE_FIELDS = tuple(f.name for f in fields(PlanarFaces))
 _WEDGE_FIELDS = tuple(f.name for f in fields(Wedges))
+_F, _I, _B = np.dtype(np.float64), np.dtype(np.int64), np.dtype(bool)
 
 
-def _stored(city: City, what: str, names: tuple[str, ...], build) -> dict:
+def _stored(city: City, what: str, names: tuple[str, ...], build, check) -> dict:
     """The arrays ``names`` that ``build()`` computes from ``city``'s content alone, from the disk
     cache when this content was traced before, in this process or another
     (:func:`maps.cache.cached_arrays`, folder ``traced``; keyed by the content, the code that
-    computes them and the ray engine, whose queries find the edges inside buildings)."""
-    key = content_key(city, what, _DERIVED_CODE, ("embreex",), {"engine": ray_engine_name()})
-    return cached_arrays("traced", key, names, build)[0]
+    computes them and the ray engine, whose queries find the edges inside buildings; what is read
+    must pass ``check``)."""
+    def key():
+        return content_key(city, what, _DERIVED_CODE, ("embreex",), {"engine": ray_engine_name()})
+
+    return cached_arrays("traced", key, names, build, check)[0]
+
+
+def _shaped(arrays: dict, spec: dict) -> bool:
+    """Whether every array of ``spec`` ({name: (dtype, shape)}) has exactly that dtype and shape."""
+    return all(arrays[name].dtype == dtype and arrays[name].shape == shape for name, (dtype, shape) in spec.items())
+
+
+def _within(values: np.ndarray, low: int, high: int) -> bool:
+    return bool(values.size == 0 or (values.min() >= low and values.max() < high))
+
+
+def _offsets(offsets: np.ndarray, total: int) -> bool:
+    return bool(offsets[0] == 0 and offsets[-1] == total and (np.diff(offsets) >= 0).all())
+
+
+def _faces_fit(arrays: dict, city: City) -> bool:
+    """Whether stored planar faces (and duplicates) are what :func:`_traceable` computes for ``city``:
+    dtypes, shapes, finite numbers, indices in range."""
+    duplicate = arrays["duplicate"]
+    if duplicate.dtype != _B or duplicate.shape != (city.num_faces,) or arrays["normal"].ndim != 2:
+        return False
+    groups, triangles = len(arrays["normal"]), len(arrays["tri_data"])
+    spec = {"normal": (_F, (groups, 3)), "offset_m": (_F, (groups,)), "material": (_I, (groups,)),
+            "is_ground": (_B, (groups,)), "lo_m": (_F, (groups, 3)), "hi_m": (_F, (groups, 3)),
+            "tri_offsets": (_I, (groups + 1,)), "tri_data": (_F, (triangles, 13)),
+            "group_of_triangle": (_I, (city.num_faces - int(duplicate.sum()),))}
+    return (_shaped(arrays, spec) and triangles <= len(arrays["group_of_triangle"])
+            and all(np.isfinite(arrays[name]).all() for name in ("normal", "offset_m", "lo_m", "hi_m", "tri_data"))
+            and _within(arrays["material"], 0, len(city.materials))
+            and _within(arrays["group_of_triangle"], -1, groups) and _offsets(arrays["tri_offsets"], triangles))
+
+
+def _wedges_fit(arrays: dict, faces: PlanarFaces) -> bool:
+    """Whether stored edges are what :func:`raytrace.edges.city_wedges` computes on ``faces``:
+    dtypes, shapes, finite numbers, exterior angles in (1, 2], indices in range."""
+    if arrays["n"].ndim != 1 or arrays["sample_wedge"].ndim != 1:
+        return False
+    count, samples = len(arrays["n"]), len(arrays["sample_wedge"])
+    spec = {name: (_F, (count, 3)) for name in ("origin_m", "direction", "tangent_0", "normal_0", "normal_n")}
+    spec.update({"length_m": (_F, (count,)), "n": (_F, (count,)), "face_0": (_I, (count,)), "face_n": (_I, (count,)),
+                 "sample_m": (_F, (samples, 3)), "sample_wedge": (_I, (samples,)),
+                 "face_wedge_offsets": (_I, (faces.num_faces + 1,)), "face_wedges": (_I, (2 * count,))})
+    floats = [name for name, (dtype, _) in spec.items() if dtype == _F]
+    return (_shaped(arrays, spec) and all(np.isfinite(arrays[name]).all() for name in floats)
+            and bool(((arrays["n"] > 1.0) & (arrays["n"] <= 2.0)).all())
+            and all(_within(arrays[name], 0, faces.num_faces) for name in ("face_0", "face_n"))
+            and all(_within(arrays[name], 0, count) for name in ("sample_wedge", "face_wedges"))
+            and _offsets(arrays["face_wedge_offsets"], 2 * count))
 
 
 def _traceable(city: City):
@@ -485,7 +538,7 @@ def _traceable(city: City):
         faces = planar_faces(without_duplicates(city, duplicate)[0])
         return {"duplicate": duplicate, **{name: getattr(faces, name) for name in _FACE_FIELDS}}
 
-    arrays = _stored(city, "tracer.faces", ("duplicate",) + _FACE_FIELDS, build)
+    arrays = _stored(city, "tracer.faces", ("duplicate",) + _FACE_FIELDS, build, lambda a: _faces_fit(a, city))
     clean, dropped = without_duplicates(city, arrays["duplicate"])
     return clean, dropped, PlanarFaces(**{name: arrays[name] for name in _FACE_FIELDS})
 
@@ -496,7 +549,7 @@ def _city_wedges(city: City, faces: PlanarFaces) -> Wedges:
         wedges = city_wedges(city, faces)
         return {name: getattr(wedges, name) for name in _WEDGE_FIELDS}
 
-    return Wedges(**_stored(city, "tracer.wedges", _WEDGE_FIELDS, build))
+    return Wedges(**_stored(city, "tracer.wedges", _WEDGE_FIELDS, build, lambda a: _wedges_fit(a, faces)))
 
 
 def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_paths: bool, shared: dict | None = None):

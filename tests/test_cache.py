@@ -101,11 +101,11 @@ def test_cached_arrays_are_read_back_and_rebuilt_when_their_layout_changed(tmp_p
         calls.append(1)
         return {"a": np.arange(5.0), "b": np.array([True, False])}
 
-    first, hit = cache.cached_arrays("probe", "k", ("a", "b"), build)
-    again, hit_again = cache.cached_arrays("probe", "k", ("a", "b"), build)
+    first, hit = cache.cached_arrays("probe", lambda: "k", ("a", "b"), build)
+    again, hit_again = cache.cached_arrays("probe", lambda: "k", ("a", "b"), build)
     assert (hit, hit_again, len(calls)) == (False, True, 1)
     assert all(np.array_equal(first[n], again[n]) and first[n].dtype == again[n].dtype for n in "ab")
-    wider, hit = cache.cached_arrays("probe", "k", ("a", "b", "c"), lambda: {**build(), "c": np.zeros(1)})
+    wider, hit = cache.cached_arrays("probe", lambda: "k", ("a", "b", "c"), lambda: {**build(), "c": np.zeros(1)})
     assert not hit and len(calls) == 2 and set(wider) == {"a", "b", "c"}
 
     city = city_from_sources([str(_geojson(tmp_path / "b.geojson"))])
@@ -120,4 +120,56 @@ def test_cached_arrays_are_read_back_and_rebuilt_when_their_layout_changed(tmp_p
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     monkeypatch.setenv("SINROUTE_CACHE_DIR", str(blocker))
-    assert cache.cached_arrays("probe", "k", ("a", "b"), build)[1] is False and len(calls) == 3
+    assert cache.cached_arrays("probe", lambda: "k", ("a", "b"), build)[1] is False and len(calls) == 3
+
+
+def test_a_cache_entry_that_is_not_a_regular_file_is_neither_read_nor_written(tmp_path, folder):
+    """A folder, a symlink (to a file elsewhere, or dangling) or a FIFO where an entry would be:
+    the arrays are built, nothing is read from it (a FIFO would block) nor written through it; an
+    entry that fails the caller's check is built again and replaced."""
+    import os
+
+    traced = tmp_path / "cache" / "probe"
+    traced.mkdir(parents=True)
+    elsewhere = tmp_path / "elsewhere.npz"
+    elsewhere.write_bytes(b"someone else's file")
+    (traced / "dir.npz").mkdir()
+    (traced / "link.npz").symlink_to(elsewhere)
+    (traced / "dangling.npz").symlink_to(tmp_path / "nowhere.npz")
+    os.mkfifo(traced / "fifo.npz")
+
+    def build():
+        return {"a": np.arange(3.0)}
+
+    for name in ("dir", "link", "dangling", "fifo"):
+        arrays, hit = cache.cached_arrays("probe", lambda: name, ("a",), build)
+        assert not hit and np.array_equal(arrays["a"], np.arange(3.0))
+    assert elsewhere.read_bytes() == b"someone else's file" and not (tmp_path / "nowhere.npz").exists()
+    assert (traced / "dir.npz").is_dir() and (traced / "fifo.npz").is_fifo()
+
+    calls = []
+    cache.cached_arrays("probe", lambda: "checked", ("a",), build)
+    arrays, hit = cache.cached_arrays("probe", lambda: "checked", ("a",), lambda: calls.append(1) or build(),
+                                      check=lambda stored: stored["a"].dtype == np.int64)  # refuses what is stored
+    assert not hit and calls == [1]
+
+
+def test_cache_entries_are_written_at_once_and_the_folder_is_pruned(tmp_path, folder, monkeypatch):
+    """Inside a command's output transaction a cache entry is in place at once (deleting the
+    cache folder mid-command cannot fail the command's own outputs); past the folder's bound, the
+    entries read longest ago go first."""
+    import os
+
+    from maps.fileio import output_transaction
+
+    with output_transaction():
+        cache.cached_arrays("probe", lambda: "now", ("a",), lambda: {"a": np.zeros(1000)})
+        assert (tmp_path / "cache" / "probe" / "now.npz").is_file()
+    monkeypatch.setattr(cache, "MAX_TRACED_BYTES", 20_000)
+    for index, key in enumerate(("old", "mid", "new")):
+        cache.cached_arrays("probe", lambda: key, ("a",), lambda: {"a": np.zeros(1000)})  # 8 kB each
+        os.utime(tmp_path / "cache" / "probe" / f"{key}.npz", (1000 + index, 1000 + index))
+    os.utime(tmp_path / "cache" / "probe" / "now.npz", (2000, 2000))
+    cache.cached_arrays("probe", lambda: "last", ("a",), lambda: {"a": np.zeros(1000)})
+    left = sorted(p.stem for p in (tmp_path / "cache" / "probe").glob("*.npz"))
+    assert left == ["last", "now"]

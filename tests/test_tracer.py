@@ -337,3 +337,43 @@ def test_faces_and_edges_come_from_the_disk_cache_in_a_new_process(tmp_path, mon
     assert entries[0].stat().st_size > 100  # written again
     trace(box, scenario, progress=False)  # without the duplicate: another entry of faces; its edges
     assert len(list((tmp_path / "cache" / "traced").glob("*.npz"))) == 3  # are those of the clean copy
+
+
+@pytest.mark.parametrize("damage", ["material as float", "normal of 2 columns", "big-endian tri_data",
+                                    "offsets cut short", "edges emptied", "face index out of range"])
+def test_stored_faces_or_edges_that_do_not_fit_the_city_are_computed_again(tmp_path, monkeypatch, damage):
+    """An entry of the traced cache under the right names but with other dtypes, shapes or
+    indices (edited, or of another layout) is not used: the trace computes them again, equal to
+    a trace without the cache, and the entry is replaced by a good one. (An edit that keeps every
+    array consistent, such as no edges at all with offsets to match, cannot be told from a city
+    without edges; the key, a hash of the city's content, and the zip's checksums guard against
+    accidents, not against forgery in the user's own cache.)"""
+    import pickle
+
+    from raytrace.scenario import TracerSettings
+
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("SINROUTE_NO_CACHE", raising=False)
+    city = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
+    plain = _small_scenario(max_reflections=1)
+    scenario = Scenario(grid=plain.grid, tx=plain.tx,
+                        tracer=TracerSettings(max_reflections=1, diffraction=True, max_diffractions=1))
+    expected = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False)
+    entries = {}
+    for entry in (tmp_path / "cache" / "traced").glob("*.npz"):
+        with np.load(entry) as stored:
+            entries["wedges" if "face_wedges" in stored.files else "faces"] = (entry, dict(stored))
+    which, change = {
+        "material as float": ("faces", lambda a: {**a, "material": a["material"].astype(float)}),
+        "normal of 2 columns": ("faces", lambda a: {**a, "normal": a["normal"][:, :2]}),
+        "big-endian tri_data": ("faces", lambda a: {**a, "tri_data": a["tri_data"].astype(">f8")}),
+        "offsets cut short": ("wedges", lambda a: {**a, "face_wedge_offsets": a["face_wedge_offsets"][:-1]}),
+        "edges emptied": ("wedges", lambda a: {k: v[:0] if k != "face_wedge_offsets" else v for k, v in a.items()}),
+        "face index out of range": ("wedges", lambda a: {**a, "face_0": a["face_0"] + 10_000}),
+    }[damage]
+    entry, arrays = entries[which]
+    np.savez(entry, **change(arrays))
+    again = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False)
+    np.testing.assert_array_equal(again.rx_power_dbm, expected.rx_power_dbm)
+    with np.load(entry) as stored:
+        assert all(np.array_equal(stored[k], v) and stored[k].dtype == v.dtype for k, v in arrays.items())
