@@ -259,20 +259,31 @@ def test_what_a_trace_derives_from_the_city_is_kept_and_never_stale():
     assert city.derived("probe", probe) == 3
 
 
-def test_a_city_with_duplicates_keeps_its_clean_copy_and_edges_across_traces():
-    """A city with a duplicated triangle: the duplicate-free copy, its planar faces and (with
-    diffraction) its edges are computed once and reused by the next trace, to the same map."""
+def _city_with_a_duplicate():
+    """A box on the ground with its first triangle twice, and a scenario with diffraction."""
     from maps.city import City
     from raytrace.scenario import TracerSettings
 
     box = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
-    faces = np.vstack([box.mesh.faces, box.mesh.faces[:1]])  # the first triangle twice
+    faces = np.vstack([box.mesh.faces, box.mesh.faces[:1]])
     city = City(mesh=trimesh.Trimesh(box.mesh.vertices.copy(), faces, process=False),
                 face_material=np.r_[box.face_material, box.face_material[:1]], materials=box.materials,
                 face_building=np.r_[box.face_building, box.face_building[:1]], building_height_m=box.building_height_m)
-    scenario = _small_scenario(max_reflections=1)
-    scenario = Scenario(grid=scenario.grid, tx=scenario.tx,
+    plain = _small_scenario(max_reflections=1)
+    scenario = Scenario(grid=plain.grid, tx=plain.tx,
                         tracer=TracerSettings(max_reflections=1, diffraction=True, max_diffractions=1))
+    return box, city, scenario
+
+
+def _use_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("SINROUTE_NO_CACHE", raising=False)
+
+
+def test_a_city_with_duplicates_keeps_its_clean_copy_and_edges_across_traces():
+    """A city with a duplicated triangle: the duplicate-free copy, its planar faces and (with
+    diffraction) its edges are computed once and reused by the next trace, to the same map."""
+    _, city, scenario = _city_with_a_duplicate()
     first = trace(city, scenario, progress=False)
     clean, dropped, _ = city.__dict__["_derived"]["tracer.faces"][1]
     assert dropped == 1 and clean is not city and clean.num_faces == city.num_faces - 1
@@ -292,20 +303,10 @@ def test_faces_and_edges_come_from_the_disk_cache_in_a_new_process(tmp_path, mon
     duplicate-free city, so the city without its duplicate shares them)."""
     import pickle
 
-    from maps.city import City
     from raytrace import tracer as tracer_module
-    from raytrace.scenario import TracerSettings
 
-    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.delenv("SINROUTE_NO_CACHE", raising=False)
-    box = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
-    faces = np.vstack([box.mesh.faces, box.mesh.faces[:1]])  # the first triangle twice
-    city = City(mesh=trimesh.Trimesh(box.mesh.vertices.copy(), faces, process=False),
-                face_material=np.r_[box.face_material, box.face_material[:1]], materials=box.materials,
-                face_building=np.r_[box.face_building, box.face_building[:1]], building_height_m=box.building_height_m)
-    plain = _small_scenario(max_reflections=1)
-    scenario = Scenario(grid=plain.grid, tx=plain.tx,
-                        tracer=TracerSettings(max_reflections=1, diffraction=True, max_diffractions=1))
+    _use_cache(monkeypatch, tmp_path)
+    box, city, scenario = _city_with_a_duplicate()
     monkeypatch.setenv("SINROUTE_NO_CACHE", "1")
     expected = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False, return_paths=True)
     assert not (tmp_path / "cache").exists()
@@ -329,7 +330,7 @@ def test_faces_and_edges_come_from_the_disk_cache_in_a_new_process(tmp_path, mon
     for name in ("tx", "rx", "power_dbm", "vertices_m", "delay_s"):
         assert np.array_equal(getattr(cached_paths, name), getattr(expected[1], name)), name
     monkeypatch.undo()
-    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
+    _use_cache(monkeypatch, tmp_path)
 
     entries[0].write_bytes(entries[0].read_bytes()[:100])  # cut
     again = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False)
@@ -350,14 +351,8 @@ def test_stored_faces_or_edges_that_do_not_fit_the_city_are_computed_again(tmp_p
     accidents, not against forgery in the user's own cache.)"""
     import pickle
 
-    from raytrace.scenario import TracerSettings
-
-    monkeypatch.setenv("SINROUTE_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.delenv("SINROUTE_NO_CACHE", raising=False)
-    city = _box_city((100.0, 50.0, 20.0), (40.0, 60.0, 40.0))
-    plain = _small_scenario(max_reflections=1)
-    scenario = Scenario(grid=plain.grid, tx=plain.tx,
-                        tracer=TracerSettings(max_reflections=1, diffraction=True, max_diffractions=1))
+    _use_cache(monkeypatch, tmp_path)
+    _, city, scenario = _city_with_a_duplicate()
     expected = trace(pickle.loads(pickle.dumps(city)), scenario, progress=False)
     entries = {}
     for entry in (tmp_path / "cache" / "traced").glob("*.npz"):
