@@ -42,7 +42,7 @@ DDQN_RANGES = {
 #: What ``episodes``, ``curriculum`` and ``exploration_fraction`` left None become: (on one
 #: altitude, on a layered map). On one altitude 3,000 episodes with epsilon decaying over half of
 #: them and exploring starts uniform over the grid reach B within 0.4 % in 10 of 10 seeds (the
-#: paper's map, the LA ground grid at every 4th receiver, Monaco; at every 2nd, 0 % in 2 of 2).
+#: paper's map, the LA ground grid at every 4th receiver, Monaco; at every 2nd, within 1.43 % in 10 of 10).
 #: On the layered map (30-120 m in 7 layers, 2,800 cells) those never once flew from A to B: a
 #: random walk from a random cell seldom finds the one goal cell among 2,800. There the exploring
 #: starts move out from the goal over 70 % of training (a reverse curriculum,
