@@ -127,11 +127,14 @@ def cached_city(files: list[Path], options: dict, build: Callable):
     if city is not None:
         return city, True
     city = build()
-    _write_entry(entry, lambda tmp: tmp.write_bytes(city._ply_bytes()))
+    if _write_entry(entry, lambda tmp: tmp.write_bytes(city._ply_bytes())):
+        _prune(folder, MAX_CITIES_BYTES)
     return city, False
 
 
-#: The most the ``traced`` folder holds [bytes]; past it, the entries read longest ago are deleted.
+#: The most the ``cities`` and ``traced`` folders hold [bytes]; past it, the entries read longest
+#: ago are deleted (a city is read again from its source, arrays are computed again).
+MAX_CITIES_BYTES = 5_000_000_000
 MAX_TRACED_BYTES = 2_000_000_000
 
 
@@ -245,12 +248,13 @@ def _write_entry(entry: Path, save: Callable[[Path], None]) -> bool:
 
 
 def _prune(folder: Path, max_bytes: int) -> None:
-    """Delete the entries of ``folder`` read longest ago until it holds at most ``max_bytes``."""
+    """Delete the entries of ``folder`` read longest ago until it holds at most ``max_bytes``
+    (the newest, just written, always stays)."""
     try:
         entries = [(item.stat().st_mtime, item.stat().st_size, item) for item in folder.iterdir()
                    if _is_regular(item) and not item.name.startswith(".")]
         total = sum(size for _, size, _ in entries)
-        for _, size, item in sorted(entries):
+        for _, size, item in sorted(entries)[:-1]:
             if total <= max_bytes:
                 break
             item.unlink(missing_ok=True)

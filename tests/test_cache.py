@@ -173,3 +173,7 @@ def test_cache_entries_are_written_at_once_and_the_folder_is_pruned(tmp_path, fo
     cache.cached_arrays("probe", lambda: "last", ("a",), lambda: {"a": np.zeros(1000)})
     left = sorted(p.stem for p in (tmp_path / "cache" / "probe").glob("*.npz"))
     assert left == ["last", "now"]
+    monkeypatch.setattr(cache, "MAX_CITIES_BYTES", 1)  # the cities' folder is bounded too
+    city_from_sources([str(_geojson(tmp_path / "a.geojson"))])
+    city_from_sources([str(_geojson(tmp_path / "b.geojson", height=30.0))])
+    assert len(list(folder.glob("*.ply"))) == 1  # the last one written stays
