@@ -132,10 +132,11 @@ def cached_city(files: list[Path], options: dict, build: Callable):
     return city, False
 
 
-#: The most the ``cities`` and ``traced`` folders hold [bytes]; past it, the entries read longest
-#: ago are deleted (a city is read again from its source, arrays are computed again).
+#: The most the ``cities`` folder and each folder of :func:`cached_arrays` (``traced``) hold
+#: [bytes]; past it, the entries read longest ago are deleted (a city is read again from its
+#: source, arrays are computed again).
 MAX_CITIES_BYTES = 5_000_000_000
-MAX_TRACED_BYTES = 2_000_000_000
+MAX_ARRAYS_BYTES = 2_000_000_000
 
 
 def content_key(city, what: str, code: tuple[Path, ...] = (), libraries: tuple[str, ...] = (),
@@ -163,7 +164,7 @@ def cached_arrays(folder_name: str, key: Callable[[], str], names: tuple[str, ..
     from the cache). What is read is checked (``check``: whether the arrays are what ``build``
     would give, their dtypes, shapes and ranges); an entry that cannot be read, lacks one of
     ``names`` or fails ``check`` is deleted and built again. The key is computed only when the
-    cache is on; the folder keeps at most :data:`MAX_TRACED_BYTES`."""
+    cache is on; the folder keeps at most :data:`MAX_ARRAYS_BYTES`."""
     import numpy as np
 
     root = cache_root()
@@ -188,7 +189,7 @@ def cached_arrays(folder_name: str, key: Callable[[], str], names: tuple[str, ..
             np.savez(handle, **{name: np.asarray(arrays[name]) for name in names})
 
     if _write_entry(entry, save):
-        _prune(entry.parent, MAX_TRACED_BYTES)
+        _prune(entry.parent, MAX_ARRAYS_BYTES)
     return arrays, False
 
 
@@ -251,8 +252,8 @@ def _prune(folder: Path, max_bytes: int) -> None:
     """Delete the entries of ``folder`` read longest ago until it holds at most ``max_bytes``
     (the newest, just written, always stays)."""
     try:
-        entries = [(item.stat().st_mtime, item.stat().st_size, item) for item in folder.iterdir()
-                   if _is_regular(item) and not item.name.startswith(".")]
+        entries = [(info.st_mtime, info.st_size, item) for item, info in
+                   ((item, item.stat()) for item in folder.iterdir() if _is_regular(item) and not item.name.startswith("."))]
         total = sum(size for _, size, _ in entries)
         for _, size, item in sorted(entries)[:-1]:
             if total <= max_bytes:

@@ -533,13 +533,16 @@ def _wedges_fit(arrays: dict, faces: PlanarFaces) -> bool:
 
 def _traceable(city: City):
     """(the city without duplicate triangles, how many were dropped, its planar faces)."""
+    built = []  # the clean city of a build, not made twice
+
     def build():
         duplicate = duplicate_faces(city)
-        faces = planar_faces(without_duplicates(city, duplicate)[0])
+        built.append(without_duplicates(city, duplicate))
+        faces = planar_faces(built[0][0])
         return {"duplicate": duplicate, **{name: getattr(faces, name) for name in _FACE_FIELDS}}
 
     arrays = _stored(city, "tracer.faces", ("duplicate",) + _FACE_FIELDS, build, lambda a: _faces_fit(a, city))
-    clean, dropped = without_duplicates(city, arrays["duplicate"])
+    clean, dropped = built[0] if built else without_duplicates(city, arrays["duplicate"])
     return clean, dropped, PlanarFaces(**{name: arrays[name] for name in _FACE_FIELDS})
 
 

@@ -165,7 +165,7 @@ def test_cache_entries_are_written_at_once_and_the_folder_is_pruned(tmp_path, fo
     with output_transaction():
         cache.cached_arrays("probe", lambda: "now", ("a",), lambda: {"a": np.zeros(1000)})
         assert (tmp_path / "cache" / "probe" / "now.npz").is_file()
-    monkeypatch.setattr(cache, "MAX_TRACED_BYTES", 20_000)
+    monkeypatch.setattr(cache, "MAX_ARRAYS_BYTES", 20_000)
     for index, key in enumerate(("old", "mid", "new")):
         cache.cached_arrays("probe", lambda: key, ("a",), lambda: {"a": np.zeros(1000)})  # 8 kB each
         os.utime(tmp_path / "cache" / "probe" / f"{key}.npz", (1000 + index, 1000 + index))
