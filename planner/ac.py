@@ -36,6 +36,21 @@ default-map seed held a path of 3 handovers (23.9 %) from its first episodes and
 seeds one 2 moves longer (4.65 %), median 2.3 %; with ``greedy`` the default map's worst seed is
 1.9 % and LA's median 0.00 %.
 
+The critic from replay (``critic="replay"``, the default on a layered map). The online critic
+learns from the 16 transitions of the current step only, mostly the moves of a nearly
+deterministic actor; on the layered map it never valued giving up height enough for the actor
+to try it (README, "Learned planners"). With ``critic="replay"`` the critic is trained as the
+double DQN's Q network is: from a ring buffer of past transitions (``buffer_size``, batches of
+``batch_size``, from ``learning_starts`` on), with the double-Q target (the bootstrap
+``greedy``) and the Huber loss, its target network a copy made every ``target_update_interval``
+gradient steps. The moves flown are the actor's draws, each replaced with probability epsilon
+(from ``epsilon_start`` to ``epsilon_end`` over ``exploration_fraction`` of the episodes) by a
+uniformly random allowed move, so that the buffer holds the moves the actor does not take too.
+The actor is updated on the same batch's states, towards the critic's advantages over every
+allowed move, ``-sum_a pi(a|s) (Q(s, a) - V(s))`` with the entropy bonus (the expected
+policy gradient of a discrete soft actor-critic, Christodoulou 2019, without its learned
+temperature): it learns where the critic sends it from states it did not itself visit.
+
 Why the other defaults differ from the paper: at gamma 0.96 the discounted optimum of the cost
 reward is not the cheapest path (on the default map it costs 4.4 % more than Dijkstra's), so
 the default gamma is 0.99; the Fourier input encoding and exploring starts are what make a
@@ -49,14 +64,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, check_choices,
-                       check_fields, check_hidden, is_rough, masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, ReplayMemory, VectorAgent,
+                       check_choices, check_fields, check_hidden, is_rough, masked, mlp, run_training)
 
 TARGET_UPDATES = ("tau", "paper")
+#: How the critic learns: ``online``, from each step's transitions (the paper's); ``replay``, from
+#: a replay buffer as the double DQN's Q network (see the module docstring).
+CRITICS = ("online", "replay")
 ACTOR_SIGNALS = ("advantage", "td")
 #: What the critic's target bootstraps from: ``policy``, the target critic at an action drawn
 #: from the actor (the paper's Q'(s', a'), a' ~ pi); ``greedy``, the target critic at the online
@@ -66,32 +85,51 @@ BOOTSTRAPS = ("policy", "greedy")
 AC_RANGES = {
     "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
-    "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
-    "critic_learning_rate": ("open", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
-    "entropy_coef_end": ("float", 0.0, 10.0), "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64),
+    "num_envs": ("int_or_none", 1, 4096), "gamma": ("open", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
+    "critic_learning_rate": ("open_or_none", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
+    "entropy_coef_end": ("float_or_none", 0.0, 10.0), "exploring_starts": ("float_or_none", 0.0, 1.0), "fourier": ("int", 0, 64),
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
     "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float_or_none", 0.0, 1.0),
     "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
+    "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
+    "target_update_interval": ("int", 1, 10**9), "epsilon_start": ("float", 0.0, 1.0),
+    "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open_or_none", 0.0, 1.0),
 }
 
 
-#: What ``episodes``, ``curriculum`` and ``bootstrap`` left None become: (on one altitude, on a
-#: layered map). On one altitude, 10,000 episodes (most of them short once B is found) with the
-#: greedy bootstrap. On the layered map (2,800 cells) no training from those ever flew from A to
-#: B; the exploring starts move out from the goal over half of training (a reverse curriculum,
-#: :class:`planner.learning.VectorGrid`) and the critic bootstraps from the actor (measured on 10
-#: seeds: 9 reach B, median 14.9 %; the greedy bootstrap on 4: 13.8-67.5 %); 8,000 episodes, as
-#: the longer 3D episodes cost more each. Neither meets the 5 % target there (README, "Learned planners").
-MAP_DEFAULTS = {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy")}
+#: What ``critic`` left None becomes: (on one altitude, on a layered map). The online critic,
+#: the paper's, on one altitude. On the layered map (2,800 cells) it never learned to give up
+#: height (10 seeds: 9 reach B, median 14.9 %, worst 565 %); the critic from replay reached B in
+#: 10 of 10, median 0.28 %, worst 2.55 %, 106 s median (README, "Learned planners").
+MAP_DEFAULTS = {"critic": ("online", "replay")}
+
+#: What the other settings left None become, by critic: {critic: {field: (on one altitude, on a
+#: layered map)}}. Online: 10,000 episodes on one altitude (most of them short once B is found)
+#: with the greedy bootstrap; on the layered map the exploring starts move out from the goal over
+#: half of training (a reverse curriculum, :class:`planner.learning.VectorGrid`), the critic
+#: bootstraps from the actor (the greedy bootstrap on 4 seeds: 13.8-67.5 %) and 8,000 episodes.
+#: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), 3,000 episodes
+#: on one altitude with epsilon decaying over half, 6,000 on a layered map with the curriculum
+#: over 70 % and epsilon decaying over 30 %; the double-Q bootstrap and the double DQN's rate.
+CRITIC_DEFAULTS = {
+    "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
+               "critic_learning_rate": (0.003, 0.003), "exploration_fraction": (0.5, 0.3), "num_envs": (16, 16),
+               "exploring_starts": (0.9, 0.9), "entropy_coef_end": (0.01, 0.01)},
+    "replay": {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
+               "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (8, 8),
+               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001)},
+}
 
 
 @dataclass
 class ACConfig:
     """Hyperparameters of a double actor-critic run; every field is saved with the run.
 
-    ``episodes``, ``curriculum`` and ``bootstrap`` left None are decided by the map
-    (:data:`MAP_DEFAULTS`), ``max_grad_norm="auto"`` by its roughness; the run's config.json
-    records what they became.
+    ``critic`` left None is decided by the map (:data:`MAP_DEFAULTS`); ``episodes``,
+    ``curriculum``, ``bootstrap``, ``critic_learning_rate``, ``exploration_fraction``,
+    ``num_envs``, ``exploring_starts`` and ``entropy_coef_end`` left None by the critic and the map
+    (:data:`CRITIC_DEFAULTS`), ``max_grad_norm="auto"`` by the map's roughness; the run's
+    config.json records what they became.
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
     episode_steps : truncation of training episodes (None: from the map,
@@ -104,10 +142,13 @@ class ACConfig:
     the batch of copies (keeps its scale, hence the actor's steps, independent of the
     reward's); entropy_coef : weight of an entropy bonus on the actor (0 = the paper's loss),
     annealed linearly to entropy_coef_end over the episodes (without it the policy collapses
-    onto hovering before it has found the goal; annealed to 0 instead of 0.01, or with 75 %
-    exploring starts instead of 90 %, 1 seed in 10 on the default map with reflections ended
-    pressed against the grid's edge); exploring_starts : share of training episodes
-    that begin in a random cell; hidden : hidden layer widths (the paper's 3 x 64); fourier :
+    onto hovering before it has found the goal; with the online critic annealed to 0 instead of
+    0.01, or with 75 % exploring starts instead of 90 %, 1 seed in 10 on the default map with
+    reflections ended pressed against the grid's edge; with the critic from replay, ending at
+    0.01 instead of 0.001 left 4 of 10 layered seeds 3-5 % above the optimum, and those 4 within
+    0.5 % at 0.001); exploring_starts : share of training episodes that begin in a random cell
+    (the replay critic's 0.75, the double DQN's: at 0.9 one of two layered seeds tried ended 10.6 %
+    above the optimum); hidden : hidden layer widths (the paper's 3 x 64); fourier :
     frequencies of the input encoding, the env's ``observation="fourier"`` (0 = the env's
     observation as it is: raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); curriculum : share of training over which exploring starts move
@@ -121,25 +162,33 @@ class ACConfig:
     move that leaves the UAV in place (:func:`planner.env.valid_moves`); checkpoint_every :
     episodes between checkpoints; eval_every, select_policy : the greedy policy is flown from the
     start every ``eval_every`` episodes and policy.pt keeps the one of highest return (``best``)
-    or the last (``last``; :func:`planner.learning.run_training`).
+    or the last (``last``; :func:`planner.learning.run_training`);
+    critic : ``online`` (the paper's) or ``replay`` (:data:`CRITICS`, the module docstring);
+    with ``replay`` only: buffer_size : replay capacity [transitions]; batch_size : transitions
+    per update (one update per step); learning_starts : transitions collected before the first
+    update; target_update_interval : gradient steps between copies of the critic into its
+    target (``target_update`` and ``tau`` are the online critic's); epsilon_start, epsilon_end,
+    exploration_fraction : the share of moves replaced by random allowed ones, decaying linearly
+    over that fraction of the episodes. The online critic's actor_signal and normalize_signal do
+    not apply: the actor follows the critic's advantages over every move.
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
     seed: int = 0
     episodes: int | None = None
     episode_steps: int | None = None
-    num_envs: int = 16
+    num_envs: int | None = None
     gamma: float = 0.99
     actor_learning_rate: float = 0.001
-    critic_learning_rate: float = 0.003
+    critic_learning_rate: float | None = None
     target_update: str = "tau"
     tau: float = 0.05
     actor_signal: str = "advantage"
     bootstrap: str | None = None
     normalize_signal: bool = False
     entropy_coef: float = 0.1
-    entropy_coef_end: float = 0.01
-    exploring_starts: float = 0.9
+    entropy_coef_end: float | None = None
+    exploring_starts: float | None = None
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8
     reward_scale: float | None = None
@@ -149,6 +198,14 @@ class ACConfig:
     checkpoint_every: int = 1000
     eval_every: int = 100
     select_policy: str = "best"
+    critic: str | None = None
+    buffer_size: int = 50_000
+    batch_size: int = 128
+    learning_starts: int = 1_000
+    target_update_interval: int = 250
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.02
+    exploration_fraction: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -159,23 +216,32 @@ class ACConfig:
             check_fields(self, AC_RANGES)
         self.hidden = check_hidden(self.hidden)
         check_choices(self, {"target_update": TARGET_UPDATES, "actor_signal": ACTOR_SIGNALS,
-                             "bootstrap": BOOTSTRAPS + (None,), "select_policy": SELECT_POLICIES})
+                             "bootstrap": BOOTSTRAPS + (None,), "select_policy": SELECT_POLICIES,
+                             "critic": CRITICS + (None,)})
         for key in ("normalize_signal", "mask_stays"):
             if not isinstance(getattr(self, key), bool):
                 raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
+        if self.critic == "replay":  # what only the online critic has
+            for key, value, default in (("actor_signal", self.actor_signal, "advantage"),
+                                        ("target_update", self.target_update, "tau"),
+                                        ("normalize_signal", self.normalize_signal, False)):
+                if value != default:
+                    raise InputError(f"{value!r} is the online critic's; with critic 'replay' the actor follows the "
+                                     "critic's advantages over every move and its target is a copy made every "
+                                     "target_update_interval steps", key=key)
 
     @classmethod
     def paper(cls, **overrides) -> "ACConfig":
-        """The paper's settings taken literally: gamma 0.96, its soft-update formula, its TD error
+        """The paper's settings taken literally: the online critic, gamma 0.96, its soft-update formula, its TD error
         for the actor with a' drawn from the actor, raw (x, y), no entropy bonus, no curriculum,
         the last policy kept; the rest as the defaults (the episodes from the map)."""
-        return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", bootstrap="policy",
+        return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", bootstrap="policy", critic="online",
                            normalize_signal=False, fourier=0, entropy_coef=0.0, max_grad_norm=None,
                            entropy_coef_end=0.0, select_policy="last", curriculum=0.0),
                        **overrides)
 
 
-class ACAgent(VectorAgent):
+class ACAgent(ReplayMemory, VectorAgent):
     name = "ac"
     MAP_DEFAULTS = MAP_DEFAULTS
 
@@ -194,9 +260,16 @@ class ACAgent(VectorAgent):
         # called without torch's Python around it (FusedAdam)
         self.actor_optimizer = FusedAdam(self.actor.parameters(), lr=config.actor_learning_rate)
         self.critic_optimizer = FusedAdam(self.critic.parameters(), lr=config.critic_learning_rate)
+        self.replay = config.critic == "replay"
+        if self.replay:
+            self.init_buffer(keep_masks=True)
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
-        config = super().adapt(config, env)
+        config = super().adapt(config, env)  # the critic
+        layered = bool(env.graph.layered)
+        config = replace(config, **{name: values[layered] for name, values in CRITIC_DEFAULTS[config.critic].items()
+                                    if getattr(config, name) is None})
+        config.__post_init__()  # what the critic chosen by the map allows
         if config.max_grad_norm == "auto":
             return replace(config, max_grad_norm=1.0 if is_rough(env.graph) else None)
         return config
@@ -228,7 +301,9 @@ class ACAgent(VectorAgent):
             torch._foreach_lerp_(self._target_parameters, self._critic_parameters, 1.0 - keep)  # keep old + (1-keep) new
 
     def step(self, episodes_done: int) -> list[dict]:
-        """One step of every copy and one online update of actor and critic."""
+        """One step of every copy and one update of actor and critic (online, or from replay)."""
+        if self.replay:
+            return self._replay_step(episodes_done)
         c = self.config
         # the three networks share one input encoding: computed once per batch of observations
         features = self.actor.encode(torch.from_numpy(self.vec.observe()))
@@ -276,15 +351,64 @@ class ACAgent(VectorAgent):
         self._soft_update()
         return finished
 
+    def _replay_step(self, episodes_done: int) -> list[dict]:
+        """One step of every copy (the actor's draws, some replaced by random moves), stored;
+        then, once ``learning_starts`` transitions are in, one update of critic and actor on a
+        batch drawn from the buffer (see the module docstring)."""
+        c = self.config
+        obs = self.vec.observe()
+        mask = self.vec.action_masks() if c.mask_stays else None
+        with torch.no_grad():
+            actions = self._sample(masked(self.actor(torch.from_numpy(obs)), mask))
+        actions = self.explore(actions, mask, episodes_done)
+        next_obs, reward, terminated, _, finished = self.vec.step(actions)
+        self.store_step(obs, actions, reward, next_obs, terminated, mask)
+        if self.filled < c.learning_starts:
+            return finished
+        batch = self.sample_batch(with_mask=True)
+        batch_mask = batch["mask"] if c.mask_stays else None
+        with torch.no_grad():
+            next_value = self._bootstrap(self.critic.encode(batch["next_obs"]),
+                                         batch["next_mask"] if c.mask_stays else None)
+            target = batch["reward"] + c.gamma * (1.0 - batch["terminated"]) * next_value
+        features = self.critic.encode(batch["obs"])  # the three networks share one input encoding
+        q_all = self.critic.head(features)
+        critic_loss = F.smooth_l1_loss(q_all.gather(1, batch["action"][:, None]).squeeze(1), target)
+        log_pi = torch.log_softmax(masked(self.actor.head(features), batch_mask), dim=-1)
+        pi = log_pi.exp()
+        with torch.no_grad():  # the critic's advantages over every allowed move, held fixed
+            q = q_all.detach()
+            advantage = q - (pi * q).sum(dim=1, keepdim=True)
+            if batch_mask is not None:
+                advantage = torch.where(torch.from_numpy(batch_mask), advantage, torch.zeros_like(advantage))
+        entropy = -(pi * log_pi).sum(dim=1)
+        progress = min(1.0, episodes_done / max(1, c.episodes))
+        entropy_coef = c.entropy_coef + progress * (c.entropy_coef_end - c.entropy_coef)
+        actor_loss = -(pi * advantage).sum(dim=1).mean() - entropy_coef * entropy.mean()
+        self.critic_optimizer.zero_grad()
+        self.actor_optimizer.zero_grad()
+        (critic_loss + actor_loss).backward()  # each network gets its own loss's gradient (see step)
+        for network, optimizer in ((self.critic, self.critic_optimizer), (self.actor, self.actor_optimizer)):
+            if c.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(network.parameters(), c.max_grad_norm, foreach=True)
+            optimizer.step()
+        self.gradient_steps += 1
+        if self.gradient_steps % c.target_update_interval == 0:
+            self.critic_target.load_state_dict(self.critic.state_dict())
+        return finished
+
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
                 "critic_target": self.critic_target.state_dict(),
                 "actor_optimizer": self.actor_optimizer.state_dict(),
-                "critic_optimizer": self.critic_optimizer.state_dict(), **self.random_state()}
+                "critic_optimizer": self.critic_optimizer.state_dict(),
+                **(self.buffer_state() if self.replay else {}), **self.random_state()}
 
     def load_state_dict(self, state: dict) -> None:
         for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer"):
             getattr(self, name).load_state_dict(state[name])
+        if self.replay:
+            self.load_buffer_state(state)
         self.load_random_state(state)
 
 

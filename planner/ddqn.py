@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, VectorAgent, VectorGrid,
+from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, ReplayMemory, VectorAgent,
                        check_choices, check_fields, check_hidden, masked, mlp, run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
@@ -114,7 +114,7 @@ class DDQNConfig:
         check_choices(self, {"select_policy": SELECT_POLICIES})
 
 
-class DDQNAgent(VectorAgent):
+class DDQNAgent(ReplayMemory, VectorAgent):
     name = "ddqn"
     MAP_DEFAULTS = MAP_DEFAULTS
 
@@ -126,54 +126,18 @@ class DDQNAgent(VectorAgent):
         self.q_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.q_target.load_state_dict(self.q.state_dict())
         self.optimizer = FusedAdam(self.q.parameters(), lr=config.learning_rate)
-        size = config.buffer_size
-        # On a VectorGrid every observation is a row of its obs_table: the buffer keeps the cells
-        # (an encoded observation is 34 to 323 values) and looks the rows up when it samples.
-        self.by_cell = isinstance(self.vec, VectorGrid)
-        shape = (size,) if self.by_cell else (size, obs_dim)
-        kind = np.int64 if self.by_cell else np.float32
-        self.buffer = {
-            "obs": np.zeros(shape, kind), "next_obs": np.zeros(shape, kind),
-            "action": np.zeros(size, np.int64), "reward": np.zeros(size, np.float32),
-            "terminated": np.zeros(size, np.float32), "next_mask": np.ones((size, num_actions), bool),
-        }
-        self.position = self.filled = self.gradient_steps = 0
+        self.init_buffer()
 
     @property
     def policy_network(self):
         return self.q
 
-    def epsilon(self, episodes_done: int) -> float:
-        c = self.config
-        fraction = min(1.0, episodes_done / max(1.0, c.exploration_fraction * c.episodes))
-        return c.epsilon_start + fraction * (c.epsilon_end - c.epsilon_start)
-
-    def _store(self, obs, actions, reward, next_obs, terminated, next_mask) -> None:
-        """Append transitions to the ring buffer (the oldest are overwritten once it is full)."""
-        size = self.config.buffer_size
-        count = len(actions)
-        slots = (self.position + np.arange(count)) % size
-        if count > size:  # more at once than the buffer holds: the last ``size`` win, as one by one
-            slots, keep = slots[-size:], slice(count - size, count)
-        else:
-            keep = slice(0, count)
-        for name, values in (("obs", obs), ("next_obs", next_obs), ("action", actions), ("reward", reward),
-                             ("terminated", terminated), ("next_mask", next_mask)):
-            self.buffer[name][slots] = np.asarray(values)[keep]
-        self.position = int((self.position + count) % size)
-        self.filled = min(self.filled + count, size)
-
     def _update(self) -> float:
         c = self.config
-        index = self.rng.integers(0, self.filled, size=c.batch_size)
-        if self.by_cell:
-            obs, next_obs = (torch.from_numpy(self.vec.obs_table[self.buffer[k][index]]) for k in ("obs", "next_obs"))
-        else:
-            obs, next_obs = (torch.from_numpy(self.buffer[k][index]) for k in ("obs", "next_obs"))
-        action = torch.from_numpy(self.buffer["action"][index])
-        reward = torch.from_numpy(self.buffer["reward"][index])
-        terminated = torch.from_numpy(self.buffer["terminated"][index])
-        next_mask = self.buffer["next_mask"][index] if c.mask_stays else None
+        batch = self.sample_batch()
+        obs, next_obs, action = batch["obs"], batch["next_obs"], batch["action"]
+        reward, terminated = batch["reward"], batch["terminated"]
+        next_mask = batch["next_mask"] if c.mask_stays else None
         with torch.no_grad():
             next_features = self.q.encode(next_obs)  # both networks' input encoding, computed once
             next_action = masked(self.q.head(next_features), next_mask).argmax(dim=1, keepdim=True)  # online chooses
@@ -195,17 +159,9 @@ class DDQNAgent(VectorAgent):
         mask = self.vec.action_masks() if self.config.mask_stays else None
         with torch.no_grad():
             greedy = masked(self.q(torch.from_numpy(obs)), mask).argmax(dim=1).numpy()
-        explore = self.rng.random(len(greedy)) < self.epsilon(episodes_done)
-        if mask is None:
-            random_actions = self.rng.integers(0, self.num_actions, len(greedy))
-        else:  # uniform among the allowed moves: the k-th allowed one for k drawn below their count
-            k = (self.rng.random(len(greedy)) * mask.sum(axis=1)).astype(np.int64)
-            random_actions = np.argmax(np.cumsum(mask, axis=1) > k[:, None], axis=1)
-        actions = np.where(explore, random_actions, greedy)
+        actions = self.explore(greedy, mask, episodes_done)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
-        if self.by_cell:
-            obs, next_obs = self.vec.stepped_cells
-        self._store(obs, actions, reward * self.scale, next_obs, terminated, self.vec.next_masks)
+        self.store_step(obs, actions, reward, next_obs, terminated)
         if self.filled >= self.config.learning_starts:
             for _ in range(self.config.updates_per_step):
                 self._update()
@@ -213,16 +169,13 @@ class DDQNAgent(VectorAgent):
 
     def state_dict(self) -> dict:
         return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
-                "optimizer": self.optimizer.state_dict(),
-                "buffer": {k: torch.from_numpy(v.copy()) for k, v in self.buffer.items()}, "position": self.position,
-                "filled": self.filled, "gradient_steps": self.gradient_steps, **self.random_state()}
+                "optimizer": self.optimizer.state_dict(), **self.buffer_state(), **self.random_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.q.load_state_dict(state["q"])
         self.q_target.load_state_dict(state["q_target"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.buffer = {k: np.asarray(v.numpy()) for k, v in state["buffer"].items()}
-        self.position, self.filled, self.gradient_steps = state["position"], state["filled"], state["gradient_steps"]
+        self.load_buffer_state(state)
         self.load_random_state(state)
 
 

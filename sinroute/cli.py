@@ -469,8 +469,8 @@ def cmd_train(args) -> int:
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
-        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "start", "goal", "seed", "out", "force",
-                       *WEIGHT_FLAGS),
+        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "critic", "start", "goal", "seed", "out",
+                       "force", *WEIGHT_FLAGS),
                 "--resume continues a run with the settings it was started with (only --episodes may grow)")
         run = Path(args.resume)
         if not run.is_dir():
@@ -495,12 +495,19 @@ def cmd_train(args) -> int:
         if args.preset == "paper" and algo != "ac":
             raise InputError("the paper states hyperparameters for its actor-critic only (gamma, learning rates, "
                              "network); use --preset paper with --algo ac, or leave --preset out", key="--preset")
+        if args.critic and algo != "ac":
+            raise InputError("--critic chooses the actor-critic's critic; use it with --algo ac", key="--critic")
+        if args.critic == "replay" and args.preset == "paper":
+            raise InputError("the paper's actor-critic has the online critic; use --critic replay without "
+                             "--preset paper", key="--critic")
         module, config_cls = modules[algo]
         env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
                         reward=args.reward or "cost", goal_bonus=args.goal_bonus or 0.0,
                         weights=graph.weights.to_dict())
         seed = args.seed or 0
         config = config_cls.paper(env=env, seed=seed) if args.preset == "paper" else config_cls(env=env, seed=seed)
+        if args.critic:
+            config = replace(config, critic=args.critic)
         if args.episodes is not None:
             config = replace(config, episodes=args.episodes)
         run = Path(args.out)
@@ -855,6 +862,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--goal-bonus", type=_float_range(-1e9, 1e9), help="paper reward where d + rho = 0 (default 0)")
     p.add_argument("--preset", choices=["default", "paper"],
                    help="paper: the paper's hyperparameters taken literally (actor-critic only; see planner/ac.py)")
+    p.add_argument("--critic", choices=["online", "replay"],
+                   help="the actor-critic's critic: online (the paper's, the default on one altitude) or replay "
+                        "(from a replay buffer, the default on a layered map; see planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
     p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),

@@ -57,10 +57,15 @@ PAPER_TABLE_II = {"AC (paper)": (2.626, 7, 5.7), "DDQN (paper)": (2.220, 7, 5.6)
 PAPER_GOAL_BONUS = 100.0
 #: Roll-out limit of value iteration's policy [moves] (the environment's episode limit).
 VI_MAX_STEPS = 400
-#: Training episodes of the actor-critic in 3D: its map-adaptive default is 8,000
-#: (:data:`planner.ac.MAP_DEFAULTS`), more than the demo's two minutes leave it. Every other
-#: training, in 3D included, takes its defaults from the map (:meth:`planner.learning.VectorAgent.adapt`).
+#: Training episodes of the actor-critic in 3D, with the online critic (:data:`AC_3D_OVERRIDES`):
+#: on a layered map its default is the critic from replay, 6,000 episodes (:data:`planner.ac.MAP_DEFAULTS`),
+#: about 100 s, and the online critic's 8,000, both more than the demo's two minutes leave it.
+#: Every other training, in 3D included, takes its defaults from the map
+#: (:meth:`planner.learning.VectorAgent.adapt`).
 AC_3D_EPISODES = 5000
+AC_3D_OVERRIDES = (("critic", "online"),)
+AC_3D_NOTE = (" It trains with the online critic, cut short for the demo; the layered map's default, the critic "
+              "from replay, reached B within 5 % in 10 of 10 seeds in about 100 s each (README, \"Learned planners\").")
 #: The order the demo's trainings start in on the two workers, so that both finish together.
 #: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 71.6 s, double DQN
 #: 34.6 s, actor-critic 30.3 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's
@@ -305,7 +310,7 @@ def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Pat
     channels, channels_3d = str(channels_file.resolve()), str(layered_file.resolve())
     tasks = {
         "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes or AC_3D_EPISODES,
-                              start_3d, goal_3d),
+                              start_3d, goal_3d, overrides=AC_3D_OVERRIDES),
         "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d),
         "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
         "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
@@ -384,7 +389,8 @@ def _report(scenario, realistic, city, channel_map, layered, start, goal, table:
             lines += [f"`{key}/` ({AGENT_NAMES[evaluation['algo']]}): {evaluation['episodes']} episodes in "
                       f"{evaluation['train_seconds']:.0f} s (seed {evaluation['seed']}); the greedy policy reaches B: "
                       f"{m['reached']}{' (only with the loop guard)' if _needs_guard(evaluation) else ''}, "
-                      f"cost gap to the exact optimum {gap}.", "",
+                      f"cost gap to the exact optimum {gap}."
+                      + (AC_3D_NOTE if key == "ac_3d" else ""), "",
                       f"![{key} learning curve]({key}/learning_curve.png)", ""]
     else:
         lines += ["The agents were not trained in this run (`--no-train`).", ""]

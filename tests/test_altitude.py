@@ -368,12 +368,14 @@ def test_learners_and_comparisons_run_on_layered_maps(tmp_path, capsys):
     m = layered_map(rng.uniform(-95, -60, (2, 3, 4, 5)))
     other = layered_map(m.rx_power_dbm + rng.normal(0, 2, m.rx_power_dbm.shape))
     a, b = m.save(tmp_path / "a.npz"), other.save(tmp_path / "b.npz")
-    for algo in ("ac", "ddqn"):
+    for algo, flags, critic in (("ac", [], "replay"), ("ac", ["--critic", "online"], "online"), ("ddqn", [], None)):
+        run = tmp_path / f"{algo}{critic or ''}"
         assert main(["train", str(a), "--algo", algo, "--start", "0,3,2", "--goal", "4,0,0", "--episodes", "30",
-                     "--out", str(tmp_path / algo)]) == 0
+                     *flags, "--out", str(run)]) == 0
         summary = json.loads(capsys.readouterr().out)
         assert summary["episodes"] == 30
-        assert main(["plan", str(a), "--method", "policy", "--policy", str(tmp_path / algo)]) == 0
+        assert json.loads((run / "config.json").read_text()).get("critic") == critic  # replay: the layered default
+        assert main(["plan", str(a), "--method", "policy", "--policy", str(run)]) == 0
         plan = json.loads(capsys.readouterr().out)
         assert len(plan["path"][0]) == 3 and plan["start"] == [0, 3, 2]
     config = GeneraliseConfig(agent=DDQNConfig(episodes=60, episode_steps=20, num_envs=4, learning_starts=50))

@@ -118,19 +118,28 @@ def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module,
     make_channel_map(np.random.default_rng(5).uniform(-100, -60, size=(2, 3, 4, 5)), z_m=altitudes,
                      altitude_m=altitudes).save(layered_path)
     layered_env = EnvConfig(channel_map=str(layered_path), start=(0, 3, 2), goal=(4, 0, 2))
-    names = sorted(module.MAP_DEFAULTS)
+
+    def expected(layered):  # the actor-critic's other defaults follow the critic the map chose
+        chosen = {n: v[layered] for n, v in module.MAP_DEFAULTS.items()}
+        if module is ac:
+            chosen.update({n: v[layered] for n, v in ac.CRITIC_DEFAULTS[chosen["critic"]].items()})
+        return chosen
+
+    names = sorted(expected(1))
     assert all(getattr(config_cls(), name) is None for name in names)
     for env, layered in ((_env_config(small_map), 0), (layered_env, 1)):
         agent = agent_cls(config_cls(env=env, seed=0))
-        assert {n: getattr(agent.config, n) for n in names} == {n: v[layered] for n, v in module.MAP_DEFAULTS.items()}
+        assert {n: getattr(agent.config, n) for n in names} == expected(layered)
         assert agent.vec.curriculum == agent.config.curriculum
-    assert module.MAP_DEFAULTS["curriculum"][1] > 0 and module.MAP_DEFAULTS["episodes"][1] > 0
+        assert agent.vec.num_envs == agent.config.num_envs
+        assert agent.vec.env.exploring_starts == agent.config.exploring_starts
+    assert expected(1)["curriculum"] > 0 and expected(1)["episodes"] > 0
     given = agent_cls(config_cls(env=layered_env, seed=0, episodes=7, curriculum=0.25))
     assert (given.config.episodes, given.config.curriculum, given.vec.curriculum) == (7, 0.25, 0.25)
     run = tmp_path / "run"
     module.train(config_cls(env=layered_env, seed=0, episodes=3, episode_steps=5, eval_every=1), run, progress=False)
     saved = json.loads((run / "config.json").read_text())
-    assert saved["episodes"] == 3 and all(saved[n] == v[1] for n, v in module.MAP_DEFAULTS.items() if n != "episodes")
+    assert saved["episodes"] == 3 and all(saved[n] == v for n, v in expected(1).items() if n != "episodes")
     _, read_back = read_run_config(run, {module.__name__.split(".")[-1]: config_cls})
     assert agent_cls(read_back).config == read_back
     with pytest.raises(InputError, match="episodes"):
@@ -189,15 +198,19 @@ def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, s
     assert act(obs) == expected
     assert len(greedy_rollout(uav, act, 50)) >= 2
     torch.save({"run_format": 2, "algo": "ddqn"}, run / "policy.pt")
-    with pytest.raises(InputError, match="format 3, 4 or 5"):
+    with pytest.raises(InputError, match="format 3, 4, 5 or 6"):
         load_policy(run)
 
 
-@pytest.mark.parametrize("module, config_cls, agent_cls", [(ac, ac.ACConfig, ac.ACAgent),
-                                                           (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent)])
-def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls):
+@pytest.mark.parametrize("module, config_cls, agent_cls, extra", [
+    (ac, ac.ACConfig, ac.ACAgent, {}), (ac, ac.ACConfig, ac.ACAgent, {"critic": "replay", "learning_starts": 200}),
+    (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent, {"learning_starts": 200})], ids=["ac", "ac-replay", "ddqn"])
+def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls,
+                                                         extra):
+    """Two runs of one seed are the same to the bit, and so is a run interrupted and resumed
+    (the replay critic's buffer and step count travel in the checkpoint)."""
     config = config_cls(env=_env_config(small_map), seed=3, episodes=80, episode_steps=40, checkpoint_every=30,
-                        eval_every=20, **({"learning_starts": 200} if module is ddqn else {}))
+                        eval_every=20, **extra)
     module.train(config, tmp_path / "a", progress=False)
     module.train(config, tmp_path / "b", progress=False)
     reference = (tmp_path / "a" / "metrics.csv").read_text()
@@ -270,7 +283,7 @@ def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small
     evaluation = ac.train(config, tmp_path / "run", progress=False)
     flights = evaluation["greedy_flights"]
     episodes = [f["episode"] for f in flights]
-    _check_flight_episodes(episodes, 20, 120, config.num_envs)
+    _check_flight_episodes(episodes, 20, 120, agents[0].config.num_envs)  # None in config: from the map
     assert [f["return"] for f in flights] == returns and [f["reached"] for f in flights] == reaches
     assert evaluation["policy_episode"] == episodes[3] and evaluation["last_policy"]["episode"] == 120
     saved = safe_torch_load(tmp_path / "run" / "policy.pt", "policy", learning.POLICY_FORMATS)["state_dict"]
@@ -286,7 +299,8 @@ def test_select_policy_last_keeps_the_last_network(tmp_path, small_map):
                          select_policy="last")
     evaluation = ac.train(config, tmp_path / "run", progress=False)
     flights = evaluation["greedy_flights"]
-    _check_flight_episodes([f["episode"] for f in flights], 25, 75, config.num_envs)
+    _check_flight_episodes([f["episode"] for f in flights], 25, 75,
+                           json.loads((tmp_path / "run" / "config.json").read_text())["num_envs"])
     assert evaluation["policy_episode"] == 75
     env = UavGridEnv(small_map, start=(0, 4), goal=(5, 0))
     assert greedy_return(env, [tuple(c) for c in evaluation["path"]]) == pytest.approx(flights[-1]["return"])
@@ -361,6 +375,66 @@ def test_double_q_target_uses_online_choice_and_target_score(small_map):
     finally:
         ddqn.F.smooth_l1_loss = original
     torch.testing.assert_close(captured["target"], expected[index])
+
+
+def test_the_replay_critic_takes_the_double_q_target_and_the_actor_follows_its_advantages(small_map, monkeypatch):
+    """critic="replay": the moves flown are stored (allowed ones only), the critic's target is the
+    double-Q estimate on a batch from the buffer, and the actor, updated on the batch's states
+    towards the critic's advantages over every move, comes to choose the critic's best move there."""
+    with pytest.raises(InputError, match="actor_signal"):
+        ac.ACConfig(critic="replay", actor_signal="td")
+    with pytest.raises(InputError, match="target_update"):
+        ac.ACConfig(critic="replay", target_update="paper")
+    assert ac.ACConfig.paper().critic == "online"
+    config = ac.ACConfig(env=_env_config(small_map), seed=0, critic="replay", batch_size=32, learning_starts=32,
+                         critic_learning_rate=1e-9, actor_learning_rate=0.01, entropy_coef=0.0, entropy_coef_end=0.0,
+                         episodes=1000)
+    agent = ac.ACAgent(config)
+    assert agent.replay and agent.by_cell and agent.config.bootstrap == "greedy" and agent.config.num_envs == 8
+    with torch.no_grad():
+        agent.critic[-1].weight.mul_(50.0)  # advantages of a few units, as the scaled rewards give
+        agent.critic_target.load_state_dict(agent.critic.state_dict())
+        for p in agent.critic_target.parameters():
+            p.mul_(1.5)  # make the two critics differ
+    captured = {}
+    sample = agent.sample_batch
+
+    def recording(**kwargs):
+        captured["batch"] = sample(**kwargs)
+        return captured["batch"]
+
+    original = torch.nn.functional.smooth_l1_loss
+
+    def spy(value, target):
+        b = captured["batch"]
+        with torch.no_grad():
+            choice = agent.critic(b["next_obs"]).masked_fill(~torch.from_numpy(b["next_mask"]), -torch.inf).argmax(1)
+            best = agent.critic_target(b["next_obs"]).gather(1, choice[:, None]).squeeze(1)
+            captured["expected"] = b["reward"] + 0.99 * (1.0 - b["terminated"]) * best
+        captured["target"] = target
+        return original(value, target)
+
+    monkeypatch.setattr(agent, "sample_batch", recording)
+    monkeypatch.setattr(ac.F, "smooth_l1_loss", spy)
+    for _ in range(4):  # 8 copies: 32 transitions, then the first update
+        agent.step(0)
+    assert agent.filled == 32 and agent.gradient_steps == 1
+    torch.testing.assert_close(captured["target"], captured["expected"])
+    filled = slice(0, agent.filled)
+    assert agent.vec.valid[agent.buffer["obs"][filled], agent.buffer["action"][filled]].all()
+    for _ in range(400):
+        agent.step(0)
+    assert agent.gradient_steps == 401
+    states = np.unique(agent.buffer["obs"][: agent.filled])
+    with torch.no_grad():
+        x = torch.from_numpy(agent.vec.obs_table[states])
+        allowed = torch.from_numpy(agent.vec.valid[states])
+        q = agent.critic(x).masked_fill(~allowed, -torch.inf)
+        pi = agent.actor(x).masked_fill(~allowed, -torch.inf)
+        top2 = q.topk(2, dim=1).values
+        clear = (top2[:, 0] - top2[:, 1]) > 0.5  # states where one move is clearly best
+    assert clear.sum() >= 5
+    assert (pi.argmax(1) == q.argmax(1))[clear].float().mean() >= 0.9
 
 
 def test_value_iteration_shows_what_the_papers_reward_asks_for(small_map, tmp_path):
