@@ -69,8 +69,9 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, ReplayMemory, VectorAgent,
-                       check_choices, check_fields, check_hidden, is_rough, masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, REPLAY_RANGES, SELECT_POLICIES, EnvConfig, FusedAdam, ReplayMemory,
+                       ReplaySettings, VectorAgent, check_choices, check_fields, check_hidden, is_rough, masked, mlp,
+                       run_training)
 
 TARGET_UPDATES = ("tau", "paper")
 #: How the critic learns: ``online``, from each step's transitions (the paper's); ``replay``, from
@@ -91,9 +92,7 @@ AC_RANGES = {
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
     "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float_or_none", 0.0, 1.0),
     "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
-    "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
-    "target_update_interval": ("int", 1, 10**9), "epsilon_start": ("float", 0.0, 1.0),
-    "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open_or_none", 0.0, 1.0),
+    **REPLAY_RANGES,
 }
 
 
@@ -122,7 +121,7 @@ CRITIC_DEFAULTS = {
 
 
 @dataclass
-class ACConfig:
+class ACConfig(ReplaySettings):
     """Hyperparameters of a double actor-critic run; every field is saved with the run.
 
     ``critic`` left None is decided by the map (:data:`MAP_DEFAULTS`); ``episodes``,
@@ -164,12 +163,9 @@ class ACConfig:
     start every ``eval_every`` episodes and policy.pt keeps the one of highest return (``best``)
     or the last (``last``; :func:`planner.learning.run_training`);
     critic : ``online`` (the paper's) or ``replay`` (:data:`CRITICS`, the module docstring);
-    with ``replay`` only: buffer_size : replay capacity [transitions]; batch_size : transitions
-    per update (one update per step); learning_starts : transitions collected before the first
-    update; target_update_interval : gradient steps between copies of the critic into its
-    target (``target_update`` and ``tau`` are the online critic's); epsilon_start, epsilon_end,
-    exploration_fraction : the share of moves replaced by random allowed ones, decaying linearly
-    over that fraction of the episodes. The online critic's actor_signal and normalize_signal do
+    with ``replay`` only, :class:`planner.learning.ReplaySettings` (one update per step; the
+    critic's target is copied every ``target_update_interval`` gradient steps: ``target_update``
+    and ``tau`` are the online critic's). The online critic's actor_signal and normalize_signal do
     not apply: the actor follows the critic's advantages over every move.
     """
 
@@ -199,13 +195,6 @@ class ACConfig:
     eval_every: int = 100
     select_policy: str = "best"
     critic: str | None = None
-    buffer_size: int = 50_000
-    batch_size: int = 128
-    learning_starts: int = 1_000
-    target_update_interval: int = 250
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.02
-    exploration_fraction: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):

@@ -21,18 +21,16 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, ReplayMemory, VectorAgent,
-                       check_choices, check_fields, check_hidden, masked, mlp, run_training)
+from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, REPLAY_RANGES, ReplayMemory,
+                       ReplaySettings, VectorAgent, check_choices, check_fields, check_hidden, masked, mlp,
+                       run_training)
 
 #: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
 DDQN_RANGES = {
     "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
     "num_envs": ("int", 1, 4096), "gamma": ("open", 0.0, 0.9999), "learning_rate": ("open", 0.0, 1.0),
-    "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
-    "updates_per_step": ("int", 1, 100), "target_update_interval": ("int", 1, 10**9),
-    "epsilon_start": ("float", 0.0, 1.0), "epsilon_end": ("float", 0.0, 1.0),
-    "exploration_fraction": ("open_or_none", 0.0, 1.0),
+    "updates_per_step": ("int", 1, 100), **REPLAY_RANGES,
     "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
     "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES),
     "curriculum": ("float_or_none", 0.0, 1.0),
@@ -52,7 +50,7 @@ MAP_DEFAULTS = {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "exploration
 
 
 @dataclass
-class DDQNConfig:
+class DDQNConfig(ReplaySettings):
     """Hyperparameters of a double-DQN run; every field is saved with the run.
 
     ``episodes``, ``exploration_fraction`` and ``curriculum`` left None are decided by the map
@@ -62,11 +60,8 @@ class DDQNConfig:
     episode_steps : truncation of training episodes (None: from the map,
     :func:`planner.learning.auto_episode_steps`; the greedy evaluation uses the env's);
     num_envs : environment copies stepped together; gamma : discount; learning_rate : Adam;
-    buffer_size : replay capacity [transitions]; batch_size : transitions per update;
-    learning_starts : transitions collected before the first update; updates_per_step :
-    gradient steps per vector step; target_update_interval : gradient steps between hard
-    copies of the online network into the target; epsilon_start, epsilon_end,
-    exploration_fraction : epsilon decays linearly over that fraction of the episodes;
+    the replay buffer's and epsilon's settings (:class:`planner.learning.ReplaySettings`);
+    updates_per_step : gradient steps per vector step;
     exploring_starts : share of training episodes that begin in a random cell (the greedy
     policy is always evaluated from the start); hidden : hidden layer widths; fourier : frequencies of the
     input encoding, the env's ``observation="fourier"`` (0: the env's observation as it is); reward_scale : factor on rewards (None: 1 / time of a move);
@@ -86,14 +81,7 @@ class DDQNConfig:
     num_envs: int = 8
     gamma: float = 0.99
     learning_rate: float = 1e-3
-    buffer_size: int = 50_000
-    batch_size: int = 128
-    learning_starts: int = 1_000
     updates_per_step: int = 1
-    target_update_interval: int = 250
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.02
-    exploration_fraction: float | None = None
     exploring_starts: float = 0.75
     hidden: tuple[int, ...] = (64, 64, 64)
     fourier: int = 8

@@ -475,6 +475,36 @@ class VectorAgent:
         torch.set_rng_state(state["torch_rng"])
 
 
+@dataclass
+class ReplaySettings:
+    """The fields of a config whose agent learns from replay (:class:`ReplayMemory`): the double
+    DQN's and the actor-critic's with ``critic="replay"``.
+
+    buffer_size : replay capacity [transitions]; batch_size : transitions per update;
+    learning_starts : transitions collected before the first update; target_update_interval :
+    gradient steps between hard copies of the learning network into its target; epsilon_start,
+    epsilon_end, exploration_fraction : the share of moves replaced by uniformly random allowed
+    ones decays linearly from ``epsilon_start`` to ``epsilon_end`` over that fraction of the
+    episodes (None: from the map).
+    """
+
+    buffer_size: int = 50_000
+    batch_size: int = 128
+    learning_starts: int = 1_000
+    target_update_interval: int = 250
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.02
+    exploration_fraction: float | None = None
+
+
+#: Allowed values of :class:`ReplaySettings` (see :func:`check_fields`).
+REPLAY_RANGES = {
+    "buffer_size": ("int", 1, 10_000_000), "batch_size": ("int", 1, 65_536), "learning_starts": ("int", 0, 10**9),
+    "target_update_interval": ("int", 1, 10**9), "epsilon_start": ("float", 0.0, 1.0),
+    "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open_or_none", 0.0, 1.0),
+}
+
+
 class ReplayMemory:
     """A ring buffer of transitions and epsilon-greedy moves, as the double DQN uses them and the
     actor-critic with ``critic="replay"``: a mixin of :class:`VectorAgent` (its ``rng``, ``vec``,
