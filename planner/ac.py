@@ -144,7 +144,7 @@ class ACConfig(ReplaySettings):
     onto hovering before it has found the goal; with the online critic annealed to 0 instead of
     0.01, or with 75 % exploring starts instead of 90 %, 1 seed in 10 on the default map with
     reflections ended pressed against the grid's edge; with the critic from replay, ending at
-    0.01 instead of 0.001 left 4 of 10 layered seeds 3-5 % above the optimum, and those 4 within
+    0.01 instead of 0.001 left 5 of 10 layered seeds 2.3-4.8 % above the optimum, all five within
     0.5 % at 0.001); exploring_starts : share of training episodes that begin in a random cell
     (the replay critic's 0.75, the double DQN's: at 0.9 one of two layered seeds tried ended 10.6 %
     above the optimum); hidden : hidden layer widths (the paper's 3 x 64); fourier :
