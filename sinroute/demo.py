@@ -65,7 +65,8 @@ VI_MAX_STEPS = 400
 AC_3D_EPISODES = 5000
 AC_3D_OVERRIDES = (("critic", "online"),)
 AC_3D_NOTE = (" It trains with the online critic, cut short for the demo; the layered map's default, the critic "
-              "from replay, reached B within 5 % in 10 of 10 seeds in about 100 s each (README, \"Learned planners\").")
+              "from replay, reached B in 10 of 10 seeds, the worst 2.55 % above the optimum, in about 106 s each (README, "
+              "\"Learned planners\").")
 #: The order the demo's trainings start in on the two workers, so that both finish together.
 #: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 71.6 s, double DQN
 #: 34.6 s, actor-critic 30.3 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's
