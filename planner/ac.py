@@ -97,7 +97,9 @@ AC_RANGES = {
 
 
 #: What ``critic`` left None becomes: (on one altitude, on a layered map). The online critic,
-#: the paper's, on one altitude. On the layered map (2,800 cells) it never learned to give up
+#: the paper's, on one altitude (from replay, 10 seeds each: Monaco within 1.5 %, but on the
+#: default map one seed never found B and on LA at every 4th receiver the median was 4.65 %,
+#: where the online critic meets the targets). On the layered map (2,800 cells) it never learned to give up
 #: height (10 seeds: 9 reach B, median 14.9 %, worst 565 %); the critic from replay reached B in
 #: 10 of 10, median 0.28 %, worst 2.55 %, 106 s median (README, "Learned planners").
 MAP_DEFAULTS = {"critic": ("online", "replay")}
