@@ -112,10 +112,11 @@ MAP_DEFAULTS = {"critic": ("online", "replay")}
 #: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), 3,000 episodes
 #: on one altitude with epsilon decaying over half, 6,000 on a layered map with the curriculum
 #: over 70 % and epsilon decaying over 30 %; the double-Q bootstrap and the double DQN's rate.
+#: The online critic has no epsilon: its ``exploration_fraction`` stays None (null in config.json).
 CRITIC_DEFAULTS = {
     "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
-               "critic_learning_rate": (0.003, 0.003), "exploration_fraction": (0.5, 0.3), "num_envs": (16, 16),
-               "exploring_starts": (0.9, 0.9), "entropy_coef_end": (0.01, 0.01)},
+               "critic_learning_rate": (0.003, 0.003), "num_envs": (16, 16), "exploring_starts": (0.9, 0.9),
+               "entropy_coef_end": (0.01, 0.01)},
     "replay": {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
                "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (8, 8),
                "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001)},
@@ -257,10 +258,8 @@ class ACAgent(ReplayMemory, VectorAgent):
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
         config = super().adapt(config, env)  # the critic
-        layered = bool(env.graph.layered)
-        config = replace(config, **{name: values[layered] for name, values in CRITIC_DEFAULTS[config.critic].items()
-                                    if getattr(config, name) is None})
-        config.__post_init__()  # what the critic chosen by the map allows
+        # (replace checks the config again: what the critic chosen by the map allows)
+        config = self.left_to_map(config, CRITIC_DEFAULTS[config.critic], env)
         if config.max_grad_norm == "auto":
             return replace(config, max_grad_norm=1.0 if is_rough(env.graph) else None)
         return config
@@ -325,13 +324,23 @@ class ACAgent(ReplayMemory, VectorAgent):
                 if c.normalize_signal:
                     signal = (signal - signal.mean()) / (signal.std() + 1e-8)
         actor_loss = -(signal * log_pi.gather(1, action_t[:, None]).squeeze(1)).mean()
-        progress = min(1.0, episodes_done / max(1, c.episodes))
-        entropy_coef = c.entropy_coef + progress * (c.entropy_coef_end - c.entropy_coef)
-        actor_loss = actor_loss - entropy_coef * entropy.mean()
+        actor_loss = actor_loss - self._entropy_coef(episodes_done) * entropy.mean()
+        self._descend(critic_loss, actor_loss)
+        self._soft_update()
+        return finished
 
-        # one backward pass for both losses: the critic's loss does not depend on the actor's
-        # parameters nor the actor's (through the detached signal) on the critic's, so each
-        # network gets exactly the gradient of its own loss
+    def _entropy_coef(self, episodes_done: int) -> float:
+        """The entropy bonus's weight, annealed linearly from ``entropy_coef`` to ``entropy_coef_end``."""
+        c = self.config
+        progress = min(1.0, episodes_done / max(1, c.episodes))
+        return c.entropy_coef + progress * (c.entropy_coef_end - c.entropy_coef)
+
+    def _descend(self, critic_loss: torch.Tensor, actor_loss: torch.Tensor) -> None:
+        """One Adam step of each network on its own loss (clipped to ``max_grad_norm``). One
+        backward pass serves both: the critic's loss does not depend on the actor's parameters nor
+        the actor's (through its detached signal) on the critic's, so each network gets exactly
+        the gradient of its own loss."""
+        c = self.config
         self.critic_optimizer.zero_grad()
         self.actor_optimizer.zero_grad()
         (critic_loss + actor_loss).backward()
@@ -339,8 +348,6 @@ class ACAgent(ReplayMemory, VectorAgent):
             if c.max_grad_norm is not None:
                 torch.nn.utils.clip_grad_norm_(network.parameters(), c.max_grad_norm, foreach=True)
             optimizer.step()
-        self._soft_update()
-        return finished
 
     def _replay_step(self, episodes_done: int) -> list[dict]:
         """One step of every copy (the actor's draws, some replaced by random moves), stored;
@@ -373,16 +380,8 @@ class ACAgent(ReplayMemory, VectorAgent):
             if batch_mask is not None:
                 advantage = torch.where(torch.from_numpy(batch_mask), advantage, torch.zeros_like(advantage))
         entropy = -(pi * log_pi).sum(dim=1)
-        progress = min(1.0, episodes_done / max(1, c.episodes))
-        entropy_coef = c.entropy_coef + progress * (c.entropy_coef_end - c.entropy_coef)
-        actor_loss = -(pi * advantage).sum(dim=1).mean() - entropy_coef * entropy.mean()
-        self.critic_optimizer.zero_grad()
-        self.actor_optimizer.zero_grad()
-        (critic_loss + actor_loss).backward()  # each network gets its own loss's gradient (see step)
-        for network, optimizer in ((self.critic, self.critic_optimizer), (self.actor, self.actor_optimizer)):
-            if c.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(network.parameters(), c.max_grad_norm, foreach=True)
-            optimizer.step()
+        actor_loss = -(pi * advantage).sum(dim=1).mean() - self._entropy_coef(episodes_done) * entropy.mean()
+        self._descend(critic_loss, actor_loss)
         self.gradient_steps += 1
         if self.gradient_steps % c.target_update_interval == 0:
             self.critic_target.load_state_dict(self.critic.state_dict())

@@ -463,8 +463,14 @@ class VectorAgent:
     def adapt(self, config, env: UavGridEnv):
         """``config`` with the settings left to the map (None) decided from ``MAP_DEFAULTS``, by
         whether the map has several altitudes (:attr:`planner.graph.GridGraph.layered`)."""
+        return self.left_to_map(config, self.MAP_DEFAULTS, env)
+
+    @staticmethod
+    def left_to_map(config, defaults: dict, env: UavGridEnv):
+        """``config`` with each field of ``defaults`` ({field: (on one altitude, on a layered map)})
+        that is None set to its value for ``env``'s map."""
         layered = bool(env.graph.layered)
-        return replace(config, **{name: values[layered] for name, values in self.MAP_DEFAULTS.items()
+        return replace(config, **{name: values[layered] for name, values in defaults.items()
                                   if getattr(config, name) is None})
 
     def random_state(self) -> dict:
@@ -586,7 +592,8 @@ class ReplayMemory:
         return np.where(explore, random_actions, actions)
 
     def store_step(self, obs, actions, reward, next_obs, terminated, mask=None) -> None:
-        """Store the transitions of one step of ``vec`` (its cells when ``by_cell``)."""
+        """Store the transitions of one step of ``vec`` (its cells when ``by_cell``), with the env's
+        rewards multiplied by the run's reward scale (``self.scale``: what the networks learn)."""
         if self.by_cell:
             obs, next_obs = self.vec.stepped_cells
         self._store(obs, actions, reward * self.scale, next_obs, terminated, self.vec.next_masks, mask)

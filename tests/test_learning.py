@@ -129,7 +129,9 @@ def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module,
     assert all(getattr(config_cls(), name) is None for name in names)
     for env, layered in ((_env_config(small_map), 0), (layered_env, 1)):
         agent = agent_cls(config_cls(env=env, seed=0))
-        assert {n: getattr(agent.config, n) for n in names} == expected(layered)
+        assert {n: getattr(agent.config, n) for n in expected(layered)} == expected(layered)
+        assert set(names) - set(expected(layered)) <= {"exploration_fraction"}  # the online critic has no epsilon
+        assert all(getattr(agent.config, n) is None for n in set(names) - set(expected(layered)))
         assert agent.vec.curriculum == agent.config.curriculum
         assert agent.vec.num_envs == agent.config.num_envs
         assert agent.vec.env.exploring_starts == agent.config.exploring_starts
