@@ -69,19 +69,31 @@ LIBRARIES = ("numpy", "trimesh", "shapely", "pyproj", "osmium", "mapbox-earcut")
 
 
 @functools.cache
-def _code_digest(extra: tuple[Path, ...] = (), libraries: tuple[str, ...] = ()) -> str:
-    """The readers' source code and the versions of the libraries they build cities with (and
-    the source files ``extra`` and versions of ``libraries`` besides)."""
+def _version(library: str) -> str:
+    """The installed version of ``library``, or "none"."""
     from importlib import metadata
 
+    try:
+        return metadata.version(library)
+    except metadata.PackageNotFoundError:
+        return "none"
+
+
+@functools.cache
+def _code_digest(extra: tuple[Path, ...] = (), libraries: tuple[str, ...] = ()) -> str:
+    """The readers' source code and the versions of the libraries they build cities with (and
+    the source files ``extra`` and versions of ``libraries`` besides: hashed after the readers'
+    digest, which is computed once a process)."""
     digest = hashlib.sha256()
-    for module in sorted(Path(__file__).parent.glob("*.py")) + list(extra):
+    if extra or libraries:
+        digest.update(_code_digest().encode())
+        modules, names = list(extra), libraries
+    else:
+        modules, names = sorted(Path(__file__).parent.glob("*.py")), LIBRARIES
+    for module in modules:
         _hash_file(digest, module)
-    for library in LIBRARIES + libraries:
-        try:
-            digest.update(f"{library}={metadata.version(library)}".encode())
-        except metadata.PackageNotFoundError:
-            digest.update(f"{library}=none".encode())
+    for library in names:
+        digest.update(f"{library}={_version(library)}".encode())
     return digest.hexdigest()
 
 

@@ -150,6 +150,112 @@ def occluded(city: City, origins: np.ndarray, directions: np.ndarray, distance_m
     return blocked
 
 
+_UNIT_ZERO = 1e-13  # trimesh.util.TOL_ZERO (float64 resolution x 100): rows shorter than it are not unitized
+
+
+@_compile(inline="always")
+def _unit(dx, dy, dz):
+    """(dx, dy, dz) unitized as ``trimesh.util.unitize`` does (squares summed in order, times the reciprocal)."""
+    norm = np.sqrt(dx * dx + dy * dy + dz * dz)
+    scale = 1.0 / norm if norm > _UNIT_ZERO else norm
+    return dx * scale, dy * scale, dz * scale
+
+
+@_compile()
+def _embree_rays(origins, directions, shift, scale):
+    """The float32 rays trimesh's Embree wrapper queries: origins shifted and scaled into the
+    scene's frame, directions unitized; (n, 3) each."""
+    n = len(origins)
+    o32 = np.empty((n, 3), dtype=np.float32)
+    d32 = np.empty((n, 3), dtype=np.float32)
+    for i in range(n):
+        for j in range(3):
+            o32[i, j] = (origins[i, j] - shift[j]) * scale
+        ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
+        d32[i, 0], d32[i, 1], d32[i, 2] = ux, uy, uz
+    return o32, d32
+
+
+@_compile()
+def _bounce(tri, origins, directions, last, face_normals, first_vertex, group_of_triangle, reflective, normal,
+            tolerance):
+    """One bounce of the candidate rays, from the triangles ``tri`` (n,) Embree found first (-1: none):
+    the rays that hit a reflecting planar face, not within 1e-5 of parallel to its triangle (as
+    trimesh drops them), and not the face ``last[i]`` the ray left; their (ray index (m,), face (m,),
+    next origins (m, 3), next directions (m, 3)): the hit point (the ray's crossing of the
+    triangle's plane), ``tolerance`` along the mirrored direction."""
+    n = len(tri)
+    keep = np.empty(n, dtype=np.int64)
+    group = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        t = tri[i]
+        if t < 0:
+            continue
+        g = group_of_triangle[t]
+        if g < 0 or not reflective[g] or g == last[i]:
+            continue
+        ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
+        along = ux * face_normals[t, 0] + uy * face_normals[t, 1] + uz * face_normals[t, 2]
+        if abs(along) <= 1e-5:
+            continue
+        keep[m], group[m] = i, g
+        m += 1
+    next_origins = np.empty((m, 3))
+    next_directions = np.empty((m, 3))
+    for k in range(m):
+        i, g = keep[k], group[k]
+        t = tri[i]
+        ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
+        dx, dy, dz = directions[i, 0], directions[i, 1], directions[i, 2]
+        ux, uy, uz = _unit(dx, dy, dz)
+        fx, fy, fz = face_normals[t, 0], face_normals[t, 1], face_normals[t, 2]
+        along = ux * fx + uy * fy + uz * fz
+        distance = ((first_vertex[t, 0] - ox) * fx + (first_vertex[t, 1] - oy) * fy
+                    + (first_vertex[t, 2] - oz) * fz) / along
+        nx, ny, nz = normal[g, 0], normal[g, 1], normal[g, 2]
+        twice = 2.0 * (dx * nx + dy * ny + dz * nz)
+        rx, ry, rz = dx - twice * nx, dy - twice * ny, dz - twice * nz
+        next_directions[k, 0], next_directions[k, 1], next_directions[k, 2] = rx, ry, rz
+        next_origins[k, 0] = ux * distance + ox + tolerance * rx
+        next_origins[k, 1] = uy * distance + oy + tolerance * ry
+        next_origins[k, 2] = uz * distance + oz + tolerance * rz
+    return keep[:m], group[:m], next_origins, next_directions
+
+
+def embree_first_triangles(wrap, origins32: np.ndarray, directions32: np.ndarray) -> np.ndarray:
+    """(n,) int64: the first triangle of each ray (-1: none) on trimesh's Embree wrapper ``wrap``,
+    the rays already in the scene's float32 frame (:func:`_embree_rays`)."""
+    return np.asarray(wrap.scene.run(origins32, directions32), dtype=np.int64)
+
+
+def _shoot_embree(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray, origins: np.ndarray,
+                  directions: np.ndarray, last: np.ndarray, tolerance_m: float):
+    """One bounce of the candidate rays on Embree (:func:`_bounce`): (ray index (m,), face (m,),
+    next origins (m, 3), next directions (m, 3)) of the rays that hit a reflecting planar face
+    other than ``last[i]``, the one they left. The rays Embree is asked are trimesh's to the bit."""
+    origins, directions = np.ascontiguousarray(origins), np.ascontiguousarray(directions)
+    o32, d32 = _embree_rays(origins, directions, np.asarray(wrap.origin, dtype=np.float64), float(wrap.scale))
+    tri = embree_first_triangles(wrap, o32, d32)
+    return _bounce(tri, origins, directions, last, city.mesh.face_normals, city.mesh.triangles[:, 0],
+                   faces.group_of_triangle, reflective, faces.normal, tolerance_m)
+
+
+def _shoot_trimesh(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray, origins: np.ndarray,
+                   directions: np.ndarray, last: np.ndarray, tolerance_m: float):
+    """:func:`_shoot_embree` through trimesh's ray queries (no Embree), in numpy."""
+    ray, tri, location = _first_hits(city, origins, directions)
+    group = faces.group_of_triangle[tri]
+    keep = group >= 0
+    keep[keep] = reflective[group[keep]]
+    keep &= group != last[ray]
+    ray, group, location = ray[keep], group[keep], location[keep]
+    d = directions[ray]
+    n = faces.normal[group]
+    directions = d - 2.0 * np.einsum("ij,ij->i", d, n)[:, None] * n
+    return ray, group, location + tolerance_m * directions, directions
+
+
 def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, max_depth: int, num_rays: int,
                         reflective: np.ndarray, tolerance_m: float) -> list[np.ndarray]:
     """Candidate sequences of planar faces for one transmitter, one (m_k, k) int array per depth k.
@@ -164,24 +270,19 @@ def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, ma
         return out
     directions = fibonacci_directions(num_rays)
     origins = np.broadcast_to(np.asarray(tx_xyz_m, dtype=float), directions.shape)
+    wrap = _embree_scene(city)
+    bounce = _shoot_embree if wrap is not None else _shoot_trimesh
     sequences = np.zeros((num_rays, 0), dtype=np.int64)
+    last = np.full(num_rays, -1, dtype=np.int64)  # the face each ray left (none at the transmitter)
     for depth in range(1, max_depth + 1):
-        ray, tri, location = _first_hits(city, origins, directions)
-        group = faces.group_of_triangle[tri]
-        keep = group >= 0
-        keep[keep] = reflective[group[keep]]
-        ray, group, location = ray[keep], group[keep], location[keep]
+        ray, group, origins, directions = bounce(city, wrap, faces, reflective, origins, directions, last,
+                                                 tolerance_m)
         sequences = np.column_stack([sequences[ray], group])
         if depth > 1:
-            fresh = sequences[:, -1] != sequences[:, -2]
-            sequences, ray, group, location = sequences[fresh], ray[fresh], group[fresh], location[fresh]
             out.append(unique_rows(sequences, faces.num_faces))
-        if depth == max_depth or len(ray) == 0:
+        if len(ray) == 0:
             break
-        d = directions[ray]
-        n = faces.normal[group]
-        directions = d - 2.0 * np.einsum("ij,ij->i", d, n)[:, None] * n
-        origins = location + tolerance_m * directions
+        last = group
     while len(out) < max_depth:
         out.append(np.zeros((0, len(out) + 1), dtype=np.int64))
     return out
@@ -551,8 +652,10 @@ def warm_up() -> None:
 
     from .faces import planar_faces
 
-    faces = planar_faces(city_from_parts([(ground_plane(-10, -10, 10, 10), "concrete", -1)], []))
+    city = city_from_parts([(ground_plane(-10, -10, 10, 10), "concrete", -1)], [])
+    faces = planar_faces(city)
     image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
+    candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     from .diffraction import warm_up as warm_up_diffraction
 
     warm_up_diffraction()

@@ -90,22 +90,23 @@ class StageClock:
 
         cls.run = run
 
-    def wrap_occlusion(self, module, attribute: str) -> None:
-        """Count ``module.attribute`` (:func:`raytrace.specular.occluded`: Embree's occlusion query,
-        which goes to the Embree scene past trimesh's wrapper) as Embree's."""
+    def wrap_query(self, module, attribute: str, rays_argument: int) -> None:
+        """Count ``module.attribute``, a query that goes to the Embree scene past trimesh's wrapper
+        (:func:`raytrace.specular.occluded`, the occlusion query; :func:`raytrace.specular.embree_first_triangles`,
+        the candidate rays' first hits), as Embree's, its rays the length of argument ``rays_argument``."""
         original = getattr(module, attribute)
         clock = self
 
-        def occluded(city, origins, directions, distance_m):
+        def query(*args):
             started = time.perf_counter()
             try:
-                return original(city, origins, directions, distance_m)
+                return original(*args)
             finally:
                 where = clock.stack[-1] if clock.stack else "rest"
                 clock.embree_s[where] += time.perf_counter() - started
-                clock.embree_rays[where] += len(origins)
+                clock.embree_rays[where] += len(args[rays_argument])
 
-        setattr(module, attribute, occluded)
+        setattr(module, attribute, query)
 
 
 def _setup(scene: str, depth: int, rays: int):
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
 
     import trimesh.ray.ray_pyembree as embree
 
-    from raytrace import tracer
+    from raytrace import specular, tracer
     from raytrace.specular import warm_up
 
     warm_up()
@@ -161,12 +162,14 @@ def main(argv=None) -> int:
         saved = {name: getattr(tracer, name) for name in
                  ("candidate_sequences", "image_paths", "segments_blocked", "path_field", "occluded")}
         saved_run = embree._EmbreeWrap.run
+        saved_first = specular.embree_first_triangles
         try:
             for attribute, stage in (("candidate_sequences", "candidates"), ("image_paths", "image kernels"),
                                      ("segments_blocked", "visibility"), ("path_field", "fields")):
                 clock.wrap(tracer, attribute, stage)
             clock.wrap_embree(embree._EmbreeWrap)
-            clock.wrap_occlusion(tracer, "occluded")
+            clock.wrap_query(tracer, "occluded", 1)
+            clock.wrap_query(specular, "embree_first_triangles", 1)
             started = time.perf_counter()
             tracer.trace(city, scenario, progress=False)
             total = time.perf_counter() - started
@@ -174,6 +177,7 @@ def main(argv=None) -> int:
             for name, function in saved.items():
                 setattr(tracer, name, function)
             embree._EmbreeWrap.run = saved_run
+            specular.embree_first_triangles = saved_first
         if best is None or total < best[0]:
             best = (total, clock)
     total, clock = best

@@ -283,6 +283,33 @@ def test_first_hits_are_trimesh_hits_to_the_bit():
     assert np.array_equal(points, theirs_points[order])
 
 
+def test_compiled_bounces_are_the_numpy_bounces_to_the_bit():
+    """The candidate rays bounced in one compiled pass on Embree (`_shoot_embree`) hit the same
+    faces and leave from the same points in the same directions as through trimesh in numpy
+    (`_shoot_trimesh`), bounce after bounce, so the candidates are the same to the bit."""
+    from maps.procedural import procedural_city
+    from raytrace.specular import _embree_scene, _shoot_embree, _shoot_trimesh, fibonacci_directions
+
+    city = procedural_city("pisa-like", seed=0)
+    wrap = _embree_scene(city)
+    if wrap is None:
+        pytest.skip("Embree is not installed")
+    faces = planar_faces(city)
+    reflective = np.ones(faces.num_faces, dtype=bool)
+    reflective[::7] = False  # some faces do not reflect: their rays stop there
+    directions = fibonacci_directions(20_000)
+    ours = theirs = (np.broadcast_to([300.0, 420.0, 25.0], directions.shape), directions)
+    last = np.full(len(directions), -1, dtype=np.int64)
+    tol = _tolerance_m(city)
+    for _ in range(3):
+        a = _shoot_embree(city, wrap, faces, reflective, *ours, last, tol)
+        b = _shoot_trimesh(city, wrap, faces, reflective, *theirs, last, tol)
+        assert len(a[0]) > 200
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+        assert not np.any(a[1] == last[a[0]])  # a ray never hits again the face it left
+        ours, theirs, last = a[2:], b[2:], a[1]
+
+
 @pytest.mark.parametrize("depth", [1, 2])
 def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
     """image_paths with the receiver tree (any leaf size) finds exactly the paths of walking
