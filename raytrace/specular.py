@@ -131,25 +131,6 @@ def _embree_scene(city: City):
     return scene if scene is not None and hasattr(scene, "run") and hasattr(scene, "scale") else None
 
 
-def occluded(city: City, origins: np.ndarray, directions: np.ndarray, distance_m: np.ndarray) -> np.ndarray | None:
-    """(n,) bool: whether a face of the city lies on ray i (``directions`` unit) within
-    ``distance_m[i]`` of its origin (Embree's occlusion query: it stops at the first face found
-    and never looks past the distance), or None without Embree."""
-    wrap = _embree_scene(city)
-    if wrap is None:
-        return None
-    blocked = np.zeros(len(origins), dtype=bool)
-    live = np.flatnonzero(distance_m > 0)
-    if len(live) == 0:
-        return blocked
-    dtype = np.float32  # Embree's (trimesh builds the scene in float32, scaled and shifted)
-    scaled = ((origins[live] - wrap.origin) * wrap.scale).astype(dtype)
-    tfar = (distance_m[live] * wrap.scale).astype(dtype)
-    hit = np.asarray(wrap.scene.run(scaled, directions[live].astype(dtype), dists=tfar, query="OCCLUDED"))
-    blocked[live] = hit >= 0
-    return blocked
-
-
 _UNIT_ZERO = 1e-13  # trimesh.util.TOL_ZERO (float64 resolution x 100): rows shorter than it are not unitized
 
 
@@ -254,6 +235,53 @@ def _shoot_trimesh(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray,
     n = faces.normal[group]
     directions = d - 2.0 * np.einsum("ij,ij->i", d, n)[:, None] * n
     return ray, group, location + tolerance_m * directions, directions
+
+
+@_compile()
+def _segment_rays(start, end, eps, shift, scale):
+    """The occlusion queries of the segments ``start[i]`` -> ``end[i]`` ((n, 3) each [m]) in the
+    float32 frame of trimesh's Embree scene: from ``eps`` past the start towards the end, to
+    ``eps`` before it. (index (m,), origins (m, 3), unit directions (m, 3), lengths (m,)) of the
+    segments longer than ``2 eps``; the others cannot be blocked."""
+    n = len(start)
+    index = np.empty(n, dtype=np.int64)
+    o32 = np.empty((n, 3), dtype=np.float32)
+    d32 = np.empty((n, 3), dtype=np.float32)
+    far = np.empty(n, dtype=np.float32)
+    m = 0
+    for i in range(n):
+        dx, dy, dz = end[i, 0] - start[i, 0], end[i, 1] - start[i, 1], end[i, 2] - start[i, 2]
+        distance = np.sqrt(dx * dx + dy * dy + dz * dz)
+        reach = distance - 2.0 * eps
+        if not reach > 0.0:
+            continue
+        ux, uy, uz = dx / distance, dy / distance, dz / distance
+        index[m] = i
+        o32[m, 0] = (start[i, 0] + eps * ux - shift[0]) * scale
+        o32[m, 1] = (start[i, 1] + eps * uy - shift[1]) * scale
+        o32[m, 2] = (start[i, 2] + eps * uz - shift[2]) * scale
+        d32[m, 0], d32[m, 1], d32[m, 2] = ux, uy, uz
+        far[m] = reach * scale
+        m += 1
+    return index[:m], o32[:m], d32[:m], far[:m]
+
+
+def occluded_segments(city: City, start_m: np.ndarray, end_m: np.ndarray, eps: float) -> np.ndarray | None:
+    """(n,) bool: whether a face of the city cuts the segment from ``start_m[i]`` to ``end_m[i]``
+    ((n, 3) each [m]) more than ``eps`` from either end, or None without Embree: Embree's occlusion
+    query, which stops at the first face it finds and never looks past the segment's end, its rays
+    made in one compiled pass (:func:`_segment_rays`)."""
+    wrap = _embree_scene(city)
+    if wrap is None:
+        return None
+    start_m = np.ascontiguousarray(start_m, dtype=np.float64)
+    end_m = np.ascontiguousarray(end_m, dtype=np.float64)
+    index, o32, d32, far = _segment_rays(start_m, end_m, float(eps), np.asarray(wrap.origin, dtype=np.float64),
+                                         float(wrap.scale))
+    blocked = np.zeros(len(start_m), dtype=bool)
+    if len(index):
+        blocked[index] = np.asarray(wrap.scene.run(o32, d32, dists=far, query="OCCLUDED")) >= 0
+    return blocked
 
 
 def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, max_depth: int, num_rays: int,
@@ -656,6 +684,7 @@ def warm_up() -> None:
     faces = planar_faces(city)
     image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
+    occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
     from .diffraction import warm_up as warm_up_diffraction
 
     warm_up_diffraction()

@@ -47,7 +47,7 @@ from .specular import (
     angles_deg,
     candidate_sequences,
     image_paths,
-    occluded,
+    occluded_segments,
     path_field,
     receiver_tree,
 )
@@ -111,24 +111,24 @@ def segments_blocked(city: City, start_m: np.ndarray, end_m: np.ndarray) -> np.n
     """(n,) bool: whether a face of the city cuts the segment from ``start_m[i]`` to ``end_m[i]``
     ((n, 3) each [m]); the end points themselves (a bounce on a face) do not count."""
     start_m, end_m = np.atleast_2d(start_m).astype(float), np.atleast_2d(end_m).astype(float)
-    delta = end_m - start_m
-    distance_m = np.linalg.norm(delta, axis=1)
-    blocked = np.zeros(len(delta), dtype=bool)
-    if city.num_faces == 0 or len(delta) == 0:
+    blocked = np.zeros(len(start_m), dtype=bool)
+    if city.num_faces == 0 or len(start_m) == 0:
         return blocked
     eps = _tolerance_m(city)
-    directions = delta / np.where(distance_m > 0, distance_m, 1.0)[:, None]
-    origins = start_m + eps * directions
     # in chunks: a ray query holds about 1 kB per ray, and diffraction tests millions of segments
-    for first in range(0, len(delta), RAYS_PER_QUERY):
+    for first in range(0, len(start_m), RAYS_PER_QUERY):
         part = slice(first, first + RAYS_PER_QUERY)
-        hit = occluded(city, origins[part], directions[part], distance_m[part] - 2 * eps)
+        hit = occluded_segments(city, start_m[part], end_m[part], eps)
         if hit is not None:  # Embree: an occlusion query up to the end of the segment
             blocked[part] = hit
             continue
-        index_ray, _, locations = _first_hits(city, origins[part], directions[part])
-        hit_m = np.linalg.norm(locations - origins[part][index_ray], axis=1)
-        blocked[first + index_ray] = hit_m < distance_m[part][index_ray] - 2 * eps
+        delta = end_m[part] - start_m[part]
+        distance_m = np.linalg.norm(delta, axis=1)
+        directions = delta / np.where(distance_m > 0, distance_m, 1.0)[:, None]
+        origins = start_m[part] + eps * directions
+        index_ray, _, locations = _first_hits(city, origins, directions)
+        hit_m = np.linalg.norm(locations - origins[index_ray], axis=1)
+        blocked[first + index_ray] = hit_m < distance_m[index_ray] - 2 * eps
     return blocked
 
 

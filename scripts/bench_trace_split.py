@@ -92,7 +92,7 @@ class StageClock:
 
     def wrap_query(self, module, attribute: str, rays_argument: int) -> None:
         """Count ``module.attribute``, a query that goes to the Embree scene past trimesh's wrapper
-        (:func:`raytrace.specular.occluded`, the occlusion query; :func:`raytrace.specular.embree_first_triangles`,
+        (:func:`raytrace.specular.occluded_segments`, the occlusion queries; :func:`raytrace.specular.embree_first_triangles`,
         the candidate rays' first hits), as Embree's, its rays the length of argument ``rays_argument``."""
         original = getattr(module, attribute)
         clock = self
@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     for _ in range(args.repeats):
         clock = StageClock()
         saved = {name: getattr(tracer, name) for name in
-                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field", "occluded")}
+                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field", "occluded_segments")}
         saved_run = embree._EmbreeWrap.run
         saved_first = specular.embree_first_triangles
         try:
@@ -168,7 +168,7 @@ def main(argv=None) -> int:
                                      ("segments_blocked", "visibility"), ("path_field", "fields")):
                 clock.wrap(tracer, attribute, stage)
             clock.wrap_embree(embree._EmbreeWrap)
-            clock.wrap_query(tracer, "occluded", 1)
+            clock.wrap_query(tracer, "occluded_segments", 1)
             clock.wrap_query(specular, "embree_first_triangles", 1)
             started = time.perf_counter()
             tracer.trace(city, scenario, progress=False)

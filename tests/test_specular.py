@@ -246,25 +246,35 @@ def test_the_occlusion_query_blocks_the_segments_the_first_hits_block():
     """Embree's occlusion query (used for every obstruction test) says a segment is blocked
     exactly when the first face hit lies before its end, on 20,000 random segments (it also
     counts a face the segment merely grazes, |d . n| <= 1e-5, which the first-hit query drops:
-    none of these does); first_faces are _first_hits' faces."""
+    none of these does); its rays, made in one compiled pass, are those of numpy to the bit;
+    first_faces are _first_hits' faces."""
     from maps.procedural import procedural_city
-    from raytrace.specular import _first_hits, first_faces, occluded
+    from raytrace.specular import _embree_scene, _first_hits, _segment_rays, first_faces, occluded_segments
 
     city = procedural_city("pisa-like", seed=0)
-    if occluded(city, np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.ones(1)) is None:
+    wrap = _embree_scene(city)
+    if wrap is None:
         pytest.skip("Embree is not installed")
     rng = np.random.default_rng(5)
     starts = rng.uniform(0, 1000, (20_000, 3)) * [1, 1, 0.06]
     ends = rng.uniform(0, 1000, (20_000, 3)) * [1, 1, 0.2]
+    ends[:5] = starts[:5] + 1e-4  # too short to be blocked
+    eps = 5e-4
     distance = np.linalg.norm(ends - starts, axis=1)
     directions = (ends - starts) / distance[:, None]
-    ray, tri, points = _first_hits(city, starts, directions)
+    origins = starts + eps * directions
+    ray, tri, points = _first_hits(city, origins, directions)
     expected = np.zeros(len(starts), dtype=bool)
-    expected[ray] = np.linalg.norm(points - starts[ray], axis=1) < distance[ray] - 1e-3
-    blocked = occluded(city, starts, directions, distance - 1e-3)
+    expected[ray] = np.linalg.norm(points - origins[ray], axis=1) < distance[ray] - 2 * eps
+    blocked = occluded_segments(city, starts, ends, eps)
     assert 0.2 < expected.mean() < 0.95
     assert np.array_equal(blocked, expected)
-    assert all(np.array_equal(a, b) for a, b in zip(first_faces(city, starts, directions), (ray, tri)))
+    index, o32, d32, far = _segment_rays(starts, ends, eps, np.asarray(wrap.origin, dtype=float), float(wrap.scale))
+    assert np.array_equal(index, np.arange(5, len(starts)))
+    assert np.array_equal(o32, ((origins[5:] - wrap.origin) * wrap.scale).astype(np.float32))
+    assert np.array_equal(d32, directions[5:].astype(np.float32))
+    assert np.array_equal(far, ((distance[5:] - 2 * eps) * wrap.scale).astype(np.float32))
+    assert all(np.array_equal(a, b) for a, b in zip(first_faces(city, starts, directions), _first_hits(city, starts, directions)[:2]))
 
 
 def test_first_hits_are_trimesh_hits_to_the_bit():
