@@ -103,9 +103,21 @@ def keller_cone_directions(wedges: Wedges, wedge: np.ndarray, incident: np.ndarr
     sin_beta = np.sqrt(np.maximum(0.0, 1.0 - cos_beta ** 2))
     span = np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD
     phi = _CONE_MARGIN_RAD + span[:, None] * (np.arange(num) + 0.5)[None, :] / num  # (q, num)
-    around = (np.cos(phi)[..., None] * wedges.tangent_0[wedge][:, None]
-              + np.sin(phi)[..., None] * wedges.normal_0[wedge][:, None])
-    return cos_beta[:, None, None] * e[:, None] + sin_beta[:, None, None] * around
+    return _cone(np.cos(phi), np.sin(phi), cos_beta, sin_beta, e, wedges.tangent_0[wedge], wedges.normal_0[wedge])
+
+
+@_compile()
+def _cone(cos_phi, sin_phi, cos_beta, sin_beta, e, tangent, normal):
+    """cos(beta) e + sin(beta) (cos(phi) t + sin(phi) n), (q, num, 3), in one pass (numpy's
+    broadcast sum to the bit)."""
+    q, num = cos_phi.shape
+    out = np.empty((q, num, 3))
+    for i in range(q):
+        for k in range(num):
+            for j in range(3):
+                around = cos_phi[i, k] * tangent[i, j] + sin_phi[i, k] * normal[i, j]
+                out[i, k, j] = cos_beta[i] * e[i, j] + sin_beta[i] * around
+    return out
 
 
 def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, reflective: np.ndarray,
@@ -494,3 +506,4 @@ def warm_up() -> None:
     wedges = city_wedges(city, faces)
     one = np.zeros(1, dtype=np.int64)
     diffraction_points(faces, wedges, np.array([5.0, 0.3, 0.2]), np.array([[-5.0, -0.2, 0.1]]), "D-R", one, one, 1e-6)
+    keller_cone_directions(wedges, one, np.array([[0.6, 0.0, 0.8]]), CONE_RAYS)

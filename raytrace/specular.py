@@ -96,13 +96,17 @@ def _embree_hits(city: City, wrap, origins: np.ndarray, directions: np.ndarray):
 
 def first_faces(city: City, origins: np.ndarray, directions: np.ndarray):
     """(ray index, triangle index) of the first face each ray hits (``directions`` unit): the hits
-    of :func:`_first_hits` without their locations."""
+    of :func:`_first_hits` without their locations (on Embree, the rays made and the hits sorted
+    in compiled passes: :func:`_embree_rays`, :func:`_front_hits`)."""
     wrap = _embree_scene(city)
     if wrap is None or len(origins) == 0:
         ray, tri, _ = _first_hits(city, origins, directions)
         return ray, tri
-    ray, tri, *_ = _embree_hits(city, wrap, origins, directions)
-    return ray, tri
+    origins = np.ascontiguousarray(origins, dtype=np.float64)
+    directions = np.ascontiguousarray(directions, dtype=np.float64)
+    tri = embree_first_triangles(wrap, *_embree_rays(origins, directions, np.asarray(wrap.origin, dtype=np.float64),
+                                                     float(wrap.scale)))
+    return _front_hits(tri, directions, city.mesh.face_normals)
 
 
 def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
@@ -155,6 +159,26 @@ def _embree_rays(origins, directions, shift, scale):
         ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
         d32[i, 0], d32[i, 1], d32[i, 2] = ux, uy, uz
     return o32, d32
+
+
+@_compile()
+def _front_hits(tri, directions, face_normals):
+    """(ray index (m,), triangle (m,)) of the rays whose first triangle ``tri[i]`` (-1: none) is
+    not within 1e-5 of parallel to them (as trimesh drops them)."""
+    n = len(tri)
+    ray = np.empty(n, dtype=np.int64)
+    hit = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        t = tri[i]
+        if t < 0:
+            continue
+        ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
+        if abs(ux * face_normals[t, 0] + uy * face_normals[t, 1] + uz * face_normals[t, 2]) <= 1e-5:
+            continue
+        ray[m], hit[m] = i, t
+        m += 1
+    return ray[:m], hit[:m]
 
 
 @_compile()
@@ -685,6 +709,7 @@ def warm_up() -> None:
     image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
+    first_faces(city, np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
     from .diffraction import warm_up as warm_up_diffraction
 
     warm_up_diffraction()

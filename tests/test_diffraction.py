@@ -282,6 +282,31 @@ def test_swapping_tx_and_rx_gives_the_same_diffracted_paths():
     assert matched > 30 and matched >= 0.9 * found
 
 
+def test_keller_cone_rays_lie_on_the_cone_and_are_numpys_to_the_bit():
+    """The compiled Keller cone directions are numpy's broadcast sum to the bit, unit, at the
+    incident ray's angle to the edge, and outside the wedge."""
+    from raytrace.diffraction import _CONE_MARGIN_RAD, keller_cone_directions
+
+    city = _town()
+    wedges = city_wedges(city, planar_faces(city))
+    rng = np.random.default_rng(3)
+    wedge = rng.integers(0, wedges.num_wedges, 200)
+    incident = rng.normal(size=(200, 3))
+    incident /= np.linalg.norm(incident, axis=1, keepdims=True)
+    ours = keller_cone_directions(wedges, wedge, incident, 24)
+    e = wedges.direction[wedge]
+    cos_beta = np.einsum("ij,ij->i", incident, e)
+    sin_beta = np.sqrt(np.maximum(0.0, 1.0 - cos_beta ** 2))
+    phi = _CONE_MARGIN_RAD + (np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD)[:, None] * (np.arange(24) + 0.5) / 24
+    around = (np.cos(phi)[..., None] * wedges.tangent_0[wedge][:, None]
+              + np.sin(phi)[..., None] * wedges.normal_0[wedge][:, None])
+    assert np.array_equal(ours, cos_beta[:, None, None] * e[:, None] + sin_beta[:, None, None] * around)
+    np.testing.assert_allclose(np.linalg.norm(ours, axis=2), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("qkj,qj->qk", ours, e), np.repeat(cos_beta[:, None], 24, axis=1), atol=1e-12)
+    front = np.maximum(np.einsum("qkj,qj->qk", ours, wedges.normal_0[wedge]), np.einsum("qkj,qj->qk", ours, wedges.normal_n[wedge]))
+    assert np.all(front > -1e-12)  # every ray leaves the wedge (in front of one of its faces)
+
+
 def test_candidates_find_the_paths_exhaustive_enumeration_finds():
     """Candidates of the town against every wedge (D) and every (face, wedge) pair (R-D, D-R)."""
     city = _town()
