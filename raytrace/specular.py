@@ -189,20 +189,13 @@ def _bounce(tri, origins, directions, last, face_normals, first_vertex, group_of
     trimesh drops them), and not the face ``last[i]`` the ray left; their (ray index (m,), face (m,),
     next origins (m, 3), next directions (m, 3)): the hit point (the ray's crossing of the
     triangle's plane), ``tolerance`` along the mirrored direction."""
-    n = len(tri)
-    keep = np.empty(n, dtype=np.int64)
-    group = np.empty(n, dtype=np.int64)
+    ray, hit = _front_hits(tri, directions, face_normals)
+    keep = np.empty(len(ray), dtype=np.int64)
+    group = np.empty(len(ray), dtype=np.int64)
     m = 0
-    for i in range(n):
-        t = tri[i]
-        if t < 0:
-            continue
-        g = group_of_triangle[t]
+    for j in range(len(ray)):
+        i, g = ray[j], group_of_triangle[hit[j]]
         if g < 0 or not reflective[g] or g == last[i]:
-            continue
-        ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
-        along = ux * face_normals[t, 0] + uy * face_normals[t, 1] + uz * face_normals[t, 2]
-        if abs(along) <= 1e-5:
             continue
         keep[m], group[m] = i, g
         m += 1
