@@ -1,7 +1,9 @@
 #!/usr/bin/env python
 """Benchmark the tracer: how its time, paths and memory grow with depth, scene and receivers.
 
-Cases (each in its own process, so peak memory (ru_maxrss) is the case's own):
+Cases (each in its own process, so peak memory (ru_maxrss) is the case's own; the first trace of
+the process is timed, after ``gc.collect()``, so that a collection of the garbage the imports
+left does not fall inside it):
 
 - the default scenario (pisa-like city, 5 gNBs, 20 x 20 receivers at 150 m) at depth 0, 1, 2, 3;
 - Sionna's ``florence`` scene, five transmitters 25 m above open ground, the same grid, depth 2;
@@ -28,6 +30,7 @@ diffraction too (issue 13).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import resource
 import subprocess
@@ -79,6 +82,7 @@ def run_case(case: dict, rays: int) -> dict:
         scenario = replace(scenario, grid=replace(scenario.grid, altitudes_m=tuple(case["layers"])))
     scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=case["depth"], rays_per_tx=rays,
                                                 diffraction=bool(case.get("diffraction", False))))
+    gc.collect()  # the garbage the imports left is collected now, not in the middle of the timed trace
     started = time.perf_counter()
     _, paths = trace(city, scenario, progress=False, return_paths=True)
     seconds = time.perf_counter() - started

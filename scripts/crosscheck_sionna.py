@@ -17,7 +17,8 @@ First (unless ``--no-wedge``), the coefficient alone: the diffracted path's gain
 around Sionna's ``simple_wedge`` (a right-angled concrete wedge), lit region, both boundaries and
 the shadow.
 
-Each tracer runs in its own process, so wall time and peak memory (ru_maxrss) are each its own.
+Each tracer runs in its own process, so wall time and peak memory (ru_maxrss) are each its own;
+each timed call follows a ``gc.collect()``, so that no collection of earlier garbage falls inside it.
 Both tracers are timed twice on the scene loaded: Sionna's first call includes Dr.Jit's kernel
 compilation, sinroute's the building of Embree's BVH of the scene and of the planar faces and
 edges it keeps with the city (``City.derived``; its numba kernels are compiled at install and
@@ -45,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import gc
 import json
 import resource
 import subprocess
@@ -130,6 +132,7 @@ def worker_sinroute(scene: str, sites: np.ndarray, depth: int, rays: int, altitu
     scenario = sinroute_scenario(sites, depth, rays, altitude_m, diffraction)
     times = []
     for _ in range(2):  # the first trace of the loaded scene, then again, as Sionna is timed
+        gc.collect()  # pending garbage is collected before the timed call, not during it (both tracers)
         started = time.perf_counter()
         channel_map, paths = trace(city, scenario, progress=False, return_paths=True)
         times.append(time.perf_counter() - started)
@@ -163,6 +166,7 @@ def worker_sionna(scene: str, sites: np.ndarray, depth: int, samples: int, altit
                    samples_per_src=samples, max_num_paths_per_src=int(1e7))
     times = []
     for _ in range(2):  # cold (compiles), then warm
+        gc.collect()
         started = time.perf_counter()
         paths = solver(scene_obj, **options)
         a_re, a_im = paths.a
