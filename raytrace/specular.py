@@ -102,10 +102,7 @@ def first_faces(city: City, origins: np.ndarray, directions: np.ndarray):
     if wrap is None or len(origins) == 0:
         ray, tri, _ = _first_hits(city, origins, directions)
         return ray, tri
-    origins = np.ascontiguousarray(origins, dtype=np.float64)
-    directions = np.ascontiguousarray(directions, dtype=np.float64)
-    tri = embree_first_triangles(wrap, *_embree_rays(origins, directions, np.asarray(wrap.origin, dtype=np.float64),
-                                                     float(wrap.scale)))
+    origins, directions, tri = _embree_first(wrap, origins, directions)
     return _front_hits(tri, directions, city.mesh.face_normals)
 
 
@@ -227,14 +224,25 @@ def embree_first_triangles(wrap, origins32: np.ndarray, directions32: np.ndarray
     return np.asarray(wrap.scene.run(origins32, directions32), dtype=np.int64)
 
 
+def _embree_frame(wrap) -> tuple[np.ndarray, float]:
+    """(shift (3,) [m], scale) of the float32 frame trimesh's Embree wrapper ``wrap`` builds its scene in."""
+    return np.asarray(wrap.origin, dtype=np.float64), float(wrap.scale)
+
+
+def _embree_first(wrap, origins: np.ndarray, directions: np.ndarray):
+    """(origins, directions, triangle (n,)): the rays as C-contiguous float64 arrays (n, 3) [m] and
+    the first triangle each hits on ``wrap`` (-1: none), asked as trimesh would ask them."""
+    origins = np.ascontiguousarray(origins, dtype=np.float64)
+    directions = np.ascontiguousarray(directions, dtype=np.float64)
+    return origins, directions, embree_first_triangles(wrap, *_embree_rays(origins, directions, *_embree_frame(wrap)))
+
+
 def _shoot_embree(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray, origins: np.ndarray,
                   directions: np.ndarray, last: np.ndarray, tolerance_m: float):
     """One bounce of the candidate rays on Embree (:func:`_bounce`): (ray index (m,), face (m,),
     next origins (m, 3), next directions (m, 3)) of the rays that hit a reflecting planar face
     other than ``last[i]``, the one they left. The rays Embree is asked are trimesh's to the bit."""
-    origins, directions = np.ascontiguousarray(origins), np.ascontiguousarray(directions)
-    o32, d32 = _embree_rays(origins, directions, np.asarray(wrap.origin, dtype=np.float64), float(wrap.scale))
-    tri = embree_first_triangles(wrap, o32, d32)
+    origins, directions, tri = _embree_first(wrap, origins, directions)
     return _bounce(tri, origins, directions, last, city.mesh.face_normals, city.mesh.triangles[:, 0],
                    faces.group_of_triangle, reflective, faces.normal, tolerance_m)
 
@@ -258,8 +266,9 @@ def _shoot_trimesh(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray,
 def _segment_rays(start, end, eps, shift, scale):
     """The occlusion queries of the segments ``start[i]`` -> ``end[i]`` ((n, 3) each [m]) in the
     float32 frame of trimesh's Embree scene: from ``eps`` past the start towards the end, to
-    ``eps`` before it. (index (m,), origins (m, 3), unit directions (m, 3), lengths (m,)) of the
-    segments longer than ``2 eps``; the others cannot be blocked."""
+    ``eps`` before it: (index (m,), origins (m, 3), unit directions (m, 3), lengths (m,)) of the
+    segments longer than ``2 eps``, the origins and lengths in the scene's frame ((x - shift) x
+    scale and metres x scale); the others cannot be blocked."""
     n = len(start)
     index = np.empty(n, dtype=np.int64)
     o32 = np.empty((n, 3), dtype=np.float32)
@@ -293,8 +302,7 @@ def occluded_segments(city: City, start_m: np.ndarray, end_m: np.ndarray, eps: f
         return None
     start_m = np.ascontiguousarray(start_m, dtype=np.float64)
     end_m = np.ascontiguousarray(end_m, dtype=np.float64)
-    index, o32, d32, far = _segment_rays(start_m, end_m, float(eps), np.asarray(wrap.origin, dtype=np.float64),
-                                         float(wrap.scale))
+    index, o32, d32, far = _segment_rays(start_m, end_m, float(eps), *_embree_frame(wrap))
     blocked = np.zeros(len(start_m), dtype=bool)
     if len(index):
         blocked[index] = np.asarray(wrap.scene.run(o32, d32, dists=far, query="OCCLUDED")) >= 0
