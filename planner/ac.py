@@ -69,9 +69,9 @@ import torch.nn.functional as F
 from maps.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, REPLAY_RANGES, SELECT_POLICIES, EnvConfig, FusedAdam, ReplayMemory,
-                       ReplaySettings, VectorAgent, check_choices, check_fields, check_hidden, is_rough, masked, mlp,
-                       run_training)
+from .learning import (MAX_EPISODES, MAX_LEARNERS, MAX_SEED, REPLAY_RANGES, SELECT_POLICIES, EnvConfig, FusedAdam,
+                       ReplayMemory, ReplaySettings, VectorAgent, auto_step_budget, check_choices, check_fields,
+                       check_hidden, is_rough, masked, mlp, run_training, train_learners)
 
 TARGET_UPDATES = ("tau", "paper")
 #: How the critic learns: ``online``, from each step's transitions (the paper's); ``replay``, from
@@ -92,6 +92,7 @@ AC_RANGES = {
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
     "eval_every": ("int", 1, MAX_EPISODES), "curriculum": ("float_or_none", 0.0, 1.0),
     "max_grad_norm": ("float_or_none", 1e-6, 1e6),  # or "auto"
+    "learners": ("int_or_none", 1, MAX_LEARNERS), "step_budget": ("float_or_none", 0.0, 1e6),
     **REPLAY_RANGES,
 }
 
@@ -113,13 +114,17 @@ MAP_DEFAULTS = {"critic": ("online", "replay")}
 #: on one altitude with epsilon decaying over half, 6,000 on a layered map with the curriculum
 #: over 70 % and epsilon decaying over 30 %; the double-Q bootstrap and the double DQN's rate.
 #: The online critic has no epsilon: its ``exploration_fraction`` stays None (null in config.json).
+#: Learners: the online critic on one altitude trains two (``learners``). One learner's worst
+#: seed of 10 is where it settles early on a path it never leaves (Monaco: 23.0 %, 3 handovers
+#: instead of 2), a different seed on each map; two learners from independent seeds, the better
+#: flight kept, meet the targets on the default map, LA and Monaco (README, "Learned planners").
 CRITIC_DEFAULTS = {
     "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
                "critic_learning_rate": (0.003, 0.003), "num_envs": (16, 16), "exploring_starts": (0.9, 0.9),
-               "entropy_coef_end": (0.01, 0.01)},
+               "entropy_coef_end": (0.01, 0.01), "learners": (2, 1)},
     "replay": {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
                "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (8, 8),
-               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001)},
+               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001), "learners": (1, 1)},
 }
 
 
@@ -169,7 +174,17 @@ class ACConfig(ReplaySettings):
     with ``replay`` only, :class:`planner.learning.ReplaySettings` (one update per step; the
     critic's target is copied every ``target_update_interval`` gradient steps: ``target_update``
     and ``tau`` are the online critic's). The online critic's actor_signal and normalize_signal do
-    not apply: the actor follows the critic's advantages over every move.
+    not apply: the actor follows the critic's advantages over every move;
+    learners : independent learners the run trains, each with all these settings and its own
+    seed (:func:`planner.learning.learner_seed`; the first one's is ``seed``), at the same time on
+    the cores there are; the run keeps the saved policy of the one whose flight from A reached B
+    with the highest return (:func:`planner.learning.train_learners`). None: 2 for the online
+    critic on one altitude, 1 otherwise (:data:`CRITIC_DEFAULTS`); step_budget : mean steps of
+    the copies per episode: training ends after ``episodes`` episodes or ``step_budget *
+    episodes`` steps, whichever comes first (None: with the online critic on one altitude
+    :func:`planner.learning.auto_step_budget`, twice the mean fewest moves to B from the open
+    cells, when ``episodes`` is left to the map too; 0 otherwise: no budget, every episode asked
+    for is trained).
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -198,6 +213,8 @@ class ACConfig(ReplaySettings):
     eval_every: int = 100
     select_policy: str = "best"
     critic: str | None = None
+    learners: int | None = None
+    step_budget: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -229,7 +246,8 @@ class ACConfig(ReplaySettings):
         the last policy kept; the rest as the defaults (the episodes from the map)."""
         return replace(cls(gamma=0.96, target_update="paper", actor_signal="td", bootstrap="policy", critic="online",
                            normalize_signal=False, fourier=0, entropy_coef=0.0, max_grad_norm=None,
-                           entropy_coef_end=0.0, select_policy="last", curriculum=0.0),
+                           entropy_coef_end=0.0, select_policy="last", curriculum=0.0, learners=1,
+                           step_budget=0.0),
                        **overrides)
 
 
@@ -257,9 +275,13 @@ class ACAgent(ReplayMemory, VectorAgent):
             self.init_buffer(keep_masks=True)
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
+        episodes_from_map = config.episodes is None
         config = super().adapt(config, env)  # the critic
         # (replace checks the config again: what the critic chosen by the map allows)
         config = self.left_to_map(config, CRITIC_DEFAULTS[config.critic], env)
+        if config.step_budget is None:  # with the episodes of the map's budget; episodes given are trained in full
+            online = config.critic == "online" and not env.graph.layered
+            config = replace(config, step_budget=auto_step_budget(env) if online and episodes_from_map else 0.0)
         if config.max_grad_norm == "auto":
             return replace(config, max_grad_norm=1.0 if is_rough(env.graph) else None)
         return config
@@ -403,7 +425,13 @@ class ACAgent(ReplayMemory, VectorAgent):
 
 
 def train(config: ACConfig, run: str | Path, *, resume: bool = False, replace: bool = False,
-          progress: bool | None = None, channel_map=None) -> dict:
-    """Train the double actor-critic into the folder ``run``; returns the greedy policy's evaluation."""
+          progress: bool | None = None, channel_map=None, executor=None) -> dict:
+    """Train the double actor-critic into the folder ``run``; returns the greedy policy's evaluation.
+    With several ``learners`` (the online critic's default on one altitude), each trains into
+    its own folder under ``run`` on ``executor`` (default: the cores there are) and the run keeps
+    the best flight's (:func:`planner.learning.train_learners`)."""
     agent = ACAgent(config, channel_map)  # settings left to the map are decided in agent.config
+    if agent.config.learners > 1:
+        return train_learners("ac", agent.config, run, resume=resume, replace=replace, progress=progress,
+                              executor=executor)
     return run_training(agent, agent.config, Path(run), resume=resume, replace=replace, progress=progress)

@@ -13,6 +13,7 @@ import copy
 import csv
 import json
 import os
+import sys
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -22,14 +23,14 @@ from torch import nn
 from torch.nn import functional as F
 
 from maps.errors import InputError
-from maps.fileio import atomic_path, json_text, write_text_atomic
+from maps.fileio import FOLDER_MARKER, LOCK_NAME, atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 from .env import OBSERVATIONS, REWARDS, UavGridEnv, valid_moves
 from .fourier import FourierFeatures
 from .exact import MAX_ROLLOUT_STEPS
 from .graph import CostWeights, GridGraph
-from .settings import MAX_EPISODES
+from .settings import MAX_EPISODES, MAX_LEARNERS
 
 METRICS_COLUMNS = ("episode", "return", "length", "reached", "handovers", "avg_sinr_db", "from_start", "env_steps")
 
@@ -291,6 +292,24 @@ def masked(values, mask):
     if mask is None:
         return values
     return torch.where(torch.from_numpy(np.asarray(mask)), values, torch.tensor(-1e9, dtype=values.dtype))
+
+
+#: The actor-critic's step budget left to the map (``step_budget``, the online critic on one
+#: altitude): this many times the mean fewest moves to the goal from the open cells
+#: (:func:`auto_step_budget`).
+STEP_BUDGET_PER_MOVE = 2.0
+
+
+def auto_step_budget(env: UavGridEnv) -> float:
+    """Mean steps per episode a run on ``env``'s map may take (``step_budget``):
+    :data:`STEP_BUDGET_PER_MOVE` times the mean fewest moves to the goal from the open cells,
+    where nearly every episode begins (exploring starts). A policy that has learned the map flies
+    each of them in about that mean; twice it leaves room for the episodes of a policy still
+    learning, and cuts the runs that keep wandering, as on a map where half the cells have no
+    coverage (LA: 3.9 times the mean in one run of 10,000 episodes, 140 s)."""
+    moves = moves_to_goal(env)[env.open_cells]
+    finite = moves[np.isfinite(moves)]
+    return round(STEP_BUDGET_PER_MOVE * max(float(finite.mean()) if finite.size else 1.0, 1.0), 3)
 
 
 def moves_to_goal(env: UavGridEnv) -> np.ndarray:
@@ -667,11 +686,12 @@ def check_hidden(hidden) -> tuple[int, ...]:
 #: computes the Fourier encoding (``EnvConfig.observation``); format 3's networks had their own
 #: Fourier layer and an ``xy`` env: its ``policy.pt`` files still plan (:data:`POLICY_FORMATS`).
 #: Format 5: ``select_policy`` and ``eval_every`` (:func:`run_training`). Format 6: the
-#: actor-critic's ``critic`` (online or from replay) and its replay settings.
-RUN_FORMAT = 6
-#: Formats of ``policy.pt`` that :func:`load_policy` reads (formats 5 and 6 changed config.json
+#: actor-critic's ``critic`` (online or from replay) and its replay settings. Format 7: the
+#: actor-critic's ``learners`` (:func:`train_learners`).
+RUN_FORMAT = 7
+#: Formats of ``policy.pt`` that :func:`load_policy` reads (formats 5 to 7 changed config.json
 #: and checkpoint.pt; their policy.pt is format 4's).
-POLICY_FORMATS = (3, 4, 5, 6)
+POLICY_FORMATS = (3, 4, 5, 6, 7)
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
@@ -763,6 +783,17 @@ def begin_run(run: Path, *, replace: bool = False) -> Path:
                          f"or pass --force to replace it", source=str(run))
     for name in existing:
         (run / name).unlink()
+    learners = run / LEARNERS_DIR
+    if existing and learners.is_dir():  # the learners of the run replaced (their own run files only)
+        for folder in sorted(learners.iterdir()):
+            if folder.is_dir() and not folder.is_symlink() and folder.name.isdigit():
+                for name in (*RUN_FILES, LOCK_NAME, FOLDER_MARKER):
+                    if (folder / name).is_file():
+                        (folder / name).unlink()
+                if not any(folder.iterdir()):
+                    folder.rmdir()
+        if not any(learners.iterdir()):
+            learners.rmdir()
     return run
 
 
@@ -1055,7 +1086,10 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
     earlier run in it. With ``resume``, continues from ``checkpoint.pt`` up to
     ``config.episodes`` (the checkpoint must come from the same algorithm and settings); the
     result is the same as an uninterrupted run. The folder is locked while the run writes it.
-    Exactly ``config.episodes`` episodes are counted, whatever the copies finish in one step.
+    Exactly ``config.episodes`` episodes are counted, whatever the copies finish in one step,
+    unless the config's ``step_budget`` (mean steps per episode, the actor-critic's) ends the run
+    first, at the step of the copies that reaches ``step_budget * episodes`` steps
+    (``ended_by`` in the evaluation).
 
     Policy selection: every ``config.eval_every`` episodes and at the end, the greedy policy is
     flown from the start (as ``plan --method policy`` flies it, loop guard included) and its
@@ -1141,9 +1175,11 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                    disable=None if progress is None else not progress)
         next_checkpoint = (counters["episodes"] // config.checkpoint_every + 1) * config.checkpoint_every
         next_flight = (counters["episodes"] // config.eval_every + 1) * config.eval_every
+        budget = getattr(config, "step_budget", None) or 0.0  # mean steps per episode; 0: none
+        max_env_steps = budget * config.episodes if budget > 0 else float("inf")
         # every step of the copies finishes an episode at least every episode_steps steps, so this
         # loop ends after at most episodes * episode_steps steps
-        while counters["episodes"] < config.episodes:
+        while counters["episodes"] < config.episodes and counters["env_steps"] < max_env_steps:
             agent.vec.progress = counters["episodes"] / config.episodes
             finished = agent.step(counters["episodes"])
             counters["env_steps"] += agent.vec.num_envs
@@ -1181,6 +1217,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
             "algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],
             "env_steps": counters["env_steps"], "train_seconds": round(counters["seconds"], 3),
             "first_reach_episode": first_reach, "select_policy": config.select_policy,
+            "ended_by": "episodes" if counters["episodes"] >= config.episodes else "step budget",
             "policy_episode": selected["episode"],
             "last_policy": {"episode": counters["episodes"], "reached": lm["reached"],
                             "optimality_gap": lm["optimality_gap"], "cost": lm["cost"],
@@ -1193,3 +1230,153 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                             title=f"{agent.name} on {Path(config.env.channel_map).name}, reward {env.reward_kind}, "
                                   f"seed {config.seed}")
     return evaluation
+
+
+# ---- several independent learners in one run ---------------------------------------------------
+
+#: Where a run of several learners keeps each one's own run folder: ``<run>/learners/<k>``.
+LEARNERS_DIR = "learners"
+
+
+def learner_seed(seed: int, k: int) -> int:
+    """Seed of learner ``k`` of a run seeded ``seed``: the run's own seed for learner 0 (so that a
+    run's first learner trains exactly as a run of one learner does), for the others the k-th
+    child of numpy's ``SeedSequence(seed)``: streams independent of each other and of the run's."""
+    if k == 0:
+        return int(seed)
+    return int(np.random.SeedSequence(int(seed), spawn_key=(int(k),)).generate_state(1, np.uint32)[0])
+
+
+def learner_run(run: Path, k: int) -> Path:
+    return Path(run) / LEARNERS_DIR / str(k)
+
+
+def _train_learner(algo: str, config, run: str, resume: bool) -> dict:
+    """One learner of a run (in a worker): resumed from its checkpoint if asked and it has one,
+    else trained from the start into its own folder (which only the run writes)."""
+    from importlib import import_module
+
+    module = import_module(f"planner.{algo}")
+    if resume and (Path(run) / "checkpoint.pt").is_file():
+        return module.train(config, run, resume=True, progress=False)
+    return module.train(config, run, replace=True, progress=False)
+
+
+def _learners_executor(executor, learners: int):
+    """The executor the learners run on: ``executor`` if given; the Ray this process is already
+    part of (a worker of a batch of trainings: its learners are scheduled with the other tasks,
+    on the cores Ray holds); else a local Ray on up to one core per learner, or one after the
+    other on a single core."""
+    from contextlib import nullcontext
+
+    from maps.executor import Executor, available_cpus
+
+    if executor is not None:
+        return nullcontext(executor)
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        return Executor("ray")  # not shut down afterwards: it did not start this Ray
+    cpus = available_cpus()
+    return Executor("ray", num_cpus=min(learners, cpus)) if cpus > 1 else Executor("serial")
+
+
+def learners_return(evaluation: dict) -> tuple[bool, float]:
+    """(reached, return) of the flight of a run's saved policy, as the run recorded it among its
+    greedy flights (the env's reward: the optimum is not looked at)."""
+    for flight in evaluation["greedy_flights"]:
+        if flight["episode"] == evaluation["policy_episode"]:
+            return bool(flight["reached"]), float(flight["return"])
+    raise ValueError(f"the saved policy (episode {evaluation['policy_episode']}) is none of the run's flights")
+
+
+def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = False, replace: bool = False,
+                   progress: bool | None = None, executor=None) -> dict:
+    """Train ``config.learners`` independent learners of ``algo`` with ``config``, learner k from
+    :func:`learner_seed` into ``<run>/learners/<k>``, at the same time on the cores there are;
+    the run's ``policy.pt`` is the saved policy of the learner whose flight reached the goal with
+    the highest return (the same rule as the policy selection within a learner, across
+    learners: the env's reward, never the optimum; the lower k on a tie).
+
+    Writes ``config.json`` (the run's settings, its seed and the number of learners),
+    ``policy.pt`` and ``metrics.csv`` (copies of the chosen learner's), ``evaluation.json`` (the chosen learner's
+    evaluation with ``learner``, ``learners``: each learner's seed, flight and time, and
+    ``train_seconds``, the run's time from the first learner's start to the last one's end) and
+    ``learning_curve.png`` (every learner's greedy flights). With ``resume``, each learner
+    continues from its checkpoint (one stopped before its first checkpoint starts again); the
+    result is that of an uninterrupted run."""
+    import time
+    from dataclasses import replace as dataclass_replace
+
+    from maps.executor import first_error
+    from maps.fileio import locked_dir, read_bytes, write_bytes_atomic
+
+    run = Path(run)
+    if not resume:
+        begin_run(run, replace=replace)
+    with locked_dir(run, what="run folder"):
+        write_config(run, algo, config)
+        subs = [(algo, dataclass_replace(config, seed=learner_seed(config.seed, k), learners=1),
+                 str(learner_run(run, k)), resume) for k in range(config.learners)]
+        for _, _, folder, _ in subs:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+        started = time.perf_counter()
+        with _learners_executor(executor, config.learners) as ex:
+            results = ex.map(_train_learner, subs, desc=f"training {config.learners} learners", progress=progress,
+                             fresh_process=False)
+        error = first_error(results)
+        if error is not None:
+            raise InputError(f"a learner failed: {error}", source=str(run))
+        seconds = time.perf_counter() - started
+        evaluations = [r.value for r in results]
+        ranks = [learners_return(e) for e in evaluations]
+        chosen = max(range(len(evaluations)), key=lambda k: (*ranks[k], -k))
+        evaluation = dict(evaluations[chosen])
+        for name in ("policy.pt", "metrics.csv"):  # the chosen learner's, where a run of one learner has them
+            write_bytes_atomic(run / name, read_bytes(learner_run(run, chosen) / name), immediate=True)
+        evaluation.update({
+            "seed": config.seed, "learner": chosen, "train_seconds": round(seconds, 3),
+            "learners": [{"learner": k, "seed": sub[1].seed, "run": f"{LEARNERS_DIR}/{k}", "reached": ranks[k][0],
+                          "return": ranks[k][1], "optimality_gap": e["metrics"]["optimality_gap"],
+                          "policy_episode": e["policy_episode"], "episodes": e["episodes"],
+                          "env_steps": e["env_steps"], "train_seconds": e["train_seconds"]}
+                         for k, (sub, e) in enumerate(zip(subs, evaluations))]})
+        write_text_atomic(run / "evaluation.json", json_text(evaluation) + "\n", immediate=True)
+        optimal = evaluation["metrics"]["optimal_cost"]
+        plot_learners(evaluations, chosen, run / "learning_curve.png",
+                      optimum_return=-optimal if config.env.reward == "cost" else None,
+                      title=f"{algo}: {len(evaluations)} learners on {Path(config.env.channel_map).name}, "
+                            f"seed {config.seed}")
+    return evaluation
+
+
+def plot_learners(evaluations: list[dict], chosen: int, out_png: Path, *, title: str,
+                  optimum_return: float | None = None) -> None:
+    """The greedy flights from A of every learner of a run against the episode, the chosen
+    learner's bold with its saved policy marked, beside the exact optimum (each learner's own
+    ``learning_curve.png`` has its episodes' returns)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
+    for k, evaluation in enumerate(evaluations):
+        flights = evaluation["greedy_flights"]
+        e = [f["episode"] for f in flights]
+        r = [f["return"] for f in flights]
+        mine = k == chosen
+        ax.plot(e, r, linewidth=2.0 if mine else 1.0, alpha=1.0 if mine else 0.6, marker=".", markersize=3,
+                label=f"learner {k} (seed {evaluation['seed']})" + (": chosen" if mine else ""), zorder=4 if mine else 3)
+    mine = evaluations[chosen]
+    ax.axvline(mine["policy_episode"], color="tab:orange", linestyle=":",
+               label=f"policy saved (learner {chosen}, episode {mine['policy_episode']})")
+    if optimum_return is not None:
+        ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum (Dijkstra)")
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("greedy return from A" + (" [s of cost]" if optimum_return is not None else ""))
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(out_png, immediate=True) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)

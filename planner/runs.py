@@ -19,7 +19,7 @@ AGENT_NAMES = {"ac": "actor-critic", "ddqn": "double DQN"}
 #: Revision of the agents' defaults (``MAP_DEFAULTS`` and the configs' fields): part of a sweep's
 #: training digests, so that a sweep run again retrains what other defaults would train
 #: differently. Raise it with every change of a default.
-DEFAULTS_REVISION = 3
+DEFAULTS_REVISION = 4
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,9 @@ class TrainingTask:
     overrides: tuple[tuple[str, object], ...] = ()
 
 
-def _train(task: TrainingTask):
+def _train(task: TrainingTask, serial: bool = False):
+    """Run ``task``; the learners of an actor-critic of several run on the Ray this runs in (as
+    tasks of the same batch's cluster), or one after the other when ``serial`` (no Ray)."""
     from . import ac, ddqn
     from .learning import EnvConfig
 
@@ -50,7 +52,13 @@ def _train(task: TrainingTask):
     config = replace(config_cls(env=env, seed=task.seed), **dict(task.overrides))
     if task.episodes:
         config = replace(config, episodes=task.episodes)
-    return task, module.train(config, task.run, replace=True, progress=False)  # the caller owns the folders
+    options = {}
+    if serial and task.algo == "ac":
+        from maps.executor import Executor
+
+        options["executor"] = Executor("serial")
+    # the caller owns the folders
+    return task, module.train(config, task.run, replace=True, progress=False, **options)
 
 
 def run_trainings(tasks: list[TrainingTask], *, executor=None) -> list[dict]:
@@ -73,7 +81,8 @@ def start_trainings(tasks: list[TrainingTask], executor) -> Callable[[], list[di
     for them and returns what :func:`run_trainings` returns (on Ray the trainings run meanwhile:
     the caller can plan and draw what does not need them). Workers are reused, so the imports of
     torch happen once per worker (see :meth:`maps.executor.Executor.warm_up`)."""
-    batch = executor.submit(_train, [(task,) for task in tasks], desc="training", progress=False,
+    serial = executor.backend == "serial"
+    batch = executor.submit(_train, [(task, serial) for task in tasks], desc="training", progress=False,
                             fresh_process=False)
 
     def results() -> list[dict]:

@@ -17,6 +17,8 @@ MAX_ROLLOUT_STEPS = 1_000_000
 MAX_PAIRS = 100_000
 #: Most training episodes of one run.
 MAX_EPISODES = 10_000_000
+#: Most independent learners one training run may train (the actor-critic's ``learners``).
+MAX_LEARNERS = 8
 
 #: Allowed range of every weight: (low, high, whether low itself is excluded). The bounds keep
 #: every move cost finite and positive on any grid sinroute can hold, so Dijkstra stays exact.

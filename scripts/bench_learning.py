@@ -12,7 +12,9 @@ Maps (``--maps``): ``default`` (the paper's scenario traced over the pisa-like c
 ``la2`` (the DeepMIMO Los Angeles InSite export, every 4th and every 2nd receiver of its 2.5 m
 ground grid), ``monaco`` (the Monaco OSM extract, 1 km around the Casino, traced), ``layered``
 (the demo's realistic map: three TR 38.901 sectors per site, 30-120 m in seven layers, A and B
-at 120 m). Trainings run two at a time on the one executor (``--serial`` for no Ray).
+at 120 m). Trainings run two at a time on the one executor (``--serial`` for no Ray); a run
+of several learners (the actor-critic's default on one altitude, ``learners``) runs alone, its
+learners at once on the cores, so that its time is that of the run alone on the machine.
 
 Targets: both agents reach B in 10 of 10 seeds, median gap <= 2 %, no seed above 5 %, each
 training under 2 minutes on 2 cores.
@@ -105,9 +107,9 @@ def main(argv=None) -> int:
             raise SystemExit(f"--set {item!r}: the value must be JSON (true, 0.5, \"best\")") from None
 
     sys.path.insert(0, str(ROOT))
-    from dataclasses import fields
+    from dataclasses import fields, replace
 
-    from planner.ac import ACConfig
+    from planner.ac import ACAgent, ACConfig
     from planner.ddqn import DDQNConfig
 
     for algo in args.algos.split(","):
@@ -128,6 +130,14 @@ def main(argv=None) -> int:
     from raytrace.channelmap import ChannelMap
     from sinroute.demo import PAPER_TABLE_II
 
+    def learners_of(task) -> int:
+        if task.algo != "ac":
+            return 1
+        from planner.learning import EnvConfig
+
+        env = EnvConfig(channel_map=task.channels, start=task.start, goal=task.goal)
+        return ACAgent(replace(ACConfig(env=env, seed=task.seed), **dict(task.overrides))).config.learners
+
     out = prepare_output_dir(args.out)
     summary, tables, runs = {}, {}, {}
     print(f"{'map':8} {'agent':6} {'seed':>4} {'train s':>8} {'first reach':>11} {'reached':>8} {'gap':>8} "
@@ -139,7 +149,13 @@ def main(argv=None) -> int:
                                   start=start, goal=goal, overrides=tuple(overrides))
                      for algo in args.algos.split(",") for seed in range(args.seeds)]
             prepare_output_dir(out / name)
-            evaluations = run_trainings(tasks, executor=executor)
+            # a run of several learners takes the cores itself: alone, so that its time is its own
+            alone = [i for i, task in enumerate(tasks) if learners_of(task) > 1]
+            together = [i for i in range(len(tasks)) if i not in alone]
+            done = dict(zip(together, run_trainings([tasks[i] for i in together], executor=executor)))
+            for i in alone:
+                done[i] = run_trainings([tasks[i]], executor=executor)[0]
+            evaluations = [done[i] for i in range(len(tasks))]
             for task, evaluation in zip(tasks, evaluations):
                 m = evaluation["metrics"]
                 gap = "-" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
@@ -148,6 +164,11 @@ def main(argv=None) -> int:
                 print(f"{name:8} {task.algo:6} {task.seed:4d} {evaluation['train_seconds']:8.1f} "
                       f"{str(evaluation['first_reach_episode']):>11} {str(m['reached']):>8} {gap:>8} "
                       f"{evaluation['policy_episode']:>9} {str(last['reached']):>13} {last_gap:>8}", flush=True)
+                for learner in evaluation.get("learners", []):
+                    own = "-" if learner["optimality_gap"] is None else f"{100 * learner['optimality_gap']:.2f} %"
+                    print(f"{'':8}   learner {learner['learner']} (seed {learner['seed']}): {learner['train_seconds']:.1f} s, "
+                          f"reached {learner['reached']}, gap {own}"
+                          + (" <- kept" if learner["learner"] == evaluation["learner"] else ""), flush=True)
                 runs.setdefault(name, {}).setdefault(task.algo, []).append(evaluation)
             channel_map = ChannelMap.load(channels)
             graph = GridGraph(channel_map)

@@ -100,8 +100,10 @@ def sinroute_run(algo: str, channels: Path, start, goal, seed: int, out: Path) -
     from planner.runs import TrainingTask, _train
 
     started = time.perf_counter()
+    # one learner on one core, as each SB3 model (the actor-critic's default trains two at once, on two cores)
+    overrides = (("learners", 1),) if algo == "ac" else ()
     _, evaluation = _train(TrainingTask(algo, str(channels), str(out / f"{algo}_{seed}"), seed,
-                                        start=tuple(start), goal=tuple(goal)))
+                                        start=tuple(start), goal=tuple(goal), overrides=overrides))
     elapsed = time.perf_counter() - started
     metrics, steps = evaluation["metrics"], evaluation["env_steps"]
     return {"reached": bool(metrics["reached"]), "moves": int(metrics["num_moves"]),

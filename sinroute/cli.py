@@ -469,7 +469,7 @@ def cmd_train(args) -> int:
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
-        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "critic", "start", "goal", "seed", "out",
+        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "critic", "learners", "start", "goal", "seed", "out",
                        "force", *WEIGHT_FLAGS),
                 "--resume continues a run with the settings it was started with (only --episodes may grow)")
         run = Path(args.resume)
@@ -506,8 +506,13 @@ def cmd_train(args) -> int:
                         weights=graph.weights.to_dict())
         seed = args.seed or 0
         config = config_cls.paper(env=env, seed=seed) if args.preset == "paper" else config_cls(env=env, seed=seed)
+        if args.learners is not None and algo != "ac":
+            raise InputError("several learners, the best flight kept, are the actor-critic's; use it with --algo ac",
+                             key="--learners")
         if args.critic:
             config = replace(config, critic=args.critic)
+        if args.learners is not None:
+            config = replace(config, learners=args.learners)
         if args.episodes is not None:
             config = replace(config, episodes=args.episodes)
         run = Path(args.out)
@@ -518,7 +523,9 @@ def cmd_train(args) -> int:
            "reached": m["reached"], "cost": m["cost"], "optimal_cost": m["optimal_cost"],
            "optimality_gap": m["optimality_gap"], "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
            "distance_km": m["distance_km"], "select_policy": evaluation["select_policy"],
-           "policy_episode": evaluation["policy_episode"], "last_policy": evaluation["last_policy"]})
+           "policy_episode": evaluation["policy_episode"], "last_policy": evaluation["last_policy"],
+           **({"learner": evaluation["learner"], "learners": evaluation["learners"]} if "learners" in evaluation
+              else {})})
     return 0
 
 
@@ -725,7 +732,7 @@ def _add_executor_options(parser: argparse.ArgumentParser, what: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from maps.presets import PRESETS
-    from planner.settings import MAX_EPISODES, MAX_PAIRS, MAX_ROLLOUT_STEPS
+    from planner.settings import MAX_EPISODES, MAX_LEARNERS, MAX_PAIRS, MAX_ROLLOUT_STEPS
 
     parser = _Parser(prog="sinroute", description="sinroute: plan UAV flights through cellular coverage "
                      "(city -> channel map -> SINR- and handover-aware paths).")
@@ -865,6 +872,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic", choices=["online", "replay"],
                    help="the actor-critic's critic: online (the paper's, the default on one altitude) or replay "
                         "(from a replay buffer, the default on a layered map; see planner/ac.py)")
+    p.add_argument("--learners", type=_int_range(1, MAX_LEARNERS),
+                   help="independent learners, trained at once, the best flight kept (actor-critic only; default: "
+                        "2 with the online critic on one altitude, else 1; see planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
     p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),

@@ -131,6 +131,10 @@ ARGV_CASES = [
     (["train", "--resume", "{tmp}/run", "--critic", "online"], "--resume continues a run"),
     (["train", "{good}", "--out", "{tmp}/run", "--start", "1,0", "--goal", "1,0"], "the start and the goal are the same"),
     (["train", "--resume", "{tmp}/run", "--seed", "3"], "--resume continues a run"),
+    (["train", "--resume", "{tmp}/run", "--learners", "2"], "--resume continues a run"),
+    (["train", "{good}", "--out", "{tmp}/run", "--learners", "0"], "argument --learners"),
+    (["train", "{good}", "--out", "{tmp}/run", "--learners", "9"], "argument --learners"),
+    (["train", "{good}", "--out", "{tmp}/run", "--algo", "ddqn", "--learners", "2"], "the actor-critic's; use it with --algo ac"),
     (["train", "--resume", "{tmp}/good.npz"], "not a training run"),
     (["compare", "{good}", "{good}", "--random-pairs", "0", "--out", "{tmp}/c"], "argument --random-pairs"),
     (["compare", "{good}", "{good}", "--random-pairs", "-5", "--out", "{tmp}/c"], "argument --random-pairs"),
@@ -193,7 +197,7 @@ def test_an_existing_run_is_refused_without_resume_or_force(tmp_path, capsys, sm
     code, _, err = run(capsys, [*base, "--algo", "ac", "--seed", "5"])
     assert code == 2 and "holds a training run" in one_error_line(err) and "--resume" in err
     assert (run_dir / "config.json").read_text() == config  # untouched
-    code, out, _ = run(capsys, [*base, "--algo", "ac", "--force"])
+    code, out, _ = run(capsys, [*base, "--algo", "ac", "--learners", "1", "--force"])
     assert code == 0 and json.loads(out)["algo"] == "ac"
     # a run killed before its first checkpoint: config.json only
     (run_dir / "checkpoint.pt").unlink()

@@ -5,6 +5,7 @@ scripts/bench_learning.py.
 """
 
 import csv
+from dataclasses import replace
 import json
 
 import numpy as np
@@ -62,7 +63,7 @@ def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes, seeds):
     excess = []
     for seed in seeds:
         config = config_cls(env=EnvConfig(channel_map=traced_map, start=(0, 5), goal=(7, 0)), seed=seed,
-                            episodes=episodes, episode_steps=40)
+                            episodes=episodes, episode_steps=40, **({"learners": 1} if algo == "ac" else {}))
         evaluation = module.train(config, tmp_path / f"{algo}{seed}", progress=False)
         metrics = evaluation["metrics"]
         assert metrics["reached"] and metrics["optimality_gap"] >= 0.0, seed
@@ -72,7 +73,7 @@ def test_agents_learn_a_small_map(tmp_path, traced_map, algo, episodes, seeds):
     for name in ("config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "evaluation.json", "learning_curve.png"):
         assert (run / name).is_file(), name
     rows = list(csv.DictReader(open(run / "metrics.csv")))
-    assert len(rows) == episodes
+    assert len(rows) == episodes and json.loads((run / "evaluation.json").read_text())["ended_by"] == "episodes"
     assert set(rows[0]) >= {"episode", "return", "length", "reached", "handovers", "avg_sinr_db"}
 
 
@@ -200,12 +201,13 @@ def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, s
     assert act(obs) == expected
     assert len(greedy_rollout(uav, act, 50)) >= 2
     torch.save({"run_format": 2, "algo": "ddqn"}, run / "policy.pt")
-    with pytest.raises(InputError, match="format 3, 4, 5 or 6"):
+    with pytest.raises(InputError, match="format 3, 4, 5, 6 or 7"):
         load_policy(run)
 
 
 @pytest.mark.parametrize("module, config_cls, agent_cls, extra", [
-    (ac, ac.ACConfig, ac.ACAgent, {}), (ac, ac.ACConfig, ac.ACAgent, {"critic": "replay", "learning_starts": 200}),
+    (ac, ac.ACConfig, ac.ACAgent, {"learners": 1}),
+    (ac, ac.ACConfig, ac.ACAgent, {"critic": "replay", "learning_starts": 200}),
     (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent, {"learning_starts": 200})], ids=["ac", "ac-replay", "ddqn"])
 def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls,
                                                          extra):
@@ -281,7 +283,7 @@ def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small
     monkeypatch.setattr(ac.ACAgent, "__init__", init)
     monkeypatch.setattr(learning, "greedy_rollout", scripted_rollout)
     monkeypatch.setattr(learning, "greedy_return", scripted_return)
-    config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=120, episode_steps=40, eval_every=20)
+    config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=120, episode_steps=40, eval_every=20, learners=1)
     evaluation = ac.train(config, tmp_path / "run", progress=False)
     flights = evaluation["greedy_flights"]
     episodes = [f["episode"] for f in flights]
@@ -298,7 +300,7 @@ def test_select_policy_last_keeps_the_last_network(tmp_path, small_map):
     from planner.learning import greedy_return
 
     config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=75, episode_steps=40, eval_every=25,
-                         select_policy="last")
+                         select_policy="last", learners=1)
     evaluation = ac.train(config, tmp_path / "run", progress=False)
     flights = evaluation["greedy_flights"]
     _check_flight_episodes([f["episode"] for f in flights], 25, 75,
@@ -573,3 +575,101 @@ def test_the_networks_follow_replaced_parameters():
     parent.load_state_dict({f"net.{k}": v for k, v in third.state_dict().items()}, assign=True)  # a recursive load
     assert torch.equal(network(x), third(x))
     assert network.double()(x.double()).dtype == torch.float64
+
+
+def test_several_learners_keep_the_best_flight_and_resume_exactly(tmp_path, small_map, monkeypatch):
+    """A run of two learners trains learner 0 exactly as a run of one learner with the run's
+    seed, learner 1 from an independent seed; the run's policy.pt is the saved policy of the
+    learner whose flight reached B with the higher return (the optimum is not looked at); a
+    run interrupted in its second learner and resumed is the uninterrupted run."""
+    from maps.executor import Executor
+    from planner.learning import learner_seed, learners_return
+
+    config = ac.ACConfig(env=_env_config(small_map), seed=3, episodes=80, episode_steps=40, checkpoint_every=30,
+                         eval_every=20, learners=2)
+    assert ac.ACAgent(ac.ACConfig(env=_env_config(small_map))).config.learners == 2  # the map's default here
+    seeds = [learner_seed(3, k) for k in range(3)]
+    assert seeds[0] == 3 and len(set(seeds)) == 3 and seeds == [learner_seed(3, k) for k in range(3)]
+    run = tmp_path / "run"
+    evaluation = ac.train(config, run, progress=False, executor=Executor("serial"))
+    ac.train(replace(config, learners=1), tmp_path / "one", progress=False)
+    learners = [run / "learners" / str(k) for k in range(2)]
+    assert (learners[0] / "metrics.csv").read_text() == (tmp_path / "one" / "metrics.csv").read_text()
+    assert (learners[1] / "metrics.csv").read_text() != (tmp_path / "one" / "metrics.csv").read_text()
+    own = [json.loads((folder / "evaluation.json").read_text()) for folder in learners]
+    assert [e["seed"] for e in own] == seeds[:2]
+    ranks = [learners_return(e) for e in own]
+    chosen = max(range(2), key=lambda k: (*ranks[k], -k))
+    assert evaluation["learner"] == chosen and evaluation["path"] == own[chosen]["path"]
+    assert [(r["seed"], r["reached"], r["return"]) for r in evaluation["learners"]] == \
+        [(s, *rank) for s, rank in zip(seeds, ranks)]
+    for name in ("policy.pt", "metrics.csv"):
+        assert (run / name).read_bytes() == (learners[chosen] / name).read_bytes()
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["learners"] == 2 and saved["seed"] == 3
+    assert json.loads((learners[1] / "config.json").read_text())["seed"] == seeds[1]
+    assert (run / "learning_curve.png").stat().st_size > 0
+    assert json.loads((run / "evaluation.json").read_text())["learner"] == chosen
+
+    step = ac.ACAgent.step
+
+    def interrupted(self, episodes_done):
+        if self.config.seed == seeds[1] and episodes_done >= 45:
+            raise KeyboardInterrupt
+        return step(self, episodes_done)
+
+    monkeypatch.setattr(ac.ACAgent, "step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ac.train(config, tmp_path / "c", progress=False, executor=Executor("serial"))
+    monkeypatch.setattr(ac.ACAgent, "step", step)
+    resumed = ac.train(config, tmp_path / "c", resume=True, progress=False, executor=Executor("serial"))
+    for k in range(2):
+        assert (tmp_path / "c" / "learners" / str(k) / "metrics.csv").read_text() == \
+            (learners[k] / "metrics.csv").read_text()
+    assert resumed["learner"] == chosen and resumed["path"] == evaluation["path"]
+    # replaced by a run of one learner: the learners' folders go with the run they belonged to
+    ac.train(replace(config, learners=1), run, replace=True, progress=False)
+    assert not (run / "learners").exists()
+
+
+def test_several_learners_from_the_cli_on_the_cores(tmp_path, small_map, capsys):
+    """``sinroute train --learners 2`` runs its learners on a local Ray and plans with the one kept."""
+    run = tmp_path / "run"
+    code = main(["train", small_map, "--start", "0,4", "--goal", "5,0", "--episodes", "60", "--learners", "2",
+                 "--out", str(run)])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["learner"] in (0, 1) and [r["learner"] for r in summary["learners"]] == [0, 1]
+    assert all(r["episodes"] == 60 for r in summary["learners"])  # the episodes given, in full
+    code = main(["plan", small_map, "--method", "policy", "--policy", str(run), "--json", "-"])
+    assert code == 0 and json.loads(capsys.readouterr().out)["method"] == "policy:ac"
+
+
+def test_the_step_budget_ends_a_run_and_grows_with_its_episodes(tmp_path, small_map):
+    """With the online critic on one altitude and the map's episodes, the map sets a budget of
+    steps per episode (twice the mean fewest moves to B from the open cells; none when the
+    episodes are given); the run ends at the step of the copies that reaches budget x episodes
+    steps, says so, and a resume with more episodes has more budget."""
+    from planner.learning import auto_step_budget, moves_to_goal
+
+    agent = ac.ACAgent(ac.ACConfig(env=_env_config(small_map), learners=1))
+    env = agent.vec.env
+    moves = moves_to_goal(env)[env.open_cells]
+    assert agent.config.step_budget == pytest.approx(2.0 * moves[np.isfinite(moves)].mean(), abs=1e-3)
+    assert agent.config.step_budget == auto_step_budget(env) > 0
+    assert ac.ACAgent(ac.ACConfig(env=_env_config(small_map), critic="replay")).config.step_budget == 0.0
+    assert ac.ACAgent(ac.ACConfig.paper(env=_env_config(small_map))).config.step_budget == 0.0
+    assert ac.ACAgent(ac.ACConfig(env=_env_config(small_map), episodes=50)).config.step_budget == 0.0
+    config = ac.ACConfig(env=_env_config(small_map), seed=1, episodes=2000, episode_steps=40, learners=1,
+                         step_budget=3.0)
+    run = tmp_path / "run"
+    evaluation = ac.train(config, run, progress=False)
+    copies = agent.config.num_envs
+    assert evaluation["ended_by"] == "step budget" and evaluation["episodes"] < 2000
+    assert 3.0 * 2000 <= evaluation["env_steps"] < 3.0 * 2000 + copies
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert len(rows) == evaluation["episodes"] and evaluation["greedy_flights"][-1]["episode"] == len(rows)
+    resumed = ac.train(replace(config, episodes=3000), run, resume=True, progress=False)
+    assert 3.0 * 3000 <= resumed["env_steps"] < 3.0 * 3000 + copies and resumed["episodes"] > evaluation["episodes"]
+    with pytest.raises(InputError, match="step_budget"):
+        ac.ACConfig(step_budget=-1.0)
