@@ -117,7 +117,8 @@ MAP_DEFAULTS = {"critic": ("online", "replay")}
 #: Learners: the online critic on one altitude trains two (``learners``). One learner's worst
 #: seed of 10 is where it settles early on a path it never leaves (Monaco: 23.0 %, 3 handovers
 #: instead of 2), a different seed on each map; two learners from independent seeds, the better
-#: flight kept, meet the targets on the default map, LA and Monaco (README, "Learned planners").
+#: flight kept, meet the targets on the default map, LA at every 4th receiver and Monaco (10 seeds
+#: each, worst 0.36 %, 4.65 % and 0.02 %), not on LA at every 2nd (README, "Learned planners").
 CRITIC_DEFAULTS = {
     "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
                "critic_learning_rate": (0.003, 0.003), "num_envs": (16, 16), "exploring_starts": (0.9, 0.9),

@@ -906,10 +906,17 @@ def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_
                 label="greedy policy from A", zorder=4)
     if selected_episode is not None:
         ax.axvline(selected_episode, color="tab:orange", linestyle=":", label=f"policy saved (episode {selected_episode})")
+    _finish_curve(fig, ax, out_png, title=title, optimum_return=optimum_return, ylabel="return")
+
+
+def _finish_curve(fig, ax, out_png: Path, *, title: str, optimum_return: float | None, ylabel: str) -> None:
+    """The exact optimum's line (when there is one), labels and legend; the PNG written atomically."""
+    import matplotlib.pyplot as plt
+
     if optimum_return is not None:
         ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum (Dijkstra)")
     ax.set_xlabel("training episode")
-    ax.set_ylabel("return [s of cost]" if optimum_return is not None else "return")
+    ax.set_ylabel(ylabel + (" [s of cost]" if optimum_return is not None else ""))
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -1370,13 +1377,4 @@ def plot_learners(evaluations: list[dict], chosen: int, out_png: Path, *, title:
     mine = evaluations[chosen]
     ax.axvline(mine["policy_episode"], color="tab:orange", linestyle=":",
                label=f"policy saved (learner {chosen}, episode {mine['policy_episode']})")
-    if optimum_return is not None:
-        ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum (Dijkstra)")
-    ax.set_xlabel("training episode")
-    ax.set_ylabel("greedy return from A" + (" [s of cost]" if optimum_return is not None else ""))
-    ax.set_title(title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out_png, immediate=True) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    _finish_curve(fig, ax, out_png, title=title, optimum_return=optimum_return, ylabel="greedy return from A")

@@ -64,9 +64,15 @@ VI_MAX_STEPS = 400
 #: (:meth:`planner.learning.VectorAgent.adapt`).
 AC_3D_EPISODES = 5000
 AC_3D_OVERRIDES = (("critic", "online"),)
+#: The actor-critics on one altitude train one learner each, for time: their default is two at
+#: once (:data:`planner.ac.CRITIC_DEFAULTS`), which on the demo's two workers would add about a
+#: minute of CPU beside the other trainings (seed 0 of one learner flies the optimum here).
+AC_OVERRIDES = (("learners", 1),)
 AC_3D_NOTE = (" It trains with the online critic, cut short for the demo; the layered map's default, the critic "
               "from replay, reached B in 10 of 10 seeds, the worst 2.55 % above the optimum, in about 106 s each (README, "
               "\"Learned planners\").")
+AC_NOTE = (" One learner, for the demo's time; the default on one altitude trains two at once and keeps the better "
+           "flight (README, \"Learned planners\").")
 #: The order the demo's trainings start in on the two workers, so that both finish together.
 #: Measured on 2 cores (each with its set-up and evaluation): double DQN in 3D 71.6 s, double DQN
 #: 34.6 s, actor-critic 30.3 s, actor-critic on the paper's reward 23.9 s, double DQN on the paper's
@@ -313,10 +319,10 @@ def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Pat
         "ac_3d": TrainingTask("ac", channels_3d, str(out / "ac_3d"), seed, episodes or AC_3D_EPISODES,
                               start_3d, goal_3d, overrides=AC_3D_OVERRIDES),
         "ddqn_3d": TrainingTask("ddqn", channels_3d, str(out / "ddqn_3d"), seed, episodes, start_3d, goal_3d),
-        "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal),
+        "ac": TrainingTask("ac", channels, str(out / "ac"), seed, episodes, start, goal, overrides=AC_OVERRIDES),
         "ddqn": TrainingTask("ddqn", channels, str(out / "ddqn"), seed, episodes, start, goal),
         "ac_paper": TrainingTask("ac", channels, str(out / "ac_paper"), seed, episodes or PAPER_REWARD_EPISODES["ac"],
-                                 start, goal, "paper", PAPER_GOAL_BONUS),
+                                 start, goal, "paper", PAPER_GOAL_BONUS, overrides=AC_OVERRIDES),
         "ddqn_paper": TrainingTask("ddqn", channels, str(out / "ddqn_paper"), seed,
                                    episodes or PAPER_REWARD_EPISODES["ddqn"], start, goal, "paper", PAPER_GOAL_BONUS),
     }
@@ -391,7 +397,7 @@ def _report(scenario, realistic, city, channel_map, layered, start, goal, table:
                       f"{evaluation['train_seconds']:.0f} s (seed {evaluation['seed']}); the greedy policy reaches B: "
                       f"{m['reached']}{' (only with the loop guard)' if _needs_guard(evaluation) else ''}, "
                       f"cost gap to the exact optimum {gap}."
-                      + (AC_3D_NOTE if key == "ac_3d" else ""), "",
+                      + {"ac_3d": AC_3D_NOTE, "ac": AC_NOTE, "ac_paper": AC_NOTE}.get(key, ""), "",
                       f"![{key} learning curve]({key}/learning_curve.png)", ""]
     else:
         lines += ["The agents were not trained in this run (`--no-train`).", ""]
