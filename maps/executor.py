@@ -11,6 +11,10 @@ module-level function on plain arguments (everything random in it is seeded by i
   retried up to ``retries`` times on another.
 - **serial**: in this process, one task after another, for debugging (a task that kills its
   process kills the batch; peak memory is this process's so far).
+- **processes**: a pool of ``num_cpus`` fresh Python processes on this machine (``spawn``),
+  reused across the batch's tasks: no cluster to start and stop (Ray's start, its workers and its
+  shutdown take about 9 s on 2 cores), for a few long tasks of one command, as the learners of
+  one ``sinroute train``. A worker that dies fails the batch's tasks not finished (no retries).
 
 A task that raises does not stop the others: its result carries the error line. Results come
 back in the order of the tasks; a progress bar counts finished tasks.
@@ -99,10 +103,12 @@ class Executor:
 
     def __init__(self, backend: str = "ray", *, num_cpus: int | None = None, address: str | None = None,
                  retries: int = 2):
-        if backend not in ("ray", "serial"):
-            raise InputError(f"must be 'ray' or 'serial', got {backend!r}", key="backend")
+        if backend not in ("ray", "serial", "processes"):
+            raise InputError(f"must be 'ray', 'serial' or 'processes', got {backend!r}", key="backend")
         if backend == "serial" and (num_cpus is not None or address is not None):
             raise InputError("a serial run uses no Ray: remove --num-cpus and --address", key="--serial")
+        if backend == "processes" and address is not None:
+            raise InputError("a pool of local processes joins no cluster: remove --address", key="--address")
         if address is not None and num_cpus is not None:
             raise InputError("--num-cpus sizes a local Ray; a cluster at --address has its own cores",
                              key="--num-cpus")
@@ -171,8 +177,8 @@ class Executor:
     def warm_up(self, *modules: str) -> None:
         """Start the local Ray and have each of its workers import ``modules`` now, without
         waiting, so that the first tasks of a later batch (with ``fresh_process=False``) find them
-        imported (torch takes seconds). Nothing to do on the serial backend."""
-        if self.backend == "serial":
+        imported (torch takes seconds). Nothing to do on the serial and processes backends."""
+        if self.backend != "ray":
             return
         ray = self._ray()
         remote = ray.remote(num_cpus=1)(_import_modules)
@@ -196,6 +202,15 @@ class Batch:
         self.calls = [((), t) if isinstance(t, dict) else (tuple(t), {}) for t in tasks]
         self.desc, self.progress = desc, progress
         self.pending: dict = {}
+        self.pool = None
+        if self.calls and executor.backend == "processes":
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            workers = min(len(self.calls), executor.num_cpus or available_cpus())
+            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+            self.pending = {self.pool.submit(run_task, function, args, kwargs): index
+                            for index, (args, kwargs) in enumerate(self.calls)}
         if self.calls and executor.backend == "ray":
             ray = executor._ray()
             remote = ray.remote(max_calls=1 if fresh_process else 0, max_retries=executor.retries,
@@ -217,6 +232,8 @@ class Batch:
                     results[index] = run_task(self.function, args, kwargs)
                     bar.update(1)
                 return results
+            if self.pool is not None:
+                return self._pool_results(results, bar)
             import ray
 
             retries = self.executor.retries
@@ -235,6 +252,22 @@ class Batch:
             return results
         finally:
             bar.close()
+
+    def _pool_results(self, results: list, bar) -> list[TaskResult]:
+        from concurrent.futures import as_completed
+
+        try:
+            for future in as_completed(self.pending):
+                index = self.pending[future]
+                try:
+                    results[index] = future.result()
+                except Exception as exc:  # noqa: BLE001 - the worker process died (BrokenProcessPool)
+                    results[index] = TaskResult(False, None, f"the process running this task died "
+                                                f"({_error_line(exc)[:200]})", 0.0, 0.0, 1)
+                bar.update(1)
+            return results
+        finally:  # also on an interrupt: the tasks not started are dropped, the pool's processes end
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def executor_from_options(serial: bool = False, num_cpus: int | None = None, address: str | None = None) -> Executor:

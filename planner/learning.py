@@ -1272,8 +1272,9 @@ def _train_learner(algo: str, config, run: str, resume: bool) -> dict:
 def _learners_executor(executor, learners: int):
     """The executor the learners run on: ``executor`` if given; the Ray this process is already
     part of (a worker of a batch of trainings: its learners are scheduled with the other tasks,
-    on the cores Ray holds); else a local Ray on up to one core per learner, or one after the
-    other on a single core."""
+    on the cores Ray holds); else a pool of local processes, up to one per core and learner
+    (starting a Ray for one command's learners would cost about 9 s), or one after the other on
+    a single core."""
     from contextlib import nullcontext
 
     from maps.executor import Executor, available_cpus
@@ -1284,7 +1285,7 @@ def _learners_executor(executor, learners: int):
     if ray is not None and ray.is_initialized():
         return Executor("ray")  # not shut down afterwards: it did not start this Ray
     cpus = available_cpus()
-    return Executor("ray", num_cpus=min(learners, cpus)) if cpus > 1 else Executor("serial")
+    return Executor("processes", num_cpus=min(learners, cpus)) if cpus > 1 else Executor("serial")
 
 
 def learners_return(evaluation: dict) -> tuple[bool, float]:

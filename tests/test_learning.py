@@ -633,7 +633,7 @@ def test_several_learners_keep_the_best_flight_and_resume_exactly(tmp_path, smal
 
 
 def test_several_learners_from_the_cli_on_the_cores(tmp_path, small_map, capsys):
-    """``sinroute train --learners 2`` runs its learners on a local Ray and plans with the one kept."""
+    """``sinroute train --learners 2`` runs its learners in local processes and plans with the one kept."""
     run = tmp_path / "run"
     code = main(["train", small_map, "--start", "0,4", "--goal", "5,0", "--episodes", "60", "--learners", "2",
                  "--out", str(run)])

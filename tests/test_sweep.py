@@ -203,3 +203,23 @@ def test_an_address_no_ray_answers_at_is_one_line_at_once(tmp_path, sweep_file, 
     err = capsys.readouterr().err.strip()
     assert err.startswith("sinroute: error: --address: ") and needle in err and "\n" not in err
     assert not (tmp_path / "out" / "index.csv").exists()
+
+
+def test_a_pool_of_processes_gives_the_serial_results_and_a_dead_worker_fails_its_task():
+    """The ``processes`` backend (the learners of one ``sinroute train``): results in the order of
+    the tasks, as serial's; a task's error is its result; a worker that dies fails its task in one
+    line instead of hanging the batch."""
+    import math
+
+    tasks = [(n,) for n in range(6)]
+    with Executor("processes", num_cpus=2) as executor:
+        pooled = executor.map(math.factorial, tasks)
+        failed = executor.map(math.sqrt, [(4.0,), (-1.0,)])
+        dead = executor.map(os._exit, [(3,)])
+    assert [r.value for r in pooled] == [r.value for r in Executor("serial").map(math.factorial, tasks)]
+    assert all(r.ok and r.value[0] != os.getpid() for r in Executor("processes").map(_worker_state, [("os",)]))
+    assert failed[0].ok and failed[0].value == 2.0
+    assert not failed[1].ok and failed[1].error == "ValueError: math domain error"
+    assert not dead[0].ok and "died" in dead[0].error and "\n" not in dead[0].error
+    with pytest.raises(InputError, match="joins no cluster"):
+        Executor("processes", address="127.0.0.1:6379")
