@@ -784,7 +784,7 @@ def begin_run(run: Path, *, replace: bool = False) -> Path:
     for name in existing:
         (run / name).unlink()
     learners = run / LEARNERS_DIR
-    if existing and learners.is_dir():  # the learners of the run replaced (their own run files only)
+    if existing and learners.is_dir() and not learners.is_symlink():  # the replaced run's learners (their run files)
         for folder in sorted(learners.iterdir()):
             if folder.is_dir() and not folder.is_symlink() and folder.name.isdigit():
                 for name in (*RUN_FILES, LOCK_NAME, FOLDER_MARKER):
@@ -1322,6 +1322,9 @@ def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = 
     if not resume:
         begin_run(run, replace=replace)
     with locked_dir(run, what="run folder"):
+        if (run / LEARNERS_DIR).is_symlink() or (run / LEARNERS_DIR).exists() and not (run / LEARNERS_DIR).is_dir():
+            raise InputError(f"{LEARNERS_DIR} is not a folder this run wrote (a link or a file); remove it",
+                             source=str(run))
         write_config(run, algo, config)
         subs = [(algo, dataclass_replace(config, seed=learner_seed(config.seed, k), learners=1),
                  str(learner_run(run, k)), resume) for k in range(config.learners)]

@@ -630,6 +630,12 @@ def test_several_learners_keep_the_best_flight_and_resume_exactly(tmp_path, smal
     # replaced by a run of one learner: the learners' folders go with the run they belonged to
     ac.train(replace(config, learners=1), run, replace=True, progress=False)
     assert not (run / "learners").exists()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (run / "learners").symlink_to(elsewhere)  # never written through
+    with pytest.raises(InputError, match="learners is not a folder this run wrote"):
+        ac.train(config, run, replace=True, progress=False, executor=Executor("serial"))
+    assert not any(elsewhere.iterdir())
 
 
 def test_several_learners_from_the_cli_on_the_cores(tmp_path, small_map, capsys):
