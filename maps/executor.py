@@ -208,9 +208,14 @@ class Batch:
             from concurrent.futures import ProcessPoolExecutor
 
             workers = min(len(self.calls), executor.num_cpus or available_cpus())
-            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-            self.pending = {self.pool.submit(run_task, function, args, kwargs): index
-                            for index, (args, kwargs) in enumerate(self.calls)}
+            self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_pool_worker_setup)
+            try:
+                self.pending = {self.pool.submit(_pool_task, function, args, kwargs): index
+                                for index, (args, kwargs) in enumerate(self.calls)}
+            except BaseException:  # interrupted or terminated while the pool starts
+                self._end_pool()
+                raise
         if self.calls and executor.backend == "ray":
             ray = executor._ray()
             remote = ray.remote(max_calls=1 if fresh_process else 0, max_retries=executor.retries,
@@ -265,9 +270,67 @@ class Batch:
                     results[index] = TaskResult(False, None, f"the process running this task died "
                                                 f"({_error_line(exc)[:200]})", 0.0, 0.0, 1)
                 bar.update(1)
-            return results
-        finally:  # also on an interrupt: the tasks not started are dropped, the pool's processes end
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        except BaseException:  # interrupted or terminated: the pool's processes end with this one
+            self._end_pool()
+            raise
+        self.pool.shutdown(wait=True)
+        return results
+
+    def _end_pool(self, grace_s: float = 10.0) -> None:
+        """Stop the pool's processes now: SIGTERM (each removes its temporary files on the way
+        out, :func:`_pool_worker_setup`), SIGKILL for one still there after ``grace_s``; the tasks
+        not started are dropped. Without it this process would wait at its exit for the tasks
+        still running."""
+        processes = list((getattr(self.pool, "_processes", None) or {}).values())
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+        for process in processes:
+            process.join(grace_s)
+            if process.is_alive():
+                process.kill()
+                process.join(grace_s)
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+class _PoolTerminated(BaseException):
+    """SIGTERM in a process of a ``processes`` pool, raised inside its task."""
+
+
+_IN_POOL_TASK = False
+
+
+def _pool_task(function: Callable, args: tuple, kwargs: dict) -> TaskResult:
+    """:func:`run_task` in a process of a pool; on SIGTERM the process ends (143) once the
+    exception has passed through the task, whose temporary files are removed on its way."""
+    global _IN_POOL_TASK
+    _IN_POOL_TASK = True
+    try:
+        return run_task(function, args, kwargs)
+    except _PoolTerminated:
+        os._exit(143)
+    finally:
+        _IN_POOL_TASK = False
+
+
+def _pool_worker_setup() -> None:
+    """In each process of a ``processes`` pool: SIGTERM ends it (through its task, if it runs
+    one: :func:`_pool_task`), and on Linux the kernel sends SIGTERM when the parent dies, so that
+    no task outlives the command."""
+    import signal
+
+    def terminated(signum, frame):
+        if not _IN_POOL_TASK:
+            os._exit(143)
+        raise _PoolTerminated()
+
+    signal.signal(signal.SIGTERM, terminated)
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the parent's _end_pool still ends them
+        pass
 
 
 def executor_from_options(serial: bool = False, num_cpus: int | None = None, address: str | None = None) -> Executor:

@@ -286,7 +286,8 @@ def test_a_broken_pipe_is_not_a_traceback(tmp_path):
 
 
 def test_sigterm_removes_temporary_files(tmp_path, small_scenario_toml):
-    """A training stopped by SIGTERM exits 143 and leaves no temporary file in its run."""
+    """A training stopped by SIGTERM exits 143 and leaves no temporary file in its run, nor any of
+    the processes its two learners (the default here) train in."""
     channels = tmp_path / "m.npz"
     assert main(["trace", "--city", "empty", "--scenario", str(small_scenario_toml), "--out", str(channels)]) == 0
     process = subprocess.Popen([sys.executable, "-m", "sinroute", "train", str(channels), "--out", str(tmp_path / "r"),
@@ -296,12 +297,19 @@ def test_sigterm_removes_temporary_files(tmp_path, small_scenario_toml):
     import time
 
     started = time.time()
-    while not (tmp_path / "r" / "config.json").exists() and time.time() - started < deadline:
+    while not (tmp_path / "r" / "learners" / "1" / "config.json").exists() and time.time() - started < deadline:
         time.sleep(0.2)
+    children = subprocess.run(["pgrep", "-P", str(process.pid)], capture_output=True, text=True).stdout.split()
+    assert len(children) >= 2  # the learners' processes
     process.terminate()
     _, err = process.communicate(timeout=60)
     assert process.returncode == 143 and "terminated" in err and "Traceback" not in err
-    assert not [p for p in (tmp_path / "r").iterdir() if "sinroute-tmp" in p.name]
+    assert not [p for p in (tmp_path / "r").rglob("*") if "sinroute-tmp" in p.name]
+    for _ in range(50):  # the pool's processes end with the command (at most 5 s)
+        if not any(os.path.exists(f"/proc/{pid}") for pid in children):
+            break
+        time.sleep(0.1)
+    assert not any(os.path.exists(f"/proc/{pid}") for pid in children)
 
 
 def test_commands_start_without_a_writable_cache(tmp_path):
