@@ -1,7 +1,7 @@
 """One executor for every batch of independent tasks: the tasks of a sweep, the tiles of a large
 trace, the seeds of a training benchmark.
 
-Two backends give the same results for the same tasks, because a task is a pure call of a
+The backends give the same results for the same tasks, because a task is a pure call of a
 module-level function on plain arguments (everything random in it is seeded by its arguments):
 
 - **Ray** (the default): a local Ray started in-process with ``num_cpus`` (default all cores; no
