@@ -1255,6 +1255,7 @@ def learner_seed(seed: int, k: int) -> int:
 
 
 def learner_run(run: Path, k: int) -> Path:
+    """The run folder of learner ``k`` of the run ``run`` (made by the learner's own training)."""
     return Path(run) / LEARNERS_DIR / str(k)
 
 
@@ -1328,8 +1329,6 @@ def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = 
         write_config(run, algo, config)
         subs = [(algo, dataclass_replace(config, seed=learner_seed(config.seed, k), learners=1),
                  str(learner_run(run, k)), resume) for k in range(config.learners)]
-        for _, _, folder, _ in subs:
-            Path(folder).mkdir(parents=True, exist_ok=True)
         started = time.perf_counter()
         with _learners_executor(executor, config.learners) as ex:
             results = ex.map(_train_learner, subs, desc=f"training {config.learners} learners", progress=progress,

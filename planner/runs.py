@@ -40,9 +40,10 @@ class TrainingTask:
     overrides: tuple[tuple[str, object], ...] = ()
 
 
-def _train(task: TrainingTask, serial: bool = False):
-    """Run ``task``; the learners of an actor-critic of several run on the Ray this runs in (as
-    tasks of the same batch's cluster), or one after the other when ``serial`` (no Ray)."""
+def _train(task: TrainingTask):
+    """Run ``task``; the learners of an actor-critic of several run where
+    :func:`planner.learning.train_learners` puts them (on the Ray this runs in, as tasks of the
+    same batch's cluster; else in local processes)."""
     from . import ac, ddqn
     from .learning import EnvConfig
 
@@ -52,13 +53,7 @@ def _train(task: TrainingTask, serial: bool = False):
     config = replace(config_cls(env=env, seed=task.seed), **dict(task.overrides))
     if task.episodes:
         config = replace(config, episodes=task.episodes)
-    options = {}
-    if serial and task.algo == "ac":
-        from maps.executor import Executor
-
-        options["executor"] = Executor("serial")
-    # the caller owns the folders
-    return task, module.train(config, task.run, replace=True, progress=False, **options)
+    return task, module.train(config, task.run, replace=True, progress=False)  # the caller owns the folders
 
 
 def run_trainings(tasks: list[TrainingTask], *, executor=None) -> list[dict]:
@@ -81,8 +76,7 @@ def start_trainings(tasks: list[TrainingTask], executor) -> Callable[[], list[di
     for them and returns what :func:`run_trainings` returns (on Ray the trainings run meanwhile:
     the caller can plan and draw what does not need them). Workers are reused, so the imports of
     torch happen once per worker (see :meth:`maps.executor.Executor.warm_up`)."""
-    serial = executor.backend == "serial"
-    batch = executor.submit(_train, [(task, serial) for task in tasks], desc="training", progress=False,
+    batch = executor.submit(_train, [(task,) for task in tasks], desc="training", progress=False,
                             fresh_process=False)
 
     def results() -> list[dict]:

@@ -30,7 +30,6 @@ import csv
 import hashlib
 import io
 import json
-import sys
 import tomllib
 from pathlib import Path
 
@@ -318,10 +317,8 @@ def run_train_task(spec: dict, folder: str, channels: str) -> dict:
     from planner.runs import _train
     from planner.runs import TrainingTask
 
-    ray = sys.modules.get("ray")
-    serial = ray is None or not ray.is_initialized()  # a --serial sweep: the learners one after the other too
     _, evaluation = _train(TrainingTask(spec["algo"], channels, str(Path(folder) / "run"), spec["seed"],
-                                        spec["episodes"]), serial)
+                                        spec["episodes"]))
     m = evaluation["metrics"]
     return {"train_reached": m["reached"], "train_gap": m["optimality_gap"]}
 
