@@ -36,7 +36,8 @@ default-map seed held a path of 3 handovers (23.9 %) from its first episodes and
 seeds one 2 moves longer (4.65 %), median 2.3 %; with ``greedy`` the default map's worst seed is
 1.9 % and LA's median 0.00 %.
 
-The critic from replay (``critic="replay"``, the default on a layered map). The online critic
+The critic from replay (``critic="replay"``, the default on a layered map and on a grid of one
+altitude larger than :data:`ONLINE_CRITIC_MAX_CELLS` cells). The online critic
 learns from the 16 transitions of the current step only, mostly the moves of a nearly
 deterministic actor; on the layered map it never valued giving up height enough for the actor
 to try it (README, "Learned planners"). With ``critic="replay"`` the critic is trained as the
@@ -72,6 +73,7 @@ from .exact import MAX_ROLLOUT_STEPS
 from .learning import (MAX_EPISODES, MAX_LEARNERS, MAX_SEED, REPLAY_RANGES, SELECT_POLICIES, EnvConfig, FusedAdam,
                        ReplayMemory, ReplaySettings, VectorAgent, auto_step_budget, check_choices, check_fields,
                        check_hidden, is_rough, masked, mlp, run_training, train_learners)
+from .settings import ONLINE_CRITIC_MAX_CELLS
 
 TARGET_UPDATES = ("tau", "paper")
 #: How the critic learns: ``online``, from each step's transitions (the paper's); ``replay``, from
@@ -97,8 +99,9 @@ AC_RANGES = {
 }
 
 
-#: What ``critic`` left None becomes: (on one altitude, on a layered map). The online critic,
-#: the paper's, on one altitude (from replay, 10 seeds each: Monaco within 1.5 %, but on the
+#: What ``critic`` left None becomes: (on one altitude, on a layered map), the one-altitude
+#: value on a grid of at most :data:`ONLINE_CRITIC_MAX_CELLS` cells. The online critic, the
+#: paper's, on one altitude (from replay, 10 seeds each: Monaco within 1.5 %, but on the
 #: default map one seed never found B and on LA at every 4th receiver the median was 4.65 %,
 #: where the online critic meets the targets). On the layered map (2,800 cells) it never learned to give up
 #: height (10 seeds: 9 reach B, median 14.9 %, worst 565 %); the critic from replay reached B in
@@ -110,22 +113,25 @@ MAP_DEFAULTS = {"critic": ("online", "replay")}
 #: with the greedy bootstrap; on the layered map the exploring starts move out from the goal over
 #: half of training (a reverse curriculum, :class:`planner.learning.VectorGrid`), the critic
 #: bootstraps from the actor (the greedy bootstrap on 4 seeds: 13.8-67.5 %) and 8,000 episodes.
-#: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), 3,000 episodes
-#: on one altitude with epsilon decaying over half, 6,000 on a layered map with the curriculum
-#: over 70 % and epsilon decaying over 30 %; the double-Q bootstrap and the double DQN's rate.
+#: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), on one altitude
+#: with epsilon decaying over half (2,000 episodes of 16 copies, two learners: on LA at every 2nd
+#: receiver 10 of 10 seeds within 2.86 %, 69 s median; 8 copies took 143 s median and 3,000
+#: episodes of one learner left a seed circling), 6,000 episodes on a layered map with the
+#: curriculum over 70 % and epsilon decaying over 30 %; the double-Q bootstrap and the double DQN's rate.
 #: The online critic has no epsilon: its ``exploration_fraction`` stays None (null in config.json).
 #: Learners: the online critic on one altitude trains two (``learners``). One learner's worst
 #: seed of 10 is where it settles early on a path it never leaves (Monaco: 23.0 %, 3 handovers
 #: instead of 2), a different seed on each map; two learners from independent seeds, the better
 #: flight kept, meet the targets on the default map, LA at every 4th receiver and Monaco (10 seeds
-#: each, worst 0.36 %, 4.65 % and 0.02 %), not on LA at every 2nd (README, "Learned planners").
+#: each, worst 0.36 %, 4.65 % and 0.02 %), not on LA at every 2nd (README, "Learned planners"),
+#: where the critic from replay is the default (:data:`ONLINE_CRITIC_MAX_CELLS`) and needs two too.
 CRITIC_DEFAULTS = {
     "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
                "critic_learning_rate": (0.003, 0.003), "num_envs": (16, 16), "exploring_starts": (0.9, 0.9),
                "entropy_coef_end": (0.01, 0.01), "learners": (2, 1)},
-    "replay": {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
-               "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (8, 8),
-               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001), "learners": (1, 1)},
+    "replay": {"episodes": (2000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
+               "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (16, 8),
+               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001), "learners": (2, 1)},
 }
 
 
@@ -133,7 +139,8 @@ CRITIC_DEFAULTS = {
 class ACConfig(ReplaySettings):
     """Hyperparameters of a double actor-critic run; every field is saved with the run.
 
-    ``critic`` left None is decided by the map (:data:`MAP_DEFAULTS`); ``episodes``,
+    ``critic`` left None is decided by the map (:data:`MAP_DEFAULTS`,
+    :data:`ONLINE_CRITIC_MAX_CELLS`); ``episodes``,
     ``curriculum``, ``bootstrap``, ``critic_learning_rate``, ``exploration_fraction``,
     ``num_envs``, ``exploring_starts`` and ``entropy_coef_end`` left None by the critic and the map
     (:data:`CRITIC_DEFAULTS`), ``max_grad_norm="auto"`` by the map's roughness; the run's
@@ -179,8 +186,8 @@ class ACConfig(ReplaySettings):
     learners : independent learners the run trains, each with all these settings and its own
     seed (:func:`planner.learning.learner_seed`; the first one's is ``seed``), at the same time on
     the cores there are; the run keeps the saved policy of the one whose flight from A reached B
-    with the highest return (:func:`planner.learning.train_learners`). None: 2 for the online
-    critic on one altitude, 1 otherwise (:data:`CRITIC_DEFAULTS`); step_budget : mean steps of
+    with the highest return (:func:`planner.learning.train_learners`). None: 2 on one altitude,
+    1 on a layered map (:data:`CRITIC_DEFAULTS`); step_budget : mean steps of
     the copies per episode: training ends after ``episodes`` episodes or ``step_budget *
     episodes`` steps, whichever comes first (None: with the online critic on one altitude
     :func:`planner.learning.auto_step_budget`, twice the mean fewest moves to B from the open
@@ -277,6 +284,8 @@ class ACAgent(ReplayMemory, VectorAgent):
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
         episodes_from_map = config.episodes is None
+        if config.critic is None and not env.graph.layered and env.graph.num_cells > ONLINE_CRITIC_MAX_CELLS:
+            config = replace(config, critic="replay")
         config = super().adapt(config, env)  # the critic
         # (replace checks the config again: what the critic chosen by the map allows)
         config = self.left_to_map(config, CRITIC_DEFAULTS[config.critic], env)

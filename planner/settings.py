@@ -19,6 +19,14 @@ MAX_PAIRS = 100_000
 MAX_EPISODES = 10_000_000
 #: Most independent learners one training run may train (the actor-critic's ``learners``).
 MAX_LEARNERS = 8
+#: Largest grid of one altitude on which the critic left to the map is the online one; above it,
+#: the critic from replay (:data:`planner.ac.CRITIC_DEFAULTS`). On LA at every 2nd receiver
+#: (41 x 29 = 1,189 cells, 40 moves from A to B) the online critic settles on longer paths (two
+#: learners, 10 seeds: median 0.71 %, 4 above 5 %, worst 21.4 %, 3 runs over 2 minutes); the
+#: critic from replay with two learners of 16 copies meets the targets there (README, "Learned
+#: planners"). The maps measured below it have 315 and 400 cells (the online critic meets the
+#: targets there, the critic from replay did not); 800 lies between them and 1,189, not measured itself.
+ONLINE_CRITIC_MAX_CELLS = 800
 
 #: Allowed range of every weight: (low, high, whether low itself is excluded). The bounds keep
 #: every move cost finite and positive on any grid sinroute can hold, so Dijkstra stays exact.

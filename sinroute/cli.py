@@ -732,7 +732,8 @@ def _add_executor_options(parser: argparse.ArgumentParser, what: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from maps.presets import PRESETS
-    from planner.settings import MAX_EPISODES, MAX_LEARNERS, MAX_PAIRS, MAX_ROLLOUT_STEPS
+    from planner.settings import (MAX_EPISODES, MAX_LEARNERS, MAX_PAIRS, MAX_ROLLOUT_STEPS,
+                                   ONLINE_CRITIC_MAX_CELLS)
 
     parser = _Parser(prog="sinroute", description="sinroute: plan UAV flights through cellular coverage "
                      "(city -> channel map -> SINR- and handover-aware paths).")
@@ -870,11 +871,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=["default", "paper"],
                    help="paper: the paper's hyperparameters taken literally (actor-critic only; see planner/ac.py)")
     p.add_argument("--critic", choices=["online", "replay"],
-                   help="the actor-critic's critic: online (the paper's, the default on one altitude) or replay "
-                        "(from a replay buffer, the default on a layered map; see planner/ac.py)")
+                   help="the actor-critic's critic: online (the paper's, the default on one altitude up to "
+                        f"{ONLINE_CRITIC_MAX_CELLS} cells) "
+                        "or replay (from a replay buffer, the default on larger grids and on a layered map; see "
+                        "planner/ac.py)")
     p.add_argument("--learners", type=_int_range(1, MAX_LEARNERS),
                    help="independent learners, trained at once, the best flight kept (actor-critic only; default: "
-                        "2 with the online critic on one altitude, else 1; see planner/ac.py)")
+                        "2 on one altitude, 1 on a layered map; see planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
     p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),

@@ -106,6 +106,28 @@ def test_the_agents_take_exploring_starts_and_reward_scale_from_their_env(small_
         _env_config(small_map).make(start=(0, 0))
 
 
+def test_the_actor_critic_learns_from_replay_on_a_large_grid_of_one_altitude(tmp_path):
+    """The critic left to the map is the online one on a grid of one altitude up to
+    ONLINE_CRITIC_MAX_CELLS cells and the critic from replay above, with that critic's
+    one-altitude defaults (two learners); a critic given is kept; the double DQN has no critic."""
+    from planner.settings import ONLINE_CRITIC_MAX_CELLS
+
+    rng = np.random.default_rng(3)
+    for (ny, nx), critic in (((20, ONLINE_CRITIC_MAX_CELLS // 20), "online"),
+                             ((3, ONLINE_CRITIC_MAX_CELLS // 3 + 1), "replay")):
+        path = tmp_path / f"{ny}x{nx}.npz"
+        make_channel_map(rng.uniform(-100, -60, size=(2, ny, nx))).save(path)
+        assert (ny * nx > ONLINE_CRITIC_MAX_CELLS) == (critic == "replay")
+        env = EnvConfig(channel_map=str(path), start=(0, ny - 1), goal=(nx - 1, 0))
+        config = ac.ACAgent(ac.ACConfig(env=env, seed=0)).config
+        assert config.critic == critic
+        assert {n: getattr(config, n) for n in ac.CRITIC_DEFAULTS[critic]} == \
+            {n: v[0] for n, v in ac.CRITIC_DEFAULTS[critic].items()}
+        assert config.learners == 2 and (config.step_budget > 0) == (critic == "online")
+        assert ac.ACAgent(ac.ACConfig(env=env, seed=0, critic="online")).config.critic == "online"
+    assert "critic" not in ddqn.MAP_DEFAULTS
+
+
 @pytest.mark.parametrize("module, agent_cls, config_cls",
                          [(ac, ac.ACAgent, ac.ACConfig), (ddqn, ddqn.DDQNAgent, ddqn.DDQNConfig)])
 def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module, agent_cls, config_cls):
