@@ -19,7 +19,7 @@ AGENT_NAMES = {"ac": "actor-critic", "ddqn": "double DQN"}
 #: Revision of the agents' defaults (``MAP_DEFAULTS`` and the configs' fields): part of a sweep's
 #: training digests, so that a sweep run again retrains what other defaults would train
 #: differently. Raise it with every change of a default.
-DEFAULTS_REVISION = 4
+DEFAULTS_REVISION = 5
 
 
 @dataclass(frozen=True)
