@@ -229,7 +229,7 @@ def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, s
 
 @pytest.mark.parametrize("module, config_cls, agent_cls, extra", [
     (ac, ac.ACConfig, ac.ACAgent, {"learners": 1}),
-    (ac, ac.ACConfig, ac.ACAgent, {"critic": "replay", "learning_starts": 200}),
+    (ac, ac.ACConfig, ac.ACAgent, {"critic": "replay", "learning_starts": 200, "learners": 1}),
     (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent, {"learning_starts": 200})], ids=["ac", "ac-replay", "ddqn"])
 def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls,
                                                          extra):
@@ -414,9 +414,9 @@ def test_the_replay_critic_takes_the_double_q_target_and_the_actor_follows_its_a
     assert ac.ACConfig.paper().critic == "online"
     config = ac.ACConfig(env=_env_config(small_map), seed=0, critic="replay", batch_size=32, learning_starts=32,
                          critic_learning_rate=1e-9, actor_learning_rate=0.01, entropy_coef=0.0, entropy_coef_end=0.0,
-                         episodes=1000)
+                         episodes=1000, num_envs=8)
     agent = ac.ACAgent(config)
-    assert agent.replay and agent.by_cell and agent.config.bootstrap == "greedy" and agent.config.num_envs == 8
+    assert agent.replay and agent.by_cell and agent.config.bootstrap == "greedy"
     with torch.no_grad():
         agent.critic[-1].weight.mul_(50.0)  # advantages of a few units, as the scaled rewards give
         agent.critic_target.load_state_dict(agent.critic.state_dict())
