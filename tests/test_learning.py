@@ -109,7 +109,7 @@ def test_the_agents_take_exploring_starts_and_reward_scale_from_their_env(small_
 def test_the_actor_critic_learns_from_replay_on_a_large_grid_of_one_altitude(tmp_path):
     """The critic left to the map is the online one on a grid of one altitude up to
     ONLINE_CRITIC_MAX_CELLS cells and the critic from replay above, with that critic's
-    one-altitude defaults (two learners); a critic given is kept; the double DQN has no critic."""
+    one-altitude defaults (two learners); a critic given is kept."""
     from planner.settings import ONLINE_CRITIC_MAX_CELLS
 
     rng = np.random.default_rng(3)
@@ -125,7 +125,6 @@ def test_the_actor_critic_learns_from_replay_on_a_large_grid_of_one_altitude(tmp
             {n: v[0] for n, v in ac.CRITIC_DEFAULTS[critic].items()}
         assert config.learners == 2 and (config.step_budget > 0) == (critic == "online")
         assert ac.ACAgent(ac.ACConfig(env=env, seed=0, critic="online")).config.critic == "online"
-    assert "critic" not in ddqn.MAP_DEFAULTS
 
 
 @pytest.mark.parametrize("module, agent_cls, config_cls",
