@@ -113,26 +113,34 @@ MAP_DEFAULTS = {"critic": ("online", "replay")}
 #: with the greedy bootstrap; on the layered map the exploring starts move out from the goal over
 #: half of training (a reverse curriculum, :class:`planner.learning.VectorGrid`), the critic
 #: bootstraps from the actor (the greedy bootstrap on 4 seeds: 13.8-67.5 %) and 8,000 episodes.
-#: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), on one altitude
-#: with epsilon decaying over half (2,000 episodes of 16 copies, two learners: on LA at every 2nd
-#: receiver 10 of 10 seeds within 2.86 %, 69 s median; 8 copies took 143 s median and 3,000
-#: episodes of one learner left a seed circling), 6,000 episodes on a layered map with the
-#: curriculum over 70 % and epsilon decaying over 30 %; the double-Q bootstrap and the double DQN's rate.
+#: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), 3,000 episodes
+#: on one altitude with epsilon decaying over half (on a large grid :data:`LARGE_GRID_DEFAULTS`),
+#: 6,000 on a layered map with the curriculum over 70 % and epsilon decaying over 30 %; the
+#: double-Q bootstrap and the double DQN's rate.
 #: The online critic has no epsilon: its ``exploration_fraction`` stays None (null in config.json).
 #: Learners: the online critic on one altitude trains two (``learners``). One learner's worst
 #: seed of 10 is where it settles early on a path it never leaves (Monaco: 23.0 %, 3 handovers
 #: instead of 2), a different seed on each map; two learners from independent seeds, the better
 #: flight kept, meet the targets on the default map, LA at every 4th receiver and Monaco (10 seeds
 #: each, worst 0.36 %, 4.65 % and 0.02 %), not on LA at every 2nd (README, "Learned planners"),
-#: where the critic from replay is the default (:data:`ONLINE_CRITIC_MAX_CELLS`) and needs two too.
+#: where the critic from replay is the default (:data:`ONLINE_CRITIC_MAX_CELLS`) with two learners.
 CRITIC_DEFAULTS = {
     "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
                "critic_learning_rate": (0.003, 0.003), "num_envs": (16, 16), "exploring_starts": (0.9, 0.9),
                "entropy_coef_end": (0.01, 0.01), "learners": (2, 1)},
     "replay": {"episodes": (2000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
                "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (16, 8),
-               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001), "learners": (2, 1)},
+               "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001), "learners": (1, 1)},
 }
+
+#: What replaces a critic's one-altitude values of :data:`CRITIC_DEFAULTS` on a grid of one altitude
+#: larger than :data:`ONLINE_CRITIC_MAX_CELLS` cells: {critic: {field: value}}. From replay, 2,000
+#: episodes of 16 copies and two learners: on LA at every 2nd receiver (1,189 cells, 40 moves from A
+#: to B, episodes of about 100 steps) 10 of 10 seeds within 2.86 %, 69 s median; 8 copies took
+#: 143 s median, and 3,000 episodes of one learner of 8 copies left a seed circling. On the default
+#: map (400 cells, episodes of about 15 steps: a sixth of the updates) the same settings left
+#: 10 of 10 seeds above 4.8 % (median 34 %), hence a grid's size decides them.
+LARGE_GRID_DEFAULTS = {"replay": {"episodes": 2000, "num_envs": 16, "learners": 2}}
 
 
 @dataclass
@@ -143,7 +151,8 @@ class ACConfig(ReplaySettings):
     :data:`ONLINE_CRITIC_MAX_CELLS`); ``episodes``,
     ``curriculum``, ``bootstrap``, ``critic_learning_rate``, ``exploration_fraction``,
     ``num_envs``, ``exploring_starts`` and ``entropy_coef_end`` left None by the critic and the map
-    (:data:`CRITIC_DEFAULTS`), ``max_grad_norm="auto"`` by the map's roughness; the run's
+    (:data:`CRITIC_DEFAULTS`, :data:`LARGE_GRID_DEFAULTS`), ``max_grad_norm="auto"`` by the map's
+    roughness; the run's
     config.json records what they became.
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
@@ -186,8 +195,9 @@ class ACConfig(ReplaySettings):
     learners : independent learners the run trains, each with all these settings and its own
     seed (:func:`planner.learning.learner_seed`; the first one's is ``seed``), at the same time on
     the cores there are; the run keeps the saved policy of the one whose flight from A reached B
-    with the highest return (:func:`planner.learning.train_learners`). None: 2 on one altitude,
-    1 on a layered map (:data:`CRITIC_DEFAULTS`); step_budget : mean steps of
+    with the highest return (:func:`planner.learning.train_learners`). None: 2 for the online
+    critic on one altitude and for the critic from replay on a large grid, 1 otherwise
+    (:data:`CRITIC_DEFAULTS`, :data:`LARGE_GRID_DEFAULTS`); step_budget : mean steps of
     the copies per episode: training ends after ``episodes`` episodes or ``step_budget *
     episodes`` steps, whichever comes first (None: with the online critic on one altitude
     :func:`planner.learning.auto_step_budget`, twice the mean fewest moves to B from the open
@@ -284,11 +294,13 @@ class ACAgent(ReplayMemory, VectorAgent):
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
         episodes_from_map = config.episodes is None
-        if config.critic is None and not env.graph.layered and env.graph.num_cells > ONLINE_CRITIC_MAX_CELLS:
+        large = not env.graph.layered and env.graph.num_cells > ONLINE_CRITIC_MAX_CELLS
+        if config.critic is None and large:
             config = replace(config, critic="replay")
         config = super().adapt(config, env)  # the critic
         # (replace checks the config again: what the critic chosen by the map allows)
-        config = self.left_to_map(config, CRITIC_DEFAULTS[config.critic], env)
+        config = self.left_to_map(config, CRITIC_DEFAULTS[config.critic], env,
+                                  LARGE_GRID_DEFAULTS.get(config.critic) if large else None)
         if config.step_budget is None:  # with the episodes of the map's budget; episodes given are trained in full
             online = config.critic == "online" and not env.graph.layered
             config = replace(config, step_budget=auto_step_budget(env) if online and episodes_from_map else 0.0)

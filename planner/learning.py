@@ -485,12 +485,12 @@ class VectorAgent:
         return self.left_to_map(config, self.MAP_DEFAULTS, env)
 
     @staticmethod
-    def left_to_map(config, defaults: dict, env: UavGridEnv):
+    def left_to_map(config, defaults: dict, env: UavGridEnv, instead: dict | None = None):
         """``config`` with each field of ``defaults`` ({field: (on one altitude, on a layered map)})
-        that is None set to its value for ``env``'s map."""
+        that is None set to its value for ``env``'s map, or to ``instead[field]`` where given."""
         layered = bool(env.graph.layered)
-        return replace(config, **{name: values[layered] for name, values in defaults.items()
-                                  if getattr(config, name) is None})
+        values = {name: pair[layered] for name, pair in defaults.items()} | (instead or {})
+        return replace(config, **{name: value for name, value in values.items() if getattr(config, name) is None})
 
     def random_state(self) -> dict:
         return {"rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state()}

@@ -109,22 +109,28 @@ def test_the_agents_take_exploring_starts_and_reward_scale_from_their_env(small_
 def test_the_actor_critic_learns_from_replay_on_a_large_grid_of_one_altitude(tmp_path):
     """The critic left to the map is the online one on a grid of one altitude up to
     ONLINE_CRITIC_MAX_CELLS cells and the critic from replay above, with that critic's
-    one-altitude defaults (two learners); a critic given is kept."""
+    one-altitude defaults, on the larger grid those of LARGE_GRID_DEFAULTS (two learners of 16
+    copies); a critic given is kept, and the other settings follow the critic and the grid."""
     from planner.settings import ONLINE_CRITIC_MAX_CELLS
 
+    def defaults(critic, large):  # what the settings left None become on one altitude
+        values = {n: v[0] for n, v in ac.CRITIC_DEFAULTS[critic].items()}
+        return values | (ac.LARGE_GRID_DEFAULTS.get(critic, {}) if large else {})
+
     rng = np.random.default_rng(3)
-    for (ny, nx), critic in (((20, ONLINE_CRITIC_MAX_CELLS // 20), "online"),
-                             ((3, ONLINE_CRITIC_MAX_CELLS // 3 + 1), "replay")):
+    for ny, nx in ((20, ONLINE_CRITIC_MAX_CELLS // 20), (3, ONLINE_CRITIC_MAX_CELLS // 3 + 1)):
+        large = ny * nx > ONLINE_CRITIC_MAX_CELLS
         path = tmp_path / f"{ny}x{nx}.npz"
         make_channel_map(rng.uniform(-100, -60, size=(2, ny, nx))).save(path)
-        assert (ny * nx > ONLINE_CRITIC_MAX_CELLS) == (critic == "replay")
         env = EnvConfig(channel_map=str(path), start=(0, ny - 1), goal=(nx - 1, 0))
-        config = ac.ACAgent(ac.ACConfig(env=env, seed=0)).config
-        assert config.critic == critic
-        assert {n: getattr(config, n) for n in ac.CRITIC_DEFAULTS[critic]} == \
-            {n: v[0] for n, v in ac.CRITIC_DEFAULTS[critic].items()}
-        assert config.learners == 2 and (config.step_budget > 0) == (critic == "online")
-        assert ac.ACAgent(ac.ACConfig(env=env, seed=0, critic="online")).config.critic == "online"
+        for given, critic in ((None, "replay" if large else "online"), ("online", "online"), ("replay", "replay")):
+            config = ac.ACAgent(ac.ACConfig(env=env, seed=0, critic=given)).config
+            assert config.critic == critic
+            assert {n: getattr(config, n) for n in defaults(critic, large)} == defaults(critic, large)
+            assert (config.step_budget > 0) == (critic == "online")  # the online critic's budget
+        assert ac.ACAgent(ac.ACConfig(env=env, seed=0)).config.learners == 2
+    assert defaults("replay", True) != defaults("replay", False)
+    assert ac.ACAgent(ac.ACConfig(env=env, seed=0, critic="replay", num_envs=4)).config.num_envs == 4
 
 
 @pytest.mark.parametrize("module, agent_cls, config_cls",
