@@ -128,8 +128,8 @@ CRITIC_DEFAULTS = {
     "online": {"episodes": (10_000, 8000), "curriculum": (0.0, 0.5), "bootstrap": ("greedy", "policy"),
                "critic_learning_rate": (0.003, 0.003), "num_envs": (16, 16), "exploring_starts": (0.9, 0.9),
                "entropy_coef_end": (0.01, 0.01), "learners": (2, 1)},
-    "replay": {"episodes": (2000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
-               "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (16, 8),
+    "replay": {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "bootstrap": ("greedy", "greedy"),
+               "critic_learning_rate": (0.001, 0.001), "exploration_fraction": (0.5, 0.3), "num_envs": (8, 8),
                "exploring_starts": (0.75, 0.75), "entropy_coef_end": (0.001, 0.001), "learners": (1, 1)},
 }
 

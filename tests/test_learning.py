@@ -129,6 +129,9 @@ def test_the_actor_critic_learns_from_replay_on_a_large_grid_of_one_altitude(tmp
             assert {n: getattr(config, n) for n in defaults(critic, large)} == defaults(critic, large)
             assert (config.step_budget > 0) == (critic == "online")  # the online critic's budget
         assert ac.ACAgent(ac.ACConfig(env=env, seed=0)).config.learners == 2
+    # on a smaller grid the critic from replay keeps the double DQN's schedule and one learner
+    assert all(defaults("replay", False)[n] == v[0] for n, v in ddqn.MAP_DEFAULTS.items())
+    assert (defaults("replay", False)["num_envs"], defaults("replay", False)["learners"]) == (8, 1)
     assert defaults("replay", True) != defaults("replay", False)
     assert ac.ACAgent(ac.ACConfig(env=env, seed=0, critic="replay", num_envs=4)).config.num_envs == 4
 
