@@ -449,7 +449,8 @@ class ACAgent(ReplayMemory, VectorAgent):
 def train(config: ACConfig, run: str | Path, *, resume: bool = False, replace: bool = False,
           progress: bool | None = None, channel_map=None, executor=None) -> dict:
     """Train the double actor-critic into the folder ``run``; returns the greedy policy's evaluation.
-    With several ``learners`` (the online critic's default on one altitude), each trains into
+    With several ``learners`` (the default of the online critic on one altitude and of the critic
+    from replay on a grid larger than :data:`ONLINE_CRITIC_MAX_CELLS`), each trains into
     its own folder under ``run`` on ``executor`` (default: the cores there are) and the run keeps
     the best flight's (:func:`planner.learning.train_learners`)."""
     agent = ACAgent(config, channel_map)  # settings left to the map are decided in agent.config

@@ -783,18 +783,26 @@ def begin_run(run: Path, *, replace: bool = False) -> Path:
                          f"or pass --force to replace it", source=str(run))
     for name in existing:
         (run / name).unlink()
-    learners = run / LEARNERS_DIR
-    if existing and learners.is_dir() and not learners.is_symlink():  # the replaced run's learners (their run files)
-        for folder in sorted(learners.iterdir()):
-            if folder.is_dir() and not folder.is_symlink() and folder.name.isdigit():
-                for name in (*RUN_FILES, LOCK_NAME, FOLDER_MARKER):
-                    if (folder / name).is_file():
-                        (folder / name).unlink()
-                if not any(folder.iterdir()):
-                    folder.rmdir()
-        if not any(learners.iterdir()):
-            learners.rmdir()
+    if existing:
+        _remove_learners(run)
     return run
+
+
+def _remove_learners(run: Path) -> None:
+    """Remove the run files of the learners of the run being replaced (``<run>/learners/<k>``),
+    and their folders once empty; nothing through a link, nothing sinroute did not write."""
+    learners = run / LEARNERS_DIR
+    if not learners.is_dir() or learners.is_symlink():
+        return
+    folders = [f for f in sorted(learners.iterdir()) if f.is_dir() and not f.is_symlink() and f.name.isdigit()]
+    for folder in folders:
+        for name in (*RUN_FILES, LOCK_NAME, FOLDER_MARKER):
+            if (folder / name).is_file():
+                (folder / name).unlink()
+        if not any(folder.iterdir()):
+            folder.rmdir()
+    if not any(learners.iterdir()):
+        learners.rmdir()
 
 
 def load_checkpoint(path: Path) -> dict:

@@ -41,7 +41,7 @@ class TrainingTask:
 
 
 def _train(task: TrainingTask):
-    """Run ``task``; the learners of an actor-critic of several run where
+    """Run ``task``. An actor-critic of several learners trains them where
     :func:`planner.learning.train_learners` puts them (on the Ray this runs in, as tasks of the
     same batch's cluster; else in local processes)."""
     from . import ac, ddqn

@@ -877,7 +877,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "planner/ac.py)")
     p.add_argument("--learners", type=_int_range(1, MAX_LEARNERS),
                    help="independent learners, trained at once, the best flight kept (actor-critic only; default: "
-                        "2 on one altitude, 1 on a layered map; see planner/ac.py)")
+                        "2 with the online critic on one altitude and with replay on larger grids, else 1; see "
+                        "planner/ac.py)")
     p.add_argument("--start", type=_cell, help="IX,IY (default: the paper's A)")
     p.add_argument("--goal", type=_cell, help="IX,IY (default: the paper's B)")
     p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),
