@@ -72,9 +72,9 @@ from maps.city import City
 
 from .edges import Wedges
 from .faces import PlanarFaces
-from .reflection import utd_wedge_coefficients
-from .specular import (ReceiverTree, _compile, _inside, count_then_fill, first_faces, receiver_tree,
-                       reflection_coefficients)
+from .physics import wavelength_m
+from .reflection import lossy_wedge_coefficients
+from .specular import ReceiverTree, _compile, _inside, count_then_fill, first_faces, receiver_tree
 
 #: Rays shot on each visible sample's Keller cone for D-R candidates.
 CONE_RAYS = 24
@@ -453,25 +453,24 @@ def angles_around(wedges: Wedges, wedge: np.ndarray, vector: np.ndarray) -> np.n
 def wedge_coefficients(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np.ndarray, s_in: np.ndarray,
                        s_out: np.ndarray, s_in_m: np.ndarray, s_out_m: np.ndarray, frequency_hz: float):
     """(D_s, D_h) complex (p,) [sqrt(m)] of incident directions ``s_in`` (p, 3) diffracted into
-    ``s_out`` (p, 3) at ``wedge`` (p,), ``s_in_m`` and ``s_out_m`` (p,) [m] before and after the edge."""
+    ``s_out`` (p, 3) at ``wedge`` (p,), ``s_in_m`` and ``s_out_m`` (p,) [m] before and after the edge:
+    the UTD coefficients with each face's coefficients at Luebbers' grazing angle of the path and of
+    the reverse path, averaged (see the module docstring), compiled
+    (:func:`raytrace.reflection.lossy_wedge_coefficients`)."""
     e = wedges.direction[wedge]
     cos_beta = np.clip(np.abs(np.einsum("ij,ij->i", s_in, e)), 0.0, 1.0)
-    sin_beta = np.sqrt(1.0 - cos_beta ** 2)
     phi_prime = angles_around(wedges, wedge, -s_in)
     phi = angles_around(wedges, wedge, s_out)
-    # each face's coefficients at Luebbers' grazing angle of the path and of the reverse path,
-    # averaged (see the module docstring); incidence cos theta = sin beta0 |sin psi|
-    n = wedges.n[wedge]
-
-    def averaged(face, psi_forward, psi_reverse):
-        parts = [reflection_coefficients(city, faces, face, np.arccos(np.clip(sin_beta * np.abs(np.sin(psi)), 0.0, 1.0)),
-                                         frequency_hz) for psi in (psi_forward, psi_reverse)]
-        return 0.5 * (parts[0][0] + parts[1][0]), 0.5 * (parts[0][1] + parts[1][1])
-
-    r0 = averaged(wedges.face_0[wedge], phi_prime, phi)
-    rn = averaged(wedges.face_n[wedge], n * np.pi - phi, n * np.pi - phi_prime)
+    specs = [city.material(name) for name in city.materials]
+    eta = np.array([spec.complex_relative_permittivity(frequency_hz) for spec in specs], dtype=complex).reshape(-1)
+    thickness = np.array([spec.thickness_m or 0.0 for spec in specs], dtype=float)
+    sin_beta = np.sqrt(1.0 - cos_beta ** 2)
     distance = s_in_m * s_out_m * sin_beta ** 2 / (s_in_m + s_out_m)
-    return utd_wedge_coefficients(phi, phi_prime, n, np.arccos(cos_beta), distance, frequency_hz, r0, rn)
+    soft, hard = np.empty(len(wedge), dtype=complex), np.empty(len(wedge), dtype=complex)
+    lossy_wedge_coefficients(phi, phi_prime, np.ascontiguousarray(wedges.n[wedge]), cos_beta, distance,
+                             faces.material[wedges.face_0[wedge]], faces.material[wedges.face_n[wedge]], eta, thickness,
+                             float(wavelength_m(frequency_hz)), soft, hard)
+    return soft, hard
 
 
 def diffract_field(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np.ndarray, field: np.ndarray,
@@ -507,3 +506,5 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     diffraction_points(faces, wedges, np.array([5.0, 0.3, 0.2]), np.array([[-5.0, -0.2, 0.1]]), "D-R", one, one, 1e-6)
     keller_cone_directions(wedges, one, np.array([[0.6, 0.0, 0.8]]), CONE_RAYS)
+    unit = np.array([[0.6, 0.0, 0.8]])
+    wedge_coefficients(city, faces, wedges, np.zeros(1, dtype=np.int64), unit, unit, np.ones(1), np.ones(1), 28e9)

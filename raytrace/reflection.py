@@ -1,6 +1,7 @@
-"""Reflection and transmission coefficients of a material, for the specular tracer.
+"""Reflection and transmission coefficients of a material, and the wedge diffraction coefficients.
 
-Pure functions on numpy arrays. ``eta`` is the complex relative permittivity
+Pure functions on numpy arrays, and compiled scalar ones for the diffracted paths (a face's
+coefficients, the UTD transition function and the lossy wedge's coefficients in one pass). ``eta`` is the complex relative permittivity
 eps_r - j sigma / (eps_0 omega) (ITU-R P.2040 eq. 9b, :meth:`maps.materials.Material.complex_relative_permittivity`);
 ``theta_rad`` the angle of incidence from the surface normal. TE: electric field perpendicular
 to the plane of incidence; TM: parallel to it.
@@ -9,11 +10,15 @@ to the plane of incidence; TM: parallel to it.
   ITU-R P.2040 eqs. (31a, b), for the paper's concrete treated as a half-space.
 - :func:`slab_coefficients`: a single layer of thickness d in air, ITU-R P.2040 eqs. (37)-(39):
   multiple reflections inside the slab summed, as Sionna RT's and InSite's materials are slabs.
+- :func:`utd_wedge_coefficients`, :func:`lossy_wedge_coefficients`: the UTD coefficients of a wedge.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
+
+from maps.jit import compile_kernel
 
 from .physics import wavelength_m
 
@@ -57,6 +62,51 @@ def slab_coefficients(eta, theta_rad, thickness_m, frequency_hz):
 
 
 # ---- wedge diffraction (UTD) ----------------------------------------------------------------
+#
+# Compiled scalar functions, so that the diffracted paths' coefficients (four transition
+# functions and four pairs of face coefficients a path) run in one pass:
+# :func:`raytrace.diffraction.wedge_coefficients` calls :func:`lossy_wedge_coefficients`.
+
+_SQRT_PI = float(np.sqrt(np.pi))
+_EIGHTH_TURN = complex(np.exp(0.25j * np.pi))  # e^{j pi / 4}
+
+
+@compile_kernel()
+def _erfcx_diagonal(v):
+    """e^{z^2} erfc(z) at z = e^{j pi / 4} v, v >= 0 (so z^2 = j v^2).
+
+    Below v = 2.5 the series e^{z^2} erf(z) = (2 / sqrt(pi)) sum_n 2^n z^{2n+1} / (2n+1)!! (45
+    terms: the last is below 1e-17 of the sum there); above, Laplace's continued fraction
+    e^{z^2} erfc(z) = 1 / (sqrt(pi) (z + (1/2) / (z + 1 / (z + (3/2) / (z + ...))))), evaluated from
+    the bottom with as many levels as reach 1e-14 against 30-digit arithmetic (mpmath) at the
+    nearest v of its range: 48 below v = 4, 24 below 6, 12 below 10, then 8.
+    """
+    z = _EIGHTH_TURN * v
+    z2 = z * z
+    if v < 2.5:
+        term = z
+        total = z
+        for i in range(1, 45):
+            term = term * 2.0 * z2 / (2 * i + 1)
+            total += term
+        return np.exp(z2) - 2.0 / _SQRT_PI * total
+    levels = 48 if v < 4.0 else 24 if v < 6.0 else 12 if v < 10.0 else 8
+    t = z
+    for i in range(levels, 0, -1):
+        t = z + (0.5 * i) / t
+    return 1.0 / (_SQRT_PI * t)
+
+
+@compile_kernel()
+def _transition_over_sqrt(x):
+    """F(x) / sqrt(x) of one x >= 0 (see :func:`utd_transition_over_sqrt`)."""
+    return 1j * _SQRT_PI / _EIGHTH_TURN * _erfcx_diagonal(np.sqrt(max(x, 0.0)))
+
+
+@compile_kernel()
+def _transition_over_sqrt_all(x, out):
+    for i in range(x.shape[0]):
+        out[i] = _transition_over_sqrt(x[i])
 
 
 def utd_transition_over_sqrt(x):
@@ -65,15 +115,15 @@ def utd_transition_over_sqrt(x):
     F(x) = 2j sqrt(x) e^{jx} int_{sqrt(x)}^inf e^{-j tau^2} d tau,
 
     so F(x) / sqrt(x) = 2j e^{jx} int_{sqrt(x)}^inf e^{-j tau^2} d tau, finite at x = 0 (sqrt(pi) e^{j pi / 4});
-    F(x) -> 1 for large x. The integral is sqrt(pi / 2) ((1/2 - C(v)) - j (1/2 - S(v))),
-    v = sqrt(2 x / pi), with C and S the Fresnel integrals of :func:`scipy.special.fresnel`.
+    F(x) -> 1 for large x. Turning the path of the integral by pi / 4 gives
+    F(x) / sqrt(x) = j sqrt(pi) e^{-j pi / 4} e^{z^2} erfc(z) with z = e^{j pi / 4} sqrt(x), computed
+    compiled (:func:`_erfcx_diagonal`; within 1e-13 of 30-digit arithmetic, where the Fresnel
+    integrals C and S of :func:`scipy.special.fresnel` lose digits to 1/2 - C(v) at large x).
     """
-    from scipy.special import fresnel
-
-    x = np.maximum(np.asarray(x, dtype=float), 0.0)
-    s, c = fresnel(np.sqrt(2.0 * x / np.pi))
-    tail = np.sqrt(np.pi / 2.0) * ((0.5 - c) - 1j * (0.5 - s))
-    return 2j * np.exp(1j * x) * tail
+    x = np.asarray(x, dtype=float)
+    out = np.empty(x.size, dtype=complex)
+    _transition_over_sqrt_all(np.ascontiguousarray(x.ravel()), out)
+    return out.reshape(x.shape)
 
 
 def utd_transition(x):
@@ -82,23 +132,43 @@ def utd_transition(x):
     return np.sqrt(np.maximum(x, 0.0)) * utd_transition_over_sqrt(x)
 
 
+@compile_kernel()
 def _cot_times_transition(beta, sign, n, kl):
     """cot((pi + sign beta) / 2n) F(kL a^sign(beta)), finite on the shadow and reflection boundaries.
 
-    a^+-(beta) = 2 cos^2((2 pi n N^+- - beta) / 2), N^+- the integer nearest (beta +- pi) / (2 pi n).
-    Written as cos(psi) (sqrt(x) / sin(psi)) (F(x) / sqrt(x)): on a boundary sin(psi) and sqrt(x)
-    vanish together and their ratio tends to n sqrt(2 kL) sign(sin psi), which is used there.
+    a^+-(beta) = 2 cos^2((2 pi n N^+- - beta) / 2), N^+- the integer nearest (beta +- pi) / (2 pi n)
+    (halves to even, as numpy's round). Written as cos(psi) (sqrt(x) / sin(psi)) (F(x) / sqrt(x)):
+    on a boundary sin(psi) and sqrt(x) vanish together and their ratio tends to
+    n sqrt(2 kL) sign(sin psi), which is used there.
     """
     psi = (np.pi + sign * beta) / (2.0 * n)
-    whole = np.round((beta + sign * np.pi) / (2.0 * np.pi * n))
+    whole = float(round((beta + sign * np.pi) / (2.0 * np.pi * n)))
     half = np.cos((2.0 * np.pi * n * whole - beta) / 2.0)
-    x = 2.0 * kl * half ** 2
-    sin_psi, cos_psi = np.sin(psi), np.cos(psi)
-    on_boundary = np.abs(sin_psi) < 1e-9
-    limit = n * np.sqrt(2.0 * kl) * np.where(sin_psi < 0, -1.0, 1.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(on_boundary, limit, np.sqrt(2.0 * kl) * np.abs(half) / np.where(on_boundary, 1.0, sin_psi))
-    return cos_psi * ratio * utd_transition_over_sqrt(x)
+    x = 2.0 * kl * half * half
+    sin_psi = np.sin(psi)
+    if abs(sin_psi) < 1e-9:
+        ratio = n * np.sqrt(2.0 * kl) * (-1.0 if sin_psi < 0 else 1.0)
+    else:
+        ratio = np.sqrt(2.0 * kl) * abs(half) / sin_psi
+    return np.cos(psi) * ratio * _transition_over_sqrt(x)
+
+
+@compile_kernel()
+def _utd_terms(phi, phi_prime, n, sin_beta, kl, k):
+    """(the two incident-boundary terms, the n-face term, the 0-face term, their common factor
+    -e^{-j pi/4} / (2n sqrt(2 pi k) sin beta0)) (see :func:`utd_wedge_coefficients`)."""
+    difference, total = phi - phi_prime, phi + phi_prime
+    incident = _cot_times_transition(difference, 1.0, n, kl) + _cot_times_transition(difference, -1.0, n, kl)
+    factor = -np.exp(-0.25j * np.pi) / (2.0 * n * np.sqrt(2.0 * np.pi * k) * sin_beta)
+    return incident, _cot_times_transition(total, 1.0, n, kl), _cot_times_transition(total, -1.0, n, kl), factor
+
+
+@compile_kernel()
+def _utd_all(phi, phi_prime, n, beta0, distance, k, r0_te, r0_tm, rn_te, rn_tm, soft, hard):
+    for i in range(phi.shape[0]):
+        incident, face_n, face_0, factor = _utd_terms(phi[i], phi_prime[i], n[i], np.sin(beta0[i]), k * distance[i], k)
+        soft[i] = factor * (incident + rn_te[i] * face_n + r0_te[i] * face_0)
+        hard[i] = factor * (incident + rn_tm[i] * face_n + r0_tm[i] * face_0)
 
 
 def utd_wedge_coefficients(phi_rad, phi_prime_rad, n, beta0_rad, distance_m, frequency_hz, r0=(-1.0, 1.0),
@@ -130,17 +200,60 @@ def utd_wedge_coefficients(phi_rad, phi_prime_rad, n, beta0_rad, distance_m, fre
     r0, rn : (r_te, r_tm) arrays
         Reflection coefficients of the 0-face and the n-face (default: a perfect conductor).
     """
-    from .physics import wavelength_m
+    k = 2.0 * np.pi / float(wavelength_m(frequency_hz))
+    arrays = np.broadcast_arrays(np.asarray(phi_rad, dtype=float), np.asarray(phi_prime_rad, dtype=float),
+                                 np.asarray(n, dtype=float), np.asarray(beta0_rad, dtype=float),
+                                 np.asarray(distance_m, dtype=float), *(np.asarray(r, dtype=complex) for r in (*r0, *rn)))
+    shape = arrays[0].shape
+    flat = [np.ascontiguousarray(a.ravel()) for a in arrays]
+    soft, hard = np.empty(flat[0].size, dtype=complex), np.empty(flat[0].size, dtype=complex)
+    _utd_all(*flat[:5], k, *flat[5:], soft, hard)
+    return soft.reshape(shape), hard.reshape(shape)
 
-    k = 2.0 * np.pi / wavelength_m(frequency_hz)
-    phi, phi_prime = np.asarray(phi_rad, dtype=float), np.asarray(phi_prime_rad, dtype=float)
-    n = np.asarray(n, dtype=float)
-    kl = k * np.asarray(distance_m, dtype=float)
-    difference, total = phi - phi_prime, phi + phi_prime
-    incident = _cot_times_transition(difference, 1.0, n, kl) + _cot_times_transition(difference, -1.0, n, kl)
-    face_n = _cot_times_transition(total, 1.0, n, kl)
-    face_0 = _cot_times_transition(total, -1.0, n, kl)
-    factor = -np.exp(-0.25j * np.pi) / (2.0 * n * np.sqrt(2.0 * np.pi * k) * np.sin(beta0_rad))
-    soft = factor * (incident + np.asarray(rn[0]) * face_n + np.asarray(r0[0]) * face_0)
-    hard = factor * (incident + np.asarray(rn[1]) * face_n + np.asarray(r0[1]) * face_0)
-    return soft, hard
+
+@compile_kernel()
+def face_coefficients(eta, thickness_m, theta, wavelength):
+    """(r_te, r_tm) of one incidence ``theta`` [rad] on a half-space (``thickness_m`` 0) or a slab
+    (:func:`fresnel_half_space`, :func:`slab_coefficients`), compiled."""
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    root = np.sqrt(eta - sin_t * sin_t + 0j)
+    if root.imag > 0:
+        root = -root
+    r_te = (cos_t - root) / (cos_t + root)
+    r_tm = (eta * cos_t - root) / (eta * cos_t + root)
+    if thickness_m <= 0.0:
+        return r_te, r_tm
+    phase_2q = np.exp(-2j * (2.0 * np.pi * thickness_m / wavelength * root))
+    return (r_te * (1.0 - phase_2q) / (1.0 - r_te * r_te * phase_2q),
+            r_tm * (1.0 - phase_2q) / (1.0 - r_tm * r_tm * phase_2q))
+
+
+@compile_kernel()
+def _averaged(eta, thickness_m, sin_beta, psi_forward, psi_reverse, wavelength):
+    """A face's (r_te, r_tm) at Luebbers' grazing angles of the path and of the reverse path,
+    averaged; incidence cos theta = sin beta0 |sin psi|."""
+    te_a, tm_a = face_coefficients(eta, thickness_m, np.arccos(min(max(sin_beta * abs(np.sin(psi_forward)), 0.0), 1.0)),
+                                   wavelength)
+    te_b, tm_b = face_coefficients(eta, thickness_m, np.arccos(min(max(sin_beta * abs(np.sin(psi_reverse)), 0.0), 1.0)),
+                                   wavelength)
+    return 0.5 * (te_a + te_b), 0.5 * (tm_a + tm_b)
+
+
+@compile_kernel(parallel=True)
+def lossy_wedge_coefficients(phi, phi_prime, n, cos_beta, distance, material_0, material_n, eta, thickness_m,
+                             wavelength, soft, hard):
+    """(D_s, D_h) into ``soft`` and ``hard`` (p,) of wedges whose faces are of ``material_0`` and
+    ``material_n`` (p,) (rows of ``eta`` (M,) complex and ``thickness_m`` (M,), 0 for a half-space):
+    :func:`utd_wedge_coefficients` with each face's coefficients averaged over the path and the
+    reverse path (see :mod:`raytrace.diffraction`). ``cos_beta`` (p,) in [0, 1]."""
+    k = 2.0 * np.pi / wavelength
+    for i in numba.prange(phi.shape[0]):
+        sin_beta = np.sqrt(1.0 - cos_beta[i] * cos_beta[i])
+        a, b = material_0[i], material_n[i]
+        r0_te, r0_tm = _averaged(eta[a], thickness_m[a], sin_beta, phi_prime[i], phi[i], wavelength)
+        rn_te, rn_tm = _averaged(eta[b], thickness_m[b], sin_beta, n[i] * np.pi - phi[i], n[i] * np.pi - phi_prime[i],
+                                 wavelength)
+        incident, face_n, face_0, factor = _utd_terms(phi[i], phi_prime[i], n[i], np.sin(np.arccos(cos_beta[i])),
+                                                      k * distance[i], k)
+        soft[i] = factor * (incident + rn_te * face_n + r0_te * face_0)
+        hard[i] = factor * (incident + rn_tm * face_n + r0_tm * face_0)

@@ -1,8 +1,9 @@
 """Edge diffraction (UTD) against closed forms and the other tracers' paths.
 
-The half-plane against Sommerfeld's exact solution; a knife edge through the tracer against the
-Fresnel integral; the total field continuous across the shadow and reflection boundaries of a
-building corner; reciprocity; a corner's single diffracted path against the coefficient written
+The half-plane against Sommerfeld's exact solution; the transition function against the Fresnel
+integrals and its asymptotic series; the compiled lossy wedge coefficients against the formulas
+written out; a knife edge through the tracer against the Fresnel integral; the total field
+continuous across the shadow and reflection boundaries of a building corner; reciprocity; a corner's single diffracted path against the coefficient written
 out; candidates against exhaustive enumeration; InSite's own diffracted paths on Rosslyn; the
 switch in scenarios, InSite projects and outputs; and the traces without diffraction unchanged.
 """
@@ -246,6 +247,67 @@ def test_a_building_corner_gives_the_keller_point_and_the_utd_gain(polarization,
     assert np.all(paths.power_dbm <= -free_space_path_loss_db(paths.length_m, FREQUENCY_HZ) + 1e-9)
 
 
+
+
+def test_the_transition_function_equals_the_fresnel_integrals_and_its_asymptotic_series():
+    """F(x) / sqrt(x), compiled (a series and a continued fraction on either side of x = 6.25,
+    the fraction's depth changing at x = 16, 36, 100), against scipy's Fresnel integrals where they
+    keep their digits (x <= 100), its value at 0, and the asymptotic series at large x, where
+    1/2 - C(v) cancels: F(x) = 1 + j/(2x) - 3/(4x^2) - j 15/(8x^3) + 105/(16x^4) + ..."""
+    from raytrace.reflection import utd_transition, utd_transition_over_sqrt
+
+    edges = np.array([6.25, 16.0, 36.0, 100.0])
+    x = np.concatenate([[0.0, 1e-12, 1e-6], np.linspace(0.01, 100.0, 2001), edges * (1 - 1e-12), edges,
+                        edges * (1 + 1e-12)])
+    s, c = fresnel(np.sqrt(2 * x / np.pi))
+    expected = 2j * np.exp(1j * x) * np.sqrt(np.pi / 2) * ((0.5 - c) - 1j * (0.5 - s))
+    np.testing.assert_allclose(utd_transition_over_sqrt(x), expected, rtol=1e-12, atol=0)
+    assert utd_transition_over_sqrt(0.0) == pytest.approx(np.sqrt(np.pi) * np.exp(0.25j * np.pi), abs=1e-15)
+    large = np.logspace(4, 9, 51)
+    series = 1 + 1j / (2 * large) - 3 / (4 * large ** 2) - 15j / (8 * large ** 3) + 105 / (16 * large ** 4)
+    np.testing.assert_allclose(utd_transition(large), series, rtol=1e-14, atol=0)
+    assert utd_transition_over_sqrt(x.reshape(-1, 3)[:2]).shape == (2, 3)
+
+
+def test_the_compiled_wedge_coefficients_are_the_slab_and_utd_formulas():
+    """A lossy wedge's (D_s, D_h) as the tracer computes them (one compiled pass) against the
+    formulas written out with the numpy coefficients: slab and half-space faces, each face at
+    Luebbers' grazing angles of the path and of the reverse path, averaged."""
+    from raytrace.reflection import lossy_wedge_coefficients, slab_coefficients
+
+    rng = np.random.default_rng(3)
+    p = 500
+    n = rng.choice([1.5, 1.75, 2.0], p)
+    phi_prime, phi = rng.uniform(0.01, 1.0, p) * n * np.pi, rng.uniform(0.0, 1.0, p) * n * np.pi
+    cos_beta, distance = rng.uniform(0.0, 0.99, p), rng.uniform(0.1, 300.0, p)
+    eta = np.array([5.24 - 0.44j, 6.31 - 0.9j, 3.0 - 0.05j])
+    thickness = np.array([0.0, 0.1, 0.3])
+    m0, mn = rng.integers(0, 3, p), rng.integers(0, 3, p)
+    lam = wavelength_m(FREQUENCY_HZ)
+    soft, hard = np.empty(p, dtype=complex), np.empty(p, dtype=complex)
+    lossy_wedge_coefficients(phi, phi_prime, n, cos_beta, distance, m0, mn, eta, thickness, lam, soft, hard)
+    sin_beta = np.sqrt(1 - cos_beta ** 2)
+
+    def face(m, psi):
+        theta = np.arccos(np.clip(sin_beta * np.abs(np.sin(psi)), 0, 1))
+        out = [np.empty(p, dtype=complex), np.empty(p, dtype=complex)]
+        for i in range(p):
+            if thickness[m[i]]:
+                pair = slab_coefficients(eta[m[i]], theta[i], thickness[m[i]], FREQUENCY_HZ)[0]
+            else:
+                pair = fresnel_half_space(eta[m[i]], theta[i])
+            out[0][i], out[1][i] = pair
+        return out
+
+    def mean(a, b):
+        return (a[0] + b[0]) / 2, (a[1] + b[1]) / 2
+
+    r0 = mean(face(m0, phi_prime), face(m0, phi))
+    rn = mean(face(mn, n * np.pi - phi), face(mn, n * np.pi - phi_prime))
+    d_soft, d_hard = utd_wedge_coefficients(phi, phi_prime, n, np.arccos(cos_beta), distance, FREQUENCY_HZ, r0, rn)
+    np.testing.assert_allclose(soft, d_soft, rtol=1e-12)
+    np.testing.assert_allclose(hard, d_hard, rtol=1e-12)
+    assert np.all(np.abs(soft - hard) > 0) and np.all(np.isfinite(soft))
 
 
 def _one_link(a, b, **tracer):
