@@ -207,14 +207,17 @@ def candidate_depth(tracer) -> int:
     return max(tracer.max_reflections, 2) if diffraction and tracer.max_reflections >= 1 else tracer.max_reflections
 
 
-def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
+def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                       scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
                       wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None,
-                      rx_tree=None, chunk_trees=None) -> tuple[list[PathBatch], dict]:
+                      rx_tree=None, chunk_trees=None) -> tuple[list[PathBatch], dict, list]:
     """Every path from one transmitter to every receiver: line of sight, up to
     ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
-    the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches (one per depth, then
-    one per diffracted kind) and counts of candidates and paths per depth and kind.
+    the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches of line of sight and
+    reflections (one per depth), their counts of candidates and paths per depth, and the
+    diffracted paths still to trace as parts: callables, one per diffracted kind, each returning
+    (kind, its batches, its counts), independent of each other (:func:`join_parts` adds them, in
+    order; :func:`trace_transmitter` runs them in turn, :func:`_per_transmitter` on any thread).
     ``deeper_candidates``: the candidate face sequences of depth 2 and more, when they are known
     (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays.
     ``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers (one per trace serves
@@ -250,30 +253,59 @@ def trace_transmitter(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_x
         stats["geometric"].append(geometric)
         stats["paths"].append(batches[-1].num_paths)
     if not diffraction:
-        return batches, stats
+        return batches, stats, []
     d_wedges, rd_pairs, dr_pairs = candidate_wedges(city, faces, wedges, tx_xyz_m, reflective,
                                                     candidates[1] if len(candidates) > 1 else None,
                                                     tracer.max_reflections >= 1, tolerance)
     kinds = [("D", d_wedges, np.full(len(d_wedges), -1, dtype=np.int64)),
              ("R-D", rd_pairs[:, 1], rd_pairs[:, 0]), ("D-R", dr_pairs[:, 0], dr_pairs[:, 1])]
-    stats["diffraction"] = {}
-    chunks = range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK)  # bounded memory on large grids
     trees = chunk_trees if chunk_trees is not None else diffraction_chunk_trees(rx_xyz_m, rx_tree)
-    for kind, wedge, face in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]:
-        counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
-        for first, tree in zip(chunks, trees):
-            index, rx, vertices, geometric = diffracted_paths(city, faces, wedges, tx_xyz_m,
-                                                              rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK], kind,
-                                                              wedge, face, tolerance, tree)
-            groups = {"D": wedge[index][:, None], "R-D": np.column_stack([face[index], wedge[index]]),
-                      "D-R": np.column_stack([wedge[index], face[index]])}[kind]
-            amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna,
-                                           interactions=kind, wedges=wedges)
-            batches.append(_significant(PathBatch(rx + first, groups, vertices, amplitude, length, kind)))
-            counts["geometric"] += geometric
-            counts["paths"] += batches[-1].num_paths
-        stats["diffraction"][kind] = counts
+
+    def part(kind, wedge, face):
+        return lambda: _diffracted_kind(city, faces, wedges, tx_xyz_m, rx_xyz_m, scenario, tx_antenna, kind, wedge,
+                                        face, tolerance, trees)
+
+    return batches, stats, [part(*kind) for kind in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]]
+
+
+def _diffracted_kind(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
+                     scenario: Scenario, tx_antenna: Antenna, kind: str, wedge: np.ndarray, face: np.ndarray,
+                     tolerance: float, trees: list):
+    """(kind, batches, counts) of one transmitter's diffracted paths of ``kind`` over the candidates
+    (``wedge``, ``face``), the receivers in chunks of :data:`RX_PER_DIFFRACTION_CHUNK` (``trees``:
+    :func:`diffraction_chunk_trees`), so that the memory stays bounded on large grids."""
+    radio, rx_antenna = scenario.radio, scenario.grid.rx_antenna
+    counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
+    batches = []
+    for first, tree in zip(range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK), trees):
+        index, rx, vertices, geometric = diffracted_paths(city, faces, wedges, tx_xyz_m,
+                                                          rx_xyz_m[first:first + RX_PER_DIFFRACTION_CHUNK], kind,
+                                                          wedge, face, tolerance, tree)
+        groups = {"D": wedge[index][:, None], "R-D": np.column_stack([face[index], wedge[index]]),
+                  "D-R": np.column_stack([wedge[index], face[index]])}[kind]
+        amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna,
+                                       interactions=kind, wedges=wedges)
+        batches.append(_significant(PathBatch(rx + first, groups, vertices, amplitude, length, kind)))
+        counts["geometric"] += geometric
+        counts["paths"] += batches[-1].num_paths
+    return kind, batches, counts
+
+
+def join_parts(batches: list[PathBatch], stats: dict, done: list) -> tuple[list[PathBatch], dict]:
+    """A transmitter's batches and counts with its diffracted ``done`` parts' ((kind, batches,
+    counts), in the order of :func:`transmitter_work`'s parts) added after them."""
+    for kind, kind_batches, counts in done:
+        batches.extend(kind_batches)
+        stats.setdefault("diffraction", {})[kind] = counts
     return batches, stats
+
+
+def trace_transmitter(*args, **kwargs) -> tuple[list[PathBatch], dict]:
+    """Every path from one transmitter to every receiver (:func:`transmitter_work`, its parts run
+    in turn): the batches (one per depth, then one per diffracted kind and chunk of receivers) and
+    counts of candidates and paths per depth and kind."""
+    batches, stats, parts = transmitter_work(*args, **kwargs)
+    return join_parts(batches, stats, [part() for part in parts])
 
 
 def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathSet:
@@ -424,15 +456,21 @@ def tracing_threads(num_tx: int) -> int:
 
 
 def _per_transmitter(one, num_tx: int, city: City, bar):
-    """``one(index)`` for every transmitter, in the order of the transmitters, on
-    :func:`tracing_threads` threads: Embree's ray queries, numpy and the compiled kernels let go of
-    the GIL, so the transmitters' work (candidates, image kernels, visibility, fields) keeps every
-    core busy, not only inside the kernels. Each thread runs the kernels on one core of its own;
-    every transmitter's result is the same as traced alone (nothing is shared but read-only data)."""
+    """The batches and counts of every transmitter, in the order of the transmitters.
+
+    ``one(index)`` does a transmitter's work up to its diffraction candidates and returns the rest
+    as parts (:func:`transmitter_work`). On :func:`tracing_threads` threads, each transmitter is a
+    task and each of its parts another one, queued as the transmitter's first task ends, so that a
+    thread that would wait for the last transmitter takes its parts instead: Embree's ray queries,
+    numpy and the compiled kernels let go of the GIL, so the transmitters' work (candidates, image
+    kernels, visibility, fields) keeps every core busy, not only inside the kernels. Each thread
+    runs the kernels on one core of its own; every transmitter's result is the same as traced
+    alone (nothing is shared but read-only data; its parts are joined in their order)."""
     threads = tracing_threads(num_tx)
     if threads == 1:
         for index in range(num_tx):
-            yield one(index)
+            batches, stats, parts = one(index)
+            yield join_parts(batches, stats, [part() for part in parts])
             bar.update(1)
         bar.close()
         return
@@ -444,20 +482,27 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
         getattr(city.mesh.ray, "_scene", None)
         _ = city.mesh.triangles, city.mesh.face_normals
 
-    def run(index):
+    def run(task, *args):
         numba.set_num_threads(1)  # per thread: the threads share the cores, not each kernel
-        return one(index)
+        return task(*args)
+
+    def first(index):
+        """The transmitter's first task: its parts are queued before it ends (a task never waits
+        for another, so the threads cannot all wait)."""
+        batches, stats, parts = run(one, index)
+        return batches, stats, [pool.submit(contextvars.copy_context().run, run, part) for part in parts]
 
     context = contextvars.copy_context()  # the tolerance override, in every thread
     with ThreadPoolExecutor(max_workers=threads) as pool:
         # at most ``threads`` transmitters ahead of the one handed back (their paths wait in memory),
         # one more queued so that a thread that finishes early finds work
         window = min(num_tx, threads + 1)
-        pending = collections.deque(pool.submit(context.copy().run, run, index) for index in range(window))
+        pending = collections.deque(pool.submit(context.copy().run, first, index) for index in range(window))
         for index in range(num_tx):  # in order; a failure is raised as it comes
-            result = pending.popleft().result()
+            batches, stats, parts = pending.popleft().result()
+            result = join_parts(batches, stats, [part.result() for part in parts])
             if index + window < num_tx:
-                pending.append(pool.submit(context.copy().run, run, index + window))
+                pending.append(pool.submit(context.copy().run, first, index + window))
             yield result
             bar.update(1)
     bar.close()
@@ -598,8 +643,8 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
 
     def one(index):
         tx = scenario.tx[index]
-        return trace_transmitter(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective, wedges,
-                                 deeper[index], rx_tree, chunk_trees)
+        return transmitter_work(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective, wedges,
+                                deeper[index], rx_tree, chunk_trees)
 
     for index, (batches, tx_stats) in enumerate(_per_transmitter(one, scenario.num_tx, city, bar)):
         tx = scenario.tx[index]

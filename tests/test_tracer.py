@@ -189,14 +189,18 @@ def test_slab_ground_uses_the_slab_coefficient():
     assert cm.rx_power_dbm[0, 0, 0] == pytest.approx(expected, abs=1e-6)
 
 
-def test_transmitters_on_threads_give_the_trace_of_one_at_a_time(monkeypatch):
+@pytest.mark.parametrize("diffraction", [False, True])
+def test_transmitters_on_threads_give_the_trace_of_one_at_a_time(monkeypatch, diffraction):
+    """On threads (with diffraction, each transmitter's diffracted kinds as tasks of their own,
+    joined in order), the paths and the map are those of one transmitter at a time, to the bit."""
     from dataclasses import replace
 
     from maps.procedural import procedural_city
 
     city = procedural_city("pisa-like", seed=0)
     scenario = default_scenario()
-    scenario = replace(scenario, grid=replace(scenario.grid, nx=8, ny=8, cell_m=125.0, x0_m=62.5, y0_m=62.5))
+    scenario = replace(scenario, grid=replace(scenario.grid, nx=8, ny=8, cell_m=125.0, x0_m=62.5, y0_m=62.5),
+                       tracer=replace(scenario.tracer, diffraction=diffraction))
     runs = {}
     for threads in ("1", "2", "3"):
         monkeypatch.setenv("SINROUTE_TRACE_THREADS", threads)
@@ -205,8 +209,9 @@ def test_transmitters_on_threads_give_the_trace_of_one_at_a_time(monkeypatch):
     for threads in ("2", "3"):
         many, many_paths = runs[threads]
         assert np.array_equal(one.rx_power_dbm, many.rx_power_dbm)
-        for name in ("tx", "rx", "power_dbm", "vertices_m", "delay_s"):
+        for name in ("tx", "rx", "power_dbm", "vertices_m", "delay_s", "interactions"):
             assert np.array_equal(getattr(one_paths, name), getattr(many_paths, name)), name
+    assert ("D-R" in set(one_paths.interactions)) == diffraction
 
 
 @pytest.mark.parametrize("value", ["0", "two", "-1", "1e3", "257"])
