@@ -80,6 +80,8 @@ from .specular import ReceiverTree, _compile, _inside, count_then_fill, first_fa
 CONE_RAYS = 24
 #: Rays at phi closer than this to a face of the wedge are not shot (they graze it) [rad].
 _CONE_MARGIN_RAD = 0.02
+#: (sqrt(5) - 1) / 2: its multiples modulo 1 spread the most evenly of any step's.
+_GOLDEN_FRACTION = (5 ** 0.5 - 1) / 2
 
 
 # ---- 1. candidates --------------------------------------------------------------------------
@@ -95,14 +97,17 @@ def visible_samples(city: City, wedges: Wedges, tx_xyz_m: np.ndarray) -> np.ndar
     return np.flatnonzero(~segments_blocked(city, tx, wedges.sample_m))
 
 
-def keller_cone_directions(wedges: Wedges, wedge: np.ndarray, incident: np.ndarray, num: int) -> np.ndarray:
+def keller_cone_directions(wedges: Wedges, wedge: np.ndarray, incident: np.ndarray, num: int,
+                           offset: np.ndarray | float = 0.5) -> np.ndarray:
     """(q, num, 3) unit directions on the Keller cones of ``incident`` rays (q, 3) at ``wedge`` (q,),
-    at phi = (i + 1/2) / num of the exterior, leaving :data:`_CONE_MARGIN_RAD` to either face."""
+    at phi = (i + ``offset``) / num of the exterior (``offset`` in [0, 1), one or (q,)), leaving
+    :data:`_CONE_MARGIN_RAD` to either face."""
     e = wedges.direction[wedge]
     cos_beta = np.einsum("ij,ij->i", incident, e)
     sin_beta = np.sqrt(np.maximum(0.0, 1.0 - cos_beta ** 2))
     span = np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD
-    phi = _CONE_MARGIN_RAD + span[:, None] * (np.arange(num) + 0.5)[None, :] / num  # (q, num)
+    steps = np.arange(num)[None, :] + np.broadcast_to(np.asarray(offset, dtype=float), (len(wedge),))[:, None]
+    phi = _CONE_MARGIN_RAD + span[:, None] * steps / num  # (q, num)
     return _cone(np.cos(phi), np.sin(phi), cos_beta, sin_beta, e, wedges.tangent_0[wedge], wedges.normal_0[wedge])
 
 
@@ -134,7 +139,11 @@ def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     wedge = wedges.sample_wedge[seen]
     incident = wedges.sample_m[seen] - tx_xyz_m
     incident /= np.linalg.norm(incident, axis=1, keepdims=True)
-    directions = keller_cone_directions(wedges, wedge, incident, CONE_RAYS).reshape(-1, 3)
+    # each sample's rays turned by its own fraction of a step (the golden ratio's multiples of its
+    # index, as samples of one wedge are numbered in a row): a wedge's samples together cover the
+    # cone num_samples times more finely than one sample's CONE_RAYS, for the same rays
+    offset = np.mod(seen * _GOLDEN_FRACTION, 1.0)
+    directions = keller_cone_directions(wedges, wedge, incident, CONE_RAYS, offset).reshape(-1, 3)
     origins = np.repeat(wedges.sample_m[seen], CONE_RAYS, axis=0)
     ray, tri = first_faces(city, origins, directions)
     hit = faces.group_of_triangle[tri]

@@ -344,9 +344,11 @@ def test_swapping_tx_and_rx_gives_the_same_diffracted_paths():
     assert matched > 30 and matched >= 0.9 * found
 
 
-def test_keller_cone_rays_lie_on_the_cone_and_are_numpys_to_the_bit():
+@pytest.mark.parametrize("turned", [False, True])
+def test_keller_cone_rays_lie_on_the_cone_and_are_numpys_to_the_bit(turned):
     """The compiled Keller cone directions are numpy's broadcast sum to the bit, unit, at the
-    incident ray's angle to the edge, and outside the wedge."""
+    incident ray's angle to the edge, and outside the wedge; each sample's own offset turns its
+    rays by that fraction of a step."""
     from raytrace.diffraction import _CONE_MARGIN_RAD, keller_cone_directions
 
     city = _town()
@@ -355,11 +357,13 @@ def test_keller_cone_rays_lie_on_the_cone_and_are_numpys_to_the_bit():
     wedge = rng.integers(0, wedges.num_wedges, 200)
     incident = rng.normal(size=(200, 3))
     incident /= np.linalg.norm(incident, axis=1, keepdims=True)
-    ours = keller_cone_directions(wedges, wedge, incident, 24)
+    offset = rng.uniform(0.0, 1.0, 200) if turned else 0.5
+    ours = keller_cone_directions(wedges, wedge, incident, 24, offset)
     e = wedges.direction[wedge]
     cos_beta = np.einsum("ij,ij->i", incident, e)
     sin_beta = np.sqrt(np.maximum(0.0, 1.0 - cos_beta ** 2))
-    phi = _CONE_MARGIN_RAD + (np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD)[:, None] * (np.arange(24) + 0.5) / 24
+    steps = np.arange(24)[None, :] + np.broadcast_to(offset, (200,))[:, None]
+    phi = _CONE_MARGIN_RAD + (np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD)[:, None] * steps / 24
     around = (np.cos(phi)[..., None] * wedges.tangent_0[wedge][:, None]
               + np.sin(phi)[..., None] * wedges.normal_0[wedge][:, None])
     assert np.array_equal(ours, cos_beta[:, None, None] * e[:, None] + sin_beta[:, None, None] * around)
