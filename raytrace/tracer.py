@@ -208,16 +208,16 @@ def candidate_depth(tracer) -> int:
 
 
 def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
-                      scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
-                      wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None,
-                      rx_tree=None, chunk_trees=None) -> tuple[list[PathBatch], dict, list]:
+                     scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
+                     wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None,
+                     rx_tree=None, chunk_trees=None) -> tuple[list[PathBatch], dict, list]:
     """Every path from one transmitter to every receiver: line of sight, up to
     ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
     the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches of line of sight and
     reflections (one per depth), their counts of candidates and paths per depth, and the
     diffracted paths still to trace as parts: callables, one per diffracted kind, each returning
     (kind, its batches, its counts), independent of each other (:func:`join_parts` adds them, in
-    order; :func:`trace_transmitter` runs them in turn, :func:`_per_transmitter` on any thread).
+    order; :func:`_per_transmitter` runs them in turn on one thread, or as tasks of their own).
     ``deeper_candidates``: the candidate face sequences of depth 2 and more, when they are known
     (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays.
     ``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers (one per trace serves
@@ -298,14 +298,6 @@ def join_parts(batches: list[PathBatch], stats: dict, done: list) -> tuple[list[
         batches.extend(kind_batches)
         stats.setdefault("diffraction", {})[kind] = counts
     return batches, stats
-
-
-def trace_transmitter(*args, **kwargs) -> tuple[list[PathBatch], dict]:
-    """Every path from one transmitter to every receiver (:func:`transmitter_work`, its parts run
-    in turn): the batches (one per depth, then one per diffracted kind and chunk of receivers) and
-    counts of candidates and paths per depth and kind."""
-    batches, stats, parts = transmitter_work(*args, **kwargs)
-    return join_parts(batches, stats, [part() for part in parts])
 
 
 def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathSet:
