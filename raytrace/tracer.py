@@ -161,12 +161,24 @@ def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_
     Returns (sequence index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
     geometrically valid paths before the obstruction test).
     """
-    k = sequences.shape[1]
     index, rx, points = image_paths(faces, tx_xyz_m, rx_xyz_m, sequences, tolerance_m, rx_tree)
     vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
-    starts, ends = vertices[:, :-1].reshape(-1, 3), vertices[:, 1:].reshape(-1, 3)
-    clear = ~segments_blocked(city, starts, ends).reshape(len(rx), k + 1).any(axis=1)
+    clear = paths_clear(city, vertices)
     return index[clear], rx[clear], vertices[clear], len(rx)
+
+
+def paths_clear(city: City, vertices_m: np.ndarray) -> np.ndarray:
+    """(p,) bool: whether no segment of the paths ``vertices_m`` (p, k + 2, 3) is blocked
+    (:func:`segments_blocked`). The segments are tested from the receiver's end back, each only
+    for the paths still clear: the leg to the receiver is the one most often blocked, and a path
+    blocked there needs no other test. The same answer as testing every segment."""
+    clear = np.ones(len(vertices_m), dtype=bool)
+    for j in range(vertices_m.shape[1] - 2, -1, -1):  # each segment once: k + 1 rounds
+        still = np.flatnonzero(clear)
+        if len(still) == 0:
+            break
+        clear[still] = ~segments_blocked(city, vertices_m[still, j], vertices_m[still, j + 1])
+    return clear
 
 
 def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
@@ -181,13 +193,11 @@ def diffracted_paths(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     """
     index, rx, points = diffraction_points(faces, wedges, tx_xyz_m, rx_xyz_m, kind, wedge, face, tolerance_m,
                                            rx_tree)
-    k = points.shape[1]
     vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
     tested = vertices.copy()
     edge_column = 2 if kind == "R-D" else 1  # Q follows the bounce in R-D
     tested[:, edge_column] += 10.0 * tolerance_m * wedges.bisector[wedge[index]]
-    starts, ends = tested[:, :-1].reshape(-1, 3), tested[:, 1:].reshape(-1, 3)
-    clear = ~segments_blocked(city, starts, ends).reshape(len(rx), k + 1).any(axis=1)
+    clear = paths_clear(city, tested)
     return index[clear], rx[clear], vertices[clear], len(rx)
 
 

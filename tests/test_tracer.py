@@ -377,3 +377,19 @@ def test_stored_faces_or_edges_that_do_not_fit_the_city_are_computed_again(tmp_p
     np.testing.assert_array_equal(again.rx_power_dbm, expected.rx_power_dbm)
     with np.load(entry) as stored:
         assert all(np.array_equal(stored[k], v) and stored[k].dtype == v.dtype for k, v in arrays.items())
+
+
+def test_paths_are_clear_exactly_when_every_segment_is():
+    """The obstruction test of whole paths, leg by leg from the receiver back (each leg only for
+    the paths still clear), against every segment tested: the same answer, paths of 1 to 4 legs."""
+    from maps.procedural import procedural_city
+    from raytrace.tracer import paths_clear, segments_blocked
+
+    city = procedural_city("pisa-like", seed=0)
+    rng = np.random.default_rng(5)
+    for legs in (1, 2, 3, 4):
+        vertices = rng.uniform([0, 0, 2], [1000, 1000, 60], (3000, legs + 1, 3))
+        starts, ends = vertices[:, :-1].reshape(-1, 3), vertices[:, 1:].reshape(-1, 3)
+        every = ~segments_blocked(city, starts, ends).reshape(len(vertices), legs).any(axis=1)
+        assert np.array_equal(paths_clear(city, vertices), every)
+        assert 0 < every.sum() < len(every)  # some paths of each length blocked, some clear
