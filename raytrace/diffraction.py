@@ -8,7 +8,9 @@ For one transmitter, over the wedges of the city (:mod:`raytrace.edges`, found o
      (at most 3 m apart, just outside the edge) is in its line of sight.
    - D-R: from every sample the transmitter sees, :data:`CONE_RAYS` rays on the Keller cone of
      the incident ray (the directions a diffracted ray can take), spread over the wedge's
-     exterior; every reflecting face one of them hits first makes a pair (wedge, face).
+     exterior, each sample's turned by its own fraction of a step; every reflecting face one of
+     them hits first makes a pair (wedge, face). A sampling: below the rooftops it misses some
+     pairs (on munich at 30 m, 74 % of the D-R paths 768 rays a sample find).
    - R-D: rays shot from the transmitter and bounced once (the specular candidates of depth 2):
      a wedge bordering the face a ray hits after its bounce on face f makes a pair (f, wedge).
 
