@@ -1,8 +1,9 @@
 """Reflection and transmission coefficients of a material, and the wedge diffraction coefficients.
 
-Pure functions on numpy arrays, and compiled scalar ones for the diffracted paths (a face's
-coefficients, the UTD transition function and the lossy wedge's coefficients in one pass). ``eta`` is the complex relative permittivity
-eps_r - j sigma / (eps_0 omega) (ITU-R P.2040 eq. 9b, :meth:`maps.materials.Material.complex_relative_permittivity`);
+Functions on numpy arrays, each running one compiled scalar function over them; the diffracted
+paths' kernel (:func:`lossy_wedge_coefficients`: a face's coefficients, the UTD transition function
+and the wedge's coefficients in one pass) calls the scalar ones directly. ``eta`` is the complex
+relative permittivity eps_r - j sigma / (eps_0 omega) (ITU-R P.2040 eq. 9b, :meth:`maps.materials.Material.complex_relative_permittivity`);
 ``theta_rad`` the angle of incidence from the surface normal. TE: electric field perpendicular
 to the plane of incidence; TM: parallel to it.
 
@@ -23,42 +24,84 @@ from maps.jit import compile_kernel
 from .physics import wavelength_m
 
 
-def _root(eta, theta_rad):
-    """sqrt(eta - sin^2 theta), the branch with non-positive imaginary part (waves decay in a lossy medium)."""
-    root = np.sqrt(np.asarray(eta, dtype=complex) - np.sin(theta_rad) ** 2 + 0j)
-    return np.where(root.imag > 0, -root, root)
+@compile_kernel()
+def _half_space(eta, theta):
+    """(sqrt(eta - sin^2 theta), r_te, r_tm) of one incidence: the root's branch with non-positive
+    imaginary part (waves decay in a lossy medium)."""
+    cos_t, sin_t = np.cos(theta), np.sin(theta)
+    root = np.sqrt(eta - sin_t * sin_t + 0j)
+    if root.imag > 0:
+        root = -root
+    return root, (cos_t - root) / (cos_t + root), (eta * cos_t - root) / (eta * cos_t + root)
+
+
+@compile_kernel()
+def _slab(eta, theta, thickness_m, wavelength):
+    """(r_te, r_tm, t_te, t_tm) of a slab at one incidence (see :func:`slab_coefficients`)."""
+    root, r_te, r_tm = _half_space(eta, theta)
+    q = 2.0 * np.pi * thickness_m / wavelength * root
+    phase_q, phase_2q = np.exp(-1j * q), np.exp(-2j * q)
+    below_te, below_tm = 1.0 - r_te * r_te * phase_2q, 1.0 - r_tm * r_tm * phase_2q
+    return (r_te * (1.0 - phase_2q) / below_te, r_tm * (1.0 - phase_2q) / below_tm,
+            (1.0 - r_te * r_te) * phase_q / below_te, (1.0 - r_tm * r_tm) * phase_q / below_tm)
+
+
+@compile_kernel()
+def face_coefficients(eta, thickness_m, theta, wavelength):
+    """(r_te, r_tm) of one incidence ``theta`` [rad] on a half-space (``thickness_m`` 0) or a slab."""
+    if thickness_m <= 0.0:
+        _, r_te, r_tm = _half_space(eta, theta)
+        return r_te, r_tm
+    r_te, r_tm, _, _ = _slab(eta, theta, thickness_m, wavelength)
+    return r_te, r_tm
+
+
+@compile_kernel()
+def _half_space_all(eta, theta, r_te, r_tm):
+    for i in range(eta.shape[0]):
+        _, r_te[i], r_tm[i] = _half_space(eta[i], theta[i])
+
+
+@compile_kernel()
+def _slab_all(eta, theta, thickness_m, wavelength, r_te, r_tm, t_te, t_tm):
+    for i in range(eta.shape[0]):
+        r_te[i], r_tm[i], t_te[i], t_tm[i] = _slab(eta[i], theta[i], thickness_m[i], wavelength)
+
+
+def _flat(*arrays):
+    """The arrays broadcast together, their shape, and each flattened contiguous."""
+    arrays = np.broadcast_arrays(*arrays)
+    return arrays[0].shape, [np.ascontiguousarray(a.ravel()) for a in arrays]
 
 
 def fresnel_half_space(eta, theta_rad):
-    """(r_te, r_tm): reflection coefficients of a half-space, complex, same shape as the inputs.
+    """(r_te, r_tm): reflection coefficients of a half-space, complex, of the broadcast shape of
+    the inputs.
 
     r_te = (cos t - sqrt(eta - sin^2 t)) / (cos t + sqrt(eta - sin^2 t))
     r_tm = (eta cos t - sqrt(eta - sin^2 t)) / (eta cos t + sqrt(eta - sin^2 t))
     """
-    eta = np.asarray(eta, dtype=complex)
-    cos_t = np.cos(theta_rad)
-    root = _root(eta, theta_rad)
-    r_te = (cos_t - root) / (cos_t + root)
-    r_tm = (eta * cos_t - root) / (eta * cos_t + root)
-    return r_te, r_tm
+    shape, (eta, theta) = _flat(np.asarray(eta, dtype=complex), np.asarray(theta_rad, dtype=float))
+    out = [np.empty(eta.size, dtype=complex) for _ in range(2)]
+    _half_space_all(eta, theta, *out)
+    return tuple(o.reshape(shape) for o in out)
 
 
 def slab_coefficients(eta, theta_rad, thickness_m, frequency_hz):
-    """((r_te, r_tm), (t_te, t_tm)): reflection and transmission of a slab of ``thickness_m`` [m].
+    """((r_te, r_tm), (t_te, t_tm)): reflection and transmission of a slab of ``thickness_m`` [m],
+    complex, of the broadcast shape of the inputs.
 
     With r' the half-space coefficient and q = (2 pi d / lambda) sqrt(eta - sin^2 t):
     R = r' (1 - e^{-j2q}) / (1 - r'^2 e^{-j2q}),  T = (1 - r'^2) e^{-jq} / (1 - r'^2 e^{-j2q}).
     (T's phase is referred to the slab's entry point; the tracer adds the free-space phase.)
     A thin slab reflects nothing; a thick lossy one reflects like the half-space.
     """
-    q = 2.0 * np.pi * np.asarray(thickness_m, dtype=float) / wavelength_m(frequency_hz) * _root(eta, theta_rad)
-    phase_2q = np.exp(-2j * q)
-    out_r, out_t = [], []
-    for r in fresnel_half_space(eta, theta_rad):
-        denominator = 1.0 - r ** 2 * phase_2q
-        out_r.append(r * (1.0 - phase_2q) / denominator)
-        out_t.append((1.0 - r ** 2) * np.exp(-1j * q) / denominator)
-    return tuple(out_r), tuple(out_t)
+    shape, (eta, theta, thickness) = _flat(np.asarray(eta, dtype=complex), np.asarray(theta_rad, dtype=float),
+                                           np.asarray(thickness_m, dtype=float))
+    out = [np.empty(eta.size, dtype=complex) for _ in range(4)]
+    _slab_all(eta, theta, thickness, float(wavelength_m(frequency_hz)), *out)
+    r_te, r_tm, t_te, t_tm = (o.reshape(shape) for o in out)
+    return (r_te, r_tm), (t_te, t_tm)
 
 
 # ---- wedge diffraction (UTD) ----------------------------------------------------------------
@@ -154,21 +197,21 @@ def _cot_times_transition(beta, sign, n, kl):
 
 
 @compile_kernel()
-def _utd_terms(phi, phi_prime, n, sin_beta, kl, k):
-    """(the two incident-boundary terms, the n-face term, the 0-face term, their common factor
-    -e^{-j pi/4} / (2n sqrt(2 pi k) sin beta0)) (see :func:`utd_wedge_coefficients`)."""
+def _utd(phi, phi_prime, n, sin_beta, kl, k, r0_te, r0_tm, rn_te, rn_tm):
+    """(D_s, D_h) of one wedge and pair of rays (see :func:`utd_wedge_coefficients`; ``kl`` = k L)."""
     difference, total = phi - phi_prime, phi + phi_prime
     incident = _cot_times_transition(difference, 1.0, n, kl) + _cot_times_transition(difference, -1.0, n, kl)
+    face_n, face_0 = _cot_times_transition(total, 1.0, n, kl), _cot_times_transition(total, -1.0, n, kl)
     factor = -np.exp(-0.25j * np.pi) / (2.0 * n * np.sqrt(2.0 * np.pi * k) * sin_beta)
-    return incident, _cot_times_transition(total, 1.0, n, kl), _cot_times_transition(total, -1.0, n, kl), factor
+    return (factor * (incident + rn_te * face_n + r0_te * face_0),
+            factor * (incident + rn_tm * face_n + r0_tm * face_0))
 
 
 @compile_kernel()
 def _utd_all(phi, phi_prime, n, beta0, distance, k, r0_te, r0_tm, rn_te, rn_tm, soft, hard):
     for i in range(phi.shape[0]):
-        incident, face_n, face_0, factor = _utd_terms(phi[i], phi_prime[i], n[i], np.sin(beta0[i]), k * distance[i], k)
-        soft[i] = factor * (incident + rn_te[i] * face_n + r0_te[i] * face_0)
-        hard[i] = factor * (incident + rn_tm[i] * face_n + r0_tm[i] * face_0)
+        soft[i], hard[i] = _utd(phi[i], phi_prime[i], n[i], np.sin(beta0[i]), k * distance[i], k, r0_te[i], r0_tm[i],
+                                rn_te[i], rn_tm[i])
 
 
 def utd_wedge_coefficients(phi_rad, phi_prime_rad, n, beta0_rad, distance_m, frequency_hz, r0=(-1.0, 1.0),
@@ -212,23 +255,6 @@ def utd_wedge_coefficients(phi_rad, phi_prime_rad, n, beta0_rad, distance_m, fre
 
 
 @compile_kernel()
-def face_coefficients(eta, thickness_m, theta, wavelength):
-    """(r_te, r_tm) of one incidence ``theta`` [rad] on a half-space (``thickness_m`` 0) or a slab
-    (:func:`fresnel_half_space`, :func:`slab_coefficients`), compiled."""
-    cos_t, sin_t = np.cos(theta), np.sin(theta)
-    root = np.sqrt(eta - sin_t * sin_t + 0j)
-    if root.imag > 0:
-        root = -root
-    r_te = (cos_t - root) / (cos_t + root)
-    r_tm = (eta * cos_t - root) / (eta * cos_t + root)
-    if thickness_m <= 0.0:
-        return r_te, r_tm
-    phase_2q = np.exp(-2j * (2.0 * np.pi * thickness_m / wavelength * root))
-    return (r_te * (1.0 - phase_2q) / (1.0 - r_te * r_te * phase_2q),
-            r_tm * (1.0 - phase_2q) / (1.0 - r_tm * r_tm * phase_2q))
-
-
-@compile_kernel()
 def _averaged(eta, thickness_m, sin_beta, psi_forward, psi_reverse, wavelength):
     """A face's (r_te, r_tm) at Luebbers' grazing angles of the path and of the reverse path,
     averaged; incidence cos theta = sin beta0 |sin psi|."""
@@ -253,7 +279,4 @@ def lossy_wedge_coefficients(phi, phi_prime, n, cos_beta, distance, material_0, 
         r0_te, r0_tm = _averaged(eta[a], thickness_m[a], sin_beta, phi_prime[i], phi[i], wavelength)
         rn_te, rn_tm = _averaged(eta[b], thickness_m[b], sin_beta, n[i] * np.pi - phi[i], n[i] * np.pi - phi_prime[i],
                                  wavelength)
-        incident, face_n, face_0, factor = _utd_terms(phi[i], phi_prime[i], n[i], np.sin(np.arccos(cos_beta[i])),
-                                                      k * distance[i], k)
-        soft[i] = factor * (incident + rn_te * face_n + r0_te * face_0)
-        hard[i] = factor * (incident + rn_tm * face_n + r0_tm * face_0)
+        soft[i], hard[i] = _utd(phi[i], phi_prime[i], n[i], sin_beta, k * distance[i], k, r0_te, r0_tm, rn_te, rn_tm)

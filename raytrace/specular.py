@@ -711,6 +711,8 @@ def warm_up() -> None:
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
     first_faces(city, np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
+    fresnel_half_space(5.0 - 0.1j, 0.3)  # the faces' coefficients of every reflection
+    slab_coefficients(5.0 - 0.1j, 0.3, 0.1, 28e9)
     from .diffraction import warm_up as warm_up_diffraction
 
     warm_up_diffraction()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import collections
 import contextvars
+import functools
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -270,12 +271,9 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
     kinds = [("D", d_wedges, np.full(len(d_wedges), -1, dtype=np.int64)),
              ("R-D", rd_pairs[:, 1], rd_pairs[:, 0]), ("D-R", dr_pairs[:, 0], dr_pairs[:, 1])]
     trees = chunk_trees if chunk_trees is not None else diffraction_chunk_trees(rx_xyz_m, rx_tree)
-
-    def part(kind, wedge, face):
-        return lambda: _diffracted_kind(city, faces, wedges, tx_xyz_m, rx_xyz_m, scenario, tx_antenna, kind, wedge,
-                                        face, tolerance, trees)
-
-    return batches, stats, [part(*kind) for kind in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]]
+    return batches, stats, [functools.partial(_diffracted_kind, city, faces, wedges, tx_xyz_m, rx_xyz_m, scenario,
+                                              tx_antenna, kind, wedge, face, tolerance, trees)
+                            for kind, wedge, face in kinds[: 1 + 2 * (tracer.max_reflections >= 1)]]
 
 
 def _diffracted_kind(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
