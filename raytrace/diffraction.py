@@ -76,7 +76,15 @@ from .edges import Wedges
 from .faces import PlanarFaces
 from .physics import wavelength_m
 from .reflection import lossy_wedge_coefficients
-from .specular import ReceiverTree, _compile, _inside, count_then_fill, first_faces, receiver_tree
+from .specular import (
+    ReceiverTree,
+    _compile,
+    _inside,
+    count_then_fill,
+    first_faces,
+    material_table,
+    receiver_tree,
+)
 
 #: Rays shot on each visible sample's Keller cone for D-R candidates.
 CONE_RAYS = 24
@@ -472,9 +480,7 @@ def wedge_coefficients(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np
     cos_beta = np.clip(np.abs(np.einsum("ij,ij->i", s_in, e)), 0.0, 1.0)
     phi_prime = angles_around(wedges, wedge, -s_in)
     phi = angles_around(wedges, wedge, s_out)
-    specs = [city.material(name) for name in city.materials]
-    eta = np.array([spec.complex_relative_permittivity(frequency_hz) for spec in specs], dtype=complex).reshape(-1)
-    thickness = np.array([spec.thickness_m or 0.0 for spec in specs], dtype=float)
+    eta, thickness = material_table(city, frequency_hz)
     sin_beta = np.sqrt(1.0 - cos_beta ** 2)
     distance = s_in_m * s_out_m * sin_beta ** 2 / (s_in_m + s_out_m)
     soft, hard = np.empty(len(wedge), dtype=complex), np.empty(len(wedge), dtype=complex)

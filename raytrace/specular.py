@@ -40,7 +40,7 @@ from maps.jit import compile_kernel
 from .antennas import Antenna, spherical_unit_vectors
 from .faces import PlanarFaces
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
-from .reflection import fresnel_half_space, slab_coefficients
+from .reflection import face_coefficients
 
 _compile = compile_kernel
 
@@ -598,21 +598,28 @@ def _reflect_field(field, d_in, d_out, normal, r_te, r_tm):
     return (r_te * e_s)[:, None] * s + (r_tm * e_p)[:, None] * p_out
 
 
+def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """(eta (M,) complex, thickness [m] (M,), 0 for a half-space) of the city's materials, in the
+    order of ``city.materials`` (the rows :attr:`PlanarFaces.material` indexes)."""
+    specs = [city.material(name) for name in city.materials]
+    eta = np.array([spec.complex_relative_permittivity(frequency_hz) for spec in specs], dtype=complex).reshape(-1)
+    return eta, np.array([spec.thickness_m or 0.0 for spec in specs], dtype=float)
+
+
+@compile_kernel()
+def _faces_coefficients(material, theta, eta, thickness_m, wavelength, r_te, r_tm):
+    for i in range(material.shape[0]):
+        r_te[i], r_tm[i] = face_coefficients(eta[material[i]], thickness_m[material[i]], theta[i], wavelength)
+
+
 def reflection_coefficients(city: City, faces: PlanarFaces, group: np.ndarray, theta_rad: np.ndarray,
                             frequency_hz: float):
-    """(r_te, r_tm) complex (p,) of the faces ``group`` (p,) at incidence ``theta_rad`` (p,)."""
-    r_te = np.zeros(len(group), dtype=complex)
-    r_tm = np.zeros(len(group), dtype=complex)
-    material = faces.material[group]
-    for index in np.unique(material):
-        pick = material == index
-        spec = city.material(city.materials[index])
-        eta = spec.complex_relative_permittivity(frequency_hz)
-        if spec.thickness_m:
-            (te, tm), _ = slab_coefficients(eta, theta_rad[pick], spec.thickness_m, frequency_hz)
-        else:
-            te, tm = fresnel_half_space(eta, theta_rad[pick])
-        r_te[pick], r_tm[pick] = te, tm
+    """(r_te, r_tm) complex (p,) of the faces ``group`` (p,) at incidence ``theta_rad`` (p,): each
+    face's material as a slab, or a half-space when it has no thickness."""
+    eta, thickness = material_table(city, frequency_hz)
+    r_te, r_tm = np.empty(len(group), dtype=complex), np.empty(len(group), dtype=complex)
+    _faces_coefficients(np.ascontiguousarray(faces.material[group]), np.ascontiguousarray(theta_rad, dtype=float), eta,
+                        thickness, float(wavelength_m(frequency_hz)), r_te, r_tm)
     return r_te, r_tm
 
 
@@ -711,8 +718,7 @@ def warm_up() -> None:
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
     first_faces(city, np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
-    fresnel_half_space(5.0 - 0.1j, 0.3)  # the faces' coefficients of every reflection
-    slab_coefficients(5.0 - 0.1j, 0.3, 0.1, 28e9)
+    reflection_coefficients(city, faces, np.zeros(1, dtype=np.int64), np.array([0.3]), 28e9)
     from .diffraction import warm_up as warm_up_diffraction
 
     warm_up_diffraction()
