@@ -244,11 +244,8 @@ def utd_wedge_coefficients(phi_rad, phi_prime_rad, n, beta0_rad, distance_m, fre
         Reflection coefficients of the 0-face and the n-face (default: a perfect conductor).
     """
     k = 2.0 * np.pi / float(wavelength_m(frequency_hz))
-    arrays = np.broadcast_arrays(np.asarray(phi_rad, dtype=float), np.asarray(phi_prime_rad, dtype=float),
-                                 np.asarray(n, dtype=float), np.asarray(beta0_rad, dtype=float),
-                                 np.asarray(distance_m, dtype=float), *(np.asarray(r, dtype=complex) for r in (*r0, *rn)))
-    shape = arrays[0].shape
-    flat = [np.ascontiguousarray(a.ravel()) for a in arrays]
+    shape, flat = _flat(*(np.asarray(a, dtype=float) for a in (phi_rad, phi_prime_rad, n, beta0_rad, distance_m)),
+                        *(np.asarray(r, dtype=complex) for r in (*r0, *rn)))
     soft, hard = np.empty(flat[0].size, dtype=complex), np.empty(flat[0].size, dtype=complex)
     _utd_all(*flat[:5], k, *flat[5:], soft, hard)
     return soft.reshape(shape), hard.reshape(shape)
