@@ -23,7 +23,11 @@ For one transmitter, over the wedges of the city (:mod:`raytrace.edges`, found o
    (D-R), O is the receiver's image; the reflection point is where the straight line from the
    image crosses the plane, and must lie inside the face, strictly between its neighbours. A path
    is kept when Q is strictly inside the edge and both rays at Q are outside the wedge
-   (0 < phi', phi < n pi, angles around the edge from the 0-face).
+   (0 < phi', phi < n pi, angles around the edge from the 0-face). The receivers are visited
+   through their tree: a box where no receiver can have a point is skipped whole; in a leaf, the
+   tests up to the face's triangles run without branches over all its receivers (vector
+   instructions), and only those that pass are tested in full. What every receiver's test of a
+   candidate shares is computed once per candidate.
 
 3. **Visibility**: every segment is checked for obstruction as for reflections
    (:func:`raytrace.tracer.diffracted_paths`), from points just outside the edge.
@@ -191,38 +195,76 @@ def _outside(vx, vy, vz, w, normal_0, normal_n):
     return front_0 > scale or front_n > scale
 
 
-@_compile(inline="always")
-def _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side,
-                       normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
-    """Points of candidate ``s`` to receiver ``r`` into ``points`` (k, 3); False if there is no path.
+#: What :func:`_candidate_frame` keeps of a candidate, by position in its array: the edge's origin
+#: a (0-2), direction e (3-5) and length (6); the source (7-9), its position along the edge line
+#: and distance from it (10, 11); the edge's frame u = normal_0 x e (12-14) and v = normal_0
+#: (15-17), and the three axes a receiver's (D-R: its image's) coordinates are taken along (18-26);
+#: the face reflected on before or after the edge: normal, offset, the edge's side of it (27-31),
+#: its box (34-39); how far the planes of the wedge's faces through a point of the edge lie
+#: behind those through a (32, 33).
+_FRAME_SIZE = 40
 
-    ``sources[s]`` is the transmitter, or its image in the face before the edge (R-D).
-    """
-    w, before, after = pair_wedge[s], pair_before[s], pair_after[s]
+
+@_compile(inline="always")
+def _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, side, normal_0,
+                     normal_n, normal, offset, lo, hi, frame):
+    """Fill ``frame`` (:data:`_FRAME_SIZE`,) with what every receiver's test of candidate ``s`` shares."""
+    w, after = pair_wedge[s], pair_after[s]
+    ax, ay, az = origin[w, 0], origin[w, 1], origin[w, 2]
+    ex, ey, ez = direction[w, 0], direction[w, 1], direction[w, 2]
     sx, sy, sz = sources[s, 0], sources[s, 1], sources[s, 2]
+    ts = (sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez
+    px, py, pz = sx - ax - ts * ex, sy - ay - ts * ey, sz - az - ts * ez
+    vx, vy, vz = normal_0[w, 0], normal_0[w, 1], normal_0[w, 2]
+    ux, uy, uz = vy * ez - vz * ey, vz * ex - vx * ez, vx * ey - vy * ex
+    fx, fy, fz, gx, gy, gz, kx, ky, kz = ex, ey, ez, ux, uy, uz, vx, vy, vz
+    bounce = max(pair_before[s], after)  # the face reflected on (-1: none)
+    nx, ny, nz, plane = 0.0, 0.0, 0.0, 0.0
+    box = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    if bounce >= 0:
+        nx, ny, nz, plane = normal[bounce, 0], normal[bounce, 1], normal[bounce, 2], offset[bounce]
+        box = (lo[bounce, 0], lo[bounce, 1], lo[bounce, 2], hi[bounce, 0], hi[bounce, 1], hi[bounce, 2])
+    if after >= 0:  # the axes mirrored in the face after the edge
+        dot = nx * ex + ny * ey + nz * ez
+        fx, fy, fz = ex - 2.0 * dot * nx, ey - 2.0 * dot * ny, ez - 2.0 * dot * nz
+        dot = nx * ux + ny * uy + nz * uz
+        gx, gy, gz = ux - 2.0 * dot * nx, uy - 2.0 * dot * ny, uz - 2.0 * dot * nz
+        dot = nx * vx + ny * vy + nz * vz
+        kx, ky, kz = vx - 2.0 * dot * nx, vy - 2.0 * dot * ny, vz - 2.0 * dot * nz
+    values = (ax, ay, az, ex, ey, ez, length[w], sx, sy, sz, ts, np.sqrt(px * px + py * py + pz * pz),
+              ux, uy, uz, vx, vy, vz, fx, fy, fz, gx, gy, gz, kx, ky, kz, nx, ny, nz, plane, side[s],
+              length[w] * max(0.0, -(vx * ex + vy * ey + vz * ez)),
+              length[w] * max(0.0, -(normal_n[w, 0] * ex + normal_n[w, 1] * ey + normal_n[w, 2] * ez))) + box
+    for i in range(_FRAME_SIZE):
+        frame[i] = values[i]
+
+
+@_compile(inline="always")
+def _diffraction_point(frame, r, w, before, after, rx, normal_0, normal_n, normal, offset, lo, hi, tri_offsets,
+                       tri_data, tol, points):
+    """Points of the candidate of ``frame`` (:func:`_candidate_frame`; wedge ``w``, faces ``before``
+    and ``after`` it, -1 for none) to receiver ``r`` into ``points`` (k, 3); False if there is no
+    path. The source is the transmitter, or its image in the face before the edge (R-D)."""
+    ax, ay, az, ex, ey, ez, length = frame[0], frame[1], frame[2], frame[3], frame[4], frame[5], frame[6]
+    sx, sy, sz, ts, ds = frame[7], frame[8], frame[9], frame[10], frame[11]
     ox, oy, oz = rx[r, 0], rx[r, 1], rx[r, 2]
     if after >= 0:  # D-R: the receiver's image, when the receiver is on the edge's side of the face
         distance = normal[after, 0] * ox + normal[after, 1] * oy + normal[after, 2] * oz - offset[after]
-        if distance * side[s] < 0.0 or distance == 0.0:  # the receiver is behind the face, seen from the edge
+        if distance * frame[31] < 0.0 or distance == 0.0:  # the receiver is behind the face, seen from the edge
             return False
         ox -= 2.0 * distance * normal[after, 0]
         oy -= 2.0 * distance * normal[after, 1]
         oz -= 2.0 * distance * normal[after, 2]
-    ax, ay, az = origin[w, 0], origin[w, 1], origin[w, 2]
-    ex, ey, ez = direction[w, 0], direction[w, 1], direction[w, 2]
     # positions along and distances from the edge line, then Keller's point
-    ts = (sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez
-    px, py, pz = sx - ax - ts * ex, sy - ay - ts * ey, sz - az - ts * ez
-    ds = np.sqrt(px * px + py * py + pz * pz)
     to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
-    if (ts <= tol and to <= tol) or (ts >= length[w] - tol and to >= length[w] - tol):
+    if (ts <= tol and to <= tol) or (ts >= length - tol and to >= length - tol):
         return False  # Q lies between the two projections: beyond the same end of the edge
     px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
     do = np.sqrt(px * px + py * py + pz * pz)
-    if ds <= tol or do <= tol:  # a source or receiver on the edge line
+    if do <= tol:  # a receiver on the edge line (the source is not: see _diffracted_of)
         return False
     t = ts + (to - ts) * ds / (ds + do)
-    if t <= tol or t >= length[w] - tol:
+    if t <= tol or t >= length - tol:
         return False
     qx, qy, qz = ax + t * ex, ay + t * ey, az + t * ez
     # incoming from (ix, iy, iz), outgoing towards (gx, gy, gz)
@@ -258,70 +300,111 @@ def _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, o
             and _outside(gx - qx, gy - qy, gz - qz, w, normal_0, normal_n))
 
 
-@_compile(inline="always")
-def _most_in_front(normal, w, ax, ay, az, ex, ey, ez, length, cx, cy, cz, hx, hy, hz):
-    """The largest signed distance of the box of centre (cx, cy, cz) and half extents (hx, hy, hz)
-    in front of the plane with normal ``normal[w]`` through any point a + t e of the edge,
-    0 <= t <= ``length`` (a face's normal is perpendicular to the edge only to the welding of its
-    vertices, so the plane through the diffraction point can lie up to length |e . n| further back)."""
-    mx, my, mz = normal[w, 0], normal[w, 1], normal[w, 2]
-    along = mx * ex + my * ey + mz * ez
-    return (mx * (cx - ax) + my * (cy - ay) + mz * (cz - az) + abs(mx) * hx + abs(my) * hy + abs(mz) * hz
-            + length * max(0.0, -along))
+@_compile(inline="always", error_model="numpy")
+def _leaf_may_reach(frame, before, after, by_leaf, first, end, tol, maybe):
+    """``maybe[i - first]`` (1 or 0) for the receivers ``first`` to ``end`` of the tree's order
+    (their coordinates ``by_leaf`` (3, n) in that order): whether the receiver passes the tests of
+    :func:`_diffraction_point` up to the face's triangles (on the edge's side of the face after the
+    edge, Keller's point strictly inside the edge, the bounce strictly between the image and Q and
+    inside the face's box), the same expressions, without branches, so that they run as vector
+    instructions (numpy's error model: a division by zero gives inf or nan, which these tests
+    reject, instead of raising); only the receivers that pass are tested in full."""
+    ax, ay, az, ex, ey, ez, length = frame[0], frame[1], frame[2], frame[3], frame[4], frame[5], frame[6]
+    sx, sy, sz, ts, ds = frame[7], frame[8], frame[9], frame[10], frame[11]
+    nx, ny, nz, plane, side = frame[27], frame[28], frame[29], frame[30], frame[31]
+    lx, ly, lz, hx, hy, hz = frame[34] - tol, frame[35] - tol, frame[36] - tol, frame[37] + tol, frame[38] + tol, frame[39] + tol
+    xs, ys, zs = by_leaf[0, first:end], by_leaf[1, first:end], by_leaf[2, first:end]
+    low, high = ts <= tol, ts >= length - tol  # the source's projection beyond an end of the edge
+    if after >= 0:  # D-R: the receiver's image in the face after the edge; the bounce on Q -> image
+        for i in range(end - first):
+            distance = nx * xs[i] + ny * ys[i] + nz * zs[i] - plane
+            ox, oy, oz = xs[i] - 2.0 * distance * nx, ys[i] - 2.0 * distance * ny, zs[i] - 2.0 * distance * nz
+            to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
+            px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
+            do = np.sqrt(px * px + py * py + pz * pz)
+            t = ts + (to - ts) * ds / (ds + do)
+            qx, qy, qz = ax + t * ex, ay + t * ey, az + t * ez
+            ux, uy, uz = ox - qx, oy - qy, oz - qz
+            denominator = nx * ux + ny * uy + nz * uz
+            u = (plane - (nx * qx + ny * qy + nz * qz)) / denominator
+            fx, fy, fz = qx + u * ux, qy + u * uy, qz + u * uz
+            maybe[i] = np.uint8((distance * side >= 0.0) & (distance != 0.0)
+                                & ~((low & (to <= tol)) | (high & (to >= length - tol)))
+                                & (do > tol) & (t > tol) & (t < length - tol)
+                                & (abs(denominator) >= 1e-12) & (u > 1e-9) & (u < 1.0 - 1e-9)
+                                & (fx >= lx) & (fx <= hx) & (fy >= ly) & (fy <= hy) & (fz >= lz) & (fz <= hz))
+    elif before >= 0:  # R-D: the bounce on the source's image -> Q
+        for i in range(end - first):
+            ox, oy, oz = xs[i], ys[i], zs[i]
+            to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
+            px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
+            do = np.sqrt(px * px + py * py + pz * pz)
+            t = ts + (to - ts) * ds / (ds + do)
+            qx, qy, qz = ax + t * ex, ay + t * ey, az + t * ez
+            ux, uy, uz = qx - sx, qy - sy, qz - sz
+            denominator = nx * ux + ny * uy + nz * uz
+            u = (plane - (nx * sx + ny * sy + nz * sz)) / denominator
+            fx, fy, fz = sx + u * ux, sy + u * uy, sz + u * uz
+            maybe[i] = np.uint8(~((low & (to <= tol)) | (high & (to >= length - tol)))
+                                & (do > tol) & (t > tol) & (t < length - tol)
+                                & (abs(denominator) >= 1e-12) & (u > 1e-9) & (u < 1.0 - 1e-9)
+                                & (fx >= lx) & (fx <= hx) & (fy >= ly) & (fy <= hy) & (fz >= lz) & (fz <= hz))
+    else:
+        for i in range(end - first):
+            ox, oy, oz = xs[i], ys[i], zs[i]
+            to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
+            px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
+            do = np.sqrt(px * px + py * py + pz * pz)
+            t = ts + (to - ts) * ds / (ds + do)
+            maybe[i] = np.uint8(~((low & (to <= tol)) | (high & (to >= length - tol)))
+                                & (do > tol) & (t > tol) & (t < length - tol))
 
 
 @_compile(inline="always")
-def _box_has_no_keller_point(s, pair_wedge, pair_after, sources, origin, direction, length, side, normal_0, normal_n,
-                             normal, offset, tol, blo, bhi):
-    """True when no receiver in the box [blo, bhi] can have a diffraction point of candidate ``s``:
-    Keller's point of every one of them lies beyond the same end of the edge, or (D-R) they are all
-    behind the face after the edge, or (D, R-D) all inside the wedge. Bounds every receiver's
-    position along the edge line and distance from it by the box's; False whenever in doubt."""
-    w, after = pair_wedge[s], pair_after[s]
-    ax, ay, az = origin[w, 0], origin[w, 1], origin[w, 2]
-    ex, ey, ez = direction[w, 0], direction[w, 1], direction[w, 2]
+def _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, blo, bhi):
+    """True when no receiver in the box [blo, bhi] can have a diffraction point of the candidate of
+    ``frame`` (:func:`_candidate_frame`; wedge ``w``, face ``after`` it or -1): Keller's point of
+    every one of them lies beyond the same end of the edge, or (D-R) they are all behind the face
+    after the edge, or (D, R-D) all inside the wedge. Bounds every receiver's position along the
+    edge line and distance from it by the box's; False whenever in doubt."""
+    ax, ay, az, length = frame[0], frame[1], frame[2], frame[6]
     cx, cy, cz = (blo[0] + bhi[0]) / 2, (blo[1] + bhi[1]) / 2, (blo[2] + bhi[2]) / 2
     hx, hy, hz = (bhi[0] - blo[0]) / 2, (bhi[1] - blo[1]) / 2, (bhi[2] - blo[2]) / 2
-    margin = 1e-7 * (1.0 + length[w] + abs(cx - ax) + abs(cy - ay) + abs(cz - az) + hx + hy + hz)
-    # the edge's frame: e along it, u = normal_0 x e (the 0-face's tangent) and v = normal_0 across it
-    vx, vy, vz = normal_0[w, 0], normal_0[w, 1], normal_0[w, 2]
-    ux, uy, uz = vy * ez - vz * ey, vz * ex - vx * ez, vx * ey - vy * ex
-    # a receiver's (its image's, D-R) coordinate along each is p . f + constant, f the axis mirrored
-    fx, fy, fz, gx, gy, gz, kx, ky, kz = ex, ey, ez, ux, uy, uz, vx, vy, vz
+    margin = 1e-7 * (1.0 + length + abs(cx - ax) + abs(cy - ay) + abs(cz - az) + hx + hy + hz)
     if after >= 0:
-        nx, ny, nz = normal[after, 0], normal[after, 1], normal[after, 2]
-        distance = nx * cx + ny * cy + nz * cz - offset[after]
+        nx, ny, nz = frame[27], frame[28], frame[29]
+        distance = nx * cx + ny * cy + nz * cz - frame[30]
         extent = abs(nx) * hx + abs(ny) * hy + abs(nz) * hz
-        if side[s] > 0 and distance + extent < -margin or side[s] < 0 and distance - extent > margin:
+        if frame[31] > 0 and distance + extent < -margin or frame[31] < 0 and distance - extent > margin:
             return True  # every receiver behind the face, seen from the edge
         cx, cy, cz = cx - 2.0 * distance * nx, cy - 2.0 * distance * ny, cz - 2.0 * distance * nz
-        dot = nx * ex + ny * ey + nz * ez
-        fx, fy, fz = ex - 2.0 * dot * nx, ey - 2.0 * dot * ny, ez - 2.0 * dot * nz
-        dot = nx * ux + ny * uy + nz * uz
-        gx, gy, gz = ux - 2.0 * dot * nx, uy - 2.0 * dot * ny, uz - 2.0 * dot * nz
-        dot = nx * vx + ny * vy + nz * vz
-        kx, ky, kz = vx - 2.0 * dot * nx, vy - 2.0 * dot * ny, vz - 2.0 * dot * nz
-    elif (_most_in_front(normal_0, w, ax, ay, az, ex, ey, ez, length[w], cx, cy, cz, hx, hy, hz) < -margin
-          and _most_in_front(normal_n, w, ax, ay, az, ex, ey, ez, length[w], cx, cy, cz, hx, hy, hz) < -margin):
-        return True  # the receiver ends the diffracted ray, which must leave the wedge: all inside it
-    sx, sy, sz = sources[s, 0], sources[s, 1], sources[s, 2]
-    ts = (sx - ax) * ex + (sy - ay) * ey + (sz - az) * ez
-    px, py, pz = sx - ax - ts * ex, sy - ay - ts * ey, sz - az - ts * ez
-    ds = np.sqrt(px * px + py * py + pz * pz)
+    else:
+        # the largest signed distance of the box in front of each face's plane through any point of
+        # the edge (a face's normal is perpendicular to the edge only to the welding of its
+        # vertices, so the plane through the diffraction point can lie up to length |e . n| further
+        # back): the receiver ends the diffracted ray, which must leave the wedge
+        front_0 = (normal_0[w, 0] * (cx - ax) + normal_0[w, 1] * (cy - ay) + normal_0[w, 2] * (cz - az)
+                   + abs(normal_0[w, 0]) * hx + abs(normal_0[w, 1]) * hy + abs(normal_0[w, 2]) * hz + frame[32])
+        front_n = (normal_n[w, 0] * (cx - ax) + normal_n[w, 1] * (cy - ay) + normal_n[w, 2] * (cz - az)
+                   + abs(normal_n[w, 0]) * hx + abs(normal_n[w, 1]) * hy + abs(normal_n[w, 2]) * hz + frame[33])
+        if front_0 < -margin and front_n < -margin:
+            return True  # all inside the wedge
+    ex, ey, ez, ts, ds = frame[3], frame[4], frame[5], frame[10], frame[11]
     if ds <= tol + margin:
         return False
+    # a receiver's (its image's, D-R) coordinate along e, u and v is p . f + constant (f, g, k the axes, mirrored)
     to_center = (cx - ax) * ex + (cy - ay) * ey + (cz - az) * ez
-    to_extent = abs(fx) * hx + abs(fy) * hy + abs(fz) * hz
+    to_extent = abs(frame[18]) * hx + abs(frame[19]) * hy + abs(frame[20]) * hz
     to_lo, to_hi = to_center - to_extent, to_center + to_extent
-    if ts <= tol and to_hi <= tol - margin or ts >= length[w] - tol and to_lo >= length[w] - tol + margin:
+    if ts <= tol and to_hi <= tol - margin or ts >= length - tol and to_lo >= length - tol + margin:
         return True
     # t = ts + (to - ts) g with g = ds / (ds + do) decreasing in the distance do from the edge line,
     # which lies within that of the rectangle the box's coordinates along u and v span; (to - ts) g
     # is bilinear, so its extremes over the rectangle of (to, g) are at its corners
-    u_center = (cx - ax) * ux + (cy - ay) * uy + (cz - az) * uz
-    u_extent = abs(gx) * hx + abs(gy) * hy + abs(gz) * hz
-    v_center = (cx - ax) * vx + (cy - ay) * vy + (cz - az) * vz
-    v_extent = abs(kx) * hx + abs(ky) * hy + abs(kz) * hz
+    u_center = (cx - ax) * frame[12] + (cy - ay) * frame[13] + (cz - az) * frame[14]
+    u_extent = abs(frame[21]) * hx + abs(frame[22]) * hy + abs(frame[23]) * hz
+    v_center = (cx - ax) * frame[15] + (cy - ay) * frame[16] + (cz - az) * frame[17]
+    v_extent = abs(frame[24]) * hx + abs(frame[25]) * hy + abs(frame[26]) * hz
     u_near, v_near = max(0.0, abs(u_center) - u_extent), max(0.0, abs(v_center) - v_extent)
     u_far, v_far = abs(u_center) + u_extent, abs(v_center) + v_extent
     g_hi = ds / (ds + np.sqrt(u_near * u_near + v_near * v_near))
@@ -329,34 +412,41 @@ def _box_has_no_keller_point(s, pair_wedge, pair_after, sources, origin, directi
     a, b = to_lo - ts, to_hi - ts
     t_lo = ts + min(min(a * g_lo, a * g_hi), min(b * g_lo, b * g_hi))
     t_hi = ts + max(max(a * g_lo, a * g_hi), max(b * g_lo, b * g_hi))
-    return t_hi <= tol - margin or t_lo >= length[w] - tol + margin
+    return t_hi <= tol - margin or t_lo >= length - tol + margin
 
 
 @_compile(inline="always")
 def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
-                   normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, points, stack, out_rx,
-                   out_points, position):
+                   normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, by_leaf, frame, points, stack,
+                   maybe, out_rx, out_points, position):
     """The receivers candidate ``s`` reaches, through the receiver tree: boxes where it can have no
     diffraction point (:func:`_box_has_no_keller_point`) are skipped whole. Writes them from
     ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room (the fill pass); returns
     how many there are. ``tree``: the arrays of the :class:`~raytrace.specular.ReceiverTree` as one
-    tuple (a call of more than 30 arguments would not compile inline)."""
+    tuple (a call of more than 30 arguments would not compile inline); ``frame``, ``points`` and
+    ``stack``: room for :func:`_candidate_frame`, the points of a path and the nodes to visit."""
     order, box_lo, box_hi, first, end, left, right = tree
+    w, before, after = pair_wedge[s], pair_before[s], pair_after[s]
+    _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, side, normal_0,
+                     normal_n, normal, offset, lo, hi, frame)
+    if frame[11] <= tol:  # the source on the edge line: no diffraction point
+        return 0
     count = 0
     top = 1
     stack[0] = 0
     while top > 0:  # each node is pushed at most once: at most (number of nodes) rounds
         top -= 1
         node = stack[top]
-        if _box_has_no_keller_point(s, pair_wedge, pair_after, sources, origin, direction, length, side, normal_0,
-                                    normal_n, normal, offset, tol, box_lo[node], box_hi[node]):
+        if _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, box_lo[node], box_hi[node]):
             continue
         if left[node] < 0:
+            _leaf_may_reach(frame, before, after, by_leaf, first[node], end[node], tol, maybe)
             for i in range(first[node], end[node]):
+                if not maybe[i - first[node]]:
+                    continue
                 r = order[i]
-                if _diffraction_point(s, r, pair_wedge, pair_before, pair_after, sources, rx, origin, direction,
-                                      length, side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data,
-                                      tol, points):
+                if _diffraction_point(frame, r, w, before, after, rx, normal_0, normal_n, normal, offset, lo, hi,
+                                      tri_offsets, tri_data, tol, points):
                     if len(out_rx) > 0:
                         out_rx[position + count] = r
                         out_points[position + count] = points
@@ -368,37 +458,43 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
     return count
 
 
-@_compile(parallel=True)
-def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+#: Candidates a compiled thread takes at a time (each block allocates its working arrays once).
+_BLOCK = 64
+
+
+@_compile(parallel=True, error_model="numpy")
+def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, side, normal_0,
                       normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
                       end, left, right):
     m = pair_wedge.shape[0]
     counts = np.zeros(m, dtype=np.int64)
     no_rx = np.zeros(0, dtype=np.int64)
     no_points = np.zeros((0, k, 3))
-    for s in numba.prange(m):
-        points = np.empty((k, 3))
-        stack = np.empty(len(first) + 1, dtype=np.int64)
-        counts[s] = _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
-                                   side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
-                                   (order, box_lo, box_hi, first, end, left, right), points, stack, no_rx,
-                                   no_points, 0)
+    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+        frame, points, stack = np.empty(_FRAME_SIZE), np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
+        maybe = np.empty(max(end - first), dtype=np.uint8)
+        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+            counts[s] = _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
+                                       side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                       (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points, stack,
+                                       maybe, no_rx, no_points, 0)
     return counts
 
 
-@_compile(parallel=True)
-def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+@_compile(parallel=True, error_model="numpy")
+def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, side, normal_0,
                      normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
                      end, left, right, starts, counts, out_rx, out_points):
     m = pair_wedge.shape[0]
-    for s in numba.prange(m):
-        if counts[s] == 0:
-            continue
-        points = np.empty((k, 3))
-        stack = np.empty(len(first) + 1, dtype=np.int64)
-        _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
-                       normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
-                       (order, box_lo, box_hi, first, end, left, right), points, stack, out_rx, out_points, starts[s])
+    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+        frame, points, stack = np.empty(_FRAME_SIZE), np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
+        maybe = np.empty(max(end - first), dtype=np.uint8)
+        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+            if counts[s] > 0:
+                _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side,
+                               normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                               (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points, stack,
+                               maybe, out_rx, out_points, starts[s])
 
 
 KINDS = ("D", "R-D", "D-R")
@@ -451,7 +547,8 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
             return keep[index], out_rx, points
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     tree = receiver_tree(rx) if tree is None else tree
-    args = (wedge, before, after, sources, rx, wedges.origin_m, wedges.direction, wedges.length_m, side,
+    by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
+    args = (wedge, before, after, sources, rx, by_leaf, wedges.origin_m, wedges.direction, wedges.length_m, side,
             wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), k, *tree)
     index, rx_index, points = count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)

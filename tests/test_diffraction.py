@@ -430,6 +430,57 @@ def test_the_receiver_tree_skips_only_receivers_no_diffracted_path_reaches(kind)
             assert all(np.array_equal(a, b) for a, b in zip(found, expected)), leaf
 
 
+@pytest.mark.parametrize("kind", ["D", "R-D", "D-R"])
+def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
+    """What the kernel skips without the full test of a (candidate, receiver) pair (the tree's
+    boxes, the leaves' vector pre-test) the full test, run as Python, rejects too: every pair
+    tested one by one gives exactly the kernel's points."""
+    from raytrace.diffraction import _FRAME_SIZE, _candidate_frame, _diffraction_point, diffraction_points
+
+    city = _town()
+    faces, tol = planar_faces(city), _tolerance_m(city)
+    wedges = city_wedges(city, faces)
+    rng = np.random.default_rng(5)
+    rx = np.column_stack([rng.uniform(-150, 150, 60), rng.uniform(-150, 150, 60), rng.uniform(2, 80, 60)])
+    pair_w, pair_f = (v.ravel() for v in np.meshgrid(np.arange(wedges.num_wedges), np.arange(faces.num_faces)))
+    keep = (pair_f != wedges.face_0[pair_w]) & (pair_f != wedges.face_n[pair_w])
+    wedge, face = pair_w[keep], pair_f[keep]
+    if kind == "D":
+        wedge, face = np.arange(wedges.num_wedges), np.full(wedges.num_wedges, -1)
+    for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
+        index, rx_index, points = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol)
+        found = {(int(s), int(r)): p for s, r, p in zip(index, rx_index, points)}
+        assert len(found) > 20
+        none = np.full(len(wedge), -1)
+        before, after = (face, none) if kind == "R-D" else (none, face) if kind == "D-R" else (none, none)
+        sources = np.tile(tx, (len(wedge), 1))
+        if kind == "R-D":  # the transmitter's image in the face before the edge
+            distance = faces.normal[face] @ tx - faces.offset_m[face]
+            sources = tx - 2.0 * distance[:, None] * faces.normal[face]
+        bounce = np.maximum(before, after)
+        ends = [wedges.origin_m[wedge] + t * wedges.length_m[wedge, None] * wedges.direction[wedge] for t in (0, 1)]
+        side_a, side_b = (np.einsum("ij,ij->i", faces.normal[bounce], end) - faces.offset_m[bounce] for end in ends)
+        side = np.where((bounce >= 0) & (side_a * side_b > 0), np.sign(side_a), 0.0)
+        # candidates with a path and as many without, every receiver of each tested in Python
+        with_path = np.unique(index)
+        rest = np.setdiff1d(np.arange(len(wedge)), with_path)
+        without = rng.choice(rest, min(len(rest), len(with_path)), replace=False)
+        frame, one = np.empty(_FRAME_SIZE), np.empty((2 if kind != "D" else 1, 3))
+        for s in np.concatenate([with_path, without]):
+            if kind == "R-D" and distance[s] * side[s] < 0:
+                continue  # the transmitter behind the face: dropped before the kernel
+            _candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
+                                     wedges.length_m, side, wedges.normal_0, wedges.normal_n, faces.normal,
+                                     faces.offset_m, faces.lo_m, faces.hi_m, frame)
+            for r in range(len(rx)):
+                hit = frame[11] > tol and _diffraction_point.py_func(
+                    frame, r, wedge[s], before[s], after[s], rx, wedges.normal_0, wedges.normal_n, faces.normal,
+                    faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data, tol, one)
+                assert hit == ((s, r) in found), (s, r)
+                if hit:
+                    np.testing.assert_array_equal(one, found[(s, r)])
+
+
 def test_receivers_inside_buildings_get_no_diffracted_path():
     city = _corner_city()
     scenario = Scenario(grid=Grid(x0_m=-30.0, y0_m=-30.0, nx=4, ny=4, cell_m=20.0, altitude_m=10.0),
