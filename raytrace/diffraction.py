@@ -32,7 +32,7 @@ For one transmitter, over the wedges of the city (:mod:`raytrace.edges`, found o
 3. **Visibility**: every segment is checked for obstruction as for reflections
    (:func:`raytrace.tracer.diffracted_paths`), from points just outside the edge.
 
-4. **Field** (:func:`diffract_field`): the field vector that reaches Q (antenna pattern and
+4. **Field** (:func:`raytrace.specular.path_field`, compiled): the field vector that reaches Q (antenna pattern and
    polarisation, carried through a reflection as in :mod:`raytrace.specular`) is split in the
    edge-fixed basis of the incident ray and leaves as E_d = -D_s (E . beta0') beta0 - D_h (E . phi') phi,
    with the UTD coefficients of :func:`raytrace.reflection.utd_wedge_coefficients` (Kouyoumjian
@@ -78,15 +78,12 @@ from maps.city import City
 
 from .edges import Wedges
 from .faces import PlanarFaces
-from .physics import wavelength_m
-from .reflection import lossy_wedge_coefficients
 from .specular import (
     ReceiverTree,
     _compile,
     _inside,
     count_then_fill,
     first_faces,
-    material_table,
     receiver_tree,
 )
 
@@ -556,55 +553,6 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
     return index[ordered], rx_index[ordered], points[ordered]
 
 
-# ---- 4. field ---------------------------------------------------------------------------------
-
-
-def angles_around(wedges: Wedges, wedge: np.ndarray, vector: np.ndarray) -> np.ndarray:
-    """(p,) angles [rad, 0..2 pi) of ``vector`` (p, 3) around ``wedge`` (p,), from the 0-face outwards."""
-    x = np.einsum("ij,ij->i", vector, wedges.tangent_0[wedge])
-    y = np.einsum("ij,ij->i", vector, wedges.normal_0[wedge])
-    return np.mod(np.arctan2(y, x), 2.0 * np.pi)
-
-
-def wedge_coefficients(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np.ndarray, s_in: np.ndarray,
-                       s_out: np.ndarray, s_in_m: np.ndarray, s_out_m: np.ndarray, frequency_hz: float):
-    """(D_s, D_h) complex (p,) [sqrt(m)] of incident directions ``s_in`` (p, 3) diffracted into
-    ``s_out`` (p, 3) at ``wedge`` (p,), ``s_in_m`` and ``s_out_m`` (p,) [m] before and after the edge:
-    the UTD coefficients with each face's coefficients at Luebbers' grazing angle of the path and of
-    the reverse path, averaged (see the module docstring), compiled
-    (:func:`raytrace.reflection.lossy_wedge_coefficients`)."""
-    e = wedges.direction[wedge]
-    cos_beta = np.clip(np.abs(np.einsum("ij,ij->i", s_in, e)), 0.0, 1.0)
-    phi_prime = angles_around(wedges, wedge, -s_in)
-    phi = angles_around(wedges, wedge, s_out)
-    eta, thickness = material_table(city, frequency_hz)
-    sin_beta = np.sqrt(1.0 - cos_beta ** 2)
-    distance = s_in_m * s_out_m * sin_beta ** 2 / (s_in_m + s_out_m)
-    soft, hard = np.empty(len(wedge), dtype=complex), np.empty(len(wedge), dtype=complex)
-    lossy_wedge_coefficients(phi, phi_prime, np.ascontiguousarray(wedges.n[wedge]), cos_beta, distance,
-                             faces.material[wedges.face_0[wedge]], faces.material[wedges.face_n[wedge]], eta, thickness,
-                             float(wavelength_m(frequency_hz)), soft, hard)
-    return soft, hard
-
-
-def diffract_field(city: City, faces: PlanarFaces, wedges: Wedges, wedge: np.ndarray, field: np.ndarray,
-                   s_in: np.ndarray, s_out: np.ndarray, s_in_m: np.ndarray, s_out_m: np.ndarray,
-                   frequency_hz: float) -> np.ndarray:
-    """Field vectors (p, 3) complex after diffraction at ``wedge`` (p,) (see the module docstring);
-    the spreading factor is left to the caller."""
-    d_soft, d_hard = wedge_coefficients(city, faces, wedges, wedge, s_in, s_out, s_in_m, s_out_m, frequency_hz)
-    e = wedges.direction[wedge]
-    phi_in = -np.cross(e, s_in)
-    phi_in /= np.linalg.norm(phi_in, axis=1, keepdims=True)
-    beta_in = np.cross(s_in, phi_in)
-    phi_out = np.cross(e, s_out)
-    phi_out /= np.linalg.norm(phi_out, axis=1, keepdims=True)
-    beta_out = np.cross(s_out, phi_out)
-    e_beta = np.einsum("ij,ij->i", field, beta_in)
-    e_phi = np.einsum("ij,ij->i", field, phi_in)
-    return -(d_soft * e_beta)[:, None] * beta_out - (d_hard * e_phi)[:, None] * phi_out
-
-
 def warm_up() -> None:
     """Compile the diffraction kernels now (numba caches them beside this file)."""
     import trimesh
@@ -620,5 +568,3 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     diffraction_points(faces, wedges, np.array([5.0, 0.3, 0.2]), np.array([[-5.0, -0.2, 0.1]]), "D-R", one, one, 1e-6)
     keller_cone_directions(wedges, one, np.array([[0.6, 0.0, 0.8]]), CONE_RAYS)
-    unit = np.array([[0.6, 0.0, 0.8]])
-    wedge_coefficients(city, faces, wedges, np.zeros(1, dtype=np.int64), unit, unit, np.ones(1), np.ones(1), 28e9)

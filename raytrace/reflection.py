@@ -262,18 +262,26 @@ def _averaged(eta, thickness_m, sin_beta, psi_forward, psi_reverse, wavelength):
     return 0.5 * (te_a + te_b), 0.5 * (tm_a + tm_b)
 
 
+@compile_kernel()
+def lossy_wedge(phi, phi_prime, n, cos_beta, distance, eta_0, thickness_0, eta_n, thickness_n, wavelength):
+    """(D_s, D_h) of one wedge whose faces have ``eta_0``, ``thickness_0`` and ``eta_n``,
+    ``thickness_n`` (0 for a half-space): :func:`utd_wedge_coefficients` with each face's
+    coefficients averaged over the path and the reverse path (see :mod:`raytrace.diffraction`).
+    ``cos_beta`` in [0, 1]."""
+    sin_beta = np.sqrt(1.0 - cos_beta * cos_beta)
+    r0_te, r0_tm = _averaged(eta_0, thickness_0, sin_beta, phi_prime, phi, wavelength)
+    rn_te, rn_tm = _averaged(eta_n, thickness_n, sin_beta, n * np.pi - phi, n * np.pi - phi_prime, wavelength)
+    k = 2.0 * np.pi / wavelength
+    return _utd(phi, phi_prime, n, sin_beta, k * distance, k, r0_te, r0_tm, rn_te, rn_tm)
+
+
 @compile_kernel(parallel=True)
 def lossy_wedge_coefficients(phi, phi_prime, n, cos_beta, distance, material_0, material_n, eta, thickness_m,
                              wavelength, soft, hard):
-    """(D_s, D_h) into ``soft`` and ``hard`` (p,) of wedges whose faces are of ``material_0`` and
-    ``material_n`` (p,) (rows of ``eta`` (M,) complex and ``thickness_m`` (M,), 0 for a half-space):
-    :func:`utd_wedge_coefficients` with each face's coefficients averaged over the path and the
-    reverse path (see :mod:`raytrace.diffraction`). ``cos_beta`` (p,) in [0, 1]."""
-    k = 2.0 * np.pi / wavelength
+    """:func:`lossy_wedge` into ``soft`` and ``hard`` (p,) of wedges whose faces are of
+    ``material_0`` and ``material_n`` (p,) (rows of ``eta`` (M,) complex and ``thickness_m`` (M,),
+    0 for a half-space)."""
     for i in numba.prange(phi.shape[0]):
-        sin_beta = np.sqrt(1.0 - cos_beta[i] * cos_beta[i])
         a, b = material_0[i], material_n[i]
-        r0_te, r0_tm = _averaged(eta[a], thickness_m[a], sin_beta, phi_prime[i], phi[i], wavelength)
-        rn_te, rn_tm = _averaged(eta[b], thickness_m[b], sin_beta, n[i] * np.pi - phi[i], n[i] * np.pi - phi_prime[i],
-                                 wavelength)
-        soft[i], hard[i] = _utd(phi[i], phi_prime[i], n[i], sin_beta, k * distance[i], k, r0_te, r0_tm, rn_te, rn_tm)
+        soft[i], hard[i] = lossy_wedge(phi[i], phi_prime[i], n[i], cos_beta[i], distance[i], eta[a], thickness_m[a],
+                                       eta[b], thickness_m[b], wavelength)

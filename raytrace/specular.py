@@ -40,7 +40,7 @@ from maps.jit import compile_kernel
 from .antennas import Antenna, spherical_unit_vectors
 from .faces import PlanarFaces
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
-from .reflection import face_coefficients
+from .reflection import face_coefficients, lossy_wedge
 
 _compile = compile_kernel
 
@@ -582,22 +582,6 @@ def count_then_fill(count, fill, args: tuple, m: int, k: int):
     return np.repeat(np.arange(m), counts), out_rx, out_points
 
 
-def _reflect_field(field, d_in, d_out, normal, r_te, r_tm):
-    """Field vectors (p, 3) complex after a bounce with coefficients r_te, r_tm (p,)."""
-    s = np.cross(d_in, normal)
-    size = np.linalg.norm(s, axis=1)
-    normal_incidence = size < 1e-9
-    if normal_incidence.any():  # any direction across the ray will do
-        helper = np.where(np.abs(d_in[normal_incidence, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-        s[normal_incidence] = np.cross(d_in[normal_incidence], helper)
-        size[normal_incidence] = np.linalg.norm(s[normal_incidence], axis=1)
-    s /= size[:, None]
-    p_in, p_out = np.cross(s, d_in), np.cross(s, d_out)
-    e_s = np.einsum("ij,ij->i", field, s)
-    e_p = np.einsum("ij,ij->i", field, p_in)
-    return (r_te * e_s)[:, None] * s + (r_tm * e_p)[:, None] * p_out
-
-
 def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """(eta (M,) complex, thickness [m] (M,), 0 for a half-space) of the city's materials, in the
     order of ``city.materials`` (the rows :attr:`PlanarFaces.material` indexes)."""
@@ -606,21 +590,81 @@ def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndar
     return eta, np.array([spec.thickness_m or 0.0 for spec in specs], dtype=float)
 
 
-@compile_kernel()
-def _faces_coefficients(material, theta, eta, thickness_m, wavelength, r_te, r_tm):
-    for i in range(material.shape[0]):
-        r_te[i], r_tm[i] = face_coefficients(eta[material[i]], thickness_m[material[i]], theta[i], wavelength)
+@_compile(inline="always")
+def _unit_cross(ax, ay, az, bx, by, bz):
+    """a x b / |a x b| and |a x b|."""
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    size = np.sqrt(cx * cx + cy * cy + cz * cz)
+    return cx / size, cy / size, cz / size, size
 
 
-def reflection_coefficients(city: City, faces: PlanarFaces, group: np.ndarray, theta_rad: np.ndarray,
-                            frequency_hz: float):
-    """(r_te, r_tm) complex (p,) of the faces ``group`` (p,) at incidence ``theta_rad`` (p,): each
-    face's material as a slab, or a half-space when it has no thickness."""
-    eta, thickness = material_table(city, frequency_hz)
-    r_te, r_tm = np.empty(len(group), dtype=complex), np.empty(len(group), dtype=complex)
-    _faces_coefficients(np.ascontiguousarray(faces.material[group]), np.ascontiguousarray(theta_rad, dtype=float), eta,
-                        thickness, float(wavelength_m(frequency_hz)), r_te, r_tm)
-    return r_te, r_tm
+@_compile(parallel=True, error_model="numpy")
+def _chain_amplitudes(directions, lengths, groups, diffracts, tx_field, rx_field, normal, material, eta, thickness_m,
+                      wavelength, edge, tangent_0, normal_0, n, material_0, material_n, amplitude):
+    """Complex amplitudes (p,) into ``amplitude`` of paths with unit ``directions`` (p, k + 1, 3) and
+    ``lengths`` (p, k + 1) of their legs, interacting on ``groups`` (p, k): a planar face (rows of
+    ``normal``, ``material``) where ``diffracts[j]`` is False, else a wedge (rows of ``edge``,
+    ``tangent_0``, ``normal_0``, ``n`` and its faces' ``material_0``, ``material_n``); the field
+    vectors ``tx_field`` and ``rx_field`` (p, 3) of the antennas along the first and the reversed
+    last leg. See :func:`path_field` (the formulas) and :mod:`raytrace.diffraction`."""
+    k = groups.shape[1]
+    for i in numba.prange(directions.shape[0]):
+        fx, fy, fz = complex(tx_field[i, 0]), complex(tx_field[i, 1]), complex(tx_field[i, 2])
+        total = 0.0
+        for j in range(k + 1):
+            total += lengths[i, j]
+        spreading = 1.0
+        for j in range(k):
+            g = groups[i, j]
+            ix, iy, iz = directions[i, j, 0], directions[i, j, 1], directions[i, j, 2]
+            ox, oy, oz = directions[i, j + 1, 0], directions[i, j + 1, 1], directions[i, j + 1, 2]
+            if diffracts[j]:
+                before = 0.0
+                for m in range(j + 1):
+                    before += lengths[i, m]
+                after = 0.0
+                for m in range(j + 1, k + 1):
+                    after += lengths[i, m]
+                ex, ey, ez = edge[g, 0], edge[g, 1], edge[g, 2]
+                cos_beta = min(max(abs(ix * ex + iy * ey + iz * ez), 0.0), 1.0)
+                tx_, ty_, tz_ = tangent_0[g, 0], tangent_0[g, 1], tangent_0[g, 2]
+                nx_, ny_, nz_ = normal_0[g, 0], normal_0[g, 1], normal_0[g, 2]
+                phi_prime = np.mod(np.arctan2(-ix * nx_ - iy * ny_ - iz * nz_, -ix * tx_ - iy * ty_ - iz * tz_),
+                                   2.0 * np.pi)
+                phi = np.mod(np.arctan2(ox * nx_ + oy * ny_ + oz * nz_, ox * tx_ + oy * ty_ + oz * tz_), 2.0 * np.pi)
+                sin_beta = np.sqrt(1.0 - cos_beta * cos_beta)
+                distance = before * after * (sin_beta * sin_beta) / (before + after)
+                a, b = material_0[g], material_n[g]
+                soft, hard = lossy_wedge(phi, phi_prime, n[g], cos_beta, distance, eta[a], thickness_m[a], eta[b],
+                                         thickness_m[b], wavelength)
+                # the edge-fixed bases: phi' = -(e x s') / |e x s'|, beta0' = s' x phi'; phi = (e x s) / |e x s|
+                px, py, pz, _ = _unit_cross(ex, ey, ez, ix, iy, iz)
+                px, py, pz = -px, -py, -pz
+                bx, by, bz = iy * pz - iz * py, iz * px - ix * pz, ix * py - iy * px
+                qx, qy, qz, _ = _unit_cross(ex, ey, ez, ox, oy, oz)
+                cx, cy, cz = oy * qz - oz * qy, oz * qx - ox * qz, ox * qy - oy * qx
+                along_beta = soft * (fx * bx + fy * by + fz * bz)
+                along_phi = hard * (fx * px + fy * py + fz * pz)
+                fx, fy, fz = (-along_beta * cx - along_phi * qx, -along_beta * cy - along_phi * qy,
+                              -along_beta * cz - along_phi * qz)
+                spreading *= np.sqrt(total / (before * after))
+            else:
+                nx_, ny_, nz_ = normal[g, 0], normal[g, 1], normal[g, 2]
+                theta = np.arccos(min(max(abs(ix * nx_ + iy * ny_ + iz * nz_), 0.0), 1.0))
+                r_te, r_tm = face_coefficients(eta[material[g]], thickness_m[material[g]], theta, wavelength)
+                # TE along s = d_in x n / |d_in x n| (any direction across the ray at normal incidence)
+                sx, sy, sz, size = _unit_cross(ix, iy, iz, nx_, ny_, nz_)
+                if size < 1e-9:
+                    hx, hy = (1.0, 0.0) if abs(ix) < 0.9 else (0.0, 1.0)
+                    sx, sy, sz, size = _unit_cross(ix, iy, iz, hx, hy, 0.0)
+                px, py, pz = sy * iz - sz * iy, sz * ix - sx * iz, sx * iy - sy * ix
+                qx, qy, qz = sy * oz - sz * oy, sz * ox - sx * oz, sx * oy - sy * ox
+                e_s = r_te * (fx * sx + fy * sy + fz * sz)
+                e_p = r_tm * (fx * px + fy * py + fz * pz)
+                fx, fy, fz = e_s * sx + e_p * qx, e_s * sy + e_p * qy, e_s * sz + e_p * qz
+        received = fx * rx_field[i, 0] + fy * rx_field[i, 1] + fz * rx_field[i, 2]
+        amplitude[i] = (received * spreading * wavelength / (4.0 * np.pi * total)
+                        * np.exp(-2j * np.pi * total / wavelength))
 
 
 @dataclass(frozen=True, eq=False)
@@ -669,31 +713,33 @@ def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: n
                tx_antenna: Antenna, rx_antenna: Antenna, interactions: str = "", wedges=None):
     """Complex amplitudes (p,) and lengths (p,) of paths with ``vertices_m`` (p, k + 2, 3) and
     ``interactions`` (see :class:`PathBatch`) on ``groups`` (p, k): planar faces where they
-    reflect, ``wedges`` rows where they diffract (:mod:`raytrace.diffraction`)."""
+    reflect, ``wedges`` rows where they diffract (:mod:`raytrace.diffraction`).
+
+    The transmitter's field vector along the first leg is carried through the interactions in
+    one compiled pass (:func:`_chain_amplitudes`): at a bounce, split into TE (along s) and TM
+    (along p = s x d) and multiplied by the face's coefficients at the angle of incidence; at an
+    edge, split in the edge-fixed bases and multiplied by the wedge's UTD coefficients, the
+    amplitude gaining the spreading factor sqrt((s + s') / (s s')) (:mod:`raytrace.diffraction`).
+    """
     segments = np.diff(vertices_m, axis=1)
     lengths = np.linalg.norm(segments, axis=2)
     directions = segments / lengths[..., None]
-    total = lengths.sum(axis=1)
-    field = tx_antenna.field(directions[:, 0]).astype(complex)
-    spreading = np.ones(len(total))  # relative to free space over the whole length
     kinds = interactions.split("-") if interactions else ["R"] * groups.shape[1]
-    for j, kind in enumerate(kinds):
-        if kind == "D":
-            from .diffraction import diffract_field  # diffraction builds on this module
-
-            before, after = lengths[:, : j + 1].sum(axis=1), lengths[:, j + 1 :].sum(axis=1)
-            field = diffract_field(city, faces, wedges, groups[:, j], field, directions[:, j], directions[:, j + 1],
-                                   before, after, frequency_hz)
-            spreading = spreading * np.sqrt(total / (before * after))
-            continue
-        normal = faces.normal[groups[:, j]]
-        cos_t = np.abs(np.einsum("ij,ij->i", directions[:, j], normal))
-        r_te, r_tm = reflection_coefficients(city, faces, groups[:, j], np.arccos(np.clip(cos_t, 0.0, 1.0)), frequency_hz)
-        field = _reflect_field(field, directions[:, j], directions[:, j + 1], normal, r_te, r_tm)
-    received = np.einsum("ij,ij->i", field, rx_antenna.field(-directions[:, -1]))
-    lam = wavelength_m(frequency_hz)
-    amplitude = received * spreading * lam / (4.0 * np.pi * total) * np.exp(-2j * np.pi * total / lam)
-    return amplitude, total
+    diffracts = np.array([kind == "D" for kind in kinds], dtype=bool)
+    eta, thickness = material_table(city, frequency_hz)
+    if wedges is not None:
+        edge = (wedges.direction, wedges.tangent_0, wedges.normal_0, wedges.n,
+                np.ascontiguousarray(faces.material[wedges.face_0]), np.ascontiguousarray(faces.material[wedges.face_n]))
+    else:
+        if diffracts.any():
+            raise ValueError("diffracted paths need their wedges")
+        none = np.zeros((0, 3))
+        edge = (none, none, none, np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+    amplitude = np.empty(len(vertices_m), dtype=complex)
+    _chain_amplitudes(directions, lengths, np.ascontiguousarray(groups, dtype=np.int64), diffracts,
+                      tx_antenna.field(directions[:, 0]), rx_antenna.field(-directions[:, -1]), faces.normal,
+                      faces.material, eta, thickness, float(wavelength_m(frequency_hz)), *edge, amplitude)
+    return amplitude, lengths.sum(axis=1)
 
 
 def angles_deg(unit: np.ndarray):
@@ -714,11 +760,12 @@ def warm_up() -> None:
 
     city = city_from_parts([(ground_plane(-10, -10, 10, 10), "concrete", -1)], [])
     faces = planar_faces(city)
+    path_field(city, faces, np.array([[[0.0, 0.0, 5.0], [0.5, 0.5, 0.0], [1.0, 1.0, 5.0]]]), np.zeros((1, 1), dtype=np.int64),
+               28e9, Antenna(), Antenna())
     image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
     first_faces(city, np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
-    reflection_coefficients(city, faces, np.zeros(1, dtype=np.int64), np.array([0.3]), 28e9)
     from .diffraction import warm_up as warm_up_diffraction
 
     warm_up_diffraction()

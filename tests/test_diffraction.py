@@ -435,7 +435,7 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
     """What the kernel skips without the full test of a (candidate, receiver) pair (the tree's
     boxes, the leaves' vector pre-test) the full test, run as Python, rejects too: every pair
     tested one by one gives exactly the kernel's points."""
-    from raytrace.diffraction import _FRAME_SIZE, _candidate_frame, _diffraction_point, diffraction_points
+    from raytrace import diffraction
 
     city = _town()
     faces, tol = planar_faces(city), _tolerance_m(city)
@@ -448,7 +448,7 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
     if kind == "D":
         wedge, face = np.arange(wedges.num_wedges), np.full(wedges.num_wedges, -1)
     for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
-        index, rx_index, points = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol)
+        index, rx_index, points = diffraction.diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol)
         found = {(int(s), int(r)): p for s, r, p in zip(index, rx_index, points)}
         assert len(found) > 20
         none = np.full(len(wedge), -1)
@@ -465,15 +465,15 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
         with_path = np.unique(index)
         rest = np.setdiff1d(np.arange(len(wedge)), with_path)
         without = rng.choice(rest, min(len(rest), len(with_path)), replace=False)
-        frame, one = np.empty(_FRAME_SIZE), np.empty((2 if kind != "D" else 1, 3))
+        frame, one = np.empty(diffraction._FRAME_SIZE), np.empty((2 if kind != "D" else 1, 3))
         for s in np.concatenate([with_path, without]):
             if kind == "R-D" and distance[s] * side[s] < 0:
                 continue  # the transmitter behind the face: dropped before the kernel
-            _candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
+            diffraction._candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
                                      wedges.length_m, side, wedges.normal_0, wedges.normal_n, faces.normal,
                                      faces.offset_m, faces.lo_m, faces.hi_m, frame)
             for r in range(len(rx)):
-                hit = frame[11] > tol and _diffraction_point.py_func(
+                hit = frame[11] > tol and diffraction._diffraction_point.py_func(
                     frame, r, wedge[s], before[s], after[s], rx, wedges.normal_0, wedges.normal_n, faces.normal,
                     faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data, tol, one)
                 assert hit == ((s, r) in found), (s, r)
