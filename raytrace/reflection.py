@@ -1,8 +1,9 @@
 """Reflection and transmission coefficients of a material, and the wedge diffraction coefficients.
 
 Functions on numpy arrays, each running one compiled scalar function over them; the diffracted
-paths' kernel (:func:`lossy_wedge_coefficients`: a face's coefficients, the UTD transition function
-and the wedge's coefficients in one pass) calls the scalar ones directly. ``eta`` is the complex
+paths' field kernel (:func:`raytrace.specular.path_field`) calls the scalar ones directly
+(:func:`lossy_wedge`: a face's coefficients, the UTD transition function and the wedge's
+coefficients in one pass). ``eta`` is the complex
 relative permittivity eps_r - j sigma / (eps_0 omega) (ITU-R P.2040 eq. 9b, :meth:`maps.materials.Material.complex_relative_permittivity`);
 ``theta_rad`` the angle of incidence from the surface normal. TE: electric field perpendicular
 to the plane of incidence; TM: parallel to it.
@@ -107,8 +108,8 @@ def slab_coefficients(eta, theta_rad, thickness_m, frequency_hz):
 # ---- wedge diffraction (UTD) ----------------------------------------------------------------
 #
 # Compiled scalar functions, so that the diffracted paths' coefficients (four transition
-# functions and four pairs of face coefficients a path) run in one pass:
-# :func:`raytrace.diffraction.wedge_coefficients` calls :func:`lossy_wedge_coefficients`.
+# functions and four pairs of face coefficients a path) run in one pass with their fields:
+# :func:`raytrace.specular.path_field`'s kernel calls :func:`lossy_wedge` for every edge.
 
 _SQRT_PI = float(np.sqrt(np.pi))
 _EIGHTH_TURN = complex(np.exp(0.25j * np.pi))  # e^{j pi / 4}
