@@ -81,8 +81,13 @@ from .faces import PlanarFaces
 from .specular import (
     ReceiverTree,
     _compile,
+    _embree_frame,
+    _embree_scene,
+    _front_hits,
     _inside,
+    _unit,
     count_then_fill,
+    embree_first_triangles,
     first_faces,
     receiver_tree,
 )
@@ -113,27 +118,74 @@ def keller_cone_directions(wedges: Wedges, wedge: np.ndarray, incident: np.ndarr
     """(q, num, 3) unit directions on the Keller cones of ``incident`` rays (q, 3) at ``wedge`` (q,),
     at phi = (i + ``offset``) / num of the exterior (``offset`` in [0, 1), one or (q,)), leaving
     :data:`_CONE_MARGIN_RAD` to either face."""
-    e = wedges.direction[wedge]
-    cos_beta = np.einsum("ij,ij->i", incident, e)
-    sin_beta = np.sqrt(np.maximum(0.0, 1.0 - cos_beta ** 2))
-    span = np.pi * wedges.n[wedge] - 2.0 * _CONE_MARGIN_RAD
-    steps = np.arange(num)[None, :] + np.broadcast_to(np.asarray(offset, dtype=float), (len(wedge),))[:, None]
-    phi = _CONE_MARGIN_RAD + span[:, None] * steps / num  # (q, num)
-    return _cone(np.cos(phi), np.sin(phi), cos_beta, sin_beta, e, wedges.tangent_0[wedge], wedges.normal_0[wedge])
+    wedge = np.ascontiguousarray(wedge, dtype=np.int64)
+    offset = np.ascontiguousarray(np.broadcast_to(np.asarray(offset, dtype=float), (len(wedge),)))
+    out = np.empty((len(wedge), num, 3))
+    _cone_all(np.ascontiguousarray(incident, dtype=float), wedge, offset, wedges.direction, wedges.tangent_0,
+              wedges.normal_0, wedges.n, out.reshape(-1, 3))
+    return out
+
+
+@_compile(inline="always")
+def _cone_direction(incident, i, w, k, num, offset, direction, tangent, normal, n):
+    """The ``k``-th of ``num`` directions on the Keller cone of ray ``incident[i]`` at wedge ``w``:
+    cos(beta) e + sin(beta) (cos(phi) t + sin(phi) n), phi = margin + span (k + offset) / num (the
+    expressions of numpy's broadcast formula, to the bit)."""
+    cos_beta = incident[i, 0] * direction[w, 0] + incident[i, 1] * direction[w, 1] + incident[i, 2] * direction[w, 2]
+    sin_beta = np.sqrt(max(0.0, 1.0 - cos_beta ** 2))
+    span = np.pi * n[w] - 2.0 * _CONE_MARGIN_RAD
+    phi = _CONE_MARGIN_RAD + span * (k + offset) / num
+    cos_phi, sin_phi = np.cos(phi), np.sin(phi)
+    x = cos_beta * direction[w, 0] + sin_beta * (cos_phi * tangent[w, 0] + sin_phi * normal[w, 0])
+    y = cos_beta * direction[w, 1] + sin_beta * (cos_phi * tangent[w, 1] + sin_phi * normal[w, 1])
+    z = cos_beta * direction[w, 2] + sin_beta * (cos_phi * tangent[w, 2] + sin_phi * normal[w, 2])
+    return x, y, z
 
 
 @_compile()
-def _cone(cos_phi, sin_phi, cos_beta, sin_beta, e, tangent, normal):
-    """cos(beta) e + sin(beta) (cos(phi) t + sin(phi) n), (q, num, 3), in one pass (numpy's
-    broadcast sum to the bit)."""
-    q, num = cos_phi.shape
-    out = np.empty((q, num, 3))
+def _cone_all(incident, wedge, offset, direction, tangent, normal, n, out):
+    """:func:`_cone_direction` of every ray into ``out`` (q num, 3)."""
+    q, num = len(wedge), out.shape[0] // max(len(wedge), 1)
     for i in range(q):
         for k in range(num):
-            for j in range(3):
-                around = cos_phi[i, k] * tangent[i, j] + sin_phi[i, k] * normal[i, j]
-                out[i, k, j] = cos_beta[i] * e[i, j] + sin_beta[i] * around
-    return out
+            out[i * num + k, 0], out[i * num + k, 1], out[i * num + k, 2] = _cone_direction(
+                incident, i, wedge[i], k, num, offset[i], direction, tangent, normal, n)
+
+
+@_compile()
+def _cone_rays(origin, incident, wedge, offset, num, direction, tangent, normal, n, shift, scale):
+    """The ``num`` Keller-cone rays of every sample at ``origin`` (q, 3), as :func:`first_faces`
+    asks them of Embree: (float32 origins, float32 unit directions, the directions (q num, 3))."""
+    q = len(wedge)
+    o32 = np.empty((q * num, 3), dtype=np.float32)
+    d32 = np.empty((q * num, 3), dtype=np.float32)
+    d64 = np.empty((q * num, 3))
+    for i in range(q):
+        ox, oy, oz = (origin[i, 0] - shift[0]) * scale, (origin[i, 1] - shift[1]) * scale, (origin[i, 2] - shift[2]) * scale
+        for k in range(num):
+            j = i * num + k
+            x, y, z = _cone_direction(incident, i, wedge[i], k, num, offset[i], direction, tangent, normal, n)
+            d64[j, 0], d64[j, 1], d64[j, 2] = x, y, z
+            ux, uy, uz = _unit(x, y, z)
+            o32[j, 0], o32[j, 1], o32[j, 2] = ox, oy, oz
+            d32[j, 0], d32[j, 1], d32[j, 2] = ux, uy, uz
+    return o32, d32, d64
+
+
+def cone_first_faces(city: City, wedges: Wedges, origin: np.ndarray, wedge: np.ndarray, incident: np.ndarray,
+                     offset: np.ndarray, num: int):
+    """(ray index, triangle index) of the first face each of the ``num`` Keller-cone rays
+    (:func:`keller_cone_directions`) of every sample at ``origin`` (q, 3) hits; ray ``i num + k`` is
+    sample i's k-th. On Embree the rays are made in the scene's frame in one compiled pass
+    (:func:`first_faces`' hits, without the arrays in between)."""
+    wrap = _embree_scene(city)
+    if wrap is None or len(wedge) == 0:
+        directions = keller_cone_directions(wedges, wedge, incident, num, offset).reshape(-1, 3)
+        return first_faces(city, np.repeat(origin, num, axis=0), directions)
+    o32, d32, d64 = _cone_rays(np.ascontiguousarray(origin, dtype=float), np.ascontiguousarray(incident, dtype=float),
+                               np.ascontiguousarray(wedge, dtype=np.int64), np.ascontiguousarray(offset, dtype=float),
+                               num, wedges.direction, wedges.tangent_0, wedges.normal_0, wedges.n, *_embree_frame(wrap))
+    return _front_hits(embree_first_triangles(wrap, o32, d32), d64, city.mesh.face_normals)
 
 
 def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, reflective: np.ndarray,
@@ -154,11 +206,9 @@ def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     # index, as samples of one wedge are numbered in a row): a wedge's samples together cover the
     # cone num_samples times more finely than one sample's CONE_RAYS, for the same rays
     offset = np.mod(seen * _GOLDEN_FRACTION, 1.0)
-    directions = keller_cone_directions(wedges, wedge, incident, CONE_RAYS, offset).reshape(-1, 3)
-    origins = np.repeat(wedges.sample_m[seen], CONE_RAYS, axis=0)
-    ray, tri = first_faces(city, origins, directions)
+    ray, tri = cone_first_faces(city, wedges, wedges.sample_m[seen], wedge, incident, offset, CONE_RAYS)
     hit = faces.group_of_triangle[tri]
-    wedge_of_ray = np.repeat(wedge, CONE_RAYS)[ray]
+    wedge_of_ray = wedge[ray // CONE_RAYS]
     ok = hit >= 0
     ok[ok] = reflective[hit[ok]]
     ok &= (hit != wedges.face_0[wedge_of_ray]) & (hit != wedges.face_n[wedge_of_ray])
@@ -568,3 +618,4 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     diffraction_points(faces, wedges, np.array([5.0, 0.3, 0.2]), np.array([[-5.0, -0.2, 0.1]]), "D-R", one, one, 1e-6)
     keller_cone_directions(wedges, one, np.array([[0.6, 0.0, 0.8]]), CONE_RAYS)
+    cone_first_faces(city, wedges, wedges.sample_m[:1], one, np.array([[0.6, 0.0, 0.8]]), np.zeros(1), CONE_RAYS)

@@ -373,6 +373,27 @@ def test_keller_cone_rays_lie_on_the_cone_and_are_numpys_to_the_bit(turned):
     assert np.all(front > -1e-12)  # every ray leaves the wedge (in front of one of its faces)
 
 
+def test_cone_rays_made_for_embree_hit_what_first_faces_finds():
+    """The Keller-cone rays made in the ray engine's frame in one pass hit exactly the faces
+    :func:`first_faces` finds for the same rays given as arrays."""
+    from raytrace.diffraction import cone_first_faces, keller_cone_directions
+    from raytrace.specular import first_faces
+
+    city = _town()
+    wedges = city_wedges(city, planar_faces(city))
+    rng = np.random.default_rng(6)
+    sample = rng.choice(len(wedges.sample_m), 300, replace=False)
+    wedge = wedges.sample_wedge[sample]
+    incident = wedges.sample_m[sample] - np.array([-120.0, 10.0, 30.0])
+    incident /= np.linalg.norm(incident, axis=1, keepdims=True)
+    offset = rng.uniform(0.0, 1.0, 300)
+    ray, tri = cone_first_faces(city, wedges, wedges.sample_m[sample], wedge, incident, offset, 24)
+    directions = keller_cone_directions(wedges, wedge, incident, 24, offset).reshape(-1, 3)
+    expected = first_faces(city, np.repeat(wedges.sample_m[sample], 24, axis=0), directions)
+    assert len(ray) > 1000
+    assert np.array_equal(ray, expected[0]) and np.array_equal(tri, expected[1])
+
+
 def test_candidates_find_the_paths_exhaustive_enumeration_finds():
     """Candidates of the town against every wedge (D) and every (face, wedge) pair (R-D, D-R)."""
     city = _town()
