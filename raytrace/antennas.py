@@ -58,11 +58,15 @@ def pattern_gain(pattern: str, theta_rad, phi_rad) -> np.ndarray:
     raise ValueError(f"unknown antenna pattern {pattern!r}; known: {', '.join(PATTERNS)}")
 
 
+def spherical_angles(direction: np.ndarray):
+    """(theta, phi) [rad] of unit vectors (n, 3); theta from z, phi from x."""
+    direction = np.asarray(direction, dtype=float)
+    return np.arccos(np.clip(direction[..., 2], -1.0, 1.0)), np.arctan2(direction[..., 1], direction[..., 0])
+
+
 def spherical_unit_vectors(direction: np.ndarray):
     """(theta, phi, theta_hat, phi_hat) of unit vectors (n, 3); theta from z, phi from x."""
-    direction = np.asarray(direction, dtype=float)
-    theta = np.arccos(np.clip(direction[..., 2], -1.0, 1.0))
-    phi = np.arctan2(direction[..., 1], direction[..., 0])
+    theta, phi = spherical_angles(direction)
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
     theta_hat = np.stack([ct * cp, ct * sp, -st], axis=-1)
     phi_hat = np.stack([-sp, cp, np.zeros_like(phi)], axis=-1)
@@ -101,7 +105,7 @@ class Antenna:
     def gain(self, direction: np.ndarray) -> np.ndarray:
         """Linear power gain towards global unit ``direction`` (n, 3)."""
         local = np.asarray(direction, dtype=float) @ self.rotation  # R^T d, row-wise
-        theta, phi, _, _ = spherical_unit_vectors(local)
+        theta, phi = spherical_angles(local)
         return pattern_gain(self.pattern, theta, phi)
 
     def field(self, direction: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ from trimesh.util import diagonal_dot, unitize
 from maps.city import City
 from maps.jit import compile_kernel
 
-from .antennas import Antenna, spherical_unit_vectors
+from .antennas import Antenna, spherical_angles
 from .faces import PlanarFaces
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
 from .reflection import face_coefficients, lossy_wedge
@@ -744,7 +744,7 @@ def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: n
 
 def angles_deg(unit: np.ndarray):
     """(theta, phi) [deg] of unit vectors (p, 3); theta from zenith, phi from +x counter-clockwise."""
-    theta, phi, _, _ = spherical_unit_vectors(unit)
+    theta, phi = spherical_angles(unit)
     return np.degrees(theta), np.degrees(phi)
 
 
