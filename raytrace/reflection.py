@@ -26,47 +26,49 @@ from .physics import wavelength_m
 
 
 @compile_kernel()
-def _half_space(eta, theta):
-    """(sqrt(eta - sin^2 theta), r_te, r_tm) of one incidence: the root's branch with non-positive
-    imaginary part (waves decay in a lossy medium)."""
-    cos_t, sin_t = np.cos(theta), np.sin(theta)
-    root = np.sqrt(eta - sin_t * sin_t + 0j)
+def _half_space(eta, cos_t):
+    """(sqrt(eta - sin^2 theta), r_te, r_tm) of one incidence, cos theta = ``cos_t`` in [0, 1]: the
+    root's branch with non-positive imaginary part (waves decay in a lossy medium)."""
+    root = np.sqrt(eta - (1.0 - cos_t * cos_t) + 0j)
     if root.imag > 0:
         root = -root
     return root, (cos_t - root) / (cos_t + root), (eta * cos_t - root) / (eta * cos_t + root)
 
 
 @compile_kernel()
-def _slab(eta, theta, thickness_m, wavelength):
-    """(r_te, r_tm, t_te, t_tm) of a slab at one incidence (see :func:`slab_coefficients`)."""
-    root, r_te, r_tm = _half_space(eta, theta)
+def _slab(eta, cos_t, thickness_m, wavelength):
+    """(r_te, r_tm, t_te, t_tm) of a slab at one incidence, cos theta = ``cos_t`` (see
+    :func:`slab_coefficients`)."""
+    root, r_te, r_tm = _half_space(eta, cos_t)
     q = 2.0 * np.pi * thickness_m / wavelength * root
-    phase_q, phase_2q = np.exp(-1j * q), np.exp(-2j * q)
+    phase_q = np.exp(-1j * q)
+    phase_2q = phase_q * phase_q
     below_te, below_tm = 1.0 - r_te * r_te * phase_2q, 1.0 - r_tm * r_tm * phase_2q
     return (r_te * (1.0 - phase_2q) / below_te, r_tm * (1.0 - phase_2q) / below_tm,
             (1.0 - r_te * r_te) * phase_q / below_te, (1.0 - r_tm * r_tm) * phase_q / below_tm)
 
 
 @compile_kernel()
-def face_coefficients(eta, thickness_m, theta, wavelength):
-    """(r_te, r_tm) of one incidence ``theta`` [rad] on a half-space (``thickness_m`` 0) or a slab."""
+def face_coefficients(eta, thickness_m, cos_t, wavelength):
+    """(r_te, r_tm) of one incidence, cos theta = ``cos_t`` in [0, 1], on a half-space
+    (``thickness_m`` 0) or a slab (the kernels have the cosine, so no angle is computed)."""
     if thickness_m <= 0.0:
-        _, r_te, r_tm = _half_space(eta, theta)
+        _, r_te, r_tm = _half_space(eta, cos_t)
         return r_te, r_tm
-    r_te, r_tm, _, _ = _slab(eta, theta, thickness_m, wavelength)
+    r_te, r_tm, _, _ = _slab(eta, cos_t, thickness_m, wavelength)
     return r_te, r_tm
 
 
 @compile_kernel()
 def _half_space_all(eta, theta, r_te, r_tm):
     for i in range(eta.shape[0]):
-        _, r_te[i], r_tm[i] = _half_space(eta[i], theta[i])
+        _, r_te[i], r_tm[i] = _half_space(eta[i], np.cos(theta[i]))
 
 
 @compile_kernel()
 def _slab_all(eta, theta, thickness_m, wavelength, r_te, r_tm, t_te, t_tm):
     for i in range(eta.shape[0]):
-        r_te[i], r_tm[i], t_te[i], t_tm[i] = _slab(eta[i], theta[i], thickness_m[i], wavelength)
+        r_te[i], r_tm[i], t_te[i], t_tm[i] = _slab(eta[i], np.cos(theta[i]), thickness_m[i], wavelength)
 
 
 def _flat(*arrays):
@@ -256,9 +258,9 @@ def utd_wedge_coefficients(phi_rad, phi_prime_rad, n, beta0_rad, distance_m, fre
 def _averaged(eta, thickness_m, sin_beta, psi_forward, psi_reverse, wavelength):
     """A face's (r_te, r_tm) at Luebbers' grazing angles of the path and of the reverse path,
     averaged; incidence cos theta = sin beta0 |sin psi|."""
-    te_a, tm_a = face_coefficients(eta, thickness_m, np.arccos(min(max(sin_beta * abs(np.sin(psi_forward)), 0.0), 1.0)),
+    te_a, tm_a = face_coefficients(eta, thickness_m, min(max(sin_beta * abs(np.sin(psi_forward)), 0.0), 1.0),
                                    wavelength)
-    te_b, tm_b = face_coefficients(eta, thickness_m, np.arccos(min(max(sin_beta * abs(np.sin(psi_reverse)), 0.0), 1.0)),
+    te_b, tm_b = face_coefficients(eta, thickness_m, min(max(sin_beta * abs(np.sin(psi_reverse)), 0.0), 1.0),
                                    wavelength)
     return 0.5 * (te_a + te_b), 0.5 * (tm_a + tm_b)
 

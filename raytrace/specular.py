@@ -650,8 +650,8 @@ def _chain_amplitudes(directions, lengths, groups, diffracts, tx_field, rx_field
                 spreading *= np.sqrt(total / (before * after))
             else:
                 nx_, ny_, nz_ = normal[g, 0], normal[g, 1], normal[g, 2]
-                theta = np.arccos(min(max(abs(ix * nx_ + iy * ny_ + iz * nz_), 0.0), 1.0))
-                r_te, r_tm = face_coefficients(eta[material[g]], thickness_m[material[g]], theta, wavelength)
+                cos_t = min(max(abs(ix * nx_ + iy * ny_ + iz * nz_), 0.0), 1.0)
+                r_te, r_tm = face_coefficients(eta[material[g]], thickness_m[material[g]], cos_t, wavelength)
                 # TE along s = d_in x n / |d_in x n| (any direction across the ray at normal incidence)
                 sx, sy, sz, size = _unit_cross(ix, iy, iz, nx_, ny_, nz_)
                 if size < 1e-9:
