@@ -80,6 +80,7 @@ from .edges import Wedges
 from .faces import PlanarFaces
 from .specular import (
     ReceiverTree,
+    _BLOCK,
     _compile,
     _embree_frame,
     _embree_scene,
@@ -503,10 +504,6 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
             stack[top + 1] = left[node]
             top += 2
     return count
-
-
-#: Candidates a compiled thread takes at a time (each block allocates its working arrays once).
-_BLOCK = 64
 
 
 @_compile(parallel=True, error_model="numpy")

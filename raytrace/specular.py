@@ -484,9 +484,30 @@ def _box_misses(ix, iy, iz, nx, ny, nz, offset, glo, ghi, tol, blo, bhi):
             or uz < glo[2] - margin or lz > ghi[2] + margin)
 
 
+@_compile(inline="always", error_model="numpy")
+def _leaf_may_meet(ix, iy, iz, nx, ny, nz, offset, glo, ghi, tol, by_leaf, first, end, maybe):
+    """``maybe[i - first]`` (1 or 0) for the receivers ``first`` to ``end`` of the tree's order (their
+    coordinates ``by_leaf`` (3, n) in that order): whether the segment from the image (ix, iy, iz)
+    to the receiver crosses the plane of the last face (normal n, ``offset``) strictly between its
+    ends and inside the face's box [glo, ghi] +- ``tol``: the first tests of :func:`_walk_back`,
+    the same expressions, without branches, so that they run as vector instructions (numpy's
+    error model: a division by zero gives inf or nan, which these tests reject); only the
+    receivers that pass are tested in full."""
+    xs, ys, zs = by_leaf[0, first:end], by_leaf[1, first:end], by_leaf[2, first:end]
+    plane = offset - (nx * ix + ny * iy + nz * iz)
+    lx, ly, lz, hx, hy, hz = glo[0] - tol, glo[1] - tol, glo[2] - tol, ghi[0] + tol, ghi[1] + tol, ghi[2] + tol
+    for i in range(end - first):
+        dx, dy, dz = xs[i] - ix, ys[i] - iy, zs[i] - iz
+        denominator = nx * dx + ny * dy + nz * dz
+        t = plane / denominator
+        px, py, pz = ix + t * dx, iy + t * dy, iz + t * dz
+        maybe[i] = np.uint8((abs(denominator) >= 1e-12) & (t > 1e-9) & (t < 1.0 - 1e-9)
+                            & (px >= lx) & (px <= hx) & (py >= ly) & (py <= hy) & (pz >= lz) & (pz <= hz))
+
+
 @_compile(inline="always")
-def _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo, box_hi,
-              first, end, left, right, points, stack, out_rx, out_points, position):
+def _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
+              box_hi, first, end, left, right, points, stack, maybe, out_rx, out_points, position):
     """The receivers sequence ``s`` reaches, through the receiver tree: boxes whose receivers
     cannot meet the last face of the sequence (:func:`_box_misses`) are skipped whole. Writes
     them from ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room (the fill
@@ -504,7 +525,10 @@ def _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri
         if _box_misses(ix, iy, iz, nx, ny, nz, offset[g], lo[g], hi[g], tol, box_lo[node], box_hi[node]):
             continue
         if left[node] < 0:
+            _leaf_may_meet(ix, iy, iz, nx, ny, nz, offset[g], lo[g], hi[g], tol, by_leaf, first[node], end[node], maybe)
             for i in range(first[node], end[node]):
+                if not maybe[i - first[node]]:
+                    continue
                 r = order[i]
                 if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
                               points):
@@ -519,32 +543,38 @@ def _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri
     return count
 
 
-@_compile(parallel=True)
-def _count_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo, box_hi,
-                 first, end, left, right):
+#: Sequences a compiled thread takes at a time (each block allocates its working arrays once).
+_BLOCK = 64
+
+
+@_compile(parallel=True, error_model="numpy")
+def _count_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
+                 box_hi, first, end, left, right):
     m, k = sequences.shape
     counts = np.zeros(m, dtype=np.int64)
     no_rx = np.zeros(0, dtype=np.int64)
     no_points = np.zeros((0, k, 3))
-    for s in numba.prange(m):
-        points = np.empty((k, 3))
-        stack = np.empty(len(first) + 1, dtype=np.int64)
-        counts[s] = _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
-                              box_lo, box_hi, first, end, left, right, points, stack, no_rx, no_points, 0)
+    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+        points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
+        maybe = np.empty(max(end - first), dtype=np.uint8)
+        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+            counts[s] = _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data,
+                                  tol, order, box_lo, box_hi, first, end, left, right, points, stack, maybe, no_rx,
+                                  no_points, 0)
     return counts
 
 
-@_compile(parallel=True)
-def _fill_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo, box_hi,
-                first, end, left, right, starts, counts, out_rx, out_points):
+@_compile(parallel=True, error_model="numpy")
+def _fill_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
+                box_hi, first, end, left, right, starts, counts, out_rx, out_points):
     m, k = sequences.shape
-    for s in numba.prange(m):
-        if counts[s] == 0:
-            continue
-        points = np.empty((k, 3))
-        stack = np.empty(len(first) + 1, dtype=np.int64)
-        _paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
-                  box_hi, first, end, left, right, points, stack, out_rx, out_points, starts[s])
+    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+        points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
+        maybe = np.empty(max(end - first), dtype=np.uint8)
+        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+            if counts[s] > 0:
+                _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
+                          box_lo, box_hi, first, end, left, right, points, stack, maybe, out_rx, out_points, starts[s])
 
 
 def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, sequences: np.ndarray,
@@ -562,7 +592,8 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     images = mirror_images(faces, tx_xyz_m, sequences)
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     tree = receiver_tree(rx) if tree is None else tree
-    args = (images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
+    by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
+    args = (images, sequences, rx, by_leaf, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), *tree)
     index, rx_index, points = count_then_fill(_count_paths, _fill_paths, args, m, k)
     ordered = np.lexsort((rx_index, index))  # the tree visits receivers leaf by leaf
