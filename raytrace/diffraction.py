@@ -254,7 +254,7 @@ _FRAME_SIZE = 40
 
 
 @_compile(inline="always")
-def _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, side, normal_0,
+def _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, tx_distance, normal_0,
                      normal_n, normal, offset, lo, hi, frame):
     """Fill ``frame`` (:data:`_FRAME_SIZE`,) with what every receiver's test of candidate ``s`` shares."""
     w, after = pair_wedge[s], pair_after[s]
@@ -269,9 +269,14 @@ def _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, di
     bounce = max(pair_before[s], after)  # the face reflected on (-1: none)
     nx, ny, nz, plane = 0.0, 0.0, 0.0, 0.0
     box = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    side = 0.0  # the side of the face's plane the whole edge lies on (+1, -1; 0 where the plane cuts it)
     if bounce >= 0:
         nx, ny, nz, plane = normal[bounce, 0], normal[bounce, 1], normal[bounce, 2], offset[bounce]
         box = (lo[bounce, 0], lo[bounce, 1], lo[bounce, 2], hi[bounce, 0], hi[bounce, 1], hi[bounce, 2])
+        bx, by, bz = ax + length[w] * ex, ay + length[w] * ey, az + length[w] * ez
+        side_a = nx * ax + ny * ay + nz * az - plane
+        side_b = nx * bx + ny * by + nz * bz - plane
+        side = (1.0 if side_a > 0 else -1.0) if side_a * side_b > 0 else 0.0
     if after >= 0:  # the axes mirrored in the face after the edge
         dot = nx * ex + ny * ey + nz * ez
         fx, fy, fz = ex - 2.0 * dot * nx, ey - 2.0 * dot * ny, ez - 2.0 * dot * nz
@@ -280,7 +285,7 @@ def _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, di
         dot = nx * vx + ny * vy + nz * vz
         kx, ky, kz = vx - 2.0 * dot * nx, vy - 2.0 * dot * ny, vz - 2.0 * dot * nz
     values = (ax, ay, az, ex, ey, ez, length[w], sx, sy, sz, ts, np.sqrt(px * px + py * py + pz * pz),
-              ux, uy, uz, vx, vy, vz, fx, fy, fz, gx, gy, gz, kx, ky, kz, nx, ny, nz, plane, side[s],
+              ux, uy, uz, vx, vy, vz, fx, fy, fz, gx, gy, gz, kx, ky, kz, nx, ny, nz, plane, side,
               length[w] * max(0.0, -(vx * ex + vy * ey + vz * ez)),
               length[w] * max(0.0, -(normal_n[w, 0] * ex + normal_n[w, 1] * ey + normal_n[w, 2] * ez))) + box
     for i in range(_FRAME_SIZE):
@@ -464,7 +469,7 @@ def _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, blo, bhi)
 
 
 @_compile(inline="always")
-def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side, normal_0,
+def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, tx_distance, normal_0,
                    normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, by_leaf, frame, points, stack,
                    maybe, out_rx, out_points, position):
     """The receivers candidate ``s`` reaches, through the receiver tree: boxes where it can have no
@@ -475,9 +480,11 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
     ``stack``: room for :func:`_candidate_frame`, the points of a path and the nodes to visit."""
     order, box_lo, box_hi, first, end, left, right = tree
     w, before, after = pair_wedge[s], pair_before[s], pair_after[s]
-    _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, side, normal_0,
+    _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, tx_distance, normal_0,
                      normal_n, normal, offset, lo, hi, frame)
     if frame[11] <= tol:  # the source on the edge line: no diffraction point
+        return 0
+    if tx_distance[s] * frame[31] < 0:  # R-D: the transmitter behind the face, seen from the edge
         return 0
     count = 0
     top = 1
@@ -507,7 +514,8 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
 
 
 @_compile(parallel=True, error_model="numpy")
-def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, side, normal_0,
+def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, tx_distance,
+                      normal_0,
                       normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
                       end, left, right):
     m = pair_wedge.shape[0]
@@ -519,14 +527,16 @@ def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf,
         maybe = np.empty(max(end - first), dtype=np.uint8)
         for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
             counts[s] = _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
-                                       side, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                       tx_distance, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data,
+                                       tol,
                                        (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points, stack,
                                        maybe, no_rx, no_points, 0)
     return counts
 
 
 @_compile(parallel=True, error_model="numpy")
-def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, side, normal_0,
+def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, tx_distance,
+                     normal_0,
                      normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
                      end, left, right, starts, counts, out_rx, out_points):
     m = pair_wedge.shape[0]
@@ -535,7 +545,7 @@ def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, 
         maybe = np.empty(max(end - first), dtype=np.uint8)
         for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
             if counts[s] > 0:
-                _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, side,
+                _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, tx_distance,
                                normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
                                (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points, stack,
                                maybe, out_rx, out_points, starts[s])
@@ -565,39 +575,20 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
     if m == 0 or len(rx_xyz_m) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, k, 3))
     tx = np.asarray(tx_xyz_m, dtype=float)
-    # The side of the reflecting face's plane the whole edge lies on (+1, -1; 0 where the plane cuts
-    # it): the transmitter (R-D) or receiver (D-R) must be on that side, a quick test before Keller's.
-    face = np.where(before >= 0, before, after)
-    side = np.zeros(m)
-    bounce = face >= 0
-    if bounce.any():
-        n, offset = faces.normal[face[bounce]], faces.offset_m[face[bounce]]
-        ends = [wedges.origin_m[wedge[bounce]] + t * wedges.length_m[wedge[bounce], None] * wedges.direction[wedge[bounce]]
-                for t in (0.0, 1.0)]
-        side_a, side_b = (np.einsum("ij,ij->i", n, end) - offset for end in ends)
-        side[bounce] = np.where(side_a * side_b > 0, np.sign(side_a), 0.0)
     sources = np.tile(tx, (m, 1))
+    tx_distance = np.zeros(m)  # R-D: the transmitter's signed distance to the face before the edge
     mirrored = before >= 0
-    if mirrored.any():  # the transmitter's image in the face before the edge
+    if mirrored.any():  # the transmitter's image in that face
         n = faces.normal[before[mirrored]]
-        distance = n @ tx - faces.offset_m[before[mirrored]]
-        sources[mirrored] = tx - 2.0 * distance[:, None] * n
-        behind = np.zeros(m, dtype=bool)
-        behind[mirrored] = distance * side[mirrored] < 0
-        if behind.any():  # the transmitter cannot reach the edge through that face: drop the pair
-            keep = np.flatnonzero(~behind)
-            index, out_rx, points = diffraction_points(faces, wedges, tx, rx_xyz_m, kind, wedge[keep], face[keep],
-                                                       tolerance_m, tree)
-            return keep[index], out_rx, points
+        tx_distance[mirrored] = n @ tx - faces.offset_m[before[mirrored]]
+        sources[mirrored] = tx - 2.0 * tx_distance[mirrored, None] * n
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     tree = receiver_tree(rx) if tree is None else tree
     by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
-    args = (wedge, before, after, sources, rx, by_leaf, wedges.origin_m, wedges.direction, wedges.length_m, side,
+    args = (wedge, before, after, sources, rx, by_leaf, wedges.origin_m, wedges.direction, wedges.length_m, tx_distance,
             wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), k, *tree)
-    index, rx_index, points = count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)
-    ordered = np.lexsort((rx_index, index))  # the tree visits receivers leaf by leaf
-    return index[ordered], rx_index[ordered], points[ordered]
+    return count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)
 
 
 def warm_up() -> None:

@@ -595,22 +595,35 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
     args = (images, sequences, rx, by_leaf, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), *tree)
-    index, rx_index, points = count_then_fill(_count_paths, _fill_paths, args, m, k)
-    ordered = np.lexsort((rx_index, index))  # the tree visits receivers leaf by leaf
-    return index[ordered], rx_index[ordered], points[ordered]
+    return count_then_fill(_count_paths, _fill_paths, args, m, k)
 
 
 def count_then_fill(count, fill, args: tuple, m: int, k: int):
     """Run a pair of compiled kernels: ``count(*args)`` paths per candidate (m,), then
     ``fill(*args, starts, counts, out_rx, out_points)`` into arrays of that size; returns
-    (candidate index (p,), receiver index (p,), points (p, k, 3))."""
+    (candidate index (p,), receiver index (p,), points (p, k, 3)), ordered by candidate, then
+    receiver (the kernels find a candidate's receivers leaf by leaf of the tree)."""
     counts = count(*args)
     starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
     total = int(counts.sum())
     out_rx = np.empty(total, dtype=np.int64)
     out_points = np.empty((total, k, 3))
     fill(*args, starts, counts, out_rx, out_points)
+    _by_receiver(starts, counts, out_rx, out_points)
     return np.repeat(np.arange(m), counts), out_rx, out_points
+
+
+@_compile(parallel=True)
+def _by_receiver(starts, counts, out_rx, out_points):
+    """Each candidate's rows (from ``starts``, ``counts`` of them) sorted by receiver, in place
+    (a candidate reaches a receiver once, so the order is unique)."""
+    for s in numba.prange(len(starts)):
+        a, b = starts[s], starts[s] + counts[s]
+        if b - a < 2:
+            continue
+        order = np.argsort(out_rx[a:b])
+        out_rx[a:b] = out_rx[a:b][order]
+        out_points[a:b] = out_points[a:b][order]
 
 
 def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:

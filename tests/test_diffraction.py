@@ -474,27 +474,22 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
         assert len(found) > 20
         none = np.full(len(wedge), -1)
         before, after = (face, none) if kind == "R-D" else (none, face) if kind == "D-R" else (none, none)
-        sources = np.tile(tx, (len(wedge), 1))
+        sources, distance = np.tile(tx, (len(wedge), 1)), np.zeros(len(wedge))
         if kind == "R-D":  # the transmitter's image in the face before the edge
             distance = faces.normal[face] @ tx - faces.offset_m[face]
             sources = tx - 2.0 * distance[:, None] * faces.normal[face]
-        bounce = np.maximum(before, after)
-        ends = [wedges.origin_m[wedge] + t * wedges.length_m[wedge, None] * wedges.direction[wedge] for t in (0, 1)]
-        side_a, side_b = (np.einsum("ij,ij->i", faces.normal[bounce], end) - faces.offset_m[bounce] for end in ends)
-        side = np.where((bounce >= 0) & (side_a * side_b > 0), np.sign(side_a), 0.0)
         # candidates with a path and as many without, every receiver of each tested in Python
         with_path = np.unique(index)
         rest = np.setdiff1d(np.arange(len(wedge)), with_path)
         without = rng.choice(rest, min(len(rest), len(with_path)), replace=False)
         frame, one = np.empty(diffraction._FRAME_SIZE), np.empty((2 if kind != "D" else 1, 3))
         for s in np.concatenate([with_path, without]):
-            if kind == "R-D" and distance[s] * side[s] < 0:
-                continue  # the transmitter behind the face: dropped before the kernel
             diffraction._candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
-                                     wedges.length_m, side, wedges.normal_0, wedges.normal_n, faces.normal,
-                                     faces.offset_m, faces.lo_m, faces.hi_m, frame)
+                                                 wedges.length_m, distance, wedges.normal_0, wedges.normal_n,
+                                                 faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, frame)
+            reaches = frame[11] > tol and distance[s] * frame[31] >= 0  # not from behind the face (R-D)
             for r in range(len(rx)):
-                hit = frame[11] > tol and diffraction._diffraction_point.py_func(
+                hit = reaches and diffraction._diffraction_point.py_func(
                     frame, r, wedge[s], before[s], after[s], rx, wedges.normal_0, wedges.normal_n, faces.normal,
                     faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data, tol, one)
                 assert hit == ((s, r) in found), (s, r)
