@@ -353,6 +353,30 @@ def _diffraction_point(frame, r, w, before, after, rx, normal_0, normal_n, norma
             and _outside(gx - qx, gy - qy, gz - qz, w, normal_0, normal_n))
 
 
+@_compile(inline="always")
+def _keller_within(ox, oy, oz, ax, ay, az, ex, ey, ez, length, ts, ds, low, high, tol):
+    """(t, ok): Keller's point a + t e towards (ox, oy, oz) and whether the tests of
+    :func:`_diffraction_point` on it pass (not beyond the same end of the edge as the source, off
+    the edge line, strictly inside the edge), the same expressions, without branches."""
+    to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
+    px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
+    do = np.sqrt(px * px + py * py + pz * pz)
+    t = ts + (to - ts) * ds / (ds + do)
+    ok = ~((low & (to <= tol)) | (high & (to >= length - tol))) & (do > tol) & (t > tol) & (t < length - tol)
+    return t, ok
+
+
+@_compile(inline="always")
+def _crosses_in_box(bx, by, bz, ux, uy, uz, nx, ny, nz, plane, lx, ly, lz, hx, hy, hz):
+    """Whether the segment from (bx, by, bz) along (ux, uy, uz) crosses the plane n . p = ``plane``
+    strictly between its ends and inside the box [l, h], as :func:`_diffraction_point` tests it."""
+    denominator = nx * ux + ny * uy + nz * uz
+    u = (plane - (nx * bx + ny * by + nz * bz)) / denominator
+    fx, fy, fz = bx + u * ux, by + u * uy, bz + u * uz
+    return ((abs(denominator) >= 1e-12) & (u > 1e-9) & (u < 1.0 - 1e-9)
+            & (fx >= lx) & (fx <= hx) & (fy >= ly) & (fy <= hy) & (fz >= lz) & (fz <= hz))
+
+
 @_compile(inline="always", error_model="numpy")
 def _leaf_may_reach(frame, before, after, by_leaf, first, end, tol, maybe):
     """``maybe[i - first]`` (1 or 0) for the receivers ``first`` to ``end`` of the tree's order
@@ -372,45 +396,20 @@ def _leaf_may_reach(frame, before, after, by_leaf, first, end, tol, maybe):
         for i in range(end - first):
             distance = nx * xs[i] + ny * ys[i] + nz * zs[i] - plane
             ox, oy, oz = xs[i] - 2.0 * distance * nx, ys[i] - 2.0 * distance * ny, zs[i] - 2.0 * distance * nz
-            to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
-            px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
-            do = np.sqrt(px * px + py * py + pz * pz)
-            t = ts + (to - ts) * ds / (ds + do)
+            t, ok = _keller_within(ox, oy, oz, ax, ay, az, ex, ey, ez, length, ts, ds, low, high, tol)
             qx, qy, qz = ax + t * ex, ay + t * ey, az + t * ez
-            ux, uy, uz = ox - qx, oy - qy, oz - qz
-            denominator = nx * ux + ny * uy + nz * uz
-            u = (plane - (nx * qx + ny * qy + nz * qz)) / denominator
-            fx, fy, fz = qx + u * ux, qy + u * uy, qz + u * uz
-            maybe[i] = np.uint8((distance * side >= 0.0) & (distance != 0.0)
-                                & ~((low & (to <= tol)) | (high & (to >= length - tol)))
-                                & (do > tol) & (t > tol) & (t < length - tol)
-                                & (abs(denominator) >= 1e-12) & (u > 1e-9) & (u < 1.0 - 1e-9)
-                                & (fx >= lx) & (fx <= hx) & (fy >= ly) & (fy <= hy) & (fz >= lz) & (fz <= hz))
+            ok &= _crosses_in_box(qx, qy, qz, ox - qx, oy - qy, oz - qz, nx, ny, nz, plane, lx, ly, lz, hx, hy, hz)
+            maybe[i] = np.uint8(ok & (distance * side >= 0.0) & (distance != 0.0))
     elif before >= 0:  # R-D: the bounce on the source's image -> Q
         for i in range(end - first):
-            ox, oy, oz = xs[i], ys[i], zs[i]
-            to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
-            px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
-            do = np.sqrt(px * px + py * py + pz * pz)
-            t = ts + (to - ts) * ds / (ds + do)
+            t, ok = _keller_within(xs[i], ys[i], zs[i], ax, ay, az, ex, ey, ez, length, ts, ds, low, high, tol)
             qx, qy, qz = ax + t * ex, ay + t * ey, az + t * ez
-            ux, uy, uz = qx - sx, qy - sy, qz - sz
-            denominator = nx * ux + ny * uy + nz * uz
-            u = (plane - (nx * sx + ny * sy + nz * sz)) / denominator
-            fx, fy, fz = sx + u * ux, sy + u * uy, sz + u * uz
-            maybe[i] = np.uint8(~((low & (to <= tol)) | (high & (to >= length - tol)))
-                                & (do > tol) & (t > tol) & (t < length - tol)
-                                & (abs(denominator) >= 1e-12) & (u > 1e-9) & (u < 1.0 - 1e-9)
-                                & (fx >= lx) & (fx <= hx) & (fy >= ly) & (fy <= hy) & (fz >= lz) & (fz <= hz))
+            ok &= _crosses_in_box(sx, sy, sz, qx - sx, qy - sy, qz - sz, nx, ny, nz, plane, lx, ly, lz, hx, hy, hz)
+            maybe[i] = np.uint8(ok)
     else:
         for i in range(end - first):
-            ox, oy, oz = xs[i], ys[i], zs[i]
-            to = (ox - ax) * ex + (oy - ay) * ey + (oz - az) * ez
-            px, py, pz = ox - ax - to * ex, oy - ay - to * ey, oz - az - to * ez
-            do = np.sqrt(px * px + py * py + pz * pz)
-            t = ts + (to - ts) * ds / (ds + do)
-            maybe[i] = np.uint8(~((low & (to <= tol)) | (high & (to >= length - tol)))
-                                & (do > tol) & (t > tol) & (t < length - tol))
+            maybe[i] = np.uint8(_keller_within(xs[i], ys[i], zs[i], ax, ay, az, ex, ey, ez, length, ts, ds, low, high,
+                                               tol)[1])
 
 
 @_compile(inline="always")
