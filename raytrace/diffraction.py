@@ -79,8 +79,8 @@ from maps.city import City
 from .edges import Wedges
 from .faces import PlanarFaces
 from .specular import (
-    ReceiverTree,
     _BLOCK,
+    ReceiverTree,
     _compile,
     _embree_frame,
     _embree_scene,
