@@ -30,6 +30,7 @@ to the n-face (n pi).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,9 +97,10 @@ class Wedges:
     def num_wedges(self) -> int:
         return int(len(self.n))
 
-    @property
+    @functools.cached_property
     def bisector(self) -> np.ndarray:
-        """(num_wedges, 3) unit vectors at phi = n pi / 2: straight out of the wedge."""
+        """(num_wedges, 3) unit vectors at phi = n pi / 2: straight out of the wedge (computed once
+        per Wedges; every diffracted kind of every transmitter offsets its edge points along it)."""
         half = 0.5 * np.pi * self.n
         return np.cos(half)[:, None] * self.tangent_0 + np.sin(half)[:, None] * self.normal_0
 
