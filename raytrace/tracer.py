@@ -461,8 +461,9 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
     ``one(index)`` does a transmitter's work up to its diffraction candidates and returns the rest
     as parts (:func:`transmitter_work`). On :func:`tracing_threads` threads, each transmitter is a
     task and each of its parts another one, queued as the transmitter's first task ends, so that a
-    thread that would wait for the last transmitter takes its parts instead: Embree's ray queries,
-    numpy and the compiled kernels let go of the GIL, so the transmitters' work (candidates, image
+    thread that would wait for the last transmitter takes its parts instead: Embree's ray queries
+    and numpy's passes let go of the GIL, so one thread's kernels (which hold it: they are not
+    compiled ``nogil``) run beside another's queries and the transmitters' work (candidates, image
     kernels, visibility, fields) keeps every core busy, not only inside the kernels. Each thread
     runs the kernels on one core of its own; every transmitter's result is the same as traced
     alone (nothing is shared but read-only data; its parts are joined in their order)."""
