@@ -85,6 +85,7 @@ from .specular import (
     _embree_frame,
     _embree_scene,
     _front_hits,
+    _in_scene_frame,
     _inside,
     _unit,
     count_then_fill,
@@ -162,14 +163,13 @@ def _cone_rays(origin, incident, wedge, offset, num, direction, tangent, normal,
     d32 = np.empty((q * num, 3), dtype=np.float32)
     d64 = np.empty((q * num, 3))
     for i in range(q):
-        ox, oy, oz = (origin[i, 0] - shift[0]) * scale, (origin[i, 1] - shift[1]) * scale, (origin[i, 2] - shift[2]) * scale
+        ox, oy, oz = _in_scene_frame(origin[i, 0], origin[i, 1], origin[i, 2], shift, scale)
         for k in range(num):
             j = i * num + k
             x, y, z = _cone_direction(incident, i, wedge[i], k, num, offset[i], direction, tangent, normal, n)
             d64[j, 0], d64[j, 1], d64[j, 2] = x, y, z
-            ux, uy, uz = _unit(x, y, z)
             o32[j, 0], o32[j, 1], o32[j, 2] = ox, oy, oz
-            d32[j, 0], d32[j, 1], d32[j, 2] = ux, uy, uz
+            d32[j, 0], d32[j, 1], d32[j, 2] = _unit(x, y, z)
     return o32, d32, d64
 
 

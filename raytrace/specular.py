@@ -143,6 +143,12 @@ def _unit(dx, dy, dz):
     return dx * scale, dy * scale, dz * scale
 
 
+@_compile(inline="always")
+def _in_scene_frame(x, y, z, shift, scale):
+    """Point (x, y, z) [m] shifted and scaled into the frame of trimesh's Embree scene."""
+    return (x - shift[0]) * scale, (y - shift[1]) * scale, (z - shift[2]) * scale
+
+
 @_compile()
 def _embree_rays(origins, directions, shift, scale):
     """The float32 rays trimesh's Embree wrapper queries: origins shifted and scaled into the
@@ -151,10 +157,8 @@ def _embree_rays(origins, directions, shift, scale):
     o32 = np.empty((n, 3), dtype=np.float32)
     d32 = np.empty((n, 3), dtype=np.float32)
     for i in range(n):
-        for j in range(3):
-            o32[i, j] = (origins[i, j] - shift[j]) * scale
-        ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
-        d32[i, 0], d32[i, 1], d32[i, 2] = ux, uy, uz
+        o32[i, 0], o32[i, 1], o32[i, 2] = _in_scene_frame(origins[i, 0], origins[i, 1], origins[i, 2], shift, scale)
+        d32[i, 0], d32[i, 1], d32[i, 2] = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
     return o32, d32
 
 
