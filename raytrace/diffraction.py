@@ -413,15 +413,17 @@ def _leaf_may_reach(frame, before, after, by_leaf, first, end, tol, maybe):
 
 
 @_compile(inline="always")
-def _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, blo, bhi):
-    """True when no receiver in the box [blo, bhi] can have a diffraction point of the candidate of
-    ``frame`` (:func:`_candidate_frame`; wedge ``w``, face ``after`` it or -1): Keller's point of
-    every one of them lies beyond the same end of the edge, or (D-R) they are all behind the face
-    after the edge, or (D, R-D) all inside the wedge. Bounds every receiver's position along the
-    edge line and distance from it by the box's; False whenever in doubt."""
+def _box_has_no_path(frame, w, before, after, normal_0, normal_n, tol, blo, bhi):
+    """True when no receiver in the box [blo, bhi] can have a path of the candidate of ``frame``
+    (:func:`_candidate_frame`; wedge ``w``, faces ``before`` and ``after`` it or -1): Keller's point
+    of every one of them lies beyond the same end of the edge, or (D-R) they are all behind the face
+    after the edge, or (D, R-D) all inside the wedge, or (R-D, D-R) every reflection falls outside
+    the face's box (:func:`_bounces_off_face`). Bounds every receiver's position along the edge line
+    and distance from it by the box's; False whenever in doubt."""
     ax, ay, az, length = frame[0], frame[1], frame[2], frame[6]
     cx, cy, cz = (blo[0] + bhi[0]) / 2, (blo[1] + bhi[1]) / 2, (blo[2] + bhi[2]) / 2
     hx, hy, hz = (bhi[0] - blo[0]) / 2, (bhi[1] - blo[1]) / 2, (bhi[2] - blo[2]) / 2
+    box_x, box_y, box_z = cx, cy, cz
     margin = 1e-7 * (1.0 + length + abs(cx - ax) + abs(cy - ay) + abs(cz - az) + hx + hy + hz)
     if after >= 0:
         nx, ny, nz = frame[27], frame[28], frame[29]
@@ -429,7 +431,7 @@ def _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, blo, bhi)
         extent = abs(nx) * hx + abs(ny) * hy + abs(nz) * hz
         if frame[31] > 0 and distance + extent < -margin or frame[31] < 0 and distance - extent > margin:
             return True  # every receiver behind the face, seen from the edge
-        cx, cy, cz = cx - 2.0 * distance * nx, cy - 2.0 * distance * ny, cz - 2.0 * distance * nz
+        cx, cy, cz = cx - 2.0 * distance * nx, cy - 2.0 * distance * ny, cz - 2.0 * distance * nz  # the image's
     else:
         # the largest signed distance of the box in front of each face's plane through any point of
         # the edge (a face's normal is perpendicular to the edge only to the welding of its
@@ -464,7 +466,73 @@ def _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, blo, bhi)
     a, b = to_lo - ts, to_hi - ts
     t_lo = ts + min(min(a * g_lo, a * g_hi), min(b * g_lo, b * g_hi))
     t_hi = ts + max(max(a * g_lo, a * g_hi), max(b * g_lo, b * g_hi))
-    return t_hi <= tol - margin or t_lo >= length - tol + margin
+    if t_hi <= tol - margin or t_lo >= length - tol + margin:
+        return True
+    if frame[31] == 0.0 or before < 0 and after < 0:
+        return False
+    return _bounces_off_face(frame, after >= 0, max(t_lo, 0.0), min(t_hi, length), box_x, box_y, box_z, hx, hy, hz,
+                             tol + margin + 1e-9 * (abs(frame[34]) + abs(frame[35]) + abs(frame[36])
+                                                    + abs(frame[37]) + abs(frame[38]) + abs(frame[39])))
+
+
+@_compile(inline="always")
+def _bounds_of_bounce(near, far, q_lo, q_hi, r_lo, r_hi):
+    """Bounds of one coordinate of (1 - u) q + u r over q in [q_lo, q_hi], r in [r_lo, r_hi] and u in
+    [near, far] (within [0, 1]): for each u the weights are not negative, so the extremes are at the
+    ends of q and r, and the expression is linear in u."""
+    return (min((1.0 - near) * q_lo + near * r_lo, (1.0 - far) * q_lo + far * r_lo),
+            max((1.0 - near) * q_hi + near * r_hi, (1.0 - far) * q_hi + far * r_hi))
+
+
+@_compile(inline="always")
+def _bounces_off_face(frame, mirrored, t_lo, t_hi, cx, cy, cz, hx, hy, hz, slack):
+    """True when, for every receiver in the box of centre c and half-sizes h, the reflection of the
+    candidate of ``frame`` falls outside the face's box widened by ``slack``, whatever the
+    diffraction point Q = a + t e with t in [t_lo, t_hi] (the box's bounds of Keller's point).
+
+    With a and b the distances from the face's plane of the two ends of the straight leg that crosses
+    it (both on the edge's side: Q and the receiver (D-R, the leg Q -> the receiver's image), or Q and
+    the transmitter (R-D, the leg from its image)), the crossing is (1 - u) Q_p + u P_p with Q_p and
+    P_p their projections on the plane and u = a / (a + b) for D-R, b / (a + b) for R-D: bounded by
+    the ends of each term's range. ``mirrored``: D-R."""
+    ax, ay, az, ex, ey, ez = frame[0], frame[1], frame[2], frame[3], frame[4], frame[5]
+    nx, ny, nz, plane, side = frame[27], frame[28], frame[29], frame[30], frame[31]
+    if t_lo > t_hi:
+        return True
+    # Q's projections at the ends of its range, and its distances from the plane there
+    q0x, q0y, q0z = ax + t_lo * ex, ay + t_lo * ey, az + t_lo * ez
+    q1x, q1y, q1z = ax + t_hi * ex, ay + t_hi * ey, az + t_hi * ez
+    d0 = nx * q0x + ny * q0y + nz * q0z - plane
+    d1 = nx * q1x + ny * q1y + nz * q1z - plane
+    q0x, q0y, q0z = q0x - d0 * nx, q0y - d0 * ny, q0z - d0 * nz
+    q1x, q1y, q1z = q1x - d1 * nx, q1y - d1 * ny, q1z - d1 * nz
+    a_near, a_far = max(min(side * d0, side * d1), 0.0), max(side * d0, side * d1)
+    if mirrored:  # the receivers' box: its distance from the plane and its projection's bounds
+        distance = nx * cx + ny * cy + nz * cz - plane
+        extent = abs(nx) * hx + abs(ny) * hy + abs(nz) * hz
+        b_near, b_far = max(side * distance - extent, 0.0), side * distance + extent
+        px, py, pz = cx - distance * nx, cy - distance * ny, cz - distance * nz
+        # p - (n . p) n: row i of (I - n n^T) times the half-sizes, in absolute value
+        wx = abs(1.0 - nx * nx) * hx + abs(nx * ny) * hy + abs(nx * nz) * hz
+        wy = abs(ny * nx) * hx + abs(1.0 - ny * ny) * hy + abs(ny * nz) * hz
+        wz = abs(nz * nx) * hx + abs(nz * ny) * hy + abs(1.0 - nz * nz) * hz
+        if a_near + b_far <= 0.0 or a_far + b_near <= 0.0:
+            return False
+        u_near, u_far = a_near / (a_near + b_far), a_far / (a_far + b_near)
+    else:  # the transmitter's image, one point
+        sx, sy, sz = frame[7], frame[8], frame[9]
+        distance = nx * sx + ny * sy + nz * sz - plane
+        b = abs(distance)
+        px, py, pz = sx - distance * nx, sy - distance * ny, sz - distance * nz
+        wx, wy, wz = 0.0, 0.0, 0.0
+        if b + a_near <= 0.0:
+            return False
+        u_near, u_far = a_near / (a_near + b), a_far / (a_far + b)  # the weight of the image's projection
+    fx_lo, fx_hi = _bounds_of_bounce(u_near, u_far, min(q0x, q1x), max(q0x, q1x), px - wx, px + wx)
+    fy_lo, fy_hi = _bounds_of_bounce(u_near, u_far, min(q0y, q1y), max(q0y, q1y), py - wy, py + wy)
+    fz_lo, fz_hi = _bounds_of_bounce(u_near, u_far, min(q0z, q1z), max(q0z, q1z), pz - wz, pz + wz)
+    return (fx_hi < frame[34] - slack or fy_hi < frame[35] - slack or fz_hi < frame[36] - slack
+            or fx_lo > frame[37] + slack or fy_lo > frame[38] + slack or fz_lo > frame[39] + slack)
 
 
 @_compile(inline="always")
@@ -472,7 +540,7 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
                    normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, by_leaf, frame, points, stack,
                    maybe, out_rx, out_points, position):
     """The receivers candidate ``s`` reaches, through the receiver tree: boxes where it can have no
-    diffraction point (:func:`_box_has_no_keller_point`) are skipped whole. Writes them from
+    diffraction point (:func:`_box_has_no_path`) are skipped whole. Writes them from
     ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room (the fill pass); returns
     how many there are. ``tree``: the arrays of the :class:`~raytrace.specular.ReceiverTree` as one
     tuple (a call of more than 30 arguments would not compile inline); ``frame``, ``points`` and
@@ -491,7 +559,7 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
     while top > 0:  # each node is pushed at most once: at most (number of nodes) rounds
         top -= 1
         node = stack[top]
-        if _box_has_no_keller_point(frame, w, after, normal_0, normal_n, tol, box_lo[node], box_hi[node]):
+        if _box_has_no_path(frame, w, before, after, normal_0, normal_n, tol, box_lo[node], box_hi[node]):
             continue
         if left[node] < 0:
             _leaf_may_reach(frame, before, after, by_leaf, first[node], end[node], tol, maybe)

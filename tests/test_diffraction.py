@@ -497,6 +497,58 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
                     np.testing.assert_array_equal(one, found[(s, r)])
 
 
+@pytest.mark.parametrize("kind", ["R-D", "D-R"])
+def test_a_box_skipped_whole_holds_no_receiver_with_a_path(kind, monkeypatch):
+    """The tree's box test (:func:`raytrace.diffraction._box_has_no_path`, with its bound of the
+    reflection point) never skips a box in which a receiver has a path: receivers spread over each
+    skipped box (its corners, its centre, random points) all fail the full test. And it skips boxes
+    the other bounds keep, by the reflection's bound alone."""
+    from raytrace import diffraction
+
+    city = _town()
+    faces, tol = planar_faces(city), _tolerance_m(city)
+    wedges = city_wedges(city, faces)
+    rng = np.random.default_rng(11)
+    pair_w, pair_f = (v.ravel() for v in np.meshgrid(np.arange(wedges.num_wedges), np.arange(faces.num_faces)))
+    keep = (pair_f != wedges.face_0[pair_w]) & (pair_f != wedges.face_n[pair_w])
+    wedge, face = pair_w[keep], pair_f[keep]
+    none = np.full(len(wedge), -1)
+    before, after = (face, none) if kind == "R-D" else (none, face)
+    tx = np.array([0.0, 0.0, 12.0])
+    sources, distance = np.tile(tx, (len(wedge), 1)), np.zeros(len(wedge))
+    if kind == "R-D":
+        distance = faces.normal[face] @ tx - faces.offset_m[face]
+        sources = tx - 2.0 * distance[:, None] * faces.normal[face]
+    frame, one = np.empty(diffraction._FRAME_SIZE), np.empty((2, 3))
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
+    skipped = by_bounce = with_path = 0
+    for s in rng.choice(len(wedge), 150, replace=False):
+        diffraction._candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
+                                             wedges.length_m, distance, wedges.normal_0, wedges.normal_n,
+                                             faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, frame)
+        if frame[11] <= tol or distance[s] * frame[31] < 0:
+            continue
+        for _ in range(12):
+            lo = np.array([rng.uniform(-150, 130), rng.uniform(-150, 130), rng.uniform(0, 70)])
+            hi = lo + rng.uniform(1, 60, 3) * rng.choice([0.1, 1.0], 3)
+            rx = np.vstack([lo + corners * (hi - lo), (lo + hi) / 2, lo + rng.uniform(0, 1, (30, 3)) * (hi - lo)])
+            reached = [diffraction._diffraction_point.py_func(
+                frame, r, wedge[s], before[s], after[s], rx, wedges.normal_0, wedges.normal_n, faces.normal,
+                faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data, tol, one)
+                for r in range(len(rx))]
+            with_path += any(reached)
+            if diffraction._box_has_no_path.py_func(frame, wedge[s], before[s], after[s], wedges.normal_0,
+                                                    wedges.normal_n, tol, lo, hi):
+                skipped += 1
+                assert not any(reached), (s, lo, hi)
+                with monkeypatch.context() as patch:  # the same test without the reflection's bound
+                    patch.setattr(diffraction, "_bounces_off_face", lambda *args: False)
+                    by_bounce += not diffraction._box_has_no_path.py_func(frame, wedge[s], before[s], after[s],
+                                                                          wedges.normal_0, wedges.normal_n, tol, lo, hi)
+    print(kind, with_path, skipped, by_bounce)
+    assert with_path > 20 and skipped > 100 and by_bounce > 20
+
+
 def test_receivers_inside_buildings_get_no_diffracted_path():
     city = _corner_city()
     scenario = Scenario(grid=Grid(x0_m=-30.0, y0_m=-30.0, nx=4, ny=4, cell_m=20.0, altitude_m=10.0),
