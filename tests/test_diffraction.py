@@ -545,7 +545,6 @@ def test_a_box_skipped_whole_holds_no_receiver_with_a_path(kind, monkeypatch):
                     patch.setattr(diffraction, "_bounces_off_face", lambda *args: False)
                     by_bounce += not diffraction._box_has_no_path.py_func(frame, wedge[s], before[s], after[s],
                                                                           wedges.normal_0, wedges.normal_n, tol, lo, hi)
-    print(kind, with_path, skipped, by_bounce)
     assert with_path > 20 and skipped > 100 and by_bounce > 20
 
 
