@@ -251,10 +251,12 @@ def test_a_building_corner_gives_the_keller_point_and_the_utd_gain(polarization,
 
 def test_the_transition_function_equals_the_fresnel_integrals_and_its_asymptotic_series():
     """F(x) / sqrt(x), compiled (a series and a continued fraction on either side of x = 6.25,
-    the fraction's depth changing at x = 16, 36, 100), against scipy's Fresnel integrals where they
-    keep their digits (x <= 100), its value at 0, and the asymptotic series at large x, where
-    1/2 - C(v) cancels: F(x) = 1 + j/(2x) - 3/(4x^2) - j 15/(8x^3) + 105/(16x^4) + ..."""
-    from raytrace.reflection import utd_transition, utd_transition_over_sqrt
+    the fraction's depth changing at x = 16, 36; F's asymptotic series from x = 100), against
+    scipy's Fresnel integrals where they keep their digits (x <= 100), its value at 0, the
+    continued fraction beyond x = 100 (two ways of computing it agree), and the first five terms of
+    the asymptotic series at large x, where 1/2 - C(v) cancels:
+    F(x) = 1 + j/(2x) - 3/(4x^2) - j 15/(8x^3) + 105/(16x^4) + ..."""
+    from raytrace.reflection import _erfcx_diagonal, utd_transition, utd_transition_over_sqrt
 
     edges = np.array([6.25, 16.0, 36.0, 100.0])
     x = np.concatenate([[0.0, 1e-12, 1e-6], np.linspace(0.01, 100.0, 2001), edges * (1 - 1e-12), edges,
@@ -266,6 +268,9 @@ def test_the_transition_function_equals_the_fresnel_integrals_and_its_asymptotic
     large = np.logspace(4, 9, 51)
     series = 1 + 1j / (2 * large) - 3 / (4 * large ** 2) - 15j / (8 * large ** 3) + 105 / (16 * large ** 4)
     np.testing.assert_allclose(utd_transition(large), series, rtol=1e-14, atol=0)
+    beyond = np.concatenate([[100.0, 100.0 * (1 + 1e-12)], np.geomspace(100.0, 1e7, 400)])
+    fraction = [1j * np.sqrt(np.pi) * np.exp(-0.25j * np.pi) * _erfcx_diagonal(np.sqrt(v)) for v in beyond]
+    np.testing.assert_allclose(utd_transition_over_sqrt(beyond), fraction, rtol=2e-15, atol=0)
     assert utd_transition_over_sqrt(x.reshape(-1, 3)[:2]).shape == (2, 3)
 
 
