@@ -506,11 +506,13 @@ def _bounces_off_face(frame, mirrored, t_lo, t_hi, cx, cy, cz, hx, hy, hz, slack
     d1 = nx * q1x + ny * q1y + nz * q1z - plane
     q0x, q0y, q0z = q0x - d0 * nx, q0y - d0 * ny, q0z - d0 * nz
     q1x, q1y, q1z = q1x - d1 * nx, q1y - d1 * ny, q1z - d1 * nz
-    a_near, a_far = max(min(side * d0, side * d1), 0.0), max(side * d0, side * d1)
+    # (not negative: the whole edge is on the face's ``side``, so only rounding could make them so;
+    # and a receiver behind the plane is rejected anyway), so that 0 <= u_near <= u_far <= 1
+    a_near, a_far = max(min(side * d0, side * d1), 0.0), max(side * d0, side * d1, 0.0)
     if mirrored:  # the receivers' box: its distance from the plane and its projection's bounds
         distance = nx * cx + ny * cy + nz * cz - plane
         extent = abs(nx) * hx + abs(ny) * hy + abs(nz) * hz
-        b_near, b_far = max(side * distance - extent, 0.0), side * distance + extent
+        b_near, b_far = max(side * distance - extent, 0.0), max(side * distance + extent, 0.0)
         px, py, pz = cx - distance * nx, cy - distance * ny, cz - distance * nz
         # p - (n . p) n: row i of (I - n n^T) times the half-sizes, in absolute value
         wx = abs(1.0 - nx * nx) * hx + abs(nx * ny) * hy + abs(nx * nz) * hz
