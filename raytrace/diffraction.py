@@ -537,17 +537,47 @@ def _bounces_off_face(frame, mirrored, t_lo, t_hi, cx, cy, cz, hx, hy, hz, slack
             or fx_lo > frame[37] + slack or fy_lo > frame[38] + slack or fz_lo > frame[39] + slack)
 
 
+#: How many of a candidate's leaves with paths the count pass keeps, so that the fill pass visits
+#: them alone (a candidate with more walks the tree again).
+LEAVES_KEPT = 4
+
+
+@_compile(inline="always")
+def _leaf_paths(frame, w, before, after, node, tree, by_leaf, rx, normal_0, normal_n, normal, offset, lo, hi,
+                tri_offsets, tri_data, tol, points, maybe, out_rx, out_points, position):
+    """How many receivers of leaf ``node`` the candidate of ``frame`` reaches, written from
+    ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room: the leaf's vector
+    pre-test, then the full test of those that pass."""
+    order, first, end = tree[0], tree[3], tree[4]
+    _leaf_may_reach(frame, before, after, by_leaf, first[node], end[node], tol, maybe)
+    count = 0
+    for i in range(first[node], end[node]):
+        if not maybe[i - first[node]]:
+            continue
+        r = order[i]
+        if _diffraction_point(frame, r, w, before, after, rx, normal_0, normal_n, normal, offset, lo, hi, tri_offsets,
+                              tri_data, tol, points):
+            if len(out_rx) > 0:
+                out_rx[position + count] = r
+                out_points[position + count] = points
+            count += 1
+    return count
+
+
 @_compile(inline="always")
 def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, tx_distance, normal_0,
                    normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, by_leaf, frame, points, stack,
-                   maybe, out_rx, out_points, position):
+                   maybe, kept, out_rx, out_points, position):
     """The receivers candidate ``s`` reaches, through the receiver tree: boxes where it can have no
-    diffraction point (:func:`_box_has_no_path`) are skipped whole. Writes them from
-    ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room (the fill pass); returns
-    how many there are. ``tree``: the arrays of the :class:`~raytrace.specular.ReceiverTree` as one
-    tuple (a call of more than 30 arguments would not compile inline); ``frame``, ``points`` and
-    ``stack``: room for :func:`_candidate_frame`, the points of a path and the nodes to visit."""
-    order, box_lo, box_hi, first, end, left, right = tree
+    path (:func:`_box_has_no_path`) are skipped whole. Writes them from ``position`` into
+    ``out_rx``/``out_points`` when ``out_rx`` has room (the fill pass); returns how many there
+    are. The count pass (``kept`` of :data:`LEAVES_KEPT` + 1 entries) keeps in ``kept`` the leaves
+    where it found paths, in the order visited, and their number at the end
+    (:data:`LEAVES_KEPT` + 1 when there were more). ``tree``: the arrays of the
+    :class:`~raytrace.specular.ReceiverTree` as one tuple (a call of more than 30 arguments would
+    not compile inline); ``frame``, ``points`` and ``stack``: room for :func:`_candidate_frame`, the
+    points of a path and the nodes to visit."""
+    box_lo, box_hi, left, right = tree[1], tree[2], tree[5], tree[6]
     w, before, after = pair_wedge[s], pair_before[s], pair_after[s]
     _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, tx_distance, normal_0,
                      normal_n, normal, offset, lo, hi, frame)
@@ -556,6 +586,7 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
     if tx_distance[s] * frame[31] < 0:  # R-D: the transmitter behind the face, seen from the edge
         return 0
     count = 0
+    leaves = 0
     top = 1
     stack[0] = 0
     while top > 0:  # each node is pushed at most once: at most (number of nodes) rounds
@@ -564,29 +595,26 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
         if _box_has_no_path(frame, w, before, after, normal_0, normal_n, tol, box_lo[node], box_hi[node]):
             continue
         if left[node] < 0:
-            _leaf_may_reach(frame, before, after, by_leaf, first[node], end[node], tol, maybe)
-            for i in range(first[node], end[node]):
-                if not maybe[i - first[node]]:
-                    continue
-                r = order[i]
-                if _diffraction_point(frame, r, w, before, after, rx, normal_0, normal_n, normal, offset, lo, hi,
-                                      tri_offsets, tri_data, tol, points):
-                    if len(out_rx) > 0:
-                        out_rx[position + count] = r
-                        out_points[position + count] = points
-                    count += 1
+            found = _leaf_paths(frame, w, before, after, node, tree, by_leaf, rx, normal_0, normal_n, normal, offset,
+                                lo, hi, tri_offsets, tri_data, tol, points, maybe, out_rx, out_points, position + count)
+            if found > 0 and len(kept) > 0:
+                if leaves < LEAVES_KEPT:
+                    kept[leaves] = node
+                leaves = min(leaves + 1, LEAVES_KEPT + 1)
+            count += found
         else:
             stack[top] = right[node]
             stack[top + 1] = left[node]
             top += 2
+    if len(kept) > 0:
+        kept[LEAVES_KEPT] = leaves
     return count
 
 
 @_compile(parallel=True, error_model="numpy")
 def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, tx_distance,
-                      normal_0,
-                      normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
-                      end, left, right):
+                      normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, kept, order, box_lo,
+                      box_hi, first, end, left, right):
     m = pair_wedge.shape[0]
     counts = np.zeros(m, dtype=np.int64)
     no_rx = np.zeros(0, dtype=np.int64)
@@ -597,27 +625,40 @@ def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf,
         for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
             counts[s] = _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
                                        tx_distance, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data,
-                                       tol,
-                                       (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points, stack,
-                                       maybe, no_rx, no_points, 0)
+                                       tol, (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points,
+                                       stack, maybe, kept[s], no_rx, no_points, 0)
     return counts
 
 
 @_compile(parallel=True, error_model="numpy")
 def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, origin, direction, length, tx_distance,
-                     normal_0,
-                     normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, order, box_lo, box_hi, first,
-                     end, left, right, starts, counts, out_rx, out_points):
+                     normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, k, kept, order, box_lo,
+                     box_hi, first, end, left, right, starts, counts, out_rx, out_points):
+    """The count pass's paths written out: a candidate's kept leaves (see :func:`_diffracted_of`)
+    visited alone, in their order, the same tests giving the same paths; the tree walked again
+    for a candidate with more leaves than :data:`LEAVES_KEPT`."""
     m = pair_wedge.shape[0]
+    tree = (order, box_lo, box_hi, first, end, left, right)
+    no_kept = np.zeros(0, dtype=np.int64)
     for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
         frame, points, stack = np.empty(_FRAME_SIZE), np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
         for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
-            if counts[s] > 0:
+            if counts[s] == 0:
+                continue
+            leaves = kept[s, LEAVES_KEPT]
+            if leaves > LEAVES_KEPT:
                 _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length, tx_distance,
-                               normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
-                               (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points, stack,
-                               maybe, out_rx, out_points, starts[s])
+                               normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol, tree, by_leaf,
+                               frame, points, stack, maybe, no_kept, out_rx, out_points, starts[s])
+                continue
+            _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, tx_distance,
+                             normal_0, normal_n, normal, offset, lo, hi, frame)
+            position = starts[s]
+            for j in range(leaves):
+                position += _leaf_paths(frame, pair_wedge[s], pair_before[s], pair_after[s], kept[s, j], tree, by_leaf,
+                                        rx, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                        points, maybe, out_rx, out_points, position)
 
 
 KINDS = ("D", "R-D", "D-R")
@@ -654,9 +695,10 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     tree = receiver_tree(rx) if tree is None else tree
     by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
+    kept = np.empty((m, LEAVES_KEPT + 1), dtype=np.int64)  # the count pass's leaves with paths (see _diffracted_of)
     args = (wedge, before, after, sources, rx, by_leaf, wedges.origin_m, wedges.direction, wedges.length_m, tx_distance,
             wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
-            faces.tri_data, float(tolerance_m), k, *tree)
+            faces.tri_data, float(tolerance_m), k, kept, *tree)
     return count_then_fill(_count_diffracted, _fill_diffracted, args, m, k)
 
 

@@ -429,8 +429,10 @@ def test_candidates_find_the_paths_exhaustive_enumeration_finds():
 @pytest.mark.parametrize("kind", ["D", "R-D", "D-R"])
 def test_the_receiver_tree_skips_only_receivers_no_diffracted_path_reaches(kind):
     """diffraction_points with the receiver tree (any leaf size) finds exactly the points of
-    testing every (candidate, receiver) pair, in the same order (candidate, then receiver)."""
-    from raytrace.diffraction import diffraction_points
+    testing every (candidate, receiver) pair, in the same order (candidate, then receiver): also
+    where the fill pass walks the tree again, for candidates with paths in more leaves than the
+    count pass keeps (one receiver a leaf)."""
+    from raytrace.diffraction import LEAVES_KEPT, diffraction_points
     from raytrace.specular import ReceiverTree, receiver_tree
 
     city = _town()
@@ -447,13 +449,18 @@ def test_the_receiver_tree_skips_only_receivers_no_diffracted_path_reaches(kind)
     pair_w, pair_f = (v.ravel() for v in np.meshgrid(every_wedge, np.arange(faces.num_faces)))
     own = (pair_f == wedges.face_0[pair_w]) | (pair_f == wedges.face_n[pair_w])
     wedge, face = (every_wedge, np.full(wedges.num_wedges, -1)) if kind == "D" else (pair_w[~own], pair_f[~own])
+    ways = np.zeros(2, dtype=np.int64)
     for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
         expected = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol, every_pair)
         assert len(expected[0]) > 20
         assert np.all(np.diff(expected[0] * n + expected[1]) > 0)  # by candidate, then receiver
+        per_candidate = np.bincount(expected[0])
+        ways += [(per_candidate > LEAVES_KEPT).sum(), ((per_candidate > 0) & (per_candidate <= LEAVES_KEPT)).sum()]
         for leaf in (n, 16, 4, 1):
             found = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol, receiver_tree(rx, leaf))
             assert all(np.array_equal(a, b) for a, b in zip(found, expected)), leaf
+    # with one receiver a leaf, both ways of the fill pass: the kept leaves alone, and the tree again
+    assert (ways >= 2).all(), ways
 
 
 @pytest.mark.parametrize("kind", ["D", "R-D", "D-R"])
