@@ -37,6 +37,37 @@ ROSSLYN = SHARED / "data" / "insite" / "lasseufpa__5gm-rwi-simulation" / "exampl
 LA = SHARED / "data" / "insite" / "jmoraispk__DeepMIMO" / "la_3p5ghz"
 
 
+def _pairs_off_own_faces(faces, wedges):
+    """Every (wedge, face) pair but a wedge with one of its own two faces: (wedge (m,), face (m,))."""
+    pair_w, pair_f = (v.ravel() for v in np.meshgrid(np.arange(wedges.num_wedges), np.arange(faces.num_faces)))
+    keep = (pair_f != wedges.face_0[pair_w]) & (pair_f != wedges.face_n[pair_w])
+    return pair_w[keep], pair_f[keep]
+
+
+def _python_frames(kind, faces, wedges, tx, wedge, face):
+    """(before, after, tx distance, frame): what :func:`raytrace.diffraction.diffraction_points`
+    hands its kernels for candidates (``wedge``, ``face``) of ``kind`` from ``tx`` (the faces before
+    and after the edge, -1 for none; the transmitter's signed distance from the face before it), and
+    ``frame(s)``, candidate s's :func:`~raytrace.diffraction._candidate_frame` run as Python."""
+    from raytrace import diffraction
+
+    none = np.full(len(wedge), -1)
+    before, after = (face, none) if kind == "R-D" else (none, face) if kind == "D-R" else (none, none)
+    sources, distance = np.tile(tx, (len(wedge), 1)), np.zeros(len(wedge))
+    if kind == "R-D":  # the transmitter's image in the face before the edge
+        distance = faces.normal[face] @ tx - faces.offset_m[face]
+        sources = tx - 2.0 * distance[:, None] * faces.normal[face]
+    out = np.empty(diffraction._FRAME_SIZE)
+
+    def frame(s):
+        diffraction._candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
+                                             wedges.length_m, distance, wedges.normal_0, wedges.normal_n,
+                                             faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, out)
+        return out
+
+    return before, after, distance, frame
+
+
 def _fresnel_from_minus_infinity(a):
     """int_{-inf}^{a} e^{-j t^2} dt."""
     s, c = fresnel(a * np.sqrt(2 / np.pi))
@@ -409,9 +440,7 @@ def test_candidates_find_the_paths_exhaustive_enumeration_finds():
     rng = np.random.default_rng(1)
     rx = np.column_stack([rng.uniform(-150, 150, 150), rng.uniform(-150, 150, 150), rng.uniform(2, 80, 150)])
     every_wedge = np.arange(wedges.num_wedges)
-    pair_w, pair_f = (v.ravel() for v in np.meshgrid(every_wedge, np.arange(faces.num_faces)))
-    own = (pair_f == wedges.face_0[pair_w]) | (pair_f == wedges.face_n[pair_w])
-    pair_w, pair_f = pair_w[~own], pair_f[~own]
+    pair_w, pair_f = _pairs_off_own_faces(faces, wedges)
     for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
         face_pairs = candidate_sequences(city, faces, tx, 2, 100_000, reflective, tolerance)[1]
         d, rd, dr = candidate_wedges(city, faces, wedges, tx, reflective, face_pairs, True, tolerance)
@@ -446,9 +475,7 @@ def test_the_receiver_tree_skips_only_receivers_no_diffracted_path_reaches(kind)
     every_pair = ReceiverTree(np.arange(n), np.full((1, 3), -1e9), np.full((1, 3), 1e9), np.array([0]),
                               np.array([n]), np.array([-1]), np.array([-1]))
     every_wedge = np.arange(wedges.num_wedges)
-    pair_w, pair_f = (v.ravel() for v in np.meshgrid(every_wedge, np.arange(faces.num_faces)))
-    own = (pair_f == wedges.face_0[pair_w]) | (pair_f == wedges.face_n[pair_w])
-    wedge, face = (every_wedge, np.full(wedges.num_wedges, -1)) if kind == "D" else (pair_w[~own], pair_f[~own])
+    wedge, face = (every_wedge, np.full(wedges.num_wedges, -1)) if kind == "D" else _pairs_off_own_faces(faces, wedges)
     ways = np.zeros(2, dtype=np.int64)
     for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
         expected = diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol, every_pair)
@@ -475,30 +502,21 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
     wedges = city_wedges(city, faces)
     rng = np.random.default_rng(5)
     rx = np.column_stack([rng.uniform(-150, 150, 60), rng.uniform(-150, 150, 60), rng.uniform(2, 80, 60)])
-    pair_w, pair_f = (v.ravel() for v in np.meshgrid(np.arange(wedges.num_wedges), np.arange(faces.num_faces)))
-    keep = (pair_f != wedges.face_0[pair_w]) & (pair_f != wedges.face_n[pair_w])
-    wedge, face = pair_w[keep], pair_f[keep]
+    wedge, face = _pairs_off_own_faces(faces, wedges)
     if kind == "D":
         wedge, face = np.arange(wedges.num_wedges), np.full(wedges.num_wedges, -1)
     for tx in (np.array([0.0, 0.0, 12.0]), np.array([-120.0, 10.0, 5.0])):
         index, rx_index, points = diffraction.diffraction_points(faces, wedges, tx, rx, kind, wedge, face, tol)
         found = {(int(s), int(r)): p for s, r, p in zip(index, rx_index, points)}
         assert len(found) > 20
-        none = np.full(len(wedge), -1)
-        before, after = (face, none) if kind == "R-D" else (none, face) if kind == "D-R" else (none, none)
-        sources, distance = np.tile(tx, (len(wedge), 1)), np.zeros(len(wedge))
-        if kind == "R-D":  # the transmitter's image in the face before the edge
-            distance = faces.normal[face] @ tx - faces.offset_m[face]
-            sources = tx - 2.0 * distance[:, None] * faces.normal[face]
+        before, after, distance, frame_of = _python_frames(kind, faces, wedges, tx, wedge, face)
         # candidates with a path and as many without, every receiver of each tested in Python
         with_path = np.unique(index)
         rest = np.setdiff1d(np.arange(len(wedge)), with_path)
         without = rng.choice(rest, min(len(rest), len(with_path)), replace=False)
-        frame, one = np.empty(diffraction._FRAME_SIZE), np.empty((2 if kind != "D" else 1, 3))
+        one = np.empty((2 if kind != "D" else 1, 3))
         for s in np.concatenate([with_path, without]):
-            diffraction._candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
-                                                 wedges.length_m, distance, wedges.normal_0, wedges.normal_n,
-                                                 faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, frame)
+            frame = frame_of(s)
             reaches = frame[11] > tol and distance[s] * frame[31] >= 0  # not from behind the face (R-D)
             for r in range(len(rx)):
                 hit = reaches and diffraction._diffraction_point.py_func(
@@ -521,23 +539,13 @@ def test_a_box_skipped_whole_holds_no_receiver_with_a_path(kind, monkeypatch):
     faces, tol = planar_faces(city), _tolerance_m(city)
     wedges = city_wedges(city, faces)
     rng = np.random.default_rng(11)
-    pair_w, pair_f = (v.ravel() for v in np.meshgrid(np.arange(wedges.num_wedges), np.arange(faces.num_faces)))
-    keep = (pair_f != wedges.face_0[pair_w]) & (pair_f != wedges.face_n[pair_w])
-    wedge, face = pair_w[keep], pair_f[keep]
-    none = np.full(len(wedge), -1)
-    before, after = (face, none) if kind == "R-D" else (none, face)
-    tx = np.array([0.0, 0.0, 12.0])
-    sources, distance = np.tile(tx, (len(wedge), 1)), np.zeros(len(wedge))
-    if kind == "R-D":
-        distance = faces.normal[face] @ tx - faces.offset_m[face]
-        sources = tx - 2.0 * distance[:, None] * faces.normal[face]
-    frame, one = np.empty(diffraction._FRAME_SIZE), np.empty((2, 3))
+    wedge, face = _pairs_off_own_faces(faces, wedges)
+    before, after, distance, frame_of = _python_frames(kind, faces, wedges, np.array([0.0, 0.0, 12.0]), wedge, face)
+    one = np.empty((2, 3))
     corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
     skipped = by_bounce = with_path = 0
     for s in rng.choice(len(wedge), 150, replace=False):
-        diffraction._candidate_frame.py_func(s, wedge, before, after, sources, wedges.origin_m, wedges.direction,
-                                             wedges.length_m, distance, wedges.normal_0, wedges.normal_n,
-                                             faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, frame)
+        frame = frame_of(s)
         if frame[11] <= tol or distance[s] * frame[31] < 0:
             continue
         for _ in range(12):
