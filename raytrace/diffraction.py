@@ -92,6 +92,7 @@ from .specular import (
     embree_first_triangles,
     first_faces,
     receiver_tree,
+    receivers_by_leaf,
 )
 
 #: Rays shot on each visible sample's Keller cone for D-R candidates.
@@ -548,7 +549,7 @@ def _leaf_paths(frame, w, before, after, node, tree, by_leaf, rx, normal_0, norm
     """How many receivers of leaf ``node`` the candidate of ``frame`` reaches, written from
     ``position`` into ``out_rx``/``out_points`` when ``out_rx`` has room: the leaf's vector
     pre-test, then the full test of those that pass."""
-    order, first, end = tree[0], tree[3], tree[4]
+    order, _, _, first, end, _, _ = tree
     _leaf_may_reach(frame, before, after, by_leaf, first[node], end[node], tol, maybe)
     count = 0
     for i in range(first[node], end[node]):
@@ -577,7 +578,7 @@ def _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, 
     :class:`~raytrace.specular.ReceiverTree` as one tuple (a call of more than 30 arguments would
     not compile inline); ``frame``, ``points`` and ``stack``: room for :func:`_candidate_frame`, the
     points of a path and the nodes to visit."""
-    box_lo, box_hi, left, right = tree[1], tree[2], tree[5], tree[6]
+    _, box_lo, box_hi, _, _, left, right = tree
     w, before, after = pair_wedge[s], pair_before[s], pair_after[s]
     _candidate_frame(s, pair_wedge, pair_before, pair_after, sources, origin, direction, length, tx_distance, normal_0,
                      normal_n, normal, offset, lo, hi, frame)
@@ -694,7 +695,7 @@ def diffraction_points(faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray,
         sources[mirrored] = tx - 2.0 * tx_distance[mirrored, None] * n
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     tree = receiver_tree(rx) if tree is None else tree
-    by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
+    by_leaf = receivers_by_leaf(rx, tree)
     kept = np.empty((m, LEAVES_KEPT + 1), dtype=np.int64)  # the count pass's leaves with paths (see _diffracted_of)
     args = (wedge, before, after, sources, rx, by_leaf, wedges.origin_m, wedges.direction, wedges.length_m, tx_distance,
             wedges.normal_0, wedges.normal_n, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,

@@ -417,6 +417,12 @@ class ReceiverTree(NamedTuple):
     right: np.ndarray  # (N,)
 
 
+def receivers_by_leaf(rx_xyz_m: np.ndarray, tree: ReceiverTree) -> np.ndarray:
+    """(3, n) C-contiguous: the coordinates [m] of the receivers ``rx_xyz_m`` (n, 3) in the order of
+    ``tree`` (leaf by leaf), one row per axis, as the kernels' vector pre-tests of a leaf read them."""
+    return np.ascontiguousarray(rx_xyz_m[tree.order].T)
+
+
 def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF) -> ReceiverTree:
     """The :class:`ReceiverTree` of the receivers ``rx_xyz_m`` (n, 3) [m], split at the median of
     the widest axis down to ``leaf`` receivers per leaf. Depth <= log2(n / leaf) + 1."""
@@ -596,7 +602,7 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     images = mirror_images(faces, tx_xyz_m, sequences)
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
     tree = receiver_tree(rx) if tree is None else tree
-    by_leaf = np.ascontiguousarray(rx[tree.order].T)  # the receivers' coordinates, leaf by leaf
+    by_leaf = receivers_by_leaf(rx, tree)
     args = (images, sequences, rx, by_leaf, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), *tree)
     return count_then_fill(_count_paths, _fill_paths, args, m, k)
