@@ -308,30 +308,41 @@ def join_parts(batches: list[PathBatch], stats: dict, done: list) -> tuple[list[
     return batches, stats
 
 
-def _path_set(per_tx: list[list[PathBatch]], tx_power_dbm: list[float]) -> PathSet:
-    """All batches of all transmitters as one PathSet (receivers numbered x fastest)."""
-    parts = [(t, b) for t, batches in enumerate(per_tx) for b in batches if b.num_paths]
+def _paths_of(tx: int, batches: list[PathBatch], tx_power_dbm: float) -> PathSet:
+    """The paths of transmitter ``tx``'s ``batches`` as one PathSet (receivers numbered x fastest)."""
+    parts = [b for b in batches if b.num_paths]
     if not parts:
         empty = np.zeros(0)
         return PathSet(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, object), np.zeros((0, 3)),
                        np.zeros(1, np.int64), *([empty] * 7))
-    vertices = [b.vertices_m.reshape(-1, 3) for _, b in parts]
-    sizes = np.concatenate([np.full(b.num_paths, b.depth + 2) for _, b in parts])
-    amplitude = np.concatenate([b.amplitude for _, b in parts])
+    sizes = np.concatenate([np.full(b.num_paths, b.depth + 2) for b in parts])
+    amplitude = np.concatenate([b.amplitude for b in parts])
     with np.errstate(divide="ignore"):
-        power = np.concatenate([np.full(b.num_paths, tx_power_dbm[t]) for t, b in parts]) + 20 * np.log10(np.abs(amplitude))
-    departure_theta, departure_phi = angles_deg(np.concatenate([b.departure() for _, b in parts]))
-    arrival_theta, arrival_phi = angles_deg(np.concatenate([b.arrival() for _, b in parts]))
+        power = np.full(len(amplitude), tx_power_dbm) + 20 * np.log10(np.abs(amplitude))
+    departure_theta, departure_phi = angles_deg(np.concatenate([b.departure() for b in parts]))
+    arrival_theta, arrival_phi = angles_deg(np.concatenate([b.arrival() for b in parts]))
     return PathSet(
-        tx=np.concatenate([np.full(b.num_paths, t, dtype=np.int64) for t, b in parts]),
-        rx=np.concatenate([b.rx for _, b in parts]).astype(np.int64),
-        interactions=np.concatenate([np.full(b.num_paths, b.interaction, dtype=object) for _, b in parts]),
-        vertices_m=np.concatenate(vertices), vertex_offsets=np.r_[0, np.cumsum(sizes)].astype(np.int64),
+        tx=np.full(len(amplitude), tx, dtype=np.int64),
+        rx=np.concatenate([b.rx for b in parts]).astype(np.int64),
+        interactions=np.concatenate([np.full(b.num_paths, b.interaction, dtype=object) for b in parts]),
+        vertices_m=np.concatenate([b.vertices_m.reshape(-1, 3) for b in parts]),
+        vertex_offsets=np.r_[0, np.cumsum(sizes)].astype(np.int64),
         power_dbm=power, phase_deg=np.degrees(np.angle(amplitude)),
-        delay_s=np.concatenate([b.length_m for _, b in parts]) * DELAY_PER_M,
+        delay_s=np.concatenate([b.length_m for b in parts]) * DELAY_PER_M,
         arrival_theta_deg=arrival_theta, arrival_phi_deg=arrival_phi,
         departure_theta_deg=departure_theta, departure_phi_deg=departure_phi,
     )
+
+
+def _joined(sets: list[PathSet]) -> PathSet:
+    """The PathSets of the transmitters (:func:`_paths_of`), one after another, as one."""
+    if len(sets) == 1:
+        return sets[0]
+    starts = np.cumsum([0] + [s.vertex_offsets[-1] for s in sets[:-1]])
+    columns = {name: np.concatenate([getattr(s, name) for s in sets])
+               for name in (f.name for f in fields(PathSet)) if name != "vertex_offsets"}
+    offsets = np.concatenate([[0]] + [s.vertex_offsets[1:] + start for s, start in zip(sets, starts)]).astype(np.int64)
+    return PathSet(**columns, vertex_offsets=offsets)
 
 
 #: Peak memory of a trace, measured with ``ru_maxrss`` on the pisa-like city (1 km^2, 7,413
@@ -659,8 +670,8 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
             gain = sum(np.bincount(b.rx, weights=np.abs(b.amplitude) ** 2, minlength=num_rx) for b in batches)
         with np.errstate(divide="ignore"):
             rx_power_dbm[index] = (tx.power_dbm + 10.0 * np.log10(gain)).reshape(nz, ny, nx)
-        if return_paths:
-            per_tx.append(batches)
+        if return_paths:  # as the transmitter comes, while the threads trace the next ones
+            per_tx.append(_paths_of(index, batches, tx.power_dbm))
 
     z_m = rx_z.reshape(nz, ny, nx)
     if np.ptp(z_m, axis=(1, 2)).max() < 1e-9:  # flat ground: one height per layer
@@ -714,7 +725,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
         blocked=blocked,
     )
     if return_paths:
-        return channel_map, _path_set(per_tx, [t.power_dbm for t in scenario.tx])
+        return channel_map, _joined(per_tx) if per_tx else _paths_of(0, [], 0.0)
     return channel_map
 
 

@@ -214,6 +214,33 @@ def test_transmitters_on_threads_give_the_trace_of_one_at_a_time(monkeypatch, di
     assert ("D-R" in set(one_paths.interactions)) == diffraction
 
 
+def test_the_paths_of_several_transmitters_are_each_one_s_in_turn():
+    """The PathSet of a trace is each transmitter's, traced alone, one after another (its own
+    transmitter index, the vertex offsets carried on), a transmitter without paths adding none."""
+    from dataclasses import fields, replace
+
+    from raytrace.paths import PathSet
+
+    city = _box_city([0.0, 0.0, 10.0], [20.0, 20.0, 20.0])
+    scenario = _small_scenario(max_reflections=1, nx=4, ny=4, cell_m=30.0, x0_m=-45.0, y0_m=-45.0)
+    inside = Transmitter("inside", 0.0, 0.0, 5.0, 20.0)  # in the box: every path blocked
+    sites = (scenario.tx[0], inside, replace(scenario.tx[0], name="far", x_m=120.0, power_dbm=3.0))
+    _, together = trace(city, replace(scenario, tx=sites), progress=False, return_paths=True)
+    alone = [trace(city, replace(scenario, tx=(site,)), progress=False, return_paths=True)[1] for site in sites]
+    assert [p.num_paths for p in alone][1] == 0 and min(alone[0].num_paths, alone[2].num_paths) > 0
+    assert together.num_paths == sum(p.num_paths for p in alone)
+    assert np.array_equal(together.tx, np.concatenate([np.full(p.num_paths, t) for t, p in enumerate(alone)]))
+    for name in (f.name for f in fields(PathSet)):
+        if name not in ("tx", "vertex_offsets"):
+            assert np.array_equal(getattr(together, name), np.concatenate([getattr(p, name) for p in alone])), name
+    first = 0
+    for t, p in enumerate(alone):
+        for i in range(p.num_paths):
+            assert np.array_equal(together.vertices(first + i), p.vertices(i))
+        first += p.num_paths
+    assert together.vertex_offsets[-1] == len(together.vertices_m)
+
+
 @pytest.mark.parametrize("value", ["0", "two", "-1", "1e3", "257"])
 def test_a_bad_thread_count_is_refused_naming_the_variable(monkeypatch, value):
     from maps.errors import InputError
