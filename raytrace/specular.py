@@ -750,7 +750,7 @@ class PathBatch:
 
     @property
     def num_paths(self) -> int:
-        return int(len(self.rx))
+        return len(self.rx)
 
     def departure(self) -> np.ndarray:
         """(p, 3) unit vectors leaving the transmitter."""

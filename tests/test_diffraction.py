@@ -248,7 +248,7 @@ def test_a_building_corner_gives_the_keller_point_and_the_utd_gain(polarization,
     scenario = Scenario(grid=Grid(polarization=polarization),
                         tx=(Transmitter("a", *tx, 0.0, polarization=polarization),), rx=(RxPoint(*rx),),
                         tracer=TracerSettings(max_reflections=0, diffraction=True))
-    cm, paths = trace(city, scenario, progress=False, return_paths=True)
+    _, paths = trace(city, scenario, progress=False, return_paths=True)
     corner = [i for i in range(paths.num_paths) if np.allclose(paths.vertices(i)[1][:2], 0.0, atol=1e-9)]
     assert len(corner) == 1 and paths.interactions[corner[0]] == "D"
     d_tx, d_rx = np.hypot(*tx[:2]), np.hypot(*rx[:2])

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from maps.city import city_from_parts
 from maps.buildings import ground_plane
+from maps.city import city_from_parts
 from raytrace.physics import free_space_path_loss_db
 from raytrace.scenario import Grid, Scenario, Transmitter, default_scenario
 from raytrace.tracer import empty_city, flat_city, ground_elevation_m, line_of_sight, trace
@@ -21,7 +21,7 @@ def _box_city(center, size, with_ground=True):
 def _small_scenario(max_reflections=0, **grid):
     from raytrace.scenario import TracerSettings
 
-    values = dict(x0_m=-200.0, y0_m=-150.0, nx=9, ny=7, cell_m=50.0, altitude_m=150.0)
+    values = {"x0_m": -200.0, "y0_m": -150.0, "nx": 9, "ny": 7, "cell_m": 50.0, "altitude_m": 150.0}
     values.update(grid)
     return Scenario(grid=Grid(**values), tx=(Transmitter("a", 0.0, 0.0, 25.0, 23.0), Transmitter("b", 300.0, 100.0, 30.0, 10.0)),
                     tracer=TracerSettings(max_reflections=max_reflections))
