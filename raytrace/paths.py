@@ -12,7 +12,7 @@ from __future__ import annotations
 import codecs
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +87,7 @@ class PathSet:
 
     @property
     def num_paths(self) -> int:
-        return int(len(self.tx))
+        return len(self.tx)
 
     def vertices(self, i: int) -> np.ndarray:
         """(num_interactions + 2, 3) points of path ``i`` [m], Tx first, Rx last."""
@@ -104,6 +104,27 @@ class PathSet:
         ends = self.vertex_offsets
         cumulative = np.r_[0.0, np.cumsum(segments)]
         return cumulative[ends[1:] - 1] - cumulative[ends[:-1]]
+
+
+def empty_paths() -> PathSet:
+    """A PathSet with no path."""
+    empty = np.zeros(0)
+    return PathSet(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, object), np.zeros((0, 3)),
+                   np.zeros(1, np.int64), *([empty] * 7))
+
+
+def concatenate_paths(sets: list[PathSet]) -> PathSet:
+    """The paths of ``sets``, one set after another, as one PathSet (each set's vertex offsets
+    shifted by the vertices before it); :func:`empty_paths` for none."""
+    if not sets:
+        return empty_paths()
+    if len(sets) == 1:
+        return sets[0]
+    starts = np.cumsum([0] + [s.vertex_offsets[-1] for s in sets[:-1]])
+    columns = {f.name: np.concatenate([getattr(s, f.name) for s in sets]) for f in fields(PathSet)
+               if f.name != "vertex_offsets"}
+    offsets = np.concatenate([[0]] + [s.vertex_offsets[1:] + start for s, start in zip(sets, starts)])
+    return PathSet(**columns, vertex_offsets=offsets.astype(np.int64))
 
 
 def read_paths_p2m(path: str | Path, tx: int = 0) -> PathSet:

@@ -38,7 +38,7 @@ from .channelmap import ChannelMap
 from .diffraction import candidate_wedges, diffraction_points
 from .edges import Wedges, city_wedges
 from .faces import PlanarFaces, planar_faces
-from .paths import PathSet
+from .paths import PathSet, concatenate_paths, empty_paths
 from .physics import thermal_noise_dbm
 from .scenario import Scenario
 from .specular import (
@@ -309,12 +309,11 @@ def join_parts(batches: list[PathBatch], stats: dict, done: list) -> tuple[list[
 
 
 def _paths_of(tx: int, batches: list[PathBatch], tx_power_dbm: float) -> PathSet:
-    """The paths of transmitter ``tx``'s ``batches`` as one PathSet (receivers numbered x fastest)."""
+    """The paths of transmitter ``tx``'s ``batches`` as one PathSet (receivers numbered x fastest),
+    their powers [dBm] from ``tx_power_dbm`` [dBm] and the amplitudes (relative to it)."""
     parts = [b for b in batches if b.num_paths]
     if not parts:
-        empty = np.zeros(0)
-        return PathSet(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, object), np.zeros((0, 3)),
-                       np.zeros(1, np.int64), *([empty] * 7))
+        return empty_paths()
     sizes = np.concatenate([np.full(b.num_paths, b.depth + 2) for b in parts])
     amplitude = np.concatenate([b.amplitude for b in parts])
     with np.errstate(divide="ignore"):
@@ -332,17 +331,6 @@ def _paths_of(tx: int, batches: list[PathBatch], tx_power_dbm: float) -> PathSet
         arrival_theta_deg=arrival_theta, arrival_phi_deg=arrival_phi,
         departure_theta_deg=departure_theta, departure_phi_deg=departure_phi,
     )
-
-
-def _joined(sets: list[PathSet]) -> PathSet:
-    """The PathSets of the transmitters (:func:`_paths_of`), one after another, as one."""
-    if len(sets) == 1:
-        return sets[0]
-    starts = np.cumsum([0] + [s.vertex_offsets[-1] for s in sets[:-1]])
-    columns = {name: np.concatenate([getattr(s, name) for s in sets])
-               for name in (f.name for f in fields(PathSet)) if name != "vertex_offsets"}
-    offsets = np.concatenate([[0]] + [s.vertex_offsets[1:] + start for s, start in zip(sets, starts)]).astype(np.int64)
-    return PathSet(**columns, vertex_offsets=offsets)
 
 
 #: Peak memory of a trace, measured with ``ru_maxrss`` on the pisa-like city (1 km^2, 7,413
@@ -725,7 +713,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
         blocked=blocked,
     )
     if return_paths:
-        return channel_map, _joined(per_tx) if per_tx else _paths_of(0, [], 0.0)
+        return channel_map, concatenate_paths(per_tx)
     return channel_map
 
 
