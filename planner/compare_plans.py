@@ -5,6 +5,11 @@ The question it answers: if I plan on map A (say sinroute's traced channels) ins
 pair: both paths, their overlap (shared cells over the union) and discrete Frechet distance
 [m], each path's metrics on its own map, and each path flown on the other map with its regret
 against that map's own optimum (cost there over the optimum there, minus 1).
+
+A path planned on one map may enter a cell that is closed on the other (inside a building
+there). It cannot be flown there: its metrics on that map say ``feasible: false`` and
+``reached: false``, it has no cost and no regret, and the summary counts such plans
+(``infeasible_on_A``, ``infeasible_on_B``). Every regret reported is therefore >= 0.
 """
 
 from __future__ import annotations
@@ -83,10 +88,12 @@ def _xy(channel_map: ChannelMap, path) -> np.ndarray:
     return np.column_stack(columns)
 
 
-def _policy_planner(run: str):
-    from .learning import greedy_rollout, load_policy
+def _policy_planner(run: str, maps: dict):
+    from .learning import check_trained_map, greedy_rollout, load_policy
 
     algo, env_config, act, obs_dim = load_policy(run)
+    for label, channel_map in maps.items():
+        check_trained_map(env_config, channel_map, source=run, map_name=f"the common grid of the two maps ({label})")
 
     def plan(graph: GridGraph, start, goal):
         config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
@@ -96,6 +103,18 @@ def _policy_planner(run: str):
         return greedy_rollout(env, act, config.max_episode_steps)
 
     return f"policy:{algo}:{Path(run).name}", plan
+
+
+def regret(metrics: dict, optimum_cost_s: float) -> float | None:
+    """Cost of a flown path over the exact optimum of the same map, minus 1 (>= 0); None where
+    the path is infeasible there or does not reach the goal, or the optimum costs nothing."""
+    if not metrics["reached"] or optimum_cost_s <= 0:
+        return None
+    value = metrics["cost"] / optimum_cost_s - 1.0
+    # the optimum is exact: a feasible path can only tie it, up to the rounding of two float sums
+    if value < -1e-9:
+        raise AssertionError(f"a feasible path costs {metrics['cost']} s, below the exact optimum {optimum_cost_s} s")
+    return max(value, 0.0)
 
 
 def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: CostWeights | None = None,
@@ -109,7 +128,7 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
         graphs["B"].check_cell(goal, "goal")
     planners = planners_for(graphs["A"])
     for run in policies:
-        name, planner = _policy_planner(run)
+        name, planner = _policy_planner(run, {"A": a, "B": b})
         planners[name] = planner
     optimum = {k: {} for k in graphs}
     results = {name: [] for name in planners}
@@ -127,9 +146,8 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
                 row[f"path_{own}"] = [list(c) for c in path]
                 row[f"on_{own}_planned_on_{own}"] = on_own
                 row[f"on_{other}_planned_on_{own}"] = on_other
-                row[f"regret_on_{other}"] = (on_other["cost"] / best - 1.0) if on_other["reached"] and best > 0 else None
-                own_best = optimum[own][(start, goal)]
-                row[f"own_gap_on_{own}"] = (on_own["cost"] / own_best - 1.0) if on_own["reached"] and own_best > 0 else None
+                row[f"regret_on_{other}"] = regret(on_other, best)
+                row[f"own_gap_on_{own}"] = regret(on_own, optimum[own][(start, goal)])
             cells_a, cells_b = set(map(tuple, paths["A"])), set(map(tuple, paths["B"]))
             row["overlap"] = len(cells_a & cells_b) / len(cells_a | cells_b)
             row["frechet_m"] = discrete_frechet_m(_xy(a, paths["A"]), _xy(b, paths["B"]))
@@ -153,6 +171,9 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
             "median_overlap": quantile([r["overlap"] for r in rows], 0.5),
             "median_frechet_m": quantile([r["frechet_m"] for r in rows], 0.5),
             "reached_on_B": float(np.mean([r["on_B_planned_on_A"]["reached"] for r in rows])),
+            # plans that enter a cell closed on the other map (inside a building there): not flown, no regret
+            "infeasible_on_B": sum(not r["on_B_planned_on_A"]["feasible"] for r in rows),
+            "infeasible_on_A": sum(not r["on_A_planned_on_B"]["feasible"] for r in rows),
         }
     return {"grid": {"nx": a.nx, "ny": a.ny, "cell_m": a.cell_m,
                      "x_range_m": [float(a.x_m[0]), float(a.x_m[-1])], "y_range_m": [float(a.y_m[0]), float(a.y_m[-1])]},
@@ -220,31 +241,42 @@ def random_pairs(nx: int, ny: int, count: int, seed: int, min_moves: int = 4,
                  open_cells: np.ndarray | None = None) -> list[tuple]:
     """``count`` reproducible (start, goal) pairs at least ``min_moves`` apart (fewer on grids too
     small for that: then as far apart as the grid allows, and at least one move), among the cells
-    where ``open_cells`` ((ny, nx) bool; default all) is true: not inside a building.
+    where ``open_cells`` ((ny, nx) bool; default all) is true: not inside a building. The goal is
+    always connected to the start through open cells (moves E, W, N, S), so that a flight exists.
 
     Each pair is drawn by choosing the start uniformly and then the goal uniformly among the cells
-    far enough from it, so the loop makes exactly ``count`` draws.
+    of its connected part far enough from it, so the loop makes exactly ``count`` draws.
     """
+    import scipy.ndimage
+
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or not 1 <= count <= MAX_PAIRS:
         raise InputError(f"must be an integer from 1 to {MAX_PAIRS}, got {count!r}", key="--random-pairs")
     if nx * ny < 2:
         raise InputError(f"the map has a single cell ({nx} x {ny}); a start and a different goal need two",
                          key="--random-pairs")
+    open_2d = np.ones((ny, nx), bool) if open_cells is None else np.asarray(open_cells, bool).reshape(ny, nx)
+    labels, _ = scipy.ndimage.label(open_2d)  # 4-connected parts of the open cells
     gx, gy = np.meshgrid(np.arange(nx), np.arange(ny))
-    allowed = np.ones(nx * ny, bool) if open_cells is None else np.asarray(open_cells, bool).ravel()
-    gx, gy = gx.ravel()[allowed], gy.ravel()[allowed]
-    if len(gx) < 2:
-        raise InputError(f"fewer than two cells of the {nx} x {ny} grid are outside buildings", key="--random-pairs")
-    # the farthest any open cell lies from each (Manhattan distance, from the extremes of x + y and x - y)
+    allowed = open_2d.ravel()
+    gx, gy, part = gx.ravel()[allowed], gy.ravel()[allowed], labels.ravel()[allowed]
+    # the farthest any open cell of its own part lies from each (Manhattan distance, from the
+    # extremes of x + y and x - y over the part)
     plus, minus = gx + gy, gx - gy
-    reach = np.maximum.reduce([plus.max() - plus, plus - plus.min(), minus.max() - minus, minus - minus.min()])
+    reach = np.zeros(len(gx), np.int64)
+    for label in np.unique(part):
+        own = part == label
+        p, m = plus[own], minus[own]
+        reach[own] = np.maximum.reduce([p.max() - p, p - p.min(), m.max() - m, m - m.min()])
+    if len(gx) < 2 or reach.max() < 1:
+        raise InputError(f"no two cells of the {nx} x {ny} grid outside buildings are connected by open cells",
+                         key="--random-pairs")
     min_moves = max(1, min(min_moves, int(reach.max())))
     rng = np.random.default_rng(seed)
-    starts = np.flatnonzero(reach >= min_moves)  # never empty: the two farthest cells are in it
+    starts = np.flatnonzero(reach >= min_moves)  # never empty: the two farthest cells of a part are in it
     pairs = []
     for _ in range(int(count)):
         s = int(starts[rng.integers(len(starts))])
-        far = np.flatnonzero(np.abs(gx - gx[s]) + np.abs(gy - gy[s]) >= min_moves)
+        far = np.flatnonzero((part == part[s]) & (np.abs(gx - gx[s]) + np.abs(gy - gy[s]) >= min_moves))
         g = int(far[rng.integers(len(far))])
         pairs.append(((int(gx[s]), int(gy[s])), (int(gx[g]), int(gy[g]))))
     return pairs
@@ -308,14 +340,16 @@ def write_report(result: dict, out: Path, labels=("A", "B")) -> None:
              "## Plans", "",
              f"| planner | pairs | median regret on {labels[1]} | 90th pct | its own gap planning on {labels[1]} "
              f"| median regret on {labels[0]} | paths that change | median overlap | median Frechet (m) "
-             f"| reached on {labels[1]} |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             f"| reached on {labels[1]} | infeasible on {labels[1]} / on {labels[0]} |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, s in result["summary"].items():
         lines.append(f"| {name} | {s['pairs']} | {pct(s['median_regret_on_B'])} | {pct(s['p90_regret_on_B'])} | "
                      f"{pct(s['median_own_gap_on_B'])} | {pct(s['median_regret_on_A'])} | {100 * s['share_path_changes']:.0f} % | "
-                     f"{s['median_overlap']:.2f} | {s['median_frechet_m']:.0f} | {100 * s['reached_on_B']:.0f} % |")
+                     f"{s['median_overlap']:.2f} | {s['median_frechet_m']:.0f} | {100 * s['reached_on_B']:.0f} % | "
+                     f"{s['infeasible_on_B']} / {s['infeasible_on_A']} |")
     lines += ["", f"Regret on {labels[1]}: cost on {labels[1]} of the path planned on {labels[0]}, over the optimum "
               f"of {labels[1]}, minus 1. Its own gap: the same for the path the planner makes on {labels[1]} itself, "
-              f"so the difference is what planning on {labels[0]} costs.", "", f"![paths on {labels[0]}](paths_on_A.png) ![paths on {labels[1]}](paths_on_B.png)",
+              f"so the difference is what planning on {labels[0]} costs. Infeasible: plans that enter a cell inside a "
+              f"building of the other map; they are not flown there and have no regret.", "", f"![paths on {labels[0]}](paths_on_A.png) ![paths on {labels[1]}](paths_on_B.png)",
               "", "![regret distribution](regret_cdf.png)", ""]
     write_text_atomic(out / "report.md", "\n".join(lines))

@@ -212,6 +212,28 @@ class GridGraph:
             vs.append(targets[moves])
         return np.concatenate(us), np.concatenate(vs)
 
+    def path_indices(self, path) -> np.ndarray:
+        """(n,) int64 cell indices of a path given as (ix, iy[, iz]) cells; a cell off the grid
+        raises InputError (a path read from a file, or planned on another grid)."""
+        cells = np.asarray(path, dtype=np.int64).reshape(len(path), -1) if len(path) else np.zeros((0, 2), np.int64)
+        if cells.shape[1] not in (2, 3) or len(cells) == 0:
+            raise InputError("a path is a non-empty list of (ix, iy) or (ix, iy, iz) cells")
+        iz = cells[:, 2] if cells.shape[1] == 3 else np.zeros(len(cells), np.int64)
+        outside = (cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0) | (cells[:, 1] >= self.ny) | \
+            (iz < 0) | (iz >= self.nz)
+        if outside.any():
+            k = int(np.argmax(outside))
+            raise InputError(f"cell {k} of the path, {','.join(map(str, cells[k]))}, is outside the "
+                             f"{self.nx} x {self.ny} x {self.nz} grid")
+        return (iz * self.ny + cells[:, 1]) * self.nx + cells[:, 0]
+
+    def invalid_moves(self, path_indices) -> int:
+        """How many consecutive cells of a path (indices) are more than one move (:data:`MOVES`)
+        apart (a jump; staying in a cell, as a roll-out that bumps into the grid's edge does, is a move of 0)."""
+        ix, iy, iz = self.xyz(path_indices)
+        steps = np.abs(np.diff(ix)) + np.abs(np.diff(iy)) + np.abs(np.diff(iz))
+        return int(np.sum(steps > 1))
+
     def path_cost_s(self, path_indices) -> float:
         """Total cost of a path given as cell indices [s]."""
         path_indices = np.asarray(path_indices)

@@ -30,9 +30,16 @@ def path_metrics(
     ``time_per_altitude_s`` (flight time of the horizontal moves at each altitude above the
     ground [m]; vertical moves under ``"climb"`` and ``"descent"``), ``outage_fraction`` (share
     of visited cells with SINR below ``outage_threshold_db``, uncovered cells included),
-    ``outage_threshold_db``, ``num_moves``, ``reached`` (path ends at ``goal``) and ``cost`` [s].
+    ``outage_threshold_db``, ``num_moves``, ``closed_cells`` (visited cells that are closed on
+    this map: inside a building), ``invalid_moves`` (consecutive cells more than one move
+    apart), ``feasible`` (neither: the path can be flown on this map), ``reached`` (feasible and
+    ends at ``goal``) and ``cost`` [s] (None where the path is not feasible: a flight through a
+    building has no cost to compare).
     """
-    indices = np.array([graph.index(*c) for c in path], dtype=np.int64)
+    indices = graph.path_indices(path)
+    closed_cells = int(np.sum(graph.blocked[indices]))
+    invalid_moves = graph.invalid_moves(indices)
+    feasible = closed_cells == 0 and invalid_moves == 0
     sinr = graph.sinr_db[indices]
     serving = graph.serving[indices]
     covered = np.isfinite(sinr)
@@ -67,8 +74,11 @@ def path_metrics(
         "outage_fraction": float(np.mean(sinr < outage_threshold_db)),
         "outage_threshold_db": float(outage_threshold_db),
         "num_moves": int(len(path) - 1),
-        "reached": bool(tuple(path[-1]) == tuple(goal)),
-        "cost": graph.path_cost_s(indices),
+        "closed_cells": closed_cells,
+        "invalid_moves": invalid_moves,
+        "feasible": feasible,
+        "reached": bool(feasible and indices[-1] == graph.index(*goal)),
+        "cost": graph.path_cost_s(indices) if feasible else None,
         "path_altitude_m": [float(a) if np.isfinite(a) else None for a in graph.altitude_m[indices // layer]],
     }
 
@@ -111,6 +121,9 @@ def make_plan(graph: GridGraph, method: str, start, goal, path, *, outage_thresh
     """Wrap a path into a :class:`Plan` with its metrics."""
     start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
     metrics = path_metrics(graph, path, goal, outage_threshold_db)
+    if not metrics["feasible"]:  # a planner's path on its own map: anything else is a bug, not an input
+        raise AssertionError(f"{method}: the path enters {metrics['closed_cells']} closed cells and makes "
+                             f"{metrics['invalid_moves']} invalid moves on the map it was planned on")
     return Plan(
         method=method,
         start=start,

@@ -18,6 +18,14 @@ from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic
 from .channelmap import ChannelMap
 
 
+def _pearson(u: np.ndarray, v: np.ndarray) -> float | None:
+    """Pearson's correlation of two samples; None with fewer than three values or where either
+    is constant (the correlation is undefined there, not NaN with a warning)."""
+    if u.size < 3 or np.ptp(u) == 0 or np.ptp(v) == 0:
+        return None
+    return float(np.corrcoef(u, v)[0, 1])
+
+
 def common_points(a: ChannelMap, b: ChannelMap, tolerance_m: float = 0.01):
     """Index arrays (ia, ib) of the receiver points two points maps share (within ``tolerance_m``)."""
     from scipy.spatial import cKDTree
@@ -119,7 +127,7 @@ def _channel_metrics(pa: np.ndarray, pb: np.ndarray, sa: np.ndarray, sb: np.ndar
         diff = _difference(u, v)[both]
         per_tx[f"{names_a[i]}~{names_b[j]}"] = {
             **_stats(diff), "only_one_reaches": float(one.mean()),
-            "pearson": float(np.corrcoef(u[both], v[both])[0, 1]) if both.sum() > 2 else None}
+            "pearson": _pearson(u[both], v[both])}
         all_diff.append(diff)
         all_a.append(u[both])
         all_b.append(v[both])
@@ -132,7 +140,7 @@ def _channel_metrics(pa: np.ndarray, pb: np.ndarray, sa: np.ndarray, sb: np.ndar
     mapped_a = np.vectorize(lambda s: to_b.get(int(s), -2) if s >= 0 else -1, otypes=[int])(serving_a)
     return {
         "rx_power": {**_stats(diff), "only_one_reaches": only_one / max(links, 1),
-                     "pearson": float(np.corrcoef(ua, ub)[0, 1]) if ua.size > 2 else None},
+                     "pearson": _pearson(ua, ub)},
         "rx_power_per_tx": per_tx,
         "sinr": _stats(_difference(sa, sb)[both]),
         "serving_agreement": float(np.mean(mapped_a == serving_b)),
