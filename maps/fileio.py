@@ -83,6 +83,7 @@ def protect_inputs(files: Iterable = (), dirs: Iterable = ()) -> None:
     written inside one of the ``dirs`` (an InSite project folder, say)."""
     for path in files:
         if path is not None and str(path) != STDOUT and Path(path).exists():
+            check_regular_input(path)
             _POLICY.protected_files.append(Path(path).resolve())
     for path in dirs:
         if path is not None and Path(path).is_dir():
@@ -212,6 +213,8 @@ def _put_in_place(tmp: Path, target: str, shown: str) -> None:
     standard output and special files."""
     try:
         if target == STDOUT:
+            if sys.stdout is None:
+                raise OSError(errno.EBADF, "is closed", "standard output")
             sys.stdout.flush()
             with open(tmp, "rb") as source:
                 shutil.copyfileobj(source, sys.stdout.buffer)
@@ -428,8 +431,38 @@ def locked_dir(path: str | os.PathLike, *, what: str = "folder") -> Iterator[Non
 # ---- reading ---------------------------------------------------------------------------------
 
 
+#: Most bytes of a text input (JSON, TOML, CSV, XML, an InSite file) that sinroute reads into
+#: memory; larger files are refused before they are read.
+MAX_TEXT_INPUT_BYTES = 1 << 30
+
+
+def _special_kind(mode: int) -> str | None:
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return None
+
+
+def check_regular_input(path: str | os.PathLike, *, label: str | None = None) -> None:
+    """Refuse an input that exists but is a FIFO, a device or a socket: reading one may never end
+    (a FIFO waits for a writer, ``/dev/zero`` never ends), so sinroute reads inputs from regular
+    files only."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return  # missing or unreadable: the reader says so
+    kind = _special_kind(mode)
+    if kind is not None:
+        raise InputError(f"is {kind}, not a regular file; sinroute reads its inputs from regular files "
+                         f"(copy the data into a file first)", source=label or str(path))
+
+
 def require_file(path: str | os.PathLike, *, label: str | None = None) -> Path:
-    """``path`` as a Path if it is a readable, non-empty file; else the :class:`InputError` users see."""
+    """``path`` as a Path if it is a readable, non-empty regular file; else the
+    :class:`InputError` users see."""
     path = Path(path)
     source = label or str(path)
     try:
@@ -440,17 +473,133 @@ def require_file(path: str | os.PathLike, *, label: str | None = None) -> Path:
         raise InputError(f"cannot read the file ({getattr(exc, 'strerror', None) or exc})", source=source) from None
     if stat.S_ISDIR(info.st_mode):
         raise InputError("is a folder, not a file", source=source)
-    if stat.S_ISREG(info.st_mode) and info.st_size == 0:
+    check_regular_input(path, label=source)
+    if info.st_size == 0:
         raise InputError("the file is empty", source=source)
     if not os.access(path, os.R_OK):
         raise InputError("cannot read the file (permission denied)", source=source)
     return path
 
 
-def read_bytes(path: str | os.PathLike, *, label: str | None = None) -> bytes:
-    """The bytes of a file :func:`require_file` accepts; a read that fails anyway is an InputError too."""
+def read_bytes(path: str | os.PathLike, *, label: str | None = None, max_bytes: int = MAX_TEXT_INPUT_BYTES) -> bytes:
+    """The bytes of a file :func:`require_file` accepts, at most ``max_bytes`` of them (a larger
+    file is refused before it is read); a read that fails anyway is an InputError too."""
     path = require_file(path, label=label)
+    source = label or str(path)
     try:
-        return path.read_bytes()
+        with path.open("rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            if size > max_bytes:
+                raise InputError(f"is {size / 2 ** 20:.0f} MiB; sinroute reads files of this kind up to "
+                                 f"{max_bytes / 2 ** 20:.0f} MiB", source=source)
+            data = handle.read(max_bytes + 1)
     except OSError as exc:
-        raise InputError(f"cannot read the file ({exc.strerror or exc})", source=label or str(path)) from None
+        raise InputError(f"cannot read the file ({exc.strerror or exc})", source=source) from None
+    if len(data) > max_bytes:  # grew while being read
+        raise InputError(f"holds more than {max_bytes / 2 ** 20:.0f} MiB", source=source)
+    return data
+
+
+def available_memory_bytes() -> float:
+    """Memory this process can take now [bytes]: MemAvailable of /proc/meminfo (else the
+    physical memory), and no more than the address-space limit (``ulimit -v``) leaves."""
+    have = None
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    have = float(line.split()[1]) * 1024.0
+                    break
+    except OSError:
+        pass
+    if have is None:
+        have = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft != resource.RLIM_INFINITY:
+            with open("/proc/self/statm") as handle:
+                used = float(handle.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+            have = min(have, max(0.0, soft - used))
+    except (OSError, ValueError, ImportError):
+        pass
+    return have
+
+
+def read_npz(path: str | os.PathLike, check_header=None, *, what: str = "archive",
+             max_members: int = 64) -> dict:
+    """The arrays of an ``.npz`` file, read without ever unpickling and without trusting it.
+
+    Before any array is read, every member's ``.npy`` header is read and checked: a member that
+    is not ``<name>.npy``, holds objects (pickles), or declares more data than the archive
+    says it holds is refused; ``check_header(headers)`` (``{name: (shape, dtype)}``) may refuse
+    shapes that disagree with each other; and the total the headers declare must fit in
+    memory (:func:`available_memory_bytes`). Only then are the arrays read, each at most its
+    declared size (a zip member cannot inflate past its recorded size). Every failure is an
+    InputError naming the file."""
+    import zipfile
+    import zlib
+
+    import numpy as np
+
+    path = require_file(path)
+    source = str(path)
+
+    def refuse(why: str):
+        return InputError(f"not a {what} ({why})", source=source)
+
+    try:
+        archive = zipfile.ZipFile(path)
+    except zipfile.BadZipFile as exc:
+        raise refuse(f"not a zip archive: {exc}; a plain .npy holds one array, a channel map is an .npz") from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise refuse(f"unreadable zip archive: {exc}") from None
+    with archive:
+        infos = archive.infolist()
+        if len(infos) > max_members:
+            raise refuse(f"{len(infos)} members; at most {max_members}")
+        headers, total = {}, 0
+        for info in infos:
+            name = info.filename
+            if not name.endswith(".npy") or "/" in name or name[:-4] in headers:
+                raise refuse(f"member {name!r} is not one <name>.npy array")
+            try:
+                with archive.open(info) as member:
+                    version = np.lib.format.read_magic(member)
+                    if version == (1, 0):
+                        shape, fortran, dtype = np.lib.format.read_array_header_1_0(member)
+                    elif version in ((2, 0), (3, 0)):
+                        shape, fortran, dtype = np.lib.format.read_array_header_2_0(member)
+                    else:
+                        raise ValueError(f"npy format {version}")
+            except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError,
+                    RuntimeError, SyntaxError) as exc:
+                raise refuse(f"member {name!r} has no valid .npy header: {' '.join(str(exc).split())[:160]}") from None
+            if dtype.hasobject or dtype.kind not in "biufU":
+                raise refuse(f"member {name!r} holds {dtype} data; sinroute reads numbers and text, never objects")
+            count = 1
+            for n in shape:
+                count *= int(n)
+            nbytes = count * dtype.itemsize
+            if nbytes > info.file_size:
+                raise refuse(f"member {name!r} declares {shape} of {dtype} ({nbytes} bytes) but holds "
+                             f"{info.file_size} bytes")
+            headers[name[:-4]] = (tuple(int(n) for n in shape), dtype)
+            total += nbytes
+        if check_header is not None:
+            try:
+                check_header(headers)
+            except InputError as exc:
+                raise InputError(str(exc), source=source) from None
+        have = available_memory_bytes()
+        if total > 0.8 * have:
+            raise refuse(f"its arrays need {total / 1e9:.2f} GB and {have / 1e9:.2f} GB of memory are available")
+        arrays = {}
+        try:
+            for info in infos:
+                with archive.open(info) as member:
+                    arrays[info.filename[:-4]] = np.lib.format.read_array(member, allow_pickle=False)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+            raise refuse(f"damaged: {' '.join(str(exc).split())[:160]}") from None
+    return arrays

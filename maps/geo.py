@@ -60,6 +60,33 @@ def check_crs(crs: str, *, key: str = "--crs") -> str:
     return f"{authority[0]}:{authority[1]}" if authority else parsed.to_wkt()
 
 
+def check_frame(crs: str, origin: tuple[float, float], corners_xy_m, *, key: str = "meta.crs") -> str:
+    """The normalised ``crs`` of a local frame, or the InputError saying why it cannot be one: a
+    frame's CRS must be projected, in metres, and the frame's ``corners_xy_m`` ((n, 2) local
+    coordinates [m], e.g. a map's corners) plus ``origin`` must lie on Earth (finite WGS 84
+    longitudes and latitudes that project back to within a metre)."""
+    crs = check_crs(crs, key=key)
+    if not _WGS84_UTM.fullmatch(crs):
+        parsed = pyproj.CRS.from_user_input(crs)
+        units = {axis.unit_name for axis in parsed.axis_info}
+        if not parsed.is_projected or not units <= {"metre", "meter"}:
+            raise InputError(f"{crs} is not a projected CRS in metres (it is {'geographic' if parsed.is_geographic else parsed.type_name}); "
+                             f"a map's frame is metres east and north of its origin in a projected CRS such as a "
+                             f"UTM zone", key=key)
+    xy = np.asarray(corners_xy_m, dtype=float).reshape(-1, 2) + np.asarray(origin, dtype=float)
+    if not np.all(np.isfinite(xy)) or np.any(np.abs(xy) > 1e8):
+        raise InputError(f"the origin {tuple(origin)} [m] puts the map beyond any projected CRS's extent", key="meta.origin")
+    with np.errstate(all="ignore"):
+        lon, lat = transformer(crs, WGS84).transform(xy[:, 0], xy[:, 1])
+        back_e, back_n = transformer(WGS84, crs).transform(lon, lat)
+    ok = np.all(np.isfinite(lon)) and np.all(np.isfinite(lat)) and np.all(np.abs(lat) <= 90) and \
+        np.all(np.abs(lon) <= 180) and np.all(np.hypot(back_e - xy[:, 0], back_n - xy[:, 1]) < 1.0)
+    if not ok:
+        raise InputError(f"the origin {tuple(origin)} [m] puts the map off the Earth in {crs} (its corners have no "
+                         f"longitude and latitude)", key="meta.origin")
+    return crs
+
+
 @dataclass(frozen=True)
 class LocalFrame:
     """A projected CRS and the origin [m] in it that becomes (0, 0)."""

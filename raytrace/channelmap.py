@@ -23,15 +23,14 @@ import json
 import math
 import os
 import zipfile
-import zlib
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
-from maps.fileio import atomic_path, json_safe, require_file
+from maps.errors import InputError, is_finite_number
+from maps.fileio import atomic_path, json_safe, read_npz, require_file
 
 from .physics import dbm_to_w, w_to_dbm
 
@@ -53,6 +52,57 @@ LIMITS = {
     "noise_figure_db": (0.0, 50.0),
     "noise_dbm": (-300.0, 100.0),
 }
+
+
+#: Most cells of one layer of a channel map (a 2,000 x 2,000 grid; a 25 km² city at 2.5 m).
+MAX_CELLS = 4_000_000
+#: Most transmitters of one map.
+MAX_TX = 10_000
+
+
+def _check_headers(headers: dict) -> None:
+    """Refuse, from the ``.npy`` headers alone (``{name: (shape, dtype)}``), a file whose arrays
+    disagree with each other or exceed :data:`MAX_CELLS`, :data:`MAX_LAYERS`, :data:`MAX_TX`,
+    before any of its data is read (a header may declare gigabytes that a few bytes of a zip hold)."""
+    def shape(name):
+        return headers[name][0] if name in headers else None
+
+    for name in ("x_m", "y_m", "tx_names"):
+        if shape(name) is not None and len(shape(name)) != 1:
+            raise InputError(f"must be one-dimensional, its header declares shape {shape(name)}", key=name)
+    nx, ny = (shape(n)[0] if shape(n) else 0 for n in ("x_m", "y_m"))
+    num_tx = shape("tx_names")[0] if shape("tx_names") else 0
+    if nx * ny > MAX_CELLS:
+        raise InputError(f"declares a {nx} x {ny} grid; a channel map holds at most {MAX_CELLS:,} cells per layer",
+                         key="x_m")
+    if num_tx > MAX_TX:
+        raise InputError(f"declares {num_tx} transmitters; at most {MAX_TX:,}", key="tx_names")
+    power = shape("rx_power_dbm")
+    if power is not None:
+        nz = power[1] if len(power) == 4 else 1
+        if len(power) not in (3, 4) or power[0] != num_tx or power[-2:] != (ny, nx) or nz > MAX_LAYERS:
+            raise InputError(f"declares shape {power}; the map's axes and stations need ({num_tx}, {ny}, {nx}) or "
+                             f"({num_tx}, nz, {ny}, {nx}) with nz at most {MAX_LAYERS}", key="rx_power_dbm")
+        cells = nz * ny * nx
+        for name, allowed in (("blocked", (power[1:],)), ("z_m", ((), (ny, nx), (nz,), (nz, ny, nx))),
+                              ("altitude_m", ((nz,),)), ("tx_xyz_m", ((num_tx, 3),)), ("tx_power_dbm", ((num_tx,),)),
+                              ("points_xyz_m", ((nx, 3),))):
+            if shape(name) is not None and shape(name) not in allowed and (
+                    name != "z_m" or _size(shape(name)) > cells):
+                raise InputError(f"declares shape {shape(name)}; this map's axes allow {' or '.join(map(str, allowed))}",
+                                 key=name)
+    for name in (*_SCALAR_FIELDS, "schema_version", "meta"):
+        if shape(name) not in (None, ()):
+            raise InputError(f"must be a single value, its header declares shape {shape(name)}", key=name)
+    if "meta" in headers and headers["meta"][1].itemsize > 64 * 2 ** 20:
+        raise InputError("is larger than 64 MiB of JSON", key="meta")
+
+
+def _size(shape) -> int:
+    count = 1
+    for n in shape:
+        count *= int(n)
+    return count
 
 
 def _write_npz(path: Path, arrays: dict) -> None:
@@ -275,9 +325,10 @@ class ChannelMap:
             raise InputError(f"the map does not know where on Earth it lies (no CRS and origin in its meta), which "
                              f"{what} needs: trace a city with a place (OSM, GeoJSON, an InSite project with its "
                              f"longitude and latitude, the pisa-like preset) or give --origin-lonlat LON,LAT")
-        from maps.geo import check_crs
+        from maps.geo import check_frame
 
-        return check_crs(self.crs, key="meta.crs"), self.origin
+        corners = [[x, y] for x in (self.x_m[0], self.x_m[-1]) for y in (self.y_m[0], self.y_m[-1])]
+        return check_frame(self.crs, self.origin, corners), self.origin
 
     def projected_xy(self, x_m, y_m) -> tuple[np.ndarray, np.ndarray]:
         """Local coordinates [m] -> easting, northing in :attr:`crs` [m]."""
@@ -367,11 +418,37 @@ class ChannelMap:
 
     @property
     def cell_m(self) -> float:
-        """Cell side [m] (spacing of ``x_m``; equal to that of ``y_m`` on a square grid)."""
+        """Cell side [m] (spacing of ``x_m``; equal to that of ``y_m`` on a square grid). A
+        single-cell map has no spacing: its scenario's ``grid.cell_m`` where the tracer recorded
+        it, else 0."""
         for axis in (self.x_m, self.y_m):
             if len(axis) > 1:
                 return float(axis[1] - axis[0])
-        return 0.0
+        grid = self.meta.get("scenario", {}).get("grid") if isinstance(self.meta.get("scenario"), dict) else None
+        cell = grid.get("cell_m") if isinstance(grid, dict) else None
+        return float(cell) if is_finite_number(cell) and 0 < cell <= LIMITS["coordinate_m"] else 0.0
+
+    def grid_signature(self) -> dict:
+        """What a policy trained on this map depends on: the grid's cells (``nx``, ``ny``) and
+        their size ``cell_m`` [m], the altitude layers (``altitude_m`` [m], None where unknown)
+        and the number of stations ``num_tx``. Two maps with the same signature give
+        observations of the same meaning (:func:`planner.learning.check_trained_map`)."""
+        return {"nx": self.nx, "ny": self.ny, "cell_m": round(self.cell_m, 6),
+                "altitude_m": None if self.altitude_m is None else [round(float(a), 3) for a in self.altitude_m],
+                "num_tx": self.num_tx}
+
+    def channels_sha256(self) -> str:
+        """SHA-256 of what planning sees: the grid, the received powers, the closed cells and the
+        stations (not ``meta``), so that a map traced again with the same result has the same digest."""
+        import hashlib
+
+        digest = hashlib.sha256()
+        for array in (self.x_m, self.y_m, self.rx_power_dbm, self.blocked_layers, self.tx_xyz_m, self.tx_power_dbm,
+                      np.array([self.noise_dbm])):
+            array = np.ascontiguousarray(array)
+            digest.update(f"{array.dtype.str}{array.shape}".encode())
+            digest.update(array.tobytes())
+        return digest.hexdigest()
 
     @property
     def is_grid(self) -> bool:
@@ -526,11 +603,7 @@ class ChannelMap:
     def load(cls, path: str | os.PathLike) -> "ChannelMap":
         """Read a channel map written by :meth:`save`; every field is checked as on construction."""
         path = require_file(path)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                contents = {name: data[name] for name in data.files}
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
-            raise InputError(f"not a channel map .npz ({exc})", source=str(path)) from None
+        contents = read_npz(path, _check_headers, what="channel map .npz")
         if "schema_version" not in contents:
             raise InputError("not a sinroute channel map (no schema_version)", source=str(path))
         version = contents["schema_version"]

@@ -30,6 +30,7 @@ from maps.cache import cached_arrays, content_key
 from maps.city import City, city_from_parts, duplicate_faces, without_duplicates
 from maps.errors import InputError
 from maps.executor import available_cpus
+from maps.fileio import available_memory_bytes
 from maps.procedural import PRESETS, procedural_city
 from maps.sources import city_from_sources
 
@@ -359,17 +360,22 @@ def trace_memory_bytes(scenario: Scenario) -> float:
             + per_rx * scenario.num_rx)
 
 
-def available_memory_bytes() -> float:
-    """Memory this machine can give a trace now [bytes]: MemAvailable of /proc/meminfo, else the
-    physical memory."""
-    try:
-        with open("/proc/meminfo") as handle:
-            for line in handle:
-                if line.startswith("MemAvailable:"):
-                    return float(line.split()[1]) * 1024.0
-    except OSError:
-        pass
-    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+def check_transmitters_outside(city: City, scenario: Scenario, tx_xyz_m: np.ndarray, ground_m: np.ndarray) -> None:
+    """Refuse a transmitter inside a building (a face of the city above it, other than the ground:
+    its roof) or under the ground; it would radiate from within walls and serve nothing.
+
+    tx_xyz_m : (num_tx, 3) positions [m]; ground_m : (num_tx,) ground elevation under each [m]."""
+    below = tx_xyz_m[:, 2] < ground_m - 1e-6
+    top_m = np.full(len(tx_xyz_m), -np.inf)
+    if city.num_faces:
+        top_m = np.nan_to_num(surface_elevation_m(city.mesh, tx_xyz_m[:, :2]), nan=-np.inf)
+    inside = top_m > tx_xyz_m[:, 2] + 1e-6
+    for k in np.flatnonzero(below | inside):
+        tx = scenario.tx[k]
+        where = (f"under the ground" if below[k] else
+                 f"inside a building (its roof is {top_m[k] - ground_m[k]:.1f} m above the ground there)")
+        raise InputError(f"transmitter {tx.name!r} at x {tx.x_m:g} m, y {tx.y_m:g} m, {tx.height_m:g} m above the "
+                         f"ground lies {where}; place it above the roof (height_m) or in the open", key="tx")
 
 
 def check_trace_fits(scenario: Scenario) -> None:
@@ -627,6 +633,7 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     tx_xyz = np.column_stack([tx_xy, ground_m[len(rx_xy) :] + [t.height_m for t in scenario.tx]])
     if np.any(np.linalg.norm(rx_xyz[None] - tx_xyz[:, None], axis=2) <= 0):
         raise InputError("a receiver coincides with a transmitter; the free-space loss is undefined there")
+    check_transmitters_outside(city, scenario, tx_xyz, ground_m[len(rx_xy):])
 
     # The same triangle twice (two source files defining one wall) would reflect twice. What the
     # trace derives from the city alone is kept with it (City.derived): a second trace skips it.

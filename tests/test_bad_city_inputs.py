@@ -252,10 +252,10 @@ def test_city_refuses_non_finite_vertices():
 def test_unreadable_file(tmp_path, monkeypatch):
     path = _saved(tmp_path, ".obj")
 
-    def refuse(self):
+    def refuse(self, *args, **kwargs):
         raise PermissionError(13, "Permission denied", str(self))
 
-    monkeypatch.setattr(Path, "read_bytes", refuse)
+    monkeypatch.setattr(Path, "open", refuse)  # chmod 000 does not stop root, who runs the tests here
     with pytest.raises(InputError, match=r"cannot read the file \(Permission denied\)") as info:
         load_city(path)
     assert str(path) in str(info.value)

@@ -186,10 +186,10 @@ def test_a_real_city_traces_and_keeps_its_place_on_earth():
 
     city = city_from_osm(SHARED / "data" / "osm" / "monaco.osm.gz", window=Window(center=(7.4246, 43.7384), size_m=600))
     scenario = Scenario(grid=Grid(x0_m=-250, y0_m=-250, nx=11, ny=11, cell_m=50, altitude_m=20),
-                        tx=(Transmitter("a", -100.0, 0.0, 5.0), Transmitter("b", 150.0, 100.0, 5.0)))
+                        tx=(Transmitter("a", -100.0, 0.0, 5.0), Transmitter("b", 150.0, 100.0, 12.0)))
     channel_map = trace(city, scenario, progress=False)
     assert channel_map.meta["crs"] == "EPSG:32632" and channel_map.meta["origin"] == list(city.origin)
-    # 10 m buildings between 5 m stations and 20 m receivers block some links, not all
+    # 10 m buildings between 5 and 12 m stations and 20 m receivers block some links, not all
     blocked = np.isneginf(channel_map.rx_power_dbm)
     assert 0 < blocked.mean() < 1
 

@@ -4,6 +4,7 @@ import trimesh
 
 from maps.buildings import ground_plane
 from maps.city import city_from_parts
+from maps.errors import InputError
 from raytrace.physics import free_space_path_loss_db
 from raytrace.scenario import Grid, Scenario, Transmitter, default_scenario
 from raytrace.tracer import empty_city, flat_city, ground_elevation_m, line_of_sight, trace
@@ -110,13 +111,14 @@ def test_pisa_like_default_trace_is_sane():
         assert cm.serving[iy, ix] == i
 
 
-def test_tx_below_a_roof_is_blocked_everywhere():
+def test_a_transmitter_inside_a_building_or_under_the_ground_is_refused():
+    """A site below a roof would radiate from within walls and serve no cell: refused, named."""
     city = _box_city(center=[0.0, 0.0, 30.0], size=[40.0, 40.0, 60.0])
-    scenario = Scenario(grid=Grid(x0_m=-100, y0_m=-100, nx=5, ny=5, cell_m=50, altitude_m=150),
-                        tx=(Transmitter("in", 0.0, 0.0, 25.0),))  # default tracer: 2 reflections
-    cm = trace(city, scenario, progress=False)
-    assert np.all(np.isneginf(cm.rx_power_dbm))
-    assert np.all(cm.serving == -1)
+    grid = Grid(x0_m=-100, y0_m=-100, nx=5, ny=5, cell_m=50, altitude_m=150)
+    with pytest.raises(InputError, match="transmitter 'in' .* inside a building .*roof is 60.0 m"):
+        trace(city, Scenario(grid=grid, tx=(Transmitter("in", 0.0, 0.0, 25.0),)), progress=False)
+    cm = trace(city, Scenario(grid=grid, tx=(Transmitter("on", 0.0, 0.0, 63.0),)), progress=False)  # on the roof
+    assert np.isfinite(cm.rx_power_dbm).any()
 
 
 def _two_ray_dbm(tx_power_dbm, ht, hr, r, frequency_hz, eta, coherent):
@@ -221,9 +223,17 @@ def test_the_paths_of_several_transmitters_are_each_one_s_in_turn():
 
     from raytrace.paths import PathSet
 
-    city = _box_city([0.0, 0.0, 10.0], [20.0, 20.0, 20.0])
+    walls = []
+    for center, size in (((3.0, 0.0), (1.0, 7.0)), ((-3.0, 0.0), (1.0, 7.0)), ((0.0, 3.0), (7.0, 1.0)),
+                         ((0.0, -3.0), (7.0, 1.0))):  # a well 5 m wide, 200 m deep, around (0, 0)
+        wall = trimesh.creation.box([*size, 200.0])
+        wall.apply_translation([*center, 100.0])
+        walls.append((wall, "concrete", len(walls)))
+    city = city_from_parts([*walls, (ground_plane(-2000, -2000, 2000, 2000), "concrete", -1)], [200.0] * 4,
+                           name="well")
     scenario = _small_scenario(max_reflections=1, nx=4, ny=4, cell_m=30.0, x0_m=-45.0, y0_m=-45.0)
-    inside = Transmitter("inside", 0.0, 0.0, 5.0, 20.0)  # in the box: every path blocked
+    scenario = replace(scenario, tx=(replace(scenario.tx[0], x_m=60.0),))
+    inside = Transmitter("well", 0.0, 0.0, 5.0, 20.0)  # at the bottom of the well: every path blocked
     sites = (scenario.tx[0], inside, replace(scenario.tx[0], name="far", x_m=120.0, power_dbm=3.0))
     _, together = trace(city, replace(scenario, tx=sites), progress=False, return_paths=True)
     alone = [trace(city, replace(scenario, tx=(site,)), progress=False, return_paths=True)[1] for site in sites]
