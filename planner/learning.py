@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import csv
 import json
+import math
 import os
 import sys
 from dataclasses import asdict, dataclass, fields, replace
@@ -22,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from maps.errors import InputError
+from maps.errors import InputError, is_finite_number
 from maps.fileio import FOLDER_MARKER, LOCK_NAME, atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
@@ -45,7 +46,11 @@ class EnvConfig:
     move_features : observation extras (see :class:`planner.env.UavGridEnv`); ``sinr_patch``
     and ``move_features`` None adapt to the map (:meth:`resolved`); weights : the CostWeights
     as a dict; observation, fourier_frequencies : the env's ``xy`` or ``fourier`` observation
-    (sinroute's agents set them from their ``fourier`` setting: the encoding is the env's).
+    (sinroute's agents set them from their ``fourier`` setting: the encoding is the env's);
+    trained_map : the map the run trains on, as ``{"signature": ChannelMap.grid_signature(),
+    "sha256": ChannelMap.channels_sha256()}``, set by ``sinroute train``; its policy then plans
+    only on maps of that signature (:func:`check_trained_map`). None for runs that are not tied
+    to one map (the goal-conditioned planner of :mod:`planner.generalise` checks its own).
     """
 
     channel_map: str = ""
@@ -62,6 +67,7 @@ class EnvConfig:
     weights: dict | None = None
     observation: str = "xy"
     fourier_frequencies: int = 8
+    trained_map: dict | None = None
 
     def __post_init__(self):
         if not isinstance(self.channel_map, str):
@@ -80,6 +86,8 @@ class EnvConfig:
         check_choices(self, {"observation": OBSERVATIONS})
         if self.weights is not None:
             CostWeights.from_dict(self.weights)
+        if self.trained_map is not None:
+            _check_trained_map_record(self.trained_map)
 
     def resolved(self, channel_map: ChannelMap | None = None) -> "EnvConfig":
         """This config with the settings left to the map (None) decided from it.
@@ -105,6 +113,8 @@ class EnvConfig:
         unknown = sorted(set(options) - {"exploring_starts", "reward_scale"})
         if unknown:
             raise InputError(f"unknown env option {unknown[0]!r}; known: exploring_starts, reward_scale", key="options")
+        if self.trained_map is not None and isinstance(channel_map, ChannelMap):
+            check_trained_map(self, channel_map)
         if self.sinr_patch is None or self.move_features is None:
             channel_map = channel_map if channel_map is not None else ChannelMap.load(self.channel_map)
             return self.resolved(channel_map).make(channel_map, **options)
@@ -124,6 +134,55 @@ class EnvConfig:
             fourier_frequencies=self.fourier_frequencies,
             **options,
         )
+
+
+def describe_signature(signature: dict) -> str:
+    """``81 x 57 cells of 10 m, 1 altitude, 5 stations`` (:meth:`ChannelMap.grid_signature`)."""
+    altitudes = signature.get("altitude_m")
+    layers = "altitude unknown" if altitudes is None else (
+        f"{len(altitudes)} altitude{'s' if len(altitudes) > 1 else ''} "
+        f"({', '.join(f'{a:g}' for a in altitudes)} m)")
+    return (f"{signature['nx']} x {signature['ny']} cells of {signature['cell_m']:g} m, {layers}, "
+            f"{signature['num_tx']} station{'s' if signature['num_tx'] != 1 else ''}")
+
+
+def map_record(channel_map: ChannelMap) -> dict:
+    """What ``EnvConfig.trained_map`` records of the map a run trains on."""
+    return {"signature": channel_map.grid_signature(), "sha256": channel_map.channels_sha256()}
+
+
+def _check_trained_map_record(record) -> None:
+    signature = record.get("signature") if isinstance(record, dict) else None
+    ok = isinstance(signature, dict) and isinstance(record.get("sha256"), str) and set(signature) == {
+        "nx", "ny", "cell_m", "altitude_m", "num_tx"} and all(
+        isinstance(signature[k], int) and not isinstance(signature[k], bool) and 0 < signature[k] <= 10 ** 7
+        for k in ("nx", "ny", "num_tx")) and is_finite_number(signature["cell_m"]) and (
+        signature["altitude_m"] is None or (isinstance(signature["altitude_m"], list) and 0 < len(
+            signature["altitude_m"]) <= 10 ** 4 and all(is_finite_number(a) for a in signature["altitude_m"])))
+    if not ok:
+        raise InputError("must be {signature: {nx, ny, cell_m, altitude_m, num_tx}, sha256} as sinroute "
+                         "writes it", key="trained_map")
+
+
+def check_trained_map(env: EnvConfig, channel_map: ChannelMap, *, same_channels: bool = False,
+                      source: str | None = None, map_name: str = "this map") -> None:
+    """Refuse ``channel_map`` for a policy (or a run, ``source``) trained on another grid:
+    another shape, cell size, altitude layers or number of stations
+    (:meth:`ChannelMap.grid_signature`); with ``same_channels`` (resuming a run) also a map
+    whose channels changed since the run started."""
+    if env.trained_map is None:
+        return
+    trained, here = env.trained_map["signature"], channel_map.grid_signature()
+    same = {k: trained[k] for k in trained if k != "cell_m"} == {k: here[k] for k in here if k != "cell_m"} and \
+        math.isclose(trained["cell_m"], here["cell_m"], rel_tol=1e-3)
+    if not same:
+        raise InputError(f"trained on {describe_signature(trained)} ({env.channel_map}), but {map_name} has "
+                         f"{describe_signature(here)}; a policy plans only on the grid it was trained on "
+                         f"(train one on this map)", source=source)
+    if same_channels and env.trained_map["sha256"] != channel_map.channels_sha256():
+        raise InputError(f"the channel map {env.channel_map} changed since the run started (its channels' "
+                         f"SHA-256 differs from the one the run recorded); resuming would train on another "
+                         f"map: start a new run on it", source=source)
 
 
 #: Share of a map's cells inside buildings or without coverage from which the agents see what
@@ -682,16 +741,13 @@ def check_hidden(hidden) -> tuple[int, ...]:
 # ---- run folders ----------------------------------------------------------------------------
 
 #: Version of the files of a training run (config.json, checkpoint.pt, policy.pt); runs of
-#: other versions are refused with the reason instead of being misread. Format 4: the env
-#: computes the Fourier encoding (``EnvConfig.observation``); format 3's networks had their own
-#: Fourier layer and an ``xy`` env: its ``policy.pt`` files still plan (:data:`POLICY_FORMATS`).
-#: Format 5: ``select_policy`` and ``eval_every`` (:func:`run_training`). Format 6: the
-#: actor-critic's ``critic`` (online or from replay) and its replay settings. Format 7: the
-#: actor-critic's ``learners`` (:func:`train_learners`).
-RUN_FORMAT = 7
-#: Formats of ``policy.pt`` that :func:`load_policy` reads (formats 5 to 7 changed config.json
-#: and checkpoint.pt; their policy.pt is format 4's).
-POLICY_FORMATS = (3, 4, 5, 6, 7)
+#: other versions are refused with the reason instead of being misread. It grows whenever what
+#: those files hold changes; format 8 records the map a run and its policy are tied to
+#: (``EnvConfig.trained_map``).
+RUN_FORMAT = 8
+#: Formats of ``policy.pt`` that :func:`load_policy` reads: only those that record the map they
+#: were trained on, so that no policy plans on a map it was not made for.
+POLICY_FORMATS = (8,)
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 

@@ -207,32 +207,22 @@ def test_the_agents_take_the_fourier_encoding_from_the_env(small_map, agent_cls,
         agent_cls(config_cls(env=_env_config(small_map, observation="fourier", fourier_frequencies=5), fourier=3))
 
 
-def test_a_policy_of_format_3_with_its_own_fourier_layer_still_plans(tmp_path, small_map):
-    """Runs of format 3 kept the encoding in the network and gave it (x, y): their policy.pt loads
-    and flies as before (a resume of such a run is refused: its checkpoint has that network)."""
+def test_a_policy_that_does_not_record_its_map_is_refused(tmp_path, small_map):
+    """Policies of the formats before 8 do not say which map they were trained on, so nothing
+    could stop them planning on another: they are refused with the format and what to do."""
     from dataclasses import asdict
 
-    from planner.learning import greedy_rollout, load_policy, mlp
+    from planner.learning import load_policy, mlp
 
-    network = mlp(2, 4, (16,), fourier=2)
-    env = asdict(_env_config(small_map))
-    for key in ("observation", "fourier_frequencies"):  # format 3 had no such keys
-        env.pop(key)
+    network = mlp(2, 4, (16,))
     run = tmp_path / "old"
     run.mkdir()
-    torch.save({"run_format": 3, "algo": "ddqn", "env": env, "obs_dim": 2, "num_actions": 4, "hidden": [16],
-                "fourier": 2, "state_dict": network.state_dict()}, run / "policy.pt")
-    algo, env_config, act, obs_dim = load_policy(run)
-    assert (algo, obs_dim, env_config.observation) == ("ddqn", 2, "xy")
-    uav = env_config.make()
-    obs, _ = uav.reset(seed=0)
-    with torch.no_grad():
-        expected = int(torch.argmax(network(torch.from_numpy(obs))))
-    assert act(obs) == expected
-    assert len(greedy_rollout(uav, act, 50)) >= 2
-    torch.save({"run_format": 2, "algo": "ddqn"}, run / "policy.pt")
-    with pytest.raises(InputError, match="format 3, 4, 5, 6 or 7"):
-        load_policy(run)
+    for old_format in (3, 7):
+        torch.save({"run_format": old_format, "algo": "ddqn", "env": asdict(_env_config(small_map)), "obs_dim": 2,
+                    "num_actions": 4, "hidden": [16], "fourier": 0, "state_dict": network.state_dict()},
+                   run / "policy.pt")
+        with pytest.raises(InputError, match=f"run format {old_format}; this sinroute reads format 8 .train again"):
+            load_policy(run)
 
 
 @pytest.mark.parametrize("module, config_cls, agent_cls, extra", [
@@ -709,3 +699,42 @@ def test_the_step_budget_ends_a_run_and_grows_with_its_episodes(tmp_path, small_
     assert 3.0 * 3000 <= resumed["env_steps"] < 3.0 * 3000 + copies and resumed["episodes"] > evaluation["episodes"]
     with pytest.raises(InputError, match="step_budget"):
         ac.ACConfig(step_budget=-1.0)
+
+
+def test_a_policy_plans_only_on_the_grid_it_was_trained_on(tmp_path, capsys):
+    """plan, compare and train --resume refuse a map of another grid or other stations with one
+    line naming both; a map of the same grid with other channels plans, and the plan says so."""
+    rng = np.random.default_rng(5)
+    trained = tmp_path / "trained.npz"
+    make_channel_map(rng.uniform(-100, -60, size=(3, 5, 6))).save(trained)
+    run = tmp_path / "run"
+    assert main(["train", str(trained), "--algo", "ddqn", "--start", "0,4", "--goal", "5,0", "--episodes", "30",
+                 "--out", str(run)]) == 0
+    capsys.readouterr()
+    others = {"grid": make_channel_map(rng.uniform(-100, -60, size=(3, 20, 20))),
+              "cells": make_channel_map(rng.uniform(-100, -60, size=(3, 5, 6)), cell_m=25.0),
+              "stations": make_channel_map(rng.uniform(-100, -60, size=(4, 5, 6))),
+              "layers": make_channel_map(rng.uniform(-100, -60, size=(3, 2, 5, 6)), altitude_m=[60.0, 90.0])}
+    for name, other in others.items():
+        path = other.save(tmp_path / f"{name}.npz")
+        for argv in (["plan", path, "--method", "policy", "--policy", run, "--start", "0,4", "--goal", "5,0"],
+                     ["compare", path, path, "--policy", run, "--out", tmp_path / f"cmp_{name}"]):
+            code = main([str(a) for a in argv])
+            line = capsys.readouterr().err.strip()
+            assert code == 2 and len(line.splitlines()) == 1, (name, line)
+            assert f"{run}: trained on 6 x 5 cells of 50 m" in line and "trained.npz" in line, line
+            if argv[0] == "plan":
+                assert str(path) in line, line
+        assert not (tmp_path / f"cmp_{name}").exists()
+    same_grid = make_channel_map(rng.uniform(-100, -60, size=(3, 5, 6))).save(tmp_path / "same_grid.npz")
+    code = main(["plan", str(same_grid), "--method", "policy", "--policy", str(run)])
+    plan = json.loads(capsys.readouterr().out)
+    assert code == 0 and plan["provenance"]["policy_map_unchanged"] is False
+    assert plan["provenance"]["policy_trained_on"] == str(trained.resolve())
+    # the run's map replaced: by another grid, or by other channels on the same grid
+    for replacement, why in ((others["grid"], "trained on 6 x 5 cells"), (others["stations"], "3 stations"),
+                             (make_channel_map(rng.uniform(-100, -60, size=(3, 5, 6))), "changed since the run started")):
+        replacement.save(trained)
+        code = main(["train", "--resume", str(run), "--episodes", "40"])
+        line = capsys.readouterr().err.strip()
+        assert code == 2 and len(line.splitlines()) == 1 and why in line, line
