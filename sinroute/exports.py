@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
+from maps.errors import InputError, is_finite_number, short_repr
 from maps.fileio import atomic_path, json_text, read_bytes, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
@@ -38,14 +39,50 @@ FRAME_GLOBAL, FRAME_MISSION, FRAME_GLOBAL_RELATIVE_ALT = 0, 2, 3
 # ---- plans ---------------------------------------------------------------------------------------
 
 
+#: Most bytes of a plan JSON (a path of a million cells with its metrics is about 30 MB).
+MAX_PLAN_BYTES = 256 * 2 ** 20
+#: Most cells of a plan's path.
+MAX_PATH_CELLS = 1_000_000
+#: Default flight ceiling of missions [m above the ground]: the 120 m of the EU's open category
+#: (Regulation (EU) 2019/947, UAS.OPEN.010) and of the US Part 107 (400 ft).
+DEFAULT_CEILING_M = 120.0
+
+
+def _check_plan_fields(plan: dict, source: str) -> None:
+    """The fields an export reads, each of its type and range (a plan JSON is user input)."""
+    method = plan.get("method")
+    if method is not None and not (isinstance(method, str) and 0 < len(method) <= 200 and method.isprintable()):
+        raise InputError(f"must be a printable name of up to 200 characters, got {short_repr(method)}",
+                         source=source, key="method")
+    if plan.get("cost") is not None and not is_finite_number(plan["cost"]):
+        raise InputError(f"must be a finite number [s] or null, got {short_repr(plan['cost'])}", source=source,
+                         key="cost")
+    for key in ("metrics", "cost_weights", "provenance"):
+        if plan.get(key) is not None and not isinstance(plan[key], dict):
+            raise InputError(f"must be an object, got {short_repr(plan[key])}", source=source, key=key)
+    metrics = plan.get("metrics") or {}
+    for key in ("handovers", "avg_sinr_db", "min_sinr_db", "flight_time_s", "distance_km"):
+        if metrics.get(key) is not None and not is_finite_number(metrics[key]):
+            raise InputError(f"must be a finite number or null, got {short_repr(metrics[key])}", source=source,
+                             key=f"metrics.{key}")
+    speed = (plan.get("cost_weights") or {}).get("speed_mps", 10.0)
+    if not (is_finite_number(speed) and 0 < speed <= 1000):
+        raise InputError(f"must be a number > 0 and <= 1000 [m/s], got {short_repr(speed)}", source=source,
+                         key="cost_weights.speed_mps")
+
+
 def load_plan(path: str | os.PathLike) -> dict:
-    """A plan JSON written by ``sinroute plan --json`` (or the demo), checked: a path of cells."""
+    """A plan JSON written by ``sinroute plan --json`` (or the demo), checked: a path of cells
+    and the fields the exports read, each of its type."""
     try:
-        plan = json.loads(read_bytes(path).decode("utf-8"))
+        plan = json.loads(read_bytes(path, max_bytes=MAX_PLAN_BYTES).decode("utf-8-sig"))
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise InputError(f"not a sinroute plan (not valid JSON: {type(exc).__name__})", source=str(path)) from None
     if not isinstance(plan, dict) or not isinstance(plan.get("path"), list) or not plan["path"]:
         raise InputError("not a sinroute plan (no 'path' of cells)", source=str(path))
+    if len(plan["path"]) > MAX_PATH_CELLS:
+        raise InputError(f"'path' has {len(plan['path'])} cells; at most {MAX_PATH_CELLS:,}", source=str(path))
+    _check_plan_fields(plan, str(path))
     cells = plan["path"]
     width = len(cells[0]) if isinstance(cells[0], list) else 0
     if width not in (2, 3) or not all(isinstance(c, list) and len(c) == width and all(
@@ -70,6 +107,12 @@ def _check_fits(plan: dict, channel_map: ChannelMap, source: str) -> np.ndarray:
     if np.any(cells >= top):
         raise InputError(f"the plan leaves the map's grid ({' x '.join(map(str, top))} cells): give the map the "
                          f"plan was made on", source=source)
+    iz = cells[:, 2] if cells.shape[1] == 3 else np.zeros(len(cells), dtype=int)
+    closed = channel_map.blocked_layers[iz, cells[:, 1], cells[:, 0]]
+    if closed.any():
+        raise InputError(f"the plan passes through {int(closed.sum())} cells inside buildings of this map (the first "
+                         f"{cells[int(np.argmax(closed))].tolist()}): it cannot be flown there; give the map it was "
+                         f"made on", source=source)
     return cells
 
 
@@ -107,12 +150,13 @@ def corners(cells: np.ndarray) -> list[int]:
     return turns + [len(cells) - 1]
 
 
-def plans_geojson(plans: dict[str, dict], channel_map: ChannelMap) -> dict:
+def plans_geojson(plans: dict[str, dict], channel_map: ChannelMap, ceiling_m: float = DEFAULT_CEILING_M) -> dict:
     """A FeatureCollection: one LineString (lon, lat, altitude above the ground) per plan, with its
-    method, cost, metrics and per-vertex SINR and serving station as properties; plus the start
-    and goal as Points."""
+    method, cost, metrics, per-vertex SINR and serving station and its ceiling report
+    (:func:`ceiling_report`) as properties; plus the start and goal as Points."""
     features = []
     for name, plan in plans.items():
+        _check_plan_fields(plan, name)
         g = path_geometry(plan, channel_map, name)
         coordinates = [[float(a), float(b), float(h)] for a, b, h in zip(g["lon"], g["lat"], g["altitude_m"])]
         metrics = {k: v for k, v in (plan.get("metrics") or {}).items() if k != "path_altitude_m"}
@@ -120,7 +164,8 @@ def plans_geojson(plans: dict[str, dict], channel_map: ChannelMap) -> dict:
                          "properties": {"name": name, "method": plan.get("method"), "cost_s": plan.get("cost"),
                                         "cost_weights": plan.get("cost_weights"), "metrics": metrics,
                                         "cells": g["cells"].tolist(), "sinr_db": g["sinr_db"],
-                                        "serving": g["serving"], "altitude_reference": "above ground [m]"}})
+                                        "serving": g["serving"], "altitude_reference": "above ground [m]",
+                                        "ceiling": ceiling_report(plan, channel_map, ceiling_m, name)}})
     first = next(iter(plans.values()))
     g = path_geometry(first, channel_map)
     for label, k in (("start A", 0), ("goal B", -1)):
@@ -130,28 +175,38 @@ def plans_geojson(plans: dict[str, dict], channel_map: ChannelMap) -> dict:
             "crs_of_the_map": channel_map.crs}
 
 
-def write_geojson(plans: dict[str, dict], channel_map: ChannelMap, out) -> None:
-    write_text_atomic(out, json_text(plans_geojson(plans, channel_map)) + "\n")
+def write_geojson(plans: dict[str, dict], channel_map: ChannelMap, out, ceiling_m: float = DEFAULT_CEILING_M) -> None:
+    collection = plans_geojson(plans, channel_map, ceiling_m)
+    for feature in collection["features"]:
+        if "ceiling" in feature["properties"]:
+            warn_ceiling(feature["properties"]["ceiling"], f"the plan {feature['properties']['name']} in {out}")
+    write_text_atomic(out, json_text(collection) + "\n")
 
 
 def _xml(text) -> str:
     return (str(text).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace('"', "&quot;"))
 
 
-def write_kml(plans: dict[str, dict], channel_map: ChannelMap, out) -> None:
+def write_kml(plans: dict[str, dict], channel_map: ChannelMap, out, ceiling_m: float = DEFAULT_CEILING_M) -> None:
     """KML for Google Earth: each path as a LineString at its altitude above the ground
-    (``relativeToGround``), the start and the goal as placemarks."""
+    (``relativeToGround``), the start and the goal as placemarks; a path above the ceiling says
+    so in its description (and on stderr)."""
     colours = ("ff0000ff", "ff00ff00", "ffff0000", "ff00ffff", "ffff00ff", "ffffff00", "ff000000")
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<kml xmlns="http://www.opengis.net/kml/2.2">', "<Document>",
              "<name>sinroute plans</name>"]
     for k, (name, plan) in enumerate(plans.items()):
+        _check_plan_fields(plan, name)
         g = path_geometry(plan, channel_map, name)
         coordinates = " ".join(f"{a:.8f},{b:.8f},{h:.2f}" for a, b, h in zip(g["lon"], g["lat"], g["altitude_m"]))
         m = plan.get("metrics") or {}
+        ceiling = ceiling_report(plan, channel_map, ceiling_m, name)
+        warn_ceiling(ceiling, f"the plan {name} in {out}")
+        above = (f"; flies up to {ceiling['max_altitude_m']:g} m above the ground, above the {ceiling_m:g} m ceiling"
+                 if ceiling["exceeds_ceiling"] else f"; within the {ceiling_m:g} m ceiling")
         lines += [f'<Style id="s{k}"><LineStyle><color>{colours[k % len(colours)]}</color><width>3</width></LineStyle>'
                   f"</Style>", "<Placemark>", f"<name>{_xml(name)}</name>",
                   f"<description>cost {_xml(plan.get('cost'))} s, handovers {_xml(m.get('handovers'))}, "
-                  f"average SINR {_xml(m.get('avg_sinr_db'))} dB</description>", f"<styleUrl>#s{k}</styleUrl>",
+                  f"average SINR {_xml(m.get('avg_sinr_db'))} dB{_xml(above)}</description>", f"<styleUrl>#s{k}</styleUrl>",
                   "<LineString><altitudeMode>relativeToGround</altitudeMode>",
                   f"<coordinates>{coordinates}</coordinates></LineString>", "</Placemark>"]
     g = path_geometry(next(iter(plans.values())), channel_map)
@@ -162,13 +217,31 @@ def write_kml(plans: dict[str, dict], channel_map: ChannelMap, out) -> None:
     write_text_atomic(out, "\n".join(lines) + "\n")
 
 
+def ceiling_report(plan: dict, channel_map: ChannelMap, ceiling_m: float = DEFAULT_CEILING_M,
+                   source: str = "plan") -> dict:
+    """What a mission assumes of the ceiling: ``{"ceiling_m", "max_altitude_m" (above the
+    ground), "exceeds_ceiling", "cells_above_ceiling"}`` (altitudes unknown count as not above)."""
+    altitude = np.asarray(path_geometry(plan, channel_map, source)["altitude_m"], dtype=float)
+    above = np.isfinite(altitude) & (altitude > ceiling_m + 1e-9)
+    top = float(np.nanmax(altitude)) if np.isfinite(altitude).any() else None
+    return {"ceiling_m": float(ceiling_m), "max_altitude_m": top, "exceeds_ceiling": bool(above.any()),
+            "cells_above_ceiling": int(above.sum()), "altitude_reference": "above ground [m]"}
+
+
+def warn_ceiling(report: dict, what: str) -> None:
+    """One line on stderr when a mission flies above its ceiling (:func:`ceiling_report`)."""
+    if report["exceeds_ceiling"]:
+        print(f"sinroute: warning: {what} flies up to {report['max_altitude_m']:g} m above the ground, above the "
+              f"{report['ceiling_m']:g} m ceiling ({report['cells_above_ceiling']} cells of its path); check the "
+              f"airspace rules where it flies (the ceiling is --ceiling-m)", file=sys.stderr)
+
+
 def mission_items(plan: dict, channel_map: ChannelMap, source: str = "plan") -> list[dict]:
     """The mission of a plan: take off at the start to its altitude, set the plan's speed, fly to
     every corner (the goal last) at its altitude relative to the home point, land at the goal."""
+    _check_plan_fields(plan, source)
     g = path_geometry(plan, channel_map, source)
     speed = float((plan.get("cost_weights") or {}).get("speed_mps", 10.0))
-    if not (np.isfinite(speed) and 0 < speed <= 1000):
-        raise InputError(f"cost_weights.speed_mps must be > 0 and <= 1000 m/s, got {speed!r}", source=source)
     lat, lon, alt = g["lat"], g["lon"], g["altitude_m"]
     items = [{"command": NAV_TAKEOFF, "frame": FRAME_GLOBAL_RELATIVE_ALT,
               "params": [0, 0, 0, None, float(lat[0]), float(lon[0]), float(alt[0])]},
@@ -181,9 +254,10 @@ def mission_items(plan: dict, channel_map: ChannelMap, source: str = "plan") -> 
     return items
 
 
-def qgc_plan(plan: dict, channel_map: ChannelMap, source: str = "plan") -> dict:
+def qgc_plan(plan: dict, channel_map: ChannelMap, source: str = "plan", ceiling_m: float = DEFAULT_CEILING_M) -> dict:
     """A QGroundControl ``.plan`` (fileType "Plan", version 1) of :func:`mission_items`, for a
-    multirotor, home at the start on the ground."""
+    multirotor, home at the start on the ground; its ``sinroute`` entry (which QGroundControl
+    ignores) records the ceiling it was checked against (:func:`ceiling_report`)."""
     items = mission_items(plan, channel_map, source)
     speed = items[1]["params"][1]
     simple = []
@@ -199,16 +273,26 @@ def qgc_plan(plan: dict, channel_map: ChannelMap, source: str = "plan") -> dict:
                         "globalPlanAltitudeMode": 1, "plannedHomePosition": [home[4], home[5], 0],
                         "items": simple},
             "geoFence": {"version": 2, "circles": [], "polygons": []},
-            "rallyPoints": {"version": 2, "points": []}}
+            "rallyPoints": {"version": 2, "points": []},
+            "sinroute": {"method": plan.get("method"), **ceiling_report(plan, channel_map, ceiling_m, source)}}
 
 
-def write_qgc_plan(plan: dict, channel_map: ChannelMap, out, source: str = "plan") -> None:
-    write_text_atomic(out, json.dumps(qgc_plan(plan, channel_map, source), indent=2) + "\n")
+def write_qgc_plan(plan: dict, channel_map: ChannelMap, out, source: str = "plan",
+                   ceiling_m: float = DEFAULT_CEILING_M) -> dict:
+    """Write :func:`qgc_plan`, warning on stderr above the ceiling; returns its ceiling report."""
+    mission = qgc_plan(plan, channel_map, source, ceiling_m)
+    warn_ceiling(mission["sinroute"], f"the mission {out}")
+    write_text_atomic(out, json.dumps(mission, indent=2) + "\n")
+    return mission["sinroute"]
 
 
-def write_waypoints(plan: dict, channel_map: ChannelMap, out, source: str = "plan") -> None:
+def write_waypoints(plan: dict, channel_map: ChannelMap, out, source: str = "plan",
+                    ceiling_m: float = DEFAULT_CEILING_M) -> dict:
     """The QGC WPL 110 text file ArduPilot and Mission Planner read: the home point (the start),
-    then :func:`mission_items`, tab-separated."""
+    then :func:`mission_items`, tab-separated (the format has no room for metadata: a flight
+    above the ceiling is said on stderr). Returns the ceiling report."""
+    report = ceiling_report(plan, channel_map, ceiling_m, source)
+    warn_ceiling(report, f"the mission {out}")
     items = mission_items(plan, channel_map, source)
     home = items[0]["params"]
     rows = ["QGC WPL 110", "\t".join(map(str, [0, 1, FRAME_GLOBAL, NAV_WAYPOINT, 0, 0, 0, 0, f"{home[4]:.8f}",
@@ -219,6 +303,7 @@ def write_waypoints(plan: dict, channel_map: ChannelMap, out, source: str = "pla
             else [p[4], p[5], p[6]]
         rows.append("\t".join(map(str, [number, 0, item["frame"], item["command"], *p[:4], *coordinates, 1])))
     write_text_atomic(out, "\n".join(rows) + "\n")
+    return report
 
 
 # ---- maps ----------------------------------------------------------------------------------------
@@ -230,7 +315,12 @@ def geotiff_layers(channel_map: ChannelMap, out: str | os.PathLike) -> list[tupl
     if channel_map.nz == 1:
         return [(0, str(out))]
     out = Path(out)
-    return [(iz, str(out.with_name(f"{out.stem}_{a:g}m{out.suffix}"))) for iz, a in enumerate(channel_map.altitude_m)]
+    altitudes = channel_map.altitude_m
+    for digits in range(6, 18):  # as %g prints them, with as many digits as keep every layer's name its own
+        labels = [f"{a:.{digits}g}" for a in altitudes]
+        if len(set(labels)) == len(labels):
+            break
+    return [(iz, str(out.with_name(f"{out.stem}_{label}m{out.suffix}"))) for iz, label in enumerate(labels)]
 
 
 def write_geotiff(channel_map: ChannelMap, out: str | os.PathLike, *, immediate: bool = False) -> list[str]:
@@ -246,6 +336,9 @@ def write_geotiff(channel_map: ChannelMap, out: str | os.PathLike, *, immediate:
         raise InputError("a map of receiver points is not a raster; only grid maps export to GeoTIFF")
     crs, _ = channel_map.place("a GeoTIFF")
     cell = channel_map.cell_m
+    if not cell > 0:
+        raise InputError("a single-cell map that does not record its cell size has no raster extent; a GeoTIFF "
+                         "needs the cell size (trace a grid of at least two cells)")
     west, north = channel_map.projected_xy(channel_map.x_m[0] - cell / 2, channel_map.y_m[-1] + cell / 2)
     transform = Affine.translation(float(west), float(north)) @ Affine.scale(cell, -cell)
     names = [str(n) for n in channel_map.tx_names]
@@ -262,8 +355,10 @@ def write_geotiff(channel_map: ChannelMap, out: str | os.PathLike, *, immediate:
             with rasterio.open(tmp, "w", **profile) as dataset:
                 dataset.write(bands)
                 descriptions = ["sinr_db", "serving_station", *[f"rx_power_dbm {n}" for n in names]]
-                for band, text in enumerate(descriptions, start=1):
+                units = ["dB", "index into the stations tag", *["dBm"] * len(names)]
+                for band, (text, unit) in enumerate(zip(descriptions, units), start=1):
                     dataset.set_band_description(band, text)
+                    dataset.set_band_unit(band, unit)
                 altitude = None if channel_map.altitude_m is None else float(channel_map.altitude_m[iz])
                 dataset.update_tags(stations=",".join(names), altitude_above_ground_m=str(altitude),
                                     frequency_hz=str(channel_map.frequency_hz), source="sinroute",

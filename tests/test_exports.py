@@ -165,3 +165,96 @@ def test_an_imported_insite_map_knows_its_place():
     lon, lat = la.lonlat(la.x_m[0], la.y_m[0])
     # DeepMIMO names the export after its bounding box: lat 34.06430723, lon -118.2630866 at the corner
     assert float(lon) == pytest.approx(-118.2630866, abs=2e-5) and float(lat) == pytest.approx(34.06430723, abs=2e-5)
+
+
+PLAN_FIELD_CASES = [  # (field, bad value, what the error names)
+    ("method", 7, "method"), ("method", ["a"], "method"), ("method", "x" * 300, "method"),
+    ("metrics", "x", "metrics"), ("metrics", [1], "metrics"), ("metrics", {"handovers": "two"}, "metrics.handovers"),
+    ("cost_weights", [1], "cost_weights"), ("cost_weights", {"speed_mps": "fast"}, "cost_weights.speed_mps"),
+    ("cost_weights", {"speed_mps": -3}, "cost_weights.speed_mps"), ("cost", "cheap", "cost"),
+    ("provenance", 5, "provenance"),
+]
+
+
+@pytest.mark.parametrize("field, value, needle", PLAN_FIELD_CASES,
+                         ids=[f"{f}={json.dumps(v)[:20]}" for f, v, _ in PLAN_FIELD_CASES])
+def test_a_plan_field_of_the_wrong_type_is_one_line(tmp_path, capsys, files, field, value, needle):
+    channels, plan = files
+    data = json.loads(plan.read_text())
+    data[field] = value
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    for flag, name in (("--geojson", "x.geojson"), ("--kml", "x.kml"), ("--qgc", "x.plan"), ("--waypoints", "x.txt")):
+        assert main(["export", str(bad), "--map", str(channels), flag, str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"bad.json: {needle}:" in err[0], err
+        assert not (tmp_path / name).exists()
+
+
+def test_a_plan_through_buildings_of_the_given_map_is_refused(tmp_path, capsys):
+    blocked = np.zeros((3, 4), bool)
+    blocked[1, 1] = True
+    channel_map = placed_map(np.full((1, 3, 4), -70.0), blocked=blocked).save(tmp_path / "m.npz")
+    (tmp_path / "p.json").write_text(json.dumps({"method": "x", "path": [[0, 1], [1, 1], [2, 1]]}))
+    assert main(["export", str(tmp_path / "p.json"), "--map", str(channel_map), "--geojson", "-"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "passes through 1 cells inside buildings of this map (the first [1, 1])" in err
+
+
+def test_a_mission_above_the_ceiling_says_so(tmp_path, capsys):
+    """The paper's 150 m flights: above the 120 m ceiling, said on stderr and in the files."""
+    channel_map = placed_map(np.full((1, 3, 4), -70.0), altitude_m=[150.0]).save(tmp_path / "m.npz")
+    (tmp_path / "p.json").write_text(json.dumps({"method": "optimal", "path": [[0, 0], [1, 0], [1, 1]]}))
+    argv = ["export", str(tmp_path / "p.json"), "--map", str(channel_map), "--qgc", str(tmp_path / "x.plan"),
+            "--geojson", str(tmp_path / "x.geojson"), "--kml", str(tmp_path / "x.kml")]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    warnings = [line for line in err.splitlines() if line.startswith("sinroute: warning:")]
+    assert len(warnings) == 3 and all("up to 150 m above the ground, above the 120 m ceiling" in w for w in warnings)
+    mission = json.loads((tmp_path / "x.plan").read_text())
+    assert mission["sinroute"]["exceeds_ceiling"] and mission["sinroute"]["ceiling_m"] == 120.0
+    line = next(f for f in json.loads((tmp_path / "x.geojson").read_text())["features"]
+                if f["geometry"]["type"] == "LineString")
+    assert line["properties"]["ceiling"]["max_altitude_m"] == 150.0
+    assert "above the 120 m ceiling" in (tmp_path / "x.kml").read_text()
+    assert json.loads(out)["ceiling"]["cells_above_ceiling"] == 3
+    assert main([*argv, "--ceiling-m", "150"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert not json.loads((tmp_path / "x.plan").read_text())["sinroute"]["exceeds_ceiling"]
+
+
+@pytest.mark.parametrize("meta, needle", [
+    ({"crs": "EPSG:4326", "origin": [10.4, 43.7]}, "EPSG:4326 is not a projected CRS in metres"),
+    ({"crs": "EPSG:32632", "origin": [1e12, 4.8e6]}, "meta.origin"),
+    ({"crs": "EPSG:32632", "origin": [6e5, 1e9]}, "meta.origin"),
+])
+def test_a_map_whose_place_is_not_a_projected_frame_is_refused(tmp_path, capsys, meta, needle):
+    path = make_channel_map(np.full((1, 3, 4), -70.0), meta={"source": "test", **meta}).save(tmp_path / "m.npz")
+    assert main(["export", str(path), "--geotiff", str(tmp_path / "x.tif")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "x.tif").exists()
+
+
+def test_layers_closer_than_the_name_rounding_get_names_of_their_own_and_bands_their_units(tmp_path, capsys):
+    altitudes = [100.0, 100.0000001, 100.0000002]
+    path = placed_map(np.full((1, 3, 2, 2), -70.0), altitude_m=altitudes).save(tmp_path / "m.npz")
+    assert main(["export", str(path), "--geotiff", str(tmp_path / "x.tif")]) == 0
+    written = json.loads(capsys.readouterr().out)["written"]
+    assert len(set(written)) == 3 and all((tmp_path / w).is_file() for w in written)
+    with rasterio.open(written[0]) as dataset:
+        assert dataset.units == ("dB", "index into the stations tag", "dBm")
+
+
+def test_a_single_cell_map_exports_with_its_recorded_cell_size(tmp_path, capsys):
+    path = make_channel_map(np.full((1, 1, 1), -70.0), meta={"source": "test", "crs": "EPSG:32632",
+                                                             "origin": [612000.0, 4841000.0],
+                                                             "scenario": {"grid": {"cell_m": 50.0}}})
+    path = path.save(tmp_path / "m.npz")
+    assert main(["export", str(path), "--geotiff", str(tmp_path / "x.tif")]) == 0
+    with rasterio.open(tmp_path / "x.tif") as dataset:
+        assert dataset.transform.a == 50.0 and (dataset.width, dataset.height) == (1, 1)
+    unknown = make_channel_map(np.full((1, 1, 1), -70.0), meta={"source": "test", "crs": "EPSG:32632",
+                                                                "origin": [612000.0, 4841000.0]})
+    assert main(["export", str(unknown.save(tmp_path / "u.npz")), "--geotiff", str(tmp_path / "u.tif")]) == 2
+    assert "single-cell map" in capsys.readouterr().err
