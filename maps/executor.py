@@ -128,6 +128,9 @@ class Executor:
         if not ray.is_initialized():
             if self.address is not None:
                 _check_reachable(self.address)
+            if self.address is None:
+                _check_address_space()
+                _start_reaper()
             options = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             try:
                 if self.address is not None:
@@ -183,6 +186,88 @@ class Executor:
         ray = self._ray()
         remote = ray.remote(num_cpus=1)(_import_modules)
         self._warm_up = [remote.remote(modules) for _ in range(max(1, int(ray.available_resources().get("CPU", 1))))]
+
+
+#: Address space a local Ray needs per process [bytes]: its raylet and workers reserve about
+#: 7-9 GB of virtual memory each (thread stacks, the object store's mapping), used or not.
+RAY_ADDRESS_SPACE_BYTES = 16 * 2 ** 30
+
+
+def _check_address_space() -> None:
+    """Refuse, in one line and at once, a local Ray under an address-space limit it cannot start
+    in (``ulimit -v``); Ray itself waits 30 s and more and ends in a traceback."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY and soft < RAY_ADDRESS_SPACE_BYTES:
+        raise InputError(f"the local Ray cannot start under this address-space limit (ulimit -v {soft // 1024} kB; "
+                         f"its processes reserve about {RAY_ADDRESS_SPACE_BYTES // 2 ** 30} GB each): run with "
+                         f"--serial (in this process, no Ray), or raise the limit", key="--serial")
+
+
+#: The reaper (:func:`_start_reaper`): a few lines of Python with psutil only, in a process of its
+#: own. Ray names each session's folder ``session_<date>_<time>_<micro>_<pid of the driver>``.
+_REAPER = r"""
+import re, sys, time, psutil
+driver = int(sys.argv[1])
+mine = re.compile(r"session_\d{4}-\d\d-\d\d_\d\d-\d\d-\d\d_\d+_%d(/|$)" % driver)
+try:
+    me, parent = psutil.Process(), psutil.Process(driver)
+    born = parent.create_time()
+except psutil.Error:
+    sys.exit(0)
+seen = {}
+def look(files=False):
+    # the driver's Ray: its GCS and raylet name the session in their command line, their children
+    # (workers, agents) follow; an agent orphaned by its raylet still writes its logs into the
+    # session's folder (files=True: looked for once, at the end)
+    found = []
+    for q in psutil.process_iter(["cmdline"]):
+        try:
+            if any(mine.search(a) for a in (q.info["cmdline"] or ())) or (
+                    files and any(mine.search(f.path) for f in q.open_files())):
+                found += [q] + q.children(recursive=True)
+        except psutil.Error:
+            pass
+    for q in found:
+        if q.pid != me.pid:
+            seen.setdefault(q.pid, q)
+while True:
+    try:
+        alive = parent.is_running() and parent.create_time() == born and parent.status() != psutil.STATUS_ZOMBIE
+    except psutil.Error:
+        alive = False
+    if not alive:
+        break
+    look()
+    if seen and not any(q.is_running() for q in seen.values()):
+        sys.exit(0)  # the driver shut its Ray down itself
+    time.sleep(0.5)
+look(files=True)
+left = [q for q in seen.values() if q.is_running()]
+for q in left:
+    try:
+        q.kill()  # Ray's agents ignore SIGTERM
+    except psutil.Error:
+        pass
+psutil.wait_procs(left, timeout=5)
+"""
+_reaper = None
+
+
+def _start_reaper() -> None:
+    """Start, before this process starts a local Ray, a process that outlives it by seconds:
+    when this process ends in any way (SIGKILL included, which no handler sees), it ends every
+    process of the Rays this process started (GCS, raylet, agents, workers), so that none keeps
+    running and holding memory. Ray ends most of them itself, but not its agents. The reaper
+    ends by itself once those processes are gone (``ray.shutdown()``); one runs at a time."""
+    import subprocess
+    import sys
+
+    global _reaper
+    if _reaper is not None and _reaper.poll() is None:
+        return
+    _reaper = subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid())], stdin=subprocess.DEVNULL,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+                               close_fds=True)
 
 
 def _import_modules(modules: tuple[str, ...]) -> None:

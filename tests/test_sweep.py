@@ -195,11 +195,10 @@ def test_a_two_node_cluster_gives_the_same_index(tmp_path, sweep_file):
 @pytest.mark.parametrize("address, needle", [("127.0.0.1:1", "no Ray head answers at 127.0.0.1:1"),
                                              ("nonsense", "must be HOST:PORT"), ("localhost:99999", "must be HOST:PORT")])
 def test_an_address_no_ray_answers_at_is_one_line_at_once(tmp_path, sweep_file, capsys, address, needle):
-    import time
+    import ray
 
-    started = time.perf_counter()
     assert main(["sweep", str(sweep_file), "--out", str(tmp_path / "out"), "--address", address]) == 2
-    assert time.perf_counter() - started < 20  # Ray's own connection retries take minutes
+    assert not ray.is_initialized()  # refused before Ray was asked: its own connection retries take minutes
     err = capsys.readouterr().err.strip()
     assert err.startswith("sinroute: error: --address: ") and needle in err and "\n" not in err
     assert not (tmp_path / "out" / "index.csv").exists()
