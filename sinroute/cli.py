@@ -11,6 +11,7 @@ that hold files sinroute did not write are only written into with ``--force``.
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
 import signal
@@ -190,6 +191,7 @@ def cmd_city(args) -> int:
             material=args.default_material or "concrete",
         )
         city = city_from_sources(args.sources, options)
+        _note_default_heights(city.report, options.default_height_m)
     else:
         from maps.procedural import procedural_city
 
@@ -203,9 +205,27 @@ def cmd_city(args) -> int:
     return 0
 
 
+def _note_default_heights(report: dict, default_height_m: float) -> None:
+    """One line on stderr saying how many buildings took the default height, and how many of them
+    had a height that could not be used (negative, NaN, text), so that it is never silent."""
+    reports = report.get("sources", [report]) if isinstance(report.get("sources"), list) else [report]
+    for part in reports:
+        if not isinstance(part, dict):
+            continue
+        rules = (part.get("footprints") or {}).get("height_rule") or {}
+        defaulted, total = int(rules.get("default", 0)), int(sum(rules.values()))
+        unusable = int(part.get("heights_unusable", 0))
+        if defaulted:
+            given = f", {unusable} of them with a height that is not usable (negative, NaN, too large or not a " \
+                    f"length)" if unusable else ""
+            print(f"sinroute: note: {part.get('file', 'the source')}: {defaulted} of {total} buildings have no usable "
+                  f"height or levels{given} and take the default {default_height_m:g} m (--default-height-m)",
+                  file=sys.stderr)
+
+
 def cmd_info(args) -> int:
     path = Path(args.file)
-    if path.suffix.lower() == ".npz":
+    if path.suffix.lower() in (".npz", ".npy"):  # a .npy is refused by the map reader with the reason
         from raytrace.channelmap import ChannelMap
 
         summary = ChannelMap.load(path).summary()
@@ -359,7 +379,7 @@ def _plan_with_policy(args, channel_map, graph):
     if not args.policy:
         raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train', or a "
                          "Stable-Baselines3 model .zip)", key="--policy")
-    from planner.learning import EnvConfig, greedy_rollout, load_policy
+    from planner.learning import EnvConfig, check_trained_map, greedy_rollout, load_policy
     from planner.sb3 import is_sb3_zip, load_sb3_policy, observation_options
 
     if is_sb3_zip(args.policy):
@@ -377,6 +397,7 @@ def _plan_with_policy(args, channel_map, graph):
         extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options}
         return start, goal, path, extra, f"policy:sb3-{family}"
     algo, env_config, act, obs_dim = load_policy(args.policy)
+    check_trained_map(env_config, channel_map, source=args.policy, map_name=args.channels)
     start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
     goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
     env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
@@ -385,7 +406,10 @@ def _plan_with_policy(args, channel_map, graph):
         raise InputError("the policy's observation does not fit this map (another grid or number of "
                          "stations)", source=args.policy)
     path = greedy_rollout(env, act, env_config.max_episode_steps)
-    return start, goal, path, {"policy": str(args.policy), "algo": algo}, f"policy:{algo}"
+    extra = {"policy": str(args.policy), "algo": algo, "policy_trained_on": env_config.channel_map}
+    if env_config.trained_map is not None:  # the same grid (checked above); the same channels?
+        extra["policy_map_unchanged"] = env_config.trained_map["sha256"] == channel_map.channels_sha256()
+    return start, goal, path, extra, f"policy:{algo}"
 
 
 def cmd_plan(args) -> int:
@@ -465,7 +489,7 @@ def _check_training_cells(graph, start, goal) -> None:
 
 def cmd_train(args) -> int:
     from planner import ac, ddqn
-    from planner.learning import EnvConfig, read_run_config
+    from planner.learning import EnvConfig, check_trained_map, map_record, read_run_config
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
@@ -481,7 +505,9 @@ def cmd_train(args) -> int:
             config = replace(config, episodes=args.episodes)
         from raytrace.channelmap import ChannelMap
 
-        ChannelMap.load(config.env.channel_map)  # the map the run trains on must still be readable
+        # the map the run trains on must still be readable, and the one it started on
+        check_trained_map(config.env, ChannelMap.load(config.env.channel_map), same_channels=True, source=str(run),
+                          map_name=config.env.channel_map)
     else:
         if not args.channels or not args.out:
             raise InputError("give CHANNELS and --out RUN (or --resume RUN)", key="train")
@@ -502,6 +528,7 @@ def cmd_train(args) -> int:
                              "--preset paper", key="--critic")
         module, config_cls = modules[algo]
         env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
+                        trained_map=map_record(channel_map),
                         reward=args.reward or "cost", goal_bonus=args.goal_bonus or 0.0,
                         weights=graph.weights.to_dict())
         seed = args.seed or 0
@@ -622,8 +649,10 @@ def cmd_export(args) -> int:
         raise InputError("give at least one of --geotiff, --geojson, --kml, --qgc, --waypoints", key="export")
     is_map = Path(args.input).suffix.lower() == ".npz"
     protect_inputs(files=[args.input, args.map])
+    ceiling_m = exports.DEFAULT_CEILING_M if args.ceiling_m is None else args.ceiling_m
+    extra = {}
     if is_map:
-        _refuse(args, ("map", "geojson", "kml", "qgc", "waypoints"),
+        _refuse(args, ("map", "geojson", "kml", "qgc", "waypoints", "ceiling_m"),
                 "a channel map exports to --geotiff; plans export with the map they were made on (PLAN.json --map MAP)")
     elif not args.map:
         raise InputError("a plan exports with the map it was made on: give --map MAP", key="--map")
@@ -644,15 +673,16 @@ def cmd_export(args) -> int:
         name = plan.get("method") or Path(args.input).stem
         for key, writer in (("geojson", exports.write_geojson), ("kml", exports.write_kml)):
             if key in given:
-                writer({name: plan}, channel_map, given[key])
+                writer({name: plan}, channel_map, given[key], ceiling_m=ceiling_m)
                 written.append(given[key])
         if "qgc" in given:
-            exports.write_qgc_plan(plan, channel_map, given["qgc"], source=args.input)
+            exports.write_qgc_plan(plan, channel_map, given["qgc"], source=args.input, ceiling_m=ceiling_m)
             written.append(given["qgc"])
         if "waypoints" in given:
-            exports.write_waypoints(plan, channel_map, given["waypoints"], source=args.input)
+            exports.write_waypoints(plan, channel_map, given["waypoints"], source=args.input, ceiling_m=ceiling_m)
             written.append(given["waypoints"])
-    _emit({"input": str(args.input), "crs": channel_map.crs, "written": written})
+        extra = {"ceiling": exports.ceiling_report(plan, channel_map, ceiling_m, args.input)}
+    _emit({"input": str(args.input), "crs": channel_map.crs, "written": written, **extra})
     return 0
 
 
@@ -911,6 +941,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kml", help="the plan as KML for Google Earth ('-': stdout)")
     p.add_argument("--qgc", help="a QGroundControl mission (.plan): take off, corners, land ('-': stdout)")
     p.add_argument("--waypoints", help="the mission as a QGC WPL 110 file for ArduPilot ('-': stdout)")
+    p.add_argument("--ceiling-m", type=_float_range(0.0, 1e5, low_open=True),
+                   help="flight ceiling above the ground [m] a plan is checked against: a warning on stderr and in "
+                        "the files' metadata where it flies higher (default 120, the EU open category's and "
+                        "Part 107's)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("sweep", help="many scenes in one command: the product of a sweep file's axes, each map and "
@@ -932,7 +966,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=SEED, help="seed of the procedural city (default 0)")
     _add_force(p, "--out")
     p.set_defaults(func=cmd_demo)
+    for name, command in sub.choices.items():
+        command.set_defaults(_command_parser=command)
     return parser
+
+
+def _refuse_empty(args) -> None:
+    """An empty string is never a value: ``--out ""`` or ``--crs ""`` is refused, not taken
+    for an option left out (which would then write into the current folder, or assume a CRS)."""
+    command = getattr(args, "_command_parser", None)
+    for action in command._actions if command is not None else ():
+        value = getattr(args, action.dest, None)
+        values = value if isinstance(value, list) else [value]
+        if any(isinstance(v, str) and not v.strip() for v in values):
+            flag = action.option_strings[-1] if action.option_strings else action.metavar or action.dest.upper()
+            raise InputError("an empty string is not a value; give one, or leave the option out", key=flag)
 
 
 # ---- running a command ----------------------------------------------------------------------
@@ -953,10 +1001,19 @@ def _os_error_line(exc: OSError) -> str:
 
 
 def _print_results(stdout_taken: bool) -> None:
-    stream = sys.stderr if stdout_taken else sys.stdout
-    for text in _RESULTS:
-        print(text, file=stream)
-    stream.flush()
+    """Print the command's results on stdout (on stderr when a file went to stdout); a closed or
+    full stdout is an OSError naming it, so that a result nobody received never exits 0."""
+    stream, name = (sys.stderr, "standard error") if stdout_taken else (sys.stdout, "standard output")
+    if stream is None:
+        raise OSError(errno.EBADF, "is closed; sinroute prints its result there", name)
+    try:
+        for text in _RESULTS:
+            print(text, file=stream)
+        stream.flush()
+    except OSError as exc:
+        if exc.filename is None and not isinstance(exc, BrokenPipeError):
+            exc.filename = name
+        raise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -970,6 +1027,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with output_policy(force=bool(getattr(args, "force", False))):
             with output_transaction() as transaction:
+                _refuse_empty(args)
                 code = args.func(args)
                 stdout_taken = any(target == STDOUT for _, target, _ in transaction.pending)
         _print_results(stdout_taken)

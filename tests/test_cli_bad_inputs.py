@@ -325,11 +325,15 @@ def test_commands_start_without_a_writable_cache(tmp_path):
     env.pop("NUMBA_CACHE_DIR", None)
     for argv in (["--help"], ["scenario", "--default"]):
         result = subprocess.run([sys.executable, "-m", "sinroute", *argv], cwd=tmp_path, env=env, capture_output=True,
-                                text=True, timeout=300)
+                                text=True)
         assert result.returncode == 0, result.stderr
-    result = subprocess.run([sys.executable, "-c", "import raytrace.specular as s; s.warm_up(); print('ok')"],
-                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0 and "ok" in result.stdout, result.stderr
+    # a kernel compiled as the tracer's are, in a package where numba finds no cache it can write
+    # (the tracer's own take minutes to compile without one: compile_kernel is what they share)
+    (copy / "raytrace" / "probe_kernel.py").write_text(
+        "from maps.jit import compile_kernel\n\n\n@compile_kernel()\ndef twice(x):\n    return 2 * x\n")
+    result = subprocess.run([sys.executable, "-c", "from raytrace.probe_kernel import twice; print(twice(21))"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.strip() == "42", result.stderr
 
 
 def test_npz_of_another_kind_is_not_a_traceback(tmp_path, capsys):
@@ -339,3 +343,130 @@ def test_npz_of_another_kind_is_not_a_traceback(tmp_path, capsys):
     code, _, err = run(capsys, ["info", odd])
     assert code == 2 and str(odd) in one_error_line(err)
     assert ChannelMap  # the reader under test
+
+
+def _npz_with_header(path, name, shape, dtype="<f8", data=b""):
+    """An .npz whose member ``name`` declares ``shape`` in its .npy header but holds ``data``."""
+    good = make_channel_map(np.full((2, 3, 4), -70.0)).save(path.with_name("good_source.npz"))
+    with zipfile.ZipFile(good) as source, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+        for info in source.infolist():
+            if info.filename != f"{name}.npy":
+                archive.writestr(info.filename, source.read(info))
+        header = {"descr": dtype, "fortran_order": False, "shape": shape}
+        member = zipfile.ZipInfo(f"{name}.npy")
+        with archive.open(member, "w", force_zip64=True) as out:
+            np.lib.format.write_array_header_1_0(out, header)
+            out.write(data)
+    return path
+
+
+def test_npz_headers_are_checked_before_any_data_is_read(tmp_path, capsys):
+    """A member whose header declares gigabytes, a zip bomb of consistent shapes, objects, a
+    plain .npy: each refused from the headers, in one line, without reading the data."""
+    import resource
+
+    cases = {
+        "declared": (_npz_with_header(tmp_path / "declared.npz", "rx_power_dbm", (2, 10000, 10000)),
+                     "declares (2, 10000, 10000) of float64 (1600000000 bytes) but holds"),
+        "inconsistent": (_npz_with_header(tmp_path / "inconsistent.npz", "rx_power_dbm", (2, 30, 40), data=b"\0" * 19200),
+                         "declares shape (2, 30, 40); the map's axes and stations need (2, 3, 4)"),
+        "lying": (_npz_with_header(tmp_path / "lying.npz", "rx_power_dbm", (2, 3, 4), data=b"\0" * 10),
+                  "declares (2, 3, 4) of float64 (192 bytes) but holds"),
+        "objects": (_npz_with_header(tmp_path / "objects.npz", "tx_names", (2,), dtype="|O"), "holds object data"),
+    }
+    bomb = tmp_path / "bomb.npz"  # 144 MB of zeros in 140 kB, with axes that agree with it
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name, value in (("x_m", np.arange(3000.0)), ("y_m", np.arange(3000.0)), ("tx_names", np.array(["a", "b"]))):
+            with archive.open(f"{name}.npy", "w") as out:
+                np.lib.format.write_array(out, value)
+        with archive.open("rx_power_dbm.npy", "w", force_zip64=True) as out:
+            np.lib.format.write_array_header_1_0(out, {"descr": "<f8", "fortran_order": False, "shape": (2, 3000, 3000)})
+            for _ in range(2 * 3000):
+                out.write(bytes(3000 * 8))
+    cases["bomb"] = (bomb, "declares a 3000 x 3000 grid")
+    plain = tmp_path / "plain.npy"
+    np.save(plain, np.zeros(3))
+    cases["plain"] = (plain, "not a zip archive")
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for name, (path, needle) in cases.items():
+        for argv in (["info", path], ["plan", path], ["compare-channels", path, path, "--out", tmp_path / "cc"]):
+            code, _, err = run(capsys, argv)
+            line = one_error_line(err)
+            assert code == 2 and str(path) in line and needle in line, (name, line)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # kB: never the declared arrays
+    assert not (tmp_path / "cc").exists()
+
+
+def test_special_files_are_refused_as_inputs_at_once(tmp_path, capsys, maps):
+    """A FIFO would wait for a writer forever and /dev/zero never ends: inputs are regular files."""
+    fifo = tmp_path / "city.geojson"
+    os.mkfifo(fifo)
+    before = snapshot(tmp_path)
+    for argv in (["city", "--from", fifo, "--out", tmp_path / "c.glb"], ["plan", "/dev/zero"],
+                 ["export", "/dev/zero", "--map", maps["good"], "--geojson", tmp_path / "x.geojson"],
+                 ["scenario", "--check", fifo], ["info", fifo], ["compare", maps["good"], maps["good"], "--pairs",
+                                                                   fifo, "--out", tmp_path / "c"]):
+        code, _, err = run(capsys, argv)
+        line = one_error_line(err)
+        assert code == 2 and ("FIFO" in line or "device" in line), (argv, line)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("argv", [
+    ["plan", ""], ["plan", "{good}", "--json", ""], ["trace", "--scenario", "", "--out", "{tmp}/t.npz"],
+    ["trace", "--out", ""], ["city", "--from", "", "--out", "{tmp}/c.glb"],
+    ["city", "--from", "x.geojson", "--crs", "", "--out", "{tmp}/c.glb"], ["demo", "--scenario", "", "--no-train"],
+    ["compare", "{good}", "{good}", "--out", ""], ["sweep", "", "--out", "{tmp}/s"], ["train", "{good}", "--out", ""],
+    ["export", "{good}", "--geotiff", ""], ["import-insite", "", "--out", "{tmp}/x.npz"],
+])
+def test_an_empty_string_is_never_taken_for_an_option_left_out(tmp_path, capsys, monkeypatch, maps, argv):
+    monkeypatch.chdir(tmp_path)
+    argv = [a.replace("{good}", str(maps["good"])).replace("{tmp}", str(tmp_path)) for a in argv]
+    before = snapshot(tmp_path)
+    code, _, err = run(capsys, argv)
+    line = one_error_line(err)
+    assert code == 2 and "an empty string is not a value" in line, line
+    assert snapshot(tmp_path) == before
+
+
+def test_a_result_nobody_received_is_not_exit_0(tmp_path, maps):
+    """A closed stdout, or /dev/full as stdout: one line naming standard output, exit 2."""
+    command = [sys.executable, "-m", "sinroute", "info", str(maps["good"])]
+    with open("/dev/full", "w") as full:
+        result = subprocess.run(command, cwd=ROOT, stdout=full, stderr=subprocess.PIPE, text=True)
+    assert result.returncode == 2 and "standard output: No space left on device" in result.stderr
+    result = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: os.close(1))
+    assert result.returncode == 2 and "standard output: is closed" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_a_killed_command_leaves_no_ray_process_behind(tmp_path):
+    """SIGKILL of a tiled trace (a local Ray): no handler runs, yet every process of its Ray is
+    gone a few seconds later (the reaper, maps.executor)."""
+    import signal
+    import time
+
+    import psutil
+
+    scenario = tmp_path / "s.toml"
+    scenario.write_text('[grid]\nnx = 40\nny = 40\ncell_m = 25.0\n[[tx]]\nname = "a"\nx_m = 500.0\ny_m = 500.0\n'
+                        '[tracer]\nmax_reflections = 3\nrays_per_tx = 2000000\n')
+    process = subprocess.Popen([sys.executable, "-m", "sinroute", "trace", "--scenario", str(scenario), "--tile-cells",
+                                "10", "--out", str(tmp_path / "t.npz")], cwd=ROOT, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    parent, seen = psutil.Process(process.pid), {}
+    for _ in range(600):  # until its Ray has workers tracing tiles (a minute at most)
+        for child in parent.children(recursive=True):
+            seen.setdefault(child.pid, child)
+        if any("ray::" in " ".join(c.cmdline()) for c in seen.values() if c.is_running()) or process.poll() is not None:
+            break
+        time.sleep(0.1)
+    for child in psutil.process_iter(["cmdline"]):  # Ray's own processes, started in a session of their own
+        if any(f"_{process.pid}" in a and "session_" in a for a in child.info["cmdline"] or ()):
+            seen.setdefault(child.pid, child)
+    assert process.poll() is None and len(seen) >= 3, "the trace ended before its Ray started"
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    _, alive = psutil.wait_procs([p for p in seen.values() if p.is_running()], timeout=30)
+    assert not [p for p in alive if p.status() != psutil.STATUS_ZOMBIE], [p.cmdline()[:2] for p in alive]
