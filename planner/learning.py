@@ -1039,11 +1039,16 @@ def load_policy(run: str | os.PathLike):
             raise TypeError("fields of the wrong type")
         env_config = config_from_json(EnvConfig, payload["env"], source=str(path))
         network = mlp(obs_dim, num_actions, check_hidden(hidden), fourier)
+        if not all(isinstance(v, torch.Tensor) and v.layout == torch.strided and not v.is_meta
+                   for v in state_dict.values()):
+            raise TypeError("weights that are not dense tensors with data (sparse or meta)")
         network.load_state_dict(state_dict)
     except InputError as exc:
         raise InputError(str(exc), source=str(path)) from None
-    except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+    except (KeyError, TypeError, RuntimeError, ValueError, NotImplementedError) as exc:
         raise InputError(f"not a sinroute policy ({type(exc).__name__}: {str(exc)[:160]})", source=str(path)) from None
+    if not all(torch.isfinite(v).all() for v in network.state_dict().values()):
+        raise InputError("not a usable policy (NaN or infinite weights)", source=str(path))
     network.eval()
     return algo, env_config, greedy_act(network), int(obs_dim)
 

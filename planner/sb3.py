@@ -25,6 +25,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,8 @@ from maps.errors import InputError
 #: Largest ``data`` and ``policy.pth`` entries read (a 3 x 64 MLP's state dict is about 60 kB).
 MAX_DATA_BYTES = 20_000_000
 MAX_POLICY_BYTES = 200_000_000
+#: Largest weight matrix of one layer read.
+MAX_LAYER_WEIGHTS = 10_000_000
 FAMILIES = {"stable_baselines3.dqn.policies": "dqn", "stable_baselines3.common.policies": "actor-critic"}
 
 
@@ -44,8 +47,11 @@ def is_sb3_zip(path: str | Path) -> bool:
     path = Path(path)
     if not path.is_file() or not zipfile.is_zipfile(path):
         return False
-    with zipfile.ZipFile(path) as archive:
-        names = set(archive.namelist())
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = set(archive.namelist())
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return True  # a zip archive it is, and a broken one: load_sb3_policy says why
     return {"data", "policy.pth"} <= names
 
 
@@ -57,11 +63,22 @@ def _entry(archive: zipfile.ZipFile, name: str, limit: int, source: str) -> byte
     if info.file_size > limit:
         raise InputError(f"the {name!r} entry holds {info.file_size} bytes, more than the {limit} read",
                          source=source)
-    with archive.open(info) as handle:
-        data = handle.read(limit + 1)
+    try:
+        with archive.open(info) as handle:
+            data = handle.read(limit + 1)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
+        raise InputError(f"the {name!r} entry is damaged ({type(exc).__name__}: {str(exc)[:120]})",
+                         source=source) from None
     if len(data) > limit:
         raise InputError(f"the {name!r} entry is larger than the {limit} bytes read", source=source)
     return data
+
+
+def _dense(value) -> bool:
+    """Whether ``value`` is a tensor of real numbers with storage: not sparse, not on the meta
+    device (shapes without data), not complex or integer."""
+    return (isinstance(value, torch.Tensor) and value.layout == torch.strided and not value.is_meta
+            and value.device.type == "cpu" and value.dtype.is_floating_point)
 
 
 def _shape_of(space: dict, key: str, source: str) -> list[int]:
@@ -80,9 +97,12 @@ def _linear_stack(state: dict, prefix: str, source: str) -> list[nn.Linear]:
     layers = []
     for i in indices:
         weight, bias = state.get(f"{prefix}{i}.weight"), state.get(f"{prefix}{i}.bias")
-        if not (isinstance(weight, torch.Tensor) and isinstance(bias, torch.Tensor) and weight.ndim == 2
-                and bias.shape == (weight.shape[0],)):
-            raise InputError(f"policy.pth: layer {prefix}{i} is not a linear layer", source=source)
+        if not (_dense(weight) and _dense(bias) and weight.ndim == 2 and bias.shape == (weight.shape[0],)
+                and weight.numel() <= MAX_LAYER_WEIGHTS):
+            raise InputError(f"policy.pth: layer {prefix}{i} is not a linear layer of dense real weights (at most "
+                             f"{MAX_LAYER_WEIGHTS:,})", source=source)
+        if not (torch.isfinite(weight).all() and torch.isfinite(bias).all()):
+            raise InputError(f"policy.pth: layer {prefix}{i} holds NaN or infinite weights", source=source)
         layer = nn.Linear(weight.shape[1], weight.shape[0])
         with torch.no_grad():
             layer.weight.copy_(weight.float())
@@ -112,10 +132,13 @@ def load_sb3_policy(path: str | Path):
     from .learning import masked
 
     source = str(path)
+    from maps.fileio import require_file
+
+    require_file(path)
     try:
         archive = zipfile.ZipFile(path)
-    except (OSError, zipfile.BadZipFile) as exc:
-        raise InputError(f"not a zip archive ({exc})", source=source) from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise InputError(f"not a readable zip archive ({exc})", source=source) from None
     with archive:
         try:
             data = json.loads(_entry(archive, "data", MAX_DATA_BYTES, source).decode("utf-8"))

@@ -150,6 +150,8 @@ def format_table_3d(plans: dict) -> str:
 def what_planning_buys(plans: dict, baseline: str, best: str) -> str:
     """One sentence, from the numbers: what the 3D optimum buys over the baseline route."""
     b, o = plans[baseline].metrics, plans[best].metrics
+    if not b["num_moves"]:
+        return "A and B are the same cell of this grid: there is no flight to plan."
     saving = 100.0 * (1.0 - o["cost"] / b["cost"])
     return (f"Choosing altitude and turns ({best}) instead of flying the {baseline} route cuts the cost by "
             f"{saving:.0f} % ({b['cost']:.0f} s to {o['cost']:.0f} s): outage falls from "

@@ -232,13 +232,28 @@ class _Crafted:
         return os.system, (f"touch {self.marker}",)
 
 
-@pytest.mark.parametrize("payload", ["crafted", "garbage", "truncated", "wrong_fields"])
+def _policy_payload(channels, **weights):
+    """What sinroute's policy.pt holds, for a 2-input MLP, with some weights replaced."""
+    from dataclasses import asdict
+
+    from planner.learning import RUN_FORMAT, EnvConfig, mlp
+
+    state = {**mlp(2, 4, (16,)).state_dict(), **weights}
+    return {"run_format": RUN_FORMAT, "algo": "ddqn", "env": asdict(EnvConfig(channel_map=str(channels))),
+            "obs_dim": 2, "num_actions": 4, "hidden": [16], "fourier": 0, "state_dict": state}
+
+
+@pytest.mark.parametrize("payload", ["crafted", "garbage", "truncated", "wrong_fields", "sparse", "meta", "nan"])
 def test_policies_are_loaded_without_running_code(tmp_path, capsys, maps, payload):
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     marker = tmp_path / "pwned"
     policy = run_dir / "policy.pt"
-    if payload == "crafted":
+    if payload in ("sparse", "meta", "nan"):
+        weight = {"sparse": torch.eye(16, 2).to_sparse(), "meta": torch.empty(16, 2, device="meta"),
+                  "nan": torch.full((16, 2), float("nan"))}[payload]
+        torch.save(_policy_payload(maps["good"], **{"0.weight": weight}), policy)
+    elif payload == "crafted":
         torch.save({"run_format": 2, "algo": "ac", "state_dict": _Crafted(marker)}, policy)
     elif payload == "garbage":
         policy.write_bytes(np.random.default_rng(0).bytes(2000))

@@ -100,3 +100,32 @@ def test_models_that_would_need_unpickling_are_refused_in_one_line(tmp_path, gri
         err = capsys.readouterr().err
         assert code == 2 and name in err and len(err.strip().splitlines()) == 1, (name, err)
         assert not (tmp_path / "p.json").exists()
+
+
+def test_damaged_models_are_refused_in_one_line(tmp_path, grid_map, capsys):
+    """A broken central directory, sparse, meta, integer or NaN weights: one line, exit 2."""
+    import torch
+
+    _model("dqn", grid_map, tmp_path / "m.zip")
+    state = torch.load(__import__("io").BytesIO(zipfile.ZipFile(tmp_path / "m.zip").read("policy.pth")),
+                       weights_only=True)
+    first = "q_net.q_net.0.weight"
+    cases = {
+        "sparse.zip": {"policy.pth": _saved({**state, first: state[first].to_sparse()})},
+        "meta.zip": {"policy.pth": _saved({**state, first: torch.empty(state[first].shape, device="meta")})},
+        "integer.zip": {"policy.pth": _saved({**state, first: state[first].to(torch.int64)})},
+        "nan.zip": {"policy.pth": _saved({**state, first: state[first] * float("nan")})},
+    }
+    for name, entries in cases.items():
+        _rewrite(tmp_path / "m.zip", tmp_path / name, **entries)
+    raw = (tmp_path / "m.zip").read_bytes()
+    directory = raw.rfind(b"PK\x01\x02")  # the central directory's last entry, its signature broken
+    (tmp_path / "directory.zip").write_bytes(raw[:directory] + b"PK\x01\x09" + raw[directory + 4:])
+    (tmp_path / "truncated.zip").write_bytes(raw[: len(raw) // 2] + raw[-22:])
+    for name in [*cases, "directory.zip", "truncated.zip"]:
+        capsys.readouterr()
+        code = main(["plan", str(grid_map), "--method", "policy", "--policy", str(tmp_path / name),
+                     "--json", str(tmp_path / "p.json")])
+        err = capsys.readouterr().err
+        assert code == 2 and name in err and len(err.strip().splitlines()) == 1, (name, err)
+        assert "Traceback" not in err and not (tmp_path / "p.json").exists()
