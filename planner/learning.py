@@ -516,7 +516,10 @@ class VectorAgent:
             # settings left to the map (None) are decided here and recorded in the run's config
             if channel_map is None:
                 channel_map = ChannelMap.load(config.env.channel_map)
-            config = replace(config, env=encoded_env(config.env, config.fourier).resolved(channel_map))
+            env_config = encoded_env(config.env, config.fourier).resolved(channel_map)
+            if env_config.trained_map is None:  # every run records the map it trains on (check_trained_map)
+                env_config = replace(env_config, trained_map=map_record(channel_map))
+            config = replace(config, env=env_config)
             # the run's exploring starts and reward scale are options of its env, as an SB3 user sets them
             # (exploring starts left to the map are set on the env once decided)
             env = config.env.make(channel_map, exploring_starts=config.exploring_starts or 0.0,

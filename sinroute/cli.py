@@ -489,7 +489,7 @@ def _check_training_cells(graph, start, goal) -> None:
 
 def cmd_train(args) -> int:
     from planner import ac, ddqn
-    from planner.learning import EnvConfig, check_trained_map, map_record, read_run_config
+    from planner.learning import EnvConfig, check_trained_map, read_run_config
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
@@ -528,7 +528,6 @@ def cmd_train(args) -> int:
                              "--preset paper", key="--critic")
         module, config_cls = modules[algo]
         env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
-                        trained_map=map_record(channel_map),
                         reward=args.reward or "cost", goal_bonus=args.goal_bonus or 0.0,
                         weights=graph.weights.to_dict())
         seed = args.seed or 0
