@@ -52,9 +52,12 @@ def _error_line(exc: BaseException) -> str:
 
 def run_task(function: Callable, args: tuple, kwargs: dict) -> TaskResult:
     """Call ``function(*args, **kwargs)`` and time it; exceptions become the result's error."""
+    from .fileio import outside_transaction
+
     started = time.perf_counter()
     try:
-        value, ok, error = function(*args, **kwargs), True, None
+        with outside_transaction():  # in this process or a worker, a task's files land as it writes them
+            value, ok, error = function(*args, **kwargs), True, None
     except Exception as exc:  # noqa: BLE001 - a task's failure is data: recorded, the batch goes on
         value, ok, error = None, False, _error_line(exc)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -158,6 +158,19 @@ def output_transaction() -> Iterator[_Transaction]:
         raise
 
 
+@contextlib.contextmanager
+def outside_transaction() -> Iterator[None]:
+    """Writes inside the block land at once, even within an :func:`output_transaction`: a task
+    of a batch run in this process (the serial executor) writes its own files as it would in a
+    worker process of its own."""
+    saved = _TRANSACTIONS[:]
+    _TRANSACTIONS.clear()
+    try:
+        yield
+    finally:
+        _TRANSACTIONS[:] = saved
+
+
 def _make_dirs(folder: Path, shown: str, *, keep: bool = False) -> None:
     """``folder`` and its missing parents; the topmost one made is recorded for a rollback
     unless ``keep``."""
@@ -387,6 +400,11 @@ def prepare_output_dir(path: str | os.PathLike, *, what: str = "output folder", 
     if folder.exists() and not folder.is_dir():
         raise InputError(f"is a file; the {what} must be a folder", source=shown)
     _check_not_input(folder, shown)
+    resolved = folder.resolve()
+    for protected in _POLICY.protected_files:
+        if resolved in protected.parents:
+            raise InputError(f"holds {protected}, an input of this command; sinroute never writes an output folder "
+                             f"around its inputs (choose another folder)", source=shown)
     if folder.is_dir():
         marker = folder / FOLDER_MARKER
         entries = [e for e in os.listdir(folder) if TMP_MARK not in e and e != LOCK_NAME]

@@ -29,7 +29,8 @@ class SourceOptions:
     material: str = DEFAULT_MATERIAL
 
 
-def _kind(source: str) -> str:
+def source_kind(source: str) -> str:
+    """The kind of a city source, by its prefix or suffix: sionna, osm, geojson, insite, mesh."""
     name = source.lower()
     if name.startswith(SIONNA_PREFIX):
         return "sionna"
@@ -57,7 +58,7 @@ def city_from_sources(sources: list[str], options: SourceOptions | None = None) 
     get_material(options.material, source="--default-material")
     if not sources:
         raise InputError("give at least one --from FILE")
-    kinds = {_kind(s) for s in sources}
+    kinds = {source_kind(s) for s in sources}
     if len(sources) > 1 and kinds != {"insite"}:
         raise InputError("several --from files can only be InSite .city/.ter files of one project",
                          source=",".join(sources))

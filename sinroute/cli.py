@@ -163,14 +163,14 @@ def cmd_city(args) -> int:
     out = _out_suffix(args.out, CITY_SUFFIXES, "--out", stdout=True)
     if args.sources:
         from maps.geo import Window, check_crs
-        from maps.sources import SourceOptions, _kind, city_from_sources
+        from maps.sources import SourceOptions, source_kind, city_from_sources
 
         _refuse(args, ("preset", "seed"), "--preset and --seed make a procedural city; with --from they do nothing")
         if args.size_m is not None and args.center is None:
             raise InputError("only with --center (the window's centre)", key="--size-m")
         if args.bbox and args.center:
             raise InputError("give --bbox or --center with --size-m, not both", key="--bbox")
-        kinds = {_kind(s) for s in args.sources}
+        kinds = {source_kind(s) for s in args.sources}
         footprint_sources = kinds <= {"osm", "geojson"}
         if not footprint_sources:
             _refuse(args, ("bbox", "center", "size_m", "default_height_m", "origin"),
@@ -694,7 +694,8 @@ def cmd_sweep(args) -> int:
     with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
         rows, failed = run_sweep(args.sweep, args.out, executor)
     _emit({"out": str(args.out), "tasks": len(rows), "failed": failed,
-           "resumed": sum(r["status"] == "ok (resumed)" for r in rows), "index": str(Path(args.out) / "index.csv")})
+           "resumed": sum(r["status"] == "ok (resumed)" for r in rows),
+           "run_again": sum(r["status"] == "ok (run again)" for r in rows), "index": str(Path(args.out) / "index.csv")})
     if failed:
         first = next(r for r in rows if r["status"] == "failed")
         print(f"sinroute: {failed} of {len(rows)} tasks failed (see index.csv); the first, {first['task']}: "

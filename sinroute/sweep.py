@@ -30,11 +30,16 @@ import csv
 import hashlib
 import io
 import json
+import shutil
+import sys
 import tomllib
 from pathlib import Path
 
-from maps.errors import InputError
-from maps.fileio import json_text, prepare_output_dir, read_bytes, write_text_atomic
+from maps.errors import InputError, SinrouteError, is_finite_number, short_repr
+from maps.fileio import (LOCK_NAME, TMP_MARK, json_text, prepare_output_dir, protect_inputs, read_bytes,
+                         require_file, write_text_atomic)
+from maps.sionna import SIONNA_PREFIX, sionna_scene_path
+from maps.sources import source_kind
 from planner.runs import DEFAULTS_REVISION
 
 from . import __version__
@@ -68,6 +73,7 @@ def read_sweep(path: str | Path) -> dict:
     """The sweep file, checked: every table and key known, every axis non-empty, every value of
     its kind; relative file names resolved against the sweep file's folder."""
     from raytrace.scenario import load_scenario
+    from raytrace.tracer import check_trace_fits
 
     source = str(path)
     try:
@@ -89,6 +95,9 @@ def read_sweep(path: str | Path) -> dict:
             extra = sorted(set(entry) - keys)
             if extra:
                 _fail(f"unknown key; allowed: {', '.join(sorted(keys))}", source, f"{where}.{extra[0]}")
+    name = (data.get("sweep") or {}).get("name", Path(path).stem)
+    if not (isinstance(name, str) and 0 < len(name) <= 200 and name.isprintable()):
+        _fail(f"must be a printable name of up to 200 characters, got {short_repr(name)}", source, "sweep.name")
     cities = data.get("city")
     if not isinstance(cities, list) or not cities:
         _fail("at least one [[city]] table is needed", source, "city")
@@ -102,23 +111,40 @@ def read_sweep(path: str | Path) -> dict:
 
             if entry["preset"] not in PRESETS:
                 _fail(f"unknown preset; known: {', '.join(sorted(PRESETS))}", source, f"{where}.preset")
-            seeds = _list(entry.get("seeds", [0]), source, f"{where}.seeds", int)
-            if any(not 0 <= s < 2 ** 32 for s in seeds) or len(set(seeds)) != len(seeds):
-                _fail("seeds must be distinct integers from 0 to 2**32 - 1", source, f"{where}.seeds")
+            for key in ("center_lonlat", "size_m"):
+                if key in entry:
+                    _fail("a window cuts an OSM or GeoJSON source; a procedural city has none", source,
+                          f"{where}.{key}")
+            seeds = _seeds(entry.get("seeds", [0]), source, f"{where}.seeds")
             city_entries += [{"preset": entry["preset"], "seed": s} for s in seeds]
         else:
             if "seeds" in entry:
                 _fail("seeds pick procedural cities; a source is one city", source, f"{where}.seeds")
             text = entry["source"]
-            if not isinstance(text, str) or not text:
-                _fail("must be a file name or sionna:NAME", source, f"{where}.source")
-            resolved = text if text.startswith("sionna:") else str((base / text).resolve())
+            if not isinstance(text, str) or not text.strip():
+                _fail(f"must be a file name or sionna:NAME, got {short_repr(text)}", source, f"{where}.source")
+            resolved = text if text.startswith(SIONNA_PREFIX) else str((base / text).resolve())
+            try:  # the file is there, and a regular one, before anything runs
+                if text.startswith(SIONNA_PREFIX):
+                    sionna_scene_path(text[len(SIONNA_PREFIX):])
+                else:
+                    require_file(resolved, label=text)
+            except InputError as exc:
+                raise InputError(str(exc), source=source, key=f"{where}.source") from None
             city = {"source": resolved}
             if "center_lonlat" in entry or "size_m" in entry:
-                center = _list(entry.get("center_lonlat"), source, f"{where}.center_lonlat", (int, float))
+                if source_kind(resolved) not in ("osm", "geojson"):
+                    _fail(f"a window cuts an OSM or GeoJSON source; {text} is not one", source,
+                          f"{where}.center_lonlat")
+                center = entry.get("center_lonlat")
                 size = entry.get("size_m")
-                if len(center) != 2 or not isinstance(size, (int, float)) or not 0 < size <= 1e6:
-                    _fail("center_lonlat = [lon, lat] and size_m (0 to 1e6 m) go together", source, f"{where}.size_m")
+                if not (isinstance(center, list) and len(center) == 2 and all(is_finite_number(v) for v in center)
+                        and -180 <= center[0] <= 180 and -80 <= center[1] <= 84):
+                    _fail(f"must be [lon, lat] in degrees, lon -180..180 and lat -80..84 (the UTM range), got "
+                          f"{short_repr(center)}", source, f"{where}.center_lonlat")
+                if not (is_finite_number(size) and 0 < size <= 1e6):
+                    _fail(f"must be a window side in metres above 0 and at most 1e6, given with center_lonlat, "
+                          f"got {short_repr(size)}", source, f"{where}.size_m")
                 city.update(center_lonlat=[float(v) for v in center], size_m=float(size))
             city_entries.append(city)
     scenario_file = (data.get("scenario") or {}).get("file")
@@ -128,7 +154,7 @@ def read_sweep(path: str | Path) -> dict:
         scenario_file = str((base / scenario_file).resolve())
         load_scenario(scenario_file)  # checked now, before anything runs
     variants = data.get("variant") or [{"name": "base"}]
-    names = []
+    names, variant_scenarios = [], []
     for k, variant in enumerate(variants):
         where = f"variant[{k}]"
         name = variant.get("name")
@@ -137,7 +163,13 @@ def read_sweep(path: str | Path) -> dict:
         names.append(name)
         if variant.get("antenna", "isotropic") not in ("isotropic", "sectors"):
             _fail("must be 'isotropic' or 'sectors'", source, f"{where}.antenna")
-        _variant_scenario(variant, scenario_file, source, where)  # every value checked before anything runs
+        # every value checked before anything runs, with what 'trace' checks
+        variant_scenarios.append(_variant_scenario(variant, scenario_file, source, where))
+        try:
+            variant_scenarios[-1].check_supported()
+            check_trace_fits(variant_scenarios[-1])
+        except SinrouteError as exc:
+            raise InputError(" ".join(str(exc).split()), source=source, key=where) from None
     if len(set(names)) != len(names):
         _fail("variant names must be distinct", source, "variant.name")
     plans = data.get("plans") or {}
@@ -147,19 +179,36 @@ def read_sweep(path: str | Path) -> dict:
     for name in planners:
         if name not in PLANNERS:
             _fail(f"unknown planner {name!r}; known: {', '.join(PLANNERS)}", source, "plans.planners")
+    if len(set(planners)) != len(planners):
+        _fail(f"the planners must be distinct, got {planners!r}", source, "plans.planners")
     pairs = plans.get("pairs")
     if pairs is not None:
         _list(pairs, source, "plans.pairs", list)
-        for pair in pairs:
+        for k, pair in enumerate(pairs):
             if not (len(pair) == 2 and all(isinstance(c, list) and len(c) in (2, 3) and all(
                     isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in c) for c in pair)):
-                _fail(f"each pair is [[sx, sy], [gx, gy]] (or with iz), got {pair!r}", source, "plans.pairs")
+                _fail(f"pair {k}: each pair is [[sx, sy], [gx, gy]] (or with iz), got {short_repr(pair)}", source,
+                      "plans.pairs")
+            for scenario, variant in zip(variant_scenarios, variants):
+                grid = scenario.grid
+                top = (grid.nx, grid.ny, grid.nz)
+                for cell in pair:
+                    if len(cell) == 3 and grid.nz == 1 and cell[2] != 0:
+                        _fail(f"pair {k}: {cell} has a layer, and variant {variant['name']!r} flies one altitude",
+                              source, "plans.pairs")
+                    if any(v >= t for v, t in zip(cell, top)):
+                        _fail(f"pair {k}: cell {cell} is outside the {' x '.join(map(str, top[:len(cell)]))} grid "
+                              f"of variant {variant['name']!r}", source, "plans.pairs")
+                if pair[0] == pair[1]:
+                    _fail(f"pair {k}: the start and the goal are the same cell", source, "plans.pairs")
     train = data.get("train")
     if train is not None:
         algos = _list(train.get("algos", ["ac"]), source, "train.algos", str)
         if any(a not in ("ac", "ddqn") for a in algos):
             _fail("algos are 'ac' and 'ddqn'", source, "train.algos")
-        seeds = _list(train.get("seeds", [0]), source, "train.seeds", int)
+        if len(set(algos)) != len(algos):
+            _fail(f"the algos must be distinct, got {algos!r}", source, "train.algos")
+        seeds = _seeds(train.get("seeds", [0]), source, "train.seeds")
         episodes = train.get("episodes")
         if episodes is not None and not (isinstance(episodes, int) and not isinstance(episodes, bool)
                                          and 1 <= episodes <= 10_000_000):
@@ -173,13 +222,44 @@ def read_sweep(path: str | Path) -> dict:
         compare = {"real": str((base / real).resolve())}
         from raytrace.channelmap import ChannelMap
 
-        ChannelMap.load(compare["real"])
+        try:
+            real_map = ChannelMap.load(compare["real"])
+        except InputError as exc:
+            raise InputError(str(exc), source=source, key="compare.real") from None
+        for scenario, variant in zip(variant_scenarios, variants):
+            why = _shares_cells(real_map, scenario.grid)
+            if why:
+                _fail(f"{real}: {why} with variant {variant['name']!r}'s grid; its plans could not be flown on it",
+                      source, "compare.real")
     count = len(city_entries) * len(variants) * (1 + (len(train["algos"]) * len(train["seeds"]) if train else 0))
     if count > MAX_TASKS:
         _fail(f"the sweep has {count} tasks; at most {MAX_TASKS}", source, "sweep")
-    return {"name": (data.get("sweep") or {}).get("name", Path(path).stem), "cities": city_entries,
+    return {"name": name, "cities": city_entries,
             "scenario_file": scenario_file, "variants": variants,
             "plans": {"planners": planners, "pairs": pairs}, "train": train, "compare": compare}
+
+
+def _seeds(value, source: str, key: str) -> list[int]:
+    seeds = _list(value, source, key, int)
+    if any(not 0 <= s < 2 ** 32 for s in seeds) or len(set(seeds)) != len(seeds):
+        _fail(f"seeds must be distinct integers from 0 to 2**32 - 1, got {short_repr(seeds)}", source, key)
+    return seeds
+
+
+def _shares_cells(real, grid) -> str | None:
+    """Why the map ``real`` shares no cell with the scenario's ``grid`` (None when it does): its
+    cells must have the grid's size and centres on the grid's within 1 % of a cell."""
+    import numpy as np
+
+    if not real.is_grid:
+        return "it holds receiver points, not a grid"
+    if real.nx > 1 or real.ny > 1:
+        if not np.isclose(real.cell_m, grid.cell_m, rtol=1e-3):
+            return f"its cells are {real.cell_m:g} m, not {grid.cell_m:g} m"
+    tolerance = 0.01 * grid.cell_m
+    common = [np.any(np.abs(np.subtract.outer(axis, own)) <= tolerance) for axis, own in
+              ((real.x_m, grid.x_m), (real.y_m, grid.y_m))]
+    return None if all(common) else "it shares no cell"
 
 
 def _variant_scenario(variant: dict, scenario_file: str | None, source: str, where: str):
@@ -247,16 +327,47 @@ def plan_tasks(sweep: dict, source: str) -> tuple[list[dict], list[dict]]:
     return maps, trainings
 
 
-def _finished(folder: Path, digest: str) -> dict | None:
-    """The recorded result of a task that finished with this content, else None."""
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _outputs_of(folder: Path) -> dict[str, str]:
+    """``{path relative to the task folder: SHA-256}`` of every file a task wrote (not its
+    ``task.json``, written after, nor temporaries)."""
+    return {str(p.relative_to(folder)): _file_sha256(p) for p in sorted(folder.rglob("*"))
+            if p.is_file() and not p.is_symlink() and p.name != "task.json" and TMP_MARK not in p.name
+            and p.name != LOCK_NAME}
+
+
+def _finished(folder: Path, digest: str) -> tuple[dict | None, str | None]:
+    """(the record of a task that finished with this content and whose outputs are all there as
+    it wrote them, None) or (None, why it must run again); (None, None) for a task never finished."""
     record = folder / "task.json"
-    if not record.is_file():
-        return None
+    if not record.exists():
+        return None, None
     try:
-        data = json.loads(record.read_text())
-    except (OSError, ValueError):
-        return None
-    return data if data.get("status") == "ok" and data.get("digest") == digest else None
+        data = json.loads(read_bytes(record, max_bytes=64 * 2 ** 20).decode("utf-8"))
+    except (InputError, UnicodeDecodeError, ValueError, RecursionError):
+        return None, "its task.json is not valid JSON"
+    if not isinstance(data, dict) or not isinstance(data.get("metrics"), dict) or not isinstance(
+            data.get("outputs"), dict) or not all(isinstance(k, str) and isinstance(v, str)
+                                                  for k, v in data["outputs"].items()):
+        return None, "its task.json is not a record sinroute wrote (status, digest, metrics, outputs)"
+    if data.get("status") != "ok" or data.get("digest") != digest:
+        return None, "it was run with other settings" if data.get("digest") != digest else "it did not finish"
+    for name, sha in data["outputs"].items():
+        path = folder / name
+        if folder.resolve() not in path.resolve().parents:
+            return None, f"its task.json names a file outside its folder ({name!r})"
+        if not path.is_file():
+            return None, f"{name} is missing"
+        if _file_sha256(path) != sha:
+            return None, f"{name} is not the file the task wrote (its content changed)"
+    return data, None
 
 
 def run_map_task(spec: dict, folder: str) -> dict:
@@ -330,7 +441,9 @@ def _task_call(kind: str, spec: dict, folder: str, channels: str | None = None) 
     write_text_atomic(folder_path / "spec.json", json_text(spec) + "\n", immediate=True)
     metrics = run_map_task(spec, folder) if kind == "map" else run_train_task(spec, folder, channels)
     write_text_atomic(folder_path / "task.json", json_text({"status": "ok", "digest": spec["digest"],
-                                                              "metrics": metrics}) + "\n", immediate=True)
+                                                              "metrics": metrics,
+                                                              "outputs": _outputs_of(folder_path)}) + "\n",
+                      immediate=True)
     return metrics
 
 
@@ -343,15 +456,23 @@ def run_sweep(path: str | Path, out: str | Path, executor) -> tuple[list[dict], 
     source = str(path)
     sweep = read_sweep(path)
     map_specs, train_specs = plan_tasks(sweep, source)
+    # the sweep's own inputs are never written over, nor is a folder that holds one an output
+    protect_inputs(files=[sweep["scenario_file"], (sweep["compare"] or {}).get("real"),
+                          *[c["source"] for c in sweep["cities"] if "source" in c and
+                            not c["source"].startswith(SIONNA_PREFIX)]])
     out = prepare_output_dir(out, what="sweep folder", keep=True)
     tasks_dir = prepare_output_dir(out / "tasks", what="sweep folder", keep=True)
-    rows = {}
+    rows, rerun = {}, set()
 
     def run_stage(specs: list[dict], kind: str, channels_of=None):
         todo = []
         for spec in specs:
             folder = tasks_dir / spec["task"]
-            done = _finished(folder, spec["digest"])
+            done, damaged = _finished(folder, spec["digest"])
+            if damaged is not None:
+                print(f"sinroute: note: task {spec['task']}: {damaged}; running it again", file=sys.stderr)
+                shutil.rmtree(folder)  # a task's folder holds what it wrote, nothing else
+                rerun.add(spec["task"])
             if done is not None:  # the seconds and memory of the run that did it
                 cost = [v if isinstance(v, (int, float)) and not isinstance(v, bool) else 0.0
                         for v in (done.get("seconds", 0.0), done.get("peak_mb", 0.0))]
@@ -371,8 +492,8 @@ def run_sweep(path: str | Path, out: str | Path, executor) -> tuple[list[dict], 
                 done = json.loads(record.read_text())
                 write_text_atomic(record, json_text({**done, "seconds": round(result.seconds, 3),
                                                      "peak_mb": round(result.peak_mb, 1)}) + "\n")
-            rows[spec["task"]] = _row(spec, "ok" if result.ok else "failed", result.value or {}, result.seconds,
-                                      result.peak_mb, result.error)
+            status = ("ok (run again)" if spec["task"] in rerun else "ok") if result.ok else "failed"
+            rows[spec["task"]] = _row(spec, status, result.value or {}, result.seconds, result.peak_mb, result.error)
 
     run_stage(map_specs, "map")
     map_ok = {spec["task"]: str(tasks_dir / spec["task"] / "channels.npz") for spec in map_specs

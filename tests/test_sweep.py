@@ -5,9 +5,12 @@ import csv
 import json
 import os
 import shutil
+from pathlib import Path
 
 import cloudpickle
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from maps.errors import InputError
 from maps.executor import Executor
@@ -105,8 +108,36 @@ def test_a_failing_task_is_recorded_and_the_others_complete(tmp_path, sweep_file
     ('[[city]]\npreset = "pisa-like"\n[plans]\nplanners = ["fastest"]\n', "unknown planner 'fastest'"),
     ('[[city]]\npreset = "pisa-like"\n[train]\nalgos = ["ppo"]\n', "train.algos"),
     ('[[city]]\npreset = "pisa-like"\n[jobs]\n', "jobs: unknown table"),
+    ('[sweep]\nname = {a = 1}\n[[city]]\npreset = "pisa-like"\n', "sweep.name: must be a printable name"),
+    ('[[city]]\npreset = "pisa-like"\nseeds = [-1]\n', "city[0].seeds: seeds must be distinct integers"),
+    ('[[city]]\npreset = "pisa-like"\nseeds = [1, 1]\n', "city[0].seeds: seeds must be distinct"),
+    ('[[city]]\npreset = "pisa-like"\n[train]\nseeds = [1099511627776]\n', "train.seeds: seeds must be distinct"),
+    ('[[city]]\npreset = "pisa-like"\n[train]\nseeds = [-3]\n', "train.seeds: seeds must be distinct"),
+    ('[[city]]\npreset = "pisa-like"\n[train]\nseeds = [2, 2]\n', "train.seeds: seeds must be distinct"),
+    ('[[city]]\npreset = "pisa-like"\n[train]\nalgos = ["ac", "ac"]\n', "train.algos: the algos must be distinct"),
+    ('[[city]]\npreset = "pisa-like"\n[plans]\npairs = [[[0, 0], [20, 3]]]\n',
+     "plans.pairs: pair 0: cell [20, 3] is outside the 20 x 20 grid of variant 'base'"),
+    ('[[city]]\npreset = "pisa-like"\n[plans]\npairs = [[[0, 0, 1], [2, 3]]]\n', "flies one altitude"),
+    ('[[city]]\npreset = "pisa-like"\n[plans]\npairs = [[[2, 3], [2, 3]]]\n', "the start and the goal are the same"),
+    ('[[city]]\npreset = "pisa-like"\ncenter_lonlat = [10.4, 43.7]\nsize_m = 500\n',
+     "city[0].center_lonlat: a window cuts an OSM or GeoJSON source; a procedural city has none"),
+    ('[[city]]\nsource = "nowhere.osm"\n', "city[0].source: nowhere.osm: no such file"),
+    ('[[city]]\nsource = "city.glb"\ncenter_lonlat = [10.4, 43.7]\nsize_m = 500\n',
+     "city[0].center_lonlat: a window cuts an OSM or GeoJSON source; city.glb is not one"),
+    ('[[city]]\nsource = "city.osm"\ncenter_lonlat = [nan, 43.7]\nsize_m = 500\n', "city[0].center_lonlat: must be [lon, lat]"),
+    ('[[city]]\nsource = "city.osm"\ncenter_lonlat = [10.4, 100]\nsize_m = 500\n', "lat -80..84"),
+    ('[[city]]\nsource = "city.osm"\ncenter_lonlat = [10.4, 43.7]\nsize_m = inf\n', "city[0].size_m: must be a window side"),
+    ('[[city]]\npreset = "pisa-like"\n[[variant]]\nname = "big"\naltitudes_m = [' + ", ".join(str(30 + a) for a in range(64))
+     + ']\n[scenario]\nfile = "huge.toml"\n', "variant[0]: scenario: this trace would need about"),
+    ('[[city]]\npreset = "pisa-like"\n[compare]\nreal = "far.npz"\n', "compare.real: far.npz: it shares no cell"),
 ])
 def test_bad_sweeps_are_refused_before_anything_runs(tmp_path, capsys, text, needle):
+    from tests.conftest import make_channel_map
+
+    (tmp_path / "city.glb").write_bytes(b"glTF")
+    (tmp_path / "city.osm").write_text("<osm/>")
+    (tmp_path / "huge.toml").write_text('[grid]\nnx = 4096\nny = 4096\n[[tx]]\nname = "a"\nx_m = 10.0\ny_m = 20.0\n')
+    make_channel_map(__import__("numpy").full((1, 3, 3), -70.0), x_m=[5e4, 5.005e4, 5.01e4]).save(tmp_path / "far.npz")
     path = tmp_path / "bad.toml"
     path.write_text(text)
     assert main(["sweep", str(path), "--out", str(tmp_path / "out"), "--serial"]) == 2
@@ -222,3 +253,122 @@ def test_a_pool_of_processes_gives_the_serial_results_and_a_dead_worker_fails_it
     assert not dead[0].ok and "died" in dead[0].error and "\n" not in dead[0].error
     with pytest.raises(InputError, match="joins no cluster"):
         Executor("processes", address="127.0.0.1:6379")
+
+
+FLAT_SWEEP = """
+[[city]]
+preset = "pisa-like"
+
+[[variant]]
+name = "low"
+altitude_m = 60.0
+
+[[variant]]
+name = "high"
+altitude_m = 150.0
+
+[scenario]
+file = "small.toml"
+
+[plans]
+planners = ["optimal", "shortest"]
+pairs = [[[0, 4], [5, 0]]]
+
+[train]
+algos = ["ddqn"]
+episodes = 5
+"""
+
+
+@pytest.fixture(scope="module")
+def fresh_sweep(tmp_path_factory):
+    """A finished sweep of two maps and their trainings, to damage and resume."""
+    folder = tmp_path_factory.mktemp("fresh")
+    (folder / "small.toml").write_text('[grid]\nx0_m = 100.0\ny0_m = 100.0\nnx = 6\nny = 5\ncell_m = 150.0\n'
+                                       '[[tx]]\nname = "a"\nx_m = 170.0\ny_m = 210.0\n'
+                                       '[[tx]]\nname = "b"\nx_m = 810.0\ny_m = 160.0\n')
+    (folder / "sweep.toml").write_text(FLAT_SWEEP)
+    assert main(["sweep", str(folder / "sweep.toml"), "--out", str(folder / "out"), "--serial"]) == 0
+    return folder
+
+
+def _task_files(out):
+    return sorted(p for p in (out / "tasks").rglob("*") if p.is_file() and p.name not in ("task.json", ".sinroute"))
+
+
+def _rows_without_status(folder):
+    return [{k: v for k, v in row.items() if k != "status"} for row in without_timing(index(folder))]
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_a_resumed_sweep_equals_a_fresh_one_after_its_outputs_are_damaged(tmp_path, fresh_sweep, data, capsys):
+    """Delete or truncate any of the tasks' outputs, or break a task.json: the resume says which
+    tasks it runs again, and its index and maps equal the fresh sweep's."""
+    import tempfile
+
+    work = Path(tempfile.mkdtemp(dir=tmp_path)) / "w"
+    shutil.copytree(fresh_sweep, work)
+    out = work / "out"
+    files = [str(p.relative_to(out)) for p in _task_files(out)]
+    damaged = data.draw(st.lists(st.sampled_from(files), min_size=1, max_size=4, unique=True))
+    for name in damaged:
+        path = out / name
+        if data.draw(st.booleans()):
+            path.unlink()
+        else:
+            path.write_bytes(path.read_bytes()[: data.draw(st.integers(0, max(0, path.stat().st_size - 1)))])
+    capsys.readouterr()
+    assert main(["sweep", str(work / "sweep.toml"), "--out", str(out), "--serial"]) == 0
+    summary, err = json.loads(capsys.readouterr().out), capsys.readouterr().err
+    assert summary["run_again"] >= 1 and summary["failed"] == 0
+    assert outputs(out) == outputs(fresh_sweep / "out")
+    assert _rows_without_status(out) == _rows_without_status(fresh_sweep / "out")
+    assert {r["status"] for r in index(out)} <= {"ok (resumed)", "ok (run again)"}
+
+
+@pytest.mark.parametrize("record", ["[1]", '{"status": "ok", "metrics": "x"}', "{not json", ""])
+def test_a_malformed_task_record_runs_the_task_again(tmp_path, fresh_sweep, capsys, record):
+    work = tmp_path / "w"
+    shutil.copytree(fresh_sweep, work)
+    task = sorted((work / "out" / "tasks").glob("map-*"))[0]
+    (task / "task.json").write_text(record)
+    capsys.readouterr()
+    assert main(["sweep", str(work / "sweep.toml"), "--out", str(work / "out"), "--serial"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["run_again"] == 1 and f"task {task.name}: its task.json" in err and "Traceback" not in err
+    assert outputs(work / "out") == outputs(fresh_sweep / "out")
+
+
+def test_an_output_folder_that_holds_an_input_is_refused(tmp_path, fresh_sweep, capsys):
+    """The scenario inside --out, or a [compare] map that an earlier sweep wrote into --out."""
+    work = tmp_path / "w"
+    shutil.copytree(fresh_sweep, work)
+    out = work / "out"
+    shutil.move(work / "small.toml", out / "small.toml")
+    (work / "sweep.toml").write_text(FLAT_SWEEP.replace('file = "small.toml"', 'file = "out/small.toml"'))
+    before = sorted(p.name for p in out.rglob("*"))
+    for text in (FLAT_SWEEP.replace('file = "small.toml"', 'file = "out/small.toml"'),
+                 FLAT_SWEEP.replace('file = "small.toml"', 'file = "out/small.toml"') + "[compare]\nreal = \""
+                 + str(next((out / "tasks").glob("map-*")) / "channels.npz") + '"\n'):
+        (work / "sweep.toml").write_text(text)
+        assert main(["sweep", str(work / "sweep.toml"), "--out", str(out), "--serial"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "an input of this command" in err[0], err
+        assert sorted(p.name for p in out.rglob("*")) == before
+
+
+def test_a_local_ray_that_cannot_start_says_so_in_one_line(tmp_path, fresh_sweep):
+    import resource
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (6_000_000 * 1024, resource.RLIM_INFINITY))
+
+    result = subprocess.run([sys.executable, "-m", "sinroute", "sweep", str(fresh_sweep / "sweep.toml"), "--out",
+                             str(tmp_path / "out")], cwd=ROOT, capture_output=True, text=True, preexec_fn=limit)
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "the local Ray cannot start under this address-space limit" in result.stderr and "--serial" in result.stderr
