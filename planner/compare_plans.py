@@ -118,10 +118,11 @@ def regret(metrics: dict, optimum_cost_s: float) -> float | None:
 
 
 def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: CostWeights | None = None,
-                  policies: list[str] = ()) -> dict:
-    """Per planner and pair: both paths, their overlap and Frechet distance, and the cross regrets."""
+                  policies: list[str] = (), handover=None) -> dict:
+    """Per planner and pair: both paths, their overlap and Frechet distance, and the cross regrets,
+    every path flown under the one ``handover`` model (the paper's best SINR by default)."""
     a, b = align(a, b)
-    graphs = {"A": GridGraph(a, weights), "B": GridGraph(b, weights)}
+    graphs = {"A": GridGraph(a, weights, handover), "B": GridGraph(b, weights, handover)}
     pairs = [(graphs["A"].check_cell(start, "start"), graphs["A"].check_cell(goal, "goal")) for start, goal in pairs]
     for start, goal in pairs:
         graphs["B"].check_cell(start, "start")  # open on both maps
@@ -177,7 +178,8 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
         }
     return {"grid": {"nx": a.nx, "ny": a.ny, "cell_m": a.cell_m,
                      "x_range_m": [float(a.x_m[0]), float(a.x_m[-1])], "y_range_m": [float(a.y_m[0]), float(a.y_m[-1])]},
-            "cost_weights": graphs["A"].weights.to_dict(), "summary": summary, "results": results,
+            "cost_weights": graphs["A"].weights.to_dict(), "handover_model": graphs["A"].handover.to_dict(),
+            "summary": summary, "results": results,
             "aligned": (a, b)}
 
 

@@ -33,19 +33,33 @@ def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndar
     ``graph.edges``), the one of highest summed SINR over its cells."""
     s, g = graph.index(*start), graph.index(*goal)
     u, v = graph.edges if edges is None else edges
-    n = graph.num_cells
-    if s == g:
-        return [graph.cell(s)]
+    try:
+        nodes = least_cost_then_best_score(graph.num_cells, u, v, edge_cost, graph.sinr_for_cost_db, s, np.array([g]))
+    except InputError:
+        raise InputError(f"the goal {tuple(goal)} cannot be reached from the start {tuple(start)} (buildings "
+                         f"close every way)") from None
+    return [graph.cell(i) for i in nodes]
+
+
+def least_cost_then_best_score(num_nodes: int, u: np.ndarray, v: np.ndarray, edge_cost: np.ndarray,
+                               node_score: np.ndarray, start: int, goals: np.ndarray) -> list[int]:
+    """The nodes of a path from ``start`` to one of ``goals`` of least summed ``edge_cost`` (edges
+    ``u`` -> ``v``), and among those of the highest summed ``node_score``: Dijkstra from the start
+    and back from the goals (scipy), then dynamic programming over the edges that lie on some
+    least-cost path. An InputError when no goal can be reached."""
+    goals = np.asarray(goals, dtype=np.int64)
+    if start in goals:
+        return [int(start)]
     if not (np.all(np.isfinite(edge_cost)) and np.all(edge_cost > 0)):
         # CostWeights and ChannelMap bound every input, so this is a bug, not bad input
         raise ValueError("move costs must be finite and positive for Dijkstra")
+    n = num_nodes
     matrix = scipy.sparse.csr_matrix((edge_cost, (u, v)), shape=(n, n))
-    from_start = scipy.sparse.csgraph.dijkstra(matrix, directed=True, indices=s)
-    to_goal = scipy.sparse.csgraph.dijkstra(matrix.T.tocsr(), directed=True, indices=g)
-    least = from_start[g]
+    from_start = scipy.sparse.csgraph.dijkstra(matrix, directed=True, indices=start)
+    to_goal = scipy.sparse.csgraph.dijkstra(matrix.T.tocsr(), directed=True, indices=goals, min_only=True)
+    least = float(np.min(from_start[goals])) if len(goals) else np.inf
     if not np.isfinite(least):
-        raise InputError(f"the goal {tuple(goal)} cannot be reached from the start {tuple(start)} (buildings "
-                         f"close every way)")
+        raise InputError("the goal cannot be reached from the start")
     tolerance = 1e-9 * max(1.0, least)
     on_a_least_path = np.abs(from_start[u] + edge_cost + to_goal[v] - least) <= tolerance
     du, dv = u[on_a_least_path], v[on_a_least_path]
@@ -53,12 +67,14 @@ def _least_cost_then_best_sinr(graph: GridGraph, start, goal, edge_cost: np.ndar
     # Edges in order of their tail's distance from the start: every edge into a node is
     # relaxed before that node's own edges, since costs are positive.
     order = np.lexsort((dv, du, from_start[du]))
-    parent = _best_sinr_parents()(du[order], dv[order], graph.sinr_for_cost_db, s, n)
-    # Walk the parents back; a simple path has at most n cells, so the walk is bounded.
-    path = [g]
+    parent, best = _best_sinr_parents()(du[order], dv[order], np.asarray(node_score, dtype=float), start, n)
+    tied = goals[np.abs(from_start[goals] - least) <= tolerance]
+    end = int(tied[np.argmax(best[tied])])
+    # Walk the parents back; a simple path has at most n nodes, so the walk is bounded.
+    path = [end]
     for _ in range(n):
-        if path[-1] == s:
-            return [graph.cell(i) for i in path[::-1]]
+        if path[-1] == start:
+            return path[::-1]
         if parent[path[-1]] < 0:
             break
         path.append(int(parent[path[-1]]))
@@ -86,7 +102,7 @@ def _best_sinr_parents():
                 if candidate > best[b]:
                     best[b] = candidate
                     parent[b] = a
-            return parent
+            return parent, best
 
         _KERNEL.append(parents)
     return _KERNEL[0]
@@ -96,6 +112,8 @@ def optimal_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int,
     """The path of least total move cost (exact, in 3D on a layered map), ties broken by the
     highest summed SINR."""
     start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
+    if graph.follows_stations:
+        return graph.serving_graph.least_cost_path(start, goal)
     u, v = graph.edges
     return _least_cost_then_best_sinr(graph, start, goal, graph.move_cost_s(u, v))
 
@@ -151,9 +169,18 @@ def fixed_altitude_path(graph: GridGraph, start: tuple, goal: tuple, iz: int | N
     across_start, across_goal = first[-1], (goal[0], goal[1], iz)
     if graph.blocked[graph.index(*across_goal)]:
         raise InputError(f"the goal's column is inside a building at {graph.altitude_m[iz]:g} m", key="goal")
+    last = _vertical(graph, goal[0], goal[1], iz, goal[2], "goal")
+    if graph.follows_stations:  # the same flight in the (cell, serving station) states
+        serving = graph.serving_graph
+        cells_u, cells_v = serving.state_cell[serving.edges["u"]], serving.state_cell[serving.edges["v"]]
+        allowed = {graph.index(*c) for c in first + last}
+        layer_u, layer_v = cells_u // layer, cells_v // layer
+        column = np.isin(cells_u, list(allowed)) & np.isin(cells_v, list(allowed)) & (layer_u != layer_v)
+        mask = ((layer_u == iz) & (layer_v == iz)) | column
+        return serving.least_cost_path(start, goal, edge_mask=mask)
     across = _least_cost_then_best_sinr(graph, across_start, across_goal, graph.move_cost_s(u[same], v[same]),
                                         (u[same], v[same]))
-    return first[:-1] + across + _vertical(graph, goal[0], goal[1], iz, goal[2], "goal")
+    return first[:-1] + across + last
 
 
 def best_altitude_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int, ...]]:

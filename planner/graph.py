@@ -27,7 +27,7 @@ import numpy as np
 from maps.errors import InputError
 from raytrace.channelmap import ChannelMap
 
-from .settings import WEIGHT_RANGES, CostWeights  # noqa: F401 (re-exported)
+from .settings import BEST_SINR, WEIGHT_RANGES, CostWeights, HandoverModel  # noqa: F401 (re-exported)
 
 #: Action order of the grid and of the environment: (dx, dy, dz) of E, W, N, S, up, down. A
 #: single-altitude map uses the first four.
@@ -53,9 +53,13 @@ class GridGraph:
     channel_map : ChannelMap
         Must be a regular grid with equal spacing along x and y.
     weights : CostWeights
+    handover : HandoverModel
+        Which station serves along a flight (default the paper's best SINR of every cell); with
+        ``a3`` the costs of paths and the exact planners use :attr:`serving_graph`.
     """
 
-    def __init__(self, channel_map: ChannelMap, weights: CostWeights | None = None):
+    def __init__(self, channel_map: ChannelMap, weights: CostWeights | None = None,
+                 handover: HandoverModel | None = None):
         if not channel_map.is_grid:
             raise InputError(f"the channel map holds {channel_map.nx} receiver points (a route or scattered points), "
                              "not a grid; the planner needs a grid of cells")
@@ -63,6 +67,9 @@ class GridGraph:
             raise InputError("the planner needs a regular grid with the same spacing along x and y")
         self.channel_map = channel_map
         self.weights = weights or CostWeights()
+        # which station serves along a flight; the cell-level arrays below (serving, move costs)
+        # are the best-SINR model's, which the environment and the learned planners use
+        self.handover = handover or BEST_SINR
         self.nx, self.ny, self.nz = channel_map.nx, channel_map.ny, channel_map.nz
         self.layered = self.nz > 1
         self.num_cells = self.nx * self.ny * self.nz
@@ -234,8 +241,23 @@ class GridGraph:
         steps = np.abs(np.diff(ix)) + np.abs(np.diff(iy)) + np.abs(np.diff(iz))
         return int(np.sum(steps > 1))
 
+    @cached_property
+    def serving_graph(self):
+        """The (cell, serving station) states of a flight under :attr:`handover`
+        (:class:`planner.serving.ServingGraph`)."""
+        from .serving import ServingGraph
+
+        return ServingGraph(self, self.handover)
+
+    @property
+    def follows_stations(self) -> bool:
+        """Whether the serving station depends on the flight, not only on the cell (``a3``)."""
+        return self.handover.kind == "a3"
+
     def path_cost_s(self, path_indices) -> float:
-        """Total cost of a path given as cell indices [s]."""
+        """Total cost of a path given as cell indices [s], under :attr:`handover`."""
+        if self.follows_stations:
+            return self.serving_graph.path_cost_s(path_indices)
         path_indices = np.asarray(path_indices)
         if len(path_indices) < 2:
             return 0.0

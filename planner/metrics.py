@@ -24,12 +24,15 @@ def path_metrics(
     Returns a dict: ``avg_sinr_db`` (mean of the SINR in dB over the visited cells some station
     covers, both ends included; null if none is covered), ``min_sinr_db`` (over the same
     cells), ``uncovered_cells`` (visited cells no station reaches, counted in neither average
-    nor minimum but in the outage and the cost), ``handovers``, ``distance_km`` (along the path,
+    nor minimum but in the outage and the cost), ``handovers`` (changes of the serving station
+    under ``graph.handover``), ``ping_pongs`` (handovers back within ``ping_pong_s``),
+    ``distance_km`` (along the path,
     vertical moves included), ``horizontal_km``, ``climb_m``, ``descent_m``, ``flight_time_s``
     (horizontal moves at ``speed_mps``, vertical ones at ``climb_mps`` / ``descent_mps``),
     ``time_per_altitude_s`` (flight time of the horizontal moves at each altitude above the
     ground [m]; vertical moves under ``"climb"`` and ``"descent"``), ``outage_fraction`` (share
     of visited cells with SINR below ``outage_threshold_db``, uncovered cells included),
+    ``outage_time_s`` (flight time of the moves into such cells [s]), ``handover_model``,
     ``outage_threshold_db``, ``num_moves``, ``closed_cells`` (visited cells that are closed on
     this map: inside a building), ``invalid_moves`` (consecutive cells more than one move
     apart), ``feasible`` (neither: the path can be flown on this map), ``reached`` (feasible and
@@ -40,8 +43,11 @@ def path_metrics(
     closed_cells = int(np.sum(graph.blocked[indices]))
     invalid_moves = graph.invalid_moves(indices)
     feasible = closed_cells == 0 and invalid_moves == 0
-    sinr = graph.sinr_db[indices]
-    serving = graph.serving[indices]
+    flight = graph.serving_graph.replay(indices)  # the serving station along the flight, under graph.handover
+    if graph.follows_stations:
+        sinr, serving = flight["sinr_db"], flight["serving"]
+    else:  # the cell's own, the very arrays the environment and Dijkstra use
+        sinr, serving = graph.sinr_db[indices], graph.serving[indices]
     covered = np.isfinite(sinr)
     u, v = indices[:-1], indices[1:]
     layer = graph.nx * graph.ny
@@ -71,8 +77,11 @@ def path_metrics(
         "descent_m": descent_m,
         "flight_time_s": float(np.sum(seconds)),
         "time_per_altitude_s": per_altitude,
+        "ping_pongs": int(np.sum(flight["ping_pong"])),
         "outage_fraction": float(np.mean(sinr < outage_threshold_db)),
+        "outage_time_s": float(np.sum(seconds[sinr[1:] < outage_threshold_db])),
         "outage_threshold_db": float(outage_threshold_db),
+        "handover_model": graph.handover.to_dict(),
         "num_moves": int(len(path) - 1),
         "closed_cells": closed_cells,
         "invalid_moves": invalid_moves,

@@ -8,9 +8,12 @@ from dataclasses import asdict, dataclass, fields
 
 from maps.errors import InputError, is_finite_number
 
-#: SINR below which a cell counts as an outage [dB]: around -5 dB NR's control channels
-#: (PDCCH at its highest aggregation level) stop decoding reliably.
-DEFAULT_OUTAGE_THRESHOLD_DB = -5.0
+#: SINR below which a cell counts as an outage [dB]: the lowest modulation and coding scheme of
+#: NR's CQI table (TS 38.214 Table 5.2.2.1-2, CQI 1: QPSK at code rate 78/1024, 0.1523 bit/s/Hz;
+#: the same as LTE's TS 36.213 Table 7.2.3-1) needs about -6.7 dB for a block error rate of 10 %
+#: (link-level mapping of Kawser et al., "Downlink SNR to CQI mapping for different multiple
+#: antenna techniques in LTE", IJIEE 2(5), 2012). Below it no data flows at all.
+DEFAULT_OUTAGE_THRESHOLD_DB = -6.7
 #: Longest roll-out of a policy [moves].
 MAX_ROLLOUT_STEPS = 1_000_000
 #: Most (start, goal) pairs one comparison may hold (each pair runs Dijkstra four times).
@@ -101,3 +104,66 @@ class CostWeights:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: Handover models (:class:`HandoverModel`): ``a3``, as a network hands over (3GPP TS 38.331's
+#: event A3 on RSRP), and ``best-sinr``, the station of best SINR in every cell (the paper's).
+HANDOVER_KINDS = ("a3", "best-sinr")
+HANDOVER_RANGES = {"a3_offset_db": (0.0, 30.0), "time_to_trigger_s": (0.0, 60.0), "ping_pong_s": (0.0, 3600.0)}
+
+
+@dataclass(frozen=True)
+class HandoverModel:
+    """Which station serves the UAV along its flight.
+
+    Attributes
+    ----------
+    kind : str
+        ``a3``: the serving station changes when another's received power (RSRP) exceeds the
+        serving one's by more than ``a3_offset_db`` (TS 38.331 event A3, offset plus hysteresis)
+        for ``time_to_trigger_s``; ``best-sinr``: the station of best SINR in every cell, as in
+        the paper (every change of it a handover).
+    a3_offset_db : float
+        A3 offset and hysteresis together [dB]; 3 dB, a common setting of macro networks.
+    time_to_trigger_s : float
+        How long the A3 condition must hold [s]; 0.16 s (TS 38.331's ms160), shorter than any
+        move of the paper's grid: the condition at the cell entered triggers. Longer times
+        count in cells: ceil(time / horizontal move time) consecutive cells.
+    ping_pong_s : float
+        A handover back to the station served just before, within this many seconds of flight
+        after the first, is a ping-pong [s]. 3GPP's mobility studies (TR 36.839) count 1 s of
+        time of stay for a ground UE; 10 s (two of the paper's moves) is the shortest window a
+        grid of 5 s moves can resolve.
+    """
+
+    kind: str = "a3"
+    a3_offset_db: float = 3.0
+    time_to_trigger_s: float = 0.16
+    ping_pong_s: float = 10.0
+
+    def __post_init__(self):
+        if self.kind not in HANDOVER_KINDS:
+            raise InputError(f"must be one of {', '.join(HANDOVER_KINDS)}, got {self.kind!r}", key="handover")
+        for name, (low, high) in HANDOVER_RANGES.items():
+            value = getattr(self, name)
+            if not (is_finite_number(value) and low <= value <= high):
+                raise InputError(f"must be a number from {low:g} to {high:g}, got {value!r}", key=name)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data, *, source: str | None = None) -> HandoverModel:
+        if not isinstance(data, dict):
+            raise InputError("handover must be an object", source=source)
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise InputError(f"unknown key {unknown[0]!r}", source=source, key="handover")
+        try:
+            return cls(**data)
+        except (InputError, TypeError) as exc:
+            raise InputError(str(exc), source=source) from None
+
+
+#: The paper's model: the serving station is the best one of every cell.
+BEST_SINR = HandoverModel(kind="best-sinr", a3_offset_db=0.0, time_to_trigger_s=0.0)

@@ -237,19 +237,54 @@ def cmd_info(args) -> int:
     return 0
 
 
+CITY_SCENARIO_FLAGS = ("sites", "layout", "isd_m", "area", "cell_m", "altitudes_m", "seed", "downtilt_deg",
+                       "site_power_dbm", "mast_m")
+
+
 def cmd_scenario(args) -> int:
     from maps.fileio import write_text_atomic
     from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
 
-    protect_inputs(files=[args.check])
-    scenario = load_scenario(args.check) if args.check else default_scenario()
-    text = scenario_to_toml(scenario)
+    protect_inputs(files=[args.check, args.city, args.sites if args.sites != "auto" else None,
+                          args.area if args.area and Path(args.area).exists() else None])
+    if args.out and args.out != STDOUT:
+        _out_suffix(args.out, (".toml",), "--out", stdout=True)
+    if not args.city:
+        _refuse(args, CITY_SCENARIO_FLAGS, "these options make a scenario for a city; give --city")
+        scenario = load_scenario(args.check) if args.check else default_scenario()
+        text = scenario_to_toml(scenario)
+    else:
+        text = _city_scenario_toml(args)
     if args.out and args.out != STDOUT:
         write_text_atomic(args.out, text)
         print(f"wrote {args.out}", file=sys.stderr)
     else:
         _emit(text.rstrip("\n"))
     return 0
+
+
+def _city_scenario_toml(args) -> str:
+    """``scenario --city``: the scenario's TOML, headed by what it assumes (the rule, the sites)."""
+    from raytrace.scenario import UAV_BAND_ALTITUDES_M, scenario_to_toml
+    from raytrace.sites import city_scenario, parse_altitudes
+    from raytrace.tracer import resolve_city
+
+    sites = args.sites or "auto"
+    if sites != "auto" and args.seed is not None:
+        raise InputError("the seed draws the lattice of auto sites; a list brings its own", key="--seed")
+    city = resolve_city(args.city, None)
+    options = {k: getattr(args, k) for k in ("isd_m", "downtilt_deg", "site_power_dbm", "mast_m")
+               if getattr(args, k) is not None}
+    scenario, assumed = city_scenario(
+        city, sites=sites, layout=args.layout or "uma", area=args.area, cell_m=args.cell_m or 50.0,
+        altitudes_m=parse_altitudes(args.altitudes_m) if args.altitudes_m else UAV_BAND_ALTITUDES_M,
+        seed=args.seed or 0, **options)
+    print(f"sinroute: {assumed['num_sites']} sites ({assumed['sites_on']['roof']} on roofs, "
+          f"{assumed['sites_on']['ground']} on the ground, {assumed['sites_on']['given']} as given), "
+          f"{assumed['num_transmitters']} sectors; grid {scenario.grid.nx} x {scenario.grid.ny} x {scenario.grid.nz} "
+          f"over {assumed['area']}", file=sys.stderr)
+    header = ["# sinroute scenario for a city: " + json_text(assumed, indent=None)]
+    return "\n".join(header) + "\n" + scenario_to_toml(scenario)
 
 
 def _placed(city, origin_lonlat):
@@ -367,10 +402,26 @@ def _map_at_altitude(channel_map, altitude_m, source):
     return channel_map.layer(channel_map.layer_at(altitude_m))
 
 
-def _grid_of(channel_map, weights=None):
+def _grid_of(channel_map, weights=None, handover=None):
     from planner.graph import GridGraph
 
-    return GridGraph(channel_map, weights)
+    return GridGraph(channel_map, weights, handover)
+
+
+HANDOVER_FLAGS = ("a3_offset_db", "time_to_trigger_s", "ping_pong_s")
+
+
+def _handover_from_args(args, default: str = "a3"):
+    """The HandoverModel of ``--handover`` and its settings (``default`` when not given)."""
+    from planner.settings import BEST_SINR, HandoverModel
+
+    kind = args.handover or default
+    given = {name: getattr(args, name) for name in HANDOVER_FLAGS if getattr(args, name, None) is not None}
+    if kind == "best-sinr":
+        if any(name != "ping_pong_s" for name in given):
+            _refuse(args, [n for n in given if n != "ping_pong_s"], "the A3 settings apply to --handover a3")
+        return HandoverModel(**{**BEST_SINR.to_dict(), **given})
+    return HandoverModel(kind="a3", **given)
 
 
 def _plan_with_policy(args, channel_map, graph):
@@ -427,11 +478,36 @@ def cmd_plan(args) -> int:
     json_out = _out_suffix(args.json, (".json",), "--json", stdout=True) if args.json else None
     png_out = _out_suffix(args.png, (".png",), "--png", stdout=True) if args.png else None
     _stdout_outputs(json_out, png_out)
+    constrained = args.max_time_ratio is not None or args.max_outage_s is not None
+    if constrained and args.method != "optimal":
+        raise InputError("--max-time-ratio and --max-outage-s plan the exact constrained optimum; leave --method "
+                         "out", key="--max-time-ratio" if args.max_time_ratio is not None else "--max-outage-s")
+    if args.max_time_ratio is not None and args.max_outage_s is not None:
+        raise InputError("give --max-time-ratio (least outage within a time budget) or --max-outage-s (fastest "
+                         "within an outage budget), not both", key="--max-outage-s")
     channel_map = _map_at_altitude(ChannelMap.load(args.channels), args.altitude_m, args.channels)
-    graph = _grid_of(channel_map, _weights_from_args(args))
+    # the learned planners and value iteration fly the best-SINR model they were made on, unless told
+    handover = _handover_from_args(args, "best-sinr" if args.method in ("policy", "vi") else "a3")
+    graph = _grid_of(channel_map, _weights_from_args(args), handover)
     extra = {}
     if args.method == "policy":
         start, goal, path, extra, method = _plan_with_policy(args, channel_map, graph)
+    elif constrained:
+        from planner.constrained import fastest_within_outage, least_outage_within, shortest_route_time_s
+
+        default_start, default_goal = graph.default_cells()
+        start = graph.check_cell(args.start or default_start, "--start")
+        goal = graph.check_cell(args.goal or default_goal, "--goal")
+        threshold = _outage_threshold(args)
+        if args.max_time_ratio is not None:
+            path = least_outage_within(graph, start, goal, args.max_time_ratio, threshold)
+            method = "least-outage"
+            extra = {"max_time_ratio": args.max_time_ratio, "max_time_s": args.max_time_ratio *
+                     shortest_route_time_s(graph, start, goal)}
+        else:
+            path = fastest_within_outage(graph, start, goal, args.max_outage_s, threshold)
+            method = "fastest-within-outage"
+            extra = {"max_outage_s": args.max_outage_s}
     else:
         default_start, default_goal = graph.default_cells()
         start = graph.check_cell(args.start or default_start, "--start")
@@ -557,24 +633,25 @@ def cmd_train(args) -> int:
 
 def cmd_pareto(args) -> int:
     from maps.fileio import prepare_output_dir
-    from planner.pareto import pareto_sweep, write_pareto
+    from planner.pareto import pareto_front, write_pareto
     from raytrace.channelmap import ChannelMap
 
     protect_inputs(files=[args.channels])
     channel_map = ChannelMap.load(args.channels)
     weights = _weights_from_args(args)
-    graph = _grid_of(channel_map, weights)
+    graph = _grid_of(channel_map, weights, _handover_from_args(args))
     default_start, default_goal = graph.default_cells()
     start = graph.check_cell(args.start or default_start, "--start")
     goal = graph.check_cell(args.goal or default_goal, "--goal")
     out = prepare_output_dir(args.out)
-    rows = pareto_sweep(channel_map, start, goal, weights)
-    write_pareto(rows, out, {"channel_map": str(args.channels), "start": list(start), "goal": list(goal),
-                             "base_weights": weights.to_dict()})
-    front = [{k: r[k] for k in ("w_handover_s", "w_sinr_s_per_db", "distance_km", "handovers", "avg_sinr_db")}
-             for r in rows if r["pareto"]]
-    _emit({"out": str(args.out), "settings": len(rows), "distinct_paths": len({r["path_id"] for r in rows}),
-           "pareto": front})
+    threshold = _outage_threshold(args)
+    result = pareto_front(graph, start, goal, threshold)
+    write_pareto(result, out, {"channel_map": str(args.channels), "start": list(start), "goal": list(goal),
+                               "outage_threshold_db": threshold, "handover": graph.handover.to_dict(),
+                               "speed_mps": weights.speed_mps, "climb_mps": weights.climb_mps,
+                               "descent_mps": weights.descent_mps, "sinroute_version": __version__})
+    front = [{k: p[k] for k in ("flight_time_s", "outage_time_s", "handovers")} for p in result["points"]]
+    _emit({"out": str(args.out), "points": len(front), "knee": result["knee"], "front": front})
     return 0
 
 
@@ -630,7 +707,8 @@ def cmd_compare(args) -> int:
         start, goal = graph.default_cells()
         pairs = [(graph.check_cell(args.start or start, "--start"), graph.check_cell(args.goal or goal, "--goal"))]
     out = prepare_output_dir(args.out)
-    result = compare_plans(a, b, pairs, weights=_weights_from_args(args), policies=args.policy or [])
+    result = compare_plans(a, b, pairs, weights=_weights_from_args(args), policies=args.policy or [],
+                           handover=_handover_from_args(args))
     write_report(result, out, labels=(Path(args.a).stem, Path(args.b).stem))
     _emit({"out": args.out, "pairs": len(pairs), "grid": result["grid"], "summary": result["summary"]})
     return 0
@@ -717,6 +795,23 @@ def cmd_demo(args) -> int:
 # ---- parser -------------------------------------------------------------------------------
 
 
+def _add_handover_options(parser: argparse.ArgumentParser) -> None:
+    from planner.settings import HANDOVER_RANGES, HandoverModel
+
+    defaults = HandoverModel()
+    group = parser.add_argument_group("which station serves along the flight (recorded in every plan)")
+    group.add_argument("--handover", choices=["a3", "best-sinr"],
+                       help="a3: the serving station follows received power with an A3 offset and time to trigger, "
+                            "as networks hand over (the default; best-sinr for --method policy and vi); best-sinr: "
+                            "the station of best SINR in every cell, the paper's")
+    for name, unit, what in (("a3_offset_db", "dB", "A3 offset plus hysteresis"),
+                             ("time_to_trigger_s", "s", "time the A3 condition must hold"),
+                             ("ping_pong_s", "s", "a handover back within this much flight time is a ping-pong")):
+        low, high = HANDOVER_RANGES[name]
+        group.add_argument(f"--{name.replace('_', '-')}", type=_float_range(low, high),
+                           help=f"{what} [{unit}] (default {getattr(defaults, name):g})")
+
+
 def _add_weight_options(parser: argparse.ArgumentParser) -> None:
     from planner.settings import DEFAULT_OUTAGE_THRESHOLD_DB, WEIGHT_RANGES, CostWeights
 
@@ -796,10 +891,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file")
     p.set_defaults(func=cmd_info)
 
-    p = sub.add_parser("scenario", help="write the default scenario TOML, or check one")
+    p = sub.add_parser("scenario", help="write the paper's scenario, one for any city (grid over its buildings, sites "
+                                         "as operators place them), or check one")
     group = p.add_mutually_exclusive_group(required=True)
     group.add_argument("--default", action="store_true", help="the paper's scenario")
     group.add_argument("--check", metavar="TOML", help="validate a scenario file and print it normalised")
+    group.add_argument("--city", help="a scenario for this city (mesh, or any source 'city --from' reads): the grid "
+                                      "over its built area in the altitude band, sites from --sites")
+    p.add_argument("--sites", help="with --city: 'auto' (TR 38.901 hexagonal layout, each site on the tallest roof "
+                                   "near it; the default), an OpenCelliD CSV, or GeoJSON points")
+    p.add_argument("--layout", choices=["uma", "umi"], help="with --city: TR 38.901 urban macro (500 m apart, 25 m) "
+                                                           "or micro (200 m, 10 m) (default uma)")
+    p.add_argument("--isd-m", type=_float_range(10.0, 1e5), help="with --sites auto: inter-site distance [m] "
+                                                                 "(default the layout's)")
+    p.add_argument("--area", help="with --city: X0,Y0,X1,Y1 [m] in the city's projected CRS (its local frame if it has "
+                                  "none), or a GeoJSON polygon (lon/lat) (default: the buildings' footprints)")
+    p.add_argument("--cell-m", type=_float_range(0.5, 1e4), help="with --city: cell side [m] (default 50)")
+    p.add_argument("--altitudes-m", help="with --city: LOW:HIGH:STEP or A,B,C above the ground [m] (default 30:120:15)")
+    p.add_argument("--seed", type=SEED, help="with --sites auto: seed of the lattice's origin and rotation (default 0)")
+    p.add_argument("--downtilt-deg", type=_float_range(-90.0, 90.0), help="with --city: sectors' downtilt [deg] "
+                                                                         "(default 12, TR 38.901's)")
+    p.add_argument("--site-power-dbm", type=_float_range(-100.0, 100.0),
+                   help="with --city: power of a site, split between its sectors [dBm] (default 35)")
+    p.add_argument("--mast-m", type=_float_range(0.0, 100.0), help="with --city: antennas above the roof [m] (default 3)")
     p.add_argument("--out", help="write to this file instead of stdout ('-': stdout)")
     p.set_defaults(func=cmd_scenario)
 
@@ -851,7 +965,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plan on the one layer of a layered map at this altitude above the ground [m]")
     p.add_argument("--json", help="write the plan to this JSON file ('-': stdout)")
     p.add_argument("--png", help="write a SINR map with the path to this PNG ('-': stdout)")
+    p.add_argument("--max-time-ratio", type=_float_range(1.0, 100.0),
+                   help="the exact flight of least outage time, then fewest handovers, within this many times the "
+                        "shortest route's flight time (e.g. 1.2)")
+    p.add_argument("--max-outage-s", type=_float_range(0.0, 1e7),
+                   help="the exact fastest flight (then fewest handovers) with at most this many seconds of outage")
     _add_weight_options(p)
+    _add_handover_options(p)
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("import-insite", help="turn a Wireless InSite export folder into a channel map")
@@ -890,6 +1010,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (report.md, metrics.json, PNGs)")
     _add_force(p, "--out")
     _add_weight_options(p)
+    _add_handover_options(p)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("train", help="train the paper's actor-critic or double DQN on a channel map")
@@ -922,13 +1043,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_weight_options(p)
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("pareto", help="sweep the cost weights: distance against handovers and average SINR")
+    p = sub.add_parser("pareto", help="the exact Pareto front of flight time against outage time (with handovers), "
+                                       "its knee marked")
     p.add_argument("channels", help="channel map (.npz)")
     p.add_argument("--start", type=_cell)
     p.add_argument("--goal", type=_cell)
     p.add_argument("--out", required=True, help="output folder (pareto.json, pareto.png)")
     _add_force(p, "--out")
     _add_weight_options(p)
+    _add_handover_options(p)
     p.set_defaults(func=cmd_pareto)
 
     p = sub.add_parser("export", help="maps and plans for GIS and flight software: GeoTIFF, GeoJSON, KML, "

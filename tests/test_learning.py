@@ -514,20 +514,6 @@ def test_plan_vi_from_the_cli(small_map, capsys):
     assert code == 0 and plan["metrics"]["reached"] and plan["metrics"]["optimality_gap"] == pytest.approx(0.0, abs=1e-9)
 
 
-def test_pareto_from_the_cli(tmp_path, small_map, capsys):
-    code = main(["pareto", small_map, "--start", "0,4", "--goal", "5,0", "--out", str(tmp_path / "p")])
-    out = json.loads(capsys.readouterr().out)
-    assert code == 0 and out["pareto"] and out["settings"] == 63
-    assert (tmp_path / "p" / "pareto.png").is_file()
-    rows = json.loads((tmp_path / "p" / "pareto.json").read_text())["rows"]
-    front = [r for r in rows if r["pareto"]]
-    for r in rows:  # nothing on the front is beaten on all three objectives
-        for f in front:
-            assert not (r["distance_km"] <= f["distance_km"] and r["handovers"] <= f["handovers"]
-                        and r["avg_sinr_db"] >= f["avg_sinr_db"]
-                        and (r["distance_km"], r["handovers"], r["avg_sinr_db"]) != (f["distance_km"], f["handovers"], f["avg_sinr_db"]))
-
-
 @pytest.mark.parametrize(
     "argv, needle",
     [

@@ -293,7 +293,7 @@ def fresh_sweep(tmp_path_factory):
 
 
 def _task_files(out):
-    return sorted(p for p in (out / "tasks").rglob("*") if p.is_file() and p.name not in ("task.json", ".sinroute"))
+    return sorted(p for p in (out / "tasks").rglob("*") if p.is_file() and p.name not in ("task.json", ".sinroute", ".sinroute.lock"))
 
 
 def _rows_without_status(folder):
