@@ -173,7 +173,7 @@ def fixed_altitude_path(graph: GridGraph, start: tuple, goal: tuple, iz: int | N
     if graph.follows_stations:  # the same flight in the (cell, serving station) states
         serving = graph.serving_graph
         cells_u, cells_v = serving.state_cell[serving.edges["u"]], serving.state_cell[serving.edges["v"]]
-        allowed = {graph.index(*c) for c in first + last}
+        allowed = {graph.index(*c) for c in [*first, across_goal, *last]}
         layer_u, layer_v = cells_u // layer, cells_v // layer
         column = np.isin(cells_u, list(allowed)) & np.isin(cells_v, list(allowed)) & (layer_u != layer_v)
         mask = ((layer_u == iz) & (layer_v == iz)) | column
