@@ -69,12 +69,15 @@ def _to_goal(num_states: int, u, v, weight, goals) -> np.ndarray:
 
 
 def _search(graph, start: tuple, goal: tuple, primary: tuple[str, ...], resource: str, budget: float,
-            outage_threshold_db: float):
+            outage_threshold_db: float, edge_mask: np.ndarray | None = None):
     """The label-setting search of the module docstring: the least ``primary`` (names of edge
-    terms, compared lexicographically) with summed ``resource`` at most ``budget``. Returns the
-    cell path and its totals, or None when no flight meets the budget."""
+    terms, compared lexicographically) with summed ``resource`` at most ``budget``, over the
+    edges of ``edge_mask`` (all by default). Returns the cell path and its totals, or None when no
+    flight meets the budget."""
     serving = graph.serving_graph
     terms = _edge_terms(graph, outage_threshold_db)
+    if edge_mask is not None:
+        terms = {k: a[edge_mask] for k, a in terms.items()}
     u, v = terms["u"], terms["v"]
     n = serving.num_states
     s = serving.start_state(graph.index(*start))
@@ -130,16 +133,25 @@ def shortest_route_time_s(graph, start: tuple, goal: tuple) -> float:
 
 
 def least_outage_within(graph, start: tuple, goal: tuple, max_time_ratio: float,
-                        outage_threshold_db: float = DEFAULT_OUTAGE_THRESHOLD_DB) -> list[tuple]:
+                        outage_threshold_db: float = DEFAULT_OUTAGE_THRESHOLD_DB, *,
+                        layer: int | None = None) -> list[tuple] | None:
     """The flight of least outage time, then fewest handovers, then least flight time, within
-    ``max_time_ratio`` times the shortest route's flight time (exact)."""
+    ``max_time_ratio`` times the shortest route's flight time (exact). With ``layer``, only
+    flights that fly every horizontal move in that layer (:func:`planner.exact.fixed_altitude_mask`),
+    None when none of them meets the budget."""
+    from .exact import fixed_altitude_mask
+
     if not (is_finite_number(max_time_ratio) and 1.0 <= max_time_ratio <= 100.0):
         raise InputError(f"must be a number from 1 to 100, got {max_time_ratio!r}", key="--max-time-ratio")
     start, goal = graph.check_cell(start, "start"), graph.check_cell(goal, "goal")
     budget = max_time_ratio * shortest_route_time_s(graph, start, goal)
-    found = _search(graph, start, goal, ("outage_s", "handovers", "seconds"), "seconds", budget, outage_threshold_db)
-    if found is None:  # the shortest route itself meets the budget, so this is a bug
-        raise ValueError("no flight within the time budget, though the shortest route is one")
+    mask = None if layer is None else fixed_altitude_mask(graph, start, goal, layer)
+    found = _search(graph, start, goal, ("outage_s", "handovers", "seconds"), "seconds", budget, outage_threshold_db,
+                    mask)
+    if found is None:
+        if layer is not None:
+            return None
+        raise ValueError("no flight within the time budget, though the shortest route is one")  # a bug, not input
     return found[0]
 
 
@@ -204,3 +216,36 @@ def knee(front: list[dict]) -> int:
     offsets = np.column_stack([t, o]) - a
     distance = np.abs(offsets[:, 0] * direction[1] - offsets[:, 1] * direction[0])
     return int(np.argmax(distance))
+
+
+def distant_pairs(graph, count: int, min_distance_m: float, seed: int, layer: int | None = None) -> tuple[list, float]:
+    """``count`` seeded (start, goal) pairs of open cells of ``layer`` (default the top one),
+    connected through open cells of that layer and at least ``min_distance_m`` apart in a straight
+    line (or as far apart as the grid allows); returns them and the distance used [m]."""
+    import scipy.ndimage
+
+    if not (isinstance(count, int) and 1 <= count <= 100_000):
+        raise InputError(f"must be an integer from 1 to 100000, got {count!r}", key="pairs")
+    iz = graph.nz - 1 if layer is None else int(layer)
+    open_cells = ~graph.blocked.reshape(graph.nz, graph.ny, graph.nx)[iz]
+    labels, _ = scipy.ndimage.label(open_cells)
+    iy, ix = np.nonzero(open_cells)
+    if len(ix) < 2:
+        raise InputError(f"fewer than two open cells in layer {iz}", key="pairs")
+    part = labels[iy, ix]
+    xy = np.column_stack([ix, iy]) * graph.cell_m
+    distance = np.linalg.norm(xy[:, None] - xy[None], axis=2)  # [cells, cells]
+    same = part[:, None] == part[None]
+    wanted = min(float(min_distance_m), float(np.where(same, distance, 0.0).max()))
+    ok = same & (distance >= wanted - 1e-9) & (distance > 0)
+    starts = np.flatnonzero(ok.any(axis=1))
+    if len(starts) == 0:
+        raise InputError(f"no two open cells of layer {iz} are connected", key="pairs")
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for _ in range(count):
+        s = int(starts[rng.integers(len(starts))])
+        g = int(rng.choice(np.flatnonzero(ok[s])))
+        cell = (lambda k: (int(ix[k]), int(iy[k]), iz)) if graph.layered else (lambda k: (int(ix[k]), int(iy[k])))
+        pairs.append((cell(s), cell(g)))
+    return pairs, wanted

@@ -171,16 +171,25 @@ def fixed_altitude_path(graph: GridGraph, start: tuple, goal: tuple, iz: int | N
         raise InputError(f"the goal's column is inside a building at {graph.altitude_m[iz]:g} m", key="goal")
     last = _vertical(graph, goal[0], goal[1], iz, goal[2], "goal")
     if graph.follows_stations:  # the same flight in the (cell, serving station) states
-        serving = graph.serving_graph
-        cells_u, cells_v = serving.state_cell[serving.edges["u"]], serving.state_cell[serving.edges["v"]]
-        allowed = {graph.index(*c) for c in [*first, across_goal, *last]}
-        layer_u, layer_v = cells_u // layer, cells_v // layer
-        column = np.isin(cells_u, list(allowed)) & np.isin(cells_v, list(allowed)) & (layer_u != layer_v)
-        mask = ((layer_u == iz) & (layer_v == iz)) | column
-        return serving.least_cost_path(start, goal, edge_mask=mask)
+        return graph.serving_graph.least_cost_path(start, goal, edge_mask=fixed_altitude_mask(graph, start, goal, iz))
     across = _least_cost_then_best_sinr(graph, across_start, across_goal, graph.move_cost_s(u[same], v[same]),
                                         (u[same], v[same]))
     return first[:-1] + across + last
+
+
+def fixed_altitude_mask(graph: GridGraph, start: tuple, goal: tuple, iz: int) -> np.ndarray:
+    """(num_edges,) bool over ``graph.serving_graph.edges``: the moves of a flight that flies every
+    horizontal move in layer ``iz``: up or down the start's and the goal's columns, across ``iz``."""
+    serving = graph.serving_graph
+    layer = graph.nx * graph.ny
+    cells_u, cells_v = serving.state_cell[serving.edges["u"]], serving.state_cell[serving.edges["v"]]
+    columns = [graph.index(start[0], start[1], jz) for jz in range(graph.nz)] + \
+        [graph.index(goal[0], goal[1], jz) for jz in range(graph.nz)]
+    low, high = min(start[2], goal[2], iz), max(start[2], goal[2], iz)
+    columns = [c for c in columns if low <= c // layer <= high]
+    layer_u, layer_v = cells_u // layer, cells_v // layer
+    vertical = np.isin(cells_u, columns) & np.isin(cells_v, columns) & (layer_u != layer_v)
+    return ((layer_u == iz) & (layer_v == iz)) | vertical
 
 
 def best_altitude_path(graph: GridGraph, start: tuple, goal: tuple) -> list[tuple[int, ...]]:

@@ -787,7 +787,7 @@ def cmd_demo(args) -> int:
 
     protect_inputs(files=[args.scenario, args.city])
     table = run_demo(Path(args.out), scenario_path=args.scenario, seed=args.seed or 0, city=args.city or "pisa-like",
-                     train=not args.no_train, episodes=args.episodes)
+                     train=not args.no_train, episodes=args.episodes, real_city=not args.no_real_city)
     _emit(table)
     return 0
 
@@ -1082,6 +1082,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "pictures, Table II and report.md")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--no-train", action="store_true", help="skip the two agents (exact planners only, a few seconds)")
+    p.add_argument("--no-real-city", action="store_true",
+                   help="skip part 3 (Sionna RT's Florence with sites placed as operators do, A3 handovers)")
     p.add_argument("--episodes", type=_int_range(1, MAX_EPISODES),
                    help="training episodes of each agent (default: each agent's default)")
     p.add_argument("--scenario", help="scenario TOML (default: the paper's)")

@@ -13,6 +13,14 @@ sectors each with 10 degree downtilt, and the 30-120 m band in seven layers), fr
 optimum in 3D, and both agents trained in 3D, with the SINR per layer, the paths coloured by
 altitude and their altitude profiles (table_3d.md).
 
+Part 3, a real city as an operator covers it: Sionna RT's Florence scene (the closest real match
+to the paper's Pisa), sites placed by ``scenario --city`` (TR 38.901 UMa: 500 m apart, each on the
+tallest roof in reach, three downtilted sectors), A3 handovers, and the operator's objective: on
+random flights at least 500 m apart at 120 m, the 3D flight of least outage time, then fewest
+handovers, within 1.2 x the shortest route's flight time, against the shortest route; what it
+buys there is said from its numbers (table_real.md). It needs Sionna RT's scenes
+(``pip install sinroute[sionna]``) and is left out, with a note, without them.
+
 report.md holds it all together; demo.json lists what ran. The trainings run two at a time,
 one per core. ``train=False`` skips the agents (a few seconds instead of about a minute and a half).
 """
@@ -169,7 +177,7 @@ def uav_band_of(scenario):
 
 
 def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city: str = "pisa-like",
-             train: bool = True, episodes: int | None = None) -> str:
+             train: bool = True, episodes: int | None = None, real_city: bool = True) -> str:
     """Run both parts into ``out``; returns Table II and the realistic table as markdown.
     Prints progress on stderr.
 
@@ -248,6 +256,11 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
         plot_sinr_layers(layered, out / "sinr_layers.png",
                          title=f"SINR per altitude, {layered.num_tx // scenario.num_tx} sectors per site")
 
+        # ---- part 3: a real city, as an operator covers it -----------------------------------------
+        real = real_city_part(out, seed) if real_city else None
+        if real is not None:
+            written += real["files"]
+
         # ---- the agents ----------------------------------------------------------------------------
         evaluations = trained()  # waits for the trainings ({} without them)
     finally:
@@ -301,15 +314,109 @@ def run_demo(out: Path, *, scenario_path: str | None = None, seed: int = 0, city
                       + "\n\n" + PAPER_NOTE + "\n")
     write_text_atomic(out / "table_3d.md", f"# Plans in the {_band(layered)} band from A to B\n\n" + table_3d
                       + "\n\n" + sentence + "\n")
-    write_text_atomic(out / "report.md", _report(scenario, realistic, city_obj, channel_map, layered, start, goal,
-                                                 table + "\n" + paper, table_3d, sentence, evaluations, plans))
-    summary = {"sinroute_version": __version__, "city": city_obj.name, "seed": seed, "start": list(start),
+    report = _report(scenario, realistic, city_obj, channel_map, layered, start, goal, table + "\n" + paper, table_3d,
+                     sentence, evaluations, plans)
+    if real is not None:
+        report += "\n".join([
+            "", f"## Part 3: {real['city']}, a real city as an operator covers it", "",
+            f"- Sites: `sinroute scenario --city {REAL_CITY} --layout {REAL_LAYOUT}`: {real['assumed']['num_sites']} "
+            f"sites on a TR 38.901 hexagonal layout 500 m apart ({real['assumed']['sites_on']['roof']} on the tallest "
+            f"roof in reach, {real['assumed']['sites_on']['ground']} on ground masts), three sectors each tilted "
+            f"{real['assumed']['downtilt_deg']:g} degrees down, {real['assumed']['site_power_dbm']:g} dBm a site.",
+            f"- The grid over the city's buildings, {real['assumed']['grid']['nx']} x {real['assumed']['grid']['ny']} "
+            f"cells of {real['assumed']['grid']['cell_m']:g} m in the 30-120 m band; A3 handovers (3 dB, 160 ms); "
+            "outage below -6.7 dB, NR's lowest CQI.",
+            f"- {real['pairs']} random flights at 120 m; each flown as the shortest route and as the exact flight "
+            f"of least outage time, then fewest handovers, within {REAL_TIME_RATIO:g} x the shortest route's time.",
+            "", real["table"], "", real["sentence"], "", "![The first flight](real_city_paths.png)", ""])
+    write_text_atomic(out / "report.md", report)
+    summary = {"sinroute_version": __version__, "city": city_obj.name, "real_city": None if real is None else real["city"],
+               "seed": seed, "start": list(start),
                "goal": list(goal), "start_3d": list(start_3d), "goal_3d": list(goal_3d), "trained": bool(train),
                "episodes": episodes, "files": sorted(written), "seconds": round(time.perf_counter() - started, 2)}
     write_text_atomic(out / "demo.json", json_text(summary) + "\n")
     print(f"report: {out / 'report.md'}", file=sys.stderr)
     print(f"wrote {len(written)} files and folders to {out}/ in {summary['seconds']} s", file=sys.stderr)
-    return table + "\n" + paper + "\n\n" + table_3d + "\n\n" + sentence
+    return (table + "\n" + paper + "\n\n" + table_3d + "\n\n" + sentence
+            + ("" if real is None else "\n\n" + real["table"] + "\n\n" + real["sentence"]))
+
+
+#: Part 3's city, the TR 38.901 layout of its sites, and its flights (count, least distance [m],
+#: flight-time budget against the shortest route).
+REAL_CITY, REAL_LAYOUT, REAL_PAIRS, REAL_MIN_DISTANCE_M, REAL_TIME_RATIO = "sionna:florence", "uma", 20, 500.0, 1.2
+#: Part 3's cell side [m] (the paper's).
+REAL_CELL_M = 50.0
+
+
+def real_city_part(out: Path, seed: int) -> dict | None:
+    """Part 3 (module docstring) into ``out``: its files, table and sentence; None, with a note on
+    stderr, where Sionna RT's scenes are not installed."""
+    from maps.sources import city_from_sources
+    from planner.constrained import distant_pairs, least_outage_within
+    from planner.settings import HandoverModel
+    from raytrace.sites import city_scenario
+
+    try:
+        city = city_from_sources([REAL_CITY])
+    except (InputError, ImportError) as exc:
+        print(f"part 3 left out: {REAL_CITY} is not available ({' '.join(str(exc).split())[:160]}); "
+              f"pip install 'sinroute[sionna]' brings Sionna RT's scenes", file=sys.stderr)
+        return None
+    scenario, assumed = city_scenario(city, layout=REAL_LAYOUT, seed=seed, cell_m=REAL_CELL_M)
+    write_text_atomic(out / "scenario_real.toml", "# sinroute scenario for a city: " + json_text(assumed, indent=None)
+                      + "\n" + scenario_to_toml(scenario))
+    channel_map = trace(city, scenario)
+    channel_map.save(out / "channels_real.npz", immediate=True)
+    graph = GridGraph(channel_map, handover=HandoverModel())
+    pairs, distance_m = distant_pairs(graph, REAL_PAIRS, REAL_MIN_DISTANCE_M, seed)
+    provenance = {"channel_map": str(out / "channels_real.npz"), "source": "raytrace", "sinroute_version": __version__}
+    rows = []
+    for start, goal in pairs:
+        shortest = make_plan(graph, "shortest at 120 m", start, goal, shortest_path(graph, start, goal),
+                             provenance=provenance)
+        best = make_plan(graph, "least outage in 3D", start, goal,
+                         least_outage_within(graph, start, goal, REAL_TIME_RATIO), provenance=provenance)
+        rows.append((shortest.metrics, best.metrics, shortest, best))
+    first = rows[0]
+    plot_sinr_paths(channel_map, {"shortest at 120 m": first[2].path, "least outage in 3D, 1.2 x time": first[3].path},
+                    out / "real_city_paths.png", start=pairs[0][0], goal=pairs[0][1],
+                    title=f"{city.name}: {assumed['num_sites']} UMa sites, A3 handovers, the first flight")
+    first[3].save_json(out / "plan_real_least_outage.json")
+    first[2].save_json(out / "plan_real_shortest.json")
+    table, sentence = _real_city_text(rows, assumed, distance_m)
+    write_text_atomic(out / "table_real.md", f"# {city.name}: the operator's objective\n\n{table}\n\n{sentence}\n")
+    return {"files": ["scenario_real.toml", "channels_real.npz", "real_city_paths.png", "table_real.md",
+                      "plan_real_least_outage.json", "plan_real_shortest.json"], "table": table, "sentence": sentence,
+            "assumed": assumed, "pairs": len(pairs), "city": city.name}
+
+
+def _real_city_text(rows, assumed: dict, distance_m: float) -> tuple[str, str]:
+    """The table of part 3 (median and 90th percentile over its flights) and what it buys, from its numbers."""
+    import numpy as np
+
+    def stats(key, which):
+        values = np.array([row[which][key] for row in rows], dtype=float)
+        return float(np.median(values)), float(np.percentile(values, 90))
+
+    lines = ["| Flight | Outage time (s), median / p90 | Handovers, median / p90 | Ping-pongs, median | Flight time (s), "
+             "median | Min SINR (dB), median |", "|---|---:|---:|---:|---:|---:|"]
+    for which, name in ((0, "shortest route at 120 m"), (1, f"least outage in 3D within {REAL_TIME_RATIO:g} x time")):
+        outage, handovers = stats("outage_time_s", which), stats("handovers", which)
+        lines.append(f"| {name} | {outage[0]:.0f} / {outage[1]:.0f} | {handovers[0]:.0f} / {handovers[1]:.0f} | "
+                     f"{stats('ping_pongs', which)[0]:.0f} | {stats('flight_time_s', which)[0]:.0f} | "
+                     f"{np.median([r[which]['min_sinr_db'] for r in rows if r[which]['min_sinr_db'] is not None]):.1f} |")
+    saved_outage = np.array([a["outage_time_s"] - b["outage_time_s"] for a, b, *_ in rows])
+    saved_handovers = np.array([a["handovers"] - b["handovers"] for a, b, *_ in rows])
+    extra = np.array([b["flight_time_s"] - a["flight_time_s"] for a, b, *_ in rows])
+    nothing = int(np.sum((saved_outage <= 1e-9) & (saved_handovers <= 0)))
+    sentence = (
+        f"Over {len(rows)} flights at least {distance_m:.0f} m apart at 120 m, with {assumed['num_sites']} UMa sites "
+        f"({assumed['num_transmitters']} sectors) and A3 handovers, channel-aware 3D planning within "
+        f"{REAL_TIME_RATIO:g} x the shortest route's flight time saves a median {np.median(saved_handovers):.0f} "
+        f"handover{'' if np.median(saved_handovers) == 1 else 's'} (90th percentile {np.percentile(saved_handovers, 90):.0f}) and {np.median(saved_outage):.0f} s of "
+        f"outage (90th percentile {np.percentile(saved_outage, 90):.0f} s) per flight, for a median "
+        f"{np.median(extra):+.0f} s of flight time; on {nothing} of the {len(rows)} flights it buys nothing.")
+    return "\n".join(lines), sentence
 
 
 def _start_trainings(executor, out: Path, channels_file: Path, layered_file: Path, seed: int, episodes, start, goal,

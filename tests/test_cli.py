@@ -13,10 +13,23 @@ def run(capsys, *argv):
     return code, out, err
 
 
-def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml):
+def test_demo_on_a_small_grid(tmp_path, capsys, small_scenario_toml, monkeypatch):
+    import sinroute.demo
+
+    from maps.procedural import procedural_city
+
+    # part 3 on a small real-city stand-in (Florence takes a minute): a saved city, 150 m cells, 3 flights
+    procedural_city("pisa-like", seed=1).save(tmp_path / "real.glb")
+    monkeypatch.setattr(sinroute.demo, "REAL_CITY", str(tmp_path / "real.glb"))
+    monkeypatch.setattr(sinroute.demo, "REAL_CELL_M", 150.0)
+    monkeypatch.setattr(sinroute.demo, "REAL_PAIRS", 3)
     out = tmp_path / "demo"
     code, stdout, _ = run(capsys, "demo", "--out", out, "--scenario", small_scenario_toml, "--episodes", "150")
     assert code == 0
+    for name in ("scenario_real.toml", "channels_real.npz", "real_city_paths.png", "table_real.md"):
+        assert (out / name).is_file(), name
+    assert "## Part 3: pisa-like seed 1, a real city as an operator covers it" in (out / "report.md").read_text()
+    assert "channel-aware 3D planning within 1.2 x the shortest route's flight time saves" in stdout
     for name in ("city.glb", "scenario.toml", "scenario_3d.toml", "channels.npz", "channels_3d.npz",
                  "plan_optimal.json", "plan_shortest.json", "plan_vi_paper.json", "plan_vi_paper_bonus.json",
                  "plan_ac.json", "plan_ddqn.json", "plan_ac_paper.json", "plan_ddqn_paper.json",
@@ -63,7 +76,7 @@ def test_demo_without_training(tmp_path, small_scenario_toml):
 
     out = tmp_path / "demo"
     code = (f"import sys; from sinroute.cli import main; code = main(['demo', '--out', {str(out)!r}, '--scenario', "
-            f"{str(small_scenario_toml)!r}, '--no-train']); print('torch' in sys.modules, file=sys.stderr); "
+            f"{str(small_scenario_toml)!r}, '--no-train', '--no-real-city']); print('torch' in sys.modules, file=sys.stderr); "
             "sys.exit(code)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     stdout = result.stdout
