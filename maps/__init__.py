@@ -1,6 +1,6 @@
 """Geometry: cities as triangle meshes with a material per face. Knows nothing of radio.
 
-The names below are imported on first use, so that ``import maps.errors`` (which every layer
+The names below are imported on first use, so that ``import infra.errors`` (which every layer
 does) does not load trimesh.
 """
 
@@ -10,7 +10,6 @@ _EXPORTS = {
     "City": "city", "city_from_parts": "city", "load_city": "city",
     "procedural_city": "procedural", "PRESETS": "procedural",
     "MATERIALS": "materials", "Material": "materials", "get_material": "materials",
-    "InputError": "errors", "NotSupportedError": "errors", "SinrouteError": "errors",
 }
 
 __all__ = sorted(_EXPORTS)

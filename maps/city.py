@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, short_repr
-from .fileio import atomic_path, read_bytes, require_file, write_bytes_atomic
-from .lazy import LazyModule
+from infra.errors import InputError, short_repr
+from infra.fileio import atomic_path, read_bytes, require_file, write_bytes_atomic
+from infra.lazy import LazyModule
 from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
 
@@ -204,7 +204,7 @@ class City:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the city to ``path`` (.glb, .ply or .obj; ``-`` (standard output) and special files
         such as a FIFO get GLB), atomically. Returns the path."""
-        from .fileio import is_special
+        from infra.fileio import is_special
 
         suffix = ".glb" if str(path) == "-" or is_special(path) else Path(path).suffix.lower()
         path = Path(path)

@@ -15,7 +15,7 @@ from shapely.geometry import MultiPolygon, Polygon, box
 
 from .buildings import extrude_footprint, ground_plane
 from .city import City, city_from_parts
-from .errors import InputError
+from infra.errors import InputError
 
 #: Footprints smaller than this are slivers and are dropped [m^2].
 MIN_FOOTPRINT_AREA_M2 = 1.0

@@ -15,8 +15,8 @@ import re
 
 import numpy as np
 
-from .errors import InputError
-from .lazy import LazyModule
+from infra.errors import InputError
+from infra.lazy import LazyModule
 
 pyproj = LazyModule("pyproj")
 shapely = LazyModule("shapely")

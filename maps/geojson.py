@@ -17,8 +17,8 @@ import shapely
 from shapely.geometry import box, shape
 
 from .city import City
-from .errors import InputError, short_repr
-from .fileio import read_bytes
+from infra.errors import InputError, short_repr
+from infra.fileio import read_bytes
 from .footprints import Footprint, city_from_footprints, require_buildings
 from .geo import WGS84, LocalFrame, Window, check_crs, frame_for_lonlat, transformer
 from .materials import DEFAULT_MATERIAL

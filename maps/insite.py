@@ -26,8 +26,8 @@ import trimesh
 
 from .buildings import ground_plane, surface_elevation_m
 from .city import City, city_from_parts
-from .errors import InputError
-from .fileio import read_bytes
+from infra.errors import InputError
+from infra.fileio import read_bytes
 from .geo import frame_for_lonlat
 from .materials import MATERIALS, fixed_material
 

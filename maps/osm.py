@@ -32,8 +32,8 @@ import shapely.wkb
 from shapely.geometry import Polygon, box
 
 from .city import City
-from .errors import InputError
-from .fileio import require_file
+from infra.errors import InputError
+from infra.fileio import require_file
 from .footprints import Footprint, city_from_footprints, require_buildings
 from .geo import WGS84, Window, frame_for_lonlat
 from .materials import DEFAULT_MATERIAL

@@ -15,7 +15,7 @@ import shapely
 from shapely.geometry import Point, Polygon, box
 
 from .city import City
-from .errors import InputError
+from infra.errors import InputError
 from .footprints import Footprint, city_from_footprints
 from .presets import PISA_LIKE, PISA_TOWER_LONLAT, PRESETS, CityPreset, Square  # noqa: F401 (re-exported)
 
@@ -104,7 +104,7 @@ def procedural_city(preset: str | CityPreset = "pisa-like", seed: int = 0,
         raise InputError(f"seed must be a non-negative integer, got {seed!r}", key="seed")
     from dataclasses import asdict
 
-    from .cache import cached_city
+    from .citycache import cached_city
 
     options = {"procedural": asdict(preset), "name": name, "seed": int(seed),
                "origin_lonlat": None if origin_lonlat is None else [float(v) for v in origin_lonlat]}

@@ -24,8 +24,8 @@ import numpy as np
 import trimesh
 
 from .city import City, check_mesh, city_from_parts
-from .errors import InputError
-from .fileio import read_bytes, require_file
+from infra.errors import InputError
+from infra.fileio import read_bytes, require_file
 from .materials import MATERIALS, fixed_material
 
 SIONNA_PREFIX = "sionna:"

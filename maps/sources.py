@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from .city import City, load_city
-from .errors import InputError
+from infra.errors import InputError
 from .geo import Window
 from .insite import INSITE_GEOMETRY_SUFFIXES, city_from_insite
 from .materials import DEFAULT_MATERIAL, get_material
@@ -53,7 +53,7 @@ def source_kind(source: str) -> str:
 
 def city_from_sources(sources: list[str], options: SourceOptions | None = None) -> City:
     """Load a City from one source, or from several InSite .city/.ter files together; a source
-    read before comes from the cache (:mod:`maps.cache`)."""
+    read before comes from the cache (:mod:`maps.citycache`)."""
     options = options or SourceOptions()
     get_material(options.material, source="--default-material")
     if not sources:
@@ -65,7 +65,7 @@ def city_from_sources(sources: list[str], options: SourceOptions | None = None) 
     kind, source = kinds.pop(), sources[0]
     if kind == "mesh":
         return load_city(source, default_material=options.material)  # already one quick read
-    from .cache import cached_city
+    from .citycache import cached_city
 
     city, _ = cached_city(_input_files(kind, sources), {"kind": kind, "sources": list(sources), **asdict(options)},
                           lambda: _read(kind, sources, options))

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
-from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic, write_text_atomic
+from infra.errors import InputError
+from infra.fileio import atomic_path, prepare_output_dir, write_json_atomic, write_text_atomic
 from raytrace.channelmap import ChannelMap
 from raytrace.compare import common_cells, common_layers, write_comparison
 
@@ -186,7 +186,7 @@ def compare_plans(a: ChannelMap, b: ChannelMap, pairs: list[tuple], *, weights: 
 def parse_pairs_file(path: str | Path, nx: int | None = None, ny: int | None = None) -> list[tuple]:
     """(start, goal) pairs from JSON ``[[[sx, sy], [gx, gy]], ...]`` or lines ``sx,sy,gx,gy``;
     with ``nx``, ``ny`` every cell is checked against the grid (the error names the pair's line)."""
-    from maps.fileio import read_bytes
+    from infra.fileio import read_bytes
 
     path = Path(path)
     raw = read_bytes(path)

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from maps.errors import InputError, is_finite_number
+from infra.errors import InputError, is_finite_number
 
 from .settings import DEFAULT_OUTAGE_THRESHOLD_DB
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from maps.errors import InputError
+from infra.errors import InputError
 
 from .exact import MAX_ROLLOUT_STEPS
 from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, REPLAY_RANGES, ReplayMemory,

@@ -66,7 +66,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from maps.errors import InputError, is_finite_number
+from infra.errors import InputError, is_finite_number
 from raytrace.channelmap import ChannelMap
 
 from . import ENV_ID, MAX_EPISODE_STEPS, _register  # noqa: F401 (ENV_ID, MAX_EPISODE_STEPS: re-exported)

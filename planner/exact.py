@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from maps.errors import InputError
+from infra.errors import InputError
 
 from .graph import GridGraph
 from .settings import MAX_ROLLOUT_STEPS
@@ -89,7 +89,7 @@ def _best_sinr_parents():
     parent of highest summed score (a map of a million cells whose SINR ties everywhere has
     two million such edges; a Python loop over them took 5 s)."""
     if not _KERNEL:
-        from maps.jit import compile_kernel
+        from infra.jit import compile_kernel
 
         @compile_kernel()
         def parents(tails, heads, score, start, num_nodes):

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
-from maps.fileio import json_text, prepare_output_dir, write_text_atomic
+from infra.errors import InputError
+from infra.fileio import json_text, prepare_output_dir, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 from .ddqn import DDQNAgent, DDQNConfig

@@ -24,7 +24,7 @@ from functools import cached_property
 
 import numpy as np
 
-from maps.errors import InputError
+from infra.errors import InputError
 from raytrace.channelmap import ChannelMap
 
 from .settings import BEST_SINR, WEIGHT_RANGES, CostWeights, HandoverModel  # noqa: F401 (re-exported)

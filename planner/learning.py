@@ -23,8 +23,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from maps.errors import InputError, is_finite_number
-from maps.fileio import FOLDER_MARKER, LOCK_NAME, atomic_path, json_text, write_text_atomic
+from infra.errors import InputError, is_finite_number
+from infra.fileio import FOLDER_MARKER, LOCK_NAME, atomic_path, json_text, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 from .env import OBSERVATIONS, REWARDS, UavGridEnv, valid_moves
@@ -820,7 +820,7 @@ def read_run_config(run: Path, config_classes: dict):
 
 
 def _read_json(path: Path):
-    from maps.fileio import read_bytes
+    from infra.fileio import read_bytes
 
     try:
         return json.loads(read_bytes(path).decode("utf-8"))
@@ -833,7 +833,7 @@ def _read_json(path: Path):
 def begin_run(run: Path, *, replace: bool = False) -> Path:
     """Make ``run`` ready for a new training: a new or empty folder, or one holding an earlier
     run that ``replace`` allows to remove (its :data:`RUN_FILES` only)."""
-    from maps.fileio import prepare_output_dir
+    from infra.fileio import prepare_output_dir
 
     run = prepare_output_dir(run, what="run folder", keep=True)
     existing = [name for name in RUN_FILES if (run / name).exists()]
@@ -880,7 +880,7 @@ def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMA
     failure is an InputError naming the file."""
     import pickle
 
-    from maps.fileio import require_file
+    from infra.fileio import require_file
 
     require_file(path)
     try:
@@ -1183,7 +1183,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
 
     from tqdm.auto import tqdm
 
-    from maps.fileio import locked_dir
+    from infra.fileio import locked_dir
 
     run = Path(run)
     if not resume:
@@ -1350,7 +1350,7 @@ def _learners_executor(executor, learners: int):
     a single core."""
     from contextlib import nullcontext
 
-    from maps.executor import Executor, available_cpus
+    from infra.executor import Executor, available_cpus
 
     if executor is not None:
         return nullcontext(executor)
@@ -1388,8 +1388,8 @@ def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = 
     import time
     from dataclasses import replace as dataclass_replace
 
-    from maps.executor import first_error
-    from maps.fileio import locked_dir, read_bytes, write_bytes_atomic
+    from infra.executor import first_error
+    from infra.fileio import locked_dir, read_bytes, write_bytes_atomic
 
     run = Path(run)
     if not resume:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from maps.fileio import write_json_atomic
+from infra.fileio import write_json_atomic
 
 from .graph import GridGraph, default_start_goal
 from .settings import DEFAULT_OUTAGE_THRESHOLD_DB

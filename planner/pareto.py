@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic
+from infra.fileio import atomic_path, prepare_output_dir, write_json_atomic
 
 from .constrained import knee, time_outage_front
 from .metrics import path_metrics

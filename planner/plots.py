@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
-from maps.fileio import atomic_path  # noqa: E402
+from infra.fileio import atomic_path  # noqa: E402
 from raytrace.channelmap import ChannelMap  # noqa: E402
 
 PATH_STYLES = {

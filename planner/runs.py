@@ -1,7 +1,7 @@
 """Train several agents side by side, one per core, on channel maps.
 
 Used by ``sinroute demo``, the sweeps, the benchmarks and the workflow scripts, through the one
-executor of :mod:`maps.executor` (a local Ray by default). Each training runs in its own worker
+executor of :mod:`infra.executor` (a local Ray by default). Each training runs in its own worker
 process with a single thread, so every run is as reproducible as one run alone and the batch
 takes about the time of its slowest share.
 """
@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from maps.errors import InputError
+from infra.errors import InputError
 
 AGENT_NAMES = {"ac": "actor-critic", "ddqn": "double DQN"}
 #: Revision of the agents' defaults (``MAP_DEFAULTS`` and the configs' fields): part of a sweep's
@@ -60,7 +60,7 @@ def run_trainings(tasks: list[TrainingTask], *, executor=None) -> list[dict]:
     """Run ``tasks`` on ``executor`` (default: a local Ray on every core, shut down afterwards);
     returns each run's evaluation (greedy path, metrics with the optimality gap), in the order of
     ``tasks``. A training that fails raises its error after the others have finished."""
-    from maps.executor import Executor
+    from infra.executor import Executor
 
     own = executor is None
     executor = executor or Executor("ray")
@@ -75,7 +75,7 @@ def start_trainings(tasks: list[TrainingTask], executor) -> Callable[[], list[di
     """Submit ``tasks`` to ``executor`` and return at once; calling the returned function waits
     for them and returns what :func:`run_trainings` returns (on Ray the trainings run meanwhile:
     the caller can plan and draw what does not need them). Workers are reused, so the imports of
-    torch happen once per worker (see :meth:`maps.executor.Executor.warm_up`)."""
+    torch happen once per worker (see :meth:`infra.executor.Executor.warm_up`)."""
     batch = executor.submit(_train, [(task,) for task in tasks], desc="training", progress=False,
                             fresh_process=False)
 

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from maps.errors import InputError
+from infra.errors import InputError
 
 #: Largest ``data`` and ``policy.pth`` entries read (a 3 x 64 MLP's state dict is about 60 kB).
 MAX_DATA_BYTES = 20_000_000
@@ -132,7 +132,7 @@ def load_sb3_policy(path: str | Path):
     from .learning import masked
 
     source = str(path)
-    from maps.fileio import require_file
+    from infra.fileio import require_file
 
     require_file(path)
     try:

@@ -30,7 +30,7 @@ from functools import cached_property
 
 import numpy as np
 
-from maps.errors import InputError
+from infra.errors import InputError
 
 from .settings import HandoverModel
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
-from maps.errors import InputError, is_finite_number
+from infra.errors import InputError, is_finite_number
 
 #: SINR below which a cell counts as an outage [dB]: the lowest modulation and coding scheme of
 #: NR's CQI table (TS 38.214 Table 5.2.2.1-2, CQI 1: QPSK at code rate 78/1024, 0.1523 bit/s/Hz;

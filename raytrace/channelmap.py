@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError, is_finite_number
-from maps.fileio import atomic_path, json_safe, read_npz, require_file
+from infra.errors import InputError, is_finite_number
+from infra.fileio import atomic_path, json_safe, read_npz, require_file
 
 from .physics import dbm_to_w, w_to_dbm
 

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
-from maps.fileio import atomic_path, prepare_output_dir, write_json_atomic
+from infra.errors import InputError
+from infra.fileio import atomic_path, prepare_output_dir, write_json_atomic
 
 from .channelmap import ChannelMap
 

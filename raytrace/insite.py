@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.insite import COORDINATE_LIMIT_M, Block, is_number, parse_keyword_file
 
 from .channelmap import ChannelMap
@@ -883,10 +883,10 @@ def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: s
     points) when ``paths`` (the tracer's :class:`~raytrace.paths.PathSet`) is given; plus ``<project>.txrx`` (positions, powers,
     the grid's side1/side2/spacing or the points, the noise figure) and ``<project>.setup``
     (carrier, bandwidth, max_reflections). Every file is written atomically into a folder that is
-    new, empty or sinroute's (:func:`maps.fileio.prepare_output_dir`), never among InSite's own
+    new, empty or sinroute's (:func:`infra.fileio.prepare_output_dir`), never among InSite's own
     files. Returns the paths.
     """
-    from maps.fileio import prepare_output_dir, write_text_atomic
+    from infra.fileio import prepare_output_dir, write_text_atomic
 
     m = channel_map
     unknown = np.isnan(m.tx_xyz_m).any(axis=1) | np.isnan(m.tx_power_dbm)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from maps.city import City, drop_duplicate_faces
-from maps.errors import InputError, NotSupportedError
+from infra.errors import InputError, NotSupportedError
 from maps.insite import Block, is_number, parse_keyword_file
 from maps.sources import city_from_sources
 

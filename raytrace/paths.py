@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError
+from infra.errors import InputError
 
 P2M_NAME = re.compile(r"^(?P<project>.+)\.(?P<kind>[A-Za-z_]+)\.t(?P<tx_point>\d+)_(?P<tx_set>\d+)\.r(?P<rx_set>\d+)\.p2m$",
                       re.IGNORECASE)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from maps.jit import compile_kernel
+from infra.jit import compile_kernel
 
 from .physics import wavelength_m
 

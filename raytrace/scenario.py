@@ -25,8 +25,8 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from maps.errors import InputError, NotSupportedError
-from maps.fileio import require_file
+from infra.errors import InputError, NotSupportedError
+from infra.fileio import require_file
 
 from .antennas import PATTERNS as ANTENNAS
 from .antennas import POLARIZATIONS, Antenna

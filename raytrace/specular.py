@@ -35,7 +35,7 @@ import numpy as np
 from trimesh.util import diagonal_dot, unitize
 
 from maps.city import City
-from maps.jit import compile_kernel
+from infra.jit import compile_kernel
 
 from .antennas import Antenna, spherical_angles
 from .faces import PlanarFaces

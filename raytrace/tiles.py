@@ -1,6 +1,6 @@
 """City-scale traces in tiles: a grid too large for one pass, split into tiles of N x N cells.
 
-Each tile is traced as its own task on the executor (:mod:`maps.executor`: local Ray, a cluster,
+Each tile is traced as its own task on the executor (:mod:`infra.executor`: local Ray, a cluster,
 or serially) with
 
 - **the transmitters that can reach it**: those whose free-space power at the tile's nearest
@@ -36,7 +36,7 @@ from dataclasses import replace
 import numpy as np
 
 from maps.city import City, city_subset
-from maps.errors import InputError
+from infra.errors import InputError
 
 from .channelmap import ChannelMap
 from .scenario import Scenario
@@ -131,7 +131,7 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
     """Trace ``scenario`` through ``city`` in tiles of ``tile_cells`` x ``tile_cells`` cells
     (see the module docstring) on ``executor`` (default: serial), stitched into one ChannelMap."""
     from maps.city import drop_duplicate_faces
-    from maps.executor import Executor, first_error
+    from infra.executor import Executor, first_error
 
     from .tracer import _tolerance_m, check_trace_fits, ground_elevation_m
 

@@ -26,11 +26,12 @@ import trimesh
 from tqdm.auto import tqdm
 
 from maps.buildings import ground_plane, surface_elevation_m
-from maps.cache import cached_arrays, content_key
+from infra.cache import cached_arrays
+from maps.citycache import content_key
 from maps.city import City, city_from_parts, duplicate_faces, without_duplicates
-from maps.errors import InputError
-from maps.executor import available_cpus
-from maps.fileio import available_memory_bytes
+from infra.errors import InputError
+from infra.executor import available_cpus
+from infra.fileio import available_memory_bytes
 from maps.procedural import PRESETS, procedural_city
 from maps.sources import city_from_sources
 
@@ -372,7 +373,7 @@ def check_transmitters_outside(city: City, scenario: Scenario, tx_xyz_m: np.ndar
     inside = top_m > tx_xyz_m[:, 2] + 1e-6
     for k in np.flatnonzero(below | inside):
         tx = scenario.tx[k]
-        where = (f"under the ground" if below[k] else
+        where = ("under the ground" if below[k] else
                  f"inside a building (its roof is {top_m[k] - ground_m[k]:.1f} m above the ground there)")
         raise InputError(f"transmitter {tx.name!r} at x {tx.x_m:g} m, y {tx.y_m:g} m, {tx.height_m:g} m above the "
                          f"ground lies {where}; place it above the roof (height_m) or in the open", key="tx")
@@ -514,7 +515,7 @@ def _per_transmitter(one, num_tx: int, city: City, bar):
     bar.close()
 
 
-#: What the tracer's cached arrays are computed with, besides :mod:`maps` (:func:`maps.cache.content_key`):
+#: What the tracer's cached arrays are computed with, besides :mod:`maps` (:func:`maps.citycache.content_key`):
 #: the functions that compute them, and this module, which calls them with their tolerances.
 _DERIVED_CODE = tuple(Path(__file__).with_name(name) for name in ("faces.py", "edges.py", "tracer.py"))
 _FACE_FIELDS = tuple(f.name for f in fields(PlanarFaces))
@@ -525,7 +526,7 @@ _F, _I, _B = np.dtype(np.float64), np.dtype(np.int64), np.dtype(bool)
 def _stored(city: City, what: str, names: tuple[str, ...], build, check) -> dict:
     """The arrays ``names`` that ``build()`` computes from ``city``'s content alone, from the disk
     cache when this content was traced before, in this process or another
-    (:func:`maps.cache.cached_arrays`, folder ``traced``; keyed by the content, the code that
+    (:func:`infra.cache.cached_arrays`, folder ``traced``; keyed by the content, the code that
     computes them and the ray engine, whose queries find the edges inside buildings; what is read
     must pass ``check``)."""
     def key():

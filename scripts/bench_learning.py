@@ -121,8 +121,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"--set {unknown[0]}: not a hyperparameter of {algo} (give --algos to train only the "
                              f"agents it belongs to)")
 
-    from maps.executor import executor_from_options
-    from maps.fileio import prepare_output_dir, write_json_atomic
+    from infra.executor import executor_from_options
+    from infra.fileio import prepare_output_dir, write_json_atomic
     from planner.exact import optimal_path, shortest_path
     from planner.graph import GridGraph
     from planner.metrics import make_plan

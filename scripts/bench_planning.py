@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/bench_planning"))
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from maps.fileio import prepare_output_dir, write_json_atomic
+    from infra.fileio import prepare_output_dir, write_json_atomic
 
     print(f"{'grid':>16} {'kind':>8} {'cells':>9} {'edges':>9} {'graph s':>8} {'optimal s':>9} {'shortest s':>10}")
     rows = []

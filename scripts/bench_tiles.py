@@ -42,7 +42,7 @@ def _peak_mb() -> float:
 
 
 def throughput(args) -> dict:
-    from maps.executor import Executor
+    from infra.executor import Executor
     from maps.procedural import procedural_city
     from raytrace.scenario import default_scenario
     from raytrace.tiles import trace_tiled
@@ -90,7 +90,7 @@ def _plan_times(channel_map) -> dict:
 
 def _tiled(city, scenario, args, out: dict, name: str):
     """The tiled trace on a local Ray with 2 workers, timed into ``out`` and saved as ``name``."""
-    from maps.executor import Executor
+    from infra.executor import Executor
     from raytrace.tiles import trace_tiled
 
     with Executor("ray", num_cpus=2) as executor:

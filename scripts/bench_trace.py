@@ -155,7 +155,7 @@ def main(argv=None) -> int:
     one, seven = rows[LAYER_CASES[0]], rows[LAYER_CASES[1]]
     ratio = seven["seconds"] / one["seconds"]
     print(f"7 layers in one trace: {ratio:.2f} x the time of one layer (7 separate traces: 7 x)")
-    from maps.fileio import prepare_output_dir, write_json_atomic
+    from infra.fileio import prepare_output_dir, write_json_atomic
 
     out = prepare_output_dir(args.out)
     write_json_atomic(out / "bench_trace.json", {"rays_per_tx": args.rays, "cases": rows,

@@ -137,7 +137,7 @@ def _task_key(name: str, layout: str, settings: dict) -> str:
 
 def _task(name: str, source: str, layout: str, settings: dict, path: str) -> dict:
     """What a worker runs: the task, its result written where a resume finds it."""
-    from maps.fileio import json_text, write_text_atomic
+    from infra.fileio import json_text, write_text_atomic
 
     result = run_city(name, source, layout, settings)
     result["key"] = _task_key(name, layout, settings)
@@ -212,8 +212,8 @@ def main(argv=None) -> int:
     parser.add_argument("--num-cpus", type=int)
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    from maps.executor import executor_from_options
-    from maps.fileio import json_text, prepare_output_dir, write_text_atomic
+    from infra.executor import executor_from_options
+    from infra.fileio import json_text, prepare_output_dir, write_text_atomic
 
     names = args.cities.split(",")
     unknown = [n for n in names if n not in CITIES]

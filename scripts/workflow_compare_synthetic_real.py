@@ -24,7 +24,7 @@ from pathlib import Path
 
 
 def run(args) -> dict:
-    from maps.errors import InputError
+    from infra.errors import InputError
     from planner.compare_plans import align, compare_plans, random_pairs, write_report
     from raytrace.compare import write_comparison
     from raytrace.insite import import_insite
@@ -34,7 +34,7 @@ def run(args) -> dict:
     if args.every < 1 or args.pairs < 1:
         raise InputError("--every and --pairs must be positive integers", key="--every" if args.every < 1 else "--pairs")
     out = Path(args.out)
-    from maps.fileio import prepare_output_dir, write_json_atomic
+    from infra.fileio import prepare_output_dir, write_json_atomic
 
     out = prepare_output_dir(out)
     city, scenario, project = load_insite_project(args.project, rx_set=args.rx_set, max_reflections=args.max_reflections)
@@ -75,7 +75,7 @@ def run(args) -> dict:
 
 
 def main(argv=None) -> int:
-    from maps.errors import SinrouteError
+    from infra.errors import SinrouteError
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("project", help="folder of an InSite project with its results (.setup, .txrx, .city/.ter, p2m)")

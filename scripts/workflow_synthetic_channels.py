@@ -25,7 +25,7 @@ import numpy as np
 
 
 def _numbers(text: str, kind, option: str) -> list:
-    from maps.errors import InputError
+    from infra.errors import InputError
 
     try:
         values = [kind(v) for v in text.split(",") if v.strip()]
@@ -56,7 +56,7 @@ def trace_one(city_spec: str, seed: int, scenario, label: str, out: str) -> dict
 
 
 def run(args) -> dict:
-    from maps.errors import InputError
+    from infra.errors import InputError
     from maps.procedural import PRESETS
     from raytrace.scenario import default_scenario, load_scenario
 
@@ -74,8 +74,8 @@ def run(args) -> dict:
         raise InputError("altitudes must be > 0 m", key="--altitudes")
     seeds = _numbers(args.seeds, int, "--seeds") if args.city in PRESETS else [0]
     out = Path(args.out)
-    from maps.executor import executor_from_options, first_error
-    from maps.fileio import prepare_output_dir, write_json_atomic
+    from infra.executor import executor_from_options, first_error
+    from infra.fileio import prepare_output_dir, write_json_atomic
 
     out = prepare_output_dir(out)
     tasks = []
@@ -103,7 +103,7 @@ def run(args) -> dict:
 
 
 def main(argv=None) -> int:
-    from maps.errors import SinrouteError
+    from infra.errors import SinrouteError
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--city", default="pisa-like", help="preset name (one city per seed) or a city source")

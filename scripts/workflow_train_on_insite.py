@@ -20,7 +20,7 @@ from pathlib import Path
 
 
 def _cell(text: str | None, option: str):
-    from maps.errors import InputError
+    from infra.errors import InputError
 
     if text is None:
         return None
@@ -32,7 +32,7 @@ def _cell(text: str | None, option: str):
 
 
 def run(args) -> dict:
-    from maps.errors import InputError
+    from infra.errors import InputError
     from planner import GridGraph, make_plan
     from planner.exact import planners_for
     from planner.plots import plot_sinr_paths
@@ -40,7 +40,7 @@ def run(args) -> dict:
     from raytrace.insite import import_insite
 
     out = Path(args.out)
-    from maps.fileio import prepare_output_dir, write_json_atomic
+    from infra.fileio import prepare_output_dir, write_json_atomic
 
     out = prepare_output_dir(out)
     channel_map = import_insite(args.export, rx_set=args.rx_set)
@@ -82,7 +82,7 @@ def run(args) -> dict:
 
 
 def main(argv=None) -> int:
-    from maps.errors import SinrouteError
+    from infra.errors import SinrouteError
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("export", help="folder of an InSite export (p2m files, .txrx, .setup)")

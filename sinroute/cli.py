@@ -20,8 +20,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from maps.errors import InputError, SinrouteError
-from maps.fileio import STDOUT, json_text, output_policy, output_transaction, protect_inputs
+from infra.errors import InputError, SinrouteError
+from infra.fileio import STDOUT, json_text, output_policy, output_transaction, protect_inputs
 
 from . import __version__
 
@@ -108,7 +108,7 @@ def _out_suffix(path: str, allowed: tuple[str, ...], option: str, *, stdout: boo
     """``path`` if its suffix is allowed; ``-`` (where ``stdout``) and special files such as a
     FIFO or ``/dev/null`` take the format the option names whatever their name. Call it after
     :func:`protect_inputs`: an output over an input is refused here, before any work."""
-    from maps.fileio import check_output, is_special
+    from infra.fileio import check_output, is_special
 
     if path == STDOUT:
         if stdout:
@@ -242,7 +242,7 @@ CITY_SCENARIO_FLAGS = ("sites", "layout", "isd_m", "area", "cell_m", "altitudes_
 
 
 def cmd_scenario(args) -> int:
-    from maps.fileio import write_text_atomic
+    from infra.fileio import write_text_atomic
     from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
 
     protect_inputs(files=[args.check, args.city, args.sites if args.sites != "auto" else None,
@@ -345,12 +345,12 @@ def cmd_trace(args) -> int:
                          key="--p2m-dir")
     p2m_dir = None
     if args.p2m_dir:
-        from maps.fileio import prepare_output_dir
+        from infra.fileio import prepare_output_dir
 
         p2m_dir = prepare_output_dir(args.p2m_dir, what="--p2m-dir folder")
     started = time.perf_counter()
     if args.tile_cells is not None:
-        from maps.executor import executor_from_options
+        from infra.executor import executor_from_options
         from raytrace.tiles import DEFAULT_MARGIN_M, trace_tiled
 
         margin = DEFAULT_MARGIN_M if args.tile_margin_m is None else args.tile_margin_m
@@ -632,7 +632,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_pareto(args) -> int:
-    from maps.fileio import prepare_output_dir
+    from infra.fileio import prepare_output_dir
     from planner.pareto import pareto_front, write_pareto
     from raytrace.channelmap import ChannelMap
 
@@ -672,7 +672,7 @@ def cmd_import_insite(args) -> int:
 
 
 def cmd_compare_channels(args) -> int:
-    from maps.fileio import prepare_output_dir
+    from infra.fileio import prepare_output_dir
     from raytrace.channelmap import ChannelMap
     from raytrace.compare import write_comparison
 
@@ -686,7 +686,7 @@ def cmd_compare_channels(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from maps.fileio import prepare_output_dir
+    from infra.fileio import prepare_output_dir
     from planner.compare_plans import align, compare_plans, parse_pairs_file, random_pairs, write_report
     from raytrace.channelmap import ChannelMap
 
@@ -740,7 +740,7 @@ def cmd_export(args) -> int:
     channel_map.place("an export")
     written = []
     if "geotiff" in given:
-        from maps.fileio import check_output
+        from infra.fileio import check_output
 
         for _, path in exports.geotiff_layers(channel_map, given["geotiff"]):
             check_output(path)
@@ -764,7 +764,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from maps.executor import executor_from_options
+    from infra.executor import executor_from_options
 
     from .sweep import run_sweep
 

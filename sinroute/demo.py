@@ -32,9 +32,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from maps.errors import InputError
-from maps.executor import Executor
-from maps.fileio import json_text, prepare_output_dir, write_text_atomic
+from infra.errors import InputError
+from infra.executor import Executor
+from infra.fileio import json_text, prepare_output_dir, write_text_atomic
 from planner.exact import (
     best_altitude_path,
     fixed_altitude_path,

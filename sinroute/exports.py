@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.errors import InputError, is_finite_number, short_repr
-from maps.fileio import atomic_path, json_text, read_bytes, write_text_atomic
+from infra.errors import InputError, is_finite_number, short_repr
+from infra.fileio import atomic_path, json_text, read_bytes, write_text_atomic
 from raytrace.channelmap import ChannelMap
 
 #: GeoTIFF value where no station reaches (received power -inf, SINR -inf, no serving station).

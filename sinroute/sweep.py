@@ -15,7 +15,7 @@ A sweep file (TOML) names the axes; their product is the set of maps, and each m
 
 Every key is checked before anything runs: unknown keys and empty axes are errors naming the key.
 Each map is one task (city, trace, plans, compare); each (map, algo, seed) training another, run
-once its map exists. Tasks run on :mod:`maps.executor` (a local Ray, an existing cluster, or
+once its map exists. Tasks run on :mod:`infra.executor` (a local Ray, an existing cluster, or
 serially); the results do not depend on how: maps and plans are byte-identical.
 
 The output folder gets ``tasks/<task>/`` per task (its spec, map, plans, runs, ``task.json``)
@@ -35,8 +35,8 @@ import sys
 import tomllib
 from pathlib import Path
 
-from maps.errors import InputError, SinrouteError, is_finite_number, short_repr
-from maps.fileio import (LOCK_NAME, TMP_MARK, json_text, prepare_output_dir, protect_inputs, read_bytes,
+from infra.errors import InputError, SinrouteError, is_finite_number, short_repr
+from infra.fileio import (LOCK_NAME, TMP_MARK, json_text, prepare_output_dir, protect_inputs, read_bytes,
                          require_file, write_text_atomic)
 from maps.sionna import SIONNA_PREFIX, sionna_scene_path
 from maps.sources import source_kind

@@ -10,7 +10,7 @@ from raytrace.physics import thermal_noise_dbm
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
-# the tests' city cache (maps.cache) lives in a folder of their own, never the user's
+# the tests' city cache (infra.cache) lives in a folder of their own, never the user's
 os.environ["SINROUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="sinroute-test-cache-")
 
 

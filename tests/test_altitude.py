@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maps.errors import InputError
+from infra.errors import InputError
 from planner.exact import best_altitude_path, fixed_altitude_path, optimal_path, shortest_path
 from planner.graph import CostWeights, GridGraph
 from planner.metrics import path_metrics

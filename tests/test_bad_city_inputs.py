@@ -14,7 +14,7 @@ import trimesh
 
 from maps.buildings import ground_plane
 from maps.city import City, city_from_parts, load_city
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.geojson import city_from_geojson
 from maps.insite import city_from_insite, parse_keyword_file
 from maps.materials import fixed_material
@@ -537,7 +537,7 @@ def test_insite_real_file_with_a_byte_order_mark(tmp_path):
 def test_insite_unreadable_file(tmp_path, monkeypatch):
     path = tmp_path / "a.city"
     path.write_text(_insite_city())
-    monkeypatch.setattr("maps.fileio.os.access", lambda *args: False)
+    monkeypatch.setattr("infra.fileio.os.access", lambda *args: False)
     with pytest.raises(InputError, match=r"a.city: cannot read the file \(permission denied\)"):
         city_from_insite([path])
 

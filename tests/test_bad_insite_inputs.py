@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from maps.errors import InputError
+from infra.errors import InputError
 from raytrace.insite import (
     import_insite,
     read_inputpower,

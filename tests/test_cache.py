@@ -1,4 +1,4 @@
-"""The city cache (maps.cache): a second read of a slow source comes from the cache, equal to
+"""The city cache (infra.cache): a second read of a slow source comes from the cache, equal to
 the first; an edited input, other options or other reader code make another key; a damaged
 entry is rebuilt; SINROUTE_NO_CACHE turns it off; a cache that cannot be written costs nothing."""
 
@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from maps import cache
-from maps.errors import InputError
+from infra import cache
+from maps import citycache
+from infra.errors import InputError
 from maps.sources import SourceOptions, city_from_sources
 
 
@@ -39,7 +40,7 @@ def test_second_read_comes_from_the_cache_and_equals_the_first(tmp_path, folder)
     first = city_from_sources([str(source)])
     assert len(list(folder.glob("*.ply"))) == 1
     calls = []
-    city, hit = cache.cached_city([source], {"kind": "geojson", "sources": [str(source)],
+    city, hit = citycache.cached_city([source], {"kind": "geojson", "sources": [str(source)],
                                             **__import__("dataclasses").asdict(SourceOptions())},
                                   lambda: calls.append(1))
     assert hit and not calls
@@ -54,15 +55,15 @@ def test_an_edited_input_or_other_options_are_another_key(tmp_path, folder):
     assert city_from_sources([str(source)]).building_height_m.tolist() == [30.0]
     assert "brick" in city_from_sources([str(source)], SourceOptions(material="brick")).materials
     assert len(list(folder.glob("*.ply"))) == 3
-    key = cache.city_key([source], {"a": 1})
-    assert key != cache.city_key([source], {"a": 2})
+    key = citycache.city_key([source], {"a": 1})
+    assert key != citycache.city_key([source], {"a": 2})
 
 
 def test_the_readers_code_is_in_the_key(tmp_path, folder, monkeypatch):
     source = _geojson(tmp_path / "b.geojson")
-    before = cache.city_key([source], {})
-    monkeypatch.setattr(cache, "_code_digest", lambda: "another version of sinroute")
-    assert cache.city_key([source], {}) != before
+    before = citycache.city_key([source], {})
+    monkeypatch.setattr(citycache, "_code_digest", lambda: "another version of sinroute")
+    assert citycache.city_key([source], {}) != before
 
 
 def test_a_damaged_entry_is_rebuilt(tmp_path, folder):
@@ -109,14 +110,14 @@ def test_cached_arrays_are_read_back_and_rebuilt_when_their_layout_changed(tmp_p
     assert not hit and len(calls) == 2 and set(wider) == {"a", "b", "c"}
 
     city = city_from_sources([str(_geojson(tmp_path / "b.geojson"))])
-    key = cache.content_key(city, "probe")
-    assert cache.content_key(city, "probe") == key != cache.content_key(city, "other")
+    key = citycache.content_key(city, "probe")
+    assert citycache.content_key(city, "probe") == key != citycache.content_key(city, "other")
     for change in (lambda: city.mesh.vertices.__setitem__((0, 2), city.mesh.vertices[0, 2] + 1.0),
                    lambda: city.face_building.__setitem__(0, city.face_building[0] + 1),
                    lambda: city.face_material.__setitem__(0, 1)):  # (an index that is not valid, only other bytes)
         change()
-        assert cache.content_key(city, "probe") != key
-        key = cache.content_key(city, "probe")
+        assert citycache.content_key(city, "probe") != key
+        key = citycache.content_key(city, "probe")
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     monkeypatch.setenv("SINROUTE_CACHE_DIR", str(blocker))
@@ -160,7 +161,7 @@ def test_cache_entries_are_written_at_once_and_the_folder_is_pruned(tmp_path, fo
     entries read longest ago go first."""
     import os
 
-    from maps.fileio import output_transaction
+    from infra.fileio import output_transaction
 
     with output_transaction():
         cache.cached_arrays("probe", lambda: "now", ("a",), lambda: {"a": np.zeros(1000)})
@@ -173,7 +174,7 @@ def test_cache_entries_are_written_at_once_and_the_folder_is_pruned(tmp_path, fo
     cache.cached_arrays("probe", lambda: "last", ("a",), lambda: {"a": np.zeros(1000)})
     left = sorted(p.stem for p in (tmp_path / "cache" / "probe").glob("*.npz"))
     assert left == ["last", "now"]
-    monkeypatch.setattr(cache, "MAX_CITIES_BYTES", 1)  # the cities' folder is bounded too
+    monkeypatch.setattr(citycache, "MAX_CITIES_BYTES", 1)  # the cities' folder is bounded too
     city_from_sources([str(_geojson(tmp_path / "a.geojson"))])
     city_from_sources([str(_geojson(tmp_path / "b.geojson", height=30.0))])
     assert len(list(folder.glob("*.ply"))) == 1  # the last one written stays

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from maps.errors import InputError
+from infra.errors import InputError
 from raytrace.channelmap import ChannelMap
 from raytrace.physics import dbm_to_w
 

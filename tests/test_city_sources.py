@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from maps.city import load_city
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.geojson import city_from_geojson
 from maps.insite import city_from_insite
 from maps.materials import MATERIALS

@@ -330,7 +330,7 @@ def test_sigterm_removes_temporary_files(tmp_path, small_scenario_toml):
 def test_commands_start_without_a_writable_cache(tmp_path):
     """A read-only install with no home: numba cannot cache beside the code; sinroute still runs."""
     copy = tmp_path / "install"
-    for package in ("maps", "raytrace", "planner", "sinroute"):
+    for package in ("infra", "maps", "raytrace", "planner", "sinroute"):
         shutil.copytree(ROOT / package, copy / package, ignore=shutil.ignore_patterns("__pycache__"))
     (copy / "raytrace" / "__pycache__").write_text("a file where numba wants a folder")
     home_file = tmp_path / "home"
@@ -345,7 +345,7 @@ def test_commands_start_without_a_writable_cache(tmp_path):
     # a kernel compiled as the tracer's are, in a package where numba finds no cache it can write
     # (the tracer's own take minutes to compile without one: compile_kernel is what they share)
     (copy / "raytrace" / "probe_kernel.py").write_text(
-        "from maps.jit import compile_kernel\n\n\n@compile_kernel()\ndef twice(x):\n    return 2 * x\n")
+        "from infra.jit import compile_kernel\n\n\n@compile_kernel()\ndef twice(x):\n    return 2 * x\n")
     result = subprocess.run([sys.executable, "-c", "from raytrace.probe_kernel import twice; print(twice(21))"],
                             cwd=tmp_path, env=env, capture_output=True, text=True)
     assert result.returncode == 0 and result.stdout.strip() == "42", result.stderr
@@ -458,7 +458,7 @@ def test_a_result_nobody_received_is_not_exit_0(tmp_path, maps):
 
 def test_a_killed_command_leaves_no_ray_process_behind(tmp_path):
     """SIGKILL of a tiled trace (a local Ray): no handler runs, yet every process of its Ray is
-    gone a few seconds later (the reaper, maps.executor)."""
+    gone a few seconds later (the reaper, infra.executor)."""
     import signal
     import time
 

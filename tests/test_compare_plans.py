@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maps.errors import InputError
+from infra.errors import InputError
 from planner.compare_plans import compare_plans, discrete_frechet_m, parse_pairs_file, random_pairs
 from sinroute.cli import main
 

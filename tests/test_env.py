@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import planner  # noqa: F401 - registers the environment
-from maps.errors import InputError
+from infra.errors import InputError
 from planner.env import ENV_ID, UavGridEnv
 from planner.exact import optimal_path
 

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maps.errors import InputError
+from infra.errors import InputError
 from planner.exact import optimal_path, shortest_path
 from planner.graph import CostWeights, GridGraph
 from planner.metrics import default_start_goal, make_plan, path_metrics

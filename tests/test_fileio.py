@@ -8,8 +8,8 @@ import threading
 
 import pytest
 
-from maps.errors import InputError
-from maps.fileio import (
+from infra.errors import InputError
+from infra.fileio import (
     FOLDER_MARKER,
     TMP_MARK,
     atomic_path,
@@ -156,7 +156,7 @@ def test_stale_temporaries_of_dead_processes_are_removed(tmp_path):
 
 
 def test_a_locked_folder_refuses_a_second_writer(tmp_path):
-    code = ("import sys, time; sys.path.insert(0, sys.argv[2]); from maps.fileio import locked_dir\n"
+    code = ("import sys, time; sys.path.insert(0, sys.argv[2]); from infra.fileio import locked_dir\n"
             "with locked_dir(sys.argv[1]):\n    print('locked', flush=True); time.sleep(30)")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     holder = subprocess.Popen([sys.executable, "-c", code, str(tmp_path), root], stdout=subprocess.PIPE, text=True)

@@ -8,7 +8,7 @@ import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maps.errors import InputError
+from infra.errors import InputError
 from raytrace.channelmap import ChannelMap
 from raytrace.compare import compare_channels
 from raytrace.insite import import_insite, parse_p2m_name, read_p2m_table, read_setup, read_txrx

@@ -9,7 +9,7 @@ import trimesh
 
 from maps.buildings import ground_plane
 from maps.city import city_from_parts, clip_city, drop_duplicate_faces
-from maps.errors import InputError
+from infra.errors import InputError
 from raytrace.compare import compare_channels
 from raytrace.insite import import_insite
 from raytrace.insite_project import load_insite_project

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from maps.errors import InputError
+from infra.errors import InputError
 from planner.graph import CostWeights
 import torch
 
@@ -588,7 +588,7 @@ def test_several_learners_keep_the_best_flight_and_resume_exactly(tmp_path, smal
     seed, learner 1 from an independent seed; the run's policy.pt is the saved policy of the
     learner whose flight reached B with the higher return (the optimum is not looked at); a
     run interrupted in its second learner and resumed is the uninterrupted run."""
-    from maps.executor import Executor
+    from infra.executor import Executor
     from planner.learning import learner_seed, learners_return
 
     config = ac.ACConfig(env=_env_config(small_map), seed=3, episodes=80, episode_steps=40, checkpoint_every=30,

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.materials import MATERIALS, fixed_material, get_material, material_from_dict, material_to_dict
 
 

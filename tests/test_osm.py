@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.geo import Window, utm_crs_for
 from maps.osm import building_height, city_from_osm, parse_length_m
 

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from maps.city import load_city
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.procedural import procedural_city
 
 

@@ -3,7 +3,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from maps.errors import InputError, NotSupportedError
+from infra.errors import InputError, NotSupportedError
 from raytrace.scenario import default_scenario, load_scenario, scenario_to_toml
 
 

@@ -1,14 +1,12 @@
 """Handovers as a network makes them, and the operator's constrained plans, against hand-worked
 sequences and exhaustive search on small grids."""
 
-import itertools
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from maps.errors import InputError
+from infra.errors import InputError
 from planner.constrained import fastest_within_outage, least_outage_within, time_outage_front
 from planner.exact import fixed_altitude_path, optimal_path
 from planner.graph import GridGraph

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from maps.buildings import surface_elevation_m
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.geo import WGS84, transformer
 from maps.procedural import procedural_city
 from raytrace.scenario import load_scenario

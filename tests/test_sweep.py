@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from maps.errors import InputError
-from maps.executor import Executor
+from infra.errors import InputError
+from infra.executor import Executor
 from sinroute.cli import main
 from sinroute.sweep import read_sweep
 
@@ -320,7 +320,7 @@ def test_a_resumed_sweep_equals_a_fresh_one_after_its_outputs_are_damaged(tmp_pa
             path.write_bytes(path.read_bytes()[: data.draw(st.integers(0, max(0, path.stat().st_size - 1)))])
     capsys.readouterr()
     assert main(["sweep", str(work / "sweep.toml"), "--out", str(out), "--serial"]) == 0
-    summary, err = json.loads(capsys.readouterr().out), capsys.readouterr().err
+    summary = json.loads(capsys.readouterr().out)
     assert summary["run_again"] >= 1 and summary["failed"] == 0
     assert outputs(out) == outputs(fresh_sweep / "out")
     assert _rows_without_status(out) == _rows_without_status(fresh_sweep / "out")

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from maps.errors import InputError
+from infra.errors import InputError
 from maps.procedural import procedural_city
 from raytrace.channelmap import ChannelMap
 from raytrace.scenario import Transmitter, default_scenario

@@ -4,7 +4,7 @@ import trimesh
 
 from maps.buildings import ground_plane
 from maps.city import city_from_parts
-from maps.errors import InputError
+from infra.errors import InputError
 from raytrace.physics import free_space_path_loss_db
 from raytrace.scenario import Grid, Scenario, Transmitter, default_scenario
 from raytrace.tracer import empty_city, flat_city, ground_elevation_m, line_of_sight, trace
@@ -253,7 +253,7 @@ def test_the_paths_of_several_transmitters_are_each_one_s_in_turn():
 
 @pytest.mark.parametrize("value", ["0", "two", "-1", "1e3", "257"])
 def test_a_bad_thread_count_is_refused_naming_the_variable(monkeypatch, value):
-    from maps.errors import InputError
+    from infra.errors import InputError
 
     monkeypatch.setenv("SINROUTE_TRACE_THREADS", value)
     with pytest.raises(InputError, match="SINROUTE_TRACE_THREADS.*from 1 to 256"):
