@@ -31,7 +31,7 @@ The bootstrap. The paper's a' is drawn from pi, so the critic learns the values 
 still stochastic, policy; the default (``bootstrap="greedy"``) takes a' as the online critic's
 best allowed move, scored by the target critic (the double-Q estimate of the double DQN), so
 the critic learns the values of the best plan and the actor follows them. Measured on 10 seeds
-each, with the policy selection of :func:`planner.learning.run_training`: with ``policy`` one
+each, with the policy selection of :func:`planner.training.run_training`: with ``policy`` one
 default-map seed held a path of 3 handovers (23.9 %) from its first episodes and five of ten LA
 seeds one 2 moves longer (4.65 %), median 2.3 %; with ``greedy`` the default map's worst seed is
 1.9 % and LA's median 0.00 %.
@@ -69,11 +69,14 @@ import torch.nn.functional as F
 
 from infra.errors import InputError
 
+from .agent import VectorAgent
+from .configs import MAX_SEED, check_choices, check_fields, check_hidden
+from .env_config import EnvConfig, auto_step_budget, is_rough
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_LEARNERS, MAX_SEED, REPLAY_RANGES, SELECT_POLICIES, EnvConfig, FusedAdam,
-                       ReplayMemory, ReplaySettings, VectorAgent, auto_step_budget, check_choices, check_fields,
-                       check_hidden, is_rough, masked, mlp, run_training, train_learners)
-from .settings import ONLINE_CRITIC_MAX_CELLS
+from .networks import FusedAdam, masked, mlp
+from .replay import REPLAY_RANGES, ReplayMemory, ReplaySettings
+from .settings import MAX_EPISODES, MAX_LEARNERS, ONLINE_CRITIC_MAX_CELLS
+from .training import SELECT_POLICIES, run_training, train_learners
 
 TARGET_UPDATES = ("tau", "paper")
 #: How the critic learns: ``online``, from each step's transitions (the paper's); ``replay``, from
@@ -84,7 +87,7 @@ ACTOR_SIGNALS = ("advantage", "td")
 #: from the actor (the paper's Q'(s', a'), a' ~ pi); ``greedy``, the target critic at the online
 #: critic's best allowed action (the double-Q estimate of the double DQN's target).
 BOOTSTRAPS = ("policy", "greedy")
-#: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
+#: Allowed values of the numeric hyperparameters (see :func:`planner.configs.check_fields`).
 AC_RANGES = {
     "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
@@ -111,7 +114,7 @@ MAP_DEFAULTS = {"critic": ("online", "replay")}
 #: What the other settings left None become, by critic: {critic: {field: (on one altitude, on a
 #: layered map)}}. Online: 10,000 episodes on one altitude (most of them short once B is found)
 #: with the greedy bootstrap; on the layered map the exploring starts move out from the goal over
-#: half of training (a reverse curriculum, :class:`planner.learning.VectorGrid`), the critic
+#: half of training (a reverse curriculum, :class:`planner.vector_env.VectorGrid`), the critic
 #: bootstraps from the actor (the greedy bootstrap on 4 seeds: 13.8-67.5 %) and 8,000 episodes.
 #: From replay: the double DQN's schedule (its :data:`planner.ddqn.MAP_DEFAULTS`), 3,000 episodes
 #: on one altitude with epsilon decaying over half (on a large grid :data:`LARGE_GRID_DEFAULTS`),
@@ -157,7 +160,7 @@ class ACConfig(ReplaySettings):
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
     episode_steps : truncation of training episodes (None: from the map,
-    :func:`planner.learning.auto_episode_steps`); num_envs : copies stepped together;
+    :func:`planner.env_config.auto_episode_steps`); num_envs : copies stepped together;
     gamma : discount; actor_learning_rate, critic_learning_rate : Adam (the paper's lambda and
     beta); target_update : ``tau`` (conventional) or ``paper`` (the paper's formula, literally);
     tau : mixing factor of the conventional soft update; actor_signal : ``advantage`` (default)
@@ -177,30 +180,30 @@ class ACConfig(ReplaySettings):
     observation as it is: raw (x, y)); reward_scale : factor on rewards
     (None: 1 / time of a move); curriculum : share of training over which exploring starts move
     out from the goal to the whole grid (0: uniform from the start; see
-    :class:`planner.learning.VectorGrid`); max_grad_norm : clip each network's gradient to this
+    :class:`planner.vector_env.VectorGrid`); max_grad_norm : clip each network's gradient to this
     norm before its Adam step (None: no clipping, as the paper; ``"auto"``: 1 on a rough map,
-    :func:`planner.learning.is_rough`, none elsewhere. On the LA ground grid, whose cells differ
+    :func:`planner.env_config.is_rough`, none elsewhere. On the LA ground grid, whose cells differ
     by 20 moves' cost, the critic's squared TD errors without clipping blew the actor into
     wandering in 3 seeds of 10; on the smooth paper map clipping at 1 slowed the critic so much
     that 1 seed of 10 never found B); mask_stays : never choose (nor bootstrap from) a
     move that leaves the UAV in place (:func:`planner.env.valid_moves`); checkpoint_every :
     episodes between checkpoints; eval_every, select_policy : the greedy policy is flown from the
     start every ``eval_every`` episodes and policy.pt keeps the one of highest return (``best``)
-    or the last (``last``; :func:`planner.learning.run_training`);
+    or the last (``last``; :func:`planner.training.run_training`);
     critic : ``online`` (the paper's) or ``replay`` (:data:`CRITICS`, the module docstring);
-    with ``replay`` only, :class:`planner.learning.ReplaySettings` (one update per step; the
+    with ``replay`` only, :class:`planner.replay.ReplaySettings` (one update per step; the
     critic's target is copied every ``target_update_interval`` gradient steps: ``target_update``
     and ``tau`` are the online critic's). The online critic's actor_signal and normalize_signal do
     not apply: the actor follows the critic's advantages over every move;
     learners : independent learners the run trains, each with all these settings and its own
-    seed (:func:`planner.learning.learner_seed`; the first one's is ``seed``), at the same time on
+    seed (:func:`planner.training.learner_seed`; the first one's is ``seed``), at the same time on
     the cores there are; the run keeps the saved policy of the one whose flight from A reached B
-    with the highest return (:func:`planner.learning.train_learners`). None: 2 for the online
+    with the highest return (:func:`planner.training.train_learners`). None: 2 for the online
     critic on one altitude and for the critic from replay on a large grid, 1 otherwise
     (:data:`CRITIC_DEFAULTS`, :data:`LARGE_GRID_DEFAULTS`); step_budget : mean steps of
     the copies per episode: training ends after ``episodes`` episodes or ``step_budget *
     episodes`` steps, whichever comes first (None: with the online critic on one altitude
-    :func:`planner.learning.auto_step_budget`, twice the mean fewest moves to B from the open
+    :func:`planner.env_config.auto_step_budget`, twice the mean fewest moves to B from the open
     cells, when ``episodes`` is left to the map too; 0 otherwise: no budget, every episode asked
     for is trained).
     """
@@ -452,7 +455,7 @@ def train(config: ACConfig, run: str | Path, *, resume: bool = False, replace: b
     With several ``learners`` (the default of the online critic on one altitude and of the critic
     from replay on a grid larger than :data:`ONLINE_CRITIC_MAX_CELLS`), each trains into
     its own folder under ``run`` on ``executor`` (default: the cores there are) and the run keeps
-    the best flight's (:func:`planner.learning.train_learners`)."""
+    the best flight's (:func:`planner.training.train_learners`)."""
     agent = ACAgent(config, channel_map)  # settings left to the map are decided in agent.config
     if agent.config.learners > 1:
         return train_learners("ac", agent.config, run, resume=resume, replace=replace, progress=progress,

@@ -89,7 +89,9 @@ def _xy(channel_map: ChannelMap, path) -> np.ndarray:
 
 
 def _policy_planner(run: str, maps: dict):
-    from .learning import check_trained_map, greedy_rollout, load_policy
+    from .env_config import check_trained_map
+    from .run_files import load_policy
+    from .training import greedy_rollout
 
     algo, env_config, act, obs_dim = load_policy(run)
     for label, channel_map in maps.items():

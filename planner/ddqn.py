@@ -20,12 +20,16 @@ import torch.nn.functional as F
 
 from infra.errors import InputError
 
+from .agent import VectorAgent
+from .configs import MAX_SEED, check_choices, check_fields, check_hidden
+from .env_config import EnvConfig
 from .exact import MAX_ROLLOUT_STEPS
-from .learning import (MAX_EPISODES, MAX_SEED, SELECT_POLICIES, EnvConfig, FusedAdam, REPLAY_RANGES, ReplayMemory,
-                       ReplaySettings, VectorAgent, check_choices, check_fields, check_hidden, masked, mlp,
-                       run_training)
+from .networks import FusedAdam, masked, mlp
+from .replay import REPLAY_RANGES, ReplayMemory, ReplaySettings
+from .settings import MAX_EPISODES
+from .training import SELECT_POLICIES, run_training
 
-#: Allowed values of the numeric hyperparameters (see :func:`planner.learning.check_fields`).
+#: Allowed values of the numeric hyperparameters (see :func:`planner.configs.check_fields`).
 DDQN_RANGES = {
     "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
@@ -44,7 +48,7 @@ DDQN_RANGES = {
 #: On the layered map (30-120 m in 7 layers, 2,800 cells) those never once flew from A to B: a
 #: random walk from a random cell seldom finds the one goal cell among 2,800. There the exploring
 #: starts move out from the goal over 70 % of training (a reverse curriculum,
-#: :class:`planner.learning.VectorGrid`), epsilon decays over 30 % and the budget is 6,000
+#: :class:`planner.vector_env.VectorGrid`), epsilon decays over 30 % and the budget is 6,000
 #: episodes (README, "Learned planners").
 MAP_DEFAULTS = {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "exploration_fraction": (0.5, 0.3)}
 
@@ -58,20 +62,20 @@ class DDQNConfig(ReplaySettings):
 
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
     episode_steps : truncation of training episodes (None: from the map,
-    :func:`planner.learning.auto_episode_steps`; the greedy evaluation uses the env's);
+    :func:`planner.env_config.auto_episode_steps`; the greedy evaluation uses the env's);
     num_envs : environment copies stepped together; gamma : discount; learning_rate : Adam;
-    the replay buffer's and epsilon's settings (:class:`planner.learning.ReplaySettings`);
+    the replay buffer's and epsilon's settings (:class:`planner.replay.ReplaySettings`);
     updates_per_step : gradient steps per vector step;
     exploring_starts : share of training episodes that begin in a random cell (the greedy
     policy is always evaluated from the start); hidden : hidden layer widths; fourier : frequencies of the
     input encoding, the env's ``observation="fourier"`` (0: the env's observation as it is); reward_scale : factor on rewards (None: 1 / time of a move);
     curriculum : share of training over which exploring starts move out from the goal to the
-    whole grid (0: uniform from the start; see :class:`planner.learning.VectorGrid`);
+    whole grid (0: uniform from the start; see :class:`planner.vector_env.VectorGrid`);
     mask_stays : never choose (nor bootstrap from) a move that leaves the UAV in place
     (:func:`planner.env.valid_moves`); checkpoint_every : episodes between checkpoints;
     eval_every, select_policy : the greedy policy is flown from the start every ``eval_every``
     episodes and policy.pt keeps the one of highest return (``best``) or the last (``last``;
-    :func:`planner.learning.run_training`).
+    :func:`planner.training.run_training`).
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)

@@ -44,7 +44,7 @@ Reward
     (reaching the goal without a handover) is undefined in the paper; there r = ``goal_bonus``.
     Cells without coverage count as ``sinr_floor_db``. ``reward_scale`` multiplies every reward
     (default 1; sinroute's agents learn on cost rewards times speed / cell size, so that a plain
-    move costs about -1: :func:`planner.learning.reward_scale_of`); ``info["reward_s"]`` keeps
+    move costs about -1: :func:`planner.env_config.reward_scale_of`); ``info["reward_s"]`` keeps
     the unscaled reward.
 
 Episode End

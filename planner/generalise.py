@@ -25,10 +25,12 @@ from raytrace.channelmap import ChannelMap
 
 from .ddqn import DDQNAgent, DDQNConfig
 from .env import UavGridEnv, valid_moves
+from .env_config import EnvConfig
 from .exact import optimal_path
-from .learning import EnvConfig, greedy_rollout, load_policy, save_policy, seed_everything
 from .metrics import path_metrics
-
+from .networks import seed_everything
+from .run_files import load_policy, save_policy
+from .training import greedy_rollout
 
 #: One (start, goal) pair in HOLDOUT is never drawn for training, so evaluation can use unseen pairs.
 HOLDOUT = 5
@@ -41,7 +43,7 @@ def is_held_out(start: int, goal: int, num_cells: int, holdout: int = HOLDOUT) -
 
 class TaskGrid:
     """``num_envs`` copies of UavGridEnv over several maps, each episode with its own map, goal
-    and start drawn by ``rng``; the interface of :class:`planner.learning.VectorGrid`.
+    and start drawn by ``rng``; the interface of :class:`planner.vector_env.VectorGrid`.
 
     The maps may differ in size and in their stations when the observation does not depend on
     them (``relative_goal`` and ``move_features`` instead of ``include_serving``): every map's
@@ -262,7 +264,7 @@ def evaluate_pairs(run: str | Path, channel_map: ChannelMap, pairs: list[tuple],
                    *, loop_guard: bool = True) -> dict:
     """Success rate and optimality gaps of a goal-conditioned policy on (start, goal) pairs of
     ``channel_map`` (of any size when the policy's observation is relative), flown with or
-    without the loop guard of :func:`planner.learning.greedy_rollout`."""
+    without the loop guard of :func:`planner.training.greedy_rollout`."""
     _, flags, act, obs_dim = load_policy(run)
 
     gaps, reached = [], 0

@@ -4,6 +4,7 @@ on layered maps the SINR of every layer, paths coloured by altitude, and altitud
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import re
 
 import matplotlib
@@ -296,3 +297,79 @@ def plot_along_paths(
         with atomic_path(out) as tmp:
             fig.savefig(tmp, format="png")
         plt.close(fig)
+
+
+# ---- learning curves ----------------------------------------------------------------------
+
+
+def plot_learning_curve(rows: list[dict], out_png: Path, *, title: str, optimum_return: float | None = None,
+                        flights=(), selected_episode: int | None = None) -> None:
+    """Return of the episodes flown from the start A (and its moving average) against the
+    episode, beside the exact optimum; episodes from exploring starts are faint grey dots,
+    since their returns belong to other starts. ``flights``: (episode, return, reached) of the
+    greedy policy's flights from A, drawn as a line; ``selected_episode`` marks the policy saved."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    episodes = np.array([r["episode"] for r in rows])
+    returns = np.array([r["return"] for r in rows])
+    reached = np.array([r["reached"] for r in rows], dtype=bool)
+    from_start = np.array([r.get("from_start", True) for r in rows], dtype=bool)
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
+    if (~from_start).any():
+        ax.scatter(episodes[~from_start], returns[~from_start], s=2, color="0.85", label="exploring starts")
+    if from_start.any():
+        e, r = episodes[from_start], returns[from_start]
+        ax.plot(e, r, color="0.55", linewidth=0.8, label="episode return from A")
+        window = max(1, min(50, len(r) // 10))
+        smooth = np.convolve(r, np.ones(window) / window, mode="valid")
+        ax.plot(e[window - 1 :], smooth, color="tab:blue", linewidth=2, label=f"moving average ({window})")
+        hit = reached[from_start]
+        ax.scatter(e[hit], r[hit], s=8, color="tab:green", label="reached B", zorder=3)
+    if len(flights):
+        f = np.array([(e, r) for e, r, _ in flights], dtype=float)
+        ax.plot(f[:, 0], f[:, 1], color="tab:orange", linewidth=1.2, marker=".", markersize=3,
+                label="greedy policy from A", zorder=4)
+    if selected_episode is not None:
+        ax.axvline(selected_episode, color="tab:orange", linestyle=":", label=f"policy saved (episode {selected_episode})")
+    _finish_curve(fig, ax, out_png, title=title, optimum_return=optimum_return, ylabel="return")
+
+def _finish_curve(fig, ax, out_png: Path, *, title: str, optimum_return: float | None, ylabel: str) -> None:
+    """The exact optimum's line (when there is one), labels and legend; the PNG written atomically."""
+    import matplotlib.pyplot as plt
+
+    if optimum_return is not None:
+        ax.axhline(optimum_return, color="black", linestyle="--", label="exact optimum (Dijkstra)")
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(ylabel + (" [s of cost]" if optimum_return is not None else ""))
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(out_png, immediate=True) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+
+def plot_learners(evaluations: list[dict], chosen: int, out_png: Path, *, title: str,
+                  optimum_return: float | None = None) -> None:
+    """The greedy flights from A of every learner of a run against the episode, the chosen
+    learner's bold with its saved policy marked, beside the exact optimum (each learner's own
+    ``learning_curve.png`` has its episodes' returns)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2), dpi=120)
+    for k, evaluation in enumerate(evaluations):
+        flights = evaluation["greedy_flights"]
+        e = [f["episode"] for f in flights]
+        r = [f["return"] for f in flights]
+        mine = k == chosen
+        ax.plot(e, r, linewidth=2.0 if mine else 1.0, alpha=1.0 if mine else 0.6, marker=".", markersize=3,
+                label=f"learner {k} (seed {evaluation['seed']})" + (": chosen" if mine else ""), zorder=4 if mine else 3)
+    mine = evaluations[chosen]
+    ax.axvline(mine["policy_episode"], color="tab:orange", linestyle=":",
+               label=f"policy saved (learner {chosen}, episode {mine['policy_episode']})")
+    _finish_curve(fig, ax, out_png, title=title, optimum_return=optimum_return, ylabel="greedy return from A")

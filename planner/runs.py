@@ -42,10 +42,10 @@ class TrainingTask:
 
 def _train(task: TrainingTask):
     """Run ``task``. An actor-critic of several learners trains them where
-    :func:`planner.learning.train_learners` puts them (on the Ray this runs in, as tasks of the
+    :func:`planner.training.train_learners` puts them (on the Ray this runs in, as tasks of the
     same batch's cluster; else in local processes)."""
     from . import ac, ddqn
-    from .learning import EnvConfig
+    from .env_config import EnvConfig
 
     module, config_cls = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}[task.algo]
     env = EnvConfig(channel_map=task.channels, start=task.start, goal=task.goal, reward=task.reward,

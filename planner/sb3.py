@@ -129,7 +129,7 @@ def _chain(layers: list[nn.Linear], activation, head: nn.Linear | None, source: 
 def load_sb3_policy(path: str | Path):
     """(family, observation size, number of actions, greedy ``act(obs, mask=None)``) of an SB3
     model file; anything unreadable is an InputError naming the file."""
-    from .learning import masked
+    from .networks import masked
 
     source = str(path)
     from infra.fileio import require_file

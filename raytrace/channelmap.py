@@ -432,7 +432,7 @@ class ChannelMap:
         """What a policy trained on this map depends on: the grid's cells (``nx``, ``ny``) and
         their size ``cell_m`` [m], the altitude layers (``altitude_m`` [m], None where unknown)
         and the number of stations ``num_tx``. Two maps with the same signature give
-        observations of the same meaning (:func:`planner.learning.check_trained_map`)."""
+        observations of the same meaning (:func:`planner.env_config.check_trained_map`)."""
         return {"nx": self.nx, "ny": self.ny, "cell_m": round(self.cell_m, 6),
                 "altitude_m": None if self.altitude_m is None else [round(float(a), 3) for a in self.altitude_m],
                 "num_tx": self.num_tx}

@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     def learners_of(task) -> int:
         if task.algo != "ac":
             return 1
-        from planner.learning import EnvConfig
+        from planner.env_config import EnvConfig
 
         env = EnvConfig(channel_map=task.channels, start=task.start, goal=task.goal)
         return ACAgent(replace(ACConfig(env=env, seed=task.seed), **dict(task.overrides))).config.learners

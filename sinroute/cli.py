@@ -163,7 +163,7 @@ def cmd_city(args) -> int:
     out = _out_suffix(args.out, CITY_SUFFIXES, "--out", stdout=True)
     if args.sources:
         from maps.geo import Window, check_crs
-        from maps.sources import SourceOptions, source_kind, city_from_sources
+        from maps.sources import SourceOptions, city_from_sources, source_kind
 
         _refuse(args, ("preset", "seed"), "--preset and --seed make a procedural city; with --from they do nothing")
         if args.size_m is not None and args.center is None:
@@ -430,8 +430,10 @@ def _plan_with_policy(args, channel_map, graph):
     if not args.policy:
         raise InputError("--method policy needs --policy RUN (a folder written by 'sinroute train', or a "
                          "Stable-Baselines3 model .zip)", key="--policy")
-    from planner.learning import EnvConfig, check_trained_map, greedy_rollout, load_policy
+    from planner.env_config import EnvConfig, check_trained_map
+    from planner.run_files import load_policy
     from planner.sb3 import is_sb3_zip, load_sb3_policy, observation_options
+    from planner.training import greedy_rollout
 
     if is_sb3_zip(args.policy):
         family, obs_dim, num_actions, act = load_sb3_policy(args.policy)
@@ -493,7 +495,11 @@ def cmd_plan(args) -> int:
     if args.method == "policy":
         start, goal, path, extra, method = _plan_with_policy(args, channel_map, graph)
     elif constrained:
-        from planner.constrained import fastest_within_outage, least_outage_within, shortest_route_time_s
+        from planner.constrained import (
+            fastest_within_outage,
+            least_outage_within,
+            shortest_route_time_s,
+        )
 
         default_start, default_goal = graph.default_cells()
         start = graph.check_cell(args.start or default_start, "--start")
@@ -514,8 +520,8 @@ def cmd_plan(args) -> int:
         goal = graph.check_cell(args.goal or default_goal, "--goal")
         method = args.method
         if args.method == "vi":
+            from planner.env_config import EnvConfig
             from planner.exact import rollout_policy, value_iteration
-            from planner.learning import EnvConfig
 
             reward = args.reward or "paper"
             gamma = 0.96 if args.gamma is None else args.gamma
@@ -565,7 +571,8 @@ def _check_training_cells(graph, start, goal) -> None:
 
 def cmd_train(args) -> int:
     from planner import ac, ddqn
-    from planner.learning import EnvConfig, check_trained_map, read_run_config
+    from planner.env_config import EnvConfig, check_trained_map
+    from planner.run_files import read_run_config
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
@@ -687,7 +694,13 @@ def cmd_compare_channels(args) -> int:
 
 def cmd_compare(args) -> int:
     from infra.fileio import prepare_output_dir
-    from planner.compare_plans import align, compare_plans, parse_pairs_file, random_pairs, write_report
+    from planner.compare_plans import (
+        align,
+        compare_plans,
+        parse_pairs_file,
+        random_pairs,
+        write_report,
+    )
     from raytrace.channelmap import ChannelMap
 
     given = sum(bool(x) for x in (args.pairs, args.random_pairs, args.start or args.goal))
@@ -857,8 +870,13 @@ def _add_executor_options(parser: argparse.ArgumentParser, what: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from maps.presets import PRESETS
-    from planner.settings import (MAX_EPISODES, MAX_LEARNERS, MAX_PAIRS, MAX_ROLLOUT_STEPS,
-                                   ONLINE_CRITIC_MAX_CELLS)
+    from planner.settings import (
+        MAX_EPISODES,
+        MAX_LEARNERS,
+        MAX_PAIRS,
+        MAX_ROLLOUT_STEPS,
+        ONLINE_CRITIC_MAX_CELLS,
+    )
 
     parser = _Parser(prog="sinroute", description="sinroute: plan UAV flights through cellular coverage "
                      "(city -> channel map -> SINR- and handover-aware paths).")

@@ -35,6 +35,7 @@ from pathlib import Path
 from infra.errors import InputError
 from infra.executor import Executor
 from infra.fileio import json_text, prepare_output_dir, write_text_atomic
+from planner.env import UavGridEnv
 from planner.exact import (
     best_altitude_path,
     fixed_altitude_path,
@@ -43,10 +44,9 @@ from planner.exact import (
     shortest_path,
     value_iteration,
 )
-from planner.env import UavGridEnv
 from planner.graph import GridGraph
 from planner.metrics import make_plan
-from planner.plots import plot_altitude_profile, plot_along_paths, plot_sinr_layers, plot_sinr_paths
+from planner.plots import plot_along_paths, plot_altitude_profile, plot_sinr_layers, plot_sinr_paths
 from planner.runs import AGENT_NAMES, TrainingTask, start_trainings
 from raytrace.scenario import (
     UAV_BAND_ALTITUDES_M,
@@ -69,7 +69,7 @@ VI_MAX_STEPS = 400
 #: on a layered map its default is the critic from replay, 6,000 episodes (:data:`planner.ac.MAP_DEFAULTS`),
 #: about 100 s, and the online critic's 8,000, both more than the demo's two minutes leave it.
 #: Every other training, in 3D included, takes its defaults from the map
-#: (:meth:`planner.learning.VectorAgent.adapt`).
+#: (:meth:`planner.agent.VectorAgent.adapt`).
 AC_3D_EPISODES = 5000
 AC_3D_OVERRIDES = (("critic", "online"),)
 #: The actor-critics on one altitude train one learner each, for time: their default is two at
@@ -111,7 +111,7 @@ def _number(value, digits: int) -> str:
 
 def _reaches(plan) -> str:
     """'yes', 'no', or 'yes (loop guard)' for a learned policy that reaches B only because its
-    greedy rollout never re-enters a cell (:func:`planner.learning.greedy_rollout`)."""
+    greedy rollout never re-enters a cell (:func:`planner.training.greedy_rollout`)."""
     if not plan.metrics["reached"]:
         return "no"
     return "yes (loop guard)" if (plan.provenance or {}).get("needs_loop_guard") else "yes"

@@ -236,7 +236,9 @@ def _policy_payload(channels, **weights):
     """What sinroute's policy.pt holds, for a 2-input MLP, with some weights replaced."""
     from dataclasses import asdict
 
-    from planner.learning import RUN_FORMAT, EnvConfig, mlp
+    from planner.env_config import EnvConfig
+    from planner.networks import mlp
+    from planner.run_files import RUN_FORMAT
 
     state = {**mlp(2, 4, (16,)).state_dict(), **weights}
     return {"run_format": RUN_FORMAT, "algo": "ddqn", "env": asdict(EnvConfig(channel_map=str(channels))),

@@ -5,11 +5,18 @@ cities is scripts/bench_generalisation.py."""
 import numpy as np
 import pytest
 
-from planner.env import UavGridEnv
-from planner.generalise import (GeneraliseConfig, HindsightDDQN, TaskGrid, evaluate_pairs, held_out_pairs,
-                                is_held_out, train_goal_conditioned)
 from planner.ddqn import DDQNConfig
-from planner.learning import EnvConfig
+from planner.env import UavGridEnv
+from planner.env_config import EnvConfig
+from planner.generalise import (
+    GeneraliseConfig,
+    HindsightDDQN,
+    TaskGrid,
+    evaluate_pairs,
+    held_out_pairs,
+    is_held_out,
+    train_goal_conditioned,
+)
 from raytrace.channelmap import ChannelMap
 
 

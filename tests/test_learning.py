@@ -5,20 +5,20 @@ scripts/bench_learning.py.
 """
 
 import csv
-from dataclasses import replace
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from infra.errors import InputError
-from planner.graph import CostWeights
 import torch
 
+from infra.errors import InputError
 from planner import ac, ddqn
 from planner.env import UavGridEnv
+from planner.env_config import EnvConfig
 from planner.exact import optimal_path, rollout_policy, value_iteration
-from planner.learning import EnvConfig, VectorGrid
+from planner.graph import CostWeights
+from planner.vector_env import VectorGrid
 from sinroute.cli import main
 
 from .conftest import make_channel_map
@@ -83,7 +83,7 @@ def test_the_agents_take_exploring_starts_and_reward_scale_from_their_env(small_
     user sets them): the copies draw exploring starts at the env's share, the learner scales by
     the env's reward_scale (1 / time of a move by default) and logs the env's unscaled rewards;
     greedy flights start at the env's start whatever its exploring starts."""
-    from planner.learning import greedy_rollout
+    from planner.training import greedy_rollout
 
     agent = agent_cls(config_cls(env=_env_config(small_map), seed=0, exploring_starts=0.6))
     env = agent.vec.env
@@ -142,7 +142,7 @@ def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module,
     """Settings left None become MAP_DEFAULTS' one-altitude value on a single layer and its layered
     value on a map of several altitudes (the curriculum reaching the vector of copies); a value
     given is kept; config.json records what they became, and a run read back resolves the same."""
-    from planner.learning import read_run_config
+    from planner.run_files import read_run_config
 
     layered_path = tmp_path / "layered.npz"
     altitudes = np.array([30.0, 60.0, 90.0])
@@ -183,7 +183,7 @@ def test_settings_left_to_the_map_follow_its_layers(tmp_path, small_map, module,
 def test_the_agents_take_the_fourier_encoding_from_the_env(small_map, agent_cls, config_cls):
     """The agents' ``fourier`` setting becomes the env's observation (recorded in the config):
     the networks have no encoding layer of their own and see exactly the env's observations."""
-    from planner.learning import FourierFeatures
+    from planner.fourier import FourierFeatures
 
     agent = agent_cls(config_cls(env=_env_config(small_map), seed=0, fourier=3))
     env = agent.config.env
@@ -212,7 +212,8 @@ def test_a_policy_that_does_not_record_its_map_is_refused(tmp_path, small_map):
     could stop them planning on another: they are refused with the format and what to do."""
     from dataclasses import asdict
 
-    from planner.learning import load_policy, mlp
+    from planner.networks import mlp
+    from planner.run_files import load_policy
 
     network = mlp(2, 4, (16,))
     run = tmp_path / "old"
@@ -275,13 +276,13 @@ def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small
     the network of the flight of highest return among those that reach the goal, later flights
     winning ties. Flights and returns are scripted here, so the choice is known; the network
     saved is the one that flew then."""
-    from planner import learning
-    from planner.learning import safe_torch_load
+    from planner import training
+    from planner.run_files import POLICY_FORMATS, safe_torch_load
 
     returns = [-5.0, -1.0, -3.0, -2.0, -9.0, -7.0]
     reaches = [True, False, True, True, True, False]  # the best: -2 at the fourth flight (-1 misses B)
     networks, agents = [], []
-    real_rollout = learning.greedy_rollout
+    real_rollout = training.greedy_rollout
 
     def scripted_rollout(env, act, max_steps, loop_guard=True):
         path = real_rollout(env, act, max_steps, loop_guard=loop_guard)
@@ -301,8 +302,8 @@ def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small
         agents.append(self)
 
     monkeypatch.setattr(ac.ACAgent, "__init__", init)
-    monkeypatch.setattr(learning, "greedy_rollout", scripted_rollout)
-    monkeypatch.setattr(learning, "greedy_return", scripted_return)
+    monkeypatch.setattr(training, "greedy_rollout", scripted_rollout)
+    monkeypatch.setattr(training, "greedy_return", scripted_return)
     config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=120, episode_steps=40, eval_every=20, learners=1)
     evaluation = ac.train(config, tmp_path / "run", progress=False)
     flights = evaluation["greedy_flights"]
@@ -310,14 +311,14 @@ def test_the_saved_policy_is_the_greedy_flight_of_highest_return(tmp_path, small
     _check_flight_episodes(episodes, 20, 120, agents[0].config.num_envs)  # None in config: from the map
     assert [f["return"] for f in flights] == returns and [f["reached"] for f in flights] == reaches
     assert evaluation["policy_episode"] == episodes[3] and evaluation["last_policy"]["episode"] == 120
-    saved = safe_torch_load(tmp_path / "run" / "policy.pt", "policy", learning.POLICY_FORMATS)["state_dict"]
+    saved = safe_torch_load(tmp_path / "run" / "policy.pt", "policy", POLICY_FORMATS)["state_dict"]
     assert all(torch.equal(saved[k], networks[3][k]) for k in saved)  # the fourth flight's network
     assert not all(torch.equal(saved[k], networks[5][k]) for k in saved)  # not the last one
     assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 0
 
 
 def test_select_policy_last_keeps_the_last_network(tmp_path, small_map):
-    from planner.learning import greedy_return
+    from planner.training import greedy_return
 
     config = ac.ACConfig(env=_env_config(small_map), seed=2, episodes=75, episode_steps=40, eval_every=25,
                          select_policy="last", learners=1)
@@ -462,9 +463,9 @@ def test_the_replay_critic_takes_the_double_q_target_and_the_actor_follows_its_a
 
 
 def test_value_iteration_shows_what_the_papers_reward_asks_for(small_map, tmp_path):
-    from raytrace.tracer import trace
-    from raytrace.scenario import default_scenario
     from maps.procedural import procedural_city
+    from raytrace.scenario import default_scenario
+    from raytrace.tracer import trace
 
     channels = tmp_path / "default.npz"
     trace(procedural_city("pisa-like", seed=0), default_scenario(), progress=False).save(channels)
@@ -535,7 +536,7 @@ def test_learning_cli_errors(tmp_path, small_map, capsys, argv, needle):
 def test_fused_adam_takes_torchs_fused_adam_steps_to_the_bit():
     """FusedAdam calls torch's fused kernel itself once the state exists: parameters and state
     equal torch.optim.Adam(fused=True)'s to the bit, through a state saved and loaded midway."""
-    from planner.learning import FusedAdam, mlp
+    from planner.networks import FusedAdam, mlp
 
     torch.manual_seed(0)
     ours, theirs = mlp(6, 4, (16, 16)), mlp(6, 4, (16, 16))
@@ -569,7 +570,7 @@ def test_fused_adam_takes_torchs_fused_adam_steps_to_the_bit():
 def test_the_networks_follow_replaced_parameters():
     """MLP.head looks its layers' weights up once; a conversion or an assigning load replaces
     them, and the network then computes with the new ones."""
-    from planner.learning import mlp
+    from planner.networks import mlp
 
     torch.manual_seed(1)
     network, other = mlp(3, 2, (8,)), mlp(3, 2, (8,))
@@ -589,7 +590,7 @@ def test_several_learners_keep_the_best_flight_and_resume_exactly(tmp_path, smal
     learner whose flight reached B with the higher return (the optimum is not looked at); a
     run interrupted in its second learner and resumed is the uninterrupted run."""
     from infra.executor import Executor
-    from planner.learning import learner_seed, learners_return
+    from planner.training import learner_seed, learners_return
 
     config = ac.ACConfig(env=_env_config(small_map), seed=3, episodes=80, episode_steps=40, checkpoint_every=30,
                          eval_every=20, learners=2)
@@ -662,7 +663,7 @@ def test_the_step_budget_ends_a_run_and_grows_with_its_episodes(tmp_path, small_
     steps per episode (twice the mean fewest moves to B from the open cells; none when the
     episodes are given); the run ends at the step of the copies that reaches budget x episodes
     steps, says so, and a resume with more episodes has more budget."""
-    from planner.learning import auto_step_budget, moves_to_goal
+    from planner.env_config import auto_step_budget, moves_to_goal
 
     agent = ac.ACAgent(ac.ACConfig(env=_env_config(small_map), learners=1))
     env = agent.vec.env
