@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet "$(TORCH)"
 	$(PY) -m pip install --quiet -e ".[dev,sionna]"
 	# compile the tracer's numba kernels once (cached), so the first trace does not wait for it
-	$(PY) -c "import raytrace.specular as s; s.warm_up()"
+	$(PY) -c "import raytrace.tracer as t; t.warm_up()"
 	touch $(STAMP)
 
 demo: $(STAMP)

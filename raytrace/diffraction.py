@@ -74,26 +74,24 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from infra.jit import compile_kernel
 from maps.city import City
 
 from .edges import Wedges
-from .faces import PlanarFaces
-from .specular import (
-    _BLOCK,
-    ReceiverTree,
-    _compile,
-    _embree_frame,
-    _embree_scene,
-    _front_hits,
-    _in_scene_frame,
-    _inside,
-    _unit,
-    count_then_fill,
+from .faces import PlanarFaces, inside_face
+from .rays import (
     embree_first_triangles,
+    embree_frame,
+    embree_scene,
     first_faces,
-    receiver_tree,
-    receivers_by_leaf,
+    front_hits,
+    in_scene_frame,
+    segments_blocked,
+    unit_xyz,
 )
+from .receivers import KERNEL_BLOCK, ReceiverTree, count_then_fill, receiver_tree, receivers_by_leaf
+
+_compile = compile_kernel
 
 #: Rays shot on each visible sample's Keller cone for D-R candidates.
 CONE_RAYS = 24
@@ -108,8 +106,6 @@ _GOLDEN_FRACTION = (5 ** 0.5 - 1) / 2
 
 def visible_samples(city: City, wedges: Wedges, tx_xyz_m: np.ndarray) -> np.ndarray:
     """(q,) indices of the wedge samples in line of sight of ``tx_xyz_m`` (3,)."""
-    from .tracer import segments_blocked
-
     if len(wedges.sample_m) == 0:
         return np.zeros(0, dtype=np.int64)
     tx = np.broadcast_to(np.asarray(tx_xyz_m, dtype=float), wedges.sample_m.shape)
@@ -164,13 +160,13 @@ def _cone_rays(origin, incident, wedge, offset, num, direction, tangent, normal,
     d32 = np.empty((q * num, 3), dtype=np.float32)
     d64 = np.empty((q * num, 3))
     for i in range(q):
-        ox, oy, oz = _in_scene_frame(origin[i, 0], origin[i, 1], origin[i, 2], shift, scale)
+        ox, oy, oz = in_scene_frame(origin[i, 0], origin[i, 1], origin[i, 2], shift, scale)
         for k in range(num):
             j = i * num + k
             x, y, z = _cone_direction(incident, i, wedge[i], k, num, offset[i], direction, tangent, normal, n)
             d64[j, 0], d64[j, 1], d64[j, 2] = x, y, z
             o32[j, 0], o32[j, 1], o32[j, 2] = ox, oy, oz
-            d32[j, 0], d32[j, 1], d32[j, 2] = _unit(x, y, z)
+            d32[j, 0], d32[j, 1], d32[j, 2] = unit_xyz(x, y, z)
     return o32, d32, d64
 
 
@@ -180,14 +176,14 @@ def cone_first_faces(city: City, wedges: Wedges, origin: np.ndarray, wedge: np.n
     (:func:`keller_cone_directions`) of every sample at ``origin`` (q, 3) hits; ray ``i num + k`` is
     sample i's k-th. On Embree the rays are made in the scene's frame in one compiled pass
     (:func:`first_faces`' hits, without the arrays in between)."""
-    wrap = _embree_scene(city)
+    wrap = embree_scene(city)
     if wrap is None or len(wedge) == 0:
         directions = keller_cone_directions(wedges, wedge, incident, num, offset).reshape(-1, 3)
         return first_faces(city, np.repeat(origin, num, axis=0), directions)
     o32, d32, d64 = _cone_rays(np.ascontiguousarray(origin, dtype=float), np.ascontiguousarray(incident, dtype=float),
                                np.ascontiguousarray(wedge, dtype=np.int64), np.ascontiguousarray(offset, dtype=float),
-                               num, wedges.direction, wedges.tangent_0, wedges.normal_0, wedges.n, *_embree_frame(wrap))
-    return _front_hits(embree_first_triangles(wrap, o32, d32), d64, city.mesh.face_normals)
+                               num, wedges.direction, wedges.tangent_0, wedges.normal_0, wedges.n, *embree_frame(wrap))
+    return front_hits(embree_first_triangles(wrap, o32, d32), d64, city.mesh.face_normals)
 
 
 def candidate_wedges(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: np.ndarray, reflective: np.ndarray,
@@ -338,7 +334,7 @@ def _diffraction_point(frame, r, w, before, after, rx, normal_0, normal_n, norma
         if u <= 1e-9 or u >= 1.0 - 1e-9:
             return False
         fx, fy, fz = bx + u * ux, by + u * uy, bz + u * uz
-        if not _inside(fx, fy, fz, f, lo, hi, tri_offsets, tri_data, tol):
+        if not inside_face(fx, fy, fz, f, lo, hi, tri_offsets, tri_data, tol):
             return False
         if before >= 0:
             ix, iy, iz = fx, fy, fz
@@ -620,10 +616,10 @@ def _count_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf,
     counts = np.zeros(m, dtype=np.int64)
     no_rx = np.zeros(0, dtype=np.int64)
     no_points = np.zeros((0, k, 3))
-    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
         frame, points, stack = np.empty(_FRAME_SIZE), np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
-        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
             counts[s] = _diffracted_of(s, pair_wedge, pair_before, pair_after, sources, rx, origin, direction, length,
                                        tx_distance, normal_0, normal_n, normal, offset, lo, hi, tri_offsets, tri_data,
                                        tol, (order, box_lo, box_hi, first, end, left, right), by_leaf, frame, points,
@@ -641,10 +637,10 @@ def _fill_diffracted(pair_wedge, pair_before, pair_after, sources, rx, by_leaf, 
     m = pair_wedge.shape[0]
     tree = (order, box_lo, box_hi, first, end, left, right)
     no_kept = np.zeros(0, dtype=np.int64)
-    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
         frame, points, stack = np.empty(_FRAME_SIZE), np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
-        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
             if counts[s] == 0:
                 continue
             leaves = kept[s, LEAVES_KEPT]

@@ -114,7 +114,7 @@ class Wedges:
         return owner, self.face_wedges[np.repeat(starts, counts) + position]
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
+def unit_xyz(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
@@ -199,10 +199,10 @@ def city_wedges(city: City, faces: PlanarFaces, *, weld_m: float = 1e-3,
         start = tri[t, local[h]]
         end = tri[t, (local[h] + 1) % 3]
         third = tri[t, c[h]]
-        along = _unit(end - start)
+        along = unit_xyz(end - start)
         inward = third - start
-        inward = _unit(inward - np.einsum("ij,ij->i", inward, along)[:, None] * along)
-        return start, end, inward, _unit(winding[t])
+        inward = unit_xyz(inward - np.einsum("ij,ij->i", inward, along)[:, None] * along)
+        return start, end, inward, unit_xyz(winding[t])
 
     start, end, tangent_0, normal_0 = face_frame(first)
     _, _, tangent_n, normal_n = face_frame(second)
@@ -215,7 +215,7 @@ def city_wedges(city: City, faces: PlanarFaces, *, weld_m: float = 1e-3,
     face_n = group[triangle[second[convex]]]
     if len(n) == 0:
         return _empty(faces.num_faces)
-    direction = _unit(np.cross(tangent_0, normal_0))
+    direction = unit_xyz(np.cross(tangent_0, normal_0))
     # from the end the direction points away from; then merge pieces that continue each other
     forward = np.einsum("ij,ij->i", end - start, direction) > 0
     origin = np.where(forward[:, None], start, end)

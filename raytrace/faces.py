@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from infra.jit import compile_kernel
 from maps.city import City, row_groups
 
 
@@ -122,3 +123,23 @@ def planar_faces(city: City, normal_tol: float = 1e-4, offset_tol_m: float = 1e-
         lo_m=lo, hi_m=hi, tri_offsets=tri_offsets, tri_data=np.ascontiguousarray(tri_data),
         group_of_triangle=group_of_triangle,
     )
+
+
+# ---- points on faces (compiled) ----------------------------------------------------------
+
+
+@compile_kernel(inline="always")
+def inside_face(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
+    if (px < lo[g, 0] - tol or px > hi[g, 0] + tol or py < lo[g, 1] - tol or py > hi[g, 1] + tol
+            or pz < lo[g, 2] - tol or pz > hi[g, 2] + tol):
+        return False
+    for t in range(tri_offsets[g], tri_offsets[g + 1]):
+        row = tri_data[t]
+        x, y, z = px - row[0], py - row[1], pz - row[2]
+        d20 = x * row[3] + y * row[4] + z * row[5]
+        d21 = x * row[6] + y * row[7] + z * row[8]
+        v = (row[11] * d20 - row[10] * d21) * row[12]
+        w = (row[9] * d21 - row[10] * d20) * row[12]
+        if v >= -1e-9 and w >= -1e-9 and v + w <= 1.0 + 1e-9:
+            return True
+    return False

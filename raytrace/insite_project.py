@@ -25,14 +25,28 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.city import City, drop_duplicate_faces
 from infra.errors import InputError, NotSupportedError
+from maps.city import City, drop_duplicate_faces
 from maps.insite import Block, is_number, parse_keyword_file
 from maps.sources import city_from_sources
 
-from .insite import (COORDINATE_LIMIT_M, MAX_INSITE_REFLECTIONS, keyword_entry, keyword_number, read_setup,
-                     read_txrx)
-from .scenario import MAX_REFLECTIONS_SUPPORTED, Grid, Radio, RxPoint, Scenario, TracerSettings, Transmitter
+from .insite import (
+    COORDINATE_LIMIT_M,
+    MAX_INSITE_REFLECTIONS,
+    keyword_entry,
+    keyword_number,
+    read_setup,
+    read_txrx,
+)
+from .scenario import (
+    MAX_REFLECTIONS_SUPPORTED,
+    Grid,
+    Radio,
+    RxPoint,
+    Scenario,
+    TracerSettings,
+    Transmitter,
+)
 
 #: Largest grid side traced [points], as a scenario's grid.nx and grid.ny allow.
 GRID_POINTS_MAX = 4096

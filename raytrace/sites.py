@@ -60,9 +60,9 @@ from pathlib import Path
 
 import numpy as np
 
-from maps.city import City
 from infra.errors import InputError, is_finite_number, short_repr
 from infra.fileio import read_bytes
+from maps.city import City
 
 from .scenario import SECTOR_AZIMUTHS_DEG, UAV_BAND_ALTITUDES_M, Grid, Scenario, Transmitter
 

@@ -28,18 +28,26 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numba
 import numpy as np
-from trimesh.util import diagonal_dot, unitize
 
-from maps.city import City
 from infra.jit import compile_kernel
+from maps.city import City
 
 from .antennas import Antenna, spherical_angles
-from .faces import PlanarFaces
+from .faces import PlanarFaces, inside_face
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
+from .rays import (
+    embree_first,
+    embree_scene,
+    first_faces,
+    first_hits,
+    front_hits,
+    occluded_segments,
+    unit_xyz,
+)
+from .receivers import KERNEL_BLOCK, ReceiverTree, count_then_fill, receiver_tree, receivers_by_leaf
 from .reflection import face_coefficients, lossy_wedge
 
 _compile = compile_kernel
@@ -78,110 +86,6 @@ def _fibonacci(num: int) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
-def _embree_hits(city: City, wrap, origins: np.ndarray, directions: np.ndarray):
-    """First hits on trimesh's Embree wrapper ``wrap``, as trimesh finds them: (ray index, triangle
-    index, unit directions (p, 3), origins (p, 3), face normals (p, 3), direction . normal (p,)) of
-    the rays whose first face is not within 1e-5 of parallel to them."""
-    origins = np.asarray(origins, dtype=np.float64)
-    directions = unitize(np.asarray(directions, dtype=np.float64))  # as trimesh: the same hits to the bit
-    tri = np.asarray(wrap.run(origins, directions), dtype=np.int64)
-    ray = np.flatnonzero(tri != -1)
-    tri = tri[ray]
-    normals = city.mesh.face_normals[tri]
-    d, o = directions[ray], origins[ray]
-    along = diagonal_dot(d, normals)
-    valid = np.abs(along) > 1e-5
-    return ray[valid], tri[valid], d[valid], o[valid], normals[valid], along[valid]
-
-
-def first_faces(city: City, origins: np.ndarray, directions: np.ndarray):
-    """(ray index, triangle index) of the first face each ray hits (``directions`` unit): the hits
-    of :func:`_first_hits` without their locations (on Embree, the rays made and the hits sorted
-    in compiled passes: :func:`_embree_rays`, :func:`_front_hits`)."""
-    wrap = _embree_scene(city)
-    if wrap is None or len(origins) == 0:
-        ray, tri, _ = _first_hits(city, origins, directions)
-        return ray, tri
-    origins, directions, tri = _embree_first(wrap, origins, directions)
-    return _front_hits(tri, directions, city.mesh.face_normals)
-
-
-def _first_hits(city: City, origins: np.ndarray, directions: np.ndarray):
-    """(ray index, triangle index, location) of the first face each ray hits (``directions`` unit).
-
-    On Embree the query goes to trimesh's Embree scene directly and the hit point is computed as
-    trimesh computes it (the ray's crossing of the triangle's plane, in float64, dropping rays
-    within 1e-5 of parallel to it), without trimesh's per-call copies: the same hits, faster.
-    """
-    if len(origins) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 3))
-    wrap = _embree_scene(city)
-    if wrap is not None:
-        ray, tri, d, o, normals, along = _embree_hits(city, wrap, origins, directions)
-        distance = diagonal_dot(city.mesh.triangles[tri, 0] - o, normals) / along
-        return ray, tri, d * distance[:, None] + o
-    index_tri, index_ray, locations = city.mesh.ray.intersects_id(
-        origins, directions, multiple_hits=False, return_locations=True)
-    return np.asarray(index_ray, dtype=np.int64), np.asarray(index_tri, dtype=np.int64), np.asarray(locations, dtype=float)
-
-
-def _embree_scene(city: City):
-    """trimesh's Embree wrapper of the city's mesh (its ``scene``, ``origin`` and ``scale``), or
-    None without Embree."""
-    scene = getattr(city.mesh.ray, "_scene", None)
-    return scene if scene is not None and hasattr(scene, "run") and hasattr(scene, "scale") else None
-
-
-_UNIT_ZERO = 1e-13  # trimesh.util.TOL_ZERO (float64 resolution x 100): rows shorter than it are not unitized
-
-
-@_compile(inline="always")
-def _unit(dx, dy, dz):
-    """(dx, dy, dz) unitized as ``trimesh.util.unitize`` does (squares summed in order, times the reciprocal)."""
-    norm = np.sqrt(dx * dx + dy * dy + dz * dz)
-    scale = 1.0 / norm if norm > _UNIT_ZERO else norm
-    return dx * scale, dy * scale, dz * scale
-
-
-@_compile(inline="always")
-def _in_scene_frame(x, y, z, shift, scale):
-    """Point (x, y, z) [m] shifted and scaled into the frame of trimesh's Embree scene."""
-    return (x - shift[0]) * scale, (y - shift[1]) * scale, (z - shift[2]) * scale
-
-
-@_compile()
-def _embree_rays(origins, directions, shift, scale):
-    """The float32 rays trimesh's Embree wrapper queries: origins shifted and scaled into the
-    scene's frame, directions unitized; (n, 3) each."""
-    n = len(origins)
-    o32 = np.empty((n, 3), dtype=np.float32)
-    d32 = np.empty((n, 3), dtype=np.float32)
-    for i in range(n):
-        o32[i, 0], o32[i, 1], o32[i, 2] = _in_scene_frame(origins[i, 0], origins[i, 1], origins[i, 2], shift, scale)
-        d32[i, 0], d32[i, 1], d32[i, 2] = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
-    return o32, d32
-
-
-@_compile()
-def _front_hits(tri, directions, face_normals):
-    """(ray index (m,), triangle (m,)) of the rays whose first triangle ``tri[i]`` (-1: none) is
-    not within 1e-5 of parallel to them (as trimesh drops them)."""
-    n = len(tri)
-    ray = np.empty(n, dtype=np.int64)
-    hit = np.empty(n, dtype=np.int64)
-    m = 0
-    for i in range(n):
-        t = tri[i]
-        if t < 0:
-            continue
-        ux, uy, uz = _unit(directions[i, 0], directions[i, 1], directions[i, 2])
-        if abs(ux * face_normals[t, 0] + uy * face_normals[t, 1] + uz * face_normals[t, 2]) <= 1e-5:
-            continue
-        ray[m], hit[m] = i, t
-        m += 1
-    return ray[:m], hit[:m]
-
-
 @_compile()
 def _bounce(tri, origins, directions, last, face_normals, first_vertex, group_of_triangle, reflective, normal,
             tolerance):
@@ -190,7 +94,7 @@ def _bounce(tri, origins, directions, last, face_normals, first_vertex, group_of
     trimesh drops them), and not the face ``last[i]`` the ray left; their (ray index (m,), face (m,),
     next origins (m, 3), next directions (m, 3)): the hit point (the ray's crossing of the
     triangle's plane), ``tolerance`` along the mirrored direction."""
-    ray, hit = _front_hits(tri, directions, face_normals)
+    ray, hit = front_hits(tri, directions, face_normals)
     keep = np.empty(len(ray), dtype=np.int64)
     group = np.empty(len(ray), dtype=np.int64)
     m = 0
@@ -207,7 +111,7 @@ def _bounce(tri, origins, directions, last, face_normals, first_vertex, group_of
         t = tri[i]
         ox, oy, oz = origins[i, 0], origins[i, 1], origins[i, 2]
         dx, dy, dz = directions[i, 0], directions[i, 1], directions[i, 2]
-        ux, uy, uz = _unit(dx, dy, dz)
+        ux, uy, uz = unit_xyz(dx, dy, dz)
         fx, fy, fz = face_normals[t, 0], face_normals[t, 1], face_normals[t, 2]
         along = ux * fx + uy * fy + uz * fz
         distance = ((first_vertex[t, 0] - ox) * fx + (first_vertex[t, 1] - oy) * fy
@@ -222,31 +126,12 @@ def _bounce(tri, origins, directions, last, face_normals, first_vertex, group_of
     return keep[:m], group[:m], next_origins, next_directions
 
 
-def embree_first_triangles(wrap, origins32: np.ndarray, directions32: np.ndarray) -> np.ndarray:
-    """(n,) int64: the first triangle of each ray (-1: none) on trimesh's Embree wrapper ``wrap``,
-    the rays already in the scene's float32 frame (:func:`_embree_rays`)."""
-    return np.asarray(wrap.scene.run(origins32, directions32), dtype=np.int64)
-
-
-def _embree_frame(wrap) -> tuple[np.ndarray, float]:
-    """(shift (3,) [m], scale) of the float32 frame trimesh's Embree wrapper ``wrap`` builds its scene in."""
-    return np.asarray(wrap.origin, dtype=np.float64), float(wrap.scale)
-
-
-def _embree_first(wrap, origins: np.ndarray, directions: np.ndarray):
-    """(origins, directions, triangle (n,)): the rays as C-contiguous float64 arrays (n, 3) [m] and
-    the first triangle each hits on ``wrap`` (-1: none), asked as trimesh would ask them."""
-    origins = np.ascontiguousarray(origins, dtype=np.float64)
-    directions = np.ascontiguousarray(directions, dtype=np.float64)
-    return origins, directions, embree_first_triangles(wrap, *_embree_rays(origins, directions, *_embree_frame(wrap)))
-
-
 def _shoot_embree(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray, origins: np.ndarray,
                   directions: np.ndarray, last: np.ndarray, tolerance_m: float):
     """One bounce of the candidate rays on Embree (:func:`_bounce`): (ray index (m,), face (m,),
     next origins (m, 3), next directions (m, 3)) of the rays that hit a reflecting planar face
     other than ``last[i]``, the one they left. The rays Embree is asked are trimesh's to the bit."""
-    origins, directions, tri = _embree_first(wrap, origins, directions)
+    origins, directions, tri = embree_first(wrap, origins, directions)
     return _bounce(tri, origins, directions, last, city.mesh.face_normals, city.mesh.triangles[:, 0],
                    faces.group_of_triangle, reflective, faces.normal, tolerance_m)
 
@@ -254,7 +139,7 @@ def _shoot_embree(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray, 
 def _shoot_trimesh(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray, origins: np.ndarray,
                    directions: np.ndarray, last: np.ndarray, tolerance_m: float):
     """:func:`_shoot_embree` through trimesh's ray queries (no Embree), in numpy."""
-    ray, tri, location = _first_hits(city, origins, directions)
+    ray, tri, location = first_hits(city, origins, directions)
     group = faces.group_of_triangle[tri]
     keep = group >= 0
     keep[keep] = reflective[group[keep]]
@@ -264,53 +149,6 @@ def _shoot_trimesh(city: City, wrap, faces: PlanarFaces, reflective: np.ndarray,
     n = faces.normal[group]
     directions = d - 2.0 * np.einsum("ij,ij->i", d, n)[:, None] * n
     return ray, group, location + tolerance_m * directions, directions
-
-
-@_compile()
-def _segment_rays(start, end, eps, shift, scale):
-    """The occlusion queries of the segments ``start[i]`` -> ``end[i]`` ((n, 3) each [m]) in the
-    float32 frame of trimesh's Embree scene: from ``eps`` past the start towards the end, to
-    ``eps`` before it: (index (m,), origins (m, 3), unit directions (m, 3), lengths (m,)) of the
-    segments longer than ``2 eps``, the origins and lengths in the scene's frame ((x - shift) x
-    scale and metres x scale); the others cannot be blocked."""
-    n = len(start)
-    index = np.empty(n, dtype=np.int64)
-    o32 = np.empty((n, 3), dtype=np.float32)
-    d32 = np.empty((n, 3), dtype=np.float32)
-    far = np.empty(n, dtype=np.float32)
-    m = 0
-    for i in range(n):
-        dx, dy, dz = end[i, 0] - start[i, 0], end[i, 1] - start[i, 1], end[i, 2] - start[i, 2]
-        distance = np.sqrt(dx * dx + dy * dy + dz * dz)
-        reach = distance - 2.0 * eps
-        if not reach > 0.0:
-            continue
-        ux, uy, uz = dx / distance, dy / distance, dz / distance
-        index[m] = i
-        o32[m, 0] = (start[i, 0] + eps * ux - shift[0]) * scale
-        o32[m, 1] = (start[i, 1] + eps * uy - shift[1]) * scale
-        o32[m, 2] = (start[i, 2] + eps * uz - shift[2]) * scale
-        d32[m, 0], d32[m, 1], d32[m, 2] = ux, uy, uz
-        far[m] = reach * scale
-        m += 1
-    return index[:m], o32[:m], d32[:m], far[:m]
-
-
-def occluded_segments(city: City, start_m: np.ndarray, end_m: np.ndarray, eps: float) -> np.ndarray | None:
-    """(n,) bool: whether a face of the city cuts the segment from ``start_m[i]`` to ``end_m[i]``
-    ((n, 3) each [m]) more than ``eps`` from either end, or None without Embree: Embree's occlusion
-    query, which stops at the first face it finds and never looks past the segment's end, its rays
-    made in one compiled pass (:func:`_segment_rays`)."""
-    wrap = _embree_scene(city)
-    if wrap is None:
-        return None
-    start_m = np.ascontiguousarray(start_m, dtype=np.float64)
-    end_m = np.ascontiguousarray(end_m, dtype=np.float64)
-    index, o32, d32, far = _segment_rays(start_m, end_m, float(eps), *_embree_frame(wrap))
-    blocked = np.zeros(len(start_m), dtype=bool)
-    if len(index):
-        blocked[index] = np.asarray(wrap.scene.run(o32, d32, dists=far, query="OCCLUDED")) >= 0
-    return blocked
 
 
 def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, max_depth: int, num_rays: int,
@@ -327,7 +165,7 @@ def candidate_sequences(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, ma
         return out
     directions = fibonacci_directions(num_rays)
     origins = np.broadcast_to(np.asarray(tx_xyz_m, dtype=float), directions.shape)
-    wrap = _embree_scene(city)
+    wrap = embree_scene(city)
     bounce = _shoot_embree if wrap is not None else _shoot_trimesh
     sequences = np.zeros((num_rays, 0), dtype=np.int64)
     last = np.full(num_rays, -1, dtype=np.int64)  # the face each ray left (none at the transmitter)
@@ -359,23 +197,6 @@ def mirror_images(faces: PlanarFaces, tx_xyz_m: np.ndarray, sequences: np.ndarra
 
 
 @_compile(inline="always")
-def _inside(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
-    if (px < lo[g, 0] - tol or px > hi[g, 0] + tol or py < lo[g, 1] - tol or py > hi[g, 1] + tol
-            or pz < lo[g, 2] - tol or pz > hi[g, 2] + tol):
-        return False
-    for t in range(tri_offsets[g], tri_offsets[g + 1]):
-        row = tri_data[t]
-        x, y, z = px - row[0], py - row[1], pz - row[2]
-        d20 = x * row[3] + y * row[4] + z * row[5]
-        d21 = x * row[6] + y * row[7] + z * row[8]
-        v = (row[11] * d20 - row[10] * d21) * row[12]
-        w = (row[9] * d21 - row[10] * d20) * row[12]
-        if v >= -1e-9 and w >= -1e-9 and v + w <= 1.0 + 1e-9:
-            return True
-    return False
-
-
-@_compile(inline="always")
 def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, points):
     """Bounce points of sequence ``s`` to receiver ``r`` into ``points`` (k, 3); False if invalid."""
     k = sequences.shape[1]
@@ -393,65 +214,11 @@ def _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets,
         if t <= 1e-9 or t >= 1.0 - 1e-9:
             return False
         px, py, pz = ix + t * dx, iy + t * dy, iz + t * dz
-        if not _inside(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
+        if not inside_face(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
             return False
         points[j, 0], points[j, 1], points[j, 2] = px, py, pz
         qx, qy, qz = px, py, pz
     return True
-
-
-#: Receivers per leaf of the receiver tree (:func:`receiver_tree`).
-RX_PER_LEAF = 16
-
-
-class ReceiverTree(NamedTuple):
-    """A bounding-box tree over n receivers with N nodes, node 0 the root (passed to the kernels
-    as its seven arrays, in this order)."""
-
-    order: np.ndarray  # (n,) receiver indices, leaf by leaf
-    lo_m: np.ndarray  # (N, 3) each node's box, lowest corner [m]
-    hi_m: np.ndarray  # (N, 3) highest corner [m]
-    first: np.ndarray  # (N,) each node's receivers: order[first:end]
-    end: np.ndarray  # (N,)
-    left: np.ndarray  # (N,) children, -1 at leaves
-    right: np.ndarray  # (N,)
-
-
-def receivers_by_leaf(rx_xyz_m: np.ndarray, tree: ReceiverTree) -> np.ndarray:
-    """(3, n) C-contiguous: the coordinates [m] of the receivers ``rx_xyz_m`` (n, 3) in the order of
-    ``tree`` (leaf by leaf), one row per axis, as the kernels' vector pre-tests of a leaf read them."""
-    return np.ascontiguousarray(rx_xyz_m[tree.order].T)
-
-
-def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF) -> ReceiverTree:
-    """The :class:`ReceiverTree` of the receivers ``rx_xyz_m`` (n, 3) [m], split at the median of
-    the widest axis down to ``leaf`` receivers per leaf. Depth <= log2(n / leaf) + 1."""
-    n = len(rx_xyz_m)
-    if n == 0:
-        empty = np.zeros(0, dtype=np.int64)
-        return ReceiverTree(empty, np.zeros((0, 3)), np.zeros((0, 3)), empty, empty, empty, empty)
-    order = np.arange(n)
-    nodes = []  # [first, end, left, right]
-    stack = [(0, n, -1, 0)]  # (first, end, parent, side)
-    while stack:  # every node splits its range in two non-empty halves: at most 2 n nodes
-        first, end, parent, side = stack.pop()
-        index = len(nodes)
-        nodes.append([first, end, -1, -1])
-        if parent >= 0:
-            nodes[parent][2 + side] = index
-        if end - first > leaf:
-            points = rx_xyz_m[order[first:end]]
-            axis = int(np.argmax(points.max(axis=0) - points.min(axis=0)))
-            order[first:end] = order[first:end][np.argsort(points[:, axis], kind="stable")]
-            middle = (first + end) // 2
-            stack += [(middle, end, index, 1), (first, middle, index, 0)]
-    nodes = np.array(nodes, dtype=np.int64).reshape(-1, 4)
-    ordered = np.concatenate([rx_xyz_m[order], rx_xyz_m[order[-1:]]])  # a last row so that every end indexes
-    bounds = nodes[:, :2].ravel()  # reduceat over [first, end) of every node: the even results
-    lo = np.minimum.reduceat(ordered, bounds, axis=0)[::2]
-    hi = np.maximum.reduceat(ordered, bounds, axis=0)[::2]
-    return ReceiverTree(order, np.ascontiguousarray(lo), np.ascontiguousarray(hi), nodes[:, 0].copy(),
-                        nodes[:, 1].copy(), nodes[:, 2].copy(), nodes[:, 3].copy())
 
 
 @_compile(inline="always")
@@ -553,10 +320,6 @@ def _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_off
     return count
 
 
-#: Sequences a compiled thread takes at a time (each block allocates its working arrays once).
-_BLOCK = 64
-
-
 @_compile(parallel=True, error_model="numpy")
 def _count_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
                  box_hi, first, end, left, right):
@@ -564,10 +327,10 @@ def _count_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_off
     counts = np.zeros(m, dtype=np.int64)
     no_rx = np.zeros(0, dtype=np.int64)
     no_points = np.zeros((0, k, 3))
-    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
         points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
-        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
             counts[s] = _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data,
                                   tol, order, box_lo, box_hi, first, end, left, right, points, stack, maybe, no_rx,
                                   no_points, 0)
@@ -578,10 +341,10 @@ def _count_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_off
 def _fill_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order, box_lo,
                 box_hi, first, end, left, right, starts, counts, out_rx, out_points):
     m, k = sequences.shape
-    for block in numba.prange((m + _BLOCK - 1) // _BLOCK):
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
         points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
-        for s in range(block * _BLOCK, min(m, (block + 1) * _BLOCK)):
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
             if counts[s] > 0:
                 _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
                           box_lo, box_hi, first, end, left, right, points, stack, maybe, out_rx, out_points, starts[s])
@@ -606,34 +369,6 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     args = (images, sequences, rx, by_leaf, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), *tree)
     return count_then_fill(_count_paths, _fill_paths, args, m, k)
-
-
-def count_then_fill(count, fill, args: tuple, m: int, k: int):
-    """Run a pair of compiled kernels: ``count(*args)`` paths per candidate (m,), then
-    ``fill(*args, starts, counts, out_rx, out_points)`` into arrays of that size; returns
-    (candidate index (p,), receiver index (p,), points (p, k, 3)), ordered by candidate, then
-    receiver (the kernels find a candidate's receivers leaf by leaf of the tree)."""
-    counts = count(*args)
-    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
-    total = int(counts.sum())
-    out_rx = np.empty(total, dtype=np.int64)
-    out_points = np.empty((total, k, 3))
-    fill(*args, starts, counts, out_rx, out_points)
-    _by_receiver(starts, counts, out_rx, out_points)
-    return np.repeat(np.arange(m), counts), out_rx, out_points
-
-
-@_compile(parallel=True)
-def _by_receiver(starts, counts, out_rx, out_points):
-    """Each candidate's rows (from ``starts``, ``counts`` of them) sorted by receiver, in place
-    (a candidate reaches a receiver once, so the order is unique)."""
-    for s in numba.prange(len(starts)):
-        a, b = starts[s], starts[s] + counts[s]
-        if b - a < 2:
-            continue
-        order = np.argsort(out_rx[a:b])
-        out_rx[a:b] = out_rx[a:b][order]
-        out_points[a:b] = out_points[a:b][order]
 
 
 def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -806,7 +541,8 @@ DELAY_PER_M = 1.0 / SPEED_OF_LIGHT_MPS
 
 
 def warm_up() -> None:
-    """Compile the kernels now (numba caches them beside this file), so that a first trace does not pay for it."""
+    """Compile this solver's kernels now (numba caches them beside this file); the tracer's
+    :func:`raytrace.tracer.warm_up` compiles every solver's."""
     from maps.buildings import ground_plane
     from maps.city import city_from_parts
 
@@ -820,6 +556,3 @@ def warm_up() -> None:
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
     first_faces(city, np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
-    from .diffraction import warm_up as warm_up_diffraction
-
-    warm_up_diffraction()

@@ -35,8 +35,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from maps.city import City, city_subset
 from infra.errors import InputError
+from maps.city import City, city_subset
 
 from .channelmap import ChannelMap
 from .scenario import Scenario
@@ -130,10 +130,10 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
                 executor=None, progress: bool | None = None) -> ChannelMap:
     """Trace ``scenario`` through ``city`` in tiles of ``tile_cells`` x ``tile_cells`` cells
     (see the module docstring) on ``executor`` (default: serial), stitched into one ChannelMap."""
-    from maps.city import drop_duplicate_faces
     from infra.executor import Executor, first_error
+    from maps.city import drop_duplicate_faces
 
-    from .tracer import _tolerance_m, check_trace_fits, ground_elevation_m
+    from .tracer import check_trace_fits, ground_elevation_m, tolerance_m
 
     if not (isinstance(tile_cells, (int, np.integer)) and not isinstance(tile_cells, bool)
             and 2 <= tile_cells <= MAX_TILE_CELLS):
@@ -146,7 +146,7 @@ def trace_tiled(city: City, scenario: Scenario, tile_cells: int, *, margin_m: fl
     grid = scenario.grid
     check_trace_fits(replace(scenario, grid=replace(grid, nx=min(grid.nx, tile_cells), ny=min(grid.ny, tile_cells))))
     city, _ = drop_duplicate_faces(city)
-    tolerance = _tolerance_m(city)
+    tolerance = tolerance_m(city)
     tx_xy = np.array([[t.x_m, t.y_m] for t in scenario.tx])
     tx_xyz = np.column_stack([tx_xy, ground_elevation_m(city, tx_xy) + np.array([t.height_m for t in scenario.tx])])
     candidates, faces = shared_candidates(city, scenario, tx_xyz, tolerance)

@@ -25,13 +25,13 @@ import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
-from maps.buildings import ground_plane, surface_elevation_m
 from infra.cache import cached_arrays
-from maps.citycache import content_key
-from maps.city import City, city_from_parts, duplicate_faces, without_duplicates
 from infra.errors import InputError
 from infra.executor import available_cpus
 from infra.fileio import available_memory_bytes
+from maps.buildings import ground_plane, surface_elevation_m
+from maps.city import City, city_from_parts, duplicate_faces, without_duplicates
+from maps.citycache import content_key
 from maps.procedural import PRESETS, procedural_city
 from maps.sources import city_from_sources
 
@@ -42,25 +42,21 @@ from .edges import Wedges, city_wedges
 from .faces import PlanarFaces, planar_faces
 from .paths import PathSet, concatenate_paths, empty_paths
 from .physics import thermal_noise_dbm
+from .rays import TOLERANCE_M, segments_blocked, tolerance_m
+from .receivers import receiver_tree
 from .scenario import Scenario
 from .specular import (
     DELAY_PER_M,
     PathBatch,
-    _first_hits,
     angles_deg,
     candidate_sequences,
     image_paths,
-    occluded_segments,
     path_field,
-    receiver_tree,
 )
 
 TRACER_VERSION = "image-1"
 # Paths weaker than this are dropped (a cross-polarised line of sight leaves ~1e-75 of rounding).
 MIN_PATH_GAIN_DB = -300.0
-#: Segments handed to one ray query, and receivers to one pass of the diffraction kernels
-#: (both bound the memory of large traces; the results do not depend on them).
-RAYS_PER_QUERY = 1 << 18
 RX_PER_DIFFRACTION_CHUNK = 2048
 
 
@@ -83,20 +79,6 @@ def ray_engine_name() -> str:
     return "embree" if trimesh.ray.has_embree else "triangle"
 
 
-#: Set by ``trace(tolerance_m=...)`` for the duration of a trace (a tile traces with the whole city's).
-_TOLERANCE_M = contextvars.ContextVar("tolerance_m", default=None)
-
-
-def _tolerance_m(city: City) -> float:
-    """Offset that keeps a ray from hitting the face it starts or ends on, scaled with the scene."""
-    if _TOLERANCE_M.get() is not None:
-        return _TOLERANCE_M.get()
-    if city.num_faces == 0:
-        return 1e-6
-    extent = float(np.linalg.norm(np.ptp(city.bounds_m, axis=0)))
-    return max(1e-4, 1e-6 * extent)
-
-
 def ground_elevation_m(city: City, xy_m: np.ndarray) -> np.ndarray:
     """Elevation [m] of the city's ground (faces with building -1) under each (x, y) [m].
 
@@ -108,31 +90,6 @@ def ground_elevation_m(city: City, xy_m: np.ndarray) -> np.ndarray:
         return np.zeros(len(xy_m))
     ground = city.mesh.submesh([ground_faces], append=True, repair=False)
     return np.nan_to_num(surface_elevation_m(ground, xy_m), nan=0.0)
-
-
-def segments_blocked(city: City, start_m: np.ndarray, end_m: np.ndarray) -> np.ndarray:
-    """(n,) bool: whether a face of the city cuts the segment from ``start_m[i]`` to ``end_m[i]``
-    ((n, 3) each [m]); the end points themselves (a bounce on a face) do not count."""
-    start_m, end_m = np.atleast_2d(start_m).astype(float), np.atleast_2d(end_m).astype(float)
-    blocked = np.zeros(len(start_m), dtype=bool)
-    if city.num_faces == 0 or len(start_m) == 0:
-        return blocked
-    eps = _tolerance_m(city)
-    # in chunks: a ray query holds about 1 kB per ray, and diffraction tests millions of segments
-    for first in range(0, len(start_m), RAYS_PER_QUERY):
-        part = slice(first, first + RAYS_PER_QUERY)
-        hit = occluded_segments(city, start_m[part], end_m[part], eps)
-        if hit is not None:  # Embree: an occlusion query up to the end of the segment
-            blocked[part] = hit
-            continue
-        delta = end_m[part] - start_m[part]
-        distance_m = np.linalg.norm(delta, axis=1)
-        directions = delta / np.where(distance_m > 0, distance_m, 1.0)[:, None]
-        origins = start_m[part] + eps * directions
-        index_ray, _, locations = _first_hits(city, origins, directions)
-        hit_m = np.linalg.norm(locations - origins[index_ray], axis=1)
-        blocked[first + index_ray] = hit_m < distance_m[index_ray] - 2 * eps
-    return blocked
 
 
 def line_of_sight(city: City, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray) -> LinkGeometry:
@@ -238,7 +195,7 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
     the receivers (built here when None)."""
     tracer, radio = scenario.tracer, scenario.radio
     rx_antenna = scenario.grid.rx_antenna
-    tolerance = _tolerance_m(city)
+    tolerance = tolerance_m(city)
     links = line_of_sight(city, tx_xyz_m, rx_xyz_m)
     visible = np.flatnonzero(~links.blocked)
     vertices = np.stack([np.broadcast_to(tx_xyz_m, (len(visible), 3)), rx_xyz_m[visible]], axis=1)
@@ -420,11 +377,11 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         (num_faces,) its planar face of each triangle of this one}``); they are mapped onto this city's planar faces, sequences through faces it
         lacks dropped, instead of shooting rays again.
     """
-    token = _TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
+    token = TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
     try:
         return _trace(city, scenario, progress=progress, return_paths=return_paths, shared=shared_candidates)
     finally:
-        _TOLERANCE_M.reset(token)
+        TOLERANCE_M.reset(token)
 
 
 def _mapped_candidates(shared: dict, faces: PlanarFaces) -> list[list[np.ndarray]]:
@@ -757,3 +714,12 @@ def resolve_city(spec: str, scenario: Scenario, *, seed: int = 0) -> City:
         return city_from_sources([spec])
     known = ", ".join([*sorted(PRESETS), *CITY_KEYWORDS])
     raise InputError(f"not a file and not a known city ({known})", source=spec, key="--city")
+
+
+def warm_up() -> None:
+    """Compile every solver's kernels now (numba caches them beside their files), so that a first
+    trace does not pay for it: ``make`` runs it once at installation."""
+    from . import diffraction, specular
+
+    specular.warm_up()
+    diffraction.warm_up()

@@ -59,7 +59,7 @@ def run_case(case: dict, rays: int) -> dict:
     from maps.sources import city_from_sources
     from raytrace.faces import planar_faces
     from raytrace.scenario import Grid, Transmitter, default_scenario
-    from raytrace.specular import warm_up
+    from raytrace.tracer import warm_up
     from raytrace.tracer import trace
 
     warm_up()

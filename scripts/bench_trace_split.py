@@ -92,7 +92,7 @@ class StageClock:
 
     def wrap_query(self, module, attribute: str, rays_argument: int) -> None:
         """Count ``module.attribute``, a query that goes to the Embree scene past trimesh's wrapper
-        (:func:`raytrace.specular.occluded_segments`, the occlusion queries; :func:`raytrace.specular.embree_first_triangles`,
+        (:func:`raytrace.rays.occluded_segments`, the occlusion queries; :func:`raytrace.rays.embree_first_triangles`,
         the candidate rays' first hits), as Embree's, its rays the length of argument ``rays_argument``."""
         original = getattr(module, attribute)
         clock = self
@@ -144,8 +144,8 @@ def main(argv=None) -> int:
 
     import trimesh.ray.ray_pyembree as embree
 
-    from raytrace import specular, tracer
-    from raytrace.specular import warm_up
+    from raytrace import rays, tracer
+    from raytrace.tracer import warm_up
 
     warm_up()
     city, scenario = _setup(args.scene, args.depth, args.rays)
@@ -160,24 +160,25 @@ def main(argv=None) -> int:
     for _ in range(args.repeats):
         clock = StageClock()
         saved = {name: getattr(tracer, name) for name in
-                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field", "occluded_segments")}
+                 ("candidate_sequences", "image_paths", "segments_blocked", "path_field")}
+        saved_rays = {name: getattr(rays, name) for name in ("occluded_segments", "embree_first_triangles")}
         saved_run = embree._EmbreeWrap.run
-        saved_first = specular.embree_first_triangles
         try:
             for attribute, stage in (("candidate_sequences", "candidates"), ("image_paths", "image kernels"),
                                      ("segments_blocked", "visibility"), ("path_field", "fields")):
                 clock.wrap(tracer, attribute, stage)
             clock.wrap_embree(embree._EmbreeWrap)
-            clock.wrap_query(tracer, "occluded_segments", 1)
-            clock.wrap_query(specular, "embree_first_triangles", 1)
+            clock.wrap_query(rays, "occluded_segments", 1)
+            clock.wrap_query(rays, "embree_first_triangles", 1)
             started = time.perf_counter()
             tracer.trace(city, scenario, progress=False)
             total = time.perf_counter() - started
         finally:
             for name, function in saved.items():
                 setattr(tracer, name, function)
+            for name, function in saved_rays.items():
+                setattr(rays, name, function)
             embree._EmbreeWrap.run = saved_run
-            specular.embree_first_triangles = saved_first
         if best is None or total < best[0]:
             best = (total, clock)
     total, clock = best

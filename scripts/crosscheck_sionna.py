@@ -124,7 +124,7 @@ def sinroute_scenario(sites: np.ndarray, depth: int, rays: int, altitude_m: floa
 def worker_sinroute(scene: str, sites: np.ndarray, depth: int, rays: int, altitude_m: float = RX_ALTITUDE_M,
                     diffraction: bool = False) -> dict:
     from maps.sources import city_from_sources
-    from raytrace.specular import warm_up
+    from raytrace.tracer import warm_up
     from raytrace.tracer import trace
 
     warm_up()  # loads the cached kernels (compiles them if the cache is cold)

@@ -22,10 +22,11 @@ from raytrace.diffraction import candidate_wedges
 from raytrace.edges import city_wedges
 from raytrace.faces import planar_faces
 from raytrace.physics import free_space_path_loss_db, wavelength_m
+from raytrace.rays import tolerance_m
 from raytrace.reflection import fresnel_half_space, utd_wedge_coefficients
 from raytrace.scenario import Grid, RxPoint, Scenario, TracerSettings, Transmitter, default_scenario
 from raytrace.specular import candidate_sequences
-from raytrace.tracer import _tolerance_m, diffracted_paths, trace
+from raytrace.tracer import diffracted_paths, trace
 
 from .conftest import SHARED
 from .test_specular import _town
@@ -413,7 +414,7 @@ def test_cone_rays_made_for_embree_hit_what_first_faces_finds():
     """The Keller-cone rays made in the ray engine's frame in one pass hit exactly the faces
     :func:`first_faces` finds for the same rays given as arrays."""
     from raytrace.diffraction import cone_first_faces, keller_cone_directions
-    from raytrace.specular import first_faces
+    from raytrace.rays import first_faces
 
     city = _town()
     wedges = city_wedges(city, planar_faces(city))
@@ -433,7 +434,7 @@ def test_cone_rays_made_for_embree_hit_what_first_faces_finds():
 def test_candidates_find_the_paths_exhaustive_enumeration_finds():
     """Candidates of the town against every wedge (D) and every (face, wedge) pair (R-D, D-R)."""
     city = _town()
-    faces, tolerance = planar_faces(city), _tolerance_m(city)
+    faces, tolerance = planar_faces(city), tolerance_m(city)
     wedges = city_wedges(city, faces)
     assert wedges.num_wedges == 24  # 12 edges a block, less the 4 it stands on (ground in front of a face)
     reflective = np.ones(faces.num_faces, dtype=bool)
@@ -462,10 +463,10 @@ def test_the_receiver_tree_skips_only_receivers_no_diffracted_path_reaches(kind)
     where the fill pass walks the tree again, for candidates with paths in more leaves than the
     count pass keeps (one receiver a leaf)."""
     from raytrace.diffraction import LEAVES_KEPT, diffraction_points
-    from raytrace.specular import ReceiverTree, receiver_tree
+    from raytrace.receivers import ReceiverTree, receiver_tree
 
     city = _town()
-    faces, tol = planar_faces(city), _tolerance_m(city)
+    faces, tol = planar_faces(city), tolerance_m(city)
     wedges = city_wedges(city, faces)
     rng = np.random.default_rng(4)
     rx = np.column_stack([rng.uniform(-150, 150, 90), rng.uniform(-150, 150, 90), rng.uniform(2, 80, 90)])
@@ -498,7 +499,7 @@ def test_the_compiled_kernel_skips_only_pairs_the_full_test_rejects(kind):
     from raytrace import diffraction
 
     city = _town()
-    faces, tol = planar_faces(city), _tolerance_m(city)
+    faces, tol = planar_faces(city), tolerance_m(city)
     wedges = city_wedges(city, faces)
     rng = np.random.default_rng(5)
     rx = np.column_stack([rng.uniform(-150, 150, 60), rng.uniform(-150, 150, 60), rng.uniform(2, 80, 60)])
@@ -536,7 +537,7 @@ def test_a_box_skipped_whole_holds_no_receiver_with_a_path(kind, monkeypatch):
     from raytrace import diffraction
 
     city = _town()
-    faces, tol = planar_faces(city), _tolerance_m(city)
+    faces, tol = planar_faces(city), tolerance_m(city)
     wedges = city_wedges(city, faces)
     rng = np.random.default_rng(11)
     wedge, face = _pairs_off_own_faces(faces, wedges)

@@ -13,10 +13,11 @@ from maps.materials import MATERIALS
 from raytrace.antennas import Antenna, pattern_gain
 from raytrace.faces import planar_faces
 from raytrace.physics import free_space_path_loss_db
+from raytrace.rays import tolerance_m
 from raytrace.reflection import fresnel_half_space
 from raytrace.scenario import Grid, Scenario, TracerSettings, Transmitter
 from raytrace.specular import candidate_sequences, image_paths
-from raytrace.tracer import _tolerance_m, specular_paths, trace
+from raytrace.tracer import specular_paths, trace
 
 LAMBDA = 299_792_458.0 / 28e9
 ETA = MATERIALS["concrete"].complex_relative_permittivity(28e9)
@@ -131,7 +132,7 @@ def test_ray_shot_candidates_find_every_path_of_exhaustive_search():
     tx = np.array([0.0, 0.0, 12.0])
     rng = np.random.default_rng(1)
     rx = np.column_stack([rng.uniform(-150, 150, 60), rng.uniform(-150, 150, 60), rng.uniform(2, 80, 60)])
-    tol = _tolerance_m(city)
+    tol = tolerance_m(city)
     shot = candidate_sequences(city, faces, tx, 2, 400_000, reflective, tol)[1]
     everything = np.array([s for s in product(range(faces.num_faces), repeat=2) if s[0] != s[1]])
     found = {(tuple(shot[i]), r) for i, r in zip(*specular_paths(city, faces, tx, rx, shot, tol)[:2])}
@@ -247,12 +248,18 @@ def test_the_occlusion_query_blocks_the_segments_the_first_hits_block():
     exactly when the first face hit lies before its end, on 20,000 random segments (it also
     counts a face the segment merely grazes, |d . n| <= 1e-5, which the first-hit query drops:
     none of these does); its rays, made in one compiled pass, are those of numpy to the bit;
-    first_faces are _first_hits' faces."""
+    first_faces are first_hits' faces."""
     from maps.procedural import procedural_city
-    from raytrace.specular import _embree_scene, _first_hits, _segment_rays, first_faces, occluded_segments
+    from raytrace.rays import (
+        _segment_rays,
+        embree_scene,
+        first_faces,
+        first_hits,
+        occluded_segments,
+    )
 
     city = procedural_city("pisa-like", seed=0)
-    wrap = _embree_scene(city)
+    wrap = embree_scene(city)
     if wrap is None:
         pytest.skip("Embree is not installed")
     rng = np.random.default_rng(5)
@@ -263,7 +270,7 @@ def test_the_occlusion_query_blocks_the_segments_the_first_hits_block():
     distance = np.linalg.norm(ends - starts, axis=1)
     directions = (ends - starts) / distance[:, None]
     origins = starts + eps * directions
-    ray, tri, points = _first_hits(city, origins, directions)
+    ray, tri, points = first_hits(city, origins, directions)
     expected = np.zeros(len(starts), dtype=bool)
     expected[ray] = np.linalg.norm(points - origins[ray], axis=1) < distance[ray] - 2 * eps
     blocked = occluded_segments(city, starts, ends, eps)
@@ -274,19 +281,19 @@ def test_the_occlusion_query_blocks_the_segments_the_first_hits_block():
     assert np.array_equal(o32, ((origins[5:] - wrap.origin) * wrap.scale).astype(np.float32))
     assert np.array_equal(d32, directions[5:].astype(np.float32))
     assert np.array_equal(far, ((distance[5:] - 2 * eps) * wrap.scale).astype(np.float32))
-    assert all(np.array_equal(a, b) for a, b in zip(first_faces(city, starts, directions), _first_hits(city, starts, directions)[:2]))
+    assert all(np.array_equal(a, b) for a, b in zip(first_faces(city, starts, directions), first_hits(city, starts, directions)[:2]))
 
 
 def test_first_hits_are_trimesh_hits_to_the_bit():
     """The direct Embree query gives trimesh's own hits and points (ray order aside)."""
     from maps.procedural import procedural_city
-    from raytrace.specular import _first_hits
+    from raytrace.rays import first_hits
 
     city = procedural_city("pisa-like", seed=0)
     rng = np.random.default_rng(0)
     origins = rng.uniform(0, 1000, (20_000, 3)) * [1, 1, 0.05]
     directions = rng.normal(size=(20_000, 3))
-    ray, tri, points = _first_hits(city, origins, directions)
+    ray, tri, points = first_hits(city, origins, directions)
     theirs_points, theirs_ray, theirs_tri = city.mesh.ray.intersects_location(origins, directions, multiple_hits=False)
     order = np.argsort(theirs_ray)
     assert np.array_equal(ray, theirs_ray[order]) and np.array_equal(tri, theirs_tri[order])
@@ -298,10 +305,11 @@ def test_compiled_bounces_are_the_numpy_bounces_to_the_bit():
     faces and leave from the same points in the same directions as through trimesh in numpy
     (`_shoot_trimesh`), bounce after bounce, so the candidates are the same to the bit."""
     from maps.procedural import procedural_city
-    from raytrace.specular import _embree_scene, _shoot_embree, _shoot_trimesh, fibonacci_directions
+    from raytrace.rays import embree_scene
+    from raytrace.specular import _shoot_embree, _shoot_trimesh, fibonacci_directions
 
     city = procedural_city("pisa-like", seed=0)
-    wrap = _embree_scene(city)
+    wrap = embree_scene(city)
     if wrap is None:
         pytest.skip("Embree is not installed")
     faces = planar_faces(city)
@@ -310,7 +318,7 @@ def test_compiled_bounces_are_the_numpy_bounces_to_the_bit():
     directions = fibonacci_directions(20_000)
     ours = theirs = (np.broadcast_to([300.0, 420.0, 25.0], directions.shape), directions)
     last = np.full(len(directions), -1, dtype=np.int64)
-    tol = _tolerance_m(city)
+    tol = tolerance_m(city)
     for _ in range(3):
         a = _shoot_embree(city, wrap, faces, reflective, *ours, last, tol)
         b = _shoot_trimesh(city, wrap, faces, reflective, *theirs, last, tol)
@@ -324,7 +332,8 @@ def test_compiled_bounces_are_the_numpy_bounces_to_the_bit():
 def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
     """image_paths with the receiver tree (any leaf size) finds exactly the paths of walking
     back from every receiver, in the same order (sequence, then receiver)."""
-    from raytrace.specular import _walk_back, mirror_images, receiver_tree
+    from raytrace.receivers import receiver_tree
+    from raytrace.specular import _walk_back, mirror_images
 
     city = _town()
     faces = planar_faces(city)
@@ -332,7 +341,7 @@ def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
     rng = np.random.default_rng(3)
     rx = np.column_stack([rng.uniform(-150, 150, 70), rng.uniform(-150, 150, 70), rng.uniform(2, 80, 70)])
     rx[:20, 2] = 40.0  # some flat boxes too
-    tol = _tolerance_m(city)
+    tol = tolerance_m(city)
     sequences = np.array([s for s in product(range(faces.num_faces), repeat=depth)
                           if all(a != b for a, b in zip(s, s[1:]))], dtype=np.int64)
     images = mirror_images(faces, tx, sequences)

@@ -12,9 +12,10 @@ import pytest
 from infra.errors import InputError
 from maps.procedural import procedural_city
 from raytrace.channelmap import ChannelMap
+from raytrace.rays import tolerance_m
 from raytrace.scenario import Transmitter, default_scenario
 from raytrace.tiles import crop_city, crop_mask, tile_tasks, trace_tiled
-from raytrace.tracer import _tolerance_m, trace
+from raytrace.tracer import trace
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +46,7 @@ def test_tiled_equals_untiled_when_the_margin_holds_the_city(city, layers):
 
 def test_a_tile_keeps_the_geometry_around_it_and_its_transmitters(city):
     scenario = _scenario()
-    tasks = tile_tasks(city, scenario, 4, 50.0, _tolerance_m(city))
+    tasks = tile_tasks(city, scenario, 4, 50.0, tolerance_m(city))
     assert all(t["city"].num_faces < city.num_faces for t in tasks)
     for task in tasks:
         lo = np.asarray(task["city"].mesh.triangles)[:, :, :2].max(axis=1)
@@ -61,7 +62,7 @@ def test_far_transmitters_are_left_out_of_a_tile(city):
     scenario = _scenario()
     far = Transmitter("far", 60_000.0, 400.0, 25.0, 23.0)  # 60 km away: below noise - 40 dB in free space
     scenario = replace(scenario, tx=(*scenario.tx, far))
-    tasks = tile_tasks(city, scenario, 6, 100.0, _tolerance_m(city))
+    tasks = tile_tasks(city, scenario, 6, 100.0, tolerance_m(city))
     assert all(len(t["scenario"].tx) == 5 for t in tasks)
     tiled = trace_tiled(city, scenario, 6, margin_m=100.0, progress=False)
     assert np.isneginf(tiled.rx_power_dbm[-1]).all() and tiled.num_tx == 6

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from infra.errors import InputError
 from maps.buildings import ground_plane
 from maps.city import city_from_parts
-from infra.errors import InputError
 from raytrace.physics import free_space_path_loss_db
 from raytrace.scenario import Grid, Scenario, Transmitter, default_scenario
 from raytrace.tracer import empty_city, flat_city, ground_elevation_m, line_of_sight, trace
@@ -420,7 +420,8 @@ def test_paths_are_clear_exactly_when_every_segment_is():
     """The obstruction test of whole paths, leg by leg from the receiver back (each leg only for
     the paths still clear), against every segment tested: the same answer, paths of 1 to 4 legs."""
     from maps.procedural import procedural_city
-    from raytrace.tracer import paths_clear, segments_blocked
+    from raytrace.rays import segments_blocked
+    from raytrace.tracer import paths_clear
 
     city = procedural_city("pisa-like", seed=0)
     rng = np.random.default_rng(5)

@@ -1,0 +1,104 @@
+"""Receivers in a tree of boxes, and the count-then-fill pattern of the compiled path kernels.
+
+The solvers test each candidate (a face sequence, a wedge) against every receiver; the tree lets
+a kernel skip whole boxes of receivers at once (:func:`receiver_tree`), and
+:func:`count_then_fill` runs a kernel twice, first counting what each candidate yields, then
+filling arrays of exactly that size, both on every core.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from infra.jit import compile_kernel
+
+_compile = compile_kernel
+
+
+#: Receivers per leaf of the receiver tree (:func:`receiver_tree`).
+RX_PER_LEAF = 16
+
+
+class ReceiverTree(NamedTuple):
+    """A bounding-box tree over n receivers with N nodes, node 0 the root (passed to the kernels
+    as its seven arrays, in this order)."""
+
+    order: np.ndarray  # (n,) receiver indices, leaf by leaf
+    lo_m: np.ndarray  # (N, 3) each node's box, lowest corner [m]
+    hi_m: np.ndarray  # (N, 3) highest corner [m]
+    first: np.ndarray  # (N,) each node's receivers: order[first:end]
+    end: np.ndarray  # (N,)
+    left: np.ndarray  # (N,) children, -1 at leaves
+    right: np.ndarray  # (N,)
+
+
+def receivers_by_leaf(rx_xyz_m: np.ndarray, tree: ReceiverTree) -> np.ndarray:
+    """(3, n) C-contiguous: the coordinates [m] of the receivers ``rx_xyz_m`` (n, 3) in the order of
+    ``tree`` (leaf by leaf), one row per axis, as the kernels' vector pre-tests of a leaf read them."""
+    return np.ascontiguousarray(rx_xyz_m[tree.order].T)
+
+
+def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF) -> ReceiverTree:
+    """The :class:`ReceiverTree` of the receivers ``rx_xyz_m`` (n, 3) [m], split at the median of
+    the widest axis down to ``leaf`` receivers per leaf. Depth <= log2(n / leaf) + 1."""
+    n = len(rx_xyz_m)
+    if n == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return ReceiverTree(empty, np.zeros((0, 3)), np.zeros((0, 3)), empty, empty, empty, empty)
+    order = np.arange(n)
+    nodes = []  # [first, end, left, right]
+    stack = [(0, n, -1, 0)]  # (first, end, parent, side)
+    while stack:  # every node splits its range in two non-empty halves: at most 2 n nodes
+        first, end, parent, side = stack.pop()
+        index = len(nodes)
+        nodes.append([first, end, -1, -1])
+        if parent >= 0:
+            nodes[parent][2 + side] = index
+        if end - first > leaf:
+            points = rx_xyz_m[order[first:end]]
+            axis = int(np.argmax(points.max(axis=0) - points.min(axis=0)))
+            order[first:end] = order[first:end][np.argsort(points[:, axis], kind="stable")]
+            middle = (first + end) // 2
+            stack += [(middle, end, index, 1), (first, middle, index, 0)]
+    nodes = np.array(nodes, dtype=np.int64).reshape(-1, 4)
+    ordered = np.concatenate([rx_xyz_m[order], rx_xyz_m[order[-1:]]])  # a last row so that every end indexes
+    bounds = nodes[:, :2].ravel()  # reduceat over [first, end) of every node: the even results
+    lo = np.minimum.reduceat(ordered, bounds, axis=0)[::2]
+    hi = np.maximum.reduceat(ordered, bounds, axis=0)[::2]
+    return ReceiverTree(order, np.ascontiguousarray(lo), np.ascontiguousarray(hi), nodes[:, 0].copy(),
+                        nodes[:, 1].copy(), nodes[:, 2].copy(), nodes[:, 3].copy())
+
+
+#: Sequences a compiled thread takes at a time (each block allocates its working arrays once).
+KERNEL_BLOCK = 64
+
+
+def count_then_fill(count, fill, args: tuple, m: int, k: int):
+    """Run a pair of compiled kernels: ``count(*args)`` paths per candidate (m,), then
+    ``fill(*args, starts, counts, out_rx, out_points)`` into arrays of that size; returns
+    (candidate index (p,), receiver index (p,), points (p, k, 3)), ordered by candidate, then
+    receiver (the kernels find a candidate's receivers leaf by leaf of the tree)."""
+    counts = count(*args)
+    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
+    total = int(counts.sum())
+    out_rx = np.empty(total, dtype=np.int64)
+    out_points = np.empty((total, k, 3))
+    fill(*args, starts, counts, out_rx, out_points)
+    _by_receiver(starts, counts, out_rx, out_points)
+    return np.repeat(np.arange(m), counts), out_rx, out_points
+
+
+@_compile(parallel=True)
+def _by_receiver(starts, counts, out_rx, out_points):
+    """Each candidate's rows (from ``starts``, ``counts`` of them) sorted by receiver, in place
+    (a candidate reaches a receiver once, so the order is unique)."""
+    for s in numba.prange(len(starts)):
+        a, b = starts[s], starts[s] + counts[s]
+        if b - a < 2:
+            continue
+        order = np.argsort(out_rx[a:b])
+        out_rx[a:b] = out_rx[a:b][order]
+        out_points[a:b] = out_points[a:b][order]
