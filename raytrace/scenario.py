@@ -54,7 +54,9 @@ class Grid:
     """The flight grid: ``nx`` x ``ny`` cells of ``cell_m`` [m], first cell centred at
     (``x0_m``, ``y0_m``) [m], receivers at ``altitude_m`` [m] above the ground, or, with
     ``altitudes_m``, in one layer per altitude (increasing) [m], each receiver with an
-    ``antenna`` pattern (unrotated: a dipole stands vertical) and ``polarization``."""
+    ``antenna`` pattern (unrotated: a dipole stands vertical) and ``polarization``. With
+    ``samples_per_cell`` k > 1 each cell's power is the linear mean over k x k points spread
+    evenly over it (the cell's average, as a coverage map gives it) instead of its centre's."""
 
     x0_m: float = 25.0
     y0_m: float = 25.0
@@ -65,6 +67,7 @@ class Grid:
     antenna: str = "isotropic"
     polarization: str = "V"
     altitudes_m: tuple[float, ...] | None = None
+    samples_per_cell: int = 1
 
     @property
     def layer_altitudes_m(self) -> tuple[float, ...]:
@@ -160,7 +163,7 @@ class Scenario:
     @property
     def num_rx(self) -> int:
         """Receivers traced: the points when there are any, else the grid's cells in every layer."""
-        return len(self.rx) if self.rx else self.grid.nx * self.grid.ny * self.grid.nz
+        return len(self.rx) if self.rx else self.grid.nx * self.grid.ny * self.grid.nz * self.grid.samples_per_cell ** 2
 
     def to_dict(self) -> dict:
         """Plain dict (as in the TOML), for recording in outputs."""
@@ -241,6 +244,7 @@ _RANGES = {
     "grid.ny": (1, 4096, True, "an integer from 1 to 4096"),
     "grid.cell_m": (0.0, 1e5, False, "> 0 and <= 1e5 m"),
     "grid.altitude_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
+    "grid.samples_per_cell": (1, 16, True, "an integer from 1 to 16 (k x k points averaged per cell)"),
     "tx.x_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
     "tx.y_m": (-1e7, 1e7, True, "a coordinate within +-1e7 m"),
     "tx.height_m": (0.0, 2e4, False, "> 0 and <= 2e4 m"),
@@ -254,7 +258,7 @@ _RANGES = {
     "tracer.rays_per_tx": (1000, 100_000_000, True, "an integer from 1000 to 100000000"),
     "tracer.max_diffractions": (0, 1, True, "an integer from 0 to 1"),
 }
-_INTEGER_KEYS = {"grid.nx", "grid.ny", "tracer.max_reflections", "tracer.rays_per_tx", "tracer.max_diffractions"}
+_INTEGER_KEYS = {"grid.nx", "grid.ny", "grid.samples_per_cell", "tracer.max_reflections", "tracer.rays_per_tx", "tracer.max_diffractions"}
 
 
 def _check_number(value, range_key: str, source: str | None, key: str):
@@ -406,6 +410,7 @@ _COMMENTS = {
     "cell_m": "cell side [m]",
     "altitude_m": "flight altitude above the ground [m]",
     "altitudes_m": "altitude layers above the ground [m], increasing",
+    "samples_per_cell": "k: each cell's power the linear mean over k x k points (1: its centre)",
     "antenna": "receiver antenna: isotropic, dipole or tr38901",
     "polarization": "receiver polarisation: V or H",
     "max_reflections": "specular bounces per path, 0 to 3 (0 = line of sight)",

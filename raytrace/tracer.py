@@ -18,7 +18,7 @@ import collections
 import contextvars
 import functools
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -379,9 +379,54 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
     """
     token = TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
     try:
+        if not scenario.rx and scenario.grid.samples_per_cell > 1:
+            if return_paths:
+                raise InputError("paths and InSite outputs are per receiver point; a map of cell averages "
+                                 "(grid.samples_per_cell > 1) keeps none: trace its points with samples_per_cell = 1",
+                                 key="grid.samples_per_cell")
+            return _cell_averages(city, scenario, progress=progress, shared=shared_candidates)
         return _trace(city, scenario, progress=progress, return_paths=return_paths, shared=shared_candidates)
     finally:
         TOLERANCE_M.reset(token)
+
+
+def _cell_averages(city: City, scenario: Scenario, *, progress: bool | None, shared: dict | None) -> ChannelMap:
+    """``scenario``'s map with each cell's power the linear mean over its k x k sub-points
+    (``grid.samples_per_cell``): the trace of the k-times finer grid, averaged block by block
+    over the sub-points outside buildings (over all of them where every one is inside). A cell
+    is closed where its centre is inside a building, as on a map of centres."""
+    grid = scenario.grid
+    k = grid.samples_per_cell
+    fine_grid = replace(grid, nx=grid.nx * k, ny=grid.ny * k, cell_m=grid.cell_m / k, samples_per_cell=1,
+                        x0_m=grid.x0_m - grid.cell_m / 2 + grid.cell_m / (2 * k),
+                        y0_m=grid.y0_m - grid.cell_m / 2 + grid.cell_m / (2 * k))
+    fine = _trace(city, replace(scenario, grid=fine_grid), progress=progress, return_paths=False, shared=shared)
+    nz, ny, nx = fine.nz, grid.ny, grid.nx
+    power_w = fine.rx_power_w.reshape(fine.num_tx, nz, ny, k, nx, k)  # [num_tx, nz, ny, k, nx, k]
+    open_sub = ~fine.blocked_layers.reshape(nz, ny, k, nx, k)
+    weight = np.where(open_sub.any(axis=(2, 4), keepdims=True), open_sub, True).astype(float)
+    mean_w = (power_w * weight).sum(axis=(3, 5)) / weight.sum(axis=(2, 4))[None]  # [num_tx, nz, ny, nx]
+    with np.errstate(divide="ignore"):
+        power_dbm = 10.0 * np.log10(mean_w) + 30.0
+    layers = grid.layer_altitudes_m
+    gx, gy = np.meshgrid(grid.x_m, grid.y_m)
+    centres = np.tile(np.column_stack([gx.ravel(), gy.ravel()]), (nz, 1))
+    centre_z = ground_elevation_m(city, centres) + np.repeat(np.asarray(layers, dtype=float), nx * ny)
+    blocked = None
+    if city.num_faces:
+        top_m = np.nan_to_num(surface_elevation_m(city.mesh, centres), nan=-np.inf)
+        blocked = (top_m > centre_z + 1e-6).reshape(nz, ny, nx)
+    z_m = centre_z.reshape(nz, ny, nx)
+    if np.ptp(z_m, axis=(1, 2)).max() < 1e-9:
+        z_m = z_m[:, 0, 0].copy()
+    meta = {**fine.meta, "scenario": scenario.to_dict(),
+            "cell_average": {"samples_per_cell": k, "points_traced": int(fine.nx * fine.ny * nz),
+                             "rule": "linear mean of the received power over k x k points evenly spread over the "
+                                     "cell, those outside buildings (all where every one is inside)"}}
+    if grid.altitudes_m is None:
+        power_dbm, z_m = power_dbm[:, 0], (np.float64(z_m[0]) if np.ndim(z_m) == 1 else z_m[0])
+        blocked = None if blocked is None else blocked[0]
+    return replace(fine, x_m=grid.x_m, y_m=grid.y_m, z_m=z_m, rx_power_dbm=power_dbm, meta=meta, blocked=blocked)
 
 
 def _mapped_candidates(shared: dict, faces: PlanarFaces) -> list[list[np.ndarray]]:

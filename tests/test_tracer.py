@@ -431,3 +431,42 @@ def test_paths_are_clear_exactly_when_every_segment_is():
         every = ~segments_blocked(city, starts, ends).reshape(len(vertices), legs).any(axis=1)
         assert np.array_equal(paths_clear(city, vertices), every)
         assert 0 < every.sum() < len(every)  # some paths of each length blocked, some clear
+
+
+def test_cell_averages_are_the_linear_mean_over_each_cells_points():
+    """``samples_per_cell = k``: in free space each cell's power is the mean, in watts, of Friis'
+    power at its k x k points (centred sub-cells); 1 is the centre's; the setting is recorded."""
+    from dataclasses import replace
+
+    scenario = _small_scenario(nx=4, ny=3, cell_m=60.0)
+    centre = trace(empty_city(), scenario, progress=False)
+    averaged = trace(empty_city(), replace(scenario, grid=replace(scenario.grid, samples_per_cell=3)), progress=False)
+    assert averaged.rx_power_dbm.shape == centre.rx_power_dbm.shape
+    assert averaged.meta["cell_average"]["samples_per_cell"] == 3 and averaged.meta["scenario"]["grid"]["samples_per_cell"] == 3
+    offsets = (np.arange(3) - 1) * 20.0  # sub-cell centres of a 60 m cell
+    for i, tx in enumerate(scenario.tx):
+        expected = np.zeros((3, 4))
+        for dy in offsets:
+            for dx in offsets:
+                gx, gy = np.meshgrid(scenario.grid.x_m + dx, scenario.grid.y_m + dy)
+                d = np.sqrt((gx - tx.x_m) ** 2 + (gy - tx.y_m) ** 2 + (150.0 - tx.height_m) ** 2)
+                expected += 10 ** ((tx.power_dbm - free_space_path_loss_db(d, scenario.radio.frequency_hz)) / 10) / 9
+        np.testing.assert_allclose(averaged.rx_power_dbm[i], 10 * np.log10(expected), atol=1e-9)
+    # near a station the average differs from the centre; far from it, barely
+    assert np.max(np.abs(averaged.rx_power_dbm - centre.rx_power_dbm)) > 0.05
+    with pytest.raises(InputError, match="samples_per_cell"):
+        trace(empty_city(), replace(scenario, grid=replace(scenario.grid, samples_per_cell=2)), return_paths=True)
+
+
+def test_samples_per_cell_is_checked_and_round_trips_through_toml(tmp_path):
+    from raytrace.scenario import load_scenario, scenario_to_toml
+
+    scenario = default_scenario()
+    from dataclasses import replace
+
+    path = tmp_path / "s.toml"
+    path.write_text(scenario_to_toml(replace(scenario, grid=replace(scenario.grid, samples_per_cell=4))))
+    assert load_scenario(path).grid.samples_per_cell == 4
+    path.write_text(path.read_text().replace("samples_per_cell = 4", "samples_per_cell = 40"))
+    with pytest.raises(InputError, match="grid.samples_per_cell: must be an integer from 1 to 16"):
+        load_scenario(path)
