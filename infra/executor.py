@@ -311,6 +311,20 @@ class Batch:
             self.pending = {remote.remote(function, args, kwargs): index
                             for index, (args, kwargs) in enumerate(self.calls)}
 
+    def finished(self) -> int | None:
+        """How many tasks have finished so far, without waiting; None on the serial backend (its
+        tasks run in :meth:`results`)."""
+        if not self.calls:
+            return 0
+        if self.executor.backend == "serial":
+            return None
+        if self.pool is not None:
+            return sum(future.done() for future in self.pending)
+        import ray
+
+        done, _ = ray.wait(list(self.pending), num_returns=len(self.pending), timeout=0)
+        return len(done)
+
     def results(self) -> list[TaskResult]:
         from tqdm.auto import tqdm
 

@@ -98,6 +98,11 @@ def _policy_planner(run: str, maps: dict):
         check_trained_map(env_config, channel_map, source=run, map_name=f"the common grid of the two maps ({label})")
 
     def plan(graph: GridGraph, start, goal):
+        trained_goal = env_config.goal if env_config.goal is not None else graph.default_cells()[1]
+        if not env_config.include_goal and tuple(goal) != graph.check_cell(trained_goal, "goal"):
+            raise InputError(f"the policy was trained to fly to {tuple(trained_goal)} and does not see its goal, so "
+                             f"it cannot be compared on the pair {tuple(start)} -> {tuple(goal)}: compare it on its own "
+                             f"start and goal (--start, --goal), or give a goal-conditioned policy", source=run)
         config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
         env = config.make(graph.channel_map)
         if env.observation_space.shape[0] != obs_dim:

@@ -11,6 +11,7 @@ from infra.errors import InputError
 #: Seeds are unsigned 32-bit integers (numpy's and torch's generators accept them all).
 MAX_SEED = 2 ** 32 - 1
 
+
 def check_fields(config, ranges: dict) -> None:
     """Raise the InputError naming the field when a field of the dataclass ``config`` is out of
     ``ranges[field] = (kind, low, high)``: kind ``int`` (an integer in [low, high]), ``float`` (a
@@ -37,6 +38,7 @@ def check_fields(config, ranges: dict) -> None:
             low_text = f"> {low:g}" if kind == "open" else f">= {low:g}"
             raise InputError(f"must be {what} {low_text} and <= {high:g}, got {value!r}", key=name)
 
+
 def check_choices(config, choices: dict) -> None:
     """Raise the InputError naming the field when a field of ``config`` is none of
     ``choices[field]`` (a tuple of names; None among them where the field may be left to the map)."""
@@ -47,6 +49,7 @@ def check_choices(config, choices: dict) -> None:
             names = ", ".join(option for option in allowed if option is not None)
             left = " (or null: from the map)" if None in allowed else ""
             raise InputError(f"must be one of {names}{left}, got {value!r}", key=name)
+
 
 def check_hidden(hidden) -> tuple[int, ...]:
     """Hidden layer widths: 1 to 16 integers from 1 to 4096."""

@@ -118,6 +118,7 @@ class EnvConfig:
             **options,
         )
 
+
 def describe_signature(signature: dict) -> str:
     """``81 x 57 cells of 10 m, 1 altitude, 5 stations`` (:meth:`ChannelMap.grid_signature`)."""
     altitudes = signature.get("altitude_m")
@@ -127,9 +128,11 @@ def describe_signature(signature: dict) -> str:
     return (f"{signature['nx']} x {signature['ny']} cells of {signature['cell_m']:g} m, {layers}, "
             f"{signature['num_tx']} station{'s' if signature['num_tx'] != 1 else ''}")
 
+
 def map_record(channel_map: ChannelMap) -> dict:
     """What ``EnvConfig.trained_map`` records of the map a run trains on."""
     return {"signature": channel_map.grid_signature(), "sha256": channel_map.channels_sha256()}
+
 
 def _check_trained_map_record(record) -> None:
     signature = record.get("signature") if isinstance(record, dict) else None
@@ -142,6 +145,7 @@ def _check_trained_map_record(record) -> None:
     if not ok:
         raise InputError("must be {signature: {nx, ny, cell_m, altitude_m, num_tx}, sha256} as sinroute "
                          "writes it", key="trained_map")
+
 
 def check_trained_map(env: EnvConfig, channel_map: ChannelMap, *, same_channels: bool = False,
                       source: str | None = None, map_name: str = "this map") -> None:
@@ -174,11 +178,13 @@ EPISODE_STEPS_PER_MOVE = 2.5
 
 MIN_EPISODE_STEPS = 100
 
+
 def is_rough(graph: GridGraph) -> bool:
     """Whether at least ``LOCAL_FEATURES_SHARE`` of the map's cells are inside buildings or reached
     by no station: where the defaults that adapt to the map change (:meth:`EnvConfig.resolved`,
     the actor-critic's ``max_grad_norm``)."""
     return float(np.mean(graph.blocked | (graph.serving < 0))) >= LOCAL_FEATURES_SHARE
+
 
 def auto_episode_steps(env: UavGridEnv) -> int:
     """Truncation of training episodes on ``env``'s map: ``EPISODE_STEPS_PER_MOVE`` times the
@@ -194,6 +200,7 @@ def auto_episode_steps(env: UavGridEnv) -> int:
 #: (:func:`auto_step_budget`).
 STEP_BUDGET_PER_MOVE = 2.0
 
+
 def auto_step_budget(env: UavGridEnv) -> float:
     """Mean steps per episode a run on ``env``'s map may take (``step_budget``):
     :data:`STEP_BUDGET_PER_MOVE` times the mean fewest moves to the goal from the open cells,
@@ -205,6 +212,7 @@ def auto_step_budget(env: UavGridEnv) -> float:
     finite = moves[np.isfinite(moves)]
     return round(STEP_BUDGET_PER_MOVE * max(float(finite.mean()) if finite.size else 1.0, 1.0), 3)
 
+
 def moves_to_goal(env: UavGridEnv) -> np.ndarray:
     """(num_cells,) fewest moves from each cell to the env's goal (inf where buildings cut it off)."""
     import scipy.sparse
@@ -214,6 +222,7 @@ def moves_to_goal(env: UavGridEnv) -> np.ndarray:
     u, v = graph.edges
     matrix = scipy.sparse.csr_matrix((np.ones(len(u)), (v, u)), shape=(graph.num_cells, graph.num_cells))
     return scipy.sparse.csgraph.shortest_path(matrix, unweighted=True, indices=graph.index(*env.goal))
+
 
 def encoded_env(env: EnvConfig, fourier: int) -> EnvConfig:
     """The EnvConfig of an agent whose ``fourier`` setting asks for that many frequencies of the
@@ -227,15 +236,18 @@ def encoded_env(env: EnvConfig, fourier: int) -> EnvConfig:
                          f"fourier setting {fourier}; set one of them", key="env.fourier_frequencies")
     return replace(env, observation="fourier", fourier_frequencies=int(fourier))
 
+
 def _reward_scale(reward: str, speed_mps: float, cell_m: float, scale: float | None) -> float:
     if scale is not None:
         return float(scale)
     return speed_mps / cell_m if reward == "cost" else 1.0
 
+
 def default_reward_scale(env: EnvConfig, channel_map: ChannelMap, scale: float | None) -> float:
     """:func:`reward_scale_of` the env that ``env`` makes on ``channel_map``, before it is made."""
     weights = CostWeights(**env.weights) if env.weights else CostWeights()
     return _reward_scale(env.reward, weights.speed_mps, channel_map.cell_m, scale)
+
 
 def reward_scale_of(env: UavGridEnv, scale: float | None) -> float:
     """Factor applied to rewards before learning: by default 1 / (flight time of one move), so a

@@ -20,6 +20,7 @@ def masked(values, mask):
         return values
     return torch.where(torch.from_numpy(np.asarray(mask)), values, torch.tensor(-1e9, dtype=values.dtype))
 
+
 class MLP(nn.Sequential):
     """An ``nn.Sequential`` of [FourierFeatures], (Linear, ReLU) x n, Linear (the state-dict keys
     of the policy files), run as ``head(encode(x))`` with the layers' functions called directly:
@@ -58,6 +59,7 @@ class MLP(nn.Sequential):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.encode(x))
 
+
 def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (64, 64, 64), fourier: int = 0) -> MLP:
     """Fully connected network with ReLU between layers (the paper's 3 x 64), optionally on
     :class:`FourierFeatures` of its inputs (``fourier`` frequencies; 0 = the raw inputs)."""
@@ -70,6 +72,7 @@ def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...] = (64, 64, 64), fouri
         width = size
     layers.append(nn.Linear(width, out_dim))
     return MLP(*layers)
+
 
 class FusedAdam:
     """``torch.optim.Adam(params, lr, fused=True)`` with a lean ``step`` and ``zero_grad``.
@@ -113,12 +116,14 @@ class FusedAdam:
     def load_state_dict(self, state: dict) -> None:
         self.adam.load_state_dict(state)
 
+
 def seed_everything(seed: int) -> np.random.Generator:
     """Seed torch and return the numpy generator of a run; single-threaded for determinism
     (and speed: the networks are tiny)."""
     torch.manual_seed(seed)
     torch.set_num_threads(1)
     return np.random.default_rng(seed)
+
 
 def greedy_act(network: nn.Module):
     """``act(obs, mask=None) -> action``: the argmax of ``network`` (actor logits or Q-values)

@@ -39,6 +39,7 @@ REPLAY_RANGES = {
     "epsilon_end": ("float", 0.0, 1.0), "exploration_fraction": ("open_or_none", 0.0, 1.0),
 }
 
+
 class ReplayMemory:
     """A ring buffer of transitions and epsilon-greedy moves, as the double DQN uses them and the
     actor-critic with ``critic="replay"``: a mixin of :class:`VectorAgent` (its ``rng``, ``vec``,

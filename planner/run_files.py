@@ -38,8 +38,10 @@ POLICY_FORMATS = (8,)
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
+
 def config_to_json(config) -> dict:
     return asdict(config)
+
 
 def config_from_json(cls, data: dict, *, source: str | None = None):
     """Rebuild a (nested) config dataclass from its ``asdict`` form; unknown keys and values of
@@ -77,9 +79,11 @@ def config_from_json(cls, data: dict, *, source: str | None = None):
     except TypeError as exc:  # a field of the wrong kind that a constructor could not take
         raise InputError(f"malformed ({exc})", source=source) from None
 
+
 def run_config_json(algo: str, config) -> dict:
     """What ``config.json`` holds: the algorithm, the run format and every hyperparameter."""
     return {"algo": algo, "run_format": RUN_FORMAT, **config_to_json(config)}
+
 
 def read_run_config(run: Path, config_classes: dict):
     """(algo, config) of the run folder ``run`` from its ``config.json``."""
@@ -98,6 +102,7 @@ def read_run_config(run: Path, config_classes: dict):
         raise InputError(f"unknown algo {algo!r}; known: {', '.join(config_classes)}", source=str(path))
     return algo, config_from_json(config_classes[algo], data, source=str(path))
 
+
 def _read_json(path: Path):
     from infra.fileio import read_bytes
 
@@ -107,6 +112,7 @@ def _read_json(path: Path):
         raise InputError(f"not valid JSON ({exc})", source=str(path)) from None
     except RecursionError:
         raise InputError("JSON nested too deeply to be a sinroute run", source=str(path)) from None
+
 
 def begin_run(run: Path, *, replace: bool = False) -> Path:
     """Make ``run`` ready for a new training: a new or empty folder, or one holding an earlier
@@ -124,6 +130,7 @@ def begin_run(run: Path, *, replace: bool = False) -> Path:
         _remove_learners(run)
     return run
 
+
 def _remove_learners(run: Path) -> None:
     """Remove the run files of the learners of the run being replaced (``<run>/learners/<k>``),
     and their folders once empty; nothing through a link, nothing sinroute did not write."""
@@ -140,14 +147,17 @@ def _remove_learners(run: Path) -> None:
     if not any(learners.iterdir()):
         learners.rmdir()
 
+
 def load_checkpoint(path: Path) -> dict:
     """A run's ``checkpoint.pt``, read with ``weights_only=True``."""
     return safe_torch_load(path, "checkpoint")
+
 
 def _either(values) -> str:
     """'3', '3 or 4', '3, 4 or 5'."""
     text = [str(v) for v in values]
     return text[0] if len(text) == 1 else f"{', '.join(text[:-1])} or {text[-1]}"
+
 
 def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMAT,)) -> dict:
     """``torch.load(path, weights_only=True)``: tensors and plain data only, never code; every
@@ -175,6 +185,7 @@ def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMA
                          f"{_either(formats)} (train again)", source=str(path))
     return payload
 
+
 class MetricsLog:
     """``metrics.csv``: one row per finished training episode."""
 
@@ -193,6 +204,7 @@ class MetricsLog:
                 for row in self.rows:
                     writer.writerow({k: row[k] for k in METRICS_COLUMNS})
 
+
 def _plain(value):
     """``value`` with numpy scalars as Python numbers and numpy arrays as tensors, which is all
     ``torch.load(weights_only=True)`` reads back besides tensors and plain containers."""
@@ -206,13 +218,16 @@ def _plain(value):
         return value.item()
     return value
 
+
 def save_torch(path: Path, payload: dict) -> None:
     """``payload`` with the run format, written at once (checkpoints must survive a kill)."""
     with atomic_path(path, immediate=True) as tmp:
         torch.save(_plain({"run_format": RUN_FORMAT, **payload}), tmp)
 
+
 def write_config(run: Path, algo: str, config) -> None:
     write_text_atomic(run / "config.json", json_text(run_config_json(algo, config)) + "\n", immediate=True)
+
 
 def load_policy(run: str | os.PathLike):
     """(algo, EnvConfig, greedy act function, observation size) of a run folder's ``policy.pt``,
@@ -243,6 +258,7 @@ def load_policy(run: str | os.PathLike):
         raise InputError("not a usable policy (NaN or infinite weights)", source=str(path))
     network.eval()
     return algo, env_config, greedy_act(network), int(obs_dim)
+
 
 def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: int, num_actions: int) -> None:
     """``policy.pt``: the network whose argmax is the greedy action (actor logits or Q-values),

@@ -57,12 +57,14 @@ def greedy_rollout(env: UavGridEnv, act, max_steps: int, *, loop_guard: bool = T
             break
     return path
 
+
 def optimum_of(env: UavGridEnv) -> tuple[list[tuple[int, int]], float]:
     """The Dijkstra path and its cost [s] on the env's map, start and goal."""
     from .exact import optimal_path
 
     path = optimal_path(env.graph, env.start, env.goal)
     return path, env.graph.path_cost_s([env.graph.index(*c) for c in path])
+
 
 def evaluate(env: UavGridEnv, act, max_steps: int, *, optimal_cost: float | None = None) -> dict:
     """Greedy roll-out of ``act`` (with the loop guard of :func:`greedy_rollout`) with the exact
@@ -93,6 +95,7 @@ def evaluate(env: UavGridEnv, act, max_steps: int, *, optimal_cost: float | None
 #: network as training left it.
 SELECT_POLICIES = ("best", "last")
 
+
 def _flight(episode, value, reached, episodes: int) -> tuple[int, float, bool]:
     """A greedy flight read back from a checkpoint, checked: (episode, return, reached)."""
     if not (isinstance(episode, int) and not isinstance(episode, bool) and 0 <= episode <= episodes):
@@ -101,10 +104,12 @@ def _flight(episode, value, reached, episodes: int) -> tuple[int, float, bool]:
         raise ValueError(f"flight return {value!r}")
     return episode, float(value), reached
 
+
 def greedy_return(env: UavGridEnv, path: list) -> float:
     """The env's (unscaled) return of a flight along ``path`` (cells from its start)."""
     index = np.array([env.graph.index(*c) for c in path], dtype=np.int64)
     return float(np.sum(env.rewards_of(index[:-1], index[1:]))) if len(index) > 1 else 0.0
+
 
 def run_training(agent, config, run: Path, *, resume: bool = False, replace: bool = False,
                  progress: bool | None = None) -> dict:
@@ -261,6 +266,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                                   f"seed {config.seed}")
     return evaluation
 
+
 def learner_seed(seed: int, k: int) -> int:
     """Seed of learner ``k`` of a run seeded ``seed``: the run's own seed for learner 0 (so that a
     run's first learner trains exactly as a run of one learner does), for the others the k-th
@@ -269,9 +275,11 @@ def learner_seed(seed: int, k: int) -> int:
         return int(seed)
     return int(np.random.SeedSequence(int(seed), spawn_key=(int(k),)).generate_state(1, np.uint32)[0])
 
+
 def learner_run(run: Path, k: int) -> Path:
     """The run folder of learner ``k`` of the run ``run`` (made by the learner's own training)."""
     return Path(run) / LEARNERS_DIR / str(k)
+
 
 def _train_learner(algo: str, config, run: str, resume: bool) -> dict:
     """One learner of a run (in a worker): resumed from its checkpoint if asked and it has one,
@@ -282,6 +290,7 @@ def _train_learner(algo: str, config, run: str, resume: bool) -> dict:
     if resume and (Path(run) / "checkpoint.pt").is_file():
         return module.train(config, run, resume=True, progress=False)
     return module.train(config, run, replace=True, progress=False)
+
 
 def _learners_executor(executor, learners: int):
     """The executor the learners run on: ``executor`` if given; the Ray this process is already
@@ -301,6 +310,7 @@ def _learners_executor(executor, learners: int):
     cpus = available_cpus()
     return Executor("processes", num_cpus=min(learners, cpus)) if cpus > 1 else Executor("serial")
 
+
 def learners_return(evaluation: dict) -> tuple[bool, float]:
     """(reached, return) of the flight of a run's saved policy, as the run recorded it among its
     greedy flights (the env's reward: the optimum is not looked at)."""
@@ -308,6 +318,35 @@ def learners_return(evaluation: dict) -> tuple[bool, float]:
         if flight["episode"] == evaluation["policy_episode"]:
             return bool(flight["reached"]), float(flight["return"])
     raise ValueError(f"the saved policy (episode {evaluation['policy_episode']}) is none of the run's flights")
+
+
+def _follow_learners(batch, runs: list[Path], episodes: int, progress: bool | None, poll_s: float = 1.0) -> None:
+    """A progress bar of the episodes every learner has finished (from their ``metrics.csv``), with
+    its ETA, while ``batch`` runs; it ends when every learner has (the serial backend runs them
+    later: then there is nothing to follow)."""
+    import time
+
+    from tqdm.auto import tqdm
+
+    if batch.finished() is None:
+        return
+    bar = tqdm(total=episodes * len(runs), desc=f"training {len(runs)} learners", unit="ep",
+               disable=None if progress is None else not progress)
+    try:
+        while batch.finished() < len(runs):  # every learner ends (its episodes are bounded), so does this
+            done = 0
+            for run in runs:
+                try:
+                    with open(run / "metrics.csv", "rb") as handle:
+                        done += max(0, sum(1 for _ in handle) - 1)
+                except OSError:
+                    pass
+            bar.update(max(0, min(done, bar.total) - bar.n))
+            time.sleep(poll_s)
+        bar.update(bar.total - bar.n)
+    finally:
+        bar.close()
+
 
 def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = False, replace: bool = False,
                    progress: bool | None = None, executor=None) -> dict:
@@ -342,8 +381,10 @@ def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = 
                  str(learner_run(run, k)), resume) for k in range(config.learners)]
         started = time.perf_counter()
         with _learners_executor(executor, config.learners) as ex:
-            results = ex.map(_train_learner, subs, desc=f"training {config.learners} learners", progress=progress,
-                             fresh_process=False)
+            batch = ex.submit(_train_learner, subs, desc=f"training {config.learners} learners", progress=False,
+                              fresh_process=False)
+            _follow_learners(batch, [Path(sub[2]) for sub in subs], config.episodes, progress)
+            results = batch.results()
         error = first_error(results)
         if error is not None:
             raise InputError(f"a learner failed: {error}", source=str(run))

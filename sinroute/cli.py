@@ -453,6 +453,11 @@ def _plan_with_policy(args, channel_map, graph):
     check_trained_map(env_config, channel_map, source=args.policy, map_name=args.channels)
     start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
     goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
+    trained_goal = graph.check_cell(env_config.goal or graph.default_cells()[1], "goal")
+    if not env_config.include_goal and goal != trained_goal:
+        raise InputError(f"the policy was trained to fly to {trained_goal} and does not see its goal; it cannot fly "
+                         f"to {goal}: train a goal-conditioned policy for other goals", source=args.policy,
+                         key="--goal")
     env_config = replace(env_config, start=start, goal=goal, weights=graph.weights.to_dict())
     env = env_config.make(channel_map)
     if env.observation_space.shape[0] != obs_dim:
@@ -577,7 +582,7 @@ def cmd_train(args) -> int:
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
         _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "critic", "learners", "start", "goal", "seed", "out",
-                       "force", *WEIGHT_FLAGS),
+                       "force", "every", *WEIGHT_FLAGS),
                 "--resume continues a run with the settings it was started with (only --episodes may grow)")
         run = Path(args.resume)
         if not run.is_dir():
@@ -598,6 +603,9 @@ def cmd_train(args) -> int:
 
         protect_inputs(files=[args.channels])
         channel_map = ChannelMap.load(args.channels)  # validates the file before any work
+        channels = Path(args.channels).resolve()
+        if args.every is not None and args.every > 1:
+            channel_map = channel_map.subsample(args.every)  # the run trains on its own coarser copy
         graph = _grid_of(channel_map, _weights_from_args(args))
         _check_training_cells(graph, args.start, args.goal)
         algo = args.algo or "ac"
@@ -610,7 +618,15 @@ def cmd_train(args) -> int:
             raise InputError("the paper's actor-critic has the online critic; use --critic replay without "
                              "--preset paper", key="--critic")
         module, config_cls = modules[algo]
-        env = EnvConfig(channel_map=str(Path(args.channels).resolve()), start=args.start, goal=args.goal,
+        if args.every is not None and args.every > 1:
+            from infra.fileio import prepare_output_dir
+
+            if (Path(args.out) / "config.json").exists() and not args.force:
+                raise InputError(f"holds a training run; continue it with --resume {args.out}, or pass --force to "
+                                 f"replace it", source=str(args.out))
+            channels = prepare_output_dir(args.out, what="run folder", keep=True).resolve() / "channels.npz"
+            channel_map.save(channels, immediate=True)
+        env = EnvConfig(channel_map=str(channels), start=args.start, goal=args.goal,
                         reward=args.reward or "cost", goal_bonus=args.goal_bonus or 0.0,
                         weights=graph.weights.to_dict())
         seed = args.seed or 0
@@ -625,7 +641,8 @@ def cmd_train(args) -> int:
         if args.episodes is not None:
             config = replace(config, episodes=args.episodes)
         run = Path(args.out)
-    evaluation = module.train(config, run, resume=bool(args.resume), replace=bool(args.force))
+    # the progress bar with its ETA on stderr, also when stderr is not a terminal
+    evaluation = module.train(config, run, resume=bool(args.resume), replace=bool(args.force), progress=True)
     m = evaluation["metrics"]
     _emit({"run": str(run), "algo": evaluation["algo"], "seed": config.seed, "episodes": evaluation["episodes"],
            "train_seconds": evaluation["train_seconds"], "first_reach_episode": evaluation["first_reach_episode"],
@@ -671,6 +688,8 @@ def cmd_import_insite(args) -> int:
                                 tx_power_dbm=args.tx_power_dbm,
                                 noise_figure_db=args.noise_figure_db, frequency_hz=args.frequency_hz,
                                 bandwidth_hz=args.bandwidth_hz)
+    if args.every is not None and args.every > 1:
+        channel_map = channel_map.subsample(args.every)  # recorded in meta["subsampled"]
     channel_map.save(out)
     _emit({"out": str(out), **channel_map.summary(), "power_from": channel_map.meta["power_from"],
            "rx_set": channel_map.meta["rx_set"], "rx_sets": channel_map.meta.get("rx_sets"),
@@ -1007,6 +1026,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="carrier frequency [Hz], for exports without the project's .setup (overrides it)")
     p.add_argument("--bandwidth-hz", type=_float_range(0.0, 1e12, low_open=True),
                    help="receiver bandwidth [Hz], for exports without the project's .setup (overrides it)")
+    p.add_argument("--every", type=_int_range(1, 1000), help="keep every K-th receiver along x and y: a coarser grid "
+                                                             "for a quick run (recorded in the map's meta)")
     p.set_defaults(func=cmd_import_insite)
 
     p = sub.add_parser("compare-channels", help="compare two channel maps on their common cells")
@@ -1054,6 +1075,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training episodes (default: the algorithm's for the map, MAP_DEFAULTS in planner/ac.py "
                         "and planner/ddqn.py)")
     p.add_argument("--seed", type=SEED, help="seed (default 0)")
+    p.add_argument("--every", type=_int_range(1, 1000), help="train on every K-th cell along x and y (a coarser copy "
+                                                             "of the map, kept in RUN/channels.npz): a quick run")
     p.add_argument("--out", metavar="RUN", help="new run folder to write")
     p.add_argument("--resume", metavar="RUN", help="continue a run from its checkpoint")
     p.add_argument("--force", action="store_true", help="replace a run already in --out (or write into a folder "

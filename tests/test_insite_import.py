@@ -313,3 +313,12 @@ def test_paths_files_of_a_trace_read_back_into_the_same_paths(tmp_path):
             total[r] = 10 * np.log10(np.sum(10 ** (here / 10))) if len(here) else -np.inf
         np.testing.assert_allclose(total, cm.rx_power_dbm[t].ravel(), atol=1e-3)
         np.testing.assert_allclose(np.sort(back.length_m), np.sort(paths.length_m[mine]), atol=1e-5)
+
+
+def test_import_every_kth_receiver_from_the_cli(tmp_path, capsys):
+    from sinroute.cli import main
+
+    out = tmp_path / "la.npz"
+    assert main(["import-insite", str(LA / "insite"), "--rx-set", "4", "--every", "4", "--out", str(out)]) == 0
+    channel_map = ChannelMap.load(out)
+    assert (channel_map.nx, channel_map.ny) == (21, 15) and channel_map.meta["subsampled"] == {"step": 4, "from": [81, 57]}

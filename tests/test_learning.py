@@ -16,6 +16,7 @@ from infra.errors import InputError
 from planner import ac, ddqn
 from planner.env import UavGridEnv
 from planner.env_config import EnvConfig
+from raytrace.channelmap import ChannelMap
 from planner.exact import optimal_path, rollout_policy, value_iteration
 from planner.graph import CostWeights
 from planner.vector_env import VectorGrid
@@ -725,3 +726,27 @@ def test_a_policy_plans_only_on_the_grid_it_was_trained_on(tmp_path, capsys):
         code = main(["train", "--resume", str(run), "--episodes", "40"])
         line = capsys.readouterr().err.strip()
         assert code == 2 and len(line.splitlines()) == 1 and why in line, line
+
+
+def test_a_single_goal_policy_is_refused_for_other_goals_and_every_k_coarsens(tmp_path, capsys):
+    """A policy that does not see its goal flies only to the goal it was trained for: plan and
+    compare refuse other goals in one line; train --every K trains on its own coarser copy."""
+    rng = np.random.default_rng(9)
+    channels = make_channel_map(rng.uniform(-100, -60, size=(3, 10, 12))).save(tmp_path / "m.npz")
+    run = tmp_path / "run"
+    assert main(["train", str(channels), "--algo", "ddqn", "--every", "2", "--start", "0,4", "--goal", "5,0",
+                 "--episodes", "20", "--out", str(run)]) == 0
+    capsys.readouterr()
+    coarse = ChannelMap.load(run / "channels.npz")
+    assert (coarse.nx, coarse.ny, coarse.cell_m) == (6, 5, 100.0) and coarse.meta["subsampled"]["step"] == 2
+    config = json.loads((run / "config.json").read_text())
+    assert config["env"]["channel_map"] == str((run / "channels.npz").resolve())
+    code = main(["plan", str(run / "channels.npz"), "--method", "policy", "--policy", str(run), "--goal", "2,2"])
+    line = capsys.readouterr().err.strip()
+    assert code == 2 and "trained to fly to (5, 0) and does not see its goal" in line and len(line.splitlines()) == 1
+    code = main(["compare", str(run / "channels.npz"), str(run / "channels.npz"), "--policy", str(run),
+                 "--random-pairs", "3", "--out", str(tmp_path / "cmp")])
+    line = capsys.readouterr().err.strip()
+    assert code == 2 and "does not see its goal" in line and not (tmp_path / "cmp").exists()
+    assert main(["compare", str(run / "channels.npz"), str(run / "channels.npz"), "--policy", str(run),
+                 "--start", "0,4", "--goal", "5,0", "--out", str(tmp_path / "cmp")]) == 0
