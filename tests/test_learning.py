@@ -16,10 +16,10 @@ from infra.errors import InputError
 from planner import ac, ddqn
 from planner.env import UavGridEnv
 from planner.env_config import EnvConfig
-from raytrace.channelmap import ChannelMap
 from planner.exact import optimal_path, rollout_policy, value_iteration
 from planner.graph import CostWeights
 from planner.vector_env import VectorGrid
+from raytrace.channelmap import ChannelMap
 from sinroute.cli import main
 
 from .conftest import make_channel_map
