@@ -311,6 +311,17 @@ class Batch:
             self.pending = {remote.remote(function, args, kwargs): index
                             for index, (args, kwargs) in enumerate(self.calls)}
 
+    def abort(self) -> None:
+        """Stop the batch's tasks now (an interrupted or terminated caller): a pool's processes end,
+        Ray's tasks are cancelled; a serial batch has not started."""
+        if self.pool is not None:
+            self._end_pool()
+        elif self.pending and self.executor.backend == "ray":
+            import ray
+
+            for ref in self.pending:
+                ray.cancel(ref, force=True)
+
     def finished(self) -> int | None:
         """How many tasks have finished so far, without waiting; None on the serial backend (its
         tasks run in :meth:`results`)."""

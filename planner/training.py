@@ -383,7 +383,11 @@ def train_learners(algo: str, config, run: str | os.PathLike, *, resume: bool = 
         with _learners_executor(executor, config.learners) as ex:
             batch = ex.submit(_train_learner, subs, desc=f"training {config.learners} learners", progress=False,
                               fresh_process=False)
-            _follow_learners(batch, [Path(sub[2]) for sub in subs], config.episodes, progress)
+            try:
+                _follow_learners(batch, [Path(sub[2]) for sub in subs], config.episodes, progress)
+            except BaseException:  # interrupted or terminated while the learners train: they end too
+                batch.abort()
+                raise
             results = batch.results()
         error = first_error(results)
         if error is not None:
