@@ -311,7 +311,7 @@ def cmd_trace(args) -> int:
     from maps.procedural import PRESETS
     from raytrace.tracer import check_trace_fits, resolve_city, trace
 
-    protect_inputs(files=[args.scenario, args.city], dirs=[args.insite_project])
+    protect_inputs(files=[args.scenario, args.city, args.receivers_from], dirs=[args.insite_project])
     out = _out_suffix(args.out, (".npz",), "--out", stdout=True)
     project = None
     if args.insite_project:
@@ -333,6 +333,14 @@ def cmd_trace(args) -> int:
         city = resolve_city(args.city or "pisa-like", scenario, seed=args.seed or 0)
     if args.origin_lonlat:
         city = _placed(city, args.origin_lonlat)
+    receivers = None
+    if args.receivers_from:
+        from raytrace.receiver_points import at_receivers, receivers_from
+
+        if args.tile_cells is not None:
+            raise InputError("tiles cut a grid; receiver points are traced in one pass", key="--receivers-from")
+        receivers = receivers_from(args.receivers_from)
+        scenario = at_receivers(scenario, city, receivers)
     scenario.check_supported()
     if args.tile_cells is None:
         for flag, value in (("--tile-margin-m", args.tile_margin_m), ("--address", args.address),
@@ -363,6 +371,9 @@ def cmd_trace(args) -> int:
     seconds = time.perf_counter() - started
     if project is not None:
         channel_map.meta["insite_project"] = project
+    if receivers is not None:  # the ids of the file's receivers, so that results compare receiver by receiver
+        channel_map.meta["receivers_from"] = {"file": receivers.source, "notes": list(receivers.notes)}
+        channel_map.meta["receiver_ids"] = receivers.ids.tolist()
     channel_map.save(out)
     extra = {"insite_project_notes": project["notes"]} if project is not None else {}
     if p2m_dir:
@@ -968,6 +979,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--origin-lonlat", type=_lonlat, help="put the local (0, 0) of a city without a place of its own "
                                                           "at LON,LAT [deg], so that the map can be exported")
     p.add_argument("--out", required=True, help="output channel map (.npz, or '-' for stdout)")
+    p.add_argument("--receivers-from", metavar="FILE",
+                   help="trace at the receivers of an InSite p2m file (power, pl, pg or paths; any generation) or of a "
+                        "channel map, keeping their ids (meta receiver_ids), instead of the scenario's grid")
     p.add_argument("--p2m-dir", help="also write InSite-style outputs (power/pl/paths p2m, .txrx, .setup) into this "
                                      "new or sinroute-written folder")
     _add_force(p, "--p2m-dir")

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from infra.errors import InputError
 from maps.buildings import ground_plane
 from maps.city import city_from_parts, clip_city, drop_duplicate_faces
-from infra.errors import InputError
 from raytrace.compare import compare_channels
 from raytrace.insite import import_insite
 from raytrace.insite_project import load_insite_project
@@ -166,3 +166,47 @@ def test_points_trace_equals_one_cell_grids_at_the_same_places(la_project):
         one = trace(city, replace(base, grid=Grid(x0_m=p.x_m, y0_m=p.y_m, nx=1, ny=1, cell_m=1.0,
                                                   altitude_m=p.height_m)), progress=False)
         np.testing.assert_allclose(cm.rx_power_dbm[:, 0, k], one.rx_power_dbm[:, 0, 0], atol=1e-9)
+
+
+def test_trace_at_the_receivers_of_an_export_keeps_their_ids(tmp_path, capsys):
+    """``trace --receivers-from``: the receivers of a paths file (where its paths end) and of a
+    power file (its rows) are the same ten points with the file's own numbers; a ChannelMap's
+    cells are receivers too; a file in another frame is refused with the receiver named."""
+
+    from raytrace.channelmap import ChannelMap
+    from raytrace.receiver_points import receivers_from
+    from sinroute.cli import main
+
+    rosslyn = ROSSLYN_PROJECT
+    outputs = rosslyn / "outputFilesExample"
+    from_paths = receivers_from(outputs / "model.paths.t001_01.r002.p2m")
+    from_power = receivers_from(outputs / "model.power.t001_01.r002.p2m")
+    assert from_paths.ids.tolist() == from_power.ids.tolist() == list(range(1, 11))
+    np.testing.assert_allclose(from_paths.xyz_m, from_power.xyz_m, atol=1e-3)
+    out = tmp_path / "at.npz"
+    assert main(["trace", "--insite-project", str(rosslyn), "--receivers-from",
+                 str(outputs / "model.power.t001_01.r002.p2m"), "--out", str(out)]) == 0
+    capsys.readouterr()
+    traced = ChannelMap.load(out)
+    assert traced.meta["receiver_ids"] == list(range(1, 11)) and not traced.is_grid
+    np.testing.assert_allclose(traced.points_xyz_m, from_power.xyz_m, atol=1e-6)
+    grid = tmp_path / "grid.npz"
+    assert main(["trace", "--city", "flat", "--out", str(grid)]) == 0
+    capsys.readouterr()
+    cells = receivers_from(grid)
+    assert len(cells.ids) == 400 and cells.xyz_m[0].tolist() == [25.0, 25.0, 150.0]
+    low = tmp_path / "low.npz"  # the paper's grid at 2 m: below Rosslyn's ground, which lies higher
+    assert main(["trace", "--city", "flat", "--scenario", str(_low_scenario(tmp_path)), "--out", str(low)]) == 0
+    capsys.readouterr()
+    code = main(["trace", "--insite-project", str(rosslyn), "--receivers-from", str(low), "--out",
+                 str(tmp_path / "x.npz")])
+    err = capsys.readouterr().err
+    assert code == 2 and "lies at or below the city's ground" in err and "is the file in this city's frame?" in err
+    assert not (tmp_path / "x.npz").exists()
+
+
+def _low_scenario(tmp_path):
+    path = tmp_path / "low.toml"
+    path.write_text('[grid]\nx0_m = 700.0\ny0_m = 400.0\nnx = 2\nny = 2\ncell_m = 50.0\naltitude_m = 1.0\n'
+                    '[[tx]]\nname = "a"\nx_m = 0.0\ny_m = 0.0\n')
+    return path
