@@ -61,6 +61,7 @@ class _Policy:
     force: bool = False
     protected_files: list[Path] = field(default_factory=list)
     protected_dirs: list[Path] = field(default_factory=list)
+    outputs: dict[str, str] = field(default_factory=dict)  # the files outputs go to: the name given for each
 
 
 _POLICY = _Policy()
@@ -299,6 +300,7 @@ def atomic_path(path: str | os.PathLike, *, immediate: bool = False, suffix: str
         folder = Path(tempfile.gettempdir())
     else:
         _check_not_input(Path(target), shown)
+        _same_output_twice(target, shown)
         folder = Path(target).parent
         suffix = Path(target).suffix if suffix is None else suffix
         if is_special(Path(target)):
@@ -322,6 +324,22 @@ def atomic_path(path: str | os.PathLike, *, immediate: bool = False, suffix: str
         _put_in_place(tmp_path, target, shown)
 
 
+def _same_output_twice(target: str, shown: str) -> None:
+    """Refuse a second output of the running command to one regular file (two names for it, one
+    a symlink to the other): one would silently replace the other."""
+    if target == STDOUT or is_special(Path(target)):
+        return
+    target = os.path.realpath(target)
+    for _, other, other_shown in (_TRANSACTIONS[-1].pending if _TRANSACTIONS else ()):
+        if os.path.realpath(other) == target and other_shown != shown:
+            raise InputError(f"is the same file as the output {other_shown} of this command; give each output a "
+                             f"file of its own", source=shown)
+    checked = _POLICY.outputs.setdefault(target, shown)
+    if checked != shown:
+        raise InputError(f"is the same file as the output {checked} of this command; give each output a file of "
+                         f"its own", source=shown)
+
+
 def check_output(path: str | os.PathLike) -> None:
     """Refuse an output path before any work is done: a folder, a path under a file, a broken
     link, or an input of the command (see :func:`protect_inputs`)."""
@@ -329,6 +347,7 @@ def check_output(path: str | os.PathLike) -> None:
     if target == STDOUT:
         return
     _check_not_input(Path(target), shown)
+    _same_output_twice(target, shown)
     probe = Path(target).parent
     while not probe.exists():
         probe = probe.parent
@@ -571,7 +590,7 @@ def read_npz(path: str | os.PathLike, check_header=None, *, what: str = "archive
         archive = zipfile.ZipFile(path)
     except zipfile.BadZipFile as exc:
         raise refuse(f"not a zip archive: {exc}; a plain .npy holds one array, a channel map is an .npz") from None
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, NotImplementedError) as exc:  # a damaged central directory
         raise refuse(f"unreadable zip archive: {exc}") from None
     with archive:
         infos = archive.infolist()
@@ -592,7 +611,7 @@ def read_npz(path: str | os.PathLike, check_header=None, *, what: str = "archive
                     else:
                         raise ValueError(f"npy format {version}")
             except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError,
-                    RuntimeError, SyntaxError) as exc:
+                    RuntimeError, SyntaxError, OverflowError) as exc:
                 raise refuse(f"member {name!r} has no valid .npy header: {' '.join(str(exc).split())[:160]}") from None
             if dtype.hasobject or dtype.kind not in "biufU":
                 raise refuse(f"member {name!r} holds {dtype} data; sinroute reads numbers and text, never objects")
@@ -618,6 +637,6 @@ def read_npz(path: str | os.PathLike, check_header=None, *, what: str = "archive
             for info in infos:
                 with archive.open(info) as member:
                     arrays[info.filename[:-4]] = np.lib.format.read_array(member, allow_pickle=False)
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as exc:
             raise refuse(f"damaged: {' '.join(str(exc).split())[:160]}") from None
     return arrays

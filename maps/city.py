@@ -275,14 +275,22 @@ class City:
         return ("\n".join(lines) + "\n").encode("ascii")
 
 
+#: Farthest a vertex may lie from a city's local origin [m] (a city spans kilometres; a frame's
+#: origin takes the projected coordinates).
+MAX_COORDINATE_M = 1e7
+
+
 def check_mesh(vertices, faces) -> None:
-    """ValueError unless every vertex is finite and every face indexes the vertices."""
+    """ValueError unless every vertex is finite and within +-:data:`MAX_COORDINATE_M` (a city's
+    files store them as 32-bit floats) and every face indexes the vertices."""
     vertices, faces = np.asarray(vertices), np.asarray(faces)
-    finite = np.isfinite(vertices).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(vertices).all(axis=1) & (np.abs(vertices) <= MAX_COORDINATE_M).all(axis=1)
     if not finite.all():
         bad = int(np.flatnonzero(~finite)[0])
-        raise ValueError(f"{int((~finite).sum())} vertices are not finite (vertex {bad} is "
-                         f"{vertices[bad].tolist()}); coordinates must be finite numbers [m]")
+        raise ValueError(f"{int((~finite).sum())} vertices are not finite or lie beyond +-{MAX_COORDINATE_M:g} m "
+                         f"(vertex {bad} is {vertices[bad].tolist()}); coordinates must be finite numbers [m] of a "
+                         f"local frame")
     if len(faces) and (faces.min() < 0 or faces.max() >= len(vertices)):
         raise ValueError(f"faces use vertex indices {int(faces.min())} to {int(faces.max())}, "
                          f"but the mesh has {len(vertices)} vertices")
@@ -511,7 +519,7 @@ def _city_fields(raw, path: Path, where: str) -> tuple[dict, dict]:
     if isinstance(raw, (str, bytes)):
         try:
             fields = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        except (ValueError, UnicodeDecodeError) as exc:
             raise InputError(f"the {where} is not valid JSON ({exc})", source=source) from None
         except RecursionError:
             raise InputError(f"the {where} is nested too deeply to be sinroute's", source=source) from None

@@ -61,7 +61,7 @@ def city_from_geojson(
                          key="--default-height-m")
     try:
         data = json.loads(read_bytes(path).decode("utf-8-sig"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError) as exc:
         raise InputError(f"not valid JSON ({exc})", source=source) from None
     except RecursionError:
         raise InputError("JSON nested too deeply to read", source=source) from None
@@ -97,8 +97,10 @@ def city_from_geojson(
         try:
             with np.errstate(invalid="ignore"):  # NaN coordinates: refused below, with the feature's index
                 polygon = shape(geometry)
-        except (ValueError, TypeError, AttributeError, IndexError, KeyError) as exc:
-            raise InputError(f"feature {index}: bad geometry ({type(exc).__name__}: {exc})", source=source) from None
+        except (ValueError, TypeError, AttributeError, IndexError, KeyError, shapely.errors.GEOSException) as exc:
+            why = "coordinates must be finite numbers" if "nan" in json.dumps(geometry).lower() else \
+                f"{type(exc).__name__}: {' '.join(str(exc).split())[:120]}"
+            raise InputError(f"feature {index}: bad geometry ({why})", source=source) from None
         except RecursionError:
             raise InputError(f"feature {index}: coordinates nested too deeply for a Polygon or MultiPolygon",
                              source=source) from None

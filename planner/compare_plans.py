@@ -200,11 +200,13 @@ def parse_pairs_file(path: str | Path, nx: int | None = None, ny: int | None = N
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
-        raise InputError("is not a text file (UTF-8)", source=str(path)) from None
+        text = raw.decode("latin-1")  # an older editor's file: its comments may be Latin-1, its numbers are ASCII
+    if "\x00" in text:
+        raise InputError("is not a text file (it holds NUL bytes)", source=str(path))
     pairs, where = [], []
     try:
         data = json.loads(text)
-    except json.JSONDecodeError:
+    except ValueError:  # not JSON (or integers too long to read): lines of numbers, then
         data = None
     except RecursionError:
         raise InputError("JSON nested too deeply to be a list of pairs", source=str(path)) from None

@@ -58,12 +58,27 @@ LIMITS = {
 MAX_CELLS = 4_000_000
 #: Most transmitters of one map.
 MAX_TX = 10_000
+#: Most bytes of one map's received powers (64 M values: a 1,000 x 1,000 grid of 64 sectors, or
+#: 200 x 200 cells in 7 layers of 200 sectors), and most cells of all its layers together: the
+#: most a planner's graph of a map can hold.
+MAX_POWER_BYTES = 512 * 2 ** 20
+MAX_MAP_CELLS = 16_000_000
+#: The members a channel map file may hold.
+_FILE_FIELDS = frozenset(("x_m", "y_m", "z_m", "rx_power_dbm", "tx_names", "tx_xyz_m", "tx_power_dbm", "frequency_hz",
+                          "bandwidth_hz", "noise_figure_db", "noise_dbm", "schema_version", "meta", "points_xyz_m",
+                          "altitude_m", "blocked"))
 
 
 def _check_headers(headers: dict) -> None:
     """Refuse, from the ``.npy`` headers alone (``{name: (shape, dtype)}``), a file whose arrays
-    disagree with each other or exceed :data:`MAX_CELLS`, :data:`MAX_LAYERS`, :data:`MAX_TX`,
-    before any of its data is read (a header may declare gigabytes that a few bytes of a zip hold)."""
+    disagree with each other, hold members that are no field of a channel map, or exceed
+    :data:`MAX_CELLS`, :data:`MAX_LAYERS`, :data:`MAX_TX` or :data:`MAX_POWER_BYTES`, before any of
+    its data is read (a header may declare gigabytes that a few bytes of a zip hold)."""
+    unknown = sorted(set(headers) - _FILE_FIELDS)
+    if unknown:
+        raise InputError(f"member {unknown[0]!r} is no field of a channel map (fields: {', '.join(sorted(_FILE_FIELDS))})",
+                         key=unknown[0])
+
     def shape(name):
         return headers[name][0] if name in headers else None
 
@@ -84,6 +99,13 @@ def _check_headers(headers: dict) -> None:
             raise InputError(f"declares shape {power}; the map's axes and stations need ({num_tx}, {ny}, {nx}) or "
                              f"({num_tx}, nz, {ny}, {nx}) with nz at most {MAX_LAYERS}", key="rx_power_dbm")
         cells = nz * ny * nx
+        if cells > MAX_MAP_CELLS:
+            raise InputError(f"declares {nz} layers of {ny} x {nx} cells ({cells:,}); a channel map holds at most "
+                             f"{MAX_MAP_CELLS:,} cells in all its layers", key="rx_power_dbm")
+        power_bytes = _size(power) * headers["rx_power_dbm"][1].itemsize
+        if power_bytes > MAX_POWER_BYTES:
+            raise InputError(f"declares {power_bytes / 2 ** 20:.0f} MiB of received powers {power}; a channel map "
+                             f"holds at most {MAX_POWER_BYTES / 2 ** 20:g} MiB of them", key="rx_power_dbm")
         for name, allowed in (("blocked", (power[1:],)), ("z_m", ((), (ny, nx), (nz,), (nz, ny, nx))),
                               ("altitude_m", ((nz,),)), ("tx_xyz_m", ((num_tx, 3),)), ("tx_power_dbm", ((num_tx,),)),
                               ("points_xyz_m", ((nx, 3),))):
@@ -120,7 +142,9 @@ def _float_array(value, name: str) -> np.ndarray:
     """``value`` as a float array; an InputError naming ``name`` if it is not real numbers (complex
     numbers, dates, text and objects are refused, not cast)."""
     raw = np.asarray(value) if not isinstance(value, np.ndarray) else value
-    if raw.dtype.kind not in "biuf" and not (raw.dtype.kind == "O" and raw.size == 0):
+    if raw.dtype.kind == "b":
+        raise InputError("must be an array of real numbers, got true/false values", key=name)
+    if raw.dtype.kind not in "iuf" and not (raw.dtype.kind == "O" and raw.size == 0):
         raise InputError(f"must be an array of real numbers, got {raw.dtype}", key=name)
     try:
         array = np.asarray(raw, dtype=float)
@@ -304,6 +328,20 @@ class ChannelMap:
 
     # ---- where on Earth --------------------------------------------------------------------
 
+    def meta_value(self, *keys: str, kind=None, default=None):
+        """``meta[keys[0]][keys[1]]...`` where every level is an object and the value is of
+        ``kind`` (a type or tuple of types, any when None); ``default`` otherwise. ``meta`` is
+        free-form JSON a file brings, so every reader of it goes through here."""
+        value = self.meta
+        for key in keys:
+            if not isinstance(value, dict) or key not in value:
+                return default
+            value = value[key]
+        if kind is not None and (not isinstance(value, kind) or isinstance(value, bool) and bool not in (
+                kind if isinstance(kind, tuple) else (kind,))):
+            return default
+        return value
+
     @property
     def crs(self) -> str | None:
         """The projected CRS of the map's frame (``"EPSG:32632"``), None where unknown."""
@@ -324,7 +362,7 @@ class ChannelMap:
         if self.crs is None or self.origin is None:
             raise InputError(f"the map does not know where on Earth it lies (no CRS and origin in its meta), which "
                              f"{what} needs: trace a city with a place (OSM, GeoJSON, an InSite project with its "
-                             f"longitude and latitude, the pisa-like preset) or give --origin-lonlat LON,LAT")
+                             f"longitude and latitude, the pisa-like preset) or trace it with --origin-lonlat LON,LAT")
         from maps.geo import check_frame
 
         corners = [[x, y] for x in (self.x_m[0], self.x_m[-1]) for y in (self.y_m[0], self.y_m[-1])]
@@ -424,8 +462,7 @@ class ChannelMap:
         for axis in (self.x_m, self.y_m):
             if len(axis) > 1:
                 return float(axis[1] - axis[0])
-        grid = self.meta.get("scenario", {}).get("grid") if isinstance(self.meta.get("scenario"), dict) else None
-        cell = grid.get("cell_m") if isinstance(grid, dict) else None
+        cell = self.meta_value("scenario", "grid", "cell_m", kind=(int, float))
         return float(cell) if is_finite_number(cell) and 0 < cell <= LIMITS["coordinate_m"] else 0.0
 
     def grid_signature(self) -> dict:
@@ -580,9 +617,12 @@ class ChannelMap:
     # ---- files ---------------------------------------------------------------------------
 
     def save(self, path: str | os.PathLike, *, immediate: bool = False) -> Path:
-        """Write to ``path`` (.npz, or ``-`` for standard output), atomically; ``immediate``: in
-        place at once even inside an output transaction (another process is about to read it)."""
-        if str(path) != "-" and Path(path).suffix.lower() != ".npz":
+        """Write to ``path`` (.npz, or ``-`` for standard output, or a special file such as
+        ``/dev/null`` or a FIFO), atomically; ``immediate``: in place at once even inside an
+        output transaction (another process is about to read it)."""
+        from infra.fileio import is_special
+
+        if str(path) != "-" and not is_special(path) and Path(path).suffix.lower() != ".npz":
             raise InputError("a channel map is saved as .npz", source=str(path))
         path = Path(path)
         arrays = {name: getattr(self, name) for name in _ARRAY_FIELDS}
@@ -632,7 +672,7 @@ class ChannelMap:
             return cls(**kwargs)
         except InputError as exc:
             raise InputError(str(exc), source=str(path)) from None
-        except json.JSONDecodeError as exc:
+        except ValueError as exc:
             raise InputError(f"meta is not JSON ({exc})", source=str(path)) from None
         except RecursionError:
             raise InputError("meta is JSON nested too deeply to be sinroute's", source=str(path)) from None

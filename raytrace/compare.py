@@ -150,8 +150,8 @@ def _channel_metrics(pa: np.ndarray, pb: np.ndarray, sa: np.ndarray, sb: np.ndar
 def _mechanisms(m: ChannelMap) -> list[str] | None:
     """The propagation mechanisms a map holds: the tracer's list (line of sight, specular,
     diffraction), None for a map that does not say (an InSite import: what InSite traced)."""
-    mechanisms = (m.meta.get("tracer") or {}).get("mechanisms") if isinstance(m.meta, dict) else None
-    return list(mechanisms) if mechanisms else None
+    mechanisms = m.meta_value("tracer", "mechanisms", kind=list)
+    return [str(v) for v in mechanisms] if mechanisms else None
 
 
 def compare_channels(a: ChannelMap, b: ChannelMap) -> dict:

@@ -946,9 +946,9 @@ def write_insite_outputs(channel_map: ChannelMap, folder: str | Path, project: s
     write_text_atomic(path, "Format type:keyword version: 1.1.0\n" + "\n".join(txrx) + "\n")
     written.append(path)
 
-    tracer = (m.meta.get("scenario") or {}).get("tracer") or {}
-    max_reflections = tracer.get("max_reflections", 0)
-    max_diffractions = tracer.get("max_diffractions", 0) if tracer.get("diffraction") else 0
+    max_reflections = m.meta_value("scenario", "tracer", "max_reflections", kind=int, default=0)
+    max_diffractions = m.meta_value("scenario", "tracer", "max_diffractions", kind=int, default=0) \
+        if m.meta_value("scenario", "tracer", "diffraction", kind=bool, default=False) else 0
     setup = ["Format type:keyword version: 1.1.0", f"begin_<project> {project}", "begin_<studyarea> sinroute",
              f"max_reflections {max_reflections}", f"max_wedge_diffractions {max_diffractions}", "end_<studyarea>",
              "begin_<Waveform> carrier",

@@ -52,7 +52,11 @@ def receivers_from(path: str | Path) -> ReceiverPoints:
         channel_map = ChannelMap.load(path)
         if not channel_map.is_grid:
             xyz = channel_map.points_xyz_m
-            ids = np.asarray(channel_map.meta.get("receiver_ids", np.arange(len(xyz))), dtype=np.int64)
+            ids = channel_map.meta_value("receiver_ids", kind=list)
+            if ids is None or len(ids) != len(xyz) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                              and abs(v) < 2 ** 62 for v in ids):
+                ids = list(range(len(xyz)))  # the map's own numbering where its meta gives none (or a bad one)
+            ids = np.asarray(ids, dtype=np.int64)
         else:
             z = channel_map.z_layers_m  # [nz, ny, nx]
             gx, gy = np.meshgrid(channel_map.x_m, channel_map.y_m)

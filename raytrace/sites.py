@@ -218,7 +218,7 @@ def _polygon_from_geojson(path: Path, city: City) -> np.ndarray:
     source = str(path)
     try:
         data = json.loads(read_bytes(path, max_bytes=64 * 2 ** 20).decode("utf-8-sig"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise InputError(f"not a GeoJSON polygon (not valid JSON: {type(exc).__name__})", source=source) from None
     geometry = data
     if isinstance(data, dict) and data.get("type") == "FeatureCollection":
@@ -432,7 +432,7 @@ def _csv_sites(text: str, source: str) -> list[dict]:
 def _geojson_sites(text: str, source: str) -> list[dict]:
     try:
         data = json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:
         raise InputError(f"not valid JSON ({type(exc).__name__})", source=source) from None
     features = data.get("features") if isinstance(data, dict) and data.get("type") == "FeatureCollection" else None
     if not isinstance(features, list):

@@ -48,6 +48,20 @@ MAX_PATH_CELLS = 1_000_000
 DEFAULT_CEILING_M = 120.0
 
 
+#: Deepest nesting of a plan's objects an export copies into its files.
+MAX_FIELD_DEPTH = 8
+
+
+def _depth(value, limit: int = MAX_FIELD_DEPTH + 1) -> int:
+    """How deeply ``value`` nests lists and objects (counted up to ``limit``, iteratively)."""
+    level, current = 0, [value]
+    while current and level < limit:
+        current = [v for item in current for v in (item.values() if isinstance(item, dict) else
+                                                    item if isinstance(item, list) else ())]
+        level += 1 if current else 0
+    return level
+
+
 def _check_plan_fields(plan: dict, source: str) -> None:
     """The fields an export reads, each of its type and range (a plan JSON is user input)."""
     method = plan.get("method")
@@ -60,6 +74,9 @@ def _check_plan_fields(plan: dict, source: str) -> None:
     for key in ("metrics", "cost_weights", "provenance"):
         if plan.get(key) is not None and not isinstance(plan[key], dict):
             raise InputError(f"must be an object, got {short_repr(plan[key])}", source=source, key=key)
+        if _depth(plan.get(key)) > MAX_FIELD_DEPTH:
+            raise InputError(f"is nested more than {MAX_FIELD_DEPTH} levels deep; a plan's fields are flat",
+                             source=source, key=key)
     metrics = plan.get("metrics") or {}
     for key in ("handovers", "avg_sinr_db", "min_sinr_db", "flight_time_s", "distance_km"):
         if metrics.get(key) is not None and not is_finite_number(metrics[key]):
@@ -76,7 +93,7 @@ def load_plan(path: str | os.PathLike) -> dict:
     and the fields the exports read, each of its type."""
     try:
         plan = json.loads(read_bytes(path, max_bytes=MAX_PLAN_BYTES).decode("utf-8-sig"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
         raise InputError(f"not a sinroute plan (not valid JSON: {type(exc).__name__})", source=str(path)) from None
     if not isinstance(plan, dict) or not isinstance(plan.get("path"), list) or not plan["path"]:
         raise InputError("not a sinroute plan (no 'path' of cells)", source=str(path))
@@ -86,8 +103,8 @@ def load_plan(path: str | os.PathLike) -> dict:
     cells = plan["path"]
     width = len(cells[0]) if isinstance(cells[0], list) else 0
     if width not in (2, 3) or not all(isinstance(c, list) and len(c) == width and all(
-            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in c) for c in cells):
-        raise InputError("'path' must be a list of [ix, iy] or [ix, iy, iz] cells of non-negative integers",
+            isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2 ** 31 for v in c) for c in cells):
+        raise InputError("'path' must be a list of [ix, iy] or [ix, iy, iz] cells of integers from 0 to 2**31 - 1",
                          source=str(path))
     for a, b in zip(cells, cells[1:]):
         if sum(abs(i - j) for i, j in zip(a, b)) != 1:
@@ -229,11 +246,14 @@ def ceiling_report(plan: dict, channel_map: ChannelMap, ceiling_m: float = DEFAU
 
 
 def warn_ceiling(report: dict, what: str) -> None:
-    """One line on stderr when a mission flies above its ceiling (:func:`ceiling_report`)."""
+    """One line on stderr when a mission flies above its ceiling (:func:`ceiling_report`), once the
+    command has succeeded (:mod:`infra.notes`)."""
+    from infra.notes import note
+
     if report["exceeds_ceiling"]:
-        print(f"sinroute: warning: {what} flies up to {report['max_altitude_m']:g} m above the ground, above the "
-              f"{report['ceiling_m']:g} m ceiling ({report['cells_above_ceiling']} cells of its path); check the "
-              f"airspace rules where it flies (the ceiling is --ceiling-m)", file=sys.stderr)
+        note(f"sinroute: warning: {what} flies up to {report['max_altitude_m']:g} m above the ground, above the "
+             f"{report['ceiling_m']:g} m ceiling ({report['cells_above_ceiling']} cells of its path); check the "
+             f"airspace rules where it flies (the ceiling is --ceiling-m)")
 
 
 def mission_items(plan: dict, channel_map: ChannelMap, source: str = "plan") -> list[dict]:
