@@ -255,7 +255,7 @@ def train_goal_conditioned(config: GeneraliseConfig, maps: list[ChannelMap], run
     decided = replace(config, agent=replace(agent_config, env=config.agent.env))  # what the map decided included
     write_text_atomic(run / "config.json", json_text(asdict(decided)) + "\n")
     summary = {"episodes": done, "train_seconds": round(seconds, 2), "training_success_rate": reached / max(done, 1),
-               "maps": [cm.meta.get("city", {}).get("name") for cm in maps]}
+               "maps": [cm.meta_value("city", "name", kind=str) for cm in maps]}
     write_text_atomic(run / "training.json", json_text(summary) + "\n")
     return summary
 

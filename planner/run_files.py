@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
+import warnings
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -15,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from infra.errors import InputError
+from infra.errors import InputError, short_repr
 from infra.fileio import FOLDER_MARKER, LOCK_NAME, atomic_path, json_text, write_text_atomic
 
 from .configs import check_hidden
@@ -35,6 +37,12 @@ RUN_FORMAT = 8
 #: were trained on, so that no policy plans on a map it was not made for.
 POLICY_FORMATS = (8,)
 
+#: The algorithms whose policies ``policy.pt`` holds (the goal-conditioned planner's is its DDQN).
+POLICY_ALGOS = ("ac", "ddqn", "ddqn-goal")
+#: Most bytes a ``policy.pt`` and a ``checkpoint.pt`` hold once unpacked (read before ``torch.load``
+#: from the zip's own records: a zip bomb is refused unread).
+MAX_POLICY_BYTES = 256 * 2 ** 20
+MAX_CHECKPOINT_BYTES = 4 * 2 ** 30
 #: Files a training run consists of; ``--force`` removes exactly these before starting again.
 RUN_FILES = ("config.json", "checkpoint.pt", "metrics.csv", "policy.pt", "evaluation.json", "learning_curve.png")
 
@@ -93,12 +101,12 @@ def read_run_config(run: Path, config_classes: dict):
     data = _read_json(path)
     if not isinstance(data, dict) or "algo" not in data:
         raise InputError("not a sinroute run config (no 'algo')", source=str(path))
-    if data.get("run_format") != RUN_FORMAT:
+    if type(data.get("run_format")) is not int or data.get("run_format") != RUN_FORMAT:
         raise InputError(f"run format {data.get('run_format')!r}; this sinroute reads runs of format {RUN_FORMAT} "
                          f"(train again into a new folder)", source=str(path))
     algo = data.pop("algo")
     data.pop("run_format")
-    if algo not in config_classes:
+    if not isinstance(algo, str) or algo not in config_classes:
         raise InputError(f"unknown algo {algo!r}; known: {', '.join(config_classes)}", source=str(path))
     return algo, config_from_json(config_classes[algo], data, source=str(path))
 
@@ -108,7 +116,7 @@ def _read_json(path: Path):
 
     try:
         return json.loads(read_bytes(path).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, ValueError) as exc:
         raise InputError(f"not valid JSON ({exc})", source=str(path)) from None
     except RecursionError:
         raise InputError("JSON nested too deeply to be a sinroute run", source=str(path)) from None
@@ -153,10 +161,82 @@ def load_checkpoint(path: Path) -> dict:
     return safe_torch_load(path, "checkpoint")
 
 
+def check_like(reference, value, where: str = "") -> None:
+    """Refuse (ValueError naming the place) a ``value`` read from a checkpoint that does not have
+    the form of ``reference``, the same state of a freshly built agent: the same keys, tensors of
+    the same dtype and shape (dense, with data, finite where floating), numbers of the same kind.
+    An optimizer's per-parameter state is empty before the first step, so there only its tensors
+    are checked (dense, finite)."""
+    if isinstance(reference, dict):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where or 'the checkpoint'} must be an object")
+        if set(reference) == {"state", "param_groups"} and isinstance(value.get("state"), dict):
+            for key, entry in value["state"].items():
+                if not isinstance(entry, dict) or not all(_dense_finite(t) for t in entry.values()):
+                    raise ValueError(f"{where}.state[{key!r}] holds something other than dense finite tensors")
+            check_like(reference["param_groups"], value.get("param_groups"), f"{where}.param_groups")
+            return
+        if set(reference) != set(value):
+            extra = sorted(map(str, set(value) ^ set(reference)))
+            raise ValueError(f"{where or 'the checkpoint'} has other keys than this run's ({extra[0]!r})")
+        for key in reference:
+            check_like(reference[key], value[key], f"{where}.{key}" if where else str(key))
+    elif isinstance(reference, (list, tuple)):
+        if not isinstance(value, (list, tuple)) or len(value) != len(reference):
+            raise ValueError(f"{where} must be a list of {len(reference)}")
+        for k, (a, b) in enumerate(zip(reference, value)):
+            check_like(a, b, f"{where}[{k}]")
+    elif isinstance(reference, torch.Tensor):
+        if not (isinstance(value, torch.Tensor) and value.dtype == reference.dtype and value.shape == reference.shape
+                and _dense_finite(value)):
+            raise ValueError(f"{where} must be a dense finite {reference.dtype} tensor of shape {tuple(reference.shape)}")
+    elif isinstance(reference, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false")
+    elif isinstance(reference, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                isinstance(reference, int) and not isinstance(value, int)) or not math.isfinite(float(value)):
+            raise ValueError(f"{where} must be a finite {type(reference).__name__}")
+    elif reference is None or isinstance(reference, str):
+        if type(value) is not type(reference) and not (reference is None and value is None):
+            raise ValueError(f"{where} must be {type(reference).__name__}")
+
+
+def _dense_finite(value) -> bool:
+    return (isinstance(value, torch.Tensor) and value.layout == torch.strided and not value.is_meta
+            and (not (value.dtype.is_floating_point or value.dtype.is_complex) or bool(torch.isfinite(value).all()))
+            and not value.dtype.is_complex)
+
+
+def check_counts(value, where: str, high: int) -> None:
+    """Refuse an index or count (a number or a tensor) outside 0 .. ``high`` - 1."""
+    values = value if isinstance(value, torch.Tensor) else torch.as_tensor(value)
+    if values.numel() and (int(values.min()) < 0 or int(values.max()) >= high):
+        raise ValueError(f"{where} must lie from 0 to {high - 1}")
+
+
 def _either(values) -> str:
     """'3', '3 or 4', '3, 4 or 5'."""
     text = [str(v) for v in values]
     return text[0] if len(text) == 1 else f"{', '.join(text[:-1])} or {text[-1]}"
+
+
+def _check_unpacked_size(path: Path, what: str, limit: int) -> None:
+    """Refuse a torch file (a zip archive) whose members would unpack to more than ``limit``
+    bytes, from the archive's records, before torch reads it."""
+    import zipfile
+
+    if path.stat().st_size > limit:
+        raise InputError(f"is {path.stat().st_size / 2 ** 20:.0f} MiB; a sinroute {what} holds at most "
+                         f"{limit / 2 ** 20:.0f} MiB", source=str(path))
+    try:
+        with zipfile.ZipFile(path) as archive:
+            total = sum(info.file_size for info in archive.infolist())
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, NotImplementedError, OverflowError):
+        return  # not a zip (a legacy torch file, or garbage): torch.load says so below
+    if total > limit:
+        raise InputError(f"the {what} would unpack to {total / 2 ** 20:.0f} MiB; a sinroute {what} holds at most "
+                         f"{limit / 2 ** 20:.0f} MiB", source=str(path))
 
 
 def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMAT,)) -> dict:
@@ -167,8 +247,11 @@ def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMA
     from infra.fileio import require_file
 
     require_file(path)
+    _check_unpacked_size(path, what, MAX_POLICY_BYTES if what == "policy" else MAX_CHECKPOINT_BYTES)
     try:
-        payload = torch.load(path, weights_only=True, map_location="cpu")
+        with warnings.catch_warnings():  # torch warns of sparse layouts it reads: refused below, in one line
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as exc:
         text = " ".join(str(exc).split())
         found = text.split("WeightsUnpickler error:", 1)
@@ -180,7 +263,7 @@ def safe_torch_load(path: Path, what: str, formats: tuple[int, ...] = (RUN_FORMA
                          f"{type(exc).__name__})", source=str(path)) from None
     if not isinstance(payload, dict):
         raise InputError(f"not a sinroute {what} (not a dictionary)", source=str(path))
-    if payload.get("run_format") not in formats:
+    if type(payload.get("run_format")) is not int or payload.get("run_format") not in formats:
         raise InputError(f"{what} of run format {payload.get('run_format')!r}; this sinroute reads format "
                          f"{_either(formats)} (train again)", source=str(path))
     return payload
@@ -241,14 +324,19 @@ def load_policy(run: str | os.PathLike):
     try:
         algo, obs_dim, num_actions = payload["algo"], payload["obs_dim"], payload["num_actions"]
         hidden, fourier, state_dict = payload["hidden"], payload["fourier"], payload["state_dict"]
-        if not (isinstance(algo, str) and all(isinstance(v, int) and 0 < v <= 100_000 for v in (obs_dim, num_actions))
-                and isinstance(fourier, int) and 0 <= fourier <= 64 and isinstance(state_dict, dict)):
+        if not (isinstance(algo, str) and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 100_000
+                                              for v in (obs_dim, num_actions))
+                and isinstance(fourier, int) and not isinstance(fourier, bool) and 0 <= fourier <= 64
+                and isinstance(state_dict, dict)):
             raise TypeError("fields of the wrong type")
+        if algo not in POLICY_ALGOS:
+            raise InputError(f"algo {short_repr(algo)} is none of sinroute's ({', '.join(POLICY_ALGOS)})", key="algo")
         env_config = config_from_json(EnvConfig, payload["env"], source=str(path))
         network = mlp(obs_dim, num_actions, check_hidden(hidden), fourier)
         if not all(isinstance(v, torch.Tensor) and v.layout == torch.strided and not v.is_meta
-                   for v in state_dict.values()):
-            raise TypeError("weights that are not dense tensors with data (sparse or meta)")
+                   and v.dtype.is_floating_point for v in state_dict.values()):
+            raise TypeError("weights that are not dense real tensors with data (sparse, meta, integer, boolean or "
+                            "complex)")
         network.load_state_dict(state_dict)
     except InputError as exc:
         raise InputError(str(exc), source=str(path)) from None

@@ -50,7 +50,7 @@ def is_sb3_zip(path: str | Path) -> bool:
     try:
         with zipfile.ZipFile(path) as archive:
             names = set(archive.namelist())
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, NotImplementedError):
         return True  # a zip archive it is, and a broken one: load_sb3_policy says why
     return {"data", "policy.pth"} <= names
 
@@ -85,15 +85,21 @@ def _shape_of(space: dict, key: str, source: str) -> list[int]:
     """The space's shape from its readable ``_shape`` field (a list, or its JSON text)."""
     try:
         shape = space["_shape"]
-        return [int(v) for v in (json.loads(shape) if isinstance(shape, str) else shape)]
-    except (KeyError, TypeError, ValueError):
-        raise InputError(f"data: {key} has no readable _shape", source=source) from None
+        shape = json.loads(shape) if isinstance(shape, str) else shape
+    except (KeyError, TypeError, ValueError, RecursionError):
+        shape = None
+    if not (isinstance(shape, list) and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 10 ** 6
+                                            for v in shape)):
+        raise InputError(f"data: {key} has no readable _shape (a list of positive integers)", source=source)
+    return shape
 
 
 def _linear_stack(state: dict, prefix: str, source: str) -> list[nn.Linear]:
     """The nn.Linear layers ``prefix{i}.weight`` / ``.bias`` in order of i, filled from ``state``."""
-    indices = sorted({int(k[len(prefix):].split(".")[0]) for k in state
-                      if k.startswith(prefix) and k[len(prefix):].split(".")[0].isdigit()})
+    if not all(isinstance(k, str) and len(k) <= 200 for k in state):
+        raise InputError("policy.pth: the state dict's keys must be parameter names", source=source)
+    digits = {k[len(prefix):].split(".")[0] for k in state if k.startswith(prefix)}
+    indices = sorted(int(d) for d in digits if d.isdigit() and len(d) <= 4)  # layer numbers, not 5,000 digits
     layers = []
     for i in indices:
         weight, bias = state.get(f"{prefix}{i}.weight"), state.get(f"{prefix}{i}.bias")
@@ -137,12 +143,12 @@ def load_sb3_policy(path: str | Path):
     require_file(path)
     try:
         archive = zipfile.ZipFile(path)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, NotImplementedError) as exc:
         raise InputError(f"not a readable zip archive ({exc})", source=source) from None
     with archive:
         try:
             data = json.loads(_entry(archive, "data", MAX_DATA_BYTES, source).decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             raise InputError(f"data: not JSON ({type(exc).__name__})", source=source) from None
         policy_bytes = _entry(archive, "policy.pth", MAX_POLICY_BYTES, source)
     if not isinstance(data, dict):
@@ -157,19 +163,31 @@ def load_sb3_policy(path: str | Path):
     if not isinstance(kwargs, dict) or ":serialized:" in kwargs or set(kwargs) - {"net_arch"}:
         raise InputError("policy_kwargs beyond net_arch (e.g. activation_fn) are stored only as a pickle, which "
                          "sinroute does not run: train with SB3's default activation", source=source)
+    arch = kwargs.get("net_arch")
+    if arch is not None and not (isinstance(arch, list) and all(
+            isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 100_000 for v in arch) or isinstance(arch, dict)
+            and all(isinstance(v, list) and all(isinstance(u, int) and not isinstance(u, bool) and 0 < u <= 100_000
+                                                for u in v) for v in arch.values())):
+        raise InputError(f"data: policy_kwargs.net_arch must be a list of layer sizes (or pi/vf lists), got "
+                         f"{str(arch)[:60]!r}", source=source)
     observation_space, action_space = data.get("observation_space"), data.get("action_space")
     if not (isinstance(observation_space, dict) and isinstance(action_space, dict)):
         raise InputError("data: no observation_space or action_space", source=source)
     obs_shape = _shape_of(observation_space, "observation_space", source)
-    try:
-        num_actions = int(action_space["n"])
-    except (KeyError, TypeError, ValueError):
-        raise InputError("data: the action space is not Discrete(n)", source=source) from None
+    num_actions = action_space.get("n")
+    if isinstance(num_actions, str) and num_actions.isdigit() and len(num_actions) <= 6:
+        num_actions = int(num_actions)  # SB3 writes n as JSON text in some versions
+    if isinstance(num_actions, bool) or not isinstance(num_actions, int):
+        raise InputError("data: the action space is not Discrete(n) with an integer n", source=source)
     if len(obs_shape) != 1 or not (1 <= obs_shape[0] <= 100_000) or num_actions not in (4, 6):
         raise InputError(f"an observation of shape {obs_shape} and {num_actions} actions: not a UavGrid-v0 policy "
                          "(a flat observation and 4 or 6 moves)", source=source)
     try:
-        state = torch.load(io.BytesIO(policy_bytes), weights_only=True, map_location="cpu")
+        import warnings
+
+        with warnings.catch_warnings():  # torch warns of sparse layouts it reads: refused below, in one line
+            warnings.simplefilter("ignore")
+            state = torch.load(io.BytesIO(policy_bytes), weights_only=True, map_location="cpu")
     except Exception as exc:  # noqa: BLE001 - any failure to read the weights is a bad file
         raise InputError(f"policy.pth: not a state dict torch reads with weights_only=True "
                          f"({type(exc).__name__}: {str(exc)[:120]})", source=source) from None

@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from infra.errors import InputError
 from infra.fileio import json_text, write_text_atomic
@@ -21,8 +23,11 @@ from .networks import greedy_act
 from .plots import plot_learners, plot_learning_curve
 from .run_files import (
     LEARNERS_DIR,
+    METRICS_COLUMNS,
     MetricsLog,
     begin_run,
+    check_counts,
+    check_like,
     config_to_json,
     load_checkpoint,
     load_policy,
@@ -111,6 +116,45 @@ def greedy_return(env: UavGridEnv, path: list) -> float:
     return float(np.sum(env.rewards_of(index[:-1], index[1:]))) if len(index) > 1 else 0.0
 
 
+def _check_checkpoint(state: dict, agent, config) -> None:
+    """Refuse (ValueError) a checkpoint whose parts do not have the form of this run's: the
+    agent's and the copies' state as a fresh agent's (:func:`planner.run_files.check_like`),
+    cells, actions and buffer positions within their ranges, and the run's log, counters and
+    flights of their kinds; before any of it is loaded."""
+    check_like(agent.state_dict(), state.get("agent"), "agent")
+    check_like(agent.vec.state(), state.get("vec"), "vec")
+    num_cells, num_actions = agent.vec.env.graph.num_cells, agent.vec.env.action_space.n
+    check_counts(state["vec"]["cell"], "vec.cell", num_cells)
+    buffer = state["agent"].get("buffer")
+    if buffer is not None:
+        size = int(next(iter(buffer.values())).shape[0])
+        check_counts(state["agent"]["position"], "agent.position", size)
+        check_counts(state["agent"]["filled"], "agent.filled", size + 1)
+        check_counts(state["agent"]["gradient_steps"], "agent.gradient_steps", 2 ** 62)
+        check_counts(buffer["action"], "agent.buffer.action", num_actions)
+        if buffer["obs"].dtype == torch.int64:  # cells, not observations
+            for key in ("obs", "next_obs"):
+                check_counts(buffer[key], f"agent.buffer.{key}", num_cells)
+    counters = state.get("counters")
+    if not (isinstance(counters, dict) and all(isinstance(counters.get(k), int) and not isinstance(counters.get(k), bool)
+                                               and counters[k] >= 0 for k in ("episodes", "env_steps"))
+            and isinstance(counters.get("seconds"), (int, float)) and math.isfinite(counters["seconds"])):
+        raise ValueError("counters must hold episodes, env_steps (counts) and seconds")
+    rows = state.get("metrics")
+    if not (isinstance(rows, list) and len(rows) <= counters["episodes"] + 1 and all(
+            isinstance(r, dict) and all(isinstance(r.get(k), (int, float)) and math.isfinite(float(r[k]))
+                                        for k in METRICS_COLUMNS if k != "avg_sinr_db") for r in rows)):
+        raise ValueError("metrics must be one row per finished episode, of numbers")
+    flights = state.get("greedy_flights")
+    if not (isinstance(flights, list) and all(isinstance(f, (list, tuple)) and len(f) == 3 for f in flights)):
+        raise ValueError("greedy_flights must be (episode, return, reached) triples")
+    best = state.get("best_policy")
+    if best is not None:
+        if not isinstance(best, dict):
+            raise ValueError("best_policy must be an object or null")
+        check_like(agent.policy_network.state_dict(), best.get("state_dict"), "best_policy.state_dict")
+
+
 def run_training(agent, config, run: Path, *, resume: bool = False, replace: bool = False,
                  progress: bool | None = None) -> dict:
     """Train ``agent`` (an object of :mod:`planner.ac` or :mod:`planner.ddqn`) into ``run``.
@@ -161,6 +205,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                 raise InputError("checkpoint.pt was written with other settings than config.json says; "
                                  "the folder mixes two runs (start again with --force)", source=str(run))
             try:
+                _check_checkpoint(state, agent, config)
                 agent.load_state_dict(state["agent"])
                 agent.vec.load_state(state["vec"])
                 log.rows = list(state["metrics"])
@@ -174,7 +219,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
                     if (best["episode"], best["return"], best["reached"]) not in flights:
                         raise ValueError("the best policy is none of the flights")
             except (KeyError, TypeError, RuntimeError, ValueError) as exc:
-                raise InputError(f"checkpoint.pt does not fit this run ({type(exc).__name__})",
+                raise InputError(f"checkpoint.pt does not fit this run ({' '.join(str(exc).split())[:200] or type(exc).__name__})",
                                  source=str(run)) from None
             if counters.get("episodes", 0) > config.episodes:
                 raise InputError(f"the run already has {counters['episodes']} episodes, more than the "
