@@ -22,6 +22,7 @@ back in the order of the tasks; a progress bar counts finished tasks.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
 import time
@@ -135,16 +136,29 @@ class Executor:
                 _check_address_space()
                 _start_reaper()
             options = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+            # ray.init puts its own SIGTERM handler in place of sinroute's (put back after it), and Ray's C++
+            # core logs its retries on stderr (twenty lines for an address that answers but is no Ray head),
+            # which is kept aside while Ray starts: a refusal is one line
+            handlers = _signal_handlers()
             try:
-                if self.address is not None:
-                    ray.init(address=self.address, **options)
-                else:
-                    ray.init(num_cpus=self.num_cpus or available_cpus(), **options)
-            except (ConnectionError, RuntimeError, ValueError) as exc:
+                with _stderr_aside():
+                    if self.address is not None:
+                        ray.init(address=self.address, **options)
+                    else:
+                        ray.init(num_cpus=self.num_cpus or available_cpus(), **options)
+            except (ConnectionError, RuntimeError, ValueError, TimeoutError) as exc:
                 where = f"the Ray cluster at {self.address}" if self.address else "a local Ray"
-                raise InputError(f"cannot start or join {where} ({_error_line(exc)})", key="--address") from None
+                raise InputError(f"cannot start or join {where} ({_error_line(exc)[:200]})", key="--address") from None
+            finally:
+                _restore_signal_handlers(handlers)
             self._started_ray = True
         return ray
+
+    def start(self) -> None:
+        """Start or join Ray now (Ray only; nothing to do otherwise), so that a cluster that cannot
+        be joined is refused before the caller writes anything."""
+        if self.backend == "ray":
+            self._ray()
 
     def close(self) -> None:
         """Shut down the local Ray this executor started (a joined cluster keeps running)."""
@@ -189,6 +203,46 @@ class Executor:
         ray = self._ray()
         remote = ray.remote(num_cpus=1)(_import_modules)
         self._warm_up = [remote.remote(modules) for _ in range(max(1, int(ray.available_resources().get("CPU", 1))))]
+
+
+@contextlib.contextmanager
+def _stderr_aside():
+    """The process's standard error (file descriptor 2, where C++ libraries log) in a temporary
+    file for the block; put back after it."""
+    import sys
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, AttributeError, ValueError):  # no stderr to keep aside
+        yield
+        return
+    with tempfile.TemporaryFile() as aside:
+        os.dup2(aside.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def _signal_handlers() -> dict:
+    """The SIGINT and SIGTERM handlers of this process, when it runs them (the main thread)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _restore_signal_handlers(handlers: dict) -> None:
+    import signal
+
+    for sig, handler in handlers.items():
+        if handler is not None:
+            signal.signal(sig, handler)
 
 
 #: Address space a local Ray needs per process [bytes]: its raylet and workers reserve about

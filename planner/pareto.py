@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from infra.errors import InputError
 from infra.fileio import atomic_path, prepare_output_dir, write_json_atomic
 
 from .constrained import knee, time_outage_front
@@ -20,6 +21,9 @@ from .metrics import path_metrics
 def pareto_front(graph, start, goal, outage_threshold_db: float) -> dict:
     """The front with the metrics of each point's path and the knee's index."""
     front = time_outage_front(graph, start, goal, outage_threshold_db)
+    if not front:
+        raise InputError(f"the goal {tuple(goal)} cannot be reached from the start {tuple(start)} (buildings close "
+                         f"every way): there is no flight to trade off")
     points = []
     for point in front:
         m = path_metrics(graph, point["path"], goal, outage_threshold_db)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from infra.errors import InputError, SinrouteError
 from infra.fileio import STDOUT, json_text, output_policy, output_transaction, protect_inputs
+from infra.notes import collecting, say
 
 from . import __version__
 
@@ -29,10 +30,25 @@ from . import __version__
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with the one-line error of every other sinroute error."""
+    """argparse with the one-line error of every other sinroute error, and a help or version text
+    that nobody received (a closed or full stdout) an error too, not exit 0."""
 
     def error(self, message):
         self.exit(2, f"sinroute: error: {message} (see '{self.prog} --help')\n")
+
+    def _print_message(self, message, file=None):
+        if not message:
+            return
+        file = file if file is not None else sys.stdout
+        if file is None:
+            raise OSError(errno.EBADF, "is closed; sinroute prints there", "standard output")
+        try:
+            file.write(message)
+            file.flush()
+        except OSError as exc:
+            if exc.filename is None and file is sys.stdout:
+                exc.filename = "standard output"
+            raise
 
 
 def _cell(text: str) -> tuple[int, ...]:
@@ -208,6 +224,8 @@ def cmd_city(args) -> int:
 def _note_default_heights(report: dict, default_height_m: float) -> None:
     """One line on stderr saying how many buildings took the default height, and how many of them
     had a height that could not be used (negative, NaN, text), so that it is never silent."""
+    from infra.notes import note
+
     reports = report.get("sources", [report]) if isinstance(report.get("sources"), list) else [report]
     for part in reports:
         if not isinstance(part, dict):
@@ -218,9 +236,8 @@ def _note_default_heights(report: dict, default_height_m: float) -> None:
         if defaulted:
             given = f", {unusable} of them with a height that is not usable (negative, NaN, too large or not a " \
                     f"length)" if unusable else ""
-            print(f"sinroute: note: {part.get('file', 'the source')}: {defaulted} of {total} buildings have no usable "
-                  f"height or levels{given} and take the default {default_height_m:g} m (--default-height-m)",
-                  file=sys.stderr)
+            note(f"sinroute: note: {part.get('file', 'the source')}: {defaulted} of {total} buildings have no usable "
+                 f"height or levels{given} and take the default {default_height_m:g} m (--default-height-m)")
 
 
 def cmd_info(args) -> int:
@@ -256,8 +273,10 @@ def cmd_scenario(args) -> int:
     else:
         text = _city_scenario_toml(args)
     if args.out and args.out != STDOUT:
+        from infra.notes import note
+
         write_text_atomic(args.out, text)
-        print(f"wrote {args.out}", file=sys.stderr)
+        note(f"wrote {args.out}")
     else:
         _emit(text.rstrip("\n"))
     return 0
@@ -279,10 +298,12 @@ def _city_scenario_toml(args) -> str:
         city, sites=sites, layout=args.layout or "uma", area=args.area, cell_m=args.cell_m or 50.0,
         altitudes_m=parse_altitudes(args.altitudes_m) if args.altitudes_m else UAV_BAND_ALTITUDES_M,
         seed=args.seed or 0, **options)
-    print(f"sinroute: {assumed['num_sites']} sites ({assumed['sites_on']['roof']} on roofs, "
-          f"{assumed['sites_on']['ground']} on the ground, {assumed['sites_on']['given']} as given), "
-          f"{assumed['num_transmitters']} sectors; grid {scenario.grid.nx} x {scenario.grid.ny} x {scenario.grid.nz} "
-          f"over {assumed['area']}", file=sys.stderr)
+    from infra.notes import note
+
+    note(f"sinroute: {assumed['num_sites']} sites ({assumed['sites_on']['roof']} on roofs, "
+         f"{assumed['sites_on']['ground']} on the ground, {assumed['sites_on']['given']} as given), "
+         f"{assumed['num_transmitters']} sectors; grid {scenario.grid.nx} x {scenario.grid.ny} x {scenario.grid.nz} "
+         f"over {assumed['area']}")
     header = ["# sinroute scenario for a city: " + json_text(assumed, indent=None)]
     return "\n".join(header) + "\n" + scenario_to_toml(scenario)
 
@@ -458,7 +479,14 @@ def _plan_with_policy(args, channel_map, graph):
 
         env = UavGridEnv(channel_map, start=start, goal=goal, weights=graph.weights, **options)
         path = greedy_rollout(env, act, EnvConfig().max_episode_steps)
-        extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options}
+        assumption = (f"a Stable-Baselines3 model records no map; it is taken to have been trained on this one "
+                      f"({channel_map.nx} x {channel_map.ny} cells{f' x {channel_map.nz} altitudes' if graph.layered else ''}"
+                      f", {channel_map.num_tx} stations), which cannot be checked")
+        from infra.notes import note
+
+        note(f"sinroute: note: {args.policy}: {assumption}")
+        extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options,
+                 "assumes": assumption}
         return start, goal, path, extra, f"policy:sb3-{family}"
     algo, env_config, act, obs_dim = load_policy(args.policy)
     check_trained_map(env_config, channel_map, source=args.policy, map_name=args.channels)
@@ -828,6 +856,9 @@ def cmd_sweep(args) -> int:
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
+    if args.no_train and args.episodes is not None:
+        raise InputError("sets the agents' training episodes; with --no-train no agent trains", key="--episodes")
+
     protect_inputs(files=[args.scenario, args.city])
     table = run_demo(Path(args.out), scenario_path=args.scenario, seed=args.seed or 0, city=args.city or "pisa-like",
                      train=not args.no_train, episodes=args.episodes, real_city=not args.no_real_city)
@@ -1166,12 +1197,15 @@ def _refuse_empty(args) -> None:
 # ---- running a command ----------------------------------------------------------------------
 
 
-class _Terminated(BaseException):
-    """SIGTERM, turned into an exception so that temporary files are removed on the way out."""
+_TERMINATED: list[bool] = []
 
 
 def _on_sigterm(signum, frame):
-    raise _Terminated()
+    """SIGTERM, turned into the KeyboardInterrupt every library unwinds from (Ray's waits included,
+    where another exception would be lost), so that temporary files are removed on the way out;
+    :func:`main` then says "terminated"."""
+    _TERMINATED.append(True)
+    raise KeyboardInterrupt
 
 
 def _os_error_line(exc: OSError) -> str:
@@ -1202,14 +1236,22 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a bad flag (its one line is printed)
         return int(exc.code or 0)
+    except BrokenPipeError:
+        return 141
+    except OSError as exc:  # the help or version text could not be printed
+        if sys.stderr is not None:
+            print(f"sinroute: error: {_os_error_line(exc)}", file=sys.stderr)
+        return 2
     _RESULTS.clear()
+    _TERMINATED.clear()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if _in_main_thread() else None
     try:
-        with output_policy(force=bool(getattr(args, "force", False))):
+        with collecting() as notes, output_policy(force=bool(getattr(args, "force", False))):
             with output_transaction() as transaction:
                 _refuse_empty(args)
                 code = args.func(args)
                 stdout_taken = any(target == STDOUT for _, target, _ in transaction.pending)
+            say(notes)  # the command succeeded: its notes and warnings, then its result
         _print_results(stdout_taken)
         return code
     except SinrouteError as exc:
@@ -1231,11 +1273,11 @@ def main(argv: list[str] | None = None) -> int:
               "reflections", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        if _TERMINATED:
+            print("sinroute: terminated", file=sys.stderr)
+            return 143
         print("sinroute: interrupted", file=sys.stderr)
         return 130
-    except _Terminated:
-        print("sinroute: terminated", file=sys.stderr)
-        return 143
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)

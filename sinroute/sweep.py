@@ -87,7 +87,13 @@ def read_sweep(path: str | Path) -> dict:
     if unknown:
         _fail(f"unknown table; allowed: {', '.join(TABLES)}", source, unknown[0])
     for table, keys in TABLES.items():
-        entries = data.get(table, [] if table in ("city", "variant") else {})
+        many = table in ("city", "variant")
+        entries = data.get(table, [] if many else {})
+        if many and not isinstance(entries, list):
+            _fail(f"must be an array of tables ([[{table}]]), one per entry", source, table)
+        if not many and not isinstance(entries, dict):
+            _fail(f"must be one table ([{table}]), not {'an array of tables' if isinstance(entries, list) else 'a value'}",
+                  source, table)
         for k, entry in enumerate(entries if isinstance(entries, list) else [entries]):
             where = f"{table}[{k}]" if isinstance(entries, list) else table
             if not isinstance(entry, dict):
@@ -109,7 +115,7 @@ def read_sweep(path: str | Path) -> dict:
         if "preset" in entry:
             from maps.procedural import PRESETS
 
-            if entry["preset"] not in PRESETS:
+            if not isinstance(entry["preset"], str) or entry["preset"] not in PRESETS:
                 _fail(f"unknown preset; known: {', '.join(sorted(PRESETS))}", source, f"{where}.preset")
             for key in ("center_lonlat", "size_m"):
                 if key in entry:
@@ -460,6 +466,7 @@ def run_sweep(path: str | Path, out: str | Path, executor) -> tuple[list[dict], 
     protect_inputs(files=[sweep["scenario_file"], (sweep["compare"] or {}).get("real"),
                           *[c["source"] for c in sweep["cities"] if "source" in c and
                             not c["source"].startswith(SIONNA_PREFIX)]])
+    executor.start()  # a cluster that cannot be joined is refused before the folder is made
     out = prepare_output_dir(out, what="sweep folder", keep=True)
     tasks_dir = prepare_output_dir(out / "tasks", what="sweep folder", keep=True)
     rows, rerun = {}, set()
