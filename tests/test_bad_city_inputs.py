@@ -154,7 +154,7 @@ MESH_CASES = {
                 r"truncated: the header's 12 vertices and 14 faces take 582 bytes, the file has 572"),
     "ply counts edited": (lambda p: _ply(p, lambda h, b: (h.replace(b'"num_faces": 14', b'"num_faces": 15'), b)),
                           r"truncated or edited: .* says 12 vertices and 15 faces, the file holds 12 vertices and 14"),
-    "ply nan vertex": (lambda p: _ply(p, _ply_patch(8, "<d", math.nan)), r"1 vertices are not finite \(vertex 0"),
+    "ply nan vertex": (lambda p: _ply(p, _ply_patch(8, "<d", math.nan)), r"1 vertices are not finite or lie beyond \+-1e\+07 m \(vertex 0"),
     "ply face index out of range": (lambda p: _ply(p, _ply_patch(VERTICES_BYTES + 1, "<i", 99)),
                                     r"faces use vertex indices 0 to 99, but the mesh has 12 vertices"),
     "ply unknown material": (lambda p: _ply(p, lambda h, b: (h.replace(b"material 0 concrete", b"material 0 unobt"), b)),
@@ -245,7 +245,7 @@ def test_glb_extras_as_an_object_load(tmp_path):
 def test_city_refuses_non_finite_vertices():
     box = trimesh.creation.box()
     box.vertices[3] = [np.inf, 0.0, 0.0]
-    with pytest.raises(ValueError, match=r"1 vertices are not finite \(vertex 3 is \[inf, 0.0, 0.0\]\)"):
+    with pytest.raises(ValueError, match=r"1 vertices are not finite or lie beyond \+-1e\+07 m \(vertex 3 is \[inf, 0.0, 0.0\]\)"):
         city_from_parts([(box, "concrete", 0)], [1.0])
 
 

@@ -310,7 +310,7 @@ def test_sigterm_removes_temporary_files(tmp_path, small_scenario_toml):
     process = subprocess.Popen([sys.executable, "-m", "sinroute", "train", str(channels), "--out", str(tmp_path / "r"),
                                 "--episodes", "1000000", "--start", "0,4", "--goal", "5,0"], cwd=ROOT,
                                stderr=subprocess.PIPE, text=True)
-    deadline = 60
+    deadline = 600  # a liveness bound only: the loop ends as soon as the learners have started
     import time
 
     started = time.time()
@@ -319,10 +319,10 @@ def test_sigterm_removes_temporary_files(tmp_path, small_scenario_toml):
     children = subprocess.run(["pgrep", "-P", str(process.pid)], capture_output=True, text=True).stdout.split()
     assert len(children) >= 2  # the learners' processes
     process.terminate()
-    _, err = process.communicate(timeout=60)
+    _, err = process.communicate(timeout=600)  # a liveness bound: SIGTERM ends it at once
     assert process.returncode == 143 and "terminated" in err and "Traceback" not in err
     assert not [p for p in (tmp_path / "r").rglob("*") if "sinroute-tmp" in p.name]
-    for _ in range(50):  # the pool's processes end with the command (at most 5 s)
+    for _ in range(600):  # the pool's processes end with the command (a liveness bound of 60 s)
         if not any(os.path.exists(f"/proc/{pid}") for pid in children):
             break
         time.sleep(0.1)

@@ -60,6 +60,8 @@ def test_plan_reads_an_sb3_zip(tmp_path, grid_map, capsys):
     code = main(["plan", str(grid_map), "--method", "policy", "--policy", str(tmp_path / "m.zip"),
                  "--start", "0,4", "--goal", "5,0", "--json", str(out)])
     assert code == 0
+    # an SB3 file records no map: the plan says what it assumes, and so does stderr
+    assert "records no map" in capsys.readouterr().err and "records no map" in out.read_text()
     plan = json.loads(out.read_text())
     assert plan["method"] == "policy:sb3-dqn" and plan["path"][0] == [0, 4]
     assert all(abs(a[0] - b[0]) + abs(a[1] - b[1]) == 1 for a, b in zip(plan["path"], plan["path"][1:]))
