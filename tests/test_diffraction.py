@@ -107,18 +107,9 @@ def test_half_plane_equals_sommerfeld_from_deep_shadow_to_lit(soft, phi_prime_de
 
 
 def _wedge_series(rho, phi, phi_prime, n, soft):
-    """Exact total field of a plane wave on a perfectly conducting wedge of exterior angle n pi
-    (faces at phi = 0 and n pi): the eigenfunction series in Bessel functions of order m / n."""
-    from scipy.special import jv
+    from raytrace.knife_edge import wedge_series_field
 
-    m = np.arange(1 if soft else 0, int(K * rho * n + 60 * n))
-    order = m / n
-    terms = jv(order, K * rho) * 1j ** order
-    if soft:
-        return 4 / n * np.sum(terms[:, None] * np.sin(order[:, None] * phi_prime) * np.sin(order[:, None] * phi), axis=0)
-    weight = np.where(m == 0, 1.0, 2.0)
-    return 2 / n * np.sum((weight * terms)[:, None] * np.cos(order[:, None] * phi_prime) * np.cos(order[:, None] * phi),
-                          axis=0)
+    return wedge_series_field(K * rho, phi, phi_prime, n, soft)
 
 
 @pytest.mark.parametrize("soft", [True, False])
