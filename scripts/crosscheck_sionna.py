@@ -295,6 +295,25 @@ def compare(ours: dict, theirs: dict) -> dict:
     }
 
 
+def lit_and_shadowed(without: dict, ours: dict, theirs: dict) -> dict:
+    """The links both tracers reach with diffraction, split into lit ones (both reach them without
+    diffraction too) and shadowed ones (neither does: only diffraction reaches them); per part the
+    signed difference sinroute - Sionna [dB]: median, 90th percentile, |diff| median, and the
+    share where sinroute is below Sionna."""
+    a, b = np.asarray(ours["gain_db"]), np.asarray(theirs["gain_db"])
+    lit_a, lit_b = np.isfinite(np.asarray(without["sinroute"]["gain_db"])), np.isfinite(np.asarray(without["sionna"]["gain_db"]))
+    both = np.isfinite(a) & np.isfinite(b)
+    out = {}
+    for name, pick in (("lit", both & lit_a & lit_b), ("shadowed", both & ~lit_a & ~lit_b)):
+        d = (a - b)[pick]
+        out[name] = {"links": int(pick.sum()),
+                     "median_db": float(np.median(d)) if d.size else None,
+                     "p90_db": float(np.percentile(d, 90)) if d.size else None,
+                     "median_abs_db": float(np.median(np.abs(d))) if d.size else None,
+                     "share_below": float(np.mean(d < 0)) if d.size else None}
+    return out
+
+
 def _case_name(case: tuple) -> str:
     depth, diffraction, altitude = case
     return f"depth{depth}{'_diffraction' if diffraction else ''}_{altitude:g}m"
@@ -468,6 +487,7 @@ def main(argv=None) -> int:
             metrics["filled_sionna"] = filled(without["sionna"], theirs)
             metrics["shadowed_sinroute"] = int((~np.isfinite(np.asarray(without["sinroute"]["gain_db"]))).sum())
             metrics["shadowed_sionna"] = int((~np.isfinite(np.asarray(without["sionna"]["gain_db"]))).sum())
+            metrics["lit_and_shadowed"] = lit_and_shadowed(without, ours, theirs)
         results[case] = {"sinroute": ours, "sionna": theirs, "metrics": metrics}
         m = metrics
         print(f"{_case_name(case)}: |diff| median {m['median_abs_db']:.3f} dB, p90 {m['p90_abs_db']:.3f} dB, "
@@ -479,6 +499,12 @@ def main(argv=None) -> int:
             print(f"         links without a path before diffraction: sinroute {m['shadowed_sinroute']}, Sionna "
                   f"{m['shadowed_sionna']}; diffraction fills sinroute {m['filled_sinroute']}, Sionna "
                   f"{m['filled_sionna']}", flush=True)
+        if "lit_and_shadowed" in m:
+            for part, v in m["lit_and_shadowed"].items():
+                if v["links"]:
+                    print(f"         {part} links ({v['links']} both reach): sinroute - Sionna median {v['median_db']:+.2f} dB, "
+                          f"90th pct {v['p90_db']:+.2f} dB, |diff| median {v['median_abs_db']:.2f} dB; "
+                          f"below Sionna in {v['share_below']:.0%}", flush=True)
         pm = m["paths"]
         print(f"         paths matched by interactions and points: {pm['matched']} (power |diff| median "
               f"{pm['matched_median_abs_db']:.4f} dB, max {pm['matched_max_abs_db']:.3f} dB); only sinroute "
