@@ -34,8 +34,8 @@ import numpy as np
 from infra.errors import InputError, short_repr
 from infra.fileio import atomic_path, read_bytes, require_file, write_bytes_atomic
 from infra.lazy import LazyModule
-from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
+from .materials import DEFAULT_MATERIAL, MATERIALS, Material, material_from_dict, material_to_dict
 
 trimesh = LazyModule("trimesh")  # imported on first use: city_summary needs none of it
 
@@ -465,6 +465,8 @@ def load_city(path: str | os.PathLike, *, default_material: str = DEFAULT_MATERI
         city = _load_sinroute_ply(path, data) if suffix == ".ply" else _load_sinroute_obj(path, data)
         if city is None and suffix == ".obj":
             _check_foreign_obj(path, data)
+    if suffix == ".glb":
+        _check_glb_header(path)
     if city is None:
         try:
             scene = trimesh.load(str(path), force="scene", process=False)
@@ -478,6 +480,21 @@ def load_city(path: str | os.PathLike, *, default_material: str = DEFAULT_MATERI
     if city.num_faces == 0:
         raise InputError("the file holds no triangle faces", source=str(path))
     return city
+
+
+def _check_glb_header(path: Path) -> None:
+    """InputError unless the GLB's 12-byte header says glTF and gives the file's own length."""
+    import struct
+
+    with open(path, "rb") as handle:
+        header = handle.read(12)
+    size = path.stat().st_size
+    if len(header) < 12 or header[:4] != b"glTF":
+        raise InputError("is not a GLB (no glTF header)", source=str(path))
+    length = struct.unpack_from("<I", header, 8)[0]
+    if length != size:
+        raise InputError(f"a GLB whose header gives its length as {length:,} bytes, but the file has {size:,} "
+                         f"(truncated or damaged)", source=str(path))
 
 
 def _checked_city(path: Path, build, *args, **kwargs) -> City:
@@ -645,7 +662,7 @@ def _glb_summary(path: Path, data: bytes) -> dict | None:
     version, length = struct.unpack_from("<II", data, 4)
     json_length, json_type = struct.unpack_from("<I4s", data, 12)
     if version != 2 or length != len(data) or json_type != b"JSON" or 20 + json_length + 8 > len(data):
-        return None
+        return None  # the full reader says what is wrong
     gltf = json.loads(data[20:20 + json_length])
     bin_length, bin_type = struct.unpack_from("<I4s", data, 20 + json_length)
     binary = data[28 + json_length:28 + json_length + bin_length]

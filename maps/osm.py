@@ -31,9 +31,10 @@ import shapely
 import shapely.wkb
 from shapely.geometry import Polygon, box
 
-from .city import City
 from infra.errors import InputError
 from infra.fileio import require_file
+
+from .city import City
 from .footprints import Footprint, city_from_footprints, require_buildings
 from .geo import WGS84, Window, frame_for_lonlat
 from .materials import DEFAULT_MATERIAL
@@ -43,6 +44,9 @@ DEFAULT_HEIGHT_M = 10.0
 #: Heights above this (the tallest building stands 828 m) are taken for typing errors [m].
 MAX_HEIGHT_M = 1000.0
 OSM_SUFFIXES = (".osm", ".osm.gz", ".osm.bz2", ".osm.pbf", ".pbf")
+#: Most OSM XML read at once [bytes]: a city's extract as XML is tens to hundreds of MiB; larger
+#: areas come as .osm.pbf, which osmium reads as it goes
+MAX_OSM_XML_BYTES = 1 << 30
 #: OSM ``building:material`` values with a radio material of their own.
 OSM_MATERIALS = {"brick": "brick", "concrete": "concrete", "glass": "glass", "wood": "wood", "timber_framing": "wood",
                  "metal": "metal", "steel": "metal", "marble": "marble"}
@@ -171,6 +175,18 @@ def _osm_input(path: Path):
         return str(path)
     opener = gzip.open if name.endswith(".gz") else bz2.open if name.endswith(".bz2") else open
     try:
+        if opener is not open:  # how much it inflates to, counted before any of it is kept
+            with opener(path, "rb") as handle:
+                size = 0
+                while size <= MAX_OSM_XML_BYTES and (chunk := handle.read(1 << 22)):
+                    size += len(chunk)
+        elif path.stat().st_size <= MAX_OSM_XML_BYTES:
+            size = 0
+        else:
+            size = MAX_OSM_XML_BYTES + 1
+        if size > MAX_OSM_XML_BYTES:
+            raise InputError(f"holds more than {MAX_OSM_XML_BYTES >> 20} MiB of OSM XML (once decompressed); "
+                             f"give the extract as .osm.pbf, or a smaller area", source=str(path))
         with opener(path, "rb") as handle:
             data = handle.read()
     except (OSError, EOFError) as exc:
