@@ -149,6 +149,18 @@ class Executor:
             except (ConnectionError, RuntimeError, ValueError, TimeoutError) as exc:
                 where = f"the Ray cluster at {self.address}" if self.address else "a local Ray"
                 raise InputError(f"cannot start or join {where} ({_error_line(exc)[:200]})", key="--address") from None
+            except SystemExit as exc:
+                import signal
+
+                if exc.code != signal.SIGTERM:
+                    raise
+                # SIGTERM while Ray started, taken by Ray's handler (sys.exit(15)): handled as the
+                # process's own handler would have (sinroute's says "terminated", 143)
+                _restore_signal_handlers(handlers)
+                handler = handlers.get(signal.SIGTERM)
+                if callable(handler):
+                    handler(signal.SIGTERM, None)
+                raise KeyboardInterrupt from None
             finally:
                 _restore_signal_handlers(handlers)
             self._started_ray = True

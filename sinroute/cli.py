@@ -1245,6 +1245,10 @@ def main(argv: list[str] | None = None) -> int:
     _RESULTS.clear()
     _TERMINATED.clear()
     previous = signal.signal(signal.SIGTERM, _on_sigterm) if _in_main_thread() else None
+    previous_unraisable, sys.unraisablehook = sys.unraisablehook, _unraisable(sys.unraisablehook)
+    previous_stderr = sys.stderr
+    if sys.stderr is not None:
+        sys.stderr = _LineTracking(sys.stderr)
     try:
         with collecting() as notes, output_policy(force=bool(getattr(args, "force", False))):
             with output_transaction() as transaction:
@@ -1255,10 +1259,10 @@ def main(argv: list[str] | None = None) -> int:
         _print_results(stdout_taken)
         return code
     except SinrouteError as exc:
-        print(f"sinroute: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line, whatever it quotes
+        _say(f"sinroute: error: {' '.join(str(exc).split())}")  # one line, whatever it quotes
         return 2
     except RecursionError:
-        print("sinroute: error: an input is nested too deeply to read", file=sys.stderr)
+        _say("sinroute: error: an input is nested too deeply to read")
         return 2
     except BrokenPipeError:
         # the reader went away (``| head``): nothing left to say, and nobody to say it to
@@ -1266,21 +1270,78 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return 141
     except OSError as exc:
-        print(f"sinroute: error: {_os_error_line(exc)}", file=sys.stderr)
+        _say(f"sinroute: error: {_os_error_line(exc)}")
         return 2
     except MemoryError:
-        print("sinroute: error: out of memory; try a smaller grid, fewer rays (tracer.rays_per_tx) or fewer "
-              "reflections", file=sys.stderr)
+        _say("sinroute: error: out of memory; try a smaller grid, fewer rays (tracer.rays_per_tx) or fewer "
+             "reflections")
         return 2
     except KeyboardInterrupt:
         if _TERMINATED:
-            print("sinroute: terminated", file=sys.stderr)
+            _say("sinroute: terminated")
             return 143
-        print("sinroute: interrupted", file=sys.stderr)
+        _say("sinroute: interrupted")
         return 130
     finally:
+        sys.stderr = previous_stderr
+        sys.unraisablehook = previous_unraisable
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _end_progress_bars() -> None:
+    """Close the progress bars a failed or interrupted command left open, so that its last line
+    starts a line of its own (a bar ends with a carriage return, not a newline)."""
+    tqdm = sys.modules.get("tqdm")
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", None) or ()):
+        try:
+            bar.close()
+        except Exception:  # noqa: BLE001 - a bar that cannot close is no reason to lose the error line
+            pass
+
+
+class _LineTracking:
+    """Standard error as it is, remembering whether what was last written to it ended a line."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.at_line_start = True
+
+    def write(self, text):
+        written = self._stream.write(text)
+        if text:
+            self.at_line_start = text.endswith("\n")
+        return written
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _say(line: str) -> None:
+    """The one line of a failed, interrupted or terminated command, on stderr, on a line of its
+    own (after a progress bar, which ends with a carriage return)."""
+    _end_progress_bars()
+    if sys.stderr is None:
+        return
+    if not getattr(sys.stderr, "at_line_start", True):
+        sys.stderr.write("\n")
+    print(line, file=sys.stderr)
+
+
+def _unraisable(hook, deliver=None):
+    """sys.unraisablehook for an interrupt raised inside a finaliser (Ctrl-C or SIGTERM while a
+    library's object is collected), which Python would print as a traceback and then drop, so
+    that the command would run on: the signal is delivered again (``deliver``, default
+    :func:`signal.raise_signal`), to be raised where the command runs. Other unraisable errors
+    go to ``hook``."""
+
+    def unraisable(info):
+        if isinstance(info.exc_value, KeyboardInterrupt):
+            (deliver or signal.raise_signal)(signal.SIGTERM if _TERMINATED else signal.SIGINT)
+            return
+        hook(info)
+
+    return unraisable
 
 
 def _in_main_thread() -> bool:

@@ -5,6 +5,7 @@ just works. Every input is made here, in tmp_path."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -211,3 +212,65 @@ def test_pareto_between_cells_buildings_separate_is_one_line(tmp_path, capsys):
     code, _, err = run(capsys, ["pareto", walled, "--start", "0,0", "--goal", "5,4", "--out", tmp_path / "o"])
     assert code == 2 and "cannot be reached" in one_error_line(err)
     assert not (tmp_path / "o").exists()
+
+
+def test_a_glb_whose_header_lies_about_its_length_is_one_line(tmp_path, capsys):
+    import struct
+
+    from sinroute.cli import main
+
+    glb = tmp_path / "c.glb"
+    assert main(["city", "--preset", "pisa-like", "--out", str(glb)]) == 0
+    data = bytearray(glb.read_bytes())
+    data[8:12] = struct.pack("<I", 2 ** 32 - 16)
+    glb.write_bytes(bytes(data))
+    for argv in (["info", glb], ["city", "--from", glb, "--out", tmp_path / "o.glb"]):
+        code, _, err = run(capsys, argv)
+        assert code == 2 and "c.glb" in one_error_line(err) and "length" in err
+    assert not (tmp_path / "o.glb").exists()
+
+
+def test_osm_xml_that_inflates_past_the_bound_is_refused_before_it_is_kept(tmp_path, capsys, monkeypatch):
+    import gzip
+
+    import maps.osm
+
+    monkeypatch.setattr(maps.osm, "MAX_OSM_XML_BYTES", 1 << 16)
+    bomb = tmp_path / "x.osm.gz"
+    with gzip.open(bomb, "wb") as handle:
+        handle.write(b"<osm version='0.6'>" + b" " * (1 << 20) + b"</osm>")
+    assert bomb.stat().st_size < 1 << 16
+    code, _, err = run(capsys, ["city", "--from", bomb, "--out", tmp_path / "o.glb"])
+    assert code == 2 and "x.osm.gz" in one_error_line(err) and ".osm.pbf" in err
+
+
+def test_an_error_after_a_progress_bar_starts_a_line_of_its_own(capsys, monkeypatch):
+    from tqdm.auto import tqdm
+
+    from sinroute.cli import _say, _unraisable
+
+    bar = tqdm(total=10, desc="work")
+    bar.update(3)
+    _say("sinroute: interrupted")
+    err = capsys.readouterr().err
+    assert "\nsinroute: interrupted\n" in err.replace("\r", "\n")
+    assert err.splitlines()[-1] == "sinroute: interrupted"
+    # a bar closed, but not to the end of its line (interrupted inside its own close)
+    import sinroute.cli as cli
+
+    tracking = cli._LineTracking(sys.stderr)
+    monkeypatch.setattr(sys, "stderr", tracking)
+    tracking.write("\rwork:  30%|###       | 3/10")
+    _say("sinroute: interrupted")
+    assert capsys.readouterr().err.endswith("3/10\nsinroute: interrupted\n")
+    seen, delivered = [], []
+    hook = _unraisable(seen.append, delivered.append)
+
+    class Info:
+        exc_value = KeyboardInterrupt()
+
+    hook(Info)  # an interrupt inside a finaliser is not dropped: the signal comes again
+    assert seen == [] and delivered == [signal.SIGINT]
+    Info.exc_value = ValueError("x")
+    hook(Info)
+    assert seen == [Info] and delivered == [signal.SIGINT]
