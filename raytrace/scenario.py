@@ -80,7 +80,9 @@ class Grid:
 
     @property
     def rx_antenna(self) -> Antenna:
-        return Antenna(self.antenna, self.polarization)
+        """The receivers' antenna; with ``polarization = "VH"`` its V form (its pattern and gain:
+        :func:`raytrace.tracer.trace` traces V and H and adds their powers)."""
+        return Antenna(self.antenna, "V" if self.polarization == "VH" else self.polarization)
 
     @property
     def x_m(self) -> np.ndarray:
@@ -311,12 +313,18 @@ def _check_altitudes(values, source) -> tuple[float, ...]:
     return out
 
 
+#: The receivers' polarisations: an antenna's (V, H), or ``VH``, the power of both, as a
+#: dual-polarised receiver takes it (and as Sionna RT's RadioMapSolver's path gain counts it)
+RX_POLARIZATIONS = (*POLARIZATIONS, "VH")
+
+
 def _check_antenna(antenna, polarization, source, prefix):
     if antenna not in ANTENNAS:
         raise InputError(f"antenna {antenna!r} is not available; choose one of: {', '.join(ANTENNAS)}",
                          source=source, key=f"{prefix}.antenna")
-    if polarization not in POLARIZATIONS:
-        raise InputError(f"must be one of {', '.join(POLARIZATIONS)}, got {polarization!r}",
+    allowed = RX_POLARIZATIONS if prefix == "grid" else POLARIZATIONS
+    if polarization not in allowed:
+        raise InputError(f"must be one of {', '.join(allowed)}, got {polarization!r}",
                          source=source, key=f"{prefix}.polarization")
 
 
@@ -412,7 +420,8 @@ _COMMENTS = {
     "altitudes_m": "altitude layers above the ground [m], increasing",
     "samples_per_cell": "k: each cell's power the linear mean over k x k points (1: its centre)",
     "antenna": "receiver antenna: isotropic, dipole or tr38901",
-    "polarization": "receiver polarisation: V or H",
+    "polarization": "receiver polarisation: V, H, or VH (the power of both: a dual-polarised receiver, as "
+                    "Sionna RT's RadioMapSolver counts it)",
     "max_reflections": "specular bounces per path, 0 to 3 (0 = line of sight)",
     "ground_reflection": "ground and terrain reflect",
     "rays_per_tx": "rays shot per transmitter for candidates of depth >= 2",

@@ -377,6 +377,9 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         (num_faces,) its planar face of each triangle of this one}``); they are mapped onto this city's planar faces, sequences through faces it
         lacks dropped, instead of shooting rays again.
     """
+    if scenario.grid.polarization == "VH":
+        return _both_polarizations(city, scenario, progress=progress, return_paths=return_paths,
+                                   tolerance_m=tolerance_m, shared_candidates=shared_candidates)
     token = TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
     try:
         if not scenario.rx and scenario.grid.samples_per_cell > 1:
@@ -388,6 +391,30 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         return _trace(city, scenario, progress=progress, return_paths=return_paths, shared=shared_candidates)
     finally:
         TOLERANCE_M.reset(token)
+
+
+def _both_polarizations(city: City, scenario: Scenario, *, progress, return_paths, tolerance_m, shared_candidates):
+    """``grid.polarization = "VH"``: the power of the whole arriving field, both polarisations (a
+    dual-polarised receiver; what Sionna RT's RadioMapSolver counts): the map traced with V and
+    with H receivers, powers added. Paths and coherent sums are per antenna, so they are refused."""
+
+    if return_paths:
+        raise InputError("paths are per receiving antenna; VH adds two antennas' powers: trace V and H apart for "
+                         "their paths", key="grid.polarization")
+    if scenario.tracer.combine == "coherent":
+        raise InputError("VH adds the powers of two antennas, which have no common phase; use combine = "
+                         "'incoherent', or V or H", key="grid.polarization")
+    maps = [trace(city, replace(scenario, grid=replace(scenario.grid, polarization=p)), progress=progress,
+                  tolerance_m=tolerance_m, shared_candidates=shared_candidates) for p in ("V", "H")]
+    with np.errstate(divide="ignore"):
+        power = 10 * np.log10(10 ** (maps[0].rx_power_dbm / 10) + 10 ** (maps[1].rx_power_dbm / 10))
+    meta = dict(maps[0].meta)
+    settings = meta.get("scenario")
+    if isinstance(settings, dict) and isinstance(settings.get("grid"), dict):
+        settings = {**settings, "grid": {**settings["grid"], "polarization": "VH"}}
+        meta["scenario"] = settings
+    meta["rx_polarization"] = "VH (the powers of V and H receivers added)"
+    return replace(maps[0], rx_power_dbm=power, meta=meta)
 
 
 def _cell_averages(city: City, scenario: Scenario, *, progress: bool | None, shared: dict | None) -> ChannelMap:

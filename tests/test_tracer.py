@@ -470,3 +470,36 @@ def test_samples_per_cell_is_checked_and_round_trips_through_toml(tmp_path):
     path.write_text(path.read_text().replace("samples_per_cell = 4", "samples_per_cell = 40"))
     with pytest.raises(InputError, match="grid.samples_per_cell: must be an integer from 1 to 16"):
         load_scenario(path)
+
+
+def test_a_dual_polarised_receiver_takes_the_power_of_both_polarisations():
+    """grid.polarization = "VH": the V and H receivers' maps, powers added (what Sionna RT's
+    RadioMapSolver counts); after oblique reflections off walls turned to the grid the H part is
+    real power a V antenna does not take. Paths and coherent sums, per antenna, are refused."""
+    from dataclasses import replace
+
+    from raytrace.scenario import TracerSettings, scenario_from_dict
+
+    box = trimesh.creation.box([60.0, 20.0, 40.0])
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(30), [0, 0, 1]))
+    box.apply_translation([100.0, 100.0, 20.0])
+    city = city_from_parts([(box, "concrete", 0), (ground_plane(-200.0, -200.0, 400.0, 400.0), "concrete", -1)], [40.0])
+    base = Scenario(grid=Grid(x0_m=10.0, y0_m=10.0, nx=10, ny=10, cell_m=20.0, altitude_m=60.0),
+                    tx=(Transmitter("a", 30.0, 150.0, 10.0, 0.0),), tracer=TracerSettings(max_reflections=2))
+    maps = {p: trace(city, replace(base, grid=replace(base.grid, polarization=p)), progress=False).rx_power_dbm
+            for p in ("V", "H", "VH")}
+    h_reaches = np.isfinite(maps["H"])
+    assert h_reaches.any() and (maps["H"][h_reaches] < maps["V"][h_reaches]).all()  # some cross-polarised power
+    with np.errstate(divide="ignore"):
+        expected = 10 * np.log10(10 ** (maps["V"] / 10) + 10 ** (maps["H"] / 10))
+    np.testing.assert_allclose(maps["VH"], expected)
+    assert (maps["VH"] >= maps["V"]).all()
+    vh = replace(base, grid=replace(base.grid, polarization="VH"))
+    with pytest.raises(InputError, match="per receiving antenna"):
+        trace(city, vh, progress=False, return_paths=True)
+    with pytest.raises(InputError, match="incoherent"):
+        trace(city, replace(vh, tracer=replace(vh.tracer, combine="coherent")), progress=False)
+    with pytest.raises(InputError, match="tx"):
+        scenario_from_dict({"tx": [{"name": "a", "x_m": 0.0, "y_m": 0.0, "polarization": "VH"}]})
+    tx = [{"name": "a", "x_m": 0.0, "y_m": 0.0}]
+    assert scenario_from_dict({"grid": {"polarization": "VH"}, "tx": tx}).grid.polarization == "VH"
