@@ -43,7 +43,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
-from judge_shadow import write_meshes  # noqa: E402 - the script beside this one
+from judge_shadow import add_worker_arguments, ran_as_worker, write_meshes  # noqa: E402 - the script beside this one
 
 FREQUENCY_HZ = 28e9
 WAVELENGTH_M = 299_792_458.0 / FREQUENCY_HZ
@@ -329,13 +329,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/judge_reflection"))
     parser.add_argument("--scenes", default=",".join([*SCENES, "munich"]),
                         help=f"comma-separated, of {', '.join(SCENES)}, munich")
-    parser.add_argument("--worker", choices=["sinroute", "sionna"], help=argparse.SUPPRESS)
-    parser.add_argument("--case", help=argparse.SUPPRESS)
-    parser.add_argument("--result", help=argparse.SUPPRESS)
+    add_worker_arguments(parser)
     args = parser.parse_args(argv)
-    if args.worker:
-        work = worker_sinroute if args.worker == "sinroute" else worker_sionna
-        Path(args.result).write_text(json.dumps(work(json.loads(Path(args.case).read_text()))))
+    if ran_as_worker(args, {"sinroute": worker_sinroute, "sionna": worker_sionna}):
         return 0
     rows = []
     names = [n.strip() for n in args.scenes.split(",") if n.strip()]

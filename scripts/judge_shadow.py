@@ -365,17 +365,28 @@ def summarise_corner(material: str, polarization: str, case: dict, found: dict) 
     return out
 
 
+def add_worker_arguments(parser) -> None:
+    """The hidden options by which the script runs one tracer in a process of its own."""
+    parser.add_argument("--worker", choices=["sinroute", "sionna"], help=argparse.SUPPRESS)
+    parser.add_argument("--case", help=argparse.SUPPRESS)
+    parser.add_argument("--result", help=argparse.SUPPRESS)
+
+
+def ran_as_worker(args, workers: dict) -> bool:
+    """With ``--worker``: run that tracer's worker on ``--case`` into ``--result`` (True)."""
+    if not args.worker:
+        return False
+    Path(args.result).write_text(json.dumps(workers[args.worker](json.loads(Path(args.case).read_text()))))
+    return True
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="runs/judge_shadow")
     parser.add_argument("--reuse-sionna", action="store_true", help="read Sionna's results of an earlier run")
-    parser.add_argument("--worker", choices=["sinroute", "sionna"], help=argparse.SUPPRESS)
-    parser.add_argument("--case", help=argparse.SUPPRESS)
-    parser.add_argument("--result", help=argparse.SUPPRESS)
+    add_worker_arguments(parser)
     args = parser.parse_args(argv)
-    if args.worker:
-        work = worker_sinroute if args.worker == "sinroute" else worker_sionna
-        Path(args.result).write_text(json.dumps(work(json.loads(Path(args.case).read_text()))))
+    if ran_as_worker(args, {"sinroute": worker_sinroute, "sionna": worker_sionna}):
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
