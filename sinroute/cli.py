@@ -31,7 +31,13 @@ from . import __version__
 
 class _Parser(argparse.ArgumentParser):
     """argparse with the one-line error of every other sinroute error, and a help or version text
-    that nobody received (a closed or full stdout) an error too, not exit 0."""
+    that nobody received (a closed or full stdout) an error too, not exit 0. Options are taken
+    only as written in full: a prefix is refused, never taken for the option it begins (``plan
+    --out`` is not ``--outage-threshold-db``)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(2, f"sinroute: error: {message} (see '{self.prog} --help')\n")

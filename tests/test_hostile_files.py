@@ -274,3 +274,9 @@ def test_an_error_after_a_progress_bar_starts_a_line_of_its_own(capsys, monkeypa
     Info.exc_value = ValueError("x")
     hook(Info)
     assert seen == [Info] and delivered == [signal.SIGINT]
+
+
+def test_an_option_is_taken_only_as_written_in_full(tmp_path, capsys, good):
+    code, _, err = run(capsys, ["plan", good, "--start", "0,0", "--goal", "5,4", "--out", tmp_path / "p.json"])
+    assert code == 2 and "unrecognized arguments: --out" in one_error_line(err)  # not --outage-threshold-db
+    assert not (tmp_path / "p.json").exists()
