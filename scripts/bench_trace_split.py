@@ -24,7 +24,8 @@ each stage is timed alone; the compiled kernels still use every core); the trace
 default (the transmitters on every core at once) is timed beside it. The best of ``--repeats``
 runs (kernels compiled and cached at install). Run it alone on the machine.
 
-    python scripts/bench_trace_split.py [--scene munich] [--depth 2] [--repeats 3] [--out runs/bench_trace_split]
+    python scripts/bench_trace_split.py [--scene munich] [--depth 2] [--grid N] [--altitude-m H] [--repeats 3]
+                                        [--out runs/bench_trace_split]
 """
 
 from __future__ import annotations
@@ -109,13 +110,22 @@ class StageClock:
         setattr(module, attribute, query)
 
 
-def _setup(scene: str, depth: int, rays: int):
-    from crosscheck_sionna import TARGETS, open_ground_sites, sinroute_scenario
+def _setup(scene: str, depth: int, rays: int, grid: int | None = None, altitude_m: float | None = None):
+    from dataclasses import replace
+
+    from crosscheck_sionna import GRID_CELL_M, GRID_N, RX_ALTITUDE_M, TARGETS, open_ground_sites, sinroute_scenario
 
     from maps.sources import city_from_sources
 
     city = city_from_sources([f"sionna:{scene}"])
-    return city, sinroute_scenario(open_ground_sites(city, TARGETS), depth, rays)
+    scenario = sinroute_scenario(open_ground_sites(city, TARGETS), depth, rays,
+                                 altitude_m=RX_ALTITUDE_M if altitude_m is None else altitude_m)
+    if grid is not None:  # the crosscheck's square (20 x 50 m) in grid x grid cells
+        size = GRID_N * GRID_CELL_M
+        cell = size / grid
+        scenario = replace(scenario, grid=replace(scenario.grid, nx=grid, ny=grid, cell_m=cell,
+                                                  x0_m=-size / 2 + cell / 2, y0_m=-size / 2 + cell / 2))
+    return city, scenario
 
 
 def embree_rate(city, tx_xyz_m: np.ndarray, num_rays: int, seed: int = 0) -> float:
@@ -137,8 +147,13 @@ def main(argv=None) -> int:
     parser.add_argument("--depth", type=int, default=2, choices=(0, 1, 2, 3))
     parser.add_argument("--rays", type=int, default=100_000, help="candidate rays per transmitter")
     parser.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (1 to 20)")
+    parser.add_argument("--grid", type=int, help="receivers: the crosscheck's 1 km square in GRID x GRID cells "
+                                                  "(default its 20 x 20; 500 gives 250,000)")
+    parser.add_argument("--altitude-m", type=float, help="the receivers' height (default the crosscheck's 150 m)")
     parser.add_argument("--out", default="runs/bench_trace_split")
     args = parser.parse_args(argv)
+    if args.grid is not None and not 1 <= args.grid <= 2000:
+        parser.error("--grid must be from 1 to 2000")
     if not 1 <= args.repeats <= 20:
         parser.error("--repeats must be from 1 to 20")
 
@@ -148,7 +163,7 @@ def main(argv=None) -> int:
     from raytrace.tracer import warm_up
 
     warm_up()
-    city, scenario = _setup(args.scene, args.depth, args.rays)
+    city, scenario = _setup(args.scene, args.depth, args.rays, args.grid, args.altitude_m)
     tx_xyz = tracer.trace(city, scenario, progress=False).tx_xyz_m  # loads the scene into Embree, the kernels
     threaded = []
     for _ in range(args.repeats):
