@@ -345,13 +345,12 @@ class ChannelMap:
     @property
     def crs(self) -> str | None:
         """The projected CRS of the map's frame (``"EPSG:32632"``), None where unknown."""
-        crs = self.meta.get("crs")
-        return crs if isinstance(crs, str) and crs else None
+        return self.meta_value("crs", kind=str) or None
 
     @property
     def origin(self) -> tuple[float, float] | None:
         """The frame's (0, 0) in :attr:`crs` [m], None where unknown."""
-        origin = self.meta.get("origin")
+        origin = self.meta_value("origin", kind=list)
         if not (isinstance(origin, list) and len(origin) == 2 and all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin)):
             return None
@@ -571,7 +570,7 @@ class ChannelMap:
         finite = sinr[np.isfinite(sinr)]
         out = {
             "kind": "channel_map",
-            "source": self.meta.get("source"),
+            "source": self.meta_value("source"),
             "layout": "grid" if self.is_grid else f"{self.nx} points (not a grid)",
             "grid": {
                 "nx": self.nx,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from infra.errors import InputError, SinrouteError
 from infra.fileio import STDOUT, json_text, output_policy, output_transaction, protect_inputs
-from infra.notes import collecting, say
+from infra.notes import collecting, note, say
 
 from . import __version__
 
@@ -230,8 +230,6 @@ def cmd_city(args) -> int:
 def _note_default_heights(report: dict, default_height_m: float) -> None:
     """One line on stderr saying how many buildings took the default height, and how many of them
     had a height that could not be used (negative, NaN, text), so that it is never silent."""
-    from infra.notes import note
-
     reports = report.get("sources", [report]) if isinstance(report.get("sources"), list) else [report]
     for part in reports:
         if not isinstance(part, dict):
@@ -279,8 +277,6 @@ def cmd_scenario(args) -> int:
     else:
         text = _city_scenario_toml(args)
     if args.out and args.out != STDOUT:
-        from infra.notes import note
-
         write_text_atomic(args.out, text)
         note(f"wrote {args.out}")
     else:
@@ -304,8 +300,6 @@ def _city_scenario_toml(args) -> str:
         city, sites=sites, layout=args.layout or "uma", area=args.area, cell_m=args.cell_m or 50.0,
         altitudes_m=parse_altitudes(args.altitudes_m) if args.altitudes_m else UAV_BAND_ALTITUDES_M,
         seed=args.seed or 0, **options)
-    from infra.notes import note
-
     note(f"sinroute: {assumed['num_sites']} sites ({assumed['sites_on']['roof']} on roofs, "
          f"{assumed['sites_on']['ground']} on the ground, {assumed['sites_on']['given']} as given), "
          f"{assumed['num_transmitters']} sectors; grid {scenario.grid.nx} x {scenario.grid.ny} x {scenario.grid.nz} "
@@ -488,8 +482,6 @@ def _plan_with_policy(args, channel_map, graph):
         assumption = (f"a Stable-Baselines3 model records no map; it is taken to have been trained on this one "
                       f"({channel_map.nx} x {channel_map.ny} cells{f' x {channel_map.nz} altitudes' if graph.layered else ''}"
                       f", {channel_map.num_tx} stations), which cannot be checked")
-        from infra.notes import note
-
         note(f"sinroute: note: {args.policy}: {assumption}")
         extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options,
                  "assumes": assumption}
