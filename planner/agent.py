@@ -64,6 +64,13 @@ class VectorAgent:
         self.vec = vec
         self.obs_dim, self.num_actions = vec.obs_dim, vec.env.action_space.n
 
+    def greedy_policy(self):
+        """``act(obs, mask) -> action`` of the policy network's argmax (or an object with ``bind(env)``
+        that gives one, :class:`planner.vin.VinPolicy`)."""
+        from .networks import greedy_act
+
+        return greedy_act(self.policy_network)
+
     def adapt(self, config, env: UavGridEnv):
         """``config`` with the settings left to the map (None) decided from ``MAP_DEFAULTS``, by
         whether the map has several altitudes (:attr:`planner.graph.GridGraph.layered`)."""

@@ -99,7 +99,8 @@ def _policy_planner(run: str, maps: dict):
 
     def plan(graph: GridGraph, start, goal):
         trained_goal = env_config.goal if env_config.goal is not None else graph.default_cells()[1]
-        if not env_config.include_goal and tuple(goal) != graph.check_cell(trained_goal, "goal"):
+        if not (env_config.include_goal or getattr(act, "goal_conditioned", False)) and \
+                tuple(goal) != graph.check_cell(trained_goal, "goal"):
             raise InputError(f"the policy was trained to fly to {tuple(trained_goal)} and does not see its goal, so "
                              f"it cannot be compared on the pair {tuple(start)} -> {tuple(goal)}: compare it on its own "
                              f"start and goal (--start, --goal), or give a goal-conditioned policy", source=run)

@@ -37,8 +37,11 @@ DDQN_RANGES = {
     "updates_per_step": ("int", 1, 100), **REPLAY_RANGES,
     "exploring_starts": ("float", 0.0, 1.0), "fourier": ("int", 0, 64), "reward_scale": ("float_or_none", 1e-9, 1e9),
     "checkpoint_every": ("int", 1, MAX_EPISODES), "eval_every": ("int", 1, MAX_EPISODES),
-    "curriculum": ("float_or_none", 0.0, 1.0),
+    "curriculum": ("float_or_none", 0.0, 1.0), "gamma": ("open_or_none", 0.0, 0.9999),
 }
+#: The Q networks (``network``): ``mlp``, the paper's perceptron over the observation; ``vin``, a
+#: value-iteration network that learns each move's cost and plans with it (:mod:`planner.vin`).
+NETWORKS = ("mlp", "vin")
 
 
 #: What ``episodes``, ``curriculum`` and ``exploration_fraction`` left None become: (on one
@@ -52,6 +55,15 @@ DDQN_RANGES = {
 #: episodes (README, "Learned planners").
 MAP_DEFAULTS = {"episodes": (3000, 6000), "curriculum": (0.0, 0.7), "exploration_fraction": (0.5, 0.3)}
 
+#: What the settings left None become with the value-iteration network (``network="vin"``, the
+#: default on grids of at least :data:`planner.settings.VIN_MIN_CELLS` cells): it learns a move's
+#: cost, not the values, so it needs far fewer episodes (on LA at full resolution, 4,617 cells, its
+#: greedy path was the optimum after 500 gradient steps in a first trial); no curriculum (the
+#: values spread by its own value iteration, not from the goal outwards); gamma 0.9999, so that
+#: its plan is the undiscounted optimum of the cost it learnt (docs/learning.md).
+VIN_DEFAULTS = {"episodes": 1000, "curriculum": 0.0, "exploration_fraction": 0.5, "gamma": 0.9999}
+#: gamma left None with the perceptron: the paper's agents' 0.99.
+MLP_GAMMA = 0.99
 
 @dataclass
 class DDQNConfig(ReplaySettings):
@@ -63,7 +75,8 @@ class DDQNConfig(ReplaySettings):
     env : the environment; seed : seeds torch and numpy; episodes : training episodes;
     episode_steps : truncation of training episodes (None: from the map,
     :func:`planner.env_config.auto_episode_steps`; the greedy evaluation uses the env's);
-    num_envs : environment copies stepped together; gamma : discount; learning_rate : Adam;
+    num_envs : environment copies stepped together; gamma : discount (None: 0.99 with the
+    perceptron, 0.9999 with the value-iteration network); learning_rate : Adam;
     the replay buffer's and epsilon's settings (:class:`planner.replay.ReplaySettings`);
     updates_per_step : gradient steps per vector step;
     exploring_starts : share of training episodes that begin in a random cell (the greedy
@@ -75,7 +88,11 @@ class DDQNConfig(ReplaySettings):
     (:func:`planner.env.valid_moves`); checkpoint_every : episodes between checkpoints;
     eval_every, select_policy : the greedy policy is flown from the start every ``eval_every``
     episodes and policy.pt keeps the one of highest return (``best``) or the last (``last``;
-    :func:`planner.training.run_training`).
+    :func:`planner.training.run_training`); network : the Q network, ``mlp`` (the paper's
+    perceptron over the observation) or ``vin`` (a value-iteration network, :mod:`planner.vin`;
+    its perceptron of widths ``hidden`` learns a move's cost; ``fourier`` does not apply to it);
+    None: ``vin`` on grids of at least :data:`planner.settings.VIN_MIN_CELLS` cells, ``mlp``
+    below (:data:`VIN_DEFAULTS` then decides the settings left None).
     """
 
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -83,7 +100,7 @@ class DDQNConfig(ReplaySettings):
     episodes: int | None = None
     episode_steps: int | None = None
     num_envs: int = 8
-    gamma: float = 0.99
+    gamma: float | None = None
     learning_rate: float = 1e-3
     updates_per_step: int = 1
     exploring_starts: float = 0.75
@@ -95,6 +112,7 @@ class DDQNConfig(ReplaySettings):
     checkpoint_every: int = 500
     eval_every: int = 100
     select_policy: str = "best"
+    network: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -103,7 +121,7 @@ class DDQNConfig(ReplaySettings):
         self.hidden = check_hidden(self.hidden)
         if not isinstance(self.mask_stays, bool):
             raise InputError(f"must be true or false, got {self.mask_stays!r}", key="mask_stays")
-        check_choices(self, {"select_policy": SELECT_POLICIES})
+        check_choices(self, {"select_policy": SELECT_POLICIES, "network": NETWORKS + (None,)})
 
 
 class DDQNAgent(ReplayMemory, VectorAgent):
@@ -114,28 +132,74 @@ class DDQNAgent(ReplayMemory, VectorAgent):
         super().__init__(config, channel_map, vec)
         config = self.config  # with the settings left to the map decided
         obs_dim, num_actions = self.obs_dim, self.num_actions
-        self.q = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
-        self.q_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+        self.vin = config.network == "vin"
+        if self.vin:
+            from .vin import MoveTables, ValueIterationNetwork
+
+            self.tables = MoveTables(self.vec.env)
+            self.q = ValueIterationNetwork(config.hidden).bind(self.tables)
+            self.q_target = ValueIterationNetwork(config.hidden).bind(self.tables)
+        else:
+            self.q = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+            self.q_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.q_target.load_state_dict(self.q.state_dict())
         self.optimizer = FusedAdam(self.q.parameters(), lr=config.learning_rate)
         self.init_buffer()
+        if self.vin:  # the value map of the target network, refreshed at every copy
+            self.values = self.q_target.solve(self.tables.goal, config.gamma)
+
+    def adapt(self, config: DDQNConfig, env) -> DDQNConfig:
+        from dataclasses import replace
+
+        from .settings import VIN_MIN_CELLS
+
+        if config.network is None:
+            config = replace(config, network="vin" if env.graph.num_cells >= VIN_MIN_CELLS else "mlp")
+        if config.network == "vin":
+            config = replace(config, **{k: v for k, v in VIN_DEFAULTS.items() if getattr(config, k) is None})
+        elif config.gamma is None:
+            config = replace(config, gamma=MLP_GAMMA)
+        return super().adapt(config, env)
 
     @property
     def policy_network(self):
         return self.q
 
+    def greedy_policy(self):
+        if self.vin:
+            from .vin import VinPolicy
+
+            return VinPolicy(self.q, self.config.gamma)
+        return super().greedy_policy()
+
+    def _q(self, network, cells: np.ndarray) -> torch.Tensor:
+        """Q of ``network`` at ``cells`` (the value-iteration network, under the target's value map)."""
+        return network.q_values(torch.from_numpy(cells), self.values, self.config.gamma)
+
     def _update(self) -> float:
         c = self.config
-        batch = self.sample_batch()
-        obs, next_obs, action = batch["obs"], batch["next_obs"], batch["action"]
-        reward, terminated = batch["reward"], batch["terminated"]
-        next_mask = batch["next_mask"] if c.mask_stays else None
-        with torch.no_grad():
-            next_features = self.q.encode(next_obs)  # both networks' input encoding, computed once
-            next_action = masked(self.q.head(next_features), next_mask).argmax(dim=1, keepdim=True)  # online chooses
-            next_value = self.q_target.head(next_features).gather(1, next_action).squeeze(1)  # the target scores
-            target = reward + c.gamma * (1.0 - terminated) * next_value
-        value = self.q(obs).gather(1, action[:, None]).squeeze(1)
+        if self.vin:
+            index = self.rng.integers(0, self.filled, size=c.batch_size)
+            b = self.buffer
+            cells, next_cells = b["obs"][index], b["next_obs"][index]
+            action, reward = torch.from_numpy(b["action"][index]), torch.from_numpy(b["reward"][index])
+            terminated, next_mask = torch.from_numpy(b["terminated"][index]), b["next_mask"][index]
+            with torch.no_grad():
+                next_action = masked(self._q(self.q, next_cells), next_mask).argmax(dim=1, keepdim=True)
+                next_value = self._q(self.q_target, next_cells).gather(1, next_action).squeeze(1)
+                target = reward + c.gamma * (1.0 - terminated) * next_value
+            value = self._q(self.q, cells).gather(1, action[:, None]).squeeze(1)
+        else:
+            batch = self.sample_batch()
+            obs, next_obs, action = batch["obs"], batch["next_obs"], batch["action"]
+            reward, terminated = batch["reward"], batch["terminated"]
+            next_mask = batch["next_mask"] if c.mask_stays else None
+            with torch.no_grad():
+                next_features = self.q.encode(next_obs)  # both networks' input encoding, computed once
+                next_action = masked(self.q.head(next_features), next_mask).argmax(dim=1, keepdim=True)  # online chooses
+                next_value = self.q_target.head(next_features).gather(1, next_action).squeeze(1)  # the target scores
+                target = reward + c.gamma * (1.0 - terminated) * next_value
+            value = self.q(obs).gather(1, action[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(value, target)
         self.optimizer.zero_grad()
         loss.backward()
@@ -143,14 +207,17 @@ class DDQNAgent(ReplayMemory, VectorAgent):
         self.gradient_steps += 1
         if self.gradient_steps % c.target_update_interval == 0:
             self.q_target.load_state_dict(self.q.state_dict())
+            if self.vin:
+                self.values = self.q_target.solve(self.tables.goal, c.gamma, self.values)
         return loss.item()
 
     def step(self, episodes_done: int) -> list[dict]:
         """One step of every environment copy, then the updates; returns finished episodes."""
-        obs = self.vec.observe()
         mask = self.vec.action_masks() if self.config.mask_stays else None
         with torch.no_grad():
-            greedy = masked(self.q(torch.from_numpy(obs)), mask).argmax(dim=1).numpy()
+            q = self._q(self.q, self.vec.cell) if self.vin else self.q(torch.from_numpy(self.vec.observe()))
+            greedy = masked(q, mask).argmax(dim=1).numpy()
+        obs = None if self.vin else self.vec.observe()
         actions = self.explore(greedy, mask, episodes_done)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
         self.store_step(obs, actions, reward, next_obs, terminated)
@@ -160,8 +227,9 @@ class DDQNAgent(ReplayMemory, VectorAgent):
         return finished
 
     def state_dict(self) -> dict:
+        extra = {"values": self.values.clone()} if self.vin else {}
         return {"q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
-                "optimizer": self.optimizer.state_dict(), **self.buffer_state(), **self.random_state()}
+                "optimizer": self.optimizer.state_dict(), **self.buffer_state(), **self.random_state(), **extra}
 
     def load_state_dict(self, state: dict) -> None:
         self.q.load_state_dict(state["q"])
@@ -169,6 +237,12 @@ class DDQNAgent(ReplayMemory, VectorAgent):
         self.optimizer.load_state_dict(state["optimizer"])
         self.load_buffer_state(state)
         self.load_random_state(state)
+        if self.vin:
+            values = state["values"]
+            if not (isinstance(values, torch.Tensor) and values.shape == self.values.shape
+                    and bool(torch.isfinite(values).all())):
+                raise ValueError("values must be the value map of this grid, finite")
+            self.values = values.clone().float()
 
 
 def train(config: DDQNConfig, run: str | Path, *, resume: bool = False, replace: bool = False,

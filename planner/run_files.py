@@ -332,7 +332,18 @@ def load_policy(run: str | os.PathLike):
         if algo not in POLICY_ALGOS:
             raise InputError(f"algo {short_repr(algo)} is none of sinroute's ({', '.join(POLICY_ALGOS)})", key="algo")
         env_config = config_from_json(EnvConfig, payload["env"], source=str(path))
-        network = mlp(obs_dim, num_actions, check_hidden(hidden), fourier)
+        kind = payload.get("network", "mlp")
+        if kind == "vin":
+            from .vin import ValueIterationNetwork
+
+            gamma = payload.get("gamma")
+            if not (isinstance(gamma, float) and 0.0 < gamma < 1.0):
+                raise InputError(f"gamma must be a number in (0, 1), got {short_repr(gamma)}", key="gamma")
+            network = ValueIterationNetwork(check_hidden(hidden))
+        elif kind == "mlp":
+            network = mlp(obs_dim, num_actions, check_hidden(hidden), fourier)
+        else:
+            raise InputError(f"network {short_repr(kind)} is none of sinroute's (mlp, vin)", key="network")
         if not all(isinstance(v, torch.Tensor) and v.layout == torch.strided and not v.is_meta
                    and v.dtype.is_floating_point for v in state_dict.values()):
             raise TypeError("weights that are not dense real tensors with data (sparse, meta, integer, boolean or "
@@ -345,17 +356,28 @@ def load_policy(run: str | os.PathLike):
     if not all(torch.isfinite(v).all() for v in network.state_dict().values()):
         raise InputError("not a usable policy (NaN or infinite weights)", source=str(path))
     network.eval()
+    if kind == "vin":
+        from .vin import VinPolicy
+
+        return algo, env_config, VinPolicy(network, gamma), int(obs_dim)
     return algo, env_config, greedy_act(network), int(obs_dim)
 
 
 def save_policy(run: Path, algo: str, config, network: nn.Sequential, obs_dim: int, num_actions: int) -> None:
     """``policy.pt``: the network whose argmax is the greedy action (actor logits or Q-values),
     with what rebuilds it (``config.hidden``, the frequencies of its own Fourier layer: 0 since
-    format 4, the env encodes) and the run's EnvConfig."""
-    own = network[0].k_pi.numel() if isinstance(network[0], FourierFeatures) else 0
+    format 4, the env encodes) and the run's EnvConfig; a value-iteration network
+    (:mod:`planner.vin`) as ``network: "vin"`` with the discount it plans with."""
+    from .vin import ValueIterationNetwork
+
+    extra = {}
+    if isinstance(network, ValueIterationNetwork):
+        own, extra = 0, {"network": "vin", "gamma": float(config.gamma)}
+    else:
+        own = network[0].k_pi.numel() if isinstance(network[0], FourierFeatures) else 0
     save_torch(run / "policy.pt", {
         "algo": algo, "env": asdict(config.env), "obs_dim": obs_dim, "num_actions": num_actions,
-        "hidden": list(config.hidden), "fourier": int(own), "state_dict": network.state_dict(),
+        "hidden": list(config.hidden), "fourier": int(own), "state_dict": network.state_dict(), **extra,
     })
 
 #: Where a run of several learners keeps each one's own run folder: ``<run>/learners/<k>``.

@@ -30,6 +30,11 @@ MAX_LEARNERS = 8
 #: planners"). The maps measured below it have 315 and 400 cells (the online critic meets the
 #: targets there, the critic from replay did not); 800 lies between them and 1,189, not measured itself.
 ONLINE_CRITIC_MAX_CELLS = 800
+#: Smallest grid on which the agents' Q network left to the map is the value-iteration network
+#: (:mod:`planner.vin`; ``network``), the perceptron below. The perceptron meets the targets on
+#: the layered demo map (2,800 cells) and on LA at every 2nd receiver (1,189 cells); on LA at full
+#: resolution (4,617 cells) it flew 611 % above the optimum (README, "Learned planners").
+VIN_MIN_CELLS = 3000
 
 #: Allowed range of every weight: (low, high, whether low itself is excluded). The bounds keep
 #: every move cost finite and positive on any grid sinroute can hold, so Dijkstra stays exact.

@@ -19,7 +19,6 @@ from infra.errors import InputError
 from infra.fileio import json_text, write_text_atomic
 
 from .env import UavGridEnv
-from .networks import greedy_act
 from .plots import plot_learners, plot_learning_curve
 from .run_files import (
     LEARNERS_DIR,
@@ -46,6 +45,8 @@ def greedy_rollout(env: UavGridEnv, act, max_steps: int, *, loop_guard: bool = T
     a greedy policy whose values are off by more than a move's cost between two neighbours
     would otherwise fly between them until ``max_steps`` (the policy's own preference among the
     remaining moves is kept). :func:`evaluate` reports the flight without the guard as well."""
+    if hasattr(act, "bind"):  # a policy that plans on the env's map and goal first (planner.vin.VinPolicy)
+        act = act.bind(env)
     obs, info = env.reset(seed=0, options={"start": env.start})  # never an exploring start
     path = [info["cell"]]
     visited = {env.graph.index(*info["cell"])}
@@ -231,7 +232,7 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
         saved_config = json.loads(json_text(config_to_json(config)))
         env = agent.vec.env
         # the copies step their own tables (VectorGrid): the env itself is free for the greedy flights
-        act = greedy_act(agent.policy_network)
+        act = agent.greedy_policy()
 
         def fly_greedy():
             nonlocal best
