@@ -91,7 +91,7 @@ BOOTSTRAPS = ("policy", "greedy")
 AC_RANGES = {
     "seed": ("int", 0, MAX_SEED), "episodes": ("int_or_none", 1, MAX_EPISODES),
     "episode_steps": ("int_or_none", 1, MAX_ROLLOUT_STEPS),
-    "num_envs": ("int_or_none", 1, 4096), "gamma": ("open", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
+    "num_envs": ("int_or_none", 1, 4096), "gamma": ("open_or_none", 0.0, 0.9999), "actor_learning_rate": ("open", 0.0, 1.0),
     "critic_learning_rate": ("open_or_none", 0.0, 1.0), "tau": ("open", 0.0, 1.0), "entropy_coef": ("float", 0.0, 10.0),
     "entropy_coef_end": ("float_or_none", 0.0, 10.0), "exploring_starts": ("float_or_none", 0.0, 1.0), "fourier": ("int", 0, 64),
     "reward_scale": ("float_or_none", 1e-9, 1e9), "checkpoint_every": ("int", 1, MAX_EPISODES),
@@ -144,6 +144,20 @@ CRITIC_DEFAULTS = {
 #: map (400 cells, episodes of about 15 steps: a sixth of the updates) the same settings left
 #: 10 of 10 seeds above 4.8 % (median 34 %), hence a grid's size decides them.
 LARGE_GRID_DEFAULTS = {"replay": {"episodes": 2000, "num_envs": 16, "learners": 2}}
+
+#: The networks of actor and critic (``network``): ``mlp``, the paper's perceptrons over the
+#: observation; ``vin``, value-iteration networks (:mod:`planner.vin`): the critic's learns a move's
+#: cost and plans with it, the actor's logits are a value-iteration network's own Q of its own
+#: learnt costs over the entropy bonus's current weight alpha (the policy that maximises the
+#: critic's advantage with that bonus is softmax(Q / alpha), so the actor's network represents it on
+#: any grid with the critic's costs; its greedy move does not depend on alpha). None: ``vin`` on grids of at least
+#: :data:`planner.settings.VIN_MIN_CELLS` cells, with the critic from replay.
+NETWORKS = ("mlp", "vin")
+#: What the settings left None become with ``network="vin"``: one learner of 8 copies, 1,000
+#: episodes with epsilon decaying over half, no curriculum, gamma 0.9999 (its plan is then the
+#: undiscounted optimum of its costs); the other replay settings as :data:`CRITIC_DEFAULTS`.
+VIN_DEFAULTS = {"episodes": 1000, "curriculum": 0.0, "exploration_fraction": 0.5, "gamma": 0.9999,
+                "num_envs": 8, "learners": 1}
 
 
 @dataclass
@@ -213,7 +227,7 @@ class ACConfig(ReplaySettings):
     episodes: int | None = None
     episode_steps: int | None = None
     num_envs: int | None = None
-    gamma: float = 0.99
+    gamma: float | None = None
     actor_learning_rate: float = 0.001
     critic_learning_rate: float | None = None
     target_update: str = "tau"
@@ -236,6 +250,7 @@ class ACConfig(ReplaySettings):
     critic: str | None = None
     learners: int | None = None
     step_budget: float | None = None
+    network: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -247,7 +262,10 @@ class ACConfig(ReplaySettings):
         self.hidden = check_hidden(self.hidden)
         check_choices(self, {"target_update": TARGET_UPDATES, "actor_signal": ACTOR_SIGNALS,
                              "bootstrap": BOOTSTRAPS + (None,), "select_policy": SELECT_POLICIES,
-                             "critic": CRITICS + (None,)})
+                             "critic": CRITICS + (None,), "network": NETWORKS + (None,)})
+        if self.network == "vin" and self.critic == "online":
+            raise InputError("the value-iteration network learns from replay: with network 'vin' the critic is "
+                             "'replay'", key="critic")
         for key in ("normalize_signal", "mask_stays"):
             if not isinstance(getattr(self, key), bool):
                 raise InputError(f"must be true or false, got {getattr(self, key)!r}", key=key)
@@ -280,9 +298,17 @@ class ACAgent(ReplayMemory, VectorAgent):
         super().__init__(config, channel_map, vec)
         config = self.config  # with the settings left to the map decided
         obs_dim, num_actions = self.obs_dim, self.num_actions
-        self.actor = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
-        self.critic = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
-        self.critic_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+        self.vin = config.network == "vin"
+        if self.vin:
+            from .vin import MoveTables, ValueIterationNetwork
+
+            self.tables = MoveTables(self.vec.env)
+            self.actor, self.critic, self.critic_target = (ValueIterationNetwork(config.hidden).bind(self.tables)
+                                                           for _ in range(3))
+        else:
+            self.actor = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+            self.critic = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
+            self.critic_target = mlp(obs_dim, num_actions, config.hidden, self.network_fourier)
         self.critic_target.load_state_dict(self.critic.state_dict())
         # the soft update's tensors (load_state_dict copies into them, so the lists stay valid)
         self._target_parameters = list(self.critic_target.parameters())
@@ -294,10 +320,78 @@ class ACAgent(ReplayMemory, VectorAgent):
         self.replay = config.critic == "replay"
         if self.replay:
             self.init_buffer(keep_masks=True)
+        if self.vin:  # the value maps of the target critic and of the actor, refreshed at every copy
+            self._refresh_values()
+
+    def _refresh_values(self) -> None:
+        goal, gamma = self.tables.goal, self.config.gamma
+        previous = getattr(self, "values", None), getattr(self, "actor_values", None)
+        self.values = self.critic_target.solve(goal, gamma, previous[0])
+        self.actor_values = self.actor.solve(goal, gamma, previous[1])
+
+    def greedy_policy(self):
+        if self.vin:
+            from .vin import VinPolicy
+
+            return VinPolicy(self.actor, self.config.gamma)
+        return super().greedy_policy()
+
+    def _vin_q(self, network, cells: np.ndarray) -> torch.Tensor:
+        values = self.actor_values if network is self.actor else self.values
+        return network.q_values(torch.from_numpy(np.asarray(cells)), values, self.config.gamma)
+
+    def _vin_replay_step(self, episodes_done: int) -> list[dict]:
+        """:meth:`_replay_step` with value-iteration networks: the same losses, on the cells."""
+        c = self.config
+        cells = self.vec.cell.copy()
+        mask = self.vec.action_masks()
+        alpha = max(self._entropy_coef(episodes_done), 1e-6)  # the actor's logits are its Q over alpha
+        with torch.no_grad():
+            actions = self._sample(masked(self._vin_q(self.actor, cells) / alpha, mask))
+        actions = self.explore(actions, mask, episodes_done)
+        next_obs, reward, terminated, _, finished = self.vec.step(actions)
+        self.store_step(None, actions, reward, next_obs, terminated, mask)
+        if self.filled < c.learning_starts:
+            return finished
+        index = self.rng.integers(0, self.filled, size=c.batch_size)
+        b = self.buffer
+        here, there = b["obs"][index], b["next_obs"][index]
+        action = torch.from_numpy(b["action"][index])
+        batch_mask, next_mask = self.vec.valid[here], b["next_mask"][index]
+        with torch.no_grad():
+            next_action = masked(self._vin_q(self.critic, there), next_mask).argmax(dim=1, keepdim=True)
+            next_value = self._vin_q(self.critic_target, there).gather(1, next_action).squeeze(1)
+            target = torch.from_numpy(b["reward"][index]) + c.gamma * (
+                1.0 - torch.from_numpy(b["terminated"][index])) * next_value
+        q_all = self._vin_q(self.critic, here)
+        critic_loss = F.smooth_l1_loss(q_all.gather(1, action[:, None]).squeeze(1), target)
+        log_pi = torch.log_softmax(masked(self._vin_q(self.actor, here) / alpha, batch_mask), dim=-1)
+        pi = log_pi.exp()
+        with torch.no_grad():
+            q = q_all.detach()
+            advantage = q - (pi * q).sum(dim=1, keepdim=True)
+            advantage = torch.where(torch.from_numpy(batch_mask), advantage, torch.zeros_like(advantage))
+        entropy = -(pi * log_pi).sum(dim=1)
+        actor_loss = -(pi * advantage).sum(dim=1).mean() - alpha * entropy.mean()
+        self._descend(critic_loss, actor_loss)
+        self.gradient_steps += 1
+        if self.gradient_steps % c.target_update_interval == 0:
+            self.critic_target.load_state_dict(self.critic.state_dict())
+            self._refresh_values()
+        return finished
 
     def adapt(self, config: ACConfig, env) -> ACConfig:
+        from .settings import VIN_MIN_CELLS
+
         episodes_from_map = config.episodes is None
         large = not env.graph.layered and env.graph.num_cells > ONLINE_CRITIC_MAX_CELLS
+        if config.network is None:
+            config = replace(config, network="vin" if env.graph.num_cells >= VIN_MIN_CELLS else "mlp")
+        if config.network == "vin":
+            config = replace(config, critic=config.critic or "replay",
+                             **{k: v for k, v in VIN_DEFAULTS.items() if getattr(config, k) is None})
+        elif config.gamma is None:
+            config = replace(config, gamma=0.99)
         if config.critic is None and large:
             config = replace(config, critic="replay")
         config = super().adapt(config, env)  # the critic
@@ -339,6 +433,8 @@ class ACAgent(ReplayMemory, VectorAgent):
 
     def step(self, episodes_done: int) -> list[dict]:
         """One step of every copy and one update of actor and critic (online, or from replay)."""
+        if self.vin:
+            return self._vin_replay_step(episodes_done)
         if self.replay:
             return self._replay_step(episodes_done)
         c = self.config
@@ -439,7 +535,8 @@ class ACAgent(ReplayMemory, VectorAgent):
                 "critic_target": self.critic_target.state_dict(),
                 "actor_optimizer": self.actor_optimizer.state_dict(),
                 "critic_optimizer": self.critic_optimizer.state_dict(),
-                **(self.buffer_state() if self.replay else {}), **self.random_state()}
+                **(self.buffer_state() if self.replay else {}), **self.random_state(),
+                **({"values": self.values.clone(), "actor_values": self.actor_values.clone()} if self.vin else {})}
 
     def load_state_dict(self, state: dict) -> None:
         for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer"):
@@ -447,6 +544,13 @@ class ACAgent(ReplayMemory, VectorAgent):
         if self.replay:
             self.load_buffer_state(state)
         self.load_random_state(state)
+        if self.vin:
+            for name in ("values", "actor_values"):
+                values = state[name]
+                if not (isinstance(values, torch.Tensor) and values.shape == self.values.shape
+                        and bool(torch.isfinite(values).all())):
+                    raise ValueError(f"{name} must be the value map of this grid, finite")
+                setattr(self, name, values.clone().float())
 
 
 def train(config: ACConfig, run: str | Path, *, resume: bool = False, replace: bool = False,

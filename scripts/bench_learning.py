@@ -10,14 +10,17 @@ exact optimum, the shortest path and the paper's rows; a JSON summary in --out.
 
 Maps (``--maps``): ``default`` (the paper's scenario traced over the pisa-like city), ``la4`` and
 ``la2`` (the DeepMIMO Los Angeles InSite export, every 4th and every 2nd receiver of its 2.5 m
-ground grid), ``monaco`` (the Monaco OSM extract, 1 km around the Casino, traced), ``layered``
-(the demo's realistic map: three TR 38.901 sectors per site, 30-120 m in seven layers, A and B
-at 120 m). Trainings run two at a time on the one executor (``--serial`` for no Ray); a run
+ground grid), ``la1`` (all of it: 81 x 57 cells), ``monaco`` (the Monaco OSM extract, 1 km around
+the Casino, traced), ``layered`` (the demo's realistic map: three TR 38.901 sectors per site,
+30-120 m in seven layers, A and B at 120 m), ``monaco-layered`` (Monaco as ``monaco``, 100 x 60
+cells of 10 m in the seven layers of the UAV band with three sectors per site: 42,000 cells, A
+and B at 120 m). Trainings run two at a time on the one executor (``--serial`` for no Ray); a run
 of several learners (the actor-critic's default on one altitude, ``learners``) runs alone, its
 learners at once on the cores, so that its time is that of the run alone on the machine.
 
-Targets: both agents reach B in 10 of 10 seeds, median gap <= 2 %, no seed above 5 %, each
-training under 2 minutes on 2 cores.
+Targets: both agents reach B in 10 of 10 seeds and without the loop guard in at least 9, median
+gap <= 2 %, no seed above 5 %, each training under 2 minutes on 2 cores (under 5 minutes on
+``la1``, LA at full resolution, 4,617 cells; under 15 on ``monaco-layered``, 42,000 cells).
 
     python scripts/bench_learning.py [--maps default] [--seeds 10] [--algos ac,ddqn] [--set KEY=VALUE]
                                      [--out runs/bench_learning]
@@ -39,6 +42,11 @@ MONACO = ROOT.parent / "shared" / "data" / "osm" / "monaco.osm.gz"
 MONACO_CENTER = (7.4277, 43.7393)  # the Casino square
 
 
+#: Longest training the targets allow [s] per map (120 s on the others): the full-resolution maps
+#: of issue 36, LA's 4,617 cells and the 42,000 cells of the layered Monaco map.
+TIME_TARGET_S = {"la1": 300, "monaco-layered": 900}
+
+
 def build_map(name: str, out: Path):
     """(channels file, start, goal) of a benchmark map, written into ``out``."""
     from dataclasses import replace
@@ -53,9 +61,9 @@ def build_map(name: str, out: Path):
     path = out / f"{name}.npz"
     if name == "default":
         channel_map = trace(procedural_city("pisa-like", seed=0), default_scenario(), progress=False)
-    elif name in ("la4", "la2"):
-        channel_map = import_insite(LA).subsample(4 if name == "la4" else 2)
-    elif name == "monaco":
+    elif name in ("la4", "la2", "la1"):
+        channel_map = import_insite(LA).subsample(int(name[2:]))
+    elif name in ("monaco", "monaco-layered"):
         from maps.geo import Window
         from maps.osm import city_from_osm
 
@@ -68,23 +76,32 @@ def build_map(name: str, out: Path):
         sites = open_ground_sites(city, [(t.x_m - 500.0, t.y_m - 500.0) for t in scenario.tx])
         scenario = replace(scenario, grid=replace(scenario.grid, x0_m=-475.0, y0_m=-475.0),
                            tx=tuple(replace(t, x_m=float(x), y_m=float(y)) for t, (x, y) in zip(scenario.tx, sites)))
+        if name == "monaco-layered":  # 100 x 60 cells of 10 m in the seven layers of the UAV band: 42,000 cells
+            scenario = uav_band_of(scenario)
+            scenario = replace(scenario, grid=replace(scenario.grid, nx=100, ny=60, cell_m=10.0, x0_m=-495.0,
+                                                      y0_m=-295.0))
         channel_map = trace(city, scenario, progress=False)
     elif name == "layered":
         channel_map = trace(resolve_city("pisa-like", default_scenario()), uav_band_of(default_scenario()),
                             progress=False)
     else:
-        raise SystemExit(f"unknown map {name!r}; known: default, la4, la2, monaco, layered")
+        raise SystemExit(f"unknown map {name!r}; known: default, la4, la2, la1, monaco, layered, monaco-layered")
     channel_map.save(path)
     graph = GridGraph(channel_map)
     start, goal = graph.default_cells()
-    if name == "layered":
+    if name in ("layered", "monaco-layered"):
         start, goal = (*start[:2], graph.nz - 1), (*goal[:2], graph.nz - 1)
     return path, start, goal
 
 
+def _percent(value) -> str:
+    return "-" if value is None else f"{100 * value:.2f} %"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--maps", default="default", help="comma-separated: default, la4, la2, monaco, layered")
+    parser.add_argument("--maps", default="default",
+                        help="comma-separated: default, la4, la2, la1, monaco, layered, monaco-layered")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--algos", default="ac,ddqn")
     parser.add_argument("--serial", action="store_true", help="no Ray: one training after another")
@@ -141,7 +158,7 @@ def main(argv=None) -> int:
     out = prepare_output_dir(args.out)
     summary, tables, runs = {}, {}, {}
     print(f"{'map':8} {'agent':6} {'seed':>4} {'train s':>8} {'first reach':>11} {'reached':>8} {'gap':>8} "
-          f"{'policy of':>9} {'last: reached':>13} {'gap':>8}")
+          f"{'policy of':>9} {'last: reached':>13} {'gap':>8} {'no guard: reached':>17} {'gap':>8}")
     with executor_from_options(args.serial, args.num_cpus, args.address) as executor:
         for name in args.maps.split(","):
             channels, start, goal = build_map(name, out)
@@ -161,9 +178,12 @@ def main(argv=None) -> int:
                 gap = "-" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
                 last = evaluation["last_policy"]
                 last_gap = "-" if last["optimality_gap"] is None else f"{100 * last['optimality_gap']:.2f} %"
+                alone = m["without_loop_guard"]
+                alone_gap = "-" if alone["optimality_gap"] is None else f"{100 * alone['optimality_gap']:.2f} %"
                 print(f"{name:8} {task.algo:6} {task.seed:4d} {evaluation['train_seconds']:8.1f} "
                       f"{str(evaluation['first_reach_episode']):>11} {str(m['reached']):>8} {gap:>8} "
-                      f"{evaluation['policy_episode']:>9} {str(last['reached']):>13} {last_gap:>8}", flush=True)
+                      f"{evaluation['policy_episode']:>9} {str(last['reached']):>13} {last_gap:>8} "
+                      f"{str(alone['reached']):>17} {alone_gap:>8}", flush=True)
                 for learner in evaluation.get("learners", []):
                     own = "-" if learner["optimality_gap"] is None else f"{100 * learner['optimality_gap']:.2f} %"
                     print(f"{'':8}   learner {learner['learner']} (seed {learner['seed']}): {learner['train_seconds']:.1f} s, "
@@ -180,6 +200,8 @@ def main(argv=None) -> int:
                 median_gap = statistics.median(reached) if len(reached) == len(gaps) else None
                 seconds = [e["train_seconds"] for e in results]
                 last_gaps = [e["last_policy"]["optimality_gap"] for e in results]
+                alone_gaps = [e["metrics"]["without_loop_guard"]["optimality_gap"] for e in results]
+                alone_reached = [g for g in alone_gaps if g is not None]
                 last_reached = [g for g in last_gaps if g is not None]
                 summary.setdefault(name, {})[algo] = {
                     "reached": f"{len(reached)}/{len(gaps)}", "median_gap": median_gap,
@@ -188,10 +210,14 @@ def main(argv=None) -> int:
                                     "median_gap": statistics.median(last_reached)
                                     if len(last_reached) == len(last_gaps) else None,
                                     "max_gap": max(last_reached) if last_reached else None},
+                    "without_loop_guard": {"reached": f"{len(alone_reached)}/{len(alone_gaps)}",
+                                           "median_gap": statistics.median(alone_reached) if alone_reached else None,
+                                           "max_gap": max(alone_reached) if alone_reached else None},
                     "median_train_seconds": statistics.median(seconds),
                     "max_train_seconds": max(seconds),
                     "targets_met": bool(median_gap is not None and median_gap <= 0.02 and max(reached) <= 0.05
-                                        and max(seconds) < 120)}
+                                        and len(alone_reached) >= 0.9 * len(alone_gaps)
+                                        and max(seconds) < TIME_TARGET_S.get(name, 120))}
                 ordered = sorted((e for e in results if e["metrics"]["reached"]),
                                  key=lambda e: e["metrics"]["optimality_gap"])
                 if ordered:
@@ -210,7 +236,9 @@ def main(argv=None) -> int:
             print(f"  {name} {algo}: reached {s['reached']}, median gap {median}, worst {worst}, train time median "
                   f"{s['median_train_seconds']:.1f} s, max {s['max_train_seconds']:.1f} s, targets met: "
                   f"{s['targets_met']}; the last policies: reached {last['reached']}, median gap {last_median}, "
-                  f"worst {last_worst}")
+                  f"worst {last_worst}; without the loop guard: reached {s['without_loop_guard']['reached']}, "
+                  f"median gap {_percent(s['without_loop_guard']['median_gap'])}, "
+                  f"worst {_percent(s['without_loop_guard']['max_gap'])}")
     if "default" in tables:
         print("\n| Model | Average SINR (dB) | Handovers | Distance (km) | Cost (s) |")
         print("|---|---:|---:|---:|---:|")

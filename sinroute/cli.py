@@ -491,7 +491,7 @@ def _plan_with_policy(args, channel_map, graph):
     start = graph.check_cell(args.start or env_config.start or graph.default_cells()[0], "--start")
     goal = graph.check_cell(args.goal or env_config.goal or graph.default_cells()[1], "--goal")
     trained_goal = graph.check_cell(env_config.goal or graph.default_cells()[1], "goal")
-    if not env_config.include_goal and goal != trained_goal:
+    if not (env_config.include_goal or getattr(act, "goal_conditioned", False)) and goal != trained_goal:
         raise InputError(f"the policy was trained to fly to {trained_goal} and does not see its goal; it cannot fly "
                          f"to {goal}: train a goal-conditioned policy for other goals", source=args.policy,
                          key="--goal")

@@ -230,7 +230,10 @@ def test_a_policy_that_does_not_record_its_map_is_refused(tmp_path, small_map):
 @pytest.mark.parametrize("module, config_cls, agent_cls, extra", [
     (ac, ac.ACConfig, ac.ACAgent, {"learners": 1}),
     (ac, ac.ACConfig, ac.ACAgent, {"critic": "replay", "learning_starts": 200, "learners": 1}),
-    (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent, {"learning_starts": 200})], ids=["ac", "ac-replay", "ddqn"])
+    (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent, {"learning_starts": 200}),
+    (ddqn, ddqn.DDQNConfig, ddqn.DDQNAgent, {"learning_starts": 200, "network": "vin", "target_update_interval": 20}),
+    (ac, ac.ACConfig, ac.ACAgent, {"learning_starts": 200, "network": "vin", "target_update_interval": 20})],
+    ids=["ac", "ac-replay", "ddqn", "ddqn-vin", "ac-vin"])
 def test_same_seed_same_run_and_resume_continues_exactly(tmp_path, small_map, monkeypatch, module, config_cls, agent_cls,
                                                          extra):
     """Two runs of one seed are the same to the bit, and so is a run interrupted and resumed
