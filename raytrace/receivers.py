@@ -35,6 +35,53 @@ class ReceiverTree(NamedTuple):
     right: np.ndarray  # (N,)
 
 
+class ReceiverLattice(NamedTuple):
+    """Receivers that lie on a regular lattice of horizontal layers: receiver ``table[k, j, i]``
+    (-1 where there is none) sits at (x0 + i dx, y0 + j dy, z[k]); passed to the kernels as its
+    three arrays. A flight grid at one or several altitudes over flat ground is one."""
+
+    origin_step: np.ndarray  # (4,) x0, dx, y0, dy [m]
+    z_m: np.ndarray  # (nz,) the layers' heights [m]
+    table: np.ndarray  # (nz, ny, nx) int64 receiver indices, -1 for none
+
+
+#: Most layers, and most lattice points per receiver, of a :class:`ReceiverLattice`.
+MAX_LATTICE_LAYERS, MAX_LATTICE_POINTS_PER_RX = 64, 4.0
+
+
+def receiver_lattice(rx_xyz_m: np.ndarray) -> ReceiverLattice | None:
+    """The :class:`ReceiverLattice` of the receivers ``rx_xyz_m`` (n, 3) [m], or None when they do
+    not form one (fewer than 2 x 2 per layer, heights that vary within a layer, points off a regular
+    x-y spacing, two receivers at one point, more than :data:`MAX_LATTICE_LAYERS` layers, or a
+    lattice more than :data:`MAX_LATTICE_POINTS_PER_RX` times larger than the receivers)."""
+    rx = np.asarray(rx_xyz_m, dtype=float)
+    if rx.ndim != 2 or len(rx) < 4 or not np.isfinite(rx).all():
+        return None
+    z, layer = np.unique(rx[:, 2], return_inverse=True)
+    if len(z) > MAX_LATTICE_LAYERS:
+        return None
+    index = []
+    steps = []
+    for axis in (0, 1):
+        values = np.unique(rx[:, axis])
+        if len(values) < 2:
+            return None
+        step = float(np.min(np.diff(values)))
+        k = np.rint((rx[:, axis] - values[0]) / step)
+        if step <= 0 or np.max(np.abs(values[0] + k * step - rx[:, axis])) > 1e-6 * max(step, 1.0):
+            return None
+        index.append(k.astype(np.int64))
+        steps.append((float(values[0]), step))
+    nx, ny = int(index[0].max()) + 1, int(index[1].max()) + 1
+    if len(z) * ny * nx > MAX_LATTICE_POINTS_PER_RX * len(rx) + 1024:
+        return None
+    table = np.full((len(z), ny, nx), -1, dtype=np.int64)
+    table[layer, index[1], index[0]] = np.arange(len(rx))
+    if int(np.count_nonzero(table >= 0)) != len(rx):
+        return None  # two receivers at one lattice point
+    return ReceiverLattice(np.array([steps[0][0], steps[0][1], steps[1][0], steps[1][1]]), z, table)
+
+
 def receivers_by_leaf(rx_xyz_m: np.ndarray, tree: ReceiverTree) -> np.ndarray:
     """(3, n) C-contiguous: the coordinates [m] of the receivers ``rx_xyz_m`` (n, 3) in the order of
     ``tree`` (leaf by leaf), one row per axis, as the kernels' vector pre-tests of a leaf read them."""

@@ -47,7 +47,14 @@ from .rays import (
     occluded_segments,
     unit_xyz,
 )
-from .receivers import KERNEL_BLOCK, ReceiverTree, count_then_fill, receiver_tree, receivers_by_leaf
+from .receivers import (
+    KERNEL_BLOCK,
+    ReceiverLattice,
+    ReceiverTree,
+    count_then_fill,
+    receiver_tree,
+    receivers_by_leaf,
+)
 from .reflection import face_coefficients, lossy_wedge
 
 _compile = compile_kernel
@@ -350,13 +357,303 @@ def _fill_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offs
                           box_lo, box_hi, first, end, left, right, points, stack, maybe, out_rx, out_points, starts[s])
 
 
+@_compile(inline="always")
+def _mean_plane_triangle(g, t, normal, offset, tri_data, corners):
+    """Triangle ``t`` of face ``g`` moved along its own normal onto the face's mean plane, into
+    ``corners`` (3, 3): the points of that plane whose barycentric test against ``t`` passes
+    (:func:`raytrace.faces.inside_face` projects onto the triangle's own plane). False when the
+    triangle is degenerate or stands across the mean plane."""
+    row = tri_data[t]
+    ax, ay, az = row[3], row[4], row[5]
+    bx, by, bz = row[6], row[7], row[8]
+    cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    norm = np.sqrt(cx * cx + cy * cy + cz * cz)
+    if norm < 1e-12:
+        return False
+    cx, cy, cz = cx / norm, cy / norm, cz / norm
+    nx, ny, nz = normal[g, 0], normal[g, 1], normal[g, 2]
+    along = nx * cx + ny * cy + nz * cz
+    if abs(along) < 1e-6:
+        return False
+    for v in range(3):
+        px, py, pz = row[0], row[1], row[2]
+        if v == 1:
+            px, py, pz = px + ax, py + ay, pz + az
+        elif v == 2:
+            px, py, pz = px + bx, py + by, pz + bz
+        shift = (offset[g] - (nx * px + ny * py + nz * pz)) / along
+        corners[v, 0], corners[v, 1], corners[v, 2] = px + shift * cx, py + shift * cy, pz + shift * cz
+    return True
+
+
+@_compile(inline="always")
+def _distance_to_triangle_xy(x, y, corners):
+    """Distance in x-y from (x, y) to the triangle ``corners`` (3, 3) seen from above (0 inside)."""
+    sign = 0.0
+    inside = True
+    for e in range(3):
+        ax, ay = corners[e, 0], corners[e, 1]
+        bx, by = corners[(e + 1) % 3, 0], corners[(e + 1) % 3, 1]
+        side = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
+        if side != 0.0:
+            if sign == 0.0:
+                sign = side
+            elif side * sign < 0.0:
+                inside = False
+    if inside:
+        return 0.0
+    best = np.inf
+    for e in range(3):
+        ax, ay = corners[e, 0], corners[e, 1]
+        bx, by = corners[(e + 1) % 3, 0], corners[(e + 1) % 3, 1]
+        ux, uy = bx - ax, by - ay
+        length2 = ux * ux + uy * uy
+        f = 0.0 if length2 <= 0.0 else min(1.0, max(0.0, ((x - ax) * ux + (y - ay) * uy) / length2))
+        qx, qy = ax + f * ux - x, ay + f * uy - y
+        best = min(best, np.sqrt(qx * qx + qy * qy))
+    return best
+
+
+@_compile(inline="always")
+def _clip_z(polygon, count, z_cut, keep_above, out):
+    """Sutherland-Hodgman: the convex ``polygon`` (count, 3) clipped to z >= ``z_cut``
+    (``keep_above``) or z <= ``z_cut``, into ``out``; returns its vertex count (<= count + 1)."""
+    n = 0
+    for v in range(count):
+        p, q = polygon[v], polygon[(v + 1) % count]
+        p_in = p[2] >= z_cut if keep_above else p[2] <= z_cut
+        q_in = q[2] >= z_cut if keep_above else q[2] <= z_cut
+        if p_in:
+            out[n, 0], out[n, 1], out[n, 2] = p[0], p[1], p[2]
+            n += 1
+        if p_in != q_in and q[2] != p[2]:
+            f = (z_cut - p[2]) / (q[2] - p[2])
+            out[n, 0], out[n, 1], out[n, 2] = p[0] + f * (q[0] - p[0]), p[1] + f * (q[1] - p[1]), z_cut
+            n += 1
+    return n
+
+
+@_compile(inline="always")
+def _near_cut(corners, iz, rise, nearest, distance_max):
+    """The fraction w_min of the way from the last image to a layer's plane (``rise`` above the
+    image) below which no point of the triangle ``corners`` projects onto a lattice point: 0 when
+    the lowest w of its corners is positive (nothing to cut); else ``nearest`` (the triangle's
+    x-y distance from the image) over ``distance_max`` (the farthest lattice point's), since a point
+    seen at w projects |P - I|_xy / w away. -1 when the triangle projects onto no point of the
+    plane (all of it at w <= 0 or w >= 1); -2 when it cannot be cut (it reaches w = 0 right above
+    or below the image)."""
+    w_lo, w_hi = np.inf, -np.inf
+    for v in range(3):
+        w = (corners[v, 2] - iz) / rise
+        w_lo, w_hi = min(w_lo, w), max(w_hi, w)
+    if w_hi <= 0.0 or w_lo >= 1.0:
+        return -1.0
+    if w_lo > 0.0:
+        return 0.0  # nothing to cut
+    if nearest <= 1e-9 * distance_max:
+        return -2.0
+    cut = nearest / distance_max
+    return -1.0 if cut >= 1.0 else cut
+
+
+@_compile(inline="always")
+def _lattice_distance(ix, iy, origin_step, rows, columns):
+    """The x-y distance from (ix, iy) to the farthest corner of the lattice widened by one cell."""
+    x0, dx, y0, dy = origin_step[0], origin_step[1], origin_step[2], origin_step[3]
+    far_x = max(abs(ix - (x0 - dx)), abs(ix - (x0 + columns * dx)))
+    far_y = max(abs(iy - (y0 - dy)), abs(iy - (y0 + rows * dy)))
+    return np.sqrt(far_x * far_x + far_y * far_y)
+
+
+@_compile(inline="always")
+def _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z, table,
+                      corners):
+    """Whether sequence ``s`` can be traced on the lattice (:func:`_lattice_paths_of`): no layer at
+    the last image's height, and every triangle of the last face on its mean plane and, in every
+    layer, cut off where it would project without bound (:func:`_near_cut`)."""
+    k = sequences.shape[1]
+    g = sequences[s, k - 1]
+    ix, iy, iz = images[s, k - 1, 0], images[s, k - 1, 1], images[s, k - 1, 2]
+    layers, rows, columns = table.shape
+    for layer in range(layers):
+        if abs(lattice_z[layer] - iz) < 1e-6:
+            return False
+    distance_max = _lattice_distance(ix, iy, origin_step, rows, columns)
+    for t in range(tri_offsets[g], tri_offsets[g + 1]):
+        if not _mean_plane_triangle(g, t, normal, offset, tri_data, corners):
+            return False
+        nearest = _distance_to_triangle_xy(ix, iy, corners)
+        for layer in range(layers):
+            if _near_cut(corners, iz, lattice_z[layer] - iz, nearest, distance_max) == -2.0:
+                return False
+    return True
+
+
+@_compile(inline="always")
+def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, origin_step,
+                      lattice_z, table, points, corners, polygon, clipped, out_rx, out_points, position):
+    """The receivers sequence ``s`` reaches, found on a :class:`raytrace.receivers.ReceiverLattice`
+    (the caller checked :func:`_lattice_eligible`): for each triangle of the last face and each layer,
+    the receivers whose segment from the last image can cross the triangle are those inside its
+    central projection from the image onto the layer's plane; that region is rasterised on the
+    lattice with a margin of one cell on every side, and each receiver in it is tested in full
+    (:func:`_walk_back`, the test of the tree's kernel: the same paths). Parts of the triangle whose
+    projection lies farther from the image than any lattice point are cut off first (a point P seen
+    at a fraction w of the way to the plane projects to a distance |P - I|_xy / w). A receiver is
+    kept for the first triangle of the face that holds its bounce point, so once. Writes as
+    :func:`_paths_of`; returns how many there are."""
+    k = sequences.shape[1]
+    g = sequences[s, k - 1]
+    ix, iy, iz = images[s, k - 1, 0], images[s, k - 1, 1], images[s, k - 1, 2]
+    nx_, ny_, nz_ = normal[g, 0], normal[g, 1], normal[g, 2]
+    plane = offset[g] - (nx_ * ix + ny_ * iy + nz_ * iz)
+    layers, rows, columns = table.shape
+    x0, dx, y0, dy = origin_step[0], origin_step[1], origin_step[2], origin_step[3]
+    distance_max = _lattice_distance(ix, iy, origin_step, rows, columns)
+    count = 0
+    for t in range(tri_offsets[g], tri_offsets[g + 1]):
+        _mean_plane_triangle(g, t, normal, offset, tri_data, corners)
+        nearest = _distance_to_triangle_xy(ix, iy, corners)
+        for layer in range(layers):
+            h = lattice_z[layer]
+            rise = h - iz
+            w_min = _near_cut(corners, iz, rise, nearest, distance_max)
+            if w_min < 0.0:
+                continue  # (-2 cannot occur: the caller checked the sequence)
+            z_near = iz + w_min * rise
+            for v in range(3):
+                clipped[v, 0], clipped[v, 1], clipped[v, 2] = corners[v, 0], corners[v, 1], corners[v, 2]
+            n = 3
+            if w_min > 0.0:  # cut off the part seen too close to the image's height
+                for v in range(3):
+                    polygon[v, 0], polygon[v, 1], polygon[v, 2] = corners[v, 0], corners[v, 1], corners[v, 2]
+                n = _clip_z(polygon, 3, z_near, rise > 0.0, clipped)
+                if n == 0:
+                    continue
+            n = _clip_z(clipped, n, h, rise < 0.0, polygon)  # and what lies beyond the layer's plane
+            if n == 0:
+                continue
+            y_lo, y_hi = np.inf, -np.inf
+            for v in range(n):  # the central projection onto the layer's plane, in x-y
+                w = (polygon[v, 2] - iz) / rise
+                polygon[v, 0] = ix + (polygon[v, 0] - ix) / w
+                polygon[v, 1] = iy + (polygon[v, 1] - iy) / w
+                y_lo, y_hi = min(y_lo, polygon[v, 1]), max(y_hi, polygon[v, 1])
+            j_lo = max(0, int(np.floor((y_lo - y0) / dy)) - 1)
+            j_hi = min(rows - 1, int(np.ceil((y_hi - y0) / dy)) + 1)
+            for j in range(j_lo, j_hi + 1):
+                band_lo, band_hi = y0 + (j - 1) * dy, y0 + (j + 1) * dy
+                x_lo, x_hi = np.inf, -np.inf
+                for v in range(n):  # the polygon's x-extent within the band (it is convex)
+                    ax, ay = polygon[v, 0], polygon[v, 1]
+                    bx, by = polygon[(v + 1) % n, 0], polygon[(v + 1) % n, 1]
+                    if band_lo <= ay <= band_hi:
+                        x_lo, x_hi = min(x_lo, ax), max(x_hi, ax)
+                    if by != ay:
+                        for edge_y in (band_lo, band_hi):
+                            f = (edge_y - ay) / (by - ay)
+                            if 0.0 <= f <= 1.0:
+                                x = ax + f * (bx - ax)
+                                x_lo, x_hi = min(x_lo, x), max(x_hi, x)
+                if x_lo > x_hi:
+                    continue
+                i_lo = max(0, int(np.floor((x_lo - x0) / dx)) - 1)
+                i_hi = min(columns - 1, int(np.ceil((x_hi - x0) / dx)) + 1)
+                for i in range(i_lo, i_hi + 1):
+                    r = table[layer, j, i]
+                    if r < 0:
+                        continue
+                    ddx, ddy, ddz = rx[r, 0] - ix, rx[r, 1] - iy, rx[r, 2] - iz
+                    denominator = nx_ * ddx + ny_ * ddy + nz_ * ddz
+                    if abs(denominator) < 1e-12:
+                        continue
+                    f = plane / denominator
+                    if f <= 1e-9 or f >= 1.0 - 1e-9:
+                        continue
+                    if _first_triangle(ix + f * ddx, iy + f * ddy, iz + f * ddz, g, tri_offsets, tri_data) != t:
+                        continue  # not this triangle's: another one of the face keeps it, or none
+                    if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                  points):
+                        if len(out_rx) > 0:
+                            out_rx[position + count] = r
+                            out_points[position + count] = points
+                        count += 1
+    return count
+
+
+@_compile(inline="always")
+def _first_triangle(px, py, pz, g, tri_offsets, tri_data):
+    """The first triangle of face ``g`` whose barycentric test (:func:`raytrace.faces.inside_face`'s)
+    the point passes, -1 for none."""
+    for t in range(tri_offsets[g], tri_offsets[g + 1]):
+        row = tri_data[t]
+        x, y, z = px - row[0], py - row[1], pz - row[2]
+        d20 = x * row[3] + y * row[4] + z * row[5]
+        d21 = x * row[6] + y * row[7] + z * row[8]
+        v = (row[11] * d20 - row[10] * d21) * row[12]
+        w = (row[9] * d21 - row[10] * d20) * row[12]
+        if v >= -1e-9 and w >= -1e-9 and v + w <= 1.0 + 1e-9:
+            return t
+    return -1
+
+
+@_compile(parallel=True, error_model="numpy")
+def _count_lattice_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
+                         box_lo, box_hi, first, end, left, right, origin_step, lattice_z, table):
+    m, k = sequences.shape
+    counts = np.zeros(m, dtype=np.int64)
+    no_rx = np.zeros(0, dtype=np.int64)
+    no_points = np.zeros((0, k, 3))
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
+        points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
+        maybe = np.empty(max(end - first), dtype=np.uint8)
+        corners, polygon, clipped = np.empty((3, 3)), np.empty((6, 3)), np.empty((6, 3))
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
+            if _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z,
+                                 table, corners):
+                counts[s] = _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data,
+                                              tol, origin_step, lattice_z, table, points, corners, polygon, clipped,
+                                              no_rx, no_points, 0)
+            else:
+                counts[s] = _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data,
+                                      tol, order, box_lo, box_hi, first, end, left, right, points, stack, maybe, no_rx,
+                                      no_points, 0)
+    return counts
+
+
+@_compile(parallel=True, error_model="numpy")
+def _fill_lattice_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
+                        box_lo, box_hi, first, end, left, right, origin_step, lattice_z, table, starts, counts, out_rx,
+                        out_points):
+    m, k = sequences.shape
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
+        points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
+        maybe = np.empty(max(end - first), dtype=np.uint8)
+        corners, polygon, clipped = np.empty((3, 3)), np.empty((6, 3)), np.empty((6, 3))
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
+            if counts[s] == 0:
+                continue
+            if _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z,
+                                 table, corners):
+                _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                  origin_step, lattice_z, table, points, corners, polygon, clipped, out_rx, out_points,
+                                  starts[s])
+            else:
+                _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
+                          box_lo, box_hi, first, end, left, right, points, stack, maybe, out_rx, out_points, starts[s])
+
+
 def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, sequences: np.ndarray,
-                tolerance_m: float, tree: ReceiverTree | None = None):
+                tolerance_m: float, tree: ReceiverTree | None = None, lattice: ReceiverLattice | None = None):
     """Exact specular paths of the candidate ``sequences`` (m, k) from one transmitter to every receiver.
 
     Returns (sequence index (p,), receiver index (p,), bounce points (p, k, 3) [m]) of the paths
     whose bounce points all lie on their faces (obstruction is not checked here), ordered by
     sequence, then receiver. ``tree``: :func:`receiver_tree` of ``rx_xyz_m`` (built when None).
+    ``lattice``: :func:`raytrace.receivers.receiver_lattice` of ``rx_xyz_m`` when the receivers form
+    one (a flight grid over flat ground): each sequence's receivers are then found by rasterising
+    its last face's projection on the lattice (:func:`_lattice_paths_of`) rather than through the
+    tree, the same paths.
     """
     m, k = sequences.shape
     if m == 0 or len(rx_xyz_m) == 0:
@@ -368,6 +665,8 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     by_leaf = receivers_by_leaf(rx, tree)
     args = (images, sequences, rx, by_leaf, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
             faces.tri_data, float(tolerance_m), *tree)
+    if lattice is not None:
+        return count_then_fill(_count_lattice_paths, _fill_lattice_paths, (*args, *lattice), m, k)
     return count_then_fill(_count_paths, _fill_paths, args, m, k)
 
 

@@ -43,7 +43,7 @@ from .faces import PlanarFaces, planar_faces
 from .paths import PathSet, concatenate_paths, empty_paths
 from .physics import thermal_noise_dbm
 from .rays import TOLERANCE_M, segments_blocked, tolerance_m
-from .receivers import receiver_tree
+from .receivers import receiver_lattice, receiver_tree
 from .scenario import Scenario
 from .specular import (
     DELAY_PER_M,
@@ -114,14 +114,15 @@ def _significant(batch: PathBatch) -> PathBatch:
 
 
 def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
-                   sequences: np.ndarray, tolerance_m: float, rx_tree=None):
+                   sequences: np.ndarray, tolerance_m: float, rx_tree=None, rx_lattice=None):
     """The unobstructed specular paths of the face ``sequences`` (m, k) from one transmitter
-    (``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers, built when None).
+    (``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers, built when None;
+    ``rx_lattice``: :func:`raytrace.receivers.receiver_lattice` of them when they form one).
 
     Returns (sequence index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
     geometrically valid paths before the obstruction test).
     """
-    index, rx, points = image_paths(faces, tx_xyz_m, rx_xyz_m, sequences, tolerance_m, rx_tree)
+    index, rx, points = image_paths(faces, tx_xyz_m, rx_xyz_m, sequences, tolerance_m, rx_tree, rx_lattice)
     vertices = np.concatenate([np.broadcast_to(tx_xyz_m, (len(rx), 1, 3)), points, rx_xyz_m[rx][:, None]], axis=1)
     clear = paths_clear(city, vertices)
     return index[clear], rx[clear], vertices[clear], len(rx)
@@ -180,7 +181,7 @@ def candidate_depth(tracer) -> int:
 def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                      scenario: Scenario, tx_antenna: Antenna, reflective: np.ndarray,
                      wedges: Wedges | None = None, deeper_candidates: list[np.ndarray] | None = None,
-                     rx_tree=None, chunk_trees=None) -> tuple[list[PathBatch], dict, list]:
+                     rx_tree=None, chunk_trees=None, rx_lattice=None) -> tuple[list[PathBatch], dict, list]:
     """Every path from one transmitter to every receiver: line of sight, up to
     ``scenario.tracer.max_reflections`` specular bounces and, with ``scenario.tracer.diffraction``,
     the diffracted paths D, R-D and D-R over ``wedges``. Returns the batches of line of sight and
@@ -192,7 +193,8 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
     (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays.
     ``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers (one per trace serves
     every transmitter; built here when None). ``chunk_trees``: :func:`diffraction_chunk_trees` of
-    the receivers (built here when None)."""
+    the receivers (built here when None). ``rx_lattice``: :func:`raytrace.receivers.receiver_lattice`
+    of the receivers when they form one (the specular kernels then rasterise on it)."""
     tracer, radio = scenario.tracer, scenario.radio
     rx_antenna = scenario.grid.rx_antenna
     tolerance = tolerance_m(city)
@@ -215,7 +217,7 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
         rx_tree = receiver_tree(rx_xyz_m)
     for sequences in candidates[: tracer.max_reflections]:
         index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance,
-                                                        rx_tree)
+                                                        rx_tree, rx_lattice)
         groups = sequences[index]
         amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna)
         batches.append(_significant(PathBatch(rx, groups, vertices, amplitude, length)))
@@ -675,13 +677,14 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
     rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all
     chunk_trees = diffraction_chunk_trees(rx_xyz, rx_tree) if wedges is not None else None
+    rx_lattice = receiver_lattice(rx_xyz) if tracer.max_reflections >= 1 else None  # a flight grid over flat ground
     stats, per_tx = {}, []
     bar = tqdm(total=scenario.num_tx, desc="tracing", unit="tx", disable=None if progress is None else not progress)
 
     def one(index):
         tx = scenario.tx[index]
         return transmitter_work(city, faces, tx_xyz[index], rx_xyz, scenario, tx.tx_antenna, reflective, wedges,
-                                deeper[index], rx_tree, chunk_trees)
+                                deeper[index], rx_tree, chunk_trees, rx_lattice)
 
     for index, (batches, tx_stats) in enumerate(_per_transmitter(one, scenario.num_tx, city, bar)):
         tx = scenario.tx[index]

@@ -352,3 +352,56 @@ def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
     for leaf in (1, 4, 16, len(rx)):
         index, receivers, _ = image_paths(faces, tx, rx, sequences, tol, receiver_tree(rx, leaf))
         assert list(zip(index.tolist(), receivers.tolist())) == expected
+
+
+@pytest.mark.parametrize("depth", [1, 2])
+def test_the_receiver_lattice_finds_exactly_the_paths_of_walking_back_from_every_receiver(depth):
+    """On a flight grid (a lattice of layers with holes, one layer at the transmitter's height,
+    one where the images of the walls seen from above and below fall) image_paths rasterising each
+    sequence's last face on the lattice finds exactly the paths of walking back from every
+    receiver, in the same order, as the tree does."""
+    from raytrace.receivers import receiver_lattice, receiver_tree
+    from raytrace.specular import _walk_back, mirror_images
+
+    city = _town()
+    faces = planar_faces(city)
+    tx = np.array([5.0, -3.0, 12.0])
+    x, y = np.meshgrid(np.arange(-150.0, 151.0, 7.5), np.arange(-140.0, 141.0, 10.0))
+    layers = [np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)]) for z in (2.0, 12.0, 35.0, 70.0)]
+    rx = np.concatenate(layers)
+    rng = np.random.default_rng(4)
+    rx = rx[rng.random(len(rx)) > 0.1]  # holes (receivers inside buildings are left out)
+    rx = rx[rng.permutation(len(rx))]  # in any order
+    lattice = receiver_lattice(rx)
+    assert lattice is not None and lattice.table.shape == (4, len(np.unique(rx[:, 1])), len(np.unique(rx[:, 0])))
+    tol = tolerance_m(city)
+    sequences = np.array([s for s in product(range(faces.num_faces), repeat=depth)
+                          if all(a != b for a, b in zip(s, s[1:]))], dtype=np.int64)
+    images = mirror_images(faces, tx, sequences)
+    expected = [(s, r) for s in range(len(sequences)) for r in range(len(rx))
+                if _walk_back(s, r, images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m,
+                              faces.tri_offsets, faces.tri_data, tol, np.empty((depth, 3)))]
+    assert len(expected) > 100
+    tree = receiver_tree(rx)
+    on_lattice = image_paths(faces, tx, rx, sequences, tol, tree, lattice)
+    assert list(zip(on_lattice[0].tolist(), on_lattice[1].tolist())) == expected
+    through_tree = image_paths(faces, tx, rx, sequences, tol, tree)
+    assert all(np.array_equal(a, b) for a, b in zip(on_lattice, through_tree))
+
+
+def test_receivers_off_a_lattice_have_none():
+    from raytrace.receivers import receiver_lattice
+
+    x, y = np.meshgrid(np.arange(5.0), np.arange(4.0))
+    grid = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 30.0)])
+    assert receiver_lattice(grid) is not None
+    x, y = np.meshgrid(np.arange(10.0), np.arange(10.0))
+    terrain = np.column_stack([x.ravel(), y.ravel(), 30.0 + 0.1 * np.arange(x.size)])  # heights that follow the ground
+    assert receiver_lattice(terrain) is None
+    off = grid.copy()
+    off[3, 0] += 0.37  # a point off the spacing
+    assert receiver_lattice(off) is None
+    assert receiver_lattice(np.concatenate([grid, grid[:1]])) is None  # two receivers at one point
+    assert receiver_lattice(grid[:3]) is None  # too few
+    sparse = np.array([[0.0, 0.0, 1.0], [1000.0, 0.0, 1.0], [0.0, 1000.0, 1.0], [1.0, 1.0, 1.0]])
+    assert receiver_lattice(sparse) is None  # a lattice far larger than its receivers
