@@ -295,7 +295,8 @@ def run_training(agent, config, run: Path, *, resume: bool = False, replace: boo
         first_reach = next((row["episode"] for row in log.rows if row["reached"] and row["from_start"]), None)
         lm = last["metrics"]
         evaluation.update({
-            "algo": agent.name, "seed": config.seed, "episodes": counters["episodes"],
+            "algo": agent.name, "network": getattr(config, "network", None) or "mlp", "seed": config.seed,
+            "episodes": counters["episodes"],
             "env_steps": counters["env_steps"], "train_seconds": round(counters["seconds"], 3),
             "first_reach_episode": first_reach, "select_policy": config.select_policy,
             "ended_by": "episodes" if counters["episodes"] >= config.episodes else "step budget",

@@ -66,17 +66,24 @@ def run(args) -> dict:
         "export": str(args.export), "every": args.every, "start": list(start), "goal": list(goal), "seed": args.seed,
         "plans": {name: p.metrics for name, p in plans.items()},
         "runs": {algo: {"folder": str(out / algo), "episodes": e["episodes"], "train_seconds": e["train_seconds"],
-                        "reached": e["metrics"]["reached"], "optimality_gap": e["metrics"]["optimality_gap"]}
+                        "reached": e["metrics"]["reached"], "optimality_gap": e["metrics"]["optimality_gap"],
+                        "without_loop_guard": e["metrics"]["without_loop_guard"]}
                  for algo, e in evaluations.items()},
     }
     write_json_atomic(out / "summary.json", summary)
-    print(f"{'plan':<14} {'reached':>7} {'cost s':>8} {'gap':>8} {'handovers':>9} {'avg SINR dB':>11}")
+    print(f"{'plan':<14} {'reached':>7} {'cost s':>8} {'gap':>8} {'handovers':>9} {'avg SINR dB':>11} "
+          f"{'without the loop guard':>22}")
     optimum = plans["optimal"].metrics["cost"]
+    alone = {AGENT_NAMES[algo]: e["metrics"]["without_loop_guard"] for algo, e in evaluations.items()}
     for name, p in plans.items():
         m = p.metrics
         gap = "-" if not m["reached"] else f"{100 * (m['cost'] / optimum - 1):.2f} %"
         sinr = "-" if m["avg_sinr_db"] is None else f"{m['avg_sinr_db']:.2f}"
-        print(f"{name:<14} {str(m['reached']):>7} {m['cost']:>8.1f} {gap:>8} {m['handovers']:>9} {sinr:>11}")
+        raw = alone.get(name)
+        raw_text = "-" if raw is None else ("no" if not raw["reached"] else
+                                            f"reached, {100 * raw['optimality_gap']:.2f} %")
+        print(f"{name:<14} {str(m['reached']):>7} {m['cost']:>8.1f} {gap:>8} {m['handovers']:>9} {sinr:>11} "
+              f"{raw_text:>22}")
     print(f"real.npz, ac/, ddqn/, plans.png and summary.json in {out}/")
     return summary
 

@@ -456,6 +456,18 @@ def _handover_from_args(args, default: str = "a3"):
     return HandoverModel(kind="a3", **given)
 
 
+def _without_loop_guard(env, act, max_steps: int, guarded: list, graph, goal) -> dict:
+    """What the policy flies by its argmax alone (the plan's path has the loop guard): whether it
+    reaches the goal, its moves and cost [s] (None where it does not reach it), and whether it is
+    the plan's path."""
+    from planner.training import greedy_rollout
+
+    path = greedy_rollout(env, act, max_steps, loop_guard=False)
+    reached = tuple(path[-1]) == tuple(goal)
+    return {"reached": reached, "moves": len(path) - 1, "same_path": path == guarded,
+            "cost": graph.path_cost_s([graph.index(*c) for c in path]) if reached else None}
+
+
 def _plan_with_policy(args, channel_map, graph):
     """(start, goal, path, extra, method) of ``plan --method policy``: a sinroute run folder, or a
     Stable-Baselines3 model .zip (read without unpickling, :mod:`planner.sb3`)."""
@@ -479,12 +491,13 @@ def _plan_with_policy(args, channel_map, graph):
 
         env = UavGridEnv(channel_map, start=start, goal=goal, weights=graph.weights, **options)
         path = greedy_rollout(env, act, EnvConfig().max_episode_steps)
+        unguarded = _without_loop_guard(env, act, EnvConfig().max_episode_steps, path, graph, goal)
         assumption = (f"a Stable-Baselines3 model records no map; it is taken to have been trained on this one "
                       f"({channel_map.nx} x {channel_map.ny} cells{f' x {channel_map.nz} altitudes' if graph.layered else ''}"
                       f", {channel_map.num_tx} stations), which cannot be checked")
         note(f"sinroute: note: {args.policy}: {assumption}")
         extra = {"policy": str(args.policy), "algo": f"sb3-{family}", "observation": options,
-                 "assumes": assumption}
+                 "assumes": assumption, "without_loop_guard": unguarded}
         return start, goal, path, extra, f"policy:sb3-{family}"
     algo, env_config, act, obs_dim = load_policy(args.policy)
     check_trained_map(env_config, channel_map, source=args.policy, map_name=args.channels)
@@ -501,7 +514,8 @@ def _plan_with_policy(args, channel_map, graph):
         raise InputError("the policy's observation does not fit this map (another grid or number of "
                          "stations)", source=args.policy)
     path = greedy_rollout(env, act, env_config.max_episode_steps)
-    extra = {"policy": str(args.policy), "algo": algo, "policy_trained_on": env_config.channel_map}
+    extra = {"policy": str(args.policy), "algo": algo, "policy_trained_on": env_config.channel_map,
+             "without_loop_guard": _without_loop_guard(env, act, env_config.max_episode_steps, path, graph, goal)}
     if env_config.trained_map is not None:  # the same grid (checked above); the same channels?
         extra["policy_map_unchanged"] = env_config.trained_map["sha256"] == channel_map.channels_sha256()
     return start, goal, path, extra, f"policy:{algo}"
@@ -588,6 +602,9 @@ def cmd_plan(args) -> int:
         best = graph.path_cost_s([graph.index(*c) for c in optimal_path(graph, start, goal)])
         plan.metrics["optimal_cost"] = best
         plan.metrics["optimality_gap"] = plan.cost / best - 1.0 if plan.metrics["reached"] and best > 0 else None
+        unguarded = (plan.provenance or {}).get("without_loop_guard")
+        if unguarded is not None:
+            unguarded["optimality_gap"] = unguarded["cost"] / best - 1.0 if unguarded["reached"] and best > 0 else None
     if json_out:
         plan.save_json(json_out)
     if png_out:
@@ -618,7 +635,8 @@ def cmd_train(args) -> int:
 
     modules = {"ac": (ac, ac.ACConfig), "ddqn": (ddqn, ddqn.DDQNConfig)}
     if args.resume:
-        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "critic", "learners", "start", "goal", "seed", "out",
+        _refuse(args, ("channels", "algo", "reward", "goal_bonus", "preset", "critic", "network", "learners", "start",
+                       "goal", "seed", "out",
                        "force", "every", *WEIGHT_FLAGS),
                 "--resume continues a run with the settings it was started with (only --episodes may grow)")
         run = Path(args.resume)
@@ -673,6 +691,14 @@ def cmd_train(args) -> int:
                              key="--learners")
         if args.critic:
             config = replace(config, critic=args.critic)
+        if args.network:
+            if args.preset == "paper":
+                raise InputError("the paper's networks are perceptrons; use --network without --preset paper",
+                                 key="--network")
+            if args.network == "vin" and args.critic == "online":
+                raise InputError("the value-iteration network learns from replay: use --network vin without "
+                                 "--critic online", key="--network")
+            config = replace(config, network=args.network)
         if args.learners is not None:
             config = replace(config, learners=args.learners)
         if args.episodes is not None:
@@ -682,9 +708,11 @@ def cmd_train(args) -> int:
     evaluation = module.train(config, run, resume=bool(args.resume), replace=bool(args.force), progress=True)
     m = evaluation["metrics"]
     _emit({"run": str(run), "algo": evaluation["algo"], "seed": config.seed, "episodes": evaluation["episodes"],
+           "network": evaluation.get("network"),
            "train_seconds": evaluation["train_seconds"], "first_reach_episode": evaluation["first_reach_episode"],
            "reached": m["reached"], "cost": m["cost"], "optimal_cost": m["optimal_cost"],
-           "optimality_gap": m["optimality_gap"], "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
+           "optimality_gap": m["optimality_gap"], "without_loop_guard": m["without_loop_guard"],
+           "avg_sinr_db": m["avg_sinr_db"], "handovers": m["handovers"],
            "distance_km": m["distance_km"], "select_policy": evaluation["select_policy"],
            "policy_episode": evaluation["policy_episode"], "last_policy": evaluation["last_policy"],
            **({"learner": evaluation["learner"], "learners": evaluation["learners"]} if "learners" in evaluation
@@ -935,6 +963,7 @@ def build_parser() -> argparse.ArgumentParser:
         MAX_PAIRS,
         MAX_ROLLOUT_STEPS,
         ONLINE_CRITIC_MAX_CELLS,
+        VIN_MIN_CELLS,
     )
 
     parser = _Parser(prog="sinroute", description="sinroute: plan UAV flights through cellular coverage "
@@ -1108,6 +1137,10 @@ def build_parser() -> argparse.ArgumentParser:
                         f"{ONLINE_CRITIC_MAX_CELLS} cells) "
                         "or replay (from a replay buffer, the default on larger grids and on a layered map; see "
                         "planner/ac.py)")
+    p.add_argument("--network", choices=["mlp", "vin"],
+                   help="the agents' networks: mlp (the paper's perceptrons) or vin (value-iteration networks that "
+                        "learn a move's cost and plan with it; their policy plans any start and goal on the map); "
+                        f"default: vin on grids of {VIN_MIN_CELLS} cells and more (see planner/vin.py)")
     p.add_argument("--learners", type=_int_range(1, MAX_LEARNERS),
                    help="independent learners, trained at once, the best flight kept (actor-critic only; default: "
                         "2 with the online critic on one altitude and with replay on larger grids, else 1; see "

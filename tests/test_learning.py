@@ -527,6 +527,10 @@ def test_plan_vi_from_the_cli(small_map, capsys):
         (["plan", "{map}", "--method", "policy"], "--method policy needs --policy RUN"),
         (["plan", "{map}", "--method", "policy", "--policy", "/nonexistent/run"], "no such run folder"),
         (["train", "{map}", "--start", "9,9", "--out", "{tmp}/r"], "--start: 9,9 is outside the grid"),
+        (["train", "{map}", "--network", "vin", "--preset", "paper", "--out", "{tmp}/r"], "--network: the paper's"),
+        (["train", "{map}", "--algo", "ac", "--network", "vin", "--critic", "online", "--out", "{tmp}/r"],
+         "learns from replay"),
+        (["train", "--resume", "{tmp}", "--network", "vin"], "--resume continues a run"),
     ],
 )
 def test_learning_cli_errors(tmp_path, small_map, capsys, argv, needle):

@@ -135,6 +135,9 @@ def test_a_value_iteration_policy_plans_any_start_and_goal(tmp_path, la2, capsys
                  "--goal", ",".join(map(str, goal)), "--json", str(tmp_path / "plan.json")]) == 0
     plan = json.loads((tmp_path / "plan.json").read_text())
     assert plan["metrics"]["optimality_gap"] >= -1e-9 and plan["path"][-1] == list(goal)
+    unguarded = plan["provenance"]["without_loop_guard"]  # the plan says what the policy flies alone
+    assert set(unguarded) == {"reached", "moves", "same_path", "cost", "optimality_gap"}
+    assert not unguarded["reached"] or unguarded["optimality_gap"] >= -1e-9
     capsys.readouterr()
     assert main(["compare", la2, la2, "--random-pairs", "5", "--seed", "3", "--policy", str(run),
                  "--out", str(tmp_path / "cmp")]) == 0
