@@ -434,16 +434,16 @@ def _clip_z(polygon, count, z_cut, keep_above, out):
 
 
 @_compile(inline="always")
-def _near_cut(corners, iz, rise, nearest, distance_max):
+def _near_cut(corners, n, iz, rise, nearest, distance_max):
     """The fraction w_min of the way from the last image to a layer's plane (``rise`` above the
-    image) below which no point of the triangle ``corners`` projects onto a lattice point: 0 when
+    image) below which no point of the convex polygon ``corners`` (n, 3) projects onto a lattice point: 0 when
     the lowest w of its corners is positive (nothing to cut); else ``nearest`` (the triangle's
     x-y distance from the image) over ``distance_max`` (the farthest lattice point's), since a point
     seen at w projects |P - I|_xy / w away. -1 when the triangle projects onto no point of the
     plane (all of it at w <= 0 or w >= 1); -2 when it cannot be cut (it reaches w = 0 right above
     or below the image)."""
     w_lo, w_hi = np.inf, -np.inf
-    for v in range(3):
+    for v in range(n):
         w = (corners[v, 2] - iz) / rise
         w_lo, w_hi = min(w_lo, w), max(w_hi, w)
     if w_hi <= 0.0 or w_lo >= 1.0:
@@ -484,100 +484,259 @@ def _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_dat
             return False
         nearest = _distance_to_triangle_xy(ix, iy, corners)
         for layer in range(layers):
-            if _near_cut(corners, iz, lattice_z[layer] - iz, nearest, distance_max) == -2.0:
+            if _near_cut(corners, 3, iz, lattice_z[layer] - iz, nearest, distance_max) == -2.0:
                 return False
     return True
 
 
 @_compile(inline="always")
+def _distance_in_plane(px, py, pz, polygon, n, ux, uy, uz, vx, vy, vz):
+    """Distance from the point to the convex ``polygon`` (n, 3), both seen along the normal of the
+    plane of the orthonormal (u, v) (0 inside)."""
+    x, y = px * ux + py * uy + pz * uz, px * vx + py * vy + pz * vz
+    sign = 0.0
+    inside = True
+    for e in range(n):
+        a, b = polygon[e], polygon[(e + 1) % n]
+        ax, ay = a[0] * ux + a[1] * uy + a[2] * uz, a[0] * vx + a[1] * vy + a[2] * vz
+        bx, by = b[0] * ux + b[1] * uy + b[2] * uz, b[0] * vx + b[1] * vy + b[2] * vz
+        side = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
+        if side != 0.0:
+            if sign == 0.0:
+                sign = side
+            elif side * sign < 0.0:
+                inside = False
+    if inside:
+        return 0.0
+    best = np.inf
+    for e in range(n):
+        a, b = polygon[e], polygon[(e + 1) % n]
+        ax, ay = a[0] * ux + a[1] * uy + a[2] * uz, a[0] * vx + a[1] * vy + a[2] * vz
+        bx, by = b[0] * ux + b[1] * uy + b[2] * uz, b[0] * vx + b[1] * vy + b[2] * vz
+        ex, ey = bx - ax, by - ay
+        length2 = ex * ex + ey * ey
+        f = 0.0 if length2 <= 0.0 else min(1.0, max(0.0, ((x - ax) * ex + (y - ay) * ey) / length2))
+        qx, qy = ax + f * ex - x, ay + f * ey - y
+        best = min(best, np.sqrt(qx * qx + qy * qy))
+    return best
+
+
+@_compile(inline="always")
+def _clip_halfspace(polygon, count, ax, ay, az, b, out):
+    """Sutherland-Hodgman: the convex ``polygon`` (count, 3) clipped to a . X + b >= 0, into ``out``;
+    returns its vertex count (<= count + 1)."""
+    n = 0
+    for v in range(count):
+        p, q = polygon[v], polygon[(v + 1) % count]
+        fp = ax * p[0] + ay * p[1] + az * p[2] + b
+        fq = ax * q[0] + ay * q[1] + az * q[2] + b
+        if fp >= 0.0:
+            out[n, 0], out[n, 1], out[n, 2] = p[0], p[1], p[2]
+            n += 1
+        if (fp >= 0.0) != (fq >= 0.0) and fq != fp:
+            f = fp / (fp - fq)
+            out[n, 0], out[n, 1], out[n, 2] = p[0] + f * (q[0] - p[0]), p[1] + f * (q[1] - p[1]), p[2] + f * (q[2] - p[2])
+            n += 1
+    return n
+
+
+@_compile()
+def _beam_on_face(jx, jy, jz, g2, before, corners2, normal, offset, work, out):
+    """The part of triangle ``corners2`` (3, 3, on face ``g2``'s mean plane) that the previous
+    image (jx, jy, jz) sees through the triangle ``before`` (3, 3, on the previous face): the
+    central projection of ``before`` from the image onto the plane, clipped to the triangle, into
+    ``out`` (at most 9 vertices, ``work`` as large). Every bounce point on ``g2`` whose segment from
+    the previous image crosses ``before`` strictly between them lies inside it. Returns its vertex
+    count: 0 when there is none; -1 when it cannot be bounded (``before`` reaches the plane
+    through the image parallel to the face right in front of the image): take the whole triangle."""
+    nx, ny, nz = normal[g2, 0], normal[g2, 1], normal[g2, 2]
+    s_image = nx * jx + ny * jy + nz * jz - offset[g2]
+    if abs(s_image) < 1e-12:
+        return -1
+    w_lo, w_hi = np.inf, -np.inf
+    for v in range(3):  # w: the fraction of the way from the image to the plane
+        w = 1.0 - (nx * before[v, 0] + ny * before[v, 1] + nz * before[v, 2] - offset[g2]) / s_image
+        w_lo, w_hi = min(w_lo, w), max(w_hi, w)
+    if w_hi <= 0.0 or w_lo >= 1.0:
+        return 0
+    # an orthonormal basis of the plane
+    if abs(nx) < 0.9:
+        ux, uy, uz = 0.0, nz, -ny
+    else:
+        ux, uy, uz = -nz, 0.0, nx
+    norm = np.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / norm, uy / norm, uz / norm
+    vx, vy, vz = ny * uz - nz * uy, nz * ux - nx * uz, nx * uy - ny * ux
+    w_min = 0.0
+    if w_lo <= 0.0:  # cut off what would project beyond the triangle
+        nearest = _distance_in_plane(jx, jy, jz, before, 3, ux, uy, uz, vx, vy, vz)
+        reach = 0.0
+        for v in range(3):
+            dx, dy, dz = corners2[v, 0] - jx, corners2[v, 1] - jy, corners2[v, 2] - jz
+            du, dv = dx * ux + dy * uy + dz * uz, dx * vx + dy * vy + dz * vz
+            reach = max(reach, np.sqrt(du * du + dv * dv))
+        reach = reach * (1.0 + 1e-6) + 1e-6
+        if nearest <= 1e-9 * reach:
+            return -1
+        w_min = nearest / reach
+        if w_min >= 1.0:
+            return 0
+    sign = 1.0 if s_image > 0.0 else -1.0
+    for v in range(3):
+        work[v, 0], work[v, 1], work[v, 2] = before[v, 0], before[v, 1], before[v, 2]
+    # keep 0 <= sign * s(X) <= |s_image| (1 - w_min), i.e. w_min <= w <= 1
+    n = _clip_halfspace(work, 3, sign * nx, sign * ny, sign * nz, -sign * offset[g2], out)
+    if n == 0:
+        return 0
+    n = _clip_halfspace(out, n, -sign * nx, -sign * ny, -sign * nz, sign * offset[g2] + abs(s_image) * (1.0 - w_min),
+                        work)
+    if n == 0:
+        return 0
+    for v in range(n):  # the central projection onto the plane
+        w = 1.0 - (nx * work[v, 0] + ny * work[v, 1] + nz * work[v, 2] - offset[g2]) / s_image
+        if w <= 0.0:
+            return -1
+        work[v, 0] = jx + (work[v, 0] - jx) / w
+        work[v, 1] = jy + (work[v, 1] - jy) / w
+        work[v, 2] = jz + (work[v, 2] - jz) / w
+    # clipped to the triangle: inside each edge a -> b of its own winding m
+    ex0, ey0, ez0 = corners2[1, 0] - corners2[0, 0], corners2[1, 1] - corners2[0, 1], corners2[1, 2] - corners2[0, 2]
+    ex1, ey1, ez1 = corners2[2, 0] - corners2[0, 0], corners2[2, 1] - corners2[0, 1], corners2[2, 2] - corners2[0, 2]
+    mx, my, mz = ey0 * ez1 - ez0 * ey1, ez0 * ex1 - ex0 * ez1, ex0 * ey1 - ey0 * ex1
+    for e in range(3):
+        a, b = corners2[e], corners2[(e + 1) % 3]
+        dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+        cx, cy, cz = my * dz - mz * dy, mz * dx - mx * dz, mx * dy - my * dx  # m x (b - a)
+        source, target = (work, out) if e % 2 == 0 else (out, work)
+        n = _clip_halfspace(source, n, cx, cy, cz, -(cx * a[0] + cy * a[1] + cz * a[2]), target)
+        if n == 0:
+            return 0
+    for v in range(n):  # three clips: the result is in out
+        work[v, 0], work[v, 1], work[v, 2] = out[v, 0], out[v, 1], out[v, 2]
+    return n
+
+
+@_compile()
 def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, origin_step,
                       lattice_z, table, points, corners, polygon, clipped, out_rx, out_points, position):
     """The receivers sequence ``s`` reaches, found on a :class:`raytrace.receivers.ReceiverLattice`
-    (the caller checked :func:`_lattice_eligible`): for each triangle of the last face and each layer,
-    the receivers whose segment from the last image can cross the triangle are those inside its
-    central projection from the image onto the layer's plane; that region is rasterised on the
-    lattice with a margin of one cell on every side, and each receiver in it is tested in full
-    (:func:`_walk_back`, the test of the tree's kernel: the same paths). Parts of the triangle whose
-    projection lies farther from the image than any lattice point are cut off first (a point P seen
-    at a fraction w of the way to the plane projects to a distance |P - I|_xy / w). A receiver is
-    kept for the first triangle of the face that holds its bounce point, so once. Writes as
-    :func:`_paths_of`; returns how many there are."""
+    (the caller checked :func:`_lattice_eligible`): for each triangle of the last face (and, with
+    two faces or more, for each triangle of the face before it, through which the image before
+    sees only part of the last one: :func:`_beam_on_face`) and each layer, the receivers whose
+    segment from the last image can cross that part are those inside its central projection from
+    the image onto the layer's plane; that region is rasterised on the lattice with a margin of
+    one cell on every side, and each receiver in it is tested in full (:func:`_walk_back`, the test
+    of the tree's kernel: the same paths). Parts whose projection lies farther from the image than
+    any lattice point are cut off first (a point P seen at a fraction w of the way to the plane
+    projects to a distance |P - I|_xy / w). A receiver is kept for the first triangle of each face
+    that holds its bounce points, so once. Writes as :func:`_paths_of`; returns how many there are."""
     k = sequences.shape[1]
     g = sequences[s, k - 1]
     ix, iy, iz = images[s, k - 1, 0], images[s, k - 1, 1], images[s, k - 1, 2]
+    g1 = sequences[s, k - 2] if k >= 2 else -1
+    jx, jy, jz = (images[s, k - 2, 0], images[s, k - 2, 1], images[s, k - 2, 2]) if k >= 2 else (0.0, 0.0, 0.0)
     nx_, ny_, nz_ = normal[g, 0], normal[g, 1], normal[g, 2]
     plane = offset[g] - (nx_ * ix + ny_ * iy + nz_ * iz)
     layers, rows, columns = table.shape
     x0, dx, y0, dy = origin_step[0], origin_step[1], origin_step[2], origin_step[3]
     distance_max = _lattice_distance(ix, iy, origin_step, rows, columns)
+    before, source, work = np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
     count = 0
     for t in range(tri_offsets[g], tri_offsets[g + 1]):
         _mean_plane_triangle(g, t, normal, offset, tri_data, corners)
-        nearest = _distance_to_triangle_xy(ix, iy, corners)
-        for layer in range(layers):
-            h = lattice_z[layer]
-            rise = h - iz
-            w_min = _near_cut(corners, iz, rise, nearest, distance_max)
-            if w_min < 0.0:
-                continue  # (-2 cannot occur: the caller checked the sequence)
-            z_near = iz + w_min * rise
-            for v in range(3):
-                clipped[v, 0], clipped[v, 1], clipped[v, 2] = corners[v, 0], corners[v, 1], corners[v, 2]
-            n = 3
-            if w_min > 0.0:  # cut off the part seen too close to the image's height
+        t1_first, t1_end = (tri_offsets[g1], tri_offsets[g1 + 1]) if g1 >= 0 else (-1, 0)
+        for t1 in range(t1_first, t1_end):
+            n_source = -1
+            if t1 >= 0:
+                if _mean_plane_triangle(g1, t1, normal, offset, tri_data, before):
+                    n_source = _beam_on_face(jx, jy, jz, g, before, corners, normal, offset, work, source)
+                    if n_source > 0:
+                        for v in range(n_source):
+                            source[v, 0], source[v, 1], source[v, 2] = work[v, 0], work[v, 1], work[v, 2]
+                if n_source == 0:
+                    continue
+            if n_source < 0:  # the whole triangle
+                n_source = 3
                 for v in range(3):
-                    polygon[v, 0], polygon[v, 1], polygon[v, 2] = corners[v, 0], corners[v, 1], corners[v, 2]
-                n = _clip_z(polygon, 3, z_near, rise > 0.0, clipped)
+                    source[v, 0], source[v, 1], source[v, 2] = corners[v, 0], corners[v, 1], corners[v, 2]
+            nearest = _distance_in_plane(ix, iy, iz, source, n_source, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+            for layer in range(layers):
+                h = lattice_z[layer]
+                rise = h - iz
+                w_min = _near_cut(source, n_source, iz, rise, nearest, distance_max)
+                if w_min == -2.0:  # (a part of an eligible triangle is eligible too: not reached)
+                    w_min = _near_cut(corners, 3, iz, rise, _distance_in_plane(
+                        ix, iy, iz, corners, 3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0), distance_max)
+                if w_min < 0.0:
+                    continue
+                z_near = iz + w_min * rise
+                for v in range(n_source):
+                    clipped[v, 0], clipped[v, 1], clipped[v, 2] = source[v, 0], source[v, 1], source[v, 2]
+                n = n_source
+                if w_min > 0.0:  # cut off the part seen too close to the image's height
+                    for v in range(n_source):
+                        polygon[v, 0], polygon[v, 1], polygon[v, 2] = source[v, 0], source[v, 1], source[v, 2]
+                    n = _clip_z(polygon, n_source, z_near, rise > 0.0, clipped)
+                    if n == 0:
+                        continue
+                n = _clip_z(clipped, n, h, rise < 0.0, polygon)  # and what lies beyond the layer's plane
                 if n == 0:
                     continue
-            n = _clip_z(clipped, n, h, rise < 0.0, polygon)  # and what lies beyond the layer's plane
-            if n == 0:
-                continue
-            y_lo, y_hi = np.inf, -np.inf
-            for v in range(n):  # the central projection onto the layer's plane, in x-y
-                w = (polygon[v, 2] - iz) / rise
-                polygon[v, 0] = ix + (polygon[v, 0] - ix) / w
-                polygon[v, 1] = iy + (polygon[v, 1] - iy) / w
-                y_lo, y_hi = min(y_lo, polygon[v, 1]), max(y_hi, polygon[v, 1])
-            j_lo = max(0, int(np.floor((y_lo - y0) / dy)) - 1)
-            j_hi = min(rows - 1, int(np.ceil((y_hi - y0) / dy)) + 1)
-            for j in range(j_lo, j_hi + 1):
-                band_lo, band_hi = y0 + (j - 1) * dy, y0 + (j + 1) * dy
-                x_lo, x_hi = np.inf, -np.inf
-                for v in range(n):  # the polygon's x-extent within the band (it is convex)
-                    ax, ay = polygon[v, 0], polygon[v, 1]
-                    bx, by = polygon[(v + 1) % n, 0], polygon[(v + 1) % n, 1]
-                    if band_lo <= ay <= band_hi:
-                        x_lo, x_hi = min(x_lo, ax), max(x_hi, ax)
-                    if by != ay:
-                        for edge_y in (band_lo, band_hi):
-                            f = (edge_y - ay) / (by - ay)
-                            if 0.0 <= f <= 1.0:
-                                x = ax + f * (bx - ax)
-                                x_lo, x_hi = min(x_lo, x), max(x_hi, x)
-                if x_lo > x_hi:
-                    continue
-                i_lo = max(0, int(np.floor((x_lo - x0) / dx)) - 1)
-                i_hi = min(columns - 1, int(np.ceil((x_hi - x0) / dx)) + 1)
-                for i in range(i_lo, i_hi + 1):
-                    r = table[layer, j, i]
-                    if r < 0:
+                y_lo, y_hi = np.inf, -np.inf
+                for v in range(n):  # the central projection onto the layer's plane, in x-y
+                    w = (polygon[v, 2] - iz) / rise
+                    polygon[v, 0] = ix + (polygon[v, 0] - ix) / w
+                    polygon[v, 1] = iy + (polygon[v, 1] - iy) / w
+                    y_lo, y_hi = min(y_lo, polygon[v, 1]), max(y_hi, polygon[v, 1])
+                j_lo = max(0, int(np.floor((y_lo - y0) / dy)) - 1)
+                j_hi = min(rows - 1, int(np.ceil((y_hi - y0) / dy)) + 1)
+                for j in range(j_lo, j_hi + 1):
+                    band_lo, band_hi = y0 + (j - 1) * dy, y0 + (j + 1) * dy
+                    x_lo, x_hi = np.inf, -np.inf
+                    for v in range(n):  # the polygon's x-extent within the band (it is convex)
+                        ax, ay = polygon[v, 0], polygon[v, 1]
+                        bx, by = polygon[(v + 1) % n, 0], polygon[(v + 1) % n, 1]
+                        if band_lo <= ay <= band_hi:
+                            x_lo, x_hi = min(x_lo, ax), max(x_hi, ax)
+                        if by != ay:
+                            for edge_y in (band_lo, band_hi):
+                                f = (edge_y - ay) / (by - ay)
+                                if 0.0 <= f <= 1.0:
+                                    x = ax + f * (bx - ax)
+                                    x_lo, x_hi = min(x_lo, x), max(x_hi, x)
+                    if x_lo > x_hi:
                         continue
-                    ddx, ddy, ddz = rx[r, 0] - ix, rx[r, 1] - iy, rx[r, 2] - iz
-                    denominator = nx_ * ddx + ny_ * ddy + nz_ * ddz
-                    if abs(denominator) < 1e-12:
-                        continue
-                    f = plane / denominator
-                    if f <= 1e-9 or f >= 1.0 - 1e-9:
-                        continue
-                    if _first_triangle(ix + f * ddx, iy + f * ddy, iz + f * ddz, g, tri_offsets, tri_data) != t:
-                        continue  # not this triangle's: another one of the face keeps it, or none
-                    if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
-                                  points):
-                        if len(out_rx) > 0:
-                            out_rx[position + count] = r
-                            out_points[position + count] = points
-                        count += 1
+                    i_lo = max(0, int(np.floor((x_lo - x0) / dx)) - 1)
+                    i_hi = min(columns - 1, int(np.ceil((x_hi - x0) / dx)) + 1)
+                    for i in range(i_lo, i_hi + 1):
+                        r = table[layer, j, i]
+                        if r < 0:
+                            continue
+                        ddx, ddy, ddz = rx[r, 0] - ix, rx[r, 1] - iy, rx[r, 2] - iz
+                        denominator = nx_ * ddx + ny_ * ddy + nz_ * ddz
+                        if abs(denominator) < 1e-12:
+                            continue
+                        f = plane / denominator
+                        if f <= 1e-9 or f >= 1.0 - 1e-9:
+                            continue
+                        px, py, pz = ix + f * ddx, iy + f * ddy, iz + f * ddz
+                        if _first_triangle(px, py, pz, g, tri_offsets, tri_data) != t:
+                            continue  # not this triangle's: another one of the face keeps it, or none
+                        if t1 >= 0:  # and the bounce before on t1's face, by the first of its triangles
+                            ex, ey, ez = px - jx, py - jy, pz - jz
+                            d1 = normal[g1, 0] * ex + normal[g1, 1] * ey + normal[g1, 2] * ez
+                            if abs(d1) < 1e-12:
+                                continue
+                            f1 = (offset[g1] - (normal[g1, 0] * jx + normal[g1, 1] * jy + normal[g1, 2] * jz)) / d1
+                            if _first_triangle(jx + f1 * ex, jy + f1 * ey, jz + f1 * ez, g1, tri_offsets,
+                                               tri_data) != t1:
+                                continue
+                        if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                      points):
+                            if len(out_rx) > 0:
+                                out_rx[position + count] = r
+                                out_points[position + count] = points
+                            count += 1
     return count
 
 
@@ -607,7 +766,7 @@ def _count_lattice_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi,
     for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
         points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
-        corners, polygon, clipped = np.empty((3, 3)), np.empty((6, 3)), np.empty((6, 3))
+        corners, polygon, clipped = np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
         for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
             if _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z,
                                  table, corners):
@@ -629,7 +788,7 @@ def _fill_lattice_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, 
     for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
         points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
         maybe = np.empty(max(end - first), dtype=np.uint8)
-        corners, polygon, clipped = np.empty((3, 3)), np.empty((6, 3)), np.empty((6, 3))
+        corners, polygon, clipped = np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
         for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
             if counts[s] == 0:
                 continue
@@ -852,6 +1011,11 @@ def warm_up() -> None:
     path_field(city, faces, np.array([[[0.0, 0.0, 5.0], [0.5, 0.5, 0.0], [1.0, 1.0, 5.0]]]), np.zeros((1, 1), dtype=np.int64),
                28e9, Antenna(), Antenna())
     image_paths(faces, np.array([0.0, 0.0, 5.0]), np.array([[1.0, 1.0, 5.0]]), np.zeros((1, 1), dtype=np.int64), 1e-6)
+    from .receivers import receiver_lattice
+
+    grid = np.array([[x, y, 5.0] for x in (1.0, 2.0) for y in (1.0, 2.0)])  # the lattice's kernels
+    image_paths(faces, np.array([0.0, 0.0, 5.0]), grid, np.zeros((1, 1), dtype=np.int64), 1e-6, None,
+                receiver_lattice(grid))
     candidate_sequences(city, faces, np.array([0.0, 0.0, 5.0]), 2, 64, np.ones(faces.num_faces, dtype=bool), 1e-6)
     occluded_segments(city, np.zeros((1, 3)), np.ones((1, 3)), 1e-6)
     first_faces(city, np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
