@@ -502,10 +502,14 @@ def _report(scenario, realistic, city, channel_map, layered, start, goal, table:
         for key, evaluation in evaluations.items():
             m = evaluation["metrics"]
             gap = "n/a" if m["optimality_gap"] is None else f"{100 * m['optimality_gap']:.2f} %"
+            raw = m.get("without_loop_guard") or {}
+            alone = ("reaches B, gap " + f"{100 * raw['optimality_gap']:.2f} %" if raw.get("reached")
+                     and raw.get("optimality_gap") is not None else "does not reach B")
             lines += [f"`{key}/` ({AGENT_NAMES[evaluation['algo']]}): {evaluation['episodes']} episodes in "
                       f"{evaluation['train_seconds']:.0f} s (seed {evaluation['seed']}); the greedy policy reaches B: "
                       f"{m['reached']}{' (only with the loop guard)' if _needs_guard(evaluation) else ''}, "
-                      f"cost gap to the exact optimum {gap}."
+                      f"cost gap to the exact optimum {gap}; by its argmax alone, without the loop guard, it "
+                      f"{alone}."
                       + {"ac_3d": AC_3D_NOTE, "ac": AC_NOTE, "ac_paper": AC_NOTE}.get(key, ""), "",
                       f"![{key} learning curve]({key}/learning_curve.png)", ""]
     else:
