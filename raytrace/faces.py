@@ -129,10 +129,9 @@ def planar_faces(city: City, normal_tol: float = 1e-4, offset_tol_m: float = 1e-
 
 
 @compile_kernel(inline="always")
-def inside_face(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
-    if (px < lo[g, 0] - tol or px > hi[g, 0] + tol or py < lo[g, 1] - tol or py > hi[g, 1] + tol
-            or pz < lo[g, 2] - tol or pz > hi[g, 2] + tol):
-        return False
+def first_triangle(px, py, pz, g, tri_offsets, tri_data):
+    """The first triangle of face ``g`` whose barycentric test the point passes (its projection onto
+    the triangle's plane lies inside, to 1e-9), -1 for none."""
     for t in range(tri_offsets[g], tri_offsets[g + 1]):
         row = tri_data[t]
         x, y, z = px - row[0], py - row[1], pz - row[2]
@@ -141,5 +140,13 @@ def inside_face(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
         v = (row[11] * d20 - row[10] * d21) * row[12]
         w = (row[9] * d21 - row[10] * d20) * row[12]
         if v >= -1e-9 and w >= -1e-9 and v + w <= 1.0 + 1e-9:
-            return True
-    return False
+            return t
+    return -1
+
+
+@compile_kernel(inline="always")
+def inside_face(px, py, pz, g, lo, hi, tri_offsets, tri_data, tol):
+    if (px < lo[g, 0] - tol or px > hi[g, 0] + tol or py < lo[g, 1] - tol or py > hi[g, 1] + tol
+            or pz < lo[g, 2] - tol or pz > hi[g, 2] + tol):
+        return False
+    return first_triangle(px, py, pz, g, tri_offsets, tri_data) >= 0

@@ -36,7 +36,7 @@ from infra.jit import compile_kernel
 from maps.city import City
 
 from .antennas import Antenna, spherical_angles
-from .faces import PlanarFaces, inside_face
+from .faces import PlanarFaces, first_triangle, inside_face
 from .physics import SPEED_OF_LIGHT_MPS, wavelength_m
 from .rays import (
     embree_first,
@@ -387,34 +387,6 @@ def _mean_plane_triangle(g, t, normal, offset, tri_data, corners):
 
 
 @_compile(inline="always")
-def _distance_to_triangle_xy(x, y, corners):
-    """Distance in x-y from (x, y) to the triangle ``corners`` (3, 3) seen from above (0 inside)."""
-    sign = 0.0
-    inside = True
-    for e in range(3):
-        ax, ay = corners[e, 0], corners[e, 1]
-        bx, by = corners[(e + 1) % 3, 0], corners[(e + 1) % 3, 1]
-        side = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
-        if side != 0.0:
-            if sign == 0.0:
-                sign = side
-            elif side * sign < 0.0:
-                inside = False
-    if inside:
-        return 0.0
-    best = np.inf
-    for e in range(3):
-        ax, ay = corners[e, 0], corners[e, 1]
-        bx, by = corners[(e + 1) % 3, 0], corners[(e + 1) % 3, 1]
-        ux, uy = bx - ax, by - ay
-        length2 = ux * ux + uy * uy
-        f = 0.0 if length2 <= 0.0 else min(1.0, max(0.0, ((x - ax) * ux + (y - ay) * uy) / length2))
-        qx, qy = ax + f * ux - x, ay + f * uy - y
-        best = min(best, np.sqrt(qx * qx + qy * qy))
-    return best
-
-
-@_compile(inline="always")
 def _clip_z(polygon, count, z_cut, keep_above, out):
     """Sutherland-Hodgman: the convex ``polygon`` (count, 3) clipped to z >= ``z_cut``
     (``keep_above``) or z <= ``z_cut``, into ``out``; returns its vertex count (<= count + 1)."""
@@ -482,7 +454,7 @@ def _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_dat
     for t in range(tri_offsets[g], tri_offsets[g + 1]):
         if not _mean_plane_triangle(g, t, normal, offset, tri_data, corners):
             return False
-        nearest = _distance_to_triangle_xy(ix, iy, corners)
+        nearest = _distance_in_plane(ix, iy, iz, corners, 3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
         for layer in range(layers):
             if _near_cut(corners, 3, iz, lattice_z[layer] - iz, nearest, distance_max) == -2.0:
                 return False
@@ -720,7 +692,7 @@ def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offs
                         if f <= 1e-9 or f >= 1.0 - 1e-9:
                             continue
                         px, py, pz = ix + f * ddx, iy + f * ddy, iz + f * ddz
-                        if _first_triangle(px, py, pz, g, tri_offsets, tri_data) != t:
+                        if first_triangle(px, py, pz, g, tri_offsets, tri_data) != t:
                             continue  # not this triangle's: another one of the face keeps it, or none
                         if t1 >= 0:  # and the bounce before on t1's face, by the first of its triangles
                             ex, ey, ez = px - jx, py - jy, pz - jz
@@ -728,7 +700,7 @@ def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offs
                             if abs(d1) < 1e-12:
                                 continue
                             f1 = (offset[g1] - (normal[g1, 0] * jx + normal[g1, 1] * jy + normal[g1, 2] * jz)) / d1
-                            if _first_triangle(jx + f1 * ex, jy + f1 * ey, jz + f1 * ez, g1, tri_offsets,
+                            if first_triangle(jx + f1 * ex, jy + f1 * ey, jz + f1 * ez, g1, tri_offsets,
                                                tri_data) != t1:
                                 continue
                         if _walk_back(s, r, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
@@ -738,22 +710,6 @@ def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offs
                                 out_points[position + count] = points
                             count += 1
     return count
-
-
-@_compile(inline="always")
-def _first_triangle(px, py, pz, g, tri_offsets, tri_data):
-    """The first triangle of face ``g`` whose barycentric test (:func:`raytrace.faces.inside_face`'s)
-    the point passes, -1 for none."""
-    for t in range(tri_offsets[g], tri_offsets[g + 1]):
-        row = tri_data[t]
-        x, y, z = px - row[0], py - row[1], pz - row[2]
-        d20 = x * row[3] + y * row[4] + z * row[5]
-        d21 = x * row[6] + y * row[7] + z * row[8]
-        v = (row[11] * d20 - row[10] * d21) * row[12]
-        w = (row[9] * d21 - row[10] * d20) * row[12]
-        if v >= -1e-9 and w >= -1e-9 and v + w <= 1.0 + 1e-9:
-            return t
-    return -1
 
 
 @_compile(parallel=True, error_model="numpy")

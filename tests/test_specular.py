@@ -328,12 +328,25 @@ def test_compiled_bounces_are_the_numpy_bounces_to_the_bit():
         ours, theirs, last = a[2:], b[2:], a[1]
 
 
+def _walked_back(faces, tx, rx, depth, tol):
+    """Every sequence of ``depth`` faces (no face twice in a row), and the (sequence, receiver) pairs
+    whose bounce points walking back from the receiver lie on their faces: the exhaustive answer."""
+    from raytrace.specular import _walk_back, mirror_images
+
+    sequences = np.array([s for s in product(range(faces.num_faces), repeat=depth)
+                          if all(a != b for a, b in zip(s, s[1:]))], dtype=np.int64)
+    images = mirror_images(faces, tx, sequences)
+    expected = [(s, r) for s in range(len(sequences)) for r in range(len(rx))
+                if _walk_back(s, r, images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m,
+                              faces.tri_offsets, faces.tri_data, tol, np.empty((depth, 3)))]
+    return sequences, expected
+
+
 @pytest.mark.parametrize("depth", [1, 2])
 def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
     """image_paths with the receiver tree (any leaf size) finds exactly the paths of walking
     back from every receiver, in the same order (sequence, then receiver)."""
     from raytrace.receivers import receiver_tree
-    from raytrace.specular import _walk_back, mirror_images
 
     city = _town()
     faces = planar_faces(city)
@@ -342,12 +355,7 @@ def test_the_receiver_tree_skips_only_receivers_no_path_reaches(depth):
     rx = np.column_stack([rng.uniform(-150, 150, 70), rng.uniform(-150, 150, 70), rng.uniform(2, 80, 70)])
     rx[:20, 2] = 40.0  # some flat boxes too
     tol = tolerance_m(city)
-    sequences = np.array([s for s in product(range(faces.num_faces), repeat=depth)
-                          if all(a != b for a, b in zip(s, s[1:]))], dtype=np.int64)
-    images = mirror_images(faces, tx, sequences)
-    expected = [(s, r) for s in range(len(sequences)) for r in range(len(rx))
-                if _walk_back(s, r, images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m,
-                              faces.tri_offsets, faces.tri_data, tol, np.empty((depth, 3)))]
+    sequences, expected = _walked_back(faces, tx, rx, depth, tol)
     assert len(expected) > 10
     for leaf in (1, 4, 16, len(rx)):
         index, receivers, _ = image_paths(faces, tx, rx, sequences, tol, receiver_tree(rx, leaf))
@@ -361,7 +369,6 @@ def test_the_receiver_lattice_finds_exactly_the_paths_of_walking_back_from_every
     sequence's last face on the lattice finds exactly the paths of walking back from every
     receiver, in the same order, as the tree does."""
     from raytrace.receivers import receiver_lattice, receiver_tree
-    from raytrace.specular import _walk_back, mirror_images
 
     city = _town()
     faces = planar_faces(city)
@@ -375,12 +382,7 @@ def test_the_receiver_lattice_finds_exactly_the_paths_of_walking_back_from_every
     lattice = receiver_lattice(rx)
     assert lattice is not None and lattice.table.shape == (4, len(np.unique(rx[:, 1])), len(np.unique(rx[:, 0])))
     tol = tolerance_m(city)
-    sequences = np.array([s for s in product(range(faces.num_faces), repeat=depth)
-                          if all(a != b for a, b in zip(s, s[1:]))], dtype=np.int64)
-    images = mirror_images(faces, tx, sequences)
-    expected = [(s, r) for s in range(len(sequences)) for r in range(len(rx))
-                if _walk_back(s, r, images, sequences, rx, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m,
-                              faces.tri_offsets, faces.tri_data, tol, np.empty((depth, 3)))]
+    sequences, expected = _walked_back(faces, tx, rx, depth, tol)
     assert len(expected) > 100
     tree = receiver_tree(rx)
     on_lattice = image_paths(faces, tx, rx, sequences, tol, tree, lattice)
