@@ -214,10 +214,10 @@ class DDQNAgent(ReplayMemory, VectorAgent):
     def step(self, episodes_done: int) -> list[dict]:
         """One step of every environment copy, then the updates; returns finished episodes."""
         mask = self.vec.action_masks() if self.config.mask_stays else None
+        obs = None if self.vin else self.vec.observe()  # the value-iteration network reads the cells
         with torch.no_grad():
-            q = self._q(self.q, self.vec.cell) if self.vin else self.q(torch.from_numpy(self.vec.observe()))
+            q = self._q(self.q, self.vec.cell) if self.vin else self.q(torch.from_numpy(obs))
             greedy = masked(q, mask).argmax(dim=1).numpy()
-        obs = None if self.vin else self.vec.observe()
         actions = self.explore(greedy, mask, episodes_done)
         next_obs, reward, terminated, _, finished = self.vec.step(actions)
         self.store_step(obs, actions, reward, next_obs, terminated)
