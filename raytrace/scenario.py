@@ -85,6 +85,13 @@ class Grid:
         return Antenna(self.antenna, "V" if self.polarization == "VH" else self.polarization)
 
     @property
+    def rx_antennas(self) -> tuple[Antenna, ...]:
+        """The receiving antennas whose powers a receiver adds: one, or V and H for ``polarization = "VH"``."""
+        if self.polarization == "VH":
+            return (Antenna(self.antenna, "V"), Antenna(self.antenna, "H"))
+        return (Antenna(self.antenna, self.polarization),)
+
+    @property
     def x_m(self) -> np.ndarray:
         """(nx,) cell-centre x coordinates [m]."""
         return self.x0_m + self.cell_m * np.arange(self.nx)

@@ -913,7 +913,7 @@ class PathBatch:
 
 
 def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: np.ndarray, frequency_hz: float,
-               tx_antenna: Antenna, rx_antenna: Antenna, interactions: str = "", wedges=None):
+               tx_antenna: Antenna, rx_antenna: Antenna | tuple[Antenna, ...], interactions: str = "", wedges=None):
     """Complex amplitudes (p,) and lengths (p,) of paths with ``vertices_m`` (p, k + 2, 3) and
     ``interactions`` (see :class:`PathBatch`) on ``groups`` (p, k): planar faces where they
     reflect, ``wedges`` rows where they diffract (:mod:`raytrace.diffraction`).
@@ -923,6 +923,10 @@ def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: n
     (along p = s x d) and multiplied by the face's coefficients at the angle of incidence; at an
     edge, split in the edge-fixed bases and multiplied by the wedge's UTD coefficients, the
     amplitude gaining the spreading factor sqrt((s + s') / (s s')) (:mod:`raytrace.diffraction`).
+
+    ``rx_antenna`` may be a tuple of antennas whose powers the receiver adds (V and H: a
+    dual-polarised receiver): the amplitude's magnitude is then the root of the sum of their
+    squared magnitudes and its phase the first's, so it serves incoherent sums only.
     """
     segments = np.diff(vertices_m, axis=1)
     lengths = np.linalg.norm(segments, axis=2)
@@ -938,10 +942,20 @@ def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: n
             raise ValueError("diffracted paths need their wedges")
         none = np.zeros((0, 3))
         edge = (none, none, none, np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
-    amplitude = np.empty(len(vertices_m), dtype=complex)
-    _chain_amplitudes(directions, lengths, np.ascontiguousarray(groups, dtype=np.int64), diffracts,
-                      tx_antenna.field(directions[:, 0]), rx_antenna.field(-directions[:, -1]), faces.normal,
-                      faces.material, eta, thickness, float(wavelength_m(frequency_hz)), *edge, amplitude)
+    antennas = rx_antenna if isinstance(rx_antenna, tuple) else (rx_antenna,)
+    tx_field = tx_antenna.field(directions[:, 0])
+    groups = np.ascontiguousarray(groups, dtype=np.int64)
+    amplitudes = []
+    for antenna in antennas:
+        amplitude = np.empty(len(vertices_m), dtype=complex)
+        _chain_amplitudes(directions, lengths, groups, diffracts, tx_field, antenna.field(-directions[:, -1]),
+                          faces.normal, faces.material, eta, thickness, float(wavelength_m(frequency_hz)), *edge,
+                          amplitude)
+        amplitudes.append(amplitude)
+    amplitude = amplitudes[0]
+    if len(amplitudes) > 1:
+        magnitude = np.sqrt(sum(np.abs(a) ** 2 for a in amplitudes))
+        amplitude = magnitude * np.exp(1j * np.angle(amplitude))
     return amplitude, lengths.sum(axis=1)
 
 

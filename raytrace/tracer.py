@@ -196,7 +196,7 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
     the receivers (built here when None). ``rx_lattice``: :func:`raytrace.receivers.receiver_lattice`
     of the receivers when they form one (the specular kernels then rasterise on it)."""
     tracer, radio = scenario.tracer, scenario.radio
-    rx_antenna = scenario.grid.rx_antenna
+    rx_antenna = scenario.grid.rx_antennas
     tolerance = tolerance_m(city)
     links = line_of_sight(city, tx_xyz_m, rx_xyz_m)
     visible = np.flatnonzero(~links.blocked)
@@ -243,7 +243,7 @@ def _diffracted_kind(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     """(kind, batches, counts) of one transmitter's diffracted paths of ``kind`` over the candidates
     (``wedge``, ``face``), the receivers in chunks of :data:`RX_PER_DIFFRACTION_CHUNK` (``trees``:
     :func:`diffraction_chunk_trees`), so that the memory stays bounded on large grids."""
-    radio, rx_antenna = scenario.radio, scenario.grid.rx_antenna
+    radio, rx_antenna = scenario.radio, scenario.grid.rx_antennas
     counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
     batches = []
     for first, tree in zip(range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK), trees):
@@ -379,9 +379,9 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
         (num_faces,) its planar face of each triangle of this one}``); they are mapped onto this city's planar faces, sequences through faces it
         lacks dropped, instead of shooting rays again.
     """
-    if scenario.grid.polarization == "VH":
-        return _both_polarizations(city, scenario, progress=progress, return_paths=return_paths,
-                                   tolerance_m=tolerance_m, shared_candidates=shared_candidates)
+    both = scenario.grid.polarization == "VH"
+    if both:
+        _check_both_polarizations(scenario, return_paths)
     token = TOLERANCE_M.set(None if tolerance_m is None else float(tolerance_m))
     try:
         if not scenario.rx and scenario.grid.samples_per_cell > 1:
@@ -389,34 +389,27 @@ def trace(city: City, scenario: Scenario, *, progress: bool | None = None, retur
                 raise InputError("paths and InSite outputs are per receiver point; a map of cell averages "
                                  "(grid.samples_per_cell > 1) keeps none: trace its points with samples_per_cell = 1",
                                  key="grid.samples_per_cell")
-            return _cell_averages(city, scenario, progress=progress, shared=shared_candidates)
-        return _trace(city, scenario, progress=progress, return_paths=return_paths, shared=shared_candidates)
+            result = _cell_averages(city, scenario, progress=progress, shared=shared_candidates)
+        else:
+            result = _trace(city, scenario, progress=progress, return_paths=return_paths, shared=shared_candidates)
     finally:
         TOLERANCE_M.reset(token)
+    if both:
+        result = replace(result, meta={**result.meta, "rx_polarization": "VH (the powers of V and H receivers added)"})
+    return result
 
 
-def _both_polarizations(city: City, scenario: Scenario, *, progress, return_paths, tolerance_m, shared_candidates):
+def _check_both_polarizations(scenario: Scenario, return_paths: bool) -> None:
     """``grid.polarization = "VH"``: the power of the whole arriving field, both polarisations (a
-    dual-polarised receiver; what Sionna RT's RadioMapSolver counts): the map traced with V and
-    with H receivers, powers added. Paths and coherent sums are per antenna, so they are refused."""
-
+    dual-polarised receiver; what Sionna RT's RadioMapSolver counts): every path's field is taken
+    by a V and an H receiver and their powers added (:func:`raytrace.specular.path_field`). Paths
+    and coherent sums are per antenna, so they are refused."""
     if return_paths:
         raise InputError("paths are per receiving antenna; VH adds two antennas' powers: trace V and H apart for "
                          "their paths", key="grid.polarization")
     if scenario.tracer.combine == "coherent":
         raise InputError("VH adds the powers of two antennas, which have no common phase; use combine = "
                          "'incoherent', or V or H", key="grid.polarization")
-    maps = [trace(city, replace(scenario, grid=replace(scenario.grid, polarization=p)), progress=progress,
-                  tolerance_m=tolerance_m, shared_candidates=shared_candidates) for p in ("V", "H")]
-    with np.errstate(divide="ignore"):
-        power = 10 * np.log10(10 ** (maps[0].rx_power_dbm / 10) + 10 ** (maps[1].rx_power_dbm / 10))
-    meta = dict(maps[0].meta)
-    settings = meta.get("scenario")
-    if isinstance(settings, dict) and isinstance(settings.get("grid"), dict):
-        settings = {**settings, "grid": {**settings["grid"], "polarization": "VH"}}
-        meta["scenario"] = settings
-    meta["rx_polarization"] = "VH (the powers of V and H receivers added)"
-    return replace(maps[0], rx_power_dbm=power, meta=meta)
 
 
 def _cell_averages(city: City, scenario: Scenario, *, progress: bool | None, shared: dict | None) -> ChannelMap:

@@ -494,6 +494,11 @@ def test_a_dual_polarised_receiver_takes_the_power_of_both_polarisations():
         expected = 10 * np.log10(10 ** (maps["V"] / 10) + 10 ** (maps["H"] / 10))
     np.testing.assert_allclose(maps["VH"], expected)
     assert (maps["VH"] >= maps["V"]).all()
+    diffracting = replace(base, tracer=replace(base.tracer, diffraction=True))  # D, R-D, D-R take both too
+    lit = {p: trace(city, replace(diffracting, grid=replace(base.grid, polarization=p)), progress=False).rx_power_dbm
+           for p in ("V", "H", "VH")}
+    with np.errstate(divide="ignore"):
+        np.testing.assert_allclose(lit["VH"], 10 * np.log10(10 ** (lit["V"] / 10) + 10 ** (lit["H"] / 10)))
     vh = replace(base, grid=replace(base.grid, polarization="VH"))
     with pytest.raises(InputError, match="per receiving antenna"):
         trace(city, vh, progress=False, return_paths=True)
