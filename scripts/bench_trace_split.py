@@ -24,8 +24,12 @@ each stage is timed alone; the compiled kernels still use every core); the trace
 default (the transmitters on every core at once) is timed beside it. The best of ``--repeats``
 runs (kernels compiled and cached at install). Run it alone on the machine.
 
-    python scripts/bench_trace_split.py [--scene munich] [--depth 2] [--grid N] [--altitude-m H] [--repeats 3]
-                                        [--out runs/bench_trace_split]
+``--scene city-5km``: the procedural ``city-5km`` preset (25 km^2, 149,490 triangles) with its 25
+sites and 200 x 200 cells of 25 m (``scripts/scenarios/city_5km.toml``); ``--altitudes`` traces
+several layers at once (the UAV band: ``30,45,60,75,90,105,120``).
+
+    python scripts/bench_trace_split.py [--scene munich|city-5km] [--depth 2] [--grid N] [--altitude-m H]
+                                        [--altitudes H1,H2,...] [--repeats 3] [--out runs/bench_trace_split]
 """
 
 from __future__ import annotations
@@ -110,9 +114,20 @@ class StageClock:
         setattr(module, attribute, query)
 
 
-def _setup(scene: str, depth: int, rays: int, grid: int | None = None, altitude_m: float | None = None):
+def _setup(scene: str, depth: int, rays: int, grid: int | None = None, altitude_m: float | None = None,
+           altitudes_m: tuple[float, ...] | None = None):
     from dataclasses import replace
 
+    if scene == "city-5km":
+        from maps.procedural import procedural_city
+        from raytrace.scenario import load_scenario
+
+        scenario = load_scenario(Path(__file__).parent / "scenarios" / "city_5km.toml")
+        scenario = replace(scenario, tracer=replace(scenario.tracer, max_reflections=depth, rays_per_tx=rays))
+        if altitude_m is not None or altitudes_m is not None:
+            scenario = replace(scenario, grid=replace(scenario.grid, altitudes_m=altitudes_m,
+                                                      altitude_m=altitude_m or scenario.grid.altitude_m))
+        return procedural_city("city-5km", seed=0), scenario
     from crosscheck_sionna import GRID_CELL_M, GRID_N, RX_ALTITUDE_M, TARGETS, open_ground_sites, sinroute_scenario
 
     from maps.sources import city_from_sources
@@ -125,6 +140,8 @@ def _setup(scene: str, depth: int, rays: int, grid: int | None = None, altitude_
         cell = size / grid
         scenario = replace(scenario, grid=replace(scenario.grid, nx=grid, ny=grid, cell_m=cell,
                                                   x0_m=-size / 2 + cell / 2, y0_m=-size / 2 + cell / 2))
+    if altitudes_m is not None:
+        scenario = replace(scenario, grid=replace(scenario.grid, altitudes_m=altitudes_m))
     return city, scenario
 
 
@@ -143,15 +160,26 @@ def embree_rate(city, tx_xyz_m: np.ndarray, num_rays: int, seed: int = 0) -> flo
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scene", default="munich", help="a Sionna RT scene (default munich)")
+    parser.add_argument("--scene", default="munich", help="a Sionna RT scene (default munich), or city-5km")
     parser.add_argument("--depth", type=int, default=2, choices=(0, 1, 2, 3))
     parser.add_argument("--rays", type=int, default=100_000, help="candidate rays per transmitter")
     parser.add_argument("--repeats", type=int, default=3, help="runs; the best is reported (1 to 20)")
     parser.add_argument("--grid", type=int, help="receivers: the crosscheck's 1 km square in GRID x GRID cells "
                                                   "(default its 20 x 20; 500 gives 250,000)")
     parser.add_argument("--altitude-m", type=float, help="the receivers' height (default the crosscheck's 150 m)")
+    parser.add_argument("--altitudes", help="several receiver layers at once: heights [m], comma-separated, increasing")
     parser.add_argument("--out", default="runs/bench_trace_split")
     args = parser.parse_args(argv)
+    altitudes = None
+    if args.altitudes:
+        try:
+            altitudes = tuple(float(v) for v in args.altitudes.split(","))
+        except ValueError:
+            parser.error(f"--altitudes: comma-separated heights in metres, not {args.altitudes!r}")
+        if not all(np.isfinite(altitudes)) or any(b <= a for a, b in zip(altitudes, altitudes[1:])) or min(altitudes) <= 0:
+            parser.error("--altitudes: finite heights > 0, increasing")
+    if args.grid is not None and args.scene == "city-5km":
+        parser.error("--grid sets the crosscheck's square; city-5km has its own 200 x 200 grid")
     if args.grid is not None and not 1 <= args.grid <= 2000:
         parser.error("--grid must be from 1 to 2000")
     if not 1 <= args.repeats <= 20:
@@ -163,7 +191,7 @@ def main(argv=None) -> int:
     from raytrace.tracer import warm_up
 
     warm_up()
-    city, scenario = _setup(args.scene, args.depth, args.rays, args.grid, args.altitude_m)
+    city, scenario = _setup(args.scene, args.depth, args.rays, args.grid, args.altitude_m, altitudes)
     tx_xyz = tracer.trace(city, scenario, progress=False).tx_xyz_m  # loads the scene into Embree, the kernels
     threaded = []
     for _ in range(args.repeats):
