@@ -141,10 +141,18 @@ def count_then_fill(count, fill, args: tuple, m: int, k: int):
 @_compile(parallel=True)
 def _by_receiver(starts, counts, out_rx, out_points):
     """Each candidate's rows (from ``starts``, ``counts`` of them) sorted by receiver, in place
-    (a candidate reaches a receiver once, so the order is unique)."""
+    (a candidate reaches a receiver once, so the order is unique); rows already in order, as the
+    lattice kernels' raster often leaves them, are only checked."""
     for s in numba.prange(len(starts)):
         a, b = starts[s], starts[s] + counts[s]
         if b - a < 2:
+            continue
+        ordered = True
+        for i in range(a + 1, b):
+            if out_rx[i] < out_rx[i - 1]:
+                ordered = False
+                break
+        if ordered:
             continue
         order = np.argsort(out_rx[a:b])
         out_rx[a:b] = out_rx[a:b][order]
