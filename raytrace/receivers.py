@@ -8,6 +8,7 @@ filling arrays of exactly that size, both on every core.
 
 from __future__ import annotations
 
+import threading
 from typing import NamedTuple
 
 import numba
@@ -119,6 +120,22 @@ def receiver_tree(rx_xyz_m: np.ndarray, leaf: int = RX_PER_LEAF) -> ReceiverTree
                         nodes[:, 1].copy(), nodes[:, 2].copy(), nodes[:, 3].copy())
 
 
+def lazy_receiver_tree(rx_xyz_m: np.ndarray):
+    """A callable that returns :func:`receiver_tree` of ``rx_xyz_m``, built at its first call (one
+    build however many threads ask): for the traces on a lattice, where a tree is needed only for
+    the sequences the lattice cannot take."""
+    lock = threading.Lock()
+    built: list[ReceiverTree] = []
+
+    def get() -> ReceiverTree:
+        with lock:
+            if not built:
+                built.append(receiver_tree(rx_xyz_m))
+            return built[0]
+
+    return get
+
+
 #: Sequences a compiled thread takes at a time (each block allocates its working arrays once).
 KERNEL_BLOCK = 64
 
@@ -134,12 +151,12 @@ def count_then_fill(count, fill, args: tuple, m: int, k: int):
     out_rx = np.empty(total, dtype=np.int64)
     out_points = np.empty((total, k, 3))
     fill(*args, starts, counts, out_rx, out_points)
-    _by_receiver(starts, counts, out_rx, out_points)
+    order_by_receiver(starts, counts, out_rx, out_points)
     return np.repeat(np.arange(m), counts), out_rx, out_points
 
 
 @_compile(parallel=True)
-def _by_receiver(starts, counts, out_rx, out_points):
+def order_by_receiver(starts, counts, out_rx, out_points):
     """Each candidate's rows (from ``starts``, ``counts`` of them) sorted by receiver, in place
     (a candidate reaches a receiver once, so the order is unique); rows already in order, as the
     lattice kernels' raster often leaves them, are only checked."""

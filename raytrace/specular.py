@@ -52,6 +52,7 @@ from .receivers import (
     ReceiverLattice,
     ReceiverTree,
     count_then_fill,
+    order_by_receiver,
     receiver_tree,
     receivers_by_leaf,
 )
@@ -713,62 +714,61 @@ def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offs
 
 
 @_compile(parallel=True, error_model="numpy")
-def _count_lattice_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
-                         box_lo, box_hi, first, end, left, right, origin_step, lattice_z, table):
+def _lattice_eligibility(images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z, table):
+    """(m,) bool: :func:`_lattice_eligible` of every sequence."""
+    m = sequences.shape[0]
+    eligible = np.zeros(m, dtype=np.bool_)
+    for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
+        corners = np.empty((3, 3))
+        for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
+            eligible[s] = _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step,
+                                            lattice_z, table, corners)
+    return eligible
+
+
+@_compile(parallel=True, error_model="numpy")
+def _count_lattice_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, origin_step,
+                         lattice_z, table):
+    """Paths per sequence (m,) of sequences all :func:`_lattice_eligible`."""
     m, k = sequences.shape
     counts = np.zeros(m, dtype=np.int64)
     no_rx = np.zeros(0, dtype=np.int64)
     no_points = np.zeros((0, k, 3))
     for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
-        points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
-        maybe = np.empty(max(end - first), dtype=np.uint8)
-        corners, polygon, clipped = np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
+        points, corners, polygon, clipped = np.empty((k, 3)), np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
         for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
-            if _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z,
-                                 table, corners):
-                counts[s] = _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data,
-                                              tol, origin_step, lattice_z, table, points, corners, polygon, clipped,
-                                              no_rx, no_points, 0)
-            else:
-                counts[s] = _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data,
-                                      tol, order, box_lo, box_hi, first, end, left, right, points, stack, maybe, no_rx,
-                                      no_points, 0)
+            counts[s] = _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
+                                          origin_step, lattice_z, table, points, corners, polygon, clipped, no_rx,
+                                          no_points, 0)
     return counts
 
 
 @_compile(parallel=True, error_model="numpy")
-def _fill_lattice_paths(images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
-                        box_lo, box_hi, first, end, left, right, origin_step, lattice_z, table, starts, counts, out_rx,
-                        out_points):
+def _fill_lattice_paths(images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol, origin_step,
+                        lattice_z, table, starts, counts, out_rx, out_points):
+    """The paths :func:`_count_lattice_paths` counted, sequence ``s``'s from row ``starts[s]``."""
     m, k = sequences.shape
     for block in numba.prange((m + KERNEL_BLOCK - 1) // KERNEL_BLOCK):
-        points, stack = np.empty((k, 3)), np.empty(len(first) + 1, dtype=np.int64)
-        maybe = np.empty(max(end - first), dtype=np.uint8)
-        corners, polygon, clipped = np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
+        points, corners, polygon, clipped = np.empty((k, 3)), np.empty((3, 3)), np.empty((16, 3)), np.empty((16, 3))
         for s in range(block * KERNEL_BLOCK, min(m, (block + 1) * KERNEL_BLOCK)):
-            if counts[s] == 0:
-                continue
-            if _lattice_eligible(s, images, sequences, normal, offset, tri_offsets, tri_data, origin_step, lattice_z,
-                                 table, corners):
+            if counts[s] > 0:
                 _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offsets, tri_data, tol,
                                   origin_step, lattice_z, table, points, corners, polygon, clipped, out_rx, out_points,
                                   starts[s])
-            else:
-                _paths_of(s, images, sequences, rx, by_leaf, normal, offset, lo, hi, tri_offsets, tri_data, tol, order,
-                          box_lo, box_hi, first, end, left, right, points, stack, maybe, out_rx, out_points, starts[s])
 
 
 def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, sequences: np.ndarray,
-                tolerance_m: float, tree: ReceiverTree | None = None, lattice: ReceiverLattice | None = None):
+                tolerance_m: float, tree=None, lattice: ReceiverLattice | None = None):
     """Exact specular paths of the candidate ``sequences`` (m, k) from one transmitter to every receiver.
 
     Returns (sequence index (p,), receiver index (p,), bounce points (p, k, 3) [m]) of the paths
     whose bounce points all lie on their faces (obstruction is not checked here), ordered by
-    sequence, then receiver. ``tree``: :func:`receiver_tree` of ``rx_xyz_m`` (built when None).
+    sequence, then receiver. ``tree``: :func:`receiver_tree` of ``rx_xyz_m``, or a callable that
+    returns it (asked only when a sequence needs it), or None (built when needed).
     ``lattice``: :func:`raytrace.receivers.receiver_lattice` of ``rx_xyz_m`` when the receivers form
-    one (a flight grid over flat ground): each sequence's receivers are then found by rasterising
-    its last face's projection on the lattice (:func:`_lattice_paths_of`) rather than through the
-    tree, the same paths.
+    one (a flight grid over flat ground): the sequences it can take (:func:`_lattice_eligible`) find
+    their receivers by rasterising their last face's projection on the lattice
+    (:func:`_lattice_paths_of`), the others through the tree; the same paths.
     """
     m, k = sequences.shape
     if m == 0 or len(rx_xyz_m) == 0:
@@ -776,13 +776,36 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
     sequences = np.ascontiguousarray(sequences, dtype=np.int64)
     images = mirror_images(faces, tx_xyz_m, sequences)
     rx = np.ascontiguousarray(rx_xyz_m, dtype=float)
-    tree = receiver_tree(rx) if tree is None else tree
-    by_leaf = receivers_by_leaf(rx, tree)
-    args = (images, sequences, rx, by_leaf, faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets,
-            faces.tri_data, float(tolerance_m), *tree)
-    if lattice is not None:
-        return count_then_fill(_count_lattice_paths, _fill_lattice_paths, (*args, *lattice), m, k)
-    return count_then_fill(_count_paths, _fill_paths, args, m, k)
+
+    def tree_args():
+        found = tree() if callable(tree) else tree
+        found = receiver_tree(rx) if found is None else found
+        return (receivers_by_leaf(rx, found), faces.normal, faces.offset_m, faces.lo_m, faces.hi_m,
+                faces.tri_offsets, faces.tri_data, float(tolerance_m), *found)
+
+    if lattice is None:
+        args = tree_args()
+        return count_then_fill(_count_paths, _fill_paths, (images, sequences, rx, *args), m, k)
+    on_lattice = _lattice_eligibility(images, sequences, faces.normal, faces.offset_m, faces.tri_offsets,
+                                      faces.tri_data, *lattice)
+    parts = [(np.flatnonzero(on_lattice), _count_lattice_paths, _fill_lattice_paths,
+              lambda: (faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data,
+                       float(tolerance_m), *lattice)),
+             (np.flatnonzero(~on_lattice), _count_paths, _fill_paths, tree_args)]
+    counts = np.zeros(m, dtype=np.int64)
+    ready = []
+    for index, count, fill, arguments in parts:
+        if len(index):
+            args = (np.ascontiguousarray(images[index]), np.ascontiguousarray(sequences[index]), rx, *arguments())
+            counts[index] = count(*args)
+            ready.append((index, fill, args))
+    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
+    out_rx = np.empty(int(counts.sum()), dtype=np.int64)
+    out_points = np.empty((len(out_rx), k, 3))
+    for index, fill, args in ready:  # each sequence's rows where its count puts them: ordered by sequence
+        fill(*args, np.ascontiguousarray(starts[index]), np.ascontiguousarray(counts[index]), out_rx, out_points)
+    order_by_receiver(starts, counts, out_rx, out_points)
+    return np.repeat(np.arange(m), counts), out_rx, out_points
 
 
 def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:

@@ -43,7 +43,7 @@ from .faces import PlanarFaces, planar_faces
 from .paths import PathSet, concatenate_paths, empty_paths
 from .physics import thermal_noise_dbm
 from .rays import TOLERANCE_M, segments_blocked, tolerance_m
-from .receivers import receiver_lattice, receiver_tree
+from .receivers import lazy_receiver_tree, receiver_lattice, receiver_tree
 from .scenario import Scenario
 from .specular import (
     DELAY_PER_M,
@@ -116,7 +116,8 @@ def _significant(batch: PathBatch) -> PathBatch:
 def specular_paths(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray,
                    sequences: np.ndarray, tolerance_m: float, rx_tree=None, rx_lattice=None):
     """The unobstructed specular paths of the face ``sequences`` (m, k) from one transmitter
-    (``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers, built when None;
+    (``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers, or a callable that
+    returns it (:func:`raytrace.receivers.lazy_receiver_tree`), built when None;
     ``rx_lattice``: :func:`raytrace.receivers.receiver_lattice` of them when they form one).
 
     Returns (sequence index (p,), receiver index (p,), vertices (p, k + 2, 3) [m], number of
@@ -192,7 +193,8 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
     ``deeper_candidates``: the candidate face sequences of depth 2 and more, when they are known
     (the tiles of :mod:`raytrace.tiles` get the whole city's), instead of shooting rays.
     ``rx_tree``: :func:`raytrace.specular.receiver_tree` of the receivers (one per trace serves
-    every transmitter; built here when None). ``chunk_trees``: :func:`diffraction_chunk_trees` of
+    every transmitter; built here when None), or a callable that returns it (with ``rx_lattice``
+    and no diffraction: built only if a sequence needs it). ``chunk_trees``: :func:`diffraction_chunk_trees` of
     the receivers (built here when None). ``rx_lattice``: :func:`raytrace.receivers.receiver_lattice`
     of the receivers when they form one (the specular kernels then rasterise on it)."""
     tracer, radio = scenario.tracer, scenario.radio
@@ -668,9 +670,12 @@ def _trace(city: City, scenario: Scenario, *, progress: bool | None, return_path
     wedges = (city.derived("tracer.wedges", lambda: _city_wedges(city, faces))
               if tracer.diffraction and tracer.max_diffractions >= 1 else None)
     rx_power_dbm = np.full((scenario.num_tx, nz, ny, nx), -np.inf)  # [num_tx, nz, ny, nx]
-    rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all
-    chunk_trees = diffraction_chunk_trees(rx_xyz, rx_tree) if wedges is not None else None
     rx_lattice = receiver_lattice(rx_xyz) if tracer.max_reflections >= 1 else None  # a flight grid over flat ground
+    if rx_lattice is not None and wedges is None:  # the tree only for the sequences the lattice cannot take
+        rx_tree = lazy_receiver_tree(rx_xyz)
+    else:
+        rx_tree = receiver_tree(rx_xyz) if tracer.max_reflections >= 1 or wedges is not None else None  # shared by all
+    chunk_trees = diffraction_chunk_trees(rx_xyz, rx_tree) if wedges is not None else None
     stats, per_tx = {}, []
     bar = tqdm(total=scenario.num_tx, desc="tracing", unit="tx", disable=None if progress is None else not progress)
 

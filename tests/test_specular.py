@@ -391,6 +391,40 @@ def test_the_receiver_lattice_finds_exactly_the_paths_of_walking_back_from_every
     assert all(np.array_equal(a, b) for a, b in zip(on_lattice, through_tree))
 
 
+def test_on_a_lattice_the_receiver_tree_is_built_only_for_the_sequences_the_lattice_cannot_take():
+    """image_paths asks a lazy tree (a callable) only when some sequence is not lattice-eligible
+    (here: the layer at the transmitter's height, where the walls' images fall), and the paths are
+    those of the tree either way."""
+    from raytrace.receivers import lazy_receiver_tree, receiver_lattice, receiver_tree
+    from raytrace.specular import _lattice_eligibility, mirror_images
+
+    city = _town()
+    faces = planar_faces(city)
+    tx = np.array([5.0, -3.0, 12.0])
+    tol = tolerance_m(city)
+    x, y = np.meshgrid(np.arange(-150.0, 151.0, 7.5), np.arange(-140.0, 141.0, 10.0))
+    every_one_eligible = []
+    for heights in ((35.0, 70.0), (12.0, 35.0)):
+        rx = np.concatenate([np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)]) for z in heights])
+        lattice = receiver_lattice(rx)
+        sequences, _ = _walked_back(faces, tx, rx, 2, tol)
+        eligible = _lattice_eligibility(mirror_images(faces, tx, sequences), sequences, faces.normal, faces.offset_m,
+                                        faces.tri_offsets, faces.tri_data, *lattice)
+        asked = []
+        built = lazy_receiver_tree(rx)
+
+        def tree():
+            asked.append(1)
+            return built()
+
+        on_lattice = image_paths(faces, tx, rx, sequences, tol, tree, lattice)
+        assert bool(asked) == (not eligible.all())
+        every_one_eligible.append(bool(eligible.all()))
+        through_tree = image_paths(faces, tx, rx, sequences, tol, receiver_tree(rx))
+        assert all(np.array_equal(a, b) for a, b in zip(on_lattice, through_tree))
+    assert every_one_eligible == [True, False]  # above the walls no tree; with the layer at 12 m, one
+
+
 def test_receivers_off_a_lattice_have_none():
     from raytrace.receivers import receiver_lattice
 
