@@ -145,12 +145,29 @@ def count_then_fill(count, fill, args: tuple, m: int, k: int):
     ``fill(*args, starts, counts, out_rx, out_points)`` into arrays of that size; returns
     (candidate index (p,), receiver index (p,), points (p, k, 3)), ordered by candidate, then
     receiver (the kernels find a candidate's receivers leaf by leaf of the tree)."""
-    counts = count(*args)
+    return count_then_fill_parts([(None, count, fill, args)], m, k)
+
+
+def count_then_fill_parts(parts: list, m: int, k: int):
+    """:func:`count_then_fill` of candidates split among kernel pairs: ``parts`` is a list of
+    (``index``, ``count``, ``fill``, ``args``), the candidates ``index`` (ascending; None for all m)
+    handled by that pair, ``args`` holding only theirs. Each part's fill writes its rows where the
+    common counts put them, so the result is ordered by candidate as with one pair."""
+    counts = np.zeros(m, dtype=np.int64)
+    for index, count, _, args in parts:
+        if index is None:
+            counts[:] = count(*args)
+        else:
+            counts[index] = count(*args)
     starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
     total = int(counts.sum())
     out_rx = np.empty(total, dtype=np.int64)
     out_points = np.empty((total, k, 3))
-    fill(*args, starts, counts, out_rx, out_points)
+    for index, _, fill, args in parts:
+        if index is None:
+            fill(*args, starts, counts, out_rx, out_points)
+        else:
+            fill(*args, np.ascontiguousarray(starts[index]), np.ascontiguousarray(counts[index]), out_rx, out_points)
     order_by_receiver(starts, counts, out_rx, out_points)
     return np.repeat(np.arange(m), counts), out_rx, out_points
 

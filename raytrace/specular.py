@@ -52,7 +52,7 @@ from .receivers import (
     ReceiverLattice,
     ReceiverTree,
     count_then_fill,
-    order_by_receiver,
+    count_then_fill_parts,
     receiver_tree,
     receivers_by_leaf,
 )
@@ -388,25 +388,6 @@ def _mean_plane_triangle(g, t, normal, offset, tri_data, corners):
 
 
 @_compile(inline="always")
-def _clip_z(polygon, count, z_cut, keep_above, out):
-    """Sutherland-Hodgman: the convex ``polygon`` (count, 3) clipped to z >= ``z_cut``
-    (``keep_above``) or z <= ``z_cut``, into ``out``; returns its vertex count (<= count + 1)."""
-    n = 0
-    for v in range(count):
-        p, q = polygon[v], polygon[(v + 1) % count]
-        p_in = p[2] >= z_cut if keep_above else p[2] <= z_cut
-        q_in = q[2] >= z_cut if keep_above else q[2] <= z_cut
-        if p_in:
-            out[n, 0], out[n, 1], out[n, 2] = p[0], p[1], p[2]
-            n += 1
-        if p_in != q_in and q[2] != p[2]:
-            f = (z_cut - p[2]) / (q[2] - p[2])
-            out[n, 0], out[n, 1], out[n, 2] = p[0] + f * (q[0] - p[0]), p[1] + f * (q[1] - p[1]), z_cut
-            n += 1
-    return n
-
-
-@_compile(inline="always")
 def _near_cut(corners, n, iz, rise, nearest, distance_max):
     """The fraction w_min of the way from the last image to a layer's plane (``rise`` above the
     image) below which no point of the convex polygon ``corners`` (n, 3) projects onto a lattice point: 0 when
@@ -642,17 +623,13 @@ def _lattice_paths_of(s, images, sequences, rx, normal, offset, lo, hi, tri_offs
                         ix, iy, iz, corners, 3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0), distance_max)
                 if w_min < 0.0:
                     continue
-                z_near = iz + w_min * rise
-                for v in range(n_source):
-                    clipped[v, 0], clipped[v, 1], clipped[v, 2] = source[v, 0], source[v, 1], source[v, 2]
-                n = n_source
-                if w_min > 0.0:  # cut off the part seen too close to the image's height
-                    for v in range(n_source):
-                        polygon[v, 0], polygon[v, 1], polygon[v, 2] = source[v, 0], source[v, 1], source[v, 2]
-                    n = _clip_z(polygon, n_source, z_near, rise > 0.0, clipped)
-                    if n == 0:
-                        continue
-                n = _clip_z(clipped, n, h, rise < 0.0, polygon)  # and what lies beyond the layer's plane
+                up = 1.0 if rise > 0.0 else -1.0  # z increases from the image towards the layer
+                # cut off the part seen too close to the image's height (w < w_min: a no-op at w_min = 0)
+                # and what lies beyond the layer's plane
+                n = _clip_halfspace(source, n_source, 0.0, 0.0, up, -up * (iz + w_min * rise), clipped)
+                if n == 0:
+                    continue
+                n = _clip_halfspace(clipped, n, 0.0, 0.0, -up, up * h, polygon)
                 if n == 0:
                     continue
                 y_lo, y_hi = np.inf, -np.inf
@@ -784,28 +761,19 @@ def image_paths(faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xyz_m: np.ndarray, 
                 faces.tri_offsets, faces.tri_data, float(tolerance_m), *found)
 
     if lattice is None:
-        args = tree_args()
-        return count_then_fill(_count_paths, _fill_paths, (images, sequences, rx, *args), m, k)
+        return count_then_fill(_count_paths, _fill_paths, (images, sequences, rx, *tree_args()), m, k)
     on_lattice = _lattice_eligibility(images, sequences, faces.normal, faces.offset_m, faces.tri_offsets,
                                       faces.tri_data, *lattice)
-    parts = [(np.flatnonzero(on_lattice), _count_lattice_paths, _fill_lattice_paths,
-              lambda: (faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data,
-                       float(tolerance_m), *lattice)),
-             (np.flatnonzero(~on_lattice), _count_paths, _fill_paths, tree_args)]
-    counts = np.zeros(m, dtype=np.int64)
-    ready = []
-    for index, count, fill, arguments in parts:
-        if len(index):
-            args = (np.ascontiguousarray(images[index]), np.ascontiguousarray(sequences[index]), rx, *arguments())
-            counts[index] = count(*args)
-            ready.append((index, fill, args))
-    starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64)
-    out_rx = np.empty(int(counts.sum()), dtype=np.int64)
-    out_points = np.empty((len(out_rx), k, 3))
-    for index, fill, args in ready:  # each sequence's rows where its count puts them: ordered by sequence
-        fill(*args, np.ascontiguousarray(starts[index]), np.ascontiguousarray(counts[index]), out_rx, out_points)
-    order_by_receiver(starts, counts, out_rx, out_points)
-    return np.repeat(np.arange(m), counts), out_rx, out_points
+    parts = []
+    for index, count, fill, arguments in (
+            (np.flatnonzero(on_lattice), _count_lattice_paths, _fill_lattice_paths,
+             lambda: (faces.normal, faces.offset_m, faces.lo_m, faces.hi_m, faces.tri_offsets, faces.tri_data,
+                      float(tolerance_m), *lattice)),
+            (np.flatnonzero(~on_lattice), _count_paths, _fill_paths, tree_args)):
+        if len(index):  # the tree only when some sequence needs it
+            parts.append((index, count, fill, (np.ascontiguousarray(images[index]),
+                                               np.ascontiguousarray(sequences[index]), rx, *arguments())))
+    return count_then_fill_parts(parts, m, k)
 
 
 def material_table(city: City, frequency_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -936,7 +904,7 @@ class PathBatch:
 
 
 def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: np.ndarray, frequency_hz: float,
-               tx_antenna: Antenna, rx_antenna: Antenna | tuple[Antenna, ...], interactions: str = "", wedges=None):
+               tx_antenna: Antenna, rx_antennas: Antenna | tuple[Antenna, ...], interactions: str = "", wedges=None):
     """Complex amplitudes (p,) and lengths (p,) of paths with ``vertices_m`` (p, k + 2, 3) and
     ``interactions`` (see :class:`PathBatch`) on ``groups`` (p, k): planar faces where they
     reflect, ``wedges`` rows where they diffract (:mod:`raytrace.diffraction`).
@@ -947,9 +915,10 @@ def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: n
     edge, split in the edge-fixed bases and multiplied by the wedge's UTD coefficients, the
     amplitude gaining the spreading factor sqrt((s + s') / (s s')) (:mod:`raytrace.diffraction`).
 
-    ``rx_antenna`` may be a tuple of antennas whose powers the receiver adds (V and H: a
-    dual-polarised receiver): the amplitude's magnitude is then the root of the sum of their
-    squared magnitudes and its phase the first's, so it serves incoherent sums only.
+    ``rx_antennas``: the receiving antenna, or a tuple of antennas whose powers the receiver adds
+    (:attr:`raytrace.scenario.Grid.rx_antennas`; V and H: a dual-polarised receiver): with two or
+    more the amplitude's magnitude is the root of the sum of their squared magnitudes and its phase
+    the first's, so it serves incoherent sums only.
     """
     segments = np.diff(vertices_m, axis=1)
     lengths = np.linalg.norm(segments, axis=2)
@@ -965,7 +934,7 @@ def path_field(city: City, faces: PlanarFaces, vertices_m: np.ndarray, groups: n
             raise ValueError("diffracted paths need their wedges")
         none = np.zeros((0, 3))
         edge = (none, none, none, np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
-    antennas = rx_antenna if isinstance(rx_antenna, tuple) else (rx_antenna,)
+    antennas = rx_antennas if isinstance(rx_antennas, tuple) else (rx_antennas,)
     tx_field = tx_antenna.field(directions[:, 0])
     groups = np.ascontiguousarray(groups, dtype=np.int64)
     amplitudes = []
