@@ -79,17 +79,16 @@ class Grid:
         return len(self.layer_altitudes_m)
 
     @property
-    def rx_antenna(self) -> Antenna:
-        """The receivers' antenna; with ``polarization = "VH"`` its V form (its pattern and gain:
-        :func:`raytrace.tracer.trace` traces V and H and adds their powers)."""
-        return Antenna(self.antenna, "V" if self.polarization == "VH" else self.polarization)
+    def rx_antennas(self) -> tuple[Antenna, ...]:
+        """The receiving antennas whose powers a receiver adds: one, or V and H for ``polarization = "VH"``
+        (:func:`raytrace.specular.path_field` takes each path's field with each)."""
+        polarizations = ("V", "H") if self.polarization == "VH" else (self.polarization,)
+        return tuple(Antenna(self.antenna, p) for p in polarizations)
 
     @property
-    def rx_antennas(self) -> tuple[Antenna, ...]:
-        """The receiving antennas whose powers a receiver adds: one, or V and H for ``polarization = "VH"``."""
-        if self.polarization == "VH":
-            return (Antenna(self.antenna, "V"), Antenna(self.antenna, "H"))
-        return (Antenna(self.antenna, self.polarization),)
+    def rx_antenna(self) -> Antenna:
+        """The receivers' antenna (its pattern and gain); with ``polarization = "VH"`` its V form."""
+        return self.rx_antennas[0]
 
     @property
     def x_m(self) -> np.ndarray:

@@ -198,13 +198,13 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
     the receivers (built here when None). ``rx_lattice``: :func:`raytrace.receivers.receiver_lattice`
     of the receivers when they form one (the specular kernels then rasterise on it)."""
     tracer, radio = scenario.tracer, scenario.radio
-    rx_antenna = scenario.grid.rx_antennas
+    rx_antennas = scenario.grid.rx_antennas
     tolerance = tolerance_m(city)
     links = line_of_sight(city, tx_xyz_m, rx_xyz_m)
     visible = np.flatnonzero(~links.blocked)
     vertices = np.stack([np.broadcast_to(tx_xyz_m, (len(visible), 3)), rx_xyz_m[visible]], axis=1)
     no_faces = np.zeros((len(visible), 0), dtype=np.int64)
-    amplitude, length = path_field(city, faces, vertices, no_faces, radio.frequency_hz, tx_antenna, rx_antenna)
+    amplitude, length = path_field(city, faces, vertices, no_faces, radio.frequency_hz, tx_antenna, rx_antennas)
     batches = [_significant(PathBatch(visible, no_faces, vertices, amplitude, length))]
     stats = {"candidates": [0], "geometric": [len(visible)], "paths": [batches[0].num_paths]}
     diffraction = bool(tracer.diffraction and tracer.max_diffractions >= 1 and wedges is not None
@@ -221,7 +221,7 @@ def transmitter_work(city: City, faces: PlanarFaces, tx_xyz_m: np.ndarray, rx_xy
         index, rx, vertices, geometric = specular_paths(city, faces, tx_xyz_m, rx_xyz_m, sequences, tolerance,
                                                         rx_tree, rx_lattice)
         groups = sequences[index]
-        amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna)
+        amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antennas)
         batches.append(_significant(PathBatch(rx, groups, vertices, amplitude, length)))
         stats["candidates"].append(len(sequences))
         stats["geometric"].append(geometric)
@@ -245,7 +245,7 @@ def _diffracted_kind(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
     """(kind, batches, counts) of one transmitter's diffracted paths of ``kind`` over the candidates
     (``wedge``, ``face``), the receivers in chunks of :data:`RX_PER_DIFFRACTION_CHUNK` (``trees``:
     :func:`diffraction_chunk_trees`), so that the memory stays bounded on large grids."""
-    radio, rx_antenna = scenario.radio, scenario.grid.rx_antennas
+    radio, rx_antennas = scenario.radio, scenario.grid.rx_antennas
     counts = {"candidates": len(wedge), "geometric": 0, "paths": 0}
     batches = []
     for first, tree in zip(range(0, len(rx_xyz_m), RX_PER_DIFFRACTION_CHUNK), trees):
@@ -254,7 +254,7 @@ def _diffracted_kind(city: City, faces: PlanarFaces, wedges: Wedges, tx_xyz_m: n
                                                           wedge, face, tolerance, tree)
         groups = {"D": wedge[index][:, None], "R-D": np.column_stack([face[index], wedge[index]]),
                   "D-R": np.column_stack([wedge[index], face[index]])}[kind]
-        amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antenna,
+        amplitude, length = path_field(city, faces, vertices, groups, radio.frequency_hz, tx_antenna, rx_antennas,
                                        interactions=kind, wedges=wedges)
         batches.append(_significant(PathBatch(rx + first, groups, vertices, amplitude, length, kind)))
         counts["geometric"] += geometric
